@@ -42,6 +42,20 @@ def test_table_and_validation():
         BerrySky(neutral_point_distance_deg=95.0)
 
 
+@pytest.mark.parametrize("name", sorted(SKY_MODELS))
+def test_one_sun_per_cycle_in_one_call_equals_a_call_per_sun(name):
+    # The simulator evaluates a batch of cycles, each with its own sun, in one call; the
+    # zenith sun takes the Berry model's arbitrary-meridian branch.
+    sky = make_sky_model(name, max_degree_of_polarization=0.7)
+    suns = np.concatenate([_random_units(30, 3), [[0.0, 0.0, 1.0]]])
+    views = VIEWS[:40 * len(suns)].reshape(len(suns), 40, 3)
+    degree, e = sky.polarization(suns[:, None, :], views)
+    for k, sun in enumerate(suns):
+        d_k, e_k = sky.polarization(sun, views[k])
+        np.testing.assert_allclose(degree[k], d_k, atol=1e-12)
+        np.testing.assert_allclose(e[k], e_k, atol=1e-12)
+
+
 def test_rayleigh_degree_matches_eq1():
     d_max = 0.7
     degree, _ = RayleighSky(d_max).polarization(SUN, VIEWS)

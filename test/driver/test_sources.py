@@ -248,3 +248,17 @@ def test_simulator_step_adapts_a_step_object():
     result = SimpleNamespace(time=5.0, sensor_ids=[2], u1=[0.1], u2=[0.2], present=[True])
     step = simulator_step(SimpleNamespace(step=lambda: result))
     assert step() == (5.0, [2], [0.1], [0.2], [True])
+
+
+def test_sim_source_on_the_wall_clock_delivers_each_frame_at_its_stamp():
+    t0 = time.time() + 0.05
+    delivered = []
+    with open_source("sim", PROTOCOL, step=sim_steps(20, t0=t0), wall_clock=True) as source:
+        while not source.finished:
+            msg = source.recv(0.01)
+            if msg is not None:
+                delivered.append((time.time(), msg.timestamp))
+    assert len(delivered) == 20 * 6 - len(range(0, 20, 7))
+    lateness = [arrived - stamp for arrived, stamp in delivered]
+    assert min(lateness) >= 0.0  # never before the head sent it
+    assert sorted(lateness)[len(lateness) // 2] < 0.005  # and on time, not batched

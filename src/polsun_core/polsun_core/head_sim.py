@@ -323,10 +323,7 @@ class HeadSimulator:
         sun_head = np.einsum("kji,kj->ki", rotation, sun_enu)  # Rᵀ s
 
         views_enu = np.einsum("kij,nj->kni", rotation, self._views_head)
-        degree = np.empty((n_cycles, n))
-        e_enu = np.empty((n_cycles, n, 3))
-        for k in range(n_cycles):  # one sun per cycle
-            degree[k], e_enu[k] = self._sky.polarization(sun_enu[k], views_enu[k], _ENU_ZENITH)
+        degree, e_enu = self._sky.polarization(sun_enu[:, None, :], views_enu, _ENU_ZENITH)
         e_head = np.einsum("kji,knj->kni", rotation, e_enu)
         e_sensor = np.einsum("nij,knj->kni", geo.rows, e_head)
         phi = wrap_half_turn(np.arctan2(-e_sensor[..., 0], e_sensor[..., 1]))

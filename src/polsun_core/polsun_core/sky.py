@@ -7,7 +7,8 @@ Two models, selected by name from :data:`SKY_MODELS`:
   New J. Phys. 6, 162: multiple scattering splits the sun's and antisun's index-1
   singularities into two pairs of neutral points (Babinet/Brewster, Arago/fourth point).
 
-Vectors are unit 3-vectors in any one right-handed frame; ``views`` has shape (..., 3).
+Vectors are unit 3-vectors in any one right-handed frame; ``views`` has shape (..., 3) and
+``sun`` broadcasts against it, so one call evaluates many cycles, each with its own sun.
 The Berry model needs the local vertical (``zenith``, default +z as in ENU) because its
 neutral points lie on the solar *vertical* (meridian). E-vectors are axial: their sign is
 arbitrary, and where d = 0 (at the sun, the antisun or a neutral point) so is the direction.
@@ -114,8 +115,8 @@ class BerrySky:
         ex, ey, ez, theta_sun = self._sky_frame(sun, zenith)
         delta = np.radians(self.neutral_point_distance_deg)
 
-        def on_meridian(theta: float) -> np.ndarray:
-            return np.sin(theta) * ex + np.cos(theta) * ez
+        def on_meridian(theta: np.ndarray) -> np.ndarray:
+            return np.sin(theta)[..., None] * ex + np.cos(theta)[..., None] * ez
 
         babinet, brewster = on_meridian(theta_sun - delta), on_meridian(theta_sun + delta)
         return {"babinet": babinet, "brewster": brewster, "arago": -brewster,
@@ -124,8 +125,8 @@ class BerrySky:
     def polarization(self, sun, views, zenith=_ZENITH) -> tuple[np.ndarray, np.ndarray]:
         ex, ey, ez, theta_sun = self._sky_frame(sun, zenith)
         views = _unit(np.asarray(views, dtype=float))
-        basis = np.stack([ex, ey, ez])  # rows: sky-frame axes in the input frame
-        local = views @ basis.T
+        basis = np.stack(np.broadcast_arrays(ex, ey, ez), axis=-2)  # rows: sky-frame axes
+        local = np.einsum("...ij,...j->...i", basis, views)
         # The pattern is antipodally symmetric (|w| and the line field both are, since the
         # neutral points come in antipodal pairs), so evaluate the lower hemisphere at the
         # antipode: this keeps ζ finite (the projection is singular at the nadir).
@@ -147,7 +148,7 @@ class BerrySky:
                             -c * 2 * a * b + s * (1 + r2 - 2 * b * b),
                             -2 * (c * a + s * b)], axis=-1) / (1.0 + r2)[..., None]
         # back to the input frame; the projection onto the view only removes rounding
-        return degree, _perpendicular(views, tangent @ basis)
+        return degree, _perpendicular(views, np.einsum("...i,...ij->...j", tangent, basis))
 
     @staticmethod
     def _pair(zeta: np.ndarray, zeta_p: float) -> np.ndarray:
@@ -155,17 +156,19 @@ class BerrySky:
         return (zeta - zeta_p) * (1.0 + zeta_p * zeta) / ((1.0 + zeta_p**2) * (1.0 + np.abs(zeta) ** 2))
 
     @staticmethod
-    def _sky_frame(sun, zenith) -> tuple[np.ndarray, np.ndarray, np.ndarray, float]:
-        """Axes (x towards the sun's azimuth, y, z = zenith) and the sun's zenith angle."""
+    def _sky_frame(sun, zenith) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Axes (x towards the sun's azimuth, y, z = zenith), each (..., 3), and the sun's
+        zenith angle (...,), for suns of shape (..., 3)."""
         sun = _unit(np.asarray(sun, dtype=float))
-        ez = _unit(np.asarray(zenith, dtype=float))
-        horizontal = sun - np.dot(sun, ez) * ez
-        if np.linalg.norm(horizontal) < 1e-12:
-            # sun at the zenith or nadir: its azimuth, hence the meridian, is arbitrary
-            horizontal = _perpendicular(ez, np.array([1.0, 0.0, 0.0]))
+        ez = np.broadcast_to(_unit(np.asarray(zenith, dtype=float)), sun.shape)
+        horizontal = sun - np.sum(sun * ez, axis=-1, keepdims=True) * ez
+        # sun at the zenith or nadir: its azimuth, hence the meridian, is arbitrary
+        vertical = np.linalg.norm(horizontal, axis=-1, keepdims=True) < 1e-12
+        horizontal = np.where(vertical, _perpendicular(ez, np.array([1.0, 0.0, 0.0])),
+                              horizontal)
         ex = _unit(horizontal)
         ey = np.cross(ez, ex)
-        theta_sun = float(np.arctan2(np.dot(sun, ex), np.dot(sun, ez)))
+        theta_sun = np.arctan2(np.sum(sun * ex, axis=-1), np.sum(sun * ez, axis=-1))
         return ex, ey, ez, theta_sun
 
 

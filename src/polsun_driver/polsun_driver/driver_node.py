@@ -42,6 +42,10 @@ TRUTH_BUFFER = 4096
 EXIT_SOURCE_FAILED = 1
 # After a finite source ends, reliable subscribers get this long to take the last cycles.
 END_LINGER_S = 1.0
+# Simulated time per batch of the head simulator: live, and as fast as possible / log pace.
+LIVE_BATCH_S = 0.01
+FAST_BATCH_S = 0.1
+MAX_BATCH = 1000
 
 DRIVER_PARAMETERS = (
     ParameterSpec("source", Parameter.Type.STRING, "can, log or sim.", default="sim",
@@ -204,17 +208,17 @@ def sim_config(values: dict) -> HeadSimConfig:
 class SimulatedHead:
     """The simulator as the sim source's step function, remembering each cycle's truth.
 
-    Cycles are simulated a tenth of a second at a time: the batch path costs a fraction of
-    as many single steps, which is what lets the simulated head run at 1 kHz.
+    Cycles are simulated many at a time: a batch costs little more than one cycle (a
+    fixed ~0.5 ms plus ~10 µs per cycle), which is what lets the simulated head run at 1 kHz.
+    A live head (the source paced to the wall clock) takes batches of 10 ms of cycles, so
+    simulating one fits in the idle time between two cycles instead of delaying the next.
     """
 
     def __init__(self, simulator: HeadSimulator, duration_s: float, live: bool) -> None:
         self._simulator = simulator
         self._duration_s = duration_s if duration_s > 0 else math.inf
-        # Live: the simulated time is the wall clock, so each cycle goes out at its own stamp
-        # (pacing relative to the first cycle would carry the first batch's cost as latency).
-        self._live = live
-        self._chunk = max(1, min(1000, round(simulator.config.rate_hz / 10)))
+        batch_s = LIVE_BATCH_S if live else FAST_BATCH_S
+        self._chunk = max(1, min(MAX_BATCH, round(simulator.config.rate_hz * batch_s)))
         self._pending: deque[SimCycle] = deque()
         self._truths: OrderedDict[float, SimCycle] = OrderedDict()
         self._lock = threading.Lock()
@@ -226,8 +230,6 @@ class SimulatedHead:
         cycle = self._pending.popleft()
         if cycle.time >= self._simulator.start_time + self._duration_s:
             return None
-        if self._live:
-            time.sleep(max(0.0, cycle.time - time.time()))
         with self._lock:
             self._truths[cycle.time] = cycle
             while len(self._truths) > TRUTH_BUFFER:
@@ -274,8 +276,8 @@ class DriverNode(Node):
             live = not sim_values["sim_start_time"] and values["playback_rate"] == 1.0
             self._simulated = SimulatedHead(simulator, sim_values["sim_duration_s"], live)
             self._publish_clock = sim_values["publish_clock"]
-            self._source_params = {"step": self._simulated,
-                                   "playback_rate": 0.0 if live else values["playback_rate"]}
+            self._source_params = {"step": self._simulated, "wall_clock": live,
+                                   "playback_rate": values["playback_rate"]}
         elif values["source"] == "log":
             if not Path(values["log_file"]).is_file():
                 raise ConfigError(f"parameter 'log_file': no such file {values['log_file']!r}")
@@ -400,9 +402,10 @@ class DriverNode(Node):
         header = Header(stamp=stamp, frame_id=self._frame_id)
         if self._publish_clock:
             self._clock_pub.publish(Clock(clock=time_msg_from_seconds(cycle.stamp)))
-        # The head's attitude before its voltages, so an estimator fusing epochs has it in hand.
+        # The head's attitude before its voltages, so an estimator fusing epochs has it in hand;
+        # like the truth, not built when nobody listens (at 1 kHz it costs).
         truth = None if self._simulated is None else self._simulated.truth(cycle.stamp)
-        if truth is not None:
+        if truth is not None and self._orientation_pub.get_subscription_count():
             q = truth.attitude
             self._orientation_pub.publish(QuaternionStamped(
                 header=Header(stamp=stamp, frame_id=self._values["world_frame_id"]),
@@ -413,7 +416,7 @@ class DriverNode(Node):
             sensors=[SensorChannels(sensor_id=c.sensor_id, u1=c.u1, u2=c.u2, status=int(c.status))
                      for c in cycle.channels]))
         self._cycles_published += 1
-        # The truth is for tests and demos: not built when nobody listens (at 1 kHz it costs).
+        # The truth is for tests and demos.
         if truth is not None and self._truth_pub.get_subscription_count():
             s = truth.sun_head
             self._truth_pub.publish(Vector3Stamped(

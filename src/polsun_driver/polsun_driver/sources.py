@@ -1,4 +1,4 @@
-"""Frame sources: a live CAN bus, a recorded log, or the simulated head over a virtual bus.
+"""Frame sources: a live CAN bus, a recorded log, or the simulated head.
 
 All three deliver `can.Message`s through one interface (`FrameSource`) so the driver runs
 the same decode and assembly path on each. `open_source(name, protocol, **params)` picks the
@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 import os
 import time
-import uuid
+from collections import deque
 from pathlib import Path
 from types import TracebackType
 from typing import Callable, Iterator, Protocol, Sequence
@@ -27,6 +27,7 @@ from polsun_driver.can_protocol import HeadProtocol, StatusBit
 from polsun_driver.errors import LogCorrupted, SourceFailed, SourceUnavailable
 
 STANDARD_ID_MASK = 0x7FF
+WAKE_EARLY_S = 0.0002
 
 SimCycle = tuple[float, Sequence[int], Sequence[float], Sequence[float], Sequence[bool]]
 """(time, sensor_ids, u1, u2, present) of one simulated acquisition cycle."""
@@ -247,59 +248,74 @@ class LogSource(_Closing):
 
 
 class SimSource(_Closing):
-    """Simulated head: `step()` cycles, encoded by `HeadProtocol`, sent over a virtual bus.
+    """Simulated head: `step()` cycles, encoded by `HeadProtocol` into the frames a head sends.
 
     `step` returns a `SimCycle` ``(time, sensor_ids, u1, u2, present)`` per call, or None
     when the simulation is over. Absent sensors send no frame; a present sensor with a
     non-finite voltage sends an ADC-fault frame. Frames are stamped with the simulated time
-    and received through a `CanSource` on a private virtual channel, so they take the same
-    filter and decode path as hardware. `playback_rate` paces cycles like `LogSource`.
+    and go through the node's decode and assembly path like a bus's. A cycle is simulated and
+    encoded before it is due (that is the head's work, not the host's), then its frames are
+    delivered: `wall_clock` at the wall-clock time equal to their stamp (a live head),
+    otherwise paced by `playback_rate` like `LogSource`.
     """
 
     def __init__(
-        self, protocol: HeadProtocol, step: Callable[[], SimCycle | None], playback_rate: float = 0.0
+        self,
+        protocol: HeadProtocol,
+        step: Callable[[], SimCycle | None],
+        playback_rate: float = 0.0,
+        wall_clock: bool = False,
     ) -> None:
         if playback_rate < 0 or not math.isfinite(playback_rate):
             raise ValueError(f"playback_rate must be >= 0, got {playback_rate}")
         self._protocol = protocol
         self._step = step
         self.playback_rate = playback_rate
+        self.wall_clock = wall_clock
         self.finished = False
         self._counter = 0
-        self._staged: SimCycle | None = None
+        self._due: deque[can.Message] = deque()
+        self._staged: tuple[float, list[can.Message]] | None = None
         self._last_time = -math.inf
         self._origin: tuple[float, float] | None = None
-        # No trailing digits: python-can's log writers read those as a channel number (BLF's
-        # is 16-bit), so a uuid ending in digits would make the frames unloggable.
-        channel = f"polsun-sim-{uuid.uuid4().hex}-head"
-        self._rx = CanSource(protocol, interface="virtual", channel=channel)
-        self._tx = can.Bus(interface="virtual", channel=channel, preserve_timestamps=True)
 
     def recv(self, timeout: float | None) -> can.Message | None:
-        msg = self._rx.recv(0)
-        if msg is not None or self.finished:
-            return msg
+        if self._due or self.finished:
+            return self._due.popleft() if self._due else None
         if self._staged is None:
-            self._staged = self._step()
-            if self._staged is None:
+            cycle = self._step()
+            if cycle is None:
                 self.finished = True
                 return None
-        sim_time = float(self._staged[0])
+            self._staged = (float(cycle[0]), list(self._frames(cycle)))
+            self._counter = (self._counter + 1) % 256
+        sim_time, frames = self._staged
+        wait = self._wait(sim_time)
+        if timeout is not None and wait > timeout:
+            time.sleep(timeout)
+            return None
+        if wait > 0 and self.wall_clock:
+            # time.sleep wakes ~0.1 ms late (timer slack, scheduling): sleep short of the
+            # stamp and spin the rest, so the frames arrive when they are stamped, as a bus's.
+            time.sleep(max(0.0, wait - WAKE_EARLY_S))
+            while time.time() < sim_time:
+                pass
+        elif wait > 0:
+            time.sleep(wait)
+        self._staged = None
+        self._last_time = sim_time
+        self._due.extend(frames)
+        return self._due.popleft() if self._due else None
+
+    def _wait(self, sim_time: float) -> float:
+        """Seconds until the cycle at `sim_time` is due."""
+        if self.wall_clock:
+            return sim_time - time.time()
         if self.playback_rate > 0:
             stamp0, wall0 = self._origin or (sim_time, time.monotonic())
             self._origin = (stamp0, wall0)
-            wait = wall0 + (sim_time - stamp0) / self.playback_rate - time.monotonic()
-            if timeout is not None and wait > timeout:
-                time.sleep(timeout)
-                return None
-            if wait > 0:
-                time.sleep(wait)
-        for frame in self._frames(self._staged):
-            self._tx.send(frame)
-        self._staged = None
-        self._last_time = sim_time
-        self._counter = (self._counter + 1) % 256
-        return self._rx.recv(0)
+            return wall0 + (sim_time - stamp0) / self.playback_rate - time.monotonic()
+        return 0.0
 
     def now(self) -> float:
         # The simulated time of the last cycle sent. A cycle's frames go out together, so a
@@ -307,8 +323,8 @@ class SimSource(_Closing):
         return self._last_time
 
     def close(self) -> None:
-        self._tx.shutdown()
-        self._rx.close()
+        self.finished = True
+        self._due.clear()
 
     def _frames(self, cycle: SimCycle) -> Iterator[can.Message]:
         sim_time, sensor_ids, u1, u2, present = cycle
