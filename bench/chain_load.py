@@ -4,9 +4,11 @@ Prints cycles lost (sun estimates expected − received by a separate subscriber
 separating the cycles sent before DDS matched the new driver's publisher), the
 end-to-end latency from the frames' timestamp to `sun_vector` received, beside a bare rclpy
 hop (a publisher process → the same subscriber) measured in the same run, and each process's
-CPU use. Run in the sourced workspace (make build && source scripts/env.sh):
+CPU use. `--composed` runs the composed head (`polsun_estimator head`: driver and estimator
+in one process) in place of the two executables. Run in the sourced workspace
+(make build && source scripts/env.sh):
 
-    python bench/chain_load.py --seconds 60 --rate 1000
+    python bench/chain_load.py --seconds 60 --rate 1000 [--composed]
 """
 from __future__ import annotations
 
@@ -81,6 +83,8 @@ def main() -> int:
     parser.add_argument("--seconds", type=float, default=60.0)
     parser.add_argument("--rate", type=float, default=1000.0)
     parser.add_argument("--sensors", type=int, default=6)
+    parser.add_argument("--composed", action="store_true",
+                        help="driver and estimator in one process (the head executable)")
     parser.add_argument("--role", default="main", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.role == "hop":
@@ -98,8 +102,9 @@ def main() -> int:
     with tempfile.TemporaryDirectory() as tmp:
         params = params_file(tmp, args.rate, args.seconds, args.sensors)
         ros_args = ["--ros-args", "--params-file", params]
-        estimator = subprocess.Popen([executable("polsun_estimator", "estimator"), *ros_args],
-                                     stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        estimator = None if args.composed else subprocess.Popen(
+            [executable("polsun_estimator", "estimator"), *ros_args],
+            stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         hop = subprocess.Popen([sys.executable, __file__, "--role", "hop", "--rate",
                                 str(args.rate), "--seconds", str(args.seconds)])
         rclpy.init()
@@ -134,7 +139,9 @@ def main() -> int:
         deadline = time.monotonic() + 3.0
         while time.monotonic() < deadline:  # discovery before the head starts
             executor.spin_once(timeout_sec=0.05)
-        driver = subprocess.Popen([executable("polsun_driver", "driver"), *ros_args],
+        head = executable("polsun_estimator", "head") if args.composed \
+            else executable("polsun_driver", "driver")
+        driver = subprocess.Popen([head, *ros_args],
                                   stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         wall0, own0 = time.monotonic(), time.process_time()
         idle_since = None
@@ -154,10 +161,12 @@ def main() -> int:
             if time.monotonic() - wall0 > args.seconds + 60:
                 break
         wall = time.monotonic() - wall0
-        cpu = {"driver": driver_cpu / wall, "estimator": cpu_seconds(estimator.pid) / wall,
+        cpu = {"driver": driver_cpu / wall,
+               "estimator": cpu_seconds(estimator.pid) / wall if estimator else 0.0,
                "subscriber": (time.process_time() - own0) / wall}
-        estimator.send_signal(signal.SIGINT)
-        estimator.wait(timeout=20)
+        if estimator is not None:
+            estimator.send_signal(signal.SIGINT)
+            estimator.wait(timeout=20)
         for p in (driver, hop):
             if p.poll() is None:
                 p.kill()
@@ -173,8 +182,10 @@ def main() -> int:
     span = int(index[-1]) + 1 if index.size else 0
     received = int(np.unique(index).size)
     bare = np.array(hop_latency) * 1e3
+    layout = ("composed head (driver + estimator in one process)" if args.composed
+              else "driver sim → estimator")
     print(f"## {args.sensors} sensors × {args.rate:g} Hz for {args.seconds:g} s "
-          f"(driver sim → estimator → subscriber process)\n")
+          f"({layout} → subscriber process)\n")
     print("| figure | value |\n|---|---|")
     print(f"| cycles expected | {expected} |")
     print(f"| sun_estimate received | {stamps.size} |")
@@ -188,9 +199,13 @@ def main() -> int:
                   f"{np.percentile(values, 99):.3f} |")
     if chain.size and bare.size:
         print(f"| median chain ÷ median bare hop | {np.median(chain) / np.median(bare):.2f} |")
-    print(f"| CPU driver / estimator / subscriber (% of one core) | "
-          f"{100 * cpu['driver']:.0f} / {100 * cpu['estimator']:.0f} / "
-          f"{100 * cpu['subscriber']:.0f} |")
+    if args.composed:
+        print(f"| CPU head / subscriber (% of one core) | {100 * cpu['driver']:.0f} / "
+              f"{100 * cpu['subscriber']:.0f} |")
+    else:
+        print(f"| CPU driver / estimator / subscriber (% of one core) | "
+              f"{100 * cpu['driver']:.0f} / {100 * cpu['estimator']:.0f} / "
+              f"{100 * cpu['subscriber']:.0f} |")
     print(f"| wall time (s) | {wall:.1f} |")
     return 0
 

@@ -15,6 +15,7 @@
   <exec_depend>polsun_msgs</exec_depend>
   <exec_depend>polsun_core</exec_depend>
   <exec_depend>polsun_common</exec_depend>
+  <exec_depend>polsun_driver</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
 
   <test_depend>python3-pytest</test_depend>

@@ -23,6 +23,7 @@ setup(
     entry_points={
         "console_scripts": [
             "estimator = polsun_estimator.estimator_node:main",
+            "head = polsun_estimator.head_node:main",
             "monitor = polsun_estimator.monitor_node:main",
             "heading = polsun_estimator.heading_node:main",
             "process_bag = polsun_estimator.process_bag:main",

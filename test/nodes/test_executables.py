@@ -12,7 +12,8 @@ from ament_index_python.packages import get_package_prefix
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "polsun.yaml"
 NODES = [("polsun_driver", "driver"), ("polsun_estimator", "estimator"),
-         ("polsun_estimator", "monitor"), ("polsun_estimator", "heading")]
+         ("polsun_estimator", "head"), ("polsun_estimator", "monitor"),
+         ("polsun_estimator", "heading")]
 STARTED = "[INFO]"  # every node logs one line once it is up
 
 
@@ -52,6 +53,8 @@ BAD_PARAMETERS = [
     ("polsun_estimator", "estimator", "voltage_noise_stddev", "[-0.1]"),
     ("polsun_estimator", "estimator", "window_cycles", "0"),
     ("polsun_estimator", "estimator", "hemisphere_prior_axis", "[0.0,0.0]"),
+    ("polsun_estimator", "head", "source", "bogus"),
+    ("polsun_estimator", "head", "solver", "newton"),
     ("polsun_estimator", "monitor", "print_period_s", "0.0"),
     ("polsun_estimator", "heading", "latitude_deg", "95.0"),
     ("polsun_estimator", "heading", "max_sun_elevation_deg", "-10.0"),
@@ -65,7 +68,8 @@ def test_bad_parameter_exits_with_one_line_naming_it(package, name, parameter, v
     stdout, stderr = process.communicate(timeout=30)
     assert process.returncode == 2, stderr
     assert "Traceback" not in stderr + stdout
-    lines = [line for line in stderr.splitlines() if line.strip()]
+    # The composed head's first node may have logged its start before the second one failed.
+    lines = [line for line in stderr.splitlines() if line.strip() and STARTED not in line]
     assert len(lines) == 1 and parameter in lines[0], stderr
 
 

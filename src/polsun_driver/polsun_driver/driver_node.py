@@ -12,6 +12,7 @@ import threading
 import time
 import traceback
 from collections import OrderedDict, deque
+from collections.abc import Callable
 from pathlib import Path
 
 from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
@@ -243,8 +244,12 @@ class SimulatedHead:
 
 
 class DriverNode(Node):
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, voltages_listener: Callable[[SensorVoltages], None] | None = None,
+                 **kwargs) -> None:
+        """`voltages_listener`, when given, gets each cycle's message on the frame thread before
+        it is published: the composed head's estimator, spared a trip through DDS."""
         super().__init__(NODE_NAME, **kwargs)
+        self._voltages_listener = voltages_listener
         head = declare(self, HEAD_PARAMETERS)
         self._values = declare(self, DRIVER_PARAMETERS)
         values = self._values
@@ -411,10 +416,13 @@ class DriverNode(Node):
                 header=Header(stamp=stamp, frame_id=self._values["world_frame_id"]),
                 quaternion=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
                                       w=float(q[3]))))
-        self._voltages_pub.publish(SensorVoltages(
+        voltages = SensorVoltages(
             header=header, cycle=cycle.number % UINT32,
             sensors=[SensorChannels(sensor_id=c.sensor_id, u1=c.u1, u2=c.u2, status=int(c.status))
-                     for c in cycle.channels]))
+                     for c in cycle.channels])
+        if self._voltages_listener is not None:
+            self._voltages_listener(voltages)
+        self._voltages_pub.publish(voltages)
         self._cycles_published += 1
         # The truth is for tests and demos.
         if truth is not None and self._truth_pub.get_subscription_count():

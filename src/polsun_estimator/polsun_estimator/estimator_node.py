@@ -2,12 +2,14 @@
 
 A thin shell over polsun_core.pipeline: parameters → SunEstimator → messages. Every output is
 stamped with the voltages' stamp (the time of observation), so live, replayed and simulated
-runs behave the same whatever the node clock is.
+runs behave the same whatever the node clock is. In the composed head (`head_node`) the
+driver hands its voltages to `on_voltages` directly instead of through the `voltages` topic.
 """
 from __future__ import annotations
 
 import bisect
 import math
+import threading
 import time
 from collections import Counter, deque
 
@@ -146,8 +148,11 @@ class OrientationBuffer:
 
 
 class EstimatorNode(Node):
-    def __init__(self, **kwargs) -> None:
+    def __init__(self, subscribe_voltages: bool = True, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
+        # Voltages may come from another thread (the composed head's frame reader) while the
+        # timers and parameter callbacks run on the executor: one lock over the estimate path.
+        self._lock = threading.Lock()
         head = declare(self, HEAD_PARAMETERS)
         self._values = declare(self, ESTIMATOR_PARAMETERS)
         self._frame_id = head["frame_id"]
@@ -163,7 +168,8 @@ class EstimatorNode(Node):
         self._sun_vector_pub = self.create_publisher(Vector3Stamped, "sun_vector", 10)
         self._sun_estimate_pub = self.create_publisher(SunEstimate, "sun_estimate", 10)
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(SensorVoltages, "voltages", self._on_voltages, VOLTAGES_QOS)
+        if subscribe_voltages:
+            self.create_subscription(SensorVoltages, "voltages", self.on_voltages, VOLTAGES_QOS)
         self._orientation_sub = None
         self._orientations = OrientationBuffer()
         self._sync_orientation_subscription()
@@ -195,12 +201,14 @@ class EstimatorNode(Node):
         except ValueError as error:
             self._pending = None
             return SetParametersResult(successful=False, reason=str(error))
-        self._values.update(changed)
+        with self._lock:
+            self._values.update(changed)
         return SetParametersResult(successful=True)
 
     def _apply_parameters(self, parameters: list[Parameter]) -> None:
         if self._pending is not None:
-            self._estimator, self._pending = self._pending, None
+            with self._lock:
+                self._estimator, self._pending = self._pending, None
             self._sync_orientation_subscription()
             self.get_logger().info(
                 "estimator settings now: " + ", ".join(
@@ -221,8 +229,9 @@ class EstimatorNode(Node):
 
     def _on_orientation(self, msg: QuaternionStamped) -> None:
         q = msg.quaternion
-        self._orientations.add(nanoseconds(msg.header.stamp), (q.x, q.y, q.z, q.w))
-        self._release_waiting()
+        with self._lock:
+            self._orientations.add(nanoseconds(msg.header.stamp), (q.x, q.y, q.z, q.w))
+            self._release_ready()
 
     def _orientation_at(self, stamp: int) -> tuple[float, float, float, float] | None:
         """The head orientation for the window (None when the window is off)."""
@@ -230,12 +239,19 @@ class EstimatorNode(Node):
             return None
         return self._orientations.at(stamp)
 
-    def _on_voltages(self, msg: SensorVoltages) -> None:
-        self._last_input = self.get_clock().now()
-        self._waiting.append((msg, time.monotonic()))
-        self._release_waiting()
+    def on_voltages(self, msg: SensorVoltages) -> None:
+        """One cycle's voltages: estimated now, or once the head orientation of its stamp
+        is in (when fusing epochs)."""
+        with self._lock:
+            self._last_input = self.get_clock().now()
+            self._waiting.append((msg, time.monotonic()))
+            self._release_ready()
 
     def _release_waiting(self) -> None:
+        with self._lock:
+            self._release_ready()
+
+    def _release_ready(self) -> None:
         """Estimate the waiting voltages, in order, as their orientation arrives or times out."""
         # Before the first orientation, ask the graph whether one is coming (once one has
         # arrived, the cheap test decides).
@@ -275,6 +291,10 @@ class EstimatorNode(Node):
 
     # -- diagnostics --------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
+        with self._lock:
+            self._publish_diagnostics_locked()
+
+    def _publish_diagnostics_locked(self) -> None:
         now = self.get_clock().now()
         elapsed = (now - self._last_report).nanoseconds * 1e-9
         rate = (self._cycles - self._cycles_at_last_report) / elapsed if elapsed > 0 else 0.0
