@@ -5,14 +5,17 @@ separating the cycles sent before DDS matched the new driver's publisher), the
 end-to-end latency from the frames' timestamp to `sun_vector` received, beside a bare rclpy
 hop (a publisher process → the same subscriber) measured in the same run, and each process's
 CPU use. `--composed` runs the composed head (`polsun_estimator head`: driver and estimator
-in one process) in place of the two executables. Run in the sourced workspace
+in one process) in place of the two executables. `--pause-s` freezes the head's processes
+(SIGSTOP) that long halfway through, as a stall of the machine would: they then catch up in a
+burst, which must lose nothing. Run in the sourced workspace
 (make build && source scripts/env.sh):
 
-    python bench/chain_load.py --seconds 60 --rate 1000 [--composed]
+    python bench/chain_load.py --seconds 60 --rate 1000 [--composed] [--pause-s 0.5]
 """
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import random
 import signal
@@ -85,6 +88,8 @@ def main() -> int:
     parser.add_argument("--sensors", type=int, default=6)
     parser.add_argument("--composed", action="store_true",
                         help="driver and estimator in one process (the head executable)")
+    parser.add_argument("--pause-s", type=float, default=0.0,
+                        help="freeze driver and estimator this long halfway through")
     parser.add_argument("--role", default="main", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.role == "hop":
@@ -146,9 +151,20 @@ def main() -> int:
         wall0, own0 = time.monotonic(), time.process_time()
         idle_since = None
         driver_cpu = 0.0
+        frozen = [p for p in (driver, estimator) if p is not None]
+        pause_at = wall0 + args.seconds / 2 if args.pause_s > 0 else math.inf
+        resume_at = math.inf
         while True:
+            if time.monotonic() >= pause_at:  # this process goes on taking what arrives
+                pause_at, resume_at = math.inf, time.monotonic() + args.pause_s
+                for p in frozen:
+                    p.send_signal(signal.SIGSTOP)
+            if time.monotonic() >= resume_at:
+                resume_at = math.inf
+                for p in frozen:
+                    p.send_signal(signal.SIGCONT)
             before = len(estimate_stamps)
-            executor.spin_once(timeout_sec=0.1)
+            executor.spin_once(timeout_sec=0.01 if resume_at < math.inf else 0.1)
             if driver.poll() is None:  # its last reading before it exits at the end
                 try:
                     driver_cpu = cpu_seconds(driver.pid)
@@ -184,8 +200,9 @@ def main() -> int:
     bare = np.array(hop_latency) * 1e3
     layout = ("composed head (driver + estimator in one process)" if args.composed
               else "driver sim → estimator")
+    pause = f", frozen {args.pause_s:g} s halfway" if args.pause_s > 0 else ""
     print(f"## {args.sensors} sensors × {args.rate:g} Hz for {args.seconds:g} s "
-          f"({layout} → subscriber process)\n")
+          f"({layout} → subscriber process{pause})\n")
     print("| figure | value |\n|---|---|")
     print(f"| cycles expected | {expected} |")
     print(f"| sun_estimate received | {stamps.size} |")

@@ -32,11 +32,12 @@ from polsun_common.stamps import nanoseconds
 
 NODE_NAME = "polsun_estimator"
 ORIENTATION_BUFFER = 256
-# The SensorData profile (best effort, REP-2003) with a deeper queue: at 1 kHz a scheduling
-# hiccup of a few tens of ms must not drop cycles.
+# The SensorData profile (best effort, REP-2003) with a deep queue: after a stall of the
+# machine (a few hundred ms seen here) the driver catches up in a burst faster than this node
+# estimates, and at 1 kHz a second of cycles must wait here rather than be dropped.
 VOLTAGES_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
                           durability=DurabilityPolicy.VOLATILE,
-                          history=HistoryPolicy.KEEP_LAST, depth=100)
+                          history=HistoryPolicy.KEEP_LAST, depth=1000)
 
 ESTIMATOR_PARAMETERS = (
     ParameterSpec("solver", Parameter.Type.STRING,
