@@ -95,6 +95,33 @@ def test_voltages_in_four_outputs_out_with_the_same_stamp(estimator, probe, exec
     assert math.isclose(estimate.azimuth, math.radians(123.0), abs_tol=1e-6)
 
 
+def test_a_burst_after_a_stall_is_estimated_whole(estimator, probe, executor):
+    # After a stall of the machine the driver catches up in a burst: 0.8 s of a 1 kHz head
+    # arrives while the estimator is not spinning and must wait in its queue, not be dropped.
+    estimates = []
+    probe.create_subscription(SunEstimate, "sun_estimate", estimates.append, 1000)
+    publisher = probe.create_publisher(SensorVoltages, "voltages", 10)
+    msg = voltages_for(geometry.from_azimuth_elevation(0.3, 0.8))
+
+    def warmed_up() -> bool:  # both links matched
+        if not estimates:
+            publisher.publish(msg)
+        return bool(estimates)
+
+    assert spin_until(executor, warmed_up)
+    spin_until(executor, lambda: False, timeout_s=0.2)
+    estimates.clear()
+    burst = 800
+    for k in range(burst):
+        msg.header.stamp = Time(sec=STAMP.sec + 1 + k // 1000, nanosec=(k % 1000) * 1_000_000)
+        msg.cycle = k
+        publisher.publish(msg)
+    assert spin_until(executor, lambda: len(estimates) >= burst, timeout_s=20.0), len(estimates)
+    stamps = {(e.header.stamp.sec, e.header.stamp.nanosec) for e in estimates}
+    assert len(stamps) == burst
+    assert all(e.status == SunEstimate.STATUS_OK for e in estimates)
+
+
 def test_missing_sensors_give_insufficient_and_no_sun_vector(estimator, probe, executor):
     estimates, vectors = [], []
     probe.create_subscription(SunEstimate, "sun_estimate", estimates.append, 10)
