@@ -297,8 +297,10 @@ class SimSource(_Closing):
         if wait > 0 and self.wall_clock:
             # time.sleep wakes ~0.1 ms late (timer slack, scheduling): sleep short of the
             # stamp and spin the rest, so the frames arrive when they are stamped, as a bus's.
+            # The spin ends on the monotonic clock, so a step of the wall clock cannot prolong it.
+            due = time.monotonic() + wait
             time.sleep(max(0.0, wait - WAKE_EARLY_S))
-            while time.time() < sim_time:
+            while time.monotonic() < due:
                 pass
         elif wait > 0:
             time.sleep(wait)
