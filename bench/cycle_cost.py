@@ -40,6 +40,20 @@ def best_per_cycle(stage, items, repeat: int) -> float:
     return best * 1e6
 
 
+def assembling(ids):
+    """A stage that assembles one cycle's decoded frames, with an assembler of its own."""
+    assembler = CycleAssembler(ids, 0.0005)
+
+    def assemble(cycle_frames):
+        out = []
+        for item in cycle_frames:
+            out += assembler.push(item)
+            out += assembler.poll(item.timestamp)
+        return out
+
+    return assemble
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, default=5000)
@@ -59,15 +73,7 @@ def main() -> int:
               for k in range(args.cycles)]
 
     decoded = [[protocol.decode(f) for f in cycle] for cycle in frames]
-    assembler = CycleAssembler(ids, 0.0005)
-
-    def assemble(cycle_frames):
-        out = []
-        for item in cycle_frames:
-            out += assembler.push(item)
-            out += assembler.poll(item.timestamp)
-        return out
-
+    assemble = assembling(ids)
     cycles = []
     for cycle_frames in decoded:
         cycles += assemble(cycle_frames)
@@ -92,26 +98,26 @@ def main() -> int:
         if sun_vector is not None:
             serialize_message(sun_vector)
 
-    rows = [
-        ("decode 6 frames (HeadProtocol.decode)", lambda c: [protocol.decode(f) for f in c], frames),
-        ("assemble the cycle (CycleAssembler)", assemble, decoded),
-        ("serialize SensorVoltages (publish, driver)", serialize_message, voltages),
+    repeat = args.repeat
+    rows = [  # label, stage, items, passes
+        ("decode 6 frames (HeadProtocol.decode)", lambda c: [protocol.decode(f) for f in c],
+         frames, repeat),
+        # An assembler keeps state: one pass, over a fresh one.
+        ("assemble the cycle (CycleAssembler)", assembling(ids), decoded, 1),
+        ("serialize SensorVoltages (publish, driver)", serialize_message, voltages, repeat),
         ("deserialize SensorVoltages (take, estimator)",
-         lambda w: deserialize_message(w, SensorVoltages), wire),
-        (f"estimate ({estimator.config.solver})", estimate, voltages),
+         lambda w: deserialize_message(w, SensorVoltages), wire, repeat),
+        (f"estimate ({estimator.config.solver})", estimate, voltages, repeat),
         ("build SunEstimate and Vector3Stamped", lambda e: estimate_messages(e, Header(), False),
-         estimates),
-        ("serialize SunEstimate and Vector3Stamped (publish)", serialize_outputs, outputs),
+         estimates, repeat),
+        ("serialize SunEstimate and Vector3Stamped (publish)", serialize_outputs, outputs, repeat),
     ]
     print(f"## Python cost per cycle, {len(ids)} sensors (best of {args.repeat} × "
           f"{args.cycles} cycles)\n")
     print("| stage | µs per cycle |\n|---|---|")
     total = 0.0
-    for label, stage, items in rows:
-        once = label.startswith("assemble")  # the assembler keeps state: one pass, afresh
-        if once:
-            assembler = CycleAssembler(ids, 0.0005)
-        cost = best_per_cycle(stage, items, 1 if once else args.repeat)
+    for label, stage, items, passes in rows:
+        cost = best_per_cycle(stage, items, passes)
         total += cost
         print(f"| {label} | {cost:.1f} |")
     print(f"| **sum: frames to sun_vector, both processes** | **{total:.1f}** |")

@@ -47,9 +47,6 @@ class StatusBit(enum.IntFlag):
     RESERVED = 0x8
 
 
-_ADC_FAULT, _SATURATION = int(StatusBit.ADC_FAULT), int(StatusBit.SATURATION)
-
-
 class RejectReason(enum.Enum):
     """Why a frame did not contribute a reading.
 
@@ -211,9 +208,9 @@ class HeadProtocol:
                 return Rejection(RejectReason.BAD_CHECKSUM, timestamp, arbitration_id, sensor_id)
             values = message.decode(data, decode_choices=False)
             u1, u2 = float(values["U1"]), float(values["U2"])
-            bits = int(values["Status"])
+            bits = StatusBit(int(values["Status"]))
             return DecodedFrame(
-                sensor_id, u1, u2, int(values["Counter"]), StatusBit(bits), timestamp, self._status(u1, u2, bits)
+                sensor_id, u1, u2, int(values["Counter"]), bits, timestamp, self._status(u1, u2, bits)
             )
         except Exception:  # noqa: BLE001 - bus garbage must be counted, never crash the driver
             return Rejection(
@@ -222,11 +219,10 @@ class HeadProtocol:
                 _attr_or(msg, "arbitration_id", int, -1),
             )
 
-    def _status(self, u1: float, u2: float, bits: int) -> ChannelStatus:
-        # Plain-int flag tests: IntFlag arithmetic costs microseconds, at 6 kHz of frames.
-        if bits & _ADC_FAULT or not (math.isfinite(u1) and math.isfinite(u2)):
+    def _status(self, u1: float, u2: float, bits: StatusBit) -> ChannelStatus:
+        if bits & StatusBit.ADC_FAULT or not (math.isfinite(u1) and math.isfinite(u2)):
             return ChannelStatus.INVALID
-        if bits & _SATURATION or abs(u1) >= self.rail_voltage or abs(u2) >= self.rail_voltage:
+        if bits & StatusBit.SATURATION or abs(u1) >= self.rail_voltage or abs(u2) >= self.rail_voltage:
             return ChannelStatus.SATURATED
         return ChannelStatus.OK
 
