@@ -7,7 +7,7 @@ ENV := source scripts/env.sh
 WORKSPACE_SOURCES := $(shell find src config -not -path '*/__pycache__*' \( -type f -o -type l \))
 DEMO_SECONDS ?= 20
 
-.PHONY: build test demo reproduce bench clean
+.PHONY: build lint test demo reproduce bench clean
 
 build: install/.polsun-built
 
@@ -18,7 +18,11 @@ install/.polsun-built: $(VENV)/.polsun-bootstrap $(WORKSPACE_SOURCES)
 	$(ENV) && colcon build --symlink-install --event-handlers console_direct- console_start_end+
 	touch $@
 
-test: build
+# ruff over everything; mypy strict on polsun_core, normal on the rest (pyproject.toml).
+lint: build
+	$(ENV) && ruff check src test bench scripts
+
+test: build lint
 	$(ENV) && python -m pytest $(PYTEST_ARGS)
 
 demo: build

@@ -15,6 +15,7 @@ burst, which must lose nothing. Run in the sourced workspace
 from __future__ import annotations
 
 import argparse
+import contextlib
 import math
 import os
 import random
@@ -97,13 +98,14 @@ def main() -> int:
 
     import rclpy
     from geometry_msgs.msg import Vector3Stamped
-    from polsun_msgs.msg import SunEstimate
     from rclpy.experimental import EventsExecutor
     from rclpy.qos import QoSProfile, ReliabilityPolicy
 
+    from polsun_msgs.msg import SunEstimate
+
     # A domain of its own: nothing else on this machine talks into the measurement.
     os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(120, 200)))
-    expected = int(round(args.rate * args.seconds))
+    expected = round(args.rate * args.seconds)
     with tempfile.TemporaryDirectory() as tmp:
         params = params_file(tmp, args.rate, args.seconds, args.sensors)
         ros_args = ["--ros-args", "--params-file", params]
@@ -166,10 +168,8 @@ def main() -> int:
             before = len(estimate_stamps)
             executor.spin_once(timeout_sec=0.01 if resume_at < math.inf else 0.1)
             if driver.poll() is None:  # its last reading before it exits at the end
-                try:
+                with contextlib.suppress(FileNotFoundError, ProcessLookupError):
                     driver_cpu = cpu_seconds(driver.pid)
-                except (FileNotFoundError, ProcessLookupError):
-                    pass
             if driver.poll() is not None and hop.poll() is not None:
                 idle_since = idle_since or time.monotonic()
                 if len(estimate_stamps) == before and time.monotonic() - idle_since > 2.0:

@@ -17,14 +17,15 @@ from pathlib import Path
 
 import yaml
 from geometry_msgs.msg import Vector3Stamped
+from rclpy.serialization import deserialize_message, serialize_message
+from std_msgs.msg import Header
+
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
 from polsun_core.pipeline import EstimatorConfig, HeadGeometry, SunEstimator
 from polsun_driver.can_protocol import HeadProtocol
 from polsun_driver.cycle_assembly import CycleAssembler
 from polsun_estimator.estimator_node import estimate_messages
 from polsun_msgs.msg import SensorChannels, SensorVoltages, SunEstimate
-from rclpy.serialization import deserialize_message, serialize_message
-from std_msgs.msg import Header
 
 ROOT = Path(__file__).resolve().parent.parent
 

@@ -16,11 +16,11 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src" / "polsun_core"))
 
-from polsun_core import geometry as g  # noqa: E402
-from polsun_core import information as info  # noqa: E402
-from polsun_core import sensor_model as sm  # noqa: E402
-from polsun_core.pipeline import STATUS_OK, EstimatorConfig, HeadGeometry, SunEstimator  # noqa: E402
-from polsun_core.sky import RayleighSky  # noqa: E402
+from polsun_core import geometry as g
+from polsun_core import information as info
+from polsun_core import sensor_model as sm
+from polsun_core.pipeline import STATUS_OK, EstimatorConfig, HeadGeometry, SunEstimator
+from polsun_core.sky import RayleighSky
 
 SIGMA_U = 0.003  # V
 LAYOUTS = {
@@ -28,7 +28,7 @@ LAYOUTS = {
     "6 sensors (zenith + ring of 5 at 45 deg)": HeadGeometry.from_degrees(
         range(6), [0, 0, 72, 144, 216, 288], [90, 45, 45, 45, 45, 45]),
     "12 sensors (zenith + rings at 60 and 30 deg)": HeadGeometry.from_degrees(
-        range(12), [0] + list(range(0, 360, 72)) + list(range(36, 396, 60)), [90] + [60] * 5 + [30] * 6),
+        range(12), [0, *list(range(0, 360, 72)), *list(range(36, 396, 60))], [90] + [60] * 5 + [30] * 6),
 }
 
 
@@ -38,7 +38,7 @@ def simulate(head: HeadGeometry, trials: int, rng: np.random.Generator):
     suns = g.from_azimuth_elevation(az, el)
     views = g.view_direction(head.mount_azimuth, head.mount_elevation)
     degree, _ = RayleighSky(max_degree_of_polarization=0.7).polarization(
-        suns[:, None, :], np.broadcast_to(views, (trials,) + views.shape))
+        suns[:, None, :], np.broadcast_to(views, (trials, *views.shape)))
     phi = np.stack([g.phi_from_sun(s, head.mount_azimuth, head.mount_elevation) for s in suns])
     u1, u2 = sm.forward(phi, degree, head.unit_angle)
     u1 = u1 + rng.normal(0, SIGMA_U, u1.shape)
@@ -62,8 +62,8 @@ def evaluate(head, config, suns, phi, degree, u1, u2):
     m = head.rows
     sigma_true = np.sqrt(sm.phi_variance_eq5(phi[ok], degree[ok], head.unit_angle, SIGMA_U))
     sigma_true = np.where(used, sigma_true, np.inf)
-    bound = info.crlb(truth, np.broadcast_to(m[:, 0], used.shape + (3,)),
-                      np.broadcast_to(m[:, 1], used.shape + (3,)), sigma_true)
+    bound = info.crlb(truth, np.broadcast_to(m[:, 0], (*used.shape, 3)),
+                      np.broadcast_to(m[:, 1], (*used.shape, 3)), sigma_true)
     return (math.sqrt(np.mean(err2) / np.mean(bound)), float(np.mean(nees)), float(np.mean(ok)),
             math.degrees(math.sqrt(np.mean(err2))))
 
@@ -81,7 +81,8 @@ def main() -> None:
     for label, head in LAYOUTS.items():
         data = simulate(head, args.trials, rng)
         for solver in ("ml", "eigen", "seed_lsq"):
-            ratio, nees, ok, rms = evaluate(head, EstimatorConfig(solver=solver, voltage_noise_stddev=SIGMA_U),
+            config = EstimatorConfig(solver=solver, voltage_noise_stddev=SIGMA_U)
+            ratio, nees, ok, rms = evaluate(head, config,
                                             *data)
             print(f"| {label} | {solver} | {rms:.3f} | {ratio:.3f} | {nees:.3f} | {100 * ok:.1f} % |")
 

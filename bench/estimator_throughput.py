@@ -16,9 +16,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src" / "polsun_core"))
 
-from polsun_core import geometry as g  # noqa: E402
-from polsun_core import sensor_model as sm  # noqa: E402
-from polsun_core.pipeline import HeadGeometry, SunEstimator  # noqa: E402
+from polsun_core import geometry as g
+from polsun_core import sensor_model as sm
+from polsun_core.pipeline import HeadGeometry, SunEstimator
 
 SIZES = (3, 6, 12, 24, 64)
 BATCH = 20000

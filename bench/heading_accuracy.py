@@ -12,7 +12,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
@@ -27,8 +27,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 from polsun_core.ephemeris import sun_direction_enu  # noqa: E402
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator  # noqa: E402
-from polsun_core.heading import (STATUS_INCONSISTENT, STATUS_OK, HeadingConfig, Tilt,  # noqa: E402
-                                 solve_heading, wrap_turn)
+from polsun_core.heading import STATUS_INCONSISTENT, STATUS_OK, HeadingConfig, Tilt, solve_heading, wrap_turn  # noqa: E402
 from polsun_core.pipeline import STATUS_OK as ESTIMATE_OK  # noqa: E402
 from polsun_core.pipeline import EstimatorConfig, SunEstimator  # noqa: E402
 
@@ -37,14 +36,14 @@ BIN_DEG = 5.0
 DEFAULT_LIMITS = (HeadingConfig().min_sun_elevation, HeadingConfig().max_sun_elevation)
 OPEN_LIMITS = HeadingConfig(min_sun_elevation=0.0, max_sun_elevation=math.radians(89.9))
 HEADS = {
-    "seed, 2 sensors": dict(sensor_ids=(0, 1), mount_azimuth=np.radians([0.0, 0.0]),
-                            mount_elevation=np.radians([90.0, 60.0]),
-                            unit_angle=np.radians([45.0, 45.0])),
-    "config/polsun.yaml, 6 sensors": dict(
-        sensor_ids=tuple(range(6)), mount_azimuth=np.radians([0, 0, 72, 144, 216, 288]),
-        mount_elevation=np.radians([90, 60, 60, 60, 60, 60]), unit_angle=np.radians([45.0] * 6)),
+    "seed, 2 sensors": {"sensor_ids": (0, 1), "mount_azimuth": np.radians([0.0, 0.0]),
+                            "mount_elevation": np.radians([90.0, 60.0]),
+                            "unit_angle": np.radians([45.0, 45.0])},
+    "config/polsun.yaml, 6 sensors": {
+        "sensor_ids": tuple(range(6)), "mount_azimuth": np.radians([0, 0, 72, 144, 216, 288]),
+        "mount_elevation": np.radians([90, 60, 60, 60, 60, 60]), "unit_angle": np.radians([45.0] * 6)},
 }
-YEAR_2015 = datetime(2015, 1, 1, tzinfo=timezone.utc).timestamp()
+YEAR_2015 = datetime(2015, 1, 1, tzinfo=UTC).timestamp()
 
 
 def scenes(rng: np.random.Generator, per_bin: int) -> np.ndarray:
@@ -83,7 +82,7 @@ def run(head: dict, rows: np.ndarray, tilt_stddev: float, seed: int) -> dict[str
         measured_tilt = np.radians([roll, pitch]) + rng.normal(0.0, tilt_stddev, 2)
         sim = HeadSimulator(HeadSimConfig(
             latitude_deg=lat, longitude_deg=lon, altitude_m=0.0,
-            sim_start_time=datetime.fromtimestamp(t, timezone.utc).isoformat(),
+            sim_start_time=datetime.fromtimestamp(t, UTC).isoformat(),
             head_yaw_deg=yaw, head_pitch_deg=pitch, head_roll_deg=roll,
             voltage_noise_stddev=VOLTAGE_NOISE, seed=k), **head)
         cycle = sim.step()

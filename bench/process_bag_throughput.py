@@ -6,7 +6,8 @@ Usage (workspace sourced): python bench/process_bag_throughput.py [--cycles 1000
 The simulator is slow (an ephemeris and a sky per cycle), so a block of simulated cycles is
 repeated with advancing stamps to make N. End to end = `process_bag` on the bag (read,
 deserialize, estimate, build and serialize the three outputs, write). Core =
-`SunEstimator.estimate_batch` on the same voltages as arrays. `write_simulated_bag` is also what test/nodes/test_bags.py records its bags with.
+`SunEstimator.estimate_batch` on the same voltages as arrays. `write_simulated_bag` is also what
+test/nodes/test_bags.py records its bags with.
 """
 from __future__ import annotations
 
@@ -19,16 +20,16 @@ from pathlib import Path
 import numpy as np
 import yaml
 from geometry_msgs.msg import Quaternion, QuaternionStamped
-from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimBatch
-from polsun_core.pipeline import HeadGeometry, SunEstimator
-from polsun_msgs.msg import SensorChannels, SensorVoltages
 from rclpy.serialization import serialize_message
 from std_msgs.msg import Header
 
 from polsun_common.bags import BagWriter
 from polsun_common.stamps import time_msg
+from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimBatch
+from polsun_core.pipeline import HeadGeometry, SunEstimator
 from polsun_estimator.estimator_node import estimator_config
 from polsun_estimator.process_bag import load_parameters, process_bag
+from polsun_msgs.msg import SensorChannels, SensorVoltages
 
 CONFIG = Path(__file__).resolve().parents[1] / "config" / "polsun.yaml"
 HEAD = yaml.safe_load(CONFIG.read_text())["/**"]["ros__parameters"]

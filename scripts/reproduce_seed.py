@@ -37,11 +37,16 @@ import numpy as np
 from polsun_core import information as info
 from polsun_core import sensor_model as sm
 from polsun_core.ephemeris import sun_direction_enu
-from polsun_core.geometry import (azimuth_elevation, e_vector_head, view_direction,
-                                  wrap_half_turn)
+from polsun_core.geometry import azimuth_elevation, e_vector_head, view_direction, wrap_half_turn
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimBatch, parse_utc_iso8601
-from polsun_core.pipeline import (STATUS_AMBIGUOUS, STATUS_DEGENERATE, STATUS_OK,
-                                  EstimatorConfig, HeadGeometry, SunEstimator)
+from polsun_core.pipeline import (
+    STATUS_AMBIGUOUS,
+    STATUS_DEGENERATE,
+    STATUS_OK,
+    EstimatorConfig,
+    HeadGeometry,
+    SunEstimator,
+)
 from polsun_core.sky import RayleighSky
 from polsun_core.solvers import e_vectors, seed_lsq
 
@@ -165,7 +170,7 @@ def noisy_voltages(batch: SimBatch, sigma: float, trials: int, rng: np.random.Ge
     drawing that on one noise-free run saves an ephemeris per trial. |U| < 0.3 V here, far
     from the ±2 V rails, so its clipping never applies.
     """
-    shape = (trials,) + batch.u1.shape
+    shape = (trials, *batch.u1.shape)
     return (batch.u1 + sigma * rng.standard_normal(shape),
             batch.u2 + sigma * rng.standard_normal(shape))
 
@@ -184,8 +189,8 @@ def seed_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float
     with np.errstate(divide="ignore", invalid="ignore"):
         weight = np.where(valid, 1.0 / sm.phi_variance(u1, u2, GEOMETRY.unit_angle, sigma), 0.0)
     rows = GEOMETRY.rows
-    a = np.broadcast_to(rows[:, 0], phi.shape + (3,))
-    b = np.broadcast_to(rows[:, 1], phi.shape + (3,))
+    a = np.broadcast_to(rows[:, 0], (*phi.shape, 3))
+    b = np.broadcast_to(rows[:, 1], (*phi.shape, 3))
     if previous:
         relative = np.einsum("pji,pjk->pik", batch.rotation[:-1], batch.rotation[1:])
         a_prev = np.zeros_like(a)

@@ -1,7 +1,7 @@
 """Ephemeris against the SPA paper's example and an independent ephemeris (PyEphem)."""
 from __future__ import annotations
 
-from datetime import datetime, timedelta, timezone
+from datetime import UTC, datetime, timedelta, timezone
 
 import ephem
 import numpy as np
@@ -87,7 +87,7 @@ def test_direction_is_unit_and_matches_azimuth_elevation():
 
 
 def test_time_formats_agree():
-    dt = datetime(2015, 7, 6, 11, 40, 28, tzinfo=timezone.utc)  # the seed's first experiment
+    dt = datetime(2015, 7, 6, 11, 40, 28, tzinfo=UTC)  # the seed's first experiment
     expected = sun_direction_enu(dt.timestamp(), 34.1448, 108.5467, 400.0)
     for t in (dt, np.datetime64("2015-07-06T11:40:28"),
               dt.astimezone(timezone(timedelta(hours=8)))):
@@ -103,7 +103,7 @@ def test_naive_datetime_rejected():
 
 
 def test_refraction_raises_the_sun():
-    t = datetime(2015, 7, 6, 11, 40, 28, tzinfo=timezone.utc)  # sun a few degrees high
+    t = datetime(2015, 7, 6, 11, 40, 28, tzinfo=UTC)  # sun a few degrees high
     _, geometric = sun_azimuth_elevation(t, 34.1448, 108.5467, 400.0)
     _, apparent = sun_azimuth_elevation(t, 34.1448, 108.5467, 400.0, refraction=True)
     assert 0.0 < geometric < np.radians(10.0)

@@ -154,14 +154,14 @@ def test_large_windows_use_the_array_path_with_the_same_state():
         result = est.estimate(list(range(64)), u1.tolist(), u2.tolist(), [0] * 64, q)
         assert result.epochs_used == k + 1
         assert result.measurements_used == 64 * (k + 1)
-    assert 64 * 6 > FAST_PATH_MAX_MEASUREMENTS
+    assert FAST_PATH_MAX_MEASUREMENTS < 64 * 6
     assert result.status == STATUS_OK and float(np.dot(result.direction, sun)) > 1.0 - 1e-12
 
 
 def test_bad_orientation_is_rejected_by_both_paths():
     head = HeadGeometry.from_degrees([1, 2, 3], [0, 0, 120], [90, 45, 45])
     for call in (SunEstimator(head).estimate, SunEstimator(head)._estimate_arrays):
-        with pytest.raises(ValueError, match="^orientation: "):
+        with pytest.raises(ValueError, match=r"^orientation: "):
             call([1, 2, 3], [0.1] * 3, [0.1] * 3, [0] * 3, [0.0, 0.0, 0.0, 0.0])
 
 

@@ -8,8 +8,14 @@ import pytest
 
 from polsun_core import sensor_model as sm
 from polsun_core.ephemeris import sun_direction_enu
-from polsun_core.geometry import (e_vector_head, matrix_from_quaternion, phi_from_sun,
-                                  rotation_from_ypr, view_direction, wrap_half_turn)
+from polsun_core.geometry import (
+    e_vector_head,
+    matrix_from_quaternion,
+    phi_from_sun,
+    rotation_from_ypr,
+    view_direction,
+    wrap_half_turn,
+)
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
 from polsun_core.pipeline import CHANNEL_MISSING, CHANNEL_OK, CHANNEL_SATURATED
 from polsun_core.sky import BerrySky

@@ -3,26 +3,33 @@ from __future__ import annotations
 
 import dataclasses
 import math
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import numpy as np
 import pytest
 
 from polsun_core.ephemeris import sun_direction_enu
-from polsun_core.geometry import (azimuth_elevation, from_azimuth_elevation, rotation_from_ypr)
+from polsun_core.geometry import azimuth_elevation, from_azimuth_elevation, rotation_from_ypr
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
-from polsun_core.heading import (STATUS_INCONSISTENT, STATUS_OK, STATUS_SUN_TOO_HIGH,
-                                 STATUS_SUN_TOO_LOW, HeadingConfig, Tilt, solve_heading,
-                                 wrap_turn)
+from polsun_core.heading import (
+    STATUS_INCONSISTENT,
+    STATUS_OK,
+    STATUS_SUN_TOO_HIGH,
+    STATUS_SUN_TOO_LOW,
+    HeadingConfig,
+    Tilt,
+    solve_heading,
+    wrap_turn,
+)
 from polsun_core.information import tangent_basis
 from polsun_core.pipeline import STATUS_OK as ESTIMATE_OK
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
 
 # The 6-sensor head of config/polsun.yaml.
-HEAD = dict(sensor_ids=range(6), mount_azimuth=np.radians([0, 0, 72, 144, 216, 288]),
-            mount_elevation=np.radians([90, 60, 60, 60, 60, 60]),
-            unit_angle=np.radians(np.full(6, 45.0)))
-YEAR_2015 = datetime(2015, 1, 1, tzinfo=timezone.utc).timestamp()
+HEAD = {"sensor_ids": range(6), "mount_azimuth": np.radians([0, 0, 72, 144, 216, 288]),
+            "mount_elevation": np.radians([90, 60, 60, 60, 60, 60]),
+            "unit_angle": np.radians(np.full(6, 45.0))}
+YEAR_2015 = datetime(2015, 1, 1, tzinfo=UTC).timestamp()
 CONFIG = HeadingConfig()
 # Numbers only: no gate, and an ephemeris floor too small to hide the sun's and tilt's terms.
 NO_EPHEMERIS = HeadingConfig(ephemeris_stddev=1e-15, consistency_significance=0.0)
@@ -60,7 +67,7 @@ def _simulate(rng, count, low_deg, high_deg, voltage_noise, tilt_stddev, near_no
         pitch, roll = rng.uniform(-10.0, 10.0, 2)
         sim = HeadSimulator(HeadSimConfig(
             latitude_deg=lat, longitude_deg=lon, altitude_m=0.0,
-            sim_start_time=datetime.fromtimestamp(t, timezone.utc).isoformat(),
+            sim_start_time=datetime.fromtimestamp(t, UTC).isoformat(),
             head_yaw_deg=yaw, head_pitch_deg=pitch, head_roll_deg=roll,
             voltage_noise_stddev=voltage_noise, seed=k), **HEAD)
         cycle = sim.step()

@@ -48,7 +48,7 @@ def test_nees_of_ml_averages_two_and_error_matches_crlb():
 
 def test_covariance_is_rank_two_and_tangent():
     rng = np.random.default_rng(3)
-    a, b, suns, phi, sigma, _ = _trials(rng, 5, 6, 0.003)
+    a, b, _suns, phi, sigma, _ = _trials(rng, 5, 6, 0.003)
     s = solve("ml", a, b, phi, 1.0 / sigma**2)
     _, jac, basis = info.residuals(phi, a, b, s)
     cov = info.covariance(basis, info.fisher_information(jac, 1.0 / sigma**2))
@@ -80,7 +80,8 @@ def test_tangent_basis_is_orthonormal_and_perpendicular():
     s[0] = [0, 0, 1]
     s[1] = [1, 0, 0]
     basis = info.tangent_basis(s)
-    np.testing.assert_allclose(np.einsum("nij,nik->njk", basis, basis), np.broadcast_to(np.eye(2), (100, 2, 2)),
+    np.testing.assert_allclose(np.einsum("nij,nik->njk", basis, basis),
+                               np.broadcast_to(np.eye(2), (100, 2, 2)),
                                atol=1e-15)
     np.testing.assert_allclose(np.einsum("nij,ni->nj", basis, s), 0.0, atol=1e-15)
 

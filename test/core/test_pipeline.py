@@ -62,7 +62,8 @@ def test_head_geometry_from_degrees_names_the_bad_parameter(kwargs, field):
     ({"solver": "lsq"}, "solver"), ({"min_degree_of_polarization": 1.0}, "min_degree_of_polarization"),
     ({"voltage_noise_stddev": 0.0}, "voltage_noise_stddev"), ({"window_cycles": 0}, "window_cycles"),
     ({"hemisphere_prior_axis": (0, 0, 0)}, "hemisphere_prior_axis"),
-    ({"degeneracy_threshold": 0.0}, "degeneracy_threshold"), ({"chi2_significance": 1.5}, "chi2_significance"),
+    ({"degeneracy_threshold": 0.0}, "degeneracy_threshold"),
+    ({"chi2_significance": 1.5}, "chi2_significance"),
     ({"horizon_margin": -0.1}, "horizon_margin"), ({"continuity_max_angle": 2.0}, "continuity_max_angle"),
 ])
 def test_config_validation_names_the_field(kwargs, field):
@@ -71,7 +72,7 @@ def test_config_validation_names_the_field(kwargs, field):
 
 
 def test_per_sensor_noise_length_must_match_geometry():
-    with pytest.raises(ValueError, match="^voltage_noise_stddev: "):
+    with pytest.raises(ValueError, match=r"^voltage_noise_stddev: "):
         SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=(0.01, 0.02)))
 
 

@@ -64,7 +64,7 @@ def test_the_runs_are_the_seeds_geometry():
 
 def test_seed_lsq_jumps_at_90_and_stays_within_fig6_elsewhere(runs):
     for _, results in runs:
-        est, err, summary = results["seed_two"]
+        _est, err, summary = results["seed_two"]
         # Elevation undetermined at 90°: every trial is far off there.
         assert np.all(err.angle[:, SINGULAR] > 5.0)
         assert summary["gross"] >= TRIALS
@@ -77,7 +77,7 @@ def test_seed_lsq_jumps_at_90_and_stays_within_fig6_elsewhere(runs):
 
 def test_ml_flags_the_singularity_instead_of_jumping(runs):
     for _, results in runs:
-        est, err, summary = results["ml_two"]
+        est, _err, summary = results["ml_two"]
         assert np.all(est.status[:, SINGULAR] == STATUS_DEGENERATE)
         assert np.all(np.delete(est.status, SINGULAR, axis=1) == STATUS_OK)
         assert summary["positions_flagged"] == [90]

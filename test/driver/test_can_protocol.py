@@ -12,8 +12,8 @@ from polsun_driver.can_protocol import (
     ChannelStatus,
     DecodedFrame,
     HeadProtocol,
-    RejectReason,
     Rejection,
+    RejectReason,
     StatusBit,
 )
 

@@ -159,7 +159,8 @@ def test_head_restart_resynchronises_numbering(asm):
     for k in range(60):
         push_all(asm, [frame(s, k, k * 0.01) for s in SENSORS])
     # The head reboots: its counter starts again at 0, a second later.
-    after = [c.number for k in range(3) for c in push_all(asm, [frame(s, k, 2.0 + k * 0.01) for s in SENSORS])]
+    after = [c.number for k in range(3)
+             for c in push_all(asm, [frame(s, k, 2.0 + k * 0.01) for s in SENSORS])]
     assert after == [256, 257, 258]
     assert asm.stats()["resyncs"] == 1 and asm.stats()["late"] == 0
 

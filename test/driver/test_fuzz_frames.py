@@ -15,7 +15,7 @@ import can
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from polsun_driver.can_protocol import ChannelStatus, DecodedFrame, HeadProtocol, RejectReason, Rejection
+from polsun_driver.can_protocol import ChannelStatus, DecodedFrame, HeadProtocol, Rejection, RejectReason
 from polsun_driver.cycle_assembly import CycleAssembler
 
 DBC = Path(__file__).resolve().parents[2] / "config" / "polsun.dbc"

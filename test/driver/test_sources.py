@@ -231,7 +231,7 @@ def test_can_errors_map_to_source_errors():
 
 
 def test_unknown_source_name():
-    with pytest.raises(ValueError, match="can, log, sim|'can', 'log', 'sim'"):
+    with pytest.raises(ValueError, match=r"can, log, sim|'can', 'log', 'sim'"):
         open_source("serial", PROTOCOL)
 
 

@@ -19,10 +19,6 @@ import yaml
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 from conftest import spin_until
 from geometry_msgs.msg import Vector3Stamped
-from polsun_core.pipeline import HeadGeometry, SunEstimator
-from polsun_estimator.estimator_node import EstimatorNode, estimator_config
-from polsun_estimator.process_bag import load_parameters, process_bag, terminal_progress
-from polsun_msgs.msg import PolarizationArray, SensorVoltages, SunEstimate
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message
@@ -30,6 +26,10 @@ from rosbags.rosbag2 import Reader
 
 from polsun_common.bags import BagReader, typestore
 from polsun_common.stamps import nanoseconds
+from polsun_core.pipeline import HeadGeometry, SunEstimator
+from polsun_estimator.estimator_node import EstimatorNode, estimator_config
+from polsun_estimator.process_bag import load_parameters, process_bag, terminal_progress
+from polsun_msgs.msg import PolarizationArray, SensorVoltages, SunEstimate
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "config" / "polsun.yaml"
@@ -250,9 +250,13 @@ def test_replayed_live_estimator_and_process_bag_agree(tmp_path, voltages_bag, p
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     try:
         expected = {topic: len(messages) for topic, messages in offline.items()}
+
+        def missing() -> list[int]:
+            return sorted(set(stamps) - {nanoseconds(m.header.stamp) for m in live["/sun_estimate"]})
+
         assert spin_until(executor, lambda: {t: len(m) for t, m in live.items()} == expected,
                           40.0), (f"{ {t: len(m) for t, m in live.items()} } != {expected}; missing "
-                                  f"{sorted(set(stamps) - {nanoseconds(m.header.stamp) for m in live['/sun_estimate']})}")
+                                  f"{missing()}")
         # /clock came from the bag's log times: the node's sim time is the last one.
         assert spin_until(executor, lambda: estimator.get_clock().now().nanoseconds == stamps[-1])
         assert player.wait(timeout=15) == 0

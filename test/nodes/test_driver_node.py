@@ -12,15 +12,16 @@ import pytest
 import yaml
 from conftest import spin_until
 from geometry_msgs.msg import QuaternionStamped, Vector3Stamped
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from rclpy.qos import qos_profile_sensor_data
+
 from polsun_core.geometry import matrix_from_quaternion
 from polsun_core.head_sim import HeadSimulator
 from polsun_core.pipeline import HeadGeometry
 from polsun_driver.can_protocol import HeadProtocol
 from polsun_driver.driver_node import SIM_PARAMETERS, DriverNode, sim_config
 from polsun_msgs.msg import SensorChannels, SensorVoltages
-from rclpy.node import Node
-from rclpy.parameter import Parameter
-from rclpy.qos import qos_profile_sensor_data
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "config" / "polsun.yaml"

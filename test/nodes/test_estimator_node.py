@@ -10,14 +10,14 @@ import yaml
 from builtin_interfaces.msg import Time
 from conftest import spin_until
 from geometry_msgs.msg import Vector3Stamped
-from polsun_core import geometry, sensor_model
-from polsun_estimator.estimator_node import EstimatorNode
-from polsun_msgs.msg import (PolarizationArray, SensorChannels, SensorVoltages, SunEstimate)
-from rcl_interfaces.msg import Parameter as ParameterMsg
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from std_msgs.msg import Header
+
+from polsun_core import geometry, sensor_model
+from polsun_estimator.estimator_node import EstimatorNode
+from polsun_msgs.msg import PolarizationArray, SensorChannels, SensorVoltages, SunEstimate
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "polsun.yaml"
 HEAD = yaml.safe_load(CONFIG.read_text())["/**"]["ros__parameters"]

@@ -13,6 +13,10 @@ import yaml
 from conftest import spin_until
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import Vector3Stamped
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from std_msgs.msg import Header
+
 from polsun_core import geometry, sensor_model
 from polsun_driver import driver_node
 from polsun_driver.can_protocol import HeadProtocol
@@ -20,9 +24,6 @@ from polsun_driver.driver_node import DriverNode
 from polsun_driver.errors import SourceUnavailable
 from polsun_estimator.estimator_node import EstimatorNode
 from polsun_msgs.msg import SensorChannels, SensorVoltages, SunEstimate
-from rclpy.node import Node
-from rclpy.parameter import Parameter
-from std_msgs.msg import Header
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "config" / "polsun.yaml"

@@ -8,10 +8,11 @@ import numpy as np
 import pytest
 from conftest import spin_until
 from geometry_msgs.msg import Vector3Stamped
-from polsun_estimator.head_node import make_nodes
-from polsun_msgs.msg import SensorVoltages, SunEstimate
 from rclpy.node import Node
 from test_faults import SIM, node_args
+
+from polsun_estimator.head_node import make_nodes
+from polsun_msgs.msg import SensorVoltages, SunEstimate
 
 CYCLES = 80
 

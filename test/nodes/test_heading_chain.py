@@ -7,14 +7,15 @@ from pathlib import Path
 
 from conftest import spin_until
 from geometry_msgs.msg import QuaternionStamped
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu
+
 from polsun_common.stamps import nanoseconds
 from polsun_core.geometry import matrix_from_quaternion
 from polsun_driver.driver_node import DriverNode
 from polsun_estimator.estimator_node import EstimatorNode
 from polsun_estimator.heading_node import HeadingNode
-from rclpy.node import Node
-from rclpy.parameter import Parameter
-from sensor_msgs.msg import Imu
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "polsun.yaml"
 SITE = {"latitude_deg": 34.144722, "longitude_deg": 108.546667, "altitude_m": 400.0}

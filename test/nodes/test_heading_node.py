@@ -12,15 +12,16 @@ from builtin_interfaces.msg import Time
 from conftest import spin_until
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Quaternion, Vector3
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
+from std_msgs.msg import Header
+
 from polsun_core.ephemeris import sun_direction_enu
 from polsun_core.geometry import matrix_from_quaternion, quaternion_from_matrix, rotation_from_ypr
 from polsun_core.heading import HeadingConfig, Tilt, solve_heading
 from polsun_estimator.heading_node import HeadingNode
 from polsun_msgs.msg import SunEstimate
-from rclpy.node import Node
-from rclpy.parameter import Parameter
-from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
-from std_msgs.msg import Header
 
 SEED_SITE = (34.144722, 108.546667, 400.0)  # the seed's rooftop
 JAPAN = (40.0, 140.0, 0.0)

@@ -4,13 +4,19 @@ from __future__ import annotations
 import math
 
 import pytest
+from builtin_interfaces.msg import Time
 from conftest import spin_until
 from geometry_msgs.msg import Vector3
-from polsun_msgs.msg import (PolarizationArray, PolarizationMeasurement, SensorChannels,
-                             SensorVoltages, SunEstimate)
 from rclpy.node import Node
 from std_msgs.msg import Header
-from builtin_interfaces.msg import Time
+
+from polsun_msgs.msg import (
+    PolarizationArray,
+    PolarizationMeasurement,
+    SensorChannels,
+    SensorVoltages,
+    SunEstimate,
+)
 
 
 def header() -> Header:

@@ -11,20 +11,21 @@ from __future__ import annotations
 import importlib.util
 import math
 import sys
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 import pytest
 from conftest import spin_until
 from geometry_msgs.msg import QuaternionStamped, Vector3Stamped
+from rclpy.node import Node
+from rclpy.parameter import Parameter
+
 from polsun_core.head_sim import HeadSimulator
 from polsun_core.pipeline import STATUS_OK, SunEstimator
 from polsun_driver.driver_node import DriverNode
 from polsun_estimator.estimator_node import EstimatorNode, estimator_config
 from polsun_msgs.msg import SensorVoltages, SunEstimate
-from rclpy.node import Node
-from rclpy.parameter import Parameter
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "config" / "polsun.yaml"
@@ -49,7 +50,7 @@ HEAD = {"sensor_ids": list(rs.SENSOR_IDS), "mount_azimuth_deg": list(rs.MOUNT_AZ
 
 
 def _utc(iso: str) -> str:
-    return datetime.fromisoformat(iso).astimezone(timezone.utc).isoformat()
+    return datetime.fromisoformat(iso).astimezone(UTC).isoformat()
 
 
 def driver_parameters() -> dict:

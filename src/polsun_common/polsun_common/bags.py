@@ -13,11 +13,19 @@ import importlib
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from types import TracebackType
+from typing import Self
 
 from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from rclpy.qos import QoSProfile
-from rosbags.interfaces import (Connection, Qos, QosDurability, QosHistory, QosLiveliness,
-                                QosReliability, QosTime)
+from rosbags.interfaces import (
+    Connection,
+    Qos,
+    QosDurability,
+    QosHistory,
+    QosLiveliness,
+    QosReliability,
+    QosTime,
+)
 from rosbags.rosbag2 import Reader, StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
@@ -111,7 +119,7 @@ class BagReader:
         try:
             self._reader = Reader(self.path)
             self._reader.open()
-        except Exception as error:  # rosbags raises several types for unreadable files
+        except Exception as error:  # noqa: BLE001 - rosbags raises several types for unreadable files
             raise BagError(f"{self.path}: cannot open bag: {error}") from None
 
     def topics(self) -> dict[str, tuple[str, int]]:
@@ -128,13 +136,13 @@ class BagReader:
         try:
             for connection, timestamp, data in self._reader.messages(connections):
                 yield connection.topic, connection.msgtype, timestamp, bytes(data)
-        except Exception as error:  # corrupt chunks, pages or records surface as many types
+        except Exception as error:  # noqa: BLE001 - corrupt chunks, pages or records surface as many types
             raise BagError(f"{self.path}: corrupt or truncated bag: {error}") from None
 
     def close(self) -> None:
         self._reader.close()
 
-    def __enter__(self) -> BagReader:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
@@ -179,7 +187,7 @@ class BagWriter:
         if self._writer.storage is not None:
             self._writer.close()
 
-    def __enter__(self) -> BagWriter:
+    def __enter__(self) -> Self:
         return self
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,

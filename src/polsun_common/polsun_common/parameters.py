@@ -72,6 +72,6 @@ def declare(node: Node, specs: tuple[ParameterSpec, ...]) -> dict[str, Any]:
             values[spec.name] = node.get_parameter(spec.name).value
         except ParameterUninitializedException:
             raise ConfigError(f"parameter '{spec.name}' is not set ({spec.description})") from None
-        except Exception as error:  # rclpy's type and range errors carry no parameter name
+        except Exception as error:  # noqa: BLE001 - rclpy's type and range errors name no parameter
             raise ConfigError(f"parameter '{spec.name}': {error}") from None
     return values

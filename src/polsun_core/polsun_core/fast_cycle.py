@@ -352,7 +352,8 @@ def azimuth_elevation(s: Vec, cov: Sequence[float]) -> tuple[float, float, float
         hsq = _TINY
     g0, g1 = -y / hsq, x / hsq
     # The zero third component still multiplies: 0 * inf must give NaN as in the array code.
-    var_az = (g0 * (cov[0] * g0 + cov[1] * g1 + cov[2] * 0.0) + g1 * (cov[3] * g0 + cov[4] * g1 + cov[5] * 0.0)
+    var_az = (g0 * (cov[0] * g0 + cov[1] * g1 + cov[2] * 0.0)
+              + g1 * (cov[3] * g0 + cov[4] * g1 + cov[5] * 0.0)
               + 0.0 * (cov[6] * g0 + cov[7] * g1 + cov[8] * 0.0))
     return atan2(y, x), el, _sqrt(var_az), _sqrt(cov[8] / hsq)
 

@@ -1,7 +1,8 @@
 """Simulated sensor head: attitude and turntable, sky → per-sensor (φ, d) → voltages.
 
 Pure numpy and deterministic for a given seed. Per cycle k at t = start + k / rate:
-sun ENU from the ephemeris (evaluated once a second and interpolated, see `EPHEMERIS_KNOT_S`); head attitude R (head → ENU, the turntable decreasing yaw);
+sun ENU from the ephemeris (evaluated once a second and interpolated, see `EPHEMERIS_KNOT_S`);
+head attitude R (head → ENU, the turntable decreasing yaw);
 each sensor's view R z_A in ENU; the sky model's d and E-vector there (ENU, zenith +z);
 the E-vector in the sensor frame A_i gives φ = atan2(−e_Ax, e_Ay) (u_A = (−sin φ, cos φ, 0));
 then polarizer offset, forward sensor model (seed eq. 2), gain/offset errors, Gaussian noise
@@ -15,14 +16,13 @@ from __future__ import annotations
 import time as _time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from datetime import datetime, timezone
+from datetime import UTC, datetime
 
 import numpy as np
 
 from polsun_core import sensor_model as sm
 from polsun_core.ephemeris import sun_direction_enu
-from polsun_core.geometry import (quaternion_from_matrix, rotation_from_ypr, view_direction,
-                                  wrap_half_turn)
+from polsun_core.geometry import quaternion_from_matrix, rotation_from_ypr, view_direction, wrap_half_turn
 from polsun_core.pipeline import CHANNEL_MISSING, CHANNEL_OK, CHANNEL_SATURATED, HeadGeometry
 from polsun_core.sky import SKY_MODELS, make_sky_model
 
@@ -44,7 +44,7 @@ def parse_utc_iso8601(text: str) -> float:
     except ValueError as exc:
         raise ValueError(f"sim_start_time: not ISO-8601: {text!r}") from exc
     if parsed.tzinfo is None:
-        parsed = parsed.replace(tzinfo=timezone.utc)
+        parsed = parsed.replace(tzinfo=UTC)
     return parsed.timestamp()
 
 

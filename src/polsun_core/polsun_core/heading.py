@@ -149,7 +149,7 @@ def solve_heading(sun_head: np.ndarray, sun_covariance: np.ndarray, sun_enu: np.
     s = np.asarray(sun_head, dtype=float)
     s = s / np.linalg.norm(s, axis=-1, keepdims=True)
     cov_s = np.asarray(sun_covariance, dtype=float)
-    cov_s = cov_s.reshape(cov_s.shape[:-1] + (3, 3)) if cov_s.shape[-1] == 9 else cov_s
+    cov_s = cov_s.reshape((*cov_s.shape[:-1], 3, 3)) if cov_s.shape[-1] == 9 else cov_s
     e = np.asarray(sun_enu, dtype=float)
     e = e / np.linalg.norm(e, axis=-1, keepdims=True)
 
@@ -187,7 +187,7 @@ def solve_heading(sun_head: np.ndarray, sun_covariance: np.ndarray, sun_enu: np.
 
     # (roll, pitch, yaw) = (roll, pitch, f(roll, pitch, s)): the tilt block, its cross terms.
     cross = np.einsum("...ij,...j->...i", cov_tilt, jac_tilt[..., 0, :])
-    cov_tilt = np.broadcast_to(cov_tilt, cross.shape + (2,))
+    cov_tilt = np.broadcast_to(cov_tilt, (*cross.shape, 2))
     top = np.concatenate((cov_tilt, cross[..., :, None]), -1)
     bottom = np.concatenate((cross, yaw_variance[..., None]), -1)[..., None, :]
     covariance = np.concatenate((top, bottom), -2)

@@ -33,7 +33,7 @@ def tangent_basis(s: np.ndarray) -> np.ndarray:
     e1z = np.where(first, -y, np.where(second, x, zero))
     norm = np.sqrt(e1x * e1x + e1y * e1y + e1z * e1z)
     e1x, e1y, e1z = e1x / norm, e1y / norm, e1z / norm
-    basis = np.empty(s.shape + (2,))
+    basis = np.empty((*s.shape, 2))
     basis[..., 0, 0], basis[..., 1, 0], basis[..., 2, 0] = e1x, e1y, e1z
     basis[..., 0, 1] = y * e1z - z * e1y
     basis[..., 1, 1] = z * e1x - x * e1z
@@ -76,7 +76,7 @@ def residuals(phi: np.ndarray, a: np.ndarray, b: np.ndarray, s: np.ndarray
     # The gradient of `predict` is (p b - q a) / rho^2 = (z x s) / rho^2 with the view
     # direction z = a x b; on the basis (e1, e2 = s x e1) that is (z.e2, -z.e1) / rho^2.
     z = np.cross(a, b)
-    jac = np.empty(rho2.shape + (2,))
+    jac = np.empty((*rho2.shape, 2))
     jac[..., 0] = _project(z, basis[..., 1]) / rho2
     jac[..., 1] = -_project(z, basis[..., 0]) / rho2
     return wrap_half_turn(phi - np.arctan2(q, p)), jac, basis
@@ -87,7 +87,7 @@ def fisher_information(jac: np.ndarray, weight: np.ndarray) -> np.ndarray:
     j0, j1 = jac[..., 0], jac[..., 1]
     wj0 = weight * j0
     wj1 = weight * j1
-    f = np.empty(np.broadcast_shapes(j0.shape, np.shape(weight))[:-1] + (2, 2))
+    f = np.empty((*np.broadcast_shapes(j0.shape, np.shape(weight))[:-1], 2, 2))
     f[..., 0, 0] = np.einsum("...n,...n->...", wj0, j0)
     f[..., 0, 1] = f[..., 1, 0] = np.einsum("...n,...n->...", wj0, j1)
     f[..., 1, 1] = np.einsum("...n,...n->...", wj1, j1)
@@ -125,7 +125,7 @@ def covariance(basis: np.ndarray, f: np.ndarray) -> np.ndarray:
 
 def azimuth_elevation_stddev(s: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """First-order stddev of azimuth atan2(y, x) and elevation asin(z) from the 3x3 covariance."""
-    x, y, z = s[..., 0], s[..., 1], s[..., 2]
+    x, y = s[..., 0], s[..., 1]
     hsq = np.maximum(x * x + y * y, _TINY)
     g_az = np.stack((-y / hsq, x / hsq, np.zeros_like(x)), axis=-1)
     var_az = np.einsum("...i,...ij,...j->...", g_az, cov, g_az)

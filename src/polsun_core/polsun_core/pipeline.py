@@ -79,7 +79,8 @@ class EstimatorConfig:
             _fail("window_cycles", f"must be an integer >= 1, got {self.window_cycles!r}")
         axis = np.asarray(self.hemisphere_prior_axis, dtype=float)
         if axis.shape != (3,) or not np.all(np.isfinite(axis)) or not np.linalg.norm(axis) > 0.0:
-            _fail("hemisphere_prior_axis", f"must be a finite non-zero 3-vector, got {self.hemisphere_prior_axis}")
+            _fail("hemisphere_prior_axis",
+                  f"must be a finite non-zero 3-vector, got {self.hemisphere_prior_axis}")
         if not 0.0 < self.degeneracy_threshold < 1.0:
             _fail("degeneracy_threshold", f"must be in (0, 1), got {self.degeneracy_threshold}")
         if not 0.0 < self.chi2_significance < 1.0:
@@ -151,7 +152,8 @@ def _check_head(ids: tuple, az: np.ndarray, el: np.ndarray, alpha: np.ndarray,
         _fail(names[1], f"must be within [-{right_angle:g}, {right_angle:g}], got {el.tolist()}")
     tol = 1e-6 * right_angle / 90.0
     if np.any((alpha <= tol) | (alpha >= right_angle - tol)):
-        _fail(names[2], f"must be strictly between 0 and {right_angle:g} (1e-6 deg away), got {alpha.tolist()}")
+        _fail(names[2], f"must be strictly between 0 and {right_angle:g} (1e-6 deg away), "
+                        f"got {alpha.tolist()}")
 
 
 @dataclass(frozen=True)
@@ -310,7 +312,7 @@ class SunEstimator:
             reason.append(why)
             weight.append(1.0 / (sd * sd) if why == sm.REASON_NONE else 0.0)
         e_vec = [fc.e_vector(ai, bi, p) for ai, bi, p in zip(self._fast_a, self._fast_b, phi)]
-        meas = [g + (p, wi) for g, p, wi in zip(self._fast_geometry, phi, weight)]
+        meas = [(*g, p, wi) for g, p, wi in zip(self._fast_geometry, phi, weight)]
         u = list(e_vec)
         if rotation is not None:
             # Older E-vector constraints rotated into the current head frame: u_now = R_now^T R_k u_k.
@@ -573,7 +575,7 @@ class SunEstimator:
         cov = np.where(insufficient[..., None, None], np.nan, cov)
         az, el = azimuth_elevation(s)
         az_sd, el_sd = info.azimuth_elevation_stddev(s, cov)
-        return {"direction": s, "covariance": cov.reshape(cov.shape[:-2] + (9,)), "azimuth": az,
+        return {"direction": s, "covariance": cov.reshape((*cov.shape[:-2], 9)), "azimuth": az,
                 "elevation": el, "azimuth_stddev": az_sd, "elevation_stddev": el_sd,
                 "status": status, "chi2": np.where(insufficient, np.nan, chi2), "rcond": rcond,
                 "count": count, "outlier": outlier}

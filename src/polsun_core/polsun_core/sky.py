@@ -112,7 +112,7 @@ class BerrySky:
 
     def neutral_points(self, sun, zenith=_ZENITH) -> dict[str, np.ndarray]:
         """Unit directions of the Babinet, Brewster, Arago and fourth neutral points."""
-        ex, ey, ez, theta_sun = self._sky_frame(sun, zenith)
+        ex, _ey, ez, theta_sun = self._sky_frame(sun, zenith)
         delta = np.radians(self.neutral_point_distance_deg)
 
         def on_meridian(theta: np.ndarray) -> np.ndarray:

@@ -11,7 +11,7 @@ a, b may be (..., n, 3) or (n, 3) shared by the whole batch (much faster for man
 
 from __future__ import annotations
 
-from typing import Callable
+from collections.abc import Callable
 
 import numpy as np
 
@@ -40,7 +40,7 @@ def seed_lsq(u: np.ndarray, weight: np.ndarray) -> np.ndarray:
     NaN where every choice of the fixed component leaves a singular normal matrix.
     """
     used = (np.asarray(weight) > 0.0).astype(float)
-    result = np.full(u.shape[:-2] + (3,), np.nan)
+    result = np.full((*u.shape[:-2], 3), np.nan)
     pending = np.ones(u.shape[:-2], dtype=bool)
     for fixed, free in ((2, (0, 1)), (1, (0, 2)), (0, (1, 2))):
         amat = u[..., free] * used[..., None]
@@ -112,12 +112,12 @@ def ml(a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray,
     shape = s.shape
     n = np.shape(phi)[-1]
     s = s.reshape(-1, 3)
-    phi = np.broadcast_to(phi, shape[:-1] + (n,)).reshape(-1, n)
-    weight = np.broadcast_to(weight, shape[:-1] + (n,)).reshape(-1, n)
+    phi = np.broadcast_to(phi, (*shape[:-1], n)).reshape(-1, n)
+    weight = np.broadcast_to(weight, (*shape[:-1], n)).reshape(-1, n)
     shared = np.ndim(a) == 2  # (n, 3) rows common to all cycles stay unindexed
     if not shared:
-        a = np.broadcast_to(a, shape[:-1] + (n, 3)).reshape(-1, n, 3)
-        b = np.broadcast_to(b, shape[:-1] + (n, 3)).reshape(-1, n, 3)
+        a = np.broadcast_to(a, (*shape[:-1], n, 3)).reshape(-1, n, 3)
+        b = np.broadcast_to(b, (*shape[:-1], n, 3)).reshape(-1, n, 3)
     active = np.arange(s.shape[0])
     for _ in range(ML_MAX_ITERATIONS):
         every = active.size == s.shape[0]  # no copies while every cycle is still moving

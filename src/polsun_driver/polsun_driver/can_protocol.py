@@ -22,6 +22,7 @@ from os import PathLike
 import can
 import cantools
 from cantools.database.can import Database, Message
+
 from polsun_core.sensor_model import RAIL_VOLTAGE
 
 _NAME = re.compile(r"SensorChannels_(\d+)$")
@@ -227,7 +228,7 @@ class HeadProtocol:
         return ChannelStatus.OK
 
 
-def _attr_or(msg: object, name: str, convert: type, default: float | int) -> float | int:
+def _attr_or(msg: object, name: str, convert: type, default: float) -> float | int:
     """`convert(msg.name)`, or `default` when the attribute is missing or malformed."""
     try:
         return convert(getattr(msg, name))

@@ -29,10 +29,10 @@ from __future__ import annotations
 
 import math
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass, field
-from typing import Iterable
 
-from polsun_driver.can_protocol import ChannelStatus, DecodedFrame, RejectReason, Rejection
+from polsun_driver.can_protocol import ChannelStatus, DecodedFrame, Rejection, RejectReason
 
 
 @dataclass(frozen=True, slots=True)

@@ -18,10 +18,6 @@ from pathlib import Path
 from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Quaternion, QuaternionStamped, Vector3, Vector3Stamped
-from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimCycle
-from polsun_core.pipeline import HeadGeometry
-from polsun_core.sensor_model import RAIL_VOLTAGE
-from polsun_msgs.msg import SensorChannels, SensorVoltages
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
@@ -31,10 +27,14 @@ from polsun_common import diagnostics
 from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, ParameterSpec, declare
 from polsun_common.runner import main_of
 from polsun_common.stamps import time_msg_from_seconds
+from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimCycle
+from polsun_core.pipeline import HeadGeometry
+from polsun_core.sensor_model import RAIL_VOLTAGE
 from polsun_driver.can_protocol import HeadProtocol
 from polsun_driver.cycle_assembly import Cycle, CycleAssembler
 from polsun_driver.errors import LogCorrupted, SourceError
 from polsun_driver.sources import SOURCES, FrameSource, open_source
+from polsun_msgs.msg import SensorChannels, SensorVoltages
 
 NODE_NAME = "polsun_driver"
 UINT32 = 2**32
@@ -339,7 +339,7 @@ class DriverNode(Node):
     def _read_frames(self) -> None:
         try:
             self._read_until_stopped()
-        except Exception:
+        except Exception:  # noqa: BLE001 - a bug in the reader must stop the node loudly
             if self._stop.is_set() or not self.context.ok():
                 return  # shutting down: a publish into the closed context fails, as it may
             # A bug, not bad input: say so loudly and stop, never hang silently.

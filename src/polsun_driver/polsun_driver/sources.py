@@ -15,9 +15,10 @@ import math
 import os
 import time
 from collections import deque
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import Callable, Iterator, Protocol, Sequence
+from typing import Protocol, Self
 
 import can
 from can.io.generic import TextIOMessageReader
@@ -53,7 +54,7 @@ class FrameSource(Protocol):
         """Release the bus or file; idempotent."""
         ...
 
-    def __enter__(self) -> FrameSource: ...
+    def __enter__(self) -> Self: ...
 
     def __exit__(
         self, exc_type: type[BaseException] | None, exc: BaseException | None, tb: TracebackType | None
@@ -66,7 +67,7 @@ class _Closing:
     def close(self) -> None:
         raise NotImplementedError
 
-    def __enter__(self):  # noqa: ANN204 - returns the concrete source
+    def __enter__(self):
         return self
 
     def __exit__(
@@ -110,7 +111,8 @@ class CanSource(_Closing):
         self.description = f"{interface}:{channel}"
         try:
             self._bus = can.Bus(
-                interface=interface, channel=channel, can_filters=head_filters(protocol.frame_ids), **bus_kwargs
+                interface=interface, channel=channel, can_filters=head_filters(protocol.frame_ids),
+                **bus_kwargs,
             )
         except (can.CanError, OSError) as exc:
             raise SourceUnavailable(f"cannot open CAN {self.description}: {exc}") from exc
@@ -171,7 +173,8 @@ class LogSource(_Closing):
     end cannot be told from a complete one.
     """
 
-    def __init__(self, protocol: HeadProtocol, path: str | os.PathLike[str], playback_rate: float = 0.0) -> None:
+    def __init__(self, protocol: HeadProtocol, path: str | os.PathLike[str],
+                 playback_rate: float = 0.0) -> None:
         if playback_rate < 0 or not math.isfinite(playback_rate):
             raise ValueError(f"playback_rate must be >= 0, got {playback_rate}")
         self.path = Path(path)
@@ -191,7 +194,7 @@ class LogSource(_Closing):
         try:
             file = _CompleteLines(self.path) if issubclass(reader_type, TextIOMessageReader) else self.path
             self._reader = reader_type(file, **options)
-        except Exception as exc:  # noqa: BLE001 - any reader failure means a damaged header
+        except Exception as exc:
             raise LogCorrupted(self.path, 0, f"unreadable header ({exc})") from exc
         self._frames = iter(self._reader)
 
@@ -226,9 +229,10 @@ class LogSource(_Closing):
         while not self.finished:
             try:
                 msg = next(self._frames, None)
-            except Exception as exc:  # noqa: BLE001 - readers raise assorted errors on damage
+            except Exception as exc:
                 self.finished = True
-                raise LogCorrupted(self.path, self.frames_read, f"garbled ({type(exc).__name__}: {exc})") from exc
+                raise LogCorrupted(self.path, self.frames_read,
+                                   f"garbled ({type(exc).__name__}: {exc})") from exc
             if msg is None:
                 self.finished = True
                 self._check_complete()
@@ -244,7 +248,8 @@ class LogSource(_Closing):
         if isinstance(self._reader, can.BLFReader):
             size = self.path.stat().st_size
             if size != self._reader.file_size:
-                raise LogCorrupted(self.path, self.frames_read, f"truncated ({size} of {self._reader.file_size} bytes)")
+                raise LogCorrupted(self.path, self.frames_read,
+                                   f"truncated ({size} of {self._reader.file_size} bytes)")
 
 
 class SimSource(_Closing):

@@ -15,10 +15,6 @@ from collections import Counter, deque
 
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import QuaternionStamped, Vector3, Vector3Stamped
-from polsun_core.pipeline import (STATUS_NAMES, STATUS_OK, Estimate, EstimatorConfig,
-                                  HeadGeometry, SunEstimator)
-from polsun_msgs.msg import (PolarizationArray, PolarizationMeasurement, SensorVoltages,
-                             SunEstimate)
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -29,6 +25,15 @@ from polsun_common import diagnostics
 from polsun_common.parameters import HEAD_PARAMETERS, ParameterSpec, declare
 from polsun_common.runner import main_of
 from polsun_common.stamps import nanoseconds
+from polsun_core.pipeline import (
+    STATUS_NAMES,
+    STATUS_OK,
+    Estimate,
+    EstimatorConfig,
+    HeadGeometry,
+    SunEstimator,
+)
+from polsun_msgs.msg import PolarizationArray, PolarizationMeasurement, SensorVoltages, SunEstimate
 
 NODE_NAME = "polsun_estimator"
 ORIENTATION_BUFFER = 256

@@ -10,9 +10,8 @@ place them separately.
 """
 from __future__ import annotations
 
-from polsun_driver.driver_node import DriverNode
-
 from polsun_common.runner import main_of
+from polsun_driver.driver_node import DriverNode
 from polsun_estimator.estimator_node import EstimatorNode
 
 NAME = "polsun_head"

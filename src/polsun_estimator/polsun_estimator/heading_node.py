@@ -21,10 +21,6 @@ from collections import Counter, deque
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Quaternion
-from polsun_core.ephemeris import sun_direction_enu
-from polsun_core.geometry import matrix_from_quaternion, quaternion_from_matrix, rotation_from_ypr
-from polsun_core.heading import STATUS_NAMES, STATUS_OK, HeadingConfig, Tilt, solve_heading
-from polsun_msgs.msg import SunEstimate
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
@@ -35,7 +31,11 @@ from polsun_common import diagnostics
 from polsun_common.parameters import ConfigError, ParameterSpec, declare
 from polsun_common.runner import main_of
 from polsun_common.stamps import NS_PER_S, nanoseconds
+from polsun_core.ephemeris import sun_direction_enu
+from polsun_core.geometry import matrix_from_quaternion, quaternion_from_matrix, rotation_from_ypr
+from polsun_core.heading import STATUS_NAMES, STATUS_OK, HeadingConfig, Tilt, solve_heading
 from polsun_estimator.estimator_node import STATUS_NAMES as ESTIMATE_STATUS_NAMES
+from polsun_msgs.msg import SunEstimate
 
 NODE_NAME = "polsun_heading"
 IMU_BUFFER = 256

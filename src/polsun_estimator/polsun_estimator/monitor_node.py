@@ -10,10 +10,6 @@ from collections import OrderedDict
 
 import numpy as np
 from geometry_msgs.msg import Vector3Stamped
-from polsun_core import information
-from polsun_core.geometry import azimuth_elevation
-from polsun_core.pipeline import STATUS_NAMES
-from polsun_msgs.msg import SunEstimate
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
@@ -21,6 +17,10 @@ from rclpy.qos import qos_profile_sensor_data
 from polsun_common.parameters import ParameterSpec, declare
 from polsun_common.runner import main_of
 from polsun_common.stamps import nanoseconds
+from polsun_core import information
+from polsun_core.geometry import azimuth_elevation
+from polsun_core.pipeline import STATUS_NAMES
+from polsun_msgs.msg import SunEstimate
 
 NODE_NAME = "polsun_monitor"
 PENDING_LIMIT = 1000

@@ -21,10 +21,6 @@ from pathlib import Path
 import numpy as np
 import rclpy
 from geometry_msgs.msg import QuaternionStamped
-from polsun_core import sensor_model as sm
-from polsun_core.pipeline import (CHANNEL_MISSING, BatchEstimate, Estimate, HeadGeometry,
-                                  SensorMeasurement, SunEstimator)
-from polsun_msgs.msg import SensorVoltages
 from rclpy.context import Context
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
@@ -37,9 +33,24 @@ from polsun_common.bags import STORAGES, BagError, BagReader, BagWriter
 from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, declare
 from polsun_common.runner import EXIT_BAD_CONFIG
 from polsun_common.stamps import nanoseconds
-from polsun_estimator.estimator_node import (ESTIMATOR_PARAMETERS, NODE_NAME, STATUS_NAMES,
-                                             OrientationBuffer, estimate_messages,
-                                             estimator_config)
+from polsun_core import sensor_model as sm
+from polsun_core.pipeline import (
+    CHANNEL_MISSING,
+    BatchEstimate,
+    Estimate,
+    HeadGeometry,
+    SensorMeasurement,
+    SunEstimator,
+)
+from polsun_estimator.estimator_node import (
+    ESTIMATOR_PARAMETERS,
+    NODE_NAME,
+    STATUS_NAMES,
+    OrientationBuffer,
+    estimate_messages,
+    estimator_config,
+)
+from polsun_msgs.msg import SensorVoltages
 
 NAME = "process_bag"
 EXIT_BAG_ERROR = 1
