@@ -14,6 +14,7 @@ import math
 import numpy as np
 
 from polsun_core.geometry import wrap_half_turn
+from polsun_core.sky import RayleighSky, SkyModel, Zenith, angle_jacobian
 
 _TINY = 1e-300
 
@@ -82,6 +83,44 @@ def residuals(phi: np.ndarray, a: np.ndarray, b: np.ndarray, s: np.ndarray
     return wrap_half_turn(phi - np.arctan2(q, p)), jac, basis
 
 
+def model_residuals(model: SkyModel, phi: np.ndarray, a: np.ndarray, b: np.ndarray, s: np.ndarray,
+                    zenith: Zenith = (0.0, 0.0, 1.0)
+                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """`residuals` under a sky model (polsun_core.sky): r, J, B and the model's degree d (..., n).
+
+    Rayleigh takes the analytic path above (the exact special case); other models the
+    model's own E-vector field with a central-difference Jacobian (sky.angle_jacobian).
+    """
+    if isinstance(model, RayleighSky):
+        r, jac, basis = residuals(phi, a, b, s)
+        sin_sq = 1.0 - np.clip(np.sum(np.cross(a, b) * np.asarray(s)[..., None, :], axis=-1), -1, 1) ** 2
+        return r, jac, basis, model.max_degree_of_polarization * sin_sq / (2.0 - sin_sq)
+    basis = tangent_basis(s)
+    predicted, degree, jac = angle_jacobian(model, s, a, b, basis, zenith)
+    return wrap_half_turn(phi - predicted), jac, basis, degree
+
+
+UNIFORM_ANGLE_STDDEV = math.pi / math.sqrt(12.0)
+"""rad, 1σ of an axial angle uniform over half a turn: a sensor cannot be less informative
+than that, so the model-error angle is capped there."""
+
+
+def model_error_variance(degree: np.ndarray, model_error: float) -> np.ndarray:
+    """Variance (rad²) of the sky model's angle error at sensors whose model degree (d_max = 1)
+    is `degree`: (model_error / d)², capped at UNIFORM_ANGLE_STDDEV².
+
+    Why 1/d: a model error is an error of the polarization field w, whose angle is ½ arg w;
+    a fixed error of w turns the angle by ~1/|w|. Rayleigh against Berry (δ = 20°) bears this
+    out: the angle difference times Rayleigh's d is 0.6–1.3° from 20° to 160° from the sun
+    (bench/sky_accuracy.py --model-error-profile), where the difference itself runs from
+    0.3° to 15°. So `model_error` is the error at d = 1, i.e. 90° from the sun.
+    """
+    d = np.maximum(np.asarray(degree, dtype=float), model_error / UNIFORM_ANGLE_STDDEV)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        var = np.where(d > 0.0, (model_error / np.where(d > 0.0, d, 1.0)) ** 2, 0.0)
+    return np.minimum(var, UNIFORM_ANGLE_STDDEV**2)
+
+
 def fisher_information(jac: np.ndarray, weight: np.ndarray) -> np.ndarray:
     """F = sum_i w_i J_i^T J_i on the tangent plane; shape (..., 2, 2)."""
     j0, j1 = jac[..., 0], jac[..., 1]
@@ -142,6 +181,15 @@ def crlb(sun: np.ndarray, a: np.ndarray, b: np.ndarray, phi_stddev: np.ndarray) 
     _, grad = predict(a, b, sun)
     f = fisher_information(grad @ tangent_basis(sun), 1.0 / np.asarray(phi_stddev) ** 2)
     inv = inverse_2x2(f)
+    return inv[..., 0, 0] + inv[..., 1, 1]
+
+
+def crlb_model(model: SkyModel, sun: np.ndarray, a: np.ndarray, b: np.ndarray,
+               phi_stddev: np.ndarray, zenith: Zenith = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """`crlb` under a sky model: trace F⁻¹ (rad²) with F = Σ J_iᵀ J_i / σ_i² of the model's
+    E-vector field at the TRUE sun (the Berry model's bound for BerrySky; δ known)."""
+    _, jac, _, _ = model_residuals(model, np.zeros(np.shape(phi_stddev)), a, b, sun, zenith)
+    inv = inverse_2x2(fisher_information(jac, 1.0 / np.asarray(phi_stddev) ** 2))
     return inv[..., 0, 0] + inv[..., 1, 1]
 
 

@@ -15,10 +15,13 @@ arbitrary, and where d = 0 (at the sun, the antisun or a neutral point) so is th
 """
 from __future__ import annotations
 
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, replace
 from typing import Protocol
 
 import numpy as np
+
+from polsun_core.geometry import wrap_half_turn
 
 _ZENITH = (0.0, 0.0, 1.0)
 
@@ -173,6 +176,71 @@ class BerrySky:
 
 
 SKY_MODELS: dict[str, type] = {"rayleigh": RayleighSky, "berry": BerrySky}
+
+ANGLE_STEP = 1e-5
+"""rad, step of the central differences in :func:`angle_jacobian` and
+:func:`angle_neutral_point_derivative`: truncation ~ step² φ‴ and rounding ~ 1e-16 / step are
+both ~1e-10 of a unit derivative; near a neutral point, where φ turns fast, d is ~0 and so is
+the sensor's weight."""
+
+Zenith = np.ndarray | tuple[float, float, float]
+
+
+def _rows_project(rows: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """rows . v per sensor: rows (n, 3) shared or (..., n, 3); v (..., n, 3)."""
+    return np.sum(rows * v, axis=-1)
+
+
+def predicted_angles(model: SkyModel, sun: np.ndarray, a: np.ndarray, b: np.ndarray,
+                     zenith: Zenith = _ZENITH) -> tuple[np.ndarray, np.ndarray]:
+    """The polarization angle φ (..., n) and degree d (..., n) that sensors with rows a = x_A,
+    b = y_A (head frame, (n, 3) or (..., n, 3)) see under `model` for suns (..., 3).
+
+    The view is z_A = a × b; the model's E-vector e there is u_A = (−sin φ, cos φ, 0) of seed
+    eq. 12, so φ = atan2(−e·a, e·b), wrapped to (−π/2, π/2] (e is axial). ``zenith`` is the
+    local vertical in the same frame, (3,) or one per sun (..., 3) (the Berry model's neutral
+    points are on the solar meridian). The simulator goes through the same ``model.polarization``.
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    views = np.cross(a, b)
+    sun = np.asarray(sun, dtype=float)[..., None, :]
+    views = np.broadcast_to(views, np.broadcast_shapes(views.shape, sun.shape))
+    zenith = np.asarray(zenith, dtype=float)
+    if zenith.ndim > 1:  # one vertical per sun: shared by that sun's sensors
+        zenith = zenith[..., None, :]
+    degree, e = model.polarization(sun, views, zenith)
+    return wrap_half_turn(np.arctan2(-_rows_project(a, e), _rows_project(b, e))), degree
+
+
+def angle_jacobian(model: SkyModel, sun: np.ndarray, a: np.ndarray, b: np.ndarray,
+                   basis: np.ndarray, zenith: Zenith = _ZENITH
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """φ (..., n), d (..., n) and dφ/dt (..., n, 2) on the tangent plane of the sun with basis
+    B (..., 3, 2), by central differences along B's columns (:data:`ANGLE_STEP`).
+
+    The five suns go through the model in one call. For ``RayleighSky`` the analytic
+    Jacobian of polsun_core.information.residuals agrees to ~1e-9 (tested).
+    """
+    sun = np.asarray(sun, dtype=float)
+    h = ANGLE_STEP
+    steps = np.stack([sun, sun + h * basis[..., 0], sun - h * basis[..., 0],
+                      sun + h * basis[..., 1], sun - h * basis[..., 1]])
+    phi, degree = predicted_angles(model, steps, a, b, zenith)
+    jac = np.stack([wrap_half_turn(phi[1] - phi[2]), wrap_half_turn(phi[3] - phi[4])], axis=-1)
+    return phi[0], degree[0], jac / (2.0 * h)
+
+
+def angle_neutral_point_derivative(model: BerrySky, sun: np.ndarray, a: np.ndarray, b: np.ndarray,
+                                   zenith: Zenith = _ZENITH) -> np.ndarray:
+    """dφ/dδ (..., n) per radian of the neutral-point distance δ, by central differences."""
+    h = math.degrees(ANGLE_STEP)
+    delta = model.neutral_point_distance_deg
+    up = replace(model, neutral_point_distance_deg=delta + h)
+    down = replace(model, neutral_point_distance_deg=max(delta - h, 0.0))
+    span = math.radians(up.neutral_point_distance_deg - down.neutral_point_distance_deg)
+    return wrap_half_turn(predicted_angles(up, sun, a, b, zenith)[0]
+                          - predicted_angles(down, sun, a, b, zenith)[0]) / span
 
 
 def make_sky_model(name: str, **params) -> SkyModel:

@@ -15,7 +15,8 @@ from collections.abc import Callable
 
 import numpy as np
 
-from polsun_core.information import fisher_information, inverse_2x2, residuals
+from polsun_core.information import fisher_information, inverse_2x2, model_residuals, residuals
+from polsun_core.sky import RayleighSky, SkyModel, Zenith
 
 SEED_RCOND = 1e-10
 """Reciprocal condition of the seed's 2x2 normal matrix below which the next component is fixed."""
@@ -132,6 +133,43 @@ def ml(a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray,
         moved = s[sub] + np.einsum("...ij,...j->...i", basis, step)
         moved /= np.linalg.norm(moved, axis=-1, keepdims=True)
         s[sub] = moved
+        active = active[np.linalg.norm(step, axis=-1) > ML_STEP_TOLERANCE]
+        if active.size == 0:
+            break
+    return s.reshape(shape)
+
+
+def ml_model(model: SkyModel, a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray,
+             start: np.ndarray, zenith: Zenith = (0.0, 0.0, 1.0)) -> np.ndarray:
+    """`ml` with the residuals of a sky model (polsun_core.sky) whose local vertical in the
+    head frame is `zenith` ((3,) or (..., 3)); Rayleigh is `ml` itself.
+
+    Same Gauss-Newton on the tangent plane and the same per-cycle stop; the Jacobian is the
+    model's central-difference one (information.model_residuals).
+    """
+    if isinstance(model, RayleighSky):
+        return ml(a, b, phi, weight, start)
+    s = np.array(start, dtype=float)
+    shape = s.shape
+    n = np.shape(phi)[-1]
+    s = s.reshape(-1, 3)
+    phi = np.broadcast_to(phi, (*shape[:-1], n)).reshape(-1, n)
+    weight = np.broadcast_to(weight, (*shape[:-1], n)).reshape(-1, n)
+    zen = np.broadcast_to(np.asarray(zenith, dtype=float), (*shape[:-1], 3)).reshape(-1, 3)
+    shared = np.ndim(a) == 2
+    if not shared:
+        a = np.broadcast_to(a, (*shape[:-1], n, 3)).reshape(-1, n, 3)
+        b = np.broadcast_to(b, (*shape[:-1], n, 3)).reshape(-1, n, 3)
+    active = np.arange(s.shape[0])
+    for _ in range(ML_MAX_ITERATIONS):
+        sa, sb = (a, b) if shared else (a[active], b[active])
+        w = weight[active]
+        r, jac, basis, _ = model_residuals(model, phi[active], sa, sb, s[active], zen[active])
+        f = fisher_information(jac, w)
+        step = np.einsum("...ij,...j->...i", inverse_2x2(f), np.einsum("...ni,...n->...i", jac, w * r))
+        step = np.where(np.isfinite(step), step, 0.0)
+        moved = s[active] + np.einsum("...ij,...j->...i", basis, step)
+        s[active] = moved / np.linalg.norm(moved, axis=-1, keepdims=True)
         active = active[np.linalg.norm(step, axis=-1) > ML_STEP_TOLERANCE]
         if active.size == 0:
             break

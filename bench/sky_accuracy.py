@@ -1,0 +1,168 @@
+"""Accuracy and honesty on a Berry sky: RMS error / Berry CRLB and mean NEES against sun elevation.
+
+The head of config/polsun.yaml, a Berry, Dennis & Lee (2004) sky (polsun_core.sky, the
+simulator's) with d_max = 0.6 and neutral points 20° from the sun, Gaussian channel noise.
+Per sun elevation (5–80°) several runs, each a static sun at a random azimuth for --cycles
+cycles (the window trackers start fresh each run and see the cycles in batches of --batch).
+Estimators: today's `SunEstimator` (Rayleigh, hard gates), and the sky fit
+(polsun_core.sky_fit) with sky_model rayleigh and berry (δ fitted from 20° + --delta-offset).
+The CRLB is the Berry model's (information.crlb_model) at the true sun, every sensor, δ known.
+Usage: python bench/sky_accuracy.py [--runs 6] [--cycles 200] [--sigma-mv 2] [--seed 1]
+       python bench/sky_accuracy.py --model-error-profile
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src" / "polsun_core"))
+
+from polsun_core import geometry as g  # noqa: E402
+from polsun_core import information as info  # noqa: E402
+from polsun_core import sensor_model as sm  # noqa: E402
+from polsun_core.pipeline import STATUS_OK, EstimatorConfig, HeadGeometry, SunEstimator  # noqa: E402
+from polsun_core.sky import BerrySky, RayleighSky, predicted_angles  # noqa: E402
+from polsun_core.sky_fit import SkyFit, SkyFitConfig  # noqa: E402
+
+D_MAX = 0.6
+DELTA_DEG = 20.0
+ELEVATIONS_DEG = tuple(range(5, 81, 5))
+
+
+def config_head() -> HeadGeometry:
+    params = yaml.safe_load((ROOT / "config" / "polsun.yaml").read_text())["/**"]["ros__parameters"]
+    return HeadGeometry.from_degrees(params["sensor_ids"], params["mount_azimuth_deg"],
+                                     params["mount_elevation_deg"], params["unit_angle_deg"])
+
+
+def tangent_errors(estimate: np.ndarray, truth: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Squared angular error (sign-free) and NEES e^T C^+ e on the estimate's tangent plane."""
+    err2 = np.arctan2(np.linalg.norm(np.cross(estimate, truth), axis=-1),
+                      np.abs(np.sum(estimate * truth, axis=-1))) ** 2
+    sign = np.where(np.sum(estimate * truth, axis=-1) < 0, -1.0, 1.0)[..., None]
+    basis = info.tangent_basis(estimate)
+    e = np.einsum("nij,ni->nj", basis, sign * truth)
+    c2 = np.einsum("nia,nij,njb->nab", basis, cov.reshape(-1, 3, 3), basis)
+    return err2, np.einsum("na,nab,nb->n", e, np.linalg.inv(c2), e)
+
+
+def simulate(head: HeadGeometry, sun: np.ndarray, cycles: int, sigma: float, rng: np.random.Generator):
+    a, b = head.rows[:, 0], head.rows[:, 1]
+    phi, degree = predicted_angles(BerrySky(D_MAX, DELTA_DEG), sun, a, b)
+    u1, u2 = sm.forward(phi, degree, head.unit_angle)
+    noise = rng.normal(0.0, sigma, (2, cycles, head.size))
+    return phi, degree, u1 + noise[0], u2 + noise[1]
+
+
+def run(head: HeadGeometry, sun: np.ndarray, u1: np.ndarray, u2: np.ndarray, sigma: float,
+        delta_offset: float, batch: int) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """{estimator: (ok mask, direction, covariance)} for the cycles of one run."""
+    status = np.zeros(u1.shape, dtype=int)
+    today = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma)).estimate_batch(u1, u2, status)
+    out = {"today (rayleigh, hard gates)": (today.status == STATUS_OK, today.direction,
+                                            today.covariance.reshape(-1, 3, 3))}
+    # Measurements without gates (min degree 0, no χ² test to speak of): the sky fit gates.
+    raw = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma, min_degree_of_polarization=0.0,
+                                             chi2_significance=1e-15)).estimate_batch(u1, u2, status)
+    valid = np.isfinite(raw.phi_stddev)
+    for model in ("rayleigh", "berry"):
+        fit = SkyFit(SkyFitConfig(sky_model=model, neutral_point_distance_deg=DELTA_DEG + delta_offset),
+                     head.rows[:, 0], head.rows[:, 1])
+        oks, dirs, covs = [], [], []
+        for k in range(0, u1.shape[0], batch):
+            sl = slice(k, k + batch)
+            used = fit.usable(valid[sl], np.nan_to_num(raw.degree[sl]))
+            res = fit.fit(raw.phi[sl], raw.phi_stddev[sl] ** 2, used, raw.direction[sl])
+            ok = res["sign_ok"] & (res["count"] >= 2) & (res["rcond"] >= 1e-3)
+            oks.append(ok)
+            dirs.append(res["direction"])
+            covs.append(res["covariance"])
+        out[f"sky fit, sky_model {model}"] = (np.concatenate(oks), np.concatenate(dirs), np.concatenate(covs))
+        out[f"sky fit, sky_model {model}"] += (fit.state(),)
+    return out
+
+
+def model_error_profile() -> None:
+    """Rayleigh against Berry (δ = 20°): the angle difference and it times Rayleigh's d by distance
+    from the sun (the shape information.model_error_variance assumes)."""
+    rng = np.random.default_rng(0)
+    print("| distance from the sun | RMS angle difference (deg) | RMS difference × d_Rayleigh (deg) |")
+    print("|---|---|---|")
+    rows = []
+    for el in ELEVATIONS_DEG:
+        sun = g.from_azimuth_elevation(0.0, math.radians(el))
+        v = rng.normal(size=(4000, 3))
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        v[:, 2] = np.abs(v[:, 2])
+        d_r, e_r = RayleighSky().polarization(sun, v)
+        _, e_b = BerrySky(1.0, DELTA_DEG).polarization(sun, v)
+        diff = np.degrees(np.arccos(np.clip(np.abs(np.sum(e_r * e_b, axis=1)), 0.0, 1.0)))
+        rows.append((np.degrees(np.arccos(np.clip(v @ sun, -1, 1))), diff, d_r))
+    gamma, diff, d_r = (np.concatenate(x) for x in zip(*rows))
+    for lo in range(0, 180, 20):
+        m = (gamma >= lo) & (gamma < lo + 20)
+        print(f"| {lo}–{lo + 20}° | {math.sqrt(np.mean(diff[m] ** 2)):.2f} | "
+              f"{math.sqrt(np.mean((diff[m] * d_r[m]) ** 2)):.2f} |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=6, help="runs (random sun azimuths) per elevation")
+    parser.add_argument("--cycles", type=int, default=200, help="cycles per run")
+    parser.add_argument("--batch", type=int, default=20, help="cycles per fit call")
+    parser.add_argument("--sigma-mv", type=float, default=2.0)
+    parser.add_argument("--delta-offset", type=float, default=0.0,
+                        help="deg added to the true δ as the fit's start")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--model-error-profile", action="store_true")
+    args = parser.parse_args()
+    if args.model_error_profile:
+        model_error_profile()
+        return
+    head = config_head()
+    sigma = args.sigma_mv * 1e-3
+    rng = np.random.default_rng(args.seed)
+    print(f"head of config/polsun.yaml ({head.size} sensors), Berry sky d_max = {D_MAX}, δ = {DELTA_DEG}°, "
+          f"σ_U = {args.sigma_mv:g} mV; {args.runs} runs × {args.cycles} cycles per elevation "
+          f"(static sun, random azimuth), fit in batches of {args.batch}; δ start "
+          f"{DELTA_DEG + args.delta_offset:g}°\n")
+    totals: dict[str, list] = {}
+    print("| sun elevation | estimator | RMS error (deg) | RMS / Berry CRLB | mean NEES | OK |")
+    print("|---|---|---|---|---|---|")
+    for el in ELEVATIONS_DEG:
+        per: dict[str, list] = {}
+        bounds = []
+        for _ in range(args.runs):
+            sun = g.from_azimuth_elevation(rng.uniform(-math.pi, math.pi), math.radians(el))
+            phi, degree, u1, u2 = simulate(head, sun, args.cycles, sigma, rng)
+            sd = np.sqrt(sm.phi_variance_eq5(phi, degree, head.unit_angle, sigma))
+            bounds.append(float(info.crlb_model(BerrySky(D_MAX, DELTA_DEG), sun, head.rows[:, 0],
+                                                head.rows[:, 1], sd)))
+            for name, (ok, s, cov, *_state) in run(head, sun, u1, u2, sigma, args.delta_offset,
+                                                   args.batch).items():
+                err2, nees = tangent_errors(s[ok], np.broadcast_to(sun, s[ok].shape), cov[ok])
+                per.setdefault(name, []).append((err2, nees, ok, np.full(err2.shape, bounds[-1])))
+        for name, parts in per.items():
+            err2, nees, ok, bound = (np.concatenate(x) for x in zip(*parts))
+            totals.setdefault(name, []).append((err2, nees, ok, bound))
+            print(f"| {el}° | {name} | {math.degrees(math.sqrt(err2.mean())):.3f} | "
+                  f"{math.sqrt(err2.mean() / bound.mean()):.3f} | {nees.mean():.2f} | "
+                  f"{100 * ok.mean():.1f} % |")
+    print("\nAll elevations 5–80° (the ratio is RMS over all cycles / RMS of the CRLB over all cycles):\n")
+    print("| estimator | RMS error (deg) | RMS / Berry CRLB | mean NEES | OK |")
+    print("|---|---|---|---|---|")
+    for name, parts in totals.items():
+        err2, nees, ok, bound = (np.concatenate(x) for x in zip(*parts))
+        print(f"| {name} | {math.degrees(math.sqrt(err2.mean())):.3f} | "
+              f"{math.sqrt(err2.mean() / bound.mean()):.3f} | {nees.mean():.2f} | {100 * ok.mean():.1f} % |")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,277 @@
+"""Sun fit under a sky model, honest under model error: the kernel of `sky_model` estimation.
+
+Given the gated polarization angles of a batch of cycles (φ and its noise variance from seed
+eq. 5), `SkyFit.fit`:
+
+1. weights each sensor by 1 / (σ_φ² + k σ_m²), σ_m = model_error / d the model-error angle
+   at the sensor's model degree d (information.model_error_variance: large near the sun, the
+   antisun and, for Berry, the neutral points), k ≥ 0 its scale fitted over a window;
+2. solves maximum likelihood under the sky model (solvers.ml_model, the model of
+   polsun_core.sky, which the simulator uses too), re-weighting once at the solution;
+3. drops χ² outliers (clouds: random E-vectors) one at a time, worst leverage-corrected
+   standardized residual first; low degree of polarization is weighted by eq. 5, not gated,
+   except where fewer than 4 sensors leave no χ² test to catch a cloud;
+4. inflates the covariance by λ = max(1, χ²/dof over the window) (the Birge ratio);
+5. picks the sign from the probability of a wrong sign (polsun_core.signs).
+
+Slowly varying nuisances tracked over a window of ``window_cycles`` (exponential forgetting,
+factor 1 − 1/window): the model-error scale k (a MINQUE-type moment equation), λ, and for
+Berry the neutral-point distance δ (recursive Gauss-Newton on δ with the sun marginalised,
+its 1σ from the accumulated information). A batch uses the state at its start; the state then
+takes each cycle in order, so results depend on how the cycles are split into batches, as a
+slowly varying estimate does.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from polsun_core import information as info
+from polsun_core.signs import SignChain, elevation_and_stddev, prior_log_odds
+from polsun_core.sky import (SKY_MODELS, BerrySky, SkyModel, Zenith, angle_neutral_point_derivative,
+                             make_sky_model)
+from polsun_core.solvers import ml_model
+
+MIN_SENSORS_FOR_SOFT_DEGREE = 4
+"""From 4 usable sensors the χ² test (2 residual dof) can catch a cloud, so low degree is only
+down-weighted; below that the `min_degree_of_polarization` gate stays."""
+
+NEUTRAL_POINT_RANGE_DEG = (0.0, 45.0)
+"""Fitted δ is kept within this range (observed values are 15–25°)."""
+
+
+@dataclass(frozen=True)
+class SkyFitConfig:
+    """Settings of the sky-model fit (radians unless ``_deg``)."""
+
+    sky_model: str = "rayleigh"
+    neutral_point_distance_deg: float = 20.0
+    """Berry: δ, the start of the fit (or the value, if not fitted)."""
+    fit_neutral_point_distance: bool = True
+    model_error_deg: float = 1.0
+    """1σ of the model's E-vector angle at model degree 1 (90° from the sun); the start of k."""
+    window_cycles: int = 200
+    """Effective length of the window of the χ²/dof, k and δ trackers."""
+    min_degree_of_polarization: float = 0.05
+    chi2_significance: float = 1e-3
+    max_sign_error_probability: float = 1e-3
+    continuity_max_angle: float = math.radians(30.0)
+
+    def __post_init__(self) -> None:
+        if self.sky_model not in SKY_MODELS:
+            raise ValueError(f"sky_model: must be one of {sorted(SKY_MODELS)}, got {self.sky_model!r}")
+        low, high = NEUTRAL_POINT_RANGE_DEG
+        if not low <= self.neutral_point_distance_deg <= high:
+            raise ValueError(f"neutral_point_distance_deg: must be in [{low:g}, {high:g}], got "
+                             f"{self.neutral_point_distance_deg}")
+        if not (math.isfinite(self.model_error_deg) and 0.0 <= self.model_error_deg <= 30.0):
+            raise ValueError(f"model_error_deg: must be in [0, 30], got {self.model_error_deg}")
+        if isinstance(self.window_cycles, bool) or not isinstance(self.window_cycles, int) \
+                or self.window_cycles < 1:
+            raise ValueError(f"window_cycles: must be an integer >= 1, got {self.window_cycles!r}")
+        if not 0.0 <= self.min_degree_of_polarization < 1.0:
+            raise ValueError("min_degree_of_polarization: must be in [0, 1), got "
+                             f"{self.min_degree_of_polarization}")
+        if not 0.0 < self.chi2_significance < 1.0:
+            raise ValueError(f"chi2_significance: must be in (0, 1), got {self.chi2_significance}")
+        if not 0.0 < self.max_sign_error_probability < 0.5:
+            raise ValueError("max_sign_error_probability: must be in (0, 0.5), got "
+                             f"{self.max_sign_error_probability}")
+
+
+@dataclass(frozen=True)
+class SkyFitState:
+    """The window's nuisance estimates, for /diagnostics."""
+
+    covariance_inflation: float
+    """λ ≥ 1 applied to the covariance."""
+    chi2_per_dof: float
+    """Window mean of χ²/dof with the current weights (NaN before any cycle)."""
+    model_error_deg: float
+    """√k × model_error_deg: the fitted model-error angle at degree 1."""
+    neutral_point_distance_deg: float
+    neutral_point_distance_stddev_deg: float
+    """1σ of the fitted δ (inf while not fitted or not identifiable)."""
+
+
+class SkyFit:
+    """The fit with its window state (see the module docstring)."""
+
+    def __init__(self, config: SkyFitConfig, a: np.ndarray, b: np.ndarray) -> None:
+        self.config = config
+        self.a = np.asarray(a, dtype=float)
+        self.b = np.asarray(b, dtype=float)
+        self._forget = 1.0 - 1.0 / config.window_cycles
+        self._chi2_limits = [math.inf] * 2 + [info.chi2_quantile(1.0 - config.chi2_significance, k)
+                                              for k in range(2, self.a.shape[0] + 1)]
+        self.signs = SignChain(config.max_sign_error_probability,
+                               math.cos(config.continuity_max_angle))
+        self.reset()
+
+    def reset(self) -> None:
+        """Back to the configured δ and model error; forget the window and the sign chain."""
+        self._delta = self.config.neutral_point_distance_deg
+        self._delta_information = 0.0
+        self._k = 1.0
+        self._k_num = 0.0
+        self._k_den = 0.0
+        self._chi2_sum = 0.0
+        self._dof_sum = 0.0
+        self.signs.reset()
+
+    @property
+    def model(self) -> SkyModel:
+        """The sky model with the current δ and d_max = 1 (the estimator's degrees are relative)."""
+        if self.config.sky_model == "berry":
+            return BerrySky(1.0, self._delta)
+        return make_sky_model(self.config.sky_model)
+
+    @property
+    def inflation(self) -> float:
+        return max(1.0, self._chi2_sum / self._dof_sum) if self._dof_sum > 0.0 else 1.0
+
+    def state(self) -> SkyFitState:
+        berry_fit = self.config.sky_model == "berry" and self.config.fit_neutral_point_distance
+        sd = (math.degrees(math.sqrt(self.inflation / self._delta_information))
+              if berry_fit and self._delta_information > 0.0 else math.inf)
+        return SkyFitState(
+            covariance_inflation=self.inflation,
+            chi2_per_dof=self._chi2_sum / self._dof_sum if self._dof_sum > 0.0 else math.nan,
+            model_error_deg=math.sqrt(self._k) * self.config.model_error_deg,
+            neutral_point_distance_deg=self._delta if self.config.sky_model == "berry" else math.nan,
+            neutral_point_distance_stddev_deg=sd)
+
+    def usable(self, valid: np.ndarray, degree: np.ndarray) -> np.ndarray:
+        """Sensors the fit may use: every valid one where a χ² test is possible, else only those
+        at or above min_degree_of_polarization."""
+        high = valid & (degree >= self.config.min_degree_of_polarization)
+        soft = np.count_nonzero(valid, axis=-1) >= MIN_SENSORS_FOR_SOFT_DEGREE
+        return np.where(soft[..., None], valid, high)
+
+    def _weights(self, s: np.ndarray, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray,
+                 zenith: Zenith) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """Weights at sun s, the model-error variance at k = 1 and the residuals."""
+        r, _, _, degree = info.model_residuals(self.model, phi, self.a, self.b, s, zenith)
+        unit_var = info.model_error_variance(degree, math.radians(self.config.model_error_deg))
+        with np.errstate(invalid="ignore", divide="ignore"):
+            w = np.where(used, 1.0 / (noise_var + self._k * unit_var), 0.0)
+        return w, unit_var, r
+
+    def fit(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
+            zenith: Zenith = (0.0, 0.0, 1.0), prior_axis: np.ndarray | None = None
+            ) -> dict[str, np.ndarray]:
+        """Fit N cycles: φ, noise variance σ_φ², use mask (N, n) in the rows' order; a start
+        direction (N, 3) of either sign (e.g. the Rayleigh ml solution); the local vertical
+        (head frame); the hemisphere prior's axis (default `zenith`). Returns direction (sign
+        chosen), covariance (N, 3, 3), chi2, count, outlier mask, rcond, p_wrong_sign and
+        sign_ok, and updates the window state cycle by cycle."""
+        model = self.model
+        zen = np.asarray(zenith, dtype=float)
+
+        def at(idx: np.ndarray) -> np.ndarray:
+            return zen if zen.ndim == 1 else zen[idx]
+
+        used = np.array(used, dtype=bool)
+        phi = np.where(used, phi, 0.0)
+        noise_var = np.where(used, noise_var, 1.0)
+        s = np.array(start, dtype=float)
+        for _ in range(2):  # weights at the start, then at the solution
+            w, model_var, _ = self._weights(s, phi, noise_var, used, zenith)
+            s = ml_model(model, self.a, self.b, phi, w, s, zenith)
+        w, model_var, r = self._weights(s, phi, noise_var, used, zenith)
+        outlier = np.zeros(used.shape, dtype=bool)
+        check = np.arange(s.shape[0])
+        limits = np.asarray(self._chi2_limits)
+        while check.size:
+            _, jac, _, _ = info.model_residuals(model, phi[check], self.a, self.b, s[check], at(check))
+            wc = w[check]
+            chi2 = np.sum(wc * r[check] ** 2, axis=-1)
+            dof = np.count_nonzero(wc > 0.0, axis=-1) - 2
+            fail = chi2 > limits[np.clip(dof, 0, limits.size - 1)]
+            if not np.any(fail):
+                break
+            idx = check[fail]
+            jf, wf = jac[fail], wc[fail]
+            lev = wf * np.einsum("...ni,...ij,...nj->...n", jf,
+                                 info.inverse_2x2(info.fisher_information(jf, wf)), jf)
+            score = np.where(wf > 0.0, wf * r[idx] ** 2 / np.maximum(1.0 - lev, 1e-12), -1.0)
+            worst = np.argmax(score, axis=-1)
+            used[idx, worst] = False
+            outlier[idx, worst] = True
+            s[idx] = ml_model(model, self.a, self.b, phi[idx], np.where(used[idx], w[idx], 0.0), s[idx],
+                              at(idx))
+            w[idx], model_var[idx], r[idx] = self._weights(s[idx], phi[idx], noise_var[idx], used[idx],
+                                                           at(idx))
+            check = idx
+        r, jac, basis, _ = info.model_residuals(model, phi, self.a, self.b, s, zenith)
+        f = info.fisher_information(jac, w)
+        chi2 = np.sum(w * np.where(used, r, 0.0) ** 2, axis=-1)
+        count = np.count_nonzero(used, axis=-1)
+        rcond = info.reciprocal_condition(f)
+        cov = info.covariance(basis, f) * self.inflation
+        direction, p_wrong, sign_ok = self._signs(s, cov, zenith if prior_axis is None else prior_axis,
+                                                  count >= 2)
+        self._update(r, jac, w, noise_var, model_var, used, chi2, count, s, zenith)
+        return {"direction": direction, "covariance": cov, "chi2": chi2, "count": count,
+                "outlier": outlier, "rcond": rcond, "p_wrong_sign": p_wrong, "sign_ok": sign_ok,
+                "used": used}
+
+    def _signs(self, s: np.ndarray, cov: np.ndarray, axis: Zenith, candidate: np.ndarray
+               ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        axes = np.broadcast_to(np.asarray(axis, dtype=float), s.shape)
+        p_wrong = np.full(s.shape[0], math.nan)
+        ok = np.zeros(s.shape[0], dtype=bool)
+        out = s.copy()
+        for k in np.flatnonzero(candidate):
+            z = axes[k] / np.linalg.norm(axes[k])
+            elevation, sd = elevation_and_stddev(s[k], cov[k], z)
+            sign, p_wrong[k], ok[k] = self.signs.decide(s[k], prior_log_odds(elevation, sd))
+            out[k] = sign * s[k]
+        return out, p_wrong, ok
+
+    def _update(self, r: np.ndarray, jac: np.ndarray, w: np.ndarray, noise_var: np.ndarray,
+                model_var: np.ndarray, used: np.ndarray, chi2: np.ndarray, count: np.ndarray,
+                s: np.ndarray, zenith: Zenith) -> None:
+        """Take the cycles' residuals into the window, in order."""
+        rows = np.flatnonzero(count >= 3)
+        if rows.size == 0:
+            return
+        f = info.fisher_information(jac[rows], w[rows])
+        finv = info.inverse_2x2(f)
+        wr = w[rows]
+        lev = wr * np.einsum("...ni,...ij,...nj->...n", jac[rows], finv, jac[rows])
+        # MINQUE-type moment equation for k: Σ w² (r² − σ_φ² (1 − h)) = k Σ w² σ_m² (1 − h).
+        keep = np.where(used[rows], wr * wr * (1.0 - np.clip(lev, 0.0, 1.0)), 0.0)
+        k_num = np.sum(keep * (r[rows] ** 2 / np.maximum(1.0 - lev, 1e-12) - noise_var[rows]), axis=-1)
+        k_den = np.sum(keep * model_var[rows], axis=-1)
+        dof = (count[rows] - 2).astype(float)
+        berry_fit = self.config.sky_model == "berry" and self.config.fit_neutral_point_distance
+        if berry_fit:
+            model = self.model
+            assert isinstance(model, BerrySky)
+            zen = np.asarray(zenith, dtype=float)
+            g = angle_neutral_point_derivative(model, s[rows], self.a, self.b,
+                                               zen if zen.ndim == 1 else zen[rows])
+            g = np.where(used[rows], g, 0.0)
+            jwg = np.einsum("...ni,...n->...i", jac[rows], wr * g)
+            info_d = np.sum(wr * g * g, axis=-1) - np.einsum("...i,...ij,...j->...", jwg, finv, jwg)
+            score_d = np.sum(wr * g * r[rows], axis=-1)
+        lam = self._forget
+        start = math.radians(self._delta)  # the residuals of the whole batch are at this δ
+        for j in range(rows.size):
+            self._k_num = lam * self._k_num + k_num[j]
+            self._k_den = lam * self._k_den + k_den[j]
+            self._chi2_sum = lam * self._chi2_sum + chi2[rows[j]]
+            self._dof_sum = lam * self._dof_sum + dof[j]
+            if berry_fit and np.isfinite(info_d[j]) and info_d[j] > 0.0:
+                self._delta_information = lam * self._delta_information + info_d[j]
+                # the score at the current δ, from the one at the batch's δ (linearised)
+                score = score_d[j] - info_d[j] * (math.radians(self._delta) - start)
+                low, high = NEUTRAL_POINT_RANGE_DEG
+                self._delta = min(max(self._delta + math.degrees(score / self._delta_information), low),
+                                  high)
+        if self._k_den > 0.0:
+            self._k = max(0.0, self._k_num / self._k_den)
+
