@@ -20,8 +20,9 @@ from geometry_msgs.msg import Vector3Stamped
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Header
 
+from polsun_core.head import HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
-from polsun_core.pipeline import EstimatorConfig, HeadGeometry, SunEstimator
+from polsun_core.pipeline import EstimatorConfig, SunEstimator
 from polsun_driver.can_protocol import HeadProtocol
 from polsun_driver.cycle_assembly import CycleAssembler
 from polsun_estimator.estimator_node import estimate_messages
@@ -66,7 +67,7 @@ def main() -> int:
     ids = list(geometry.sensor_ids)
     simulator = HeadSimulator(
         HeadSimConfig(rate_hz=1000.0, voltage_noise_stddev=0.005, sim_start_time="2015-07-07T04:00:00Z"),
-        geometry.sensor_ids, geometry.mount_azimuth, geometry.mount_elevation, geometry.unit_angle)
+        geometry)
     batch = simulator.simulate_batch(args.cycles)
     protocol = HeadProtocol.from_dbc(ROOT / "config" / "polsun.dbc")
     frames = [[protocol.encode(s, float(batch.u1[k, i]), float(batch.u2[k, i]), k % 256, 0,

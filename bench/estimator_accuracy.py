@@ -19,7 +19,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src" / "polsun_cor
 from polsun_core import geometry as g
 from polsun_core import information as info
 from polsun_core import sensor_model as sm
-from polsun_core.pipeline import STATUS_OK, EstimatorConfig, HeadGeometry, SunEstimator
+from polsun_core.head import EstimateStatus, HeadGeometry
+from polsun_core.pipeline import EstimatorConfig, SunEstimator
 from polsun_core.sky import RayleighSky
 
 SIGMA_U = 0.003  # V
@@ -48,7 +49,7 @@ def simulate(head: HeadGeometry, trials: int, rng: np.random.Generator):
 
 def evaluate(head, config, suns, phi, degree, u1, u2):
     batch = SunEstimator(head, config).estimate_batch(u1, u2, np.zeros(u1.shape, dtype=int))
-    ok = batch.status == STATUS_OK
+    ok = batch.status == EstimateStatus.OK
     s, truth = batch.direction[ok], suns[ok]
     err2 = np.arctan2(np.linalg.norm(np.cross(s, truth), axis=1), np.abs(np.sum(s * truth, axis=1))) ** 2
     # NEES e^T F e from the rank-2 covariance: F restricted to the tangent plane = pinv(C).

@@ -18,7 +18,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src" / "polsun_cor
 
 from polsun_core import geometry as g
 from polsun_core import sensor_model as sm
-from polsun_core.pipeline import HeadGeometry, SunEstimator
+from polsun_core.head import HeadGeometry
+from polsun_core.pipeline import SunEstimator
 
 SIZES = (3, 6, 12, 24, 64)
 BATCH = 20000

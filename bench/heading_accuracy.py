@@ -26,9 +26,9 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 
 from polsun_core.ephemeris import sun_direction_enu  # noqa: E402
+from polsun_core.head import EstimateStatus, HeadGeometry  # noqa: E402
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator  # noqa: E402
-from polsun_core.heading import STATUS_INCONSISTENT, STATUS_OK, HeadingConfig, Tilt, solve_heading, wrap_turn  # noqa: E402
-from polsun_core.pipeline import STATUS_OK as ESTIMATE_OK  # noqa: E402
+from polsun_core.heading import HeadingConfig, HeadingStatus, Tilt, solve_heading, wrap_turn  # noqa: E402
 from polsun_core.pipeline import EstimatorConfig, SunEstimator  # noqa: E402
 
 VOLTAGE_NOISE = 0.002  # V, config/polsun.yaml
@@ -84,19 +84,19 @@ def run(head: dict, rows: np.ndarray, tilt_stddev: float, seed: int) -> dict[str
             latitude_deg=lat, longitude_deg=lon, altitude_m=0.0,
             sim_start_time=datetime.fromtimestamp(t, UTC).isoformat(),
             head_yaw_deg=yaw, head_pitch_deg=pitch, head_roll_deg=roll,
-            voltage_noise_stddev=VOLTAGE_NOISE, seed=k), **head)
+            voltage_noise_stddev=VOLTAGE_NOISE, seed=k), HeadGeometry(**head))
         cycle = sim.step()
         estimate = SunEstimator(sim.geometry, EstimatorConfig(
             voltage_noise_stddev=VOLTAGE_NOISE)).estimate(
             cycle.sensor_ids, cycle.u1, cycle.u2, cycle.status)
-        out["estimate_ok"][k] = estimate.status == ESTIMATE_OK
+        out["estimate_ok"][k] = estimate.status == EstimateStatus.OK
         if not out["estimate_ok"][k]:
             continue
         heading = solve_heading(estimate.direction, estimate.covariance, cycle.sun_enu,
                                 Tilt.from_stddev(*measured_tilt, tilt_stddev, tilt_stddev),
                                 OPEN_LIMITS)
         out["status"][k] = heading.status
-        if heading.status == STATUS_OK:
+        if heading.status == HeadingStatus.OK:
             out["error"][k] = wrap_turn(heading.yaw - math.radians(yaw))
             out["variance"][k] = heading.yaw_variance
     return out
@@ -110,12 +110,12 @@ def table(results: dict[str, dict], elevation: np.ndarray) -> str:
     for name, res in results.items():
         for lo in np.arange(0.0, 90.0, BIN_DEG):
             sel = (elevation >= lo) & (elevation < lo + BIN_DEG)
-            ok = sel & (res["status"] == STATUS_OK)
+            ok = sel & (res["status"] == HeadingStatus.OK)
             err, var = res["error"][ok], res["variance"][ok]
             outside = "" if lo_lim <= lo and lo + BIN_DEG <= hi_lim else " (no heading by default)"
             counts = (f"| {name} | {lo:.0f}–{lo + BIN_DEG:.0f}{outside} | {sel.sum()} "
                       f"| {np.count_nonzero(sel & ~res['estimate_ok'])} "
-                      f"| {np.count_nonzero(sel & (res['status'] == STATUS_INCONSISTENT))} ")
+                      f"| {np.count_nonzero(sel & (res['status'] == HeadingStatus.INCONSISTENT))} ")
             if not np.any(ok):  # every estimate flagged: nothing to take statistics of
                 lines.append(counts + "| — | — | — | — |")
                 continue
@@ -132,7 +132,7 @@ def figure(results: dict[str, dict], elevation: np.ndarray, path: Path) -> None:
     for (name, res), colour in zip(results.items(), ("tab:red", "tab:blue")):
         rms, sigma = [], []
         for c in centres:
-            ok = (np.abs(elevation - c) < BIN_DEG / 2) & (res["status"] == STATUS_OK)
+            ok = (np.abs(elevation - c) < BIN_DEG / 2) & (res["status"] == HeadingStatus.OK)
             if not np.any(ok):  # every estimate flagged: a gap in the curve
                 rms.append(np.nan)
                 sigma.append(np.nan)

@@ -25,8 +25,9 @@ from std_msgs.msg import Header
 
 from polsun_common.bags import BagWriter
 from polsun_common.stamps import time_msg
+from polsun_core.head import HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimBatch
-from polsun_core.pipeline import HeadGeometry, SunEstimator
+from polsun_core.pipeline import SunEstimator
 from polsun_estimator.estimator_node import estimator_config
 from polsun_estimator.process_bag import load_parameters, process_bag
 from polsun_msgs.msg import SensorChannels, SensorVoltages
@@ -43,9 +44,9 @@ SIM_BLOCK = 1000
 def simulate(cycles: int, **overrides) -> SimBatch:
     """Cycles of the configured head (config/polsun.yaml) under a simulated sky."""
     config = HeadSimConfig(**{**SIM, **overrides})
-    simulator = HeadSimulator(config, HEAD["sensor_ids"], np.radians(HEAD["mount_azimuth_deg"]),
-                              np.radians(HEAD["mount_elevation_deg"]),
-                              np.radians(np.full(len(HEAD["sensor_ids"]), HEAD["unit_angle_deg"])))
+    simulator = HeadSimulator(config, HeadGeometry.from_degrees(
+        HEAD["sensor_ids"], HEAD["mount_azimuth_deg"], HEAD["mount_elevation_deg"],
+        HEAD["unit_angle_deg"]))
     return simulator.simulate_batch(cycles)
 
 

@@ -38,15 +38,9 @@ from polsun_core import information as info
 from polsun_core import sensor_model as sm
 from polsun_core.ephemeris import sun_direction_enu
 from polsun_core.geometry import azimuth_elevation, e_vector_head, view_direction, wrap_half_turn
+from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimBatch, parse_utc_iso8601
-from polsun_core.pipeline import (
-    STATUS_AMBIGUOUS,
-    STATUS_DEGENERATE,
-    STATUS_OK,
-    EstimatorConfig,
-    HeadGeometry,
-    SunEstimator,
-)
+from polsun_core.pipeline import EstimatorConfig, SunEstimator
 from polsun_core.sky import RayleighSky
 from polsun_core.solvers import e_vectors, seed_lsq
 
@@ -141,8 +135,7 @@ def sim_config(run: SeedRun, voltage_noise_stddev: float = 0.0, seed: int = 0) -
 
 def simulate(run: SeedRun) -> SimBatch:
     """The 19 noise-free cycles of a run, with the reference sun and attitude."""
-    simulator = HeadSimulator(sim_config(run), GEOMETRY.sensor_ids, GEOMETRY.mount_azimuth,
-                              GEOMETRY.mount_elevation, GEOMETRY.unit_angle)
+    simulator = HeadSimulator(sim_config(run), GEOMETRY)
     return simulator.simulate_batch(POSITIONS)
 
 
@@ -209,7 +202,7 @@ def seed_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float
     cov = info.covariance(basis, info.fisher_information(jac, weight))
     az_sd, el_sd = info.azimuth_elevation_stddev(s, cov)
     az, el = azimuth_elevation(s)
-    return Estimates(s, az, el, az_sd, el_sd, np.full(az.shape, STATUS_OK))
+    return Estimates(s, az, el, az_sd, el_sd, np.full(az.shape, EstimateStatus.OK))
 
 
 def ml_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float,
@@ -273,7 +266,7 @@ class Errors:
 
 def errors(est: Estimates, batch: SimBatch, flags: bool) -> Errors:
     true_az, true_el = azimuth_elevation(batch.sun_head)
-    flagged = (est.status != STATUS_OK) if flags else np.zeros(est.status.shape, dtype=bool)
+    flagged = (est.status != EstimateStatus.OK) if flags else np.zeros(est.status.shape, dtype=bool)
     d_az = np.degrees(np.angle(np.exp(1j * (est.azimuth - true_az))))
     d_el = np.degrees(est.elevation - true_el)
     # The signed vector: a wrong sign is a ~180° error, not a small one.
@@ -282,7 +275,7 @@ def errors(est: Estimates, batch: SimBatch, flags: bool) -> Errors:
     keep = ~flagged
     return Errors(np.where(keep, d_az, np.nan), np.where(keep, d_el, np.nan),
                   np.where(keep, angle, np.nan), flagged,
-                  est.status == STATUS_DEGENERATE, est.status == STATUS_AMBIGUOUS)
+                  est.status == EstimateStatus.DEGENERATE, est.status == EstimateStatus.AMBIGUOUS)
 
 
 def _run_max(values: np.ndarray) -> float:

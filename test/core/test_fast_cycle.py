@@ -16,16 +16,8 @@ import pytest
 from polsun_core import geometry as g
 from polsun_core import pipeline
 from polsun_core import sensor_model as sm
-from polsun_core.pipeline import (
-    FAST_PATH_MAX_MEASUREMENTS,
-    STATUS_AMBIGUOUS,
-    STATUS_DEGENERATE,
-    STATUS_INSUFFICIENT,
-    STATUS_OK,
-    EstimatorConfig,
-    HeadGeometry,
-    SunEstimator,
-)
+from polsun_core.head import EstimateStatus, HeadGeometry
+from polsun_core.pipeline import FAST_PATH_MAX_MEASUREMENTS, EstimatorConfig, SunEstimator
 
 TOL = 1e-9
 
@@ -96,7 +88,7 @@ def _assert_same(fast, ref, where: str) -> None:
     for name in ("azimuth", "elevation", "azimuth_stddev", "elevation_stddev", "chi2"):
         np.testing.assert_allclose(getattr(fast, name), getattr(ref, name), rtol=TOL, atol=TOL,
                                    equal_nan=True, err_msg=f"{where} {name}")
-    if ref.status != STATUS_INSUFFICIENT:  # with < 2 measurements F and its condition are arbitrary
+    if ref.status != EstimateStatus.INSUFFICIENT:  # with < 2 measurements F and its condition are arbitrary
         np.testing.assert_allclose(fast.reciprocal_condition, ref.reciprocal_condition, rtol=TOL, atol=TOL,
                                    err_msg=f"{where} reciprocal_condition")
 
@@ -116,7 +108,7 @@ def test_fast_path_equals_array_path_on_random_cycles(solver):
             seen.add(est.status)
             cycles += 1
     assert cycles >= 900
-    assert {STATUS_OK, STATUS_INSUFFICIENT, STATUS_DEGENERATE} <= seen
+    assert {EstimateStatus.OK, EstimateStatus.INSUFFICIENT, EstimateStatus.DEGENERATE} <= seen
 
 
 def test_sign_and_window_states_agree_through_ambiguous_and_rotating_sequences():
@@ -139,7 +131,7 @@ def test_sign_and_window_states_agree_through_ambiguous_and_rotating_sequences()
         est = fast.estimate([1, 2, 3], u1, u2, [0, 0, 0], q)
         _assert_same(est, ref._estimate_arrays([1, 2, 3], u1, u2, [0, 0, 0], q), f"cycle {k}")
         seen.add(est.status)
-    assert STATUS_AMBIGUOUS in seen and STATUS_OK in seen
+    assert EstimateStatus.AMBIGUOUS in seen and EstimateStatus.OK in seen
 
 
 def test_large_windows_use_the_array_path_with_the_same_state():
@@ -155,7 +147,7 @@ def test_large_windows_use_the_array_path_with_the_same_state():
         assert result.epochs_used == k + 1
         assert result.measurements_used == 64 * (k + 1)
     assert FAST_PATH_MAX_MEASUREMENTS < 64 * 6
-    assert result.status == STATUS_OK and float(np.dot(result.direction, sun)) > 1.0 - 1e-12
+    assert result.status == EstimateStatus.OK and float(np.dot(result.direction, sun)) > 1.0 - 1e-12
 
 
 def test_bad_orientation_is_rejected_by_both_paths():
@@ -183,7 +175,7 @@ def test_batch_chunks_equal_one_pass_including_the_sign_state(monkeypatch):
     monkeypatch.setattr(pipeline, "BATCH_CHUNK_ELEMENTS", 4 * 7)
     chunked = SunEstimator(head, config)
     parts = chunked.estimate_batch(u1, u2, status)
-    assert STATUS_AMBIGUOUS in one.status and STATUS_OK in one.status
+    assert EstimateStatus.AMBIGUOUS in one.status and EstimateStatus.OK in one.status
     for name in one.__dataclass_fields__:
         if getattr(one, name).dtype.kind == "f":  # BLAS rounding depends on the matrix size
             np.testing.assert_allclose(getattr(parts, name), getattr(one, name), rtol=1e-12, atol=1e-12,

@@ -16,8 +16,8 @@ from polsun_core.geometry import (
     view_direction,
     wrap_half_turn,
 )
+from polsun_core.head import ChannelStatus, HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
-from polsun_core.pipeline import CHANNEL_MISSING, CHANNEL_OK, CHANNEL_SATURATED
 from polsun_core.sky import BerrySky
 
 IDS = (1, 2, 3, 4, 5, 6)
@@ -35,7 +35,7 @@ NOISY = dataclasses.replace(
 
 
 def _sim(config=BASE):
-    return HeadSimulator(config, IDS, AZ, EL, ALPHA)
+    return HeadSimulator(config, HeadGeometry(IDS, AZ, EL, ALPHA))
 
 
 def _eq2(phi, d, alpha):
@@ -52,7 +52,7 @@ def test_noise_free_rayleigh_phi_is_single_scattering():
         cos_gamma = view_direction(AZ, EL) @ batch.sun_head[k]
         np.testing.assert_allclose(batch.degree[k], 0.6 * (1 - cos_gamma**2) / (1 + cos_gamma**2),
                                    atol=1e-12)
-    assert np.all(batch.status == CHANNEL_OK) and np.all(batch.present)
+    assert np.all(batch.status == ChannelStatus.OK) and np.all(batch.present)
 
 
 def test_noise_free_voltages_follow_eq2_and_invert_back():
@@ -136,7 +136,7 @@ def test_dropout_sends_nothing():
     col = IDS.index(3)
     np.testing.assert_array_equal(batch.present[:, col], ~gone)
     assert np.all(np.isnan(batch.u1[gone, col])) and np.all(np.isnan(batch.u2[gone, col]))
-    np.testing.assert_array_equal(batch.status[gone, col], CHANNEL_MISSING)
+    np.testing.assert_array_equal(batch.status[gone, col], ChannelStatus.MISSING)
     assert np.all(batch.present[:, [c for c in range(6) if c != col]])
     assert np.all(np.isfinite(batch.phi))  # the truth is still there
 
@@ -146,12 +146,12 @@ def test_saturation_clipped_at_rail_and_flagged():
     offsets[2, 1] = 3.0  # sensor 3, channel U2 pushed beyond the rail
     config = dataclasses.replace(BASE, offset_error_v=offsets.tolist(), max_degree_of_polarization=1.0)
     batch = _sim(config).simulate_batch(5)
-    np.testing.assert_array_equal(batch.status[:, 2], CHANNEL_SATURATED)
+    np.testing.assert_array_equal(batch.status[:, 2], ChannelStatus.SATURATED)
     np.testing.assert_array_equal(batch.u2[:, 2], sm.RAIL_VOLTAGE)
     assert np.all(np.abs(batch.u1[:, 2]) < sm.RAIL_VOLTAGE)
     others = [0, 1, 3, 4, 5]
     saturated = np.maximum(np.abs(batch.u1), np.abs(batch.u2))[:, others] >= sm.RAIL_VOLTAGE
-    np.testing.assert_array_equal(batch.status[:, others] == CHANNEL_SATURATED, saturated)
+    np.testing.assert_array_equal(batch.status[:, others] == ChannelStatus.SATURATED, saturated)
 
 
 def test_calibration_errors_explicit_and_drawn():
@@ -224,7 +224,8 @@ def test_interpolated_sun_matches_the_ephemeris_within_1e_8_rad():
     from polsun_core.ephemeris import sun_direction_enu
 
     sim = HeadSimulator(HeadSimConfig(sim_start_time="2015-07-07T00:00:00Z", rate_hz=1000.0),
-                        (0,), np.zeros(1), np.full(1, np.pi / 2), np.full(1, np.pi / 4))
+                        HeadGeometry((0,), np.zeros(1), np.full(1, np.pi / 2),
+                                     np.full(1, np.pi / 4)))
     elapsed = np.random.default_rng(5).uniform(0.0, 300.0, 400)
     direct = sun_direction_enu(sim.start_time + elapsed, 34.1447, 108.5467, 400.0)
     # chord → angle: arccos has no resolution below ~1e-8 rad

@@ -10,19 +10,10 @@ import pytest
 
 from polsun_core.ephemeris import sun_direction_enu
 from polsun_core.geometry import azimuth_elevation, from_azimuth_elevation, rotation_from_ypr
+from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
-from polsun_core.heading import (
-    STATUS_INCONSISTENT,
-    STATUS_OK,
-    STATUS_SUN_TOO_HIGH,
-    STATUS_SUN_TOO_LOW,
-    HeadingConfig,
-    Tilt,
-    solve_heading,
-    wrap_turn,
-)
+from polsun_core.heading import HeadingConfig, HeadingStatus, Tilt, solve_heading, wrap_turn
 from polsun_core.information import tangent_basis
-from polsun_core.pipeline import STATUS_OK as ESTIMATE_OK
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
 
 # The 6-sensor head of config/polsun.yaml.
@@ -69,7 +60,7 @@ def _simulate(rng, count, low_deg, high_deg, voltage_noise, tilt_stddev, near_no
             latitude_deg=lat, longitude_deg=lon, altitude_m=0.0,
             sim_start_time=datetime.fromtimestamp(t, UTC).isoformat(),
             head_yaw_deg=yaw, head_pitch_deg=pitch, head_roll_deg=roll,
-            voltage_noise_stddev=voltage_noise, seed=k), **HEAD)
+            voltage_noise_stddev=voltage_noise, seed=k), HeadGeometry(**HEAD))
         cycle = sim.step()
         # Noise-free voltages still need a noise model; it weights, the estimate stays exact.
         estimate = SunEstimator(sim.geometry, EstimatorConfig(
@@ -96,7 +87,7 @@ def test_noise_free_yaw_is_exact_for_random_attitudes_sites_and_times():
     sun_head = np.einsum("kji,kj->ki", rotation, sun_enu)  # R^T e
     heading = solve_heading(sun_head, np.zeros((times.size, 3, 3)), sun_enu,
                             Tilt.from_stddev(roll, pitch, 0.0, 0.0))
-    assert np.all(heading.status == STATUS_OK)
+    assert np.all(heading.status == HeadingStatus.OK)
     assert np.max(np.abs(wrap_turn(heading.yaw - yaw))) < 1e-9
     assert np.all((heading.yaw > -np.pi) & (heading.yaw <= np.pi))
     assert np.max(np.abs(heading.elevation_residual)) < 1e-9
@@ -105,11 +96,11 @@ def test_noise_free_yaw_is_exact_for_random_attitudes_sites_and_times():
 def test_noise_free_simulated_head_through_the_pipeline_gives_the_true_yaw():
     rng = np.random.default_rng(4)
     rows = [row for row in _simulate(rng, 100, 5.0, 80.0, voltage_noise=0.0, tilt_stddev=0.0)
-            if row[2].status == ESTIMATE_OK]  # AMBIGUOUS: the sun near a tilted head's horizon
+            if row[2].status == EstimateStatus.OK]  # AMBIGUOUS: the sun near a tilted head's horizon
     assert len(rows) >= 90
     for row in rows:
         heading = _heading(row, row[3], 0.0)
-        assert heading.status == STATUS_OK
+        assert heading.status == HeadingStatus.OK
         # the solver's convergence, not the compass, sets this tolerance
         assert abs(wrap_turn(heading.yaw - row[0])) < 1e-7
 
@@ -209,10 +200,10 @@ def test_nees_over_simulated_cycles_is_one(voltage_noise, tilt_stddev_deg):
     rows = _simulate(rng, 1100, 5.0, 80.0, voltage_noise, tilt_stddev)
     nees = []
     for row in rows:
-        if row[2].status != ESTIMATE_OK:
+        if row[2].status != EstimateStatus.OK:
             continue
         heading = _heading(row, row[3], tilt_stddev)
-        if heading.status == STATUS_OK:
+        if heading.status == HeadingStatus.OK:
             nees.append(float(wrap_turn(heading.yaw - row[0]) ** 2 / heading.yaw_variance))
     assert len(nees) >= 1000
     assert 0.8 <= np.mean(nees) <= 1.2, np.mean(nees)
@@ -221,10 +212,10 @@ def test_nees_over_simulated_cycles_is_one(voltage_noise, tilt_stddev_deg):
 
 
 @pytest.mark.parametrize(("low", "high", "expected"),
-                         [(80.5, 89.0, STATUS_SUN_TOO_HIGH), (-20.0, 4.5, STATUS_SUN_TOO_LOW)])
+                         [(80.5, 89.0, HeadingStatus.SUN_TOO_HIGH), (-20.0, 4.5, HeadingStatus.SUN_TOO_LOW)])
 def test_no_yaw_with_the_sun_beyond_the_limits_in_simulation(low, high, expected):
     rng = np.random.default_rng(12)
-    near_noon = expected == STATUS_SUN_TOO_HIGH
+    near_noon = expected == HeadingStatus.SUN_TOO_HIGH
     for row in _simulate(rng, 100, low, high, 0.002, 0.0, near_noon):
         heading = _heading(row, row[3], 0.0)
         assert heading.status == expected and np.isnan(heading.yaw)
@@ -238,9 +229,10 @@ def test_configured_limits_apply():
     heading = solve_heading(e, np.zeros((el.size, 3, 3)), e, Tilt.from_stddev(0.0, 0.0, 0.0, 0.0),
                             config)
     np.testing.assert_array_equal(
-        heading.status, [STATUS_SUN_TOO_LOW] * 2 + [STATUS_OK] * 3 + [STATUS_SUN_TOO_HIGH] * 2)
-    assert np.all(np.isnan(heading.yaw[heading.status != STATUS_OK]))
-    np.testing.assert_allclose(heading.yaw[heading.status == STATUS_OK], 0.0, atol=1e-12)
+        heading.status,
+        [HeadingStatus.SUN_TOO_LOW] * 2 + [HeadingStatus.OK] * 3 + [HeadingStatus.SUN_TOO_HIGH] * 2)
+    assert np.all(np.isnan(heading.yaw[heading.status != HeadingStatus.OK]))
+    np.testing.assert_allclose(heading.yaw[heading.status == HeadingStatus.OK], 0.0, atol=1e-12)
 
 
 def test_the_ephemeris_fixes_the_suns_sign_and_a_wrong_tilt_is_inconsistent():
@@ -249,14 +241,14 @@ def test_the_ephemeris_fixes_the_suns_sign_and_a_wrong_tilt_is_inconsistent():
     cov = 1e-6 * (np.eye(3) - np.outer(s, s))
     tilt = Tilt.from_stddev(0.0, 0.0, math.radians(0.1), math.radians(0.1))
     right = solve_heading(s, cov, e, tilt)
-    assert right.status == STATUS_OK and abs(right.yaw - 0.2) < 1e-12
+    assert right.status == HeadingStatus.OK and abs(right.yaw - 0.2) < 1e-12
     # An estimator's wrong sign (the sun below the horizon) gives the same yaw.
     flipped = solve_heading(-s, cov, e, tilt)
-    assert flipped.status == STATUS_OK and abs(flipped.yaw - 0.2) < 1e-12
+    assert flipped.status == HeadingStatus.OK and abs(flipped.yaw - 0.2) < 1e-12
     wrong = Tilt.from_stddev(0.0, math.radians(5.0), math.radians(0.1), math.radians(0.1))
-    assert solve_heading(s, cov, e, wrong).status == STATUS_INCONSISTENT
+    assert solve_heading(s, cov, e, wrong).status == HeadingStatus.INCONSISTENT
     off = dataclasses.replace(CONFIG, consistency_significance=0.0)
-    assert solve_heading(s, cov, e, wrong, off).status == STATUS_OK
+    assert solve_heading(s, cov, e, wrong, off).status == HeadingStatus.OK
 
 
 @pytest.mark.parametrize(("field", "value"), [

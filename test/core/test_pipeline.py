@@ -9,15 +9,8 @@ import pytest
 
 from polsun_core import geometry as g
 from polsun_core import sensor_model as sm
-from polsun_core.pipeline import (
-    STATUS_AMBIGUOUS,
-    STATUS_DEGENERATE,
-    STATUS_INSUFFICIENT,
-    STATUS_OK,
-    EstimatorConfig,
-    HeadGeometry,
-    SunEstimator,
-)
+from polsun_core.head import EstimateStatus, HeadGeometry
+from polsun_core.pipeline import EstimatorConfig, SunEstimator
 
 SIX = HeadGeometry.from_degrees([10, 11, 12, 13, 14, 15], [0, 0, 72, 144, 216, 288], [90, 45, 45, 45, 45, 45])
 
@@ -80,7 +73,7 @@ def test_per_sensor_noise_length_must_match_geometry():
 def test_noise_free_estimate_recovers_sun_with_consistent_outputs():
     sun = g.from_azimuth_elevation(0.9, 0.7)
     est = _run(SunEstimator(SIX), SIX, *_voltages(SIX, sun))
-    assert est.status == STATUS_OK and est.sensors_used == 6 and est.solver == "ml"
+    assert est.status == EstimateStatus.OK and est.sensors_used == 6 and est.solver == "ml"
     assert _angle(est.direction, sun) < 1e-9
     assert est.azimuth == pytest.approx(0.9) and est.elevation == pytest.approx(0.7)
     assert est.covariance.shape == (9,) and np.all(np.isfinite(est.covariance))
@@ -108,7 +101,7 @@ def test_fewer_than_two_usable_sensors_is_insufficient():
     sun = g.from_azimuth_elevation(0.9, 0.7)
     u1, u2 = _voltages(SIX, sun)
     est = _run(SunEstimator(SIX), SIX, u1, u2, [0, 1, 1, 1, 1, 3])
-    assert est.status == STATUS_INSUFFICIENT and est.sensors_used == 1
+    assert est.status == EstimateStatus.INSUFFICIENT and est.sensors_used == 1
     assert np.all(np.isnan(est.direction))
 
 
@@ -135,9 +128,9 @@ def test_seed_two_sensor_jump_is_flagged_degenerate_by_ml():
         e_lsq, e_ml = _run(lsq, head, u1, u2), _run(ml, head, u1, u2)
         if step == 90:
             assert math.degrees(_angle(e_lsq.direction, sun)) > 10.0  # the seed's jump
-            assert e_ml.status == STATUS_DEGENERATE
+            assert e_ml.status == EstimateStatus.DEGENERATE
         elif abs(step - 90) >= 20:
-            assert e_ml.status == STATUS_OK
+            assert e_ml.status == EstimateStatus.OK
             assert math.degrees(_angle(e_ml.direction, sun)) < 2.0
 
 
@@ -153,13 +146,13 @@ def test_sign_follows_hemisphere_prior_axis():
 def test_sun_on_head_horizon_without_history_is_ambiguous_then_continuity_resolves():
     estimator = SunEstimator(SIX, EstimatorConfig(horizon_margin=math.radians(3.0)))
     on_horizon = g.from_azimuth_elevation(0.5, math.radians(1.0))
-    assert _run(estimator, SIX, *_voltages(SIX, on_horizon)).status == STATUS_AMBIGUOUS
+    assert _run(estimator, SIX, *_voltages(SIX, on_horizon)).status == EstimateStatus.AMBIGUOUS
     # A clear sun first, then the horizon sun: continuity with the last good estimate decides.
     clear = g.from_azimuth_elevation(0.5, math.radians(10.0))
-    assert _run(estimator, SIX, *_voltages(SIX, clear)).status == STATUS_OK
+    assert _run(estimator, SIX, *_voltages(SIX, clear)).status == EstimateStatus.OK
     below = g.from_azimuth_elevation(0.5, math.radians(-1.0))
     est = _run(estimator, SIX, *_voltages(SIX, below))
-    assert est.status == STATUS_OK and _angle(est.direction, below) < 1e-9
+    assert est.status == EstimateStatus.OK and _angle(est.direction, below) < 1e-9
 
 
 # ------------------------------------------------------------------ outliers
@@ -173,7 +166,7 @@ def test_chi2_rejects_one_wrong_e_vector_among_six():
     u2 += rng.normal(0, 0.002, 6)
     est = _run(SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=0.002)), SIX, u1, u2)
     assert [m.reason for m in est.measurements] == ["", "", "", "outlier", "", ""]
-    assert est.status == STATUS_OK and est.sensors_used == 5
+    assert est.status == EstimateStatus.OK and est.sensors_used == 5
     assert math.degrees(_angle(est.direction, sun)) < 1.0
 
 
@@ -203,8 +196,9 @@ def test_three_epochs_of_rotating_two_sensor_head_give_non_degenerate_fix():
         q = g.quaternion_from_matrix(r)
         est_fused = _run(fused, head, u1, u2, orientation=q)
     est_single = _run(single, head, u1, u2)
-    assert est_single.status == STATUS_DEGENERATE
-    assert est_fused.status == STATUS_OK and est_fused.epochs_used == 3 and est_fused.measurements_used == 6
+    assert est_single.status == EstimateStatus.DEGENERATE
+    assert est_fused.status == EstimateStatus.OK
+    assert est_fused.epochs_used == 3 and est_fused.measurements_used == 6
     assert _angle(est_fused.direction, sun_head) < 1e-9
 
 
@@ -214,7 +208,7 @@ def test_window_is_off_without_orientation():
     sun = g.from_azimuth_elevation(math.radians(180.0), math.radians(5.0))
     for _ in range(3):
         est = _run(fused, head, *_voltages(head, sun, 0.6))
-    assert est.epochs_used == 1 and est.status == STATUS_DEGENERATE
+    assert est.epochs_used == 1 and est.status == EstimateStatus.DEGENERATE
 
 
 # ------------------------------------------------------------------ batch == scalar
@@ -247,4 +241,4 @@ def test_batch_path_equals_scalar_path(solver):
             np.testing.assert_allclose(value, getattr(batch, name)[k], rtol=1e-12, atol=1e-12,
                                        equal_nan=True, err_msg=name)
         np.testing.assert_allclose([m.phi for m in est.measurements], batch.phi[k], rtol=0, atol=1e-12)
-    assert STATUS_OK in seen
+    assert EstimateStatus.OK in seen

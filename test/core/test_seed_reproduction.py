@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from polsun_core.geometry import azimuth_elevation
-from polsun_core.pipeline import STATUS_DEGENERATE, STATUS_OK
+from polsun_core.head import EstimateStatus
 
 SCRIPT = Path(__file__).resolve().parents[2] / "scripts" / "reproduce_seed.py"
 TRIALS = 40
@@ -78,8 +78,8 @@ def test_seed_lsq_jumps_at_90_and_stays_within_fig6_elsewhere(runs):
 def test_ml_flags_the_singularity_instead_of_jumping(runs):
     for _, results in runs:
         est, _err, summary = results["ml_two"]
-        assert np.all(est.status[:, SINGULAR] == STATUS_DEGENERATE)
-        assert np.all(np.delete(est.status, SINGULAR, axis=1) == STATUS_OK)
+        assert np.all(est.status[:, SINGULAR] == EstimateStatus.DEGENERATE)
+        assert np.all(np.delete(est.status, SINGULAR, axis=1) == EstimateStatus.OK)
         assert summary["positions_flagged"] == [90]
         assert summary["gross"] == 0
 
@@ -88,7 +88,7 @@ def test_multi_epoch_ml_has_no_gross_errors_and_beats_the_seeds_fig7(runs):
     for _, results in runs:
         for key in ("ml_window", "ml_window3"):
             est, _, summary = results[key]
-            assert np.all(est.status == STATUS_OK), key
+            assert np.all(est.status == EstimateStatus.OK), key
             assert summary["gross"] == 0, key
         assert rs.target_met(results["ml_window3"][2])
         # The seed's own multi-sensor method has no jump either; only its z_s = 1 sign rule

@@ -5,7 +5,6 @@ import math
 import time
 import uuid
 from pathlib import Path
-from types import SimpleNamespace
 
 import can
 import pytest
@@ -13,7 +12,7 @@ import pytest
 from polsun_driver.can_protocol import ChannelStatus, HeadProtocol
 from polsun_driver.cycle_assembly import CycleAssembler
 from polsun_driver.errors import LogCorrupted, SourceError, SourceFailed, SourceUnavailable
-from polsun_driver.sources import CanSource, LogSource, SimSource, head_filters, open_source, simulator_step
+from polsun_driver.sources import CanSource, LogSource, SimSource, head_filters, open_source
 
 DBC = Path(__file__).resolve().parents[2] / "config" / "polsun.dbc"
 PROTOCOL = HeadProtocol.from_dbc(DBC)
@@ -242,12 +241,6 @@ def test_sim_source_real_time_pacing():
         elapsed = time.monotonic() - start
     assert len(cycles) == 11
     assert 0.09 <= elapsed < 0.4
-
-
-def test_simulator_step_adapts_a_step_object():
-    result = SimpleNamespace(time=5.0, sensor_ids=[2], u1=[0.1], u2=[0.2], present=[True])
-    step = simulator_step(SimpleNamespace(step=lambda: result))
-    assert step() == (5.0, [2], [0.1], [0.2], [True])
 
 
 def test_sim_source_on_the_wall_clock_delivers_each_frame_at_its_stamp():

@@ -26,7 +26,8 @@ from rosbags.rosbag2 import Reader
 
 from polsun_common.bags import BagReader, typestore
 from polsun_common.stamps import nanoseconds
-from polsun_core.pipeline import HeadGeometry, SunEstimator
+from polsun_core.head import HeadGeometry
+from polsun_core.pipeline import SunEstimator
 from polsun_estimator.estimator_node import EstimatorNode, estimator_config
 from polsun_estimator.process_bag import load_parameters, process_bag, terminal_progress
 from polsun_msgs.msg import PolarizationArray, SensorVoltages, SunEstimate

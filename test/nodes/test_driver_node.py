@@ -16,16 +16,19 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 
+from polsun_common.parameters import HEAD_PARAMETERS, SITE_PARAMETERS
 from polsun_core.geometry import matrix_from_quaternion
+from polsun_core.head import HeadGeometry
 from polsun_core.head_sim import HeadSimulator
-from polsun_core.pipeline import HeadGeometry
 from polsun_driver.can_protocol import HeadProtocol
-from polsun_driver.driver_node import SIM_PARAMETERS, DriverNode, sim_config
+from polsun_driver.driver_node import DriverNode
+from polsun_driver.simulated_head import SIM_PARAMETERS, sim_config
 from polsun_msgs.msg import SensorChannels, SensorVoltages
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "config" / "polsun.yaml"
 DBC = ROOT / "config" / "polsun.dbc"
+SIMULATOR_PARAMETERS = SIM_PARAMETERS + SITE_PARAMETERS + HEAD_PARAMETERS
 HEAD = yaml.safe_load(CONFIG.read_text())["/**"]["ros__parameters"]
 START = "2015-07-07T00:00:00Z"
 # Paced at real time: a driver flooding faster than a subscriber drains its depth-10 history
@@ -82,10 +85,8 @@ def test_simulated_head_publishes_voltages_truth_and_orientation(ros_context, ex
     # The truth is the simulator's own sun for that cycle; head_orientation its attitude.
     geometry = HeadGeometry.from_degrees(HEAD["sensor_ids"], HEAD["mount_azimuth_deg"],
                                          HEAD["mount_elevation_deg"], HEAD["unit_angle_deg"])
-    values = {spec.name: driver.get_parameter(spec.name).value for spec in SIM_PARAMETERS}
-    simulator = HeadSimulator(sim_config(values),
-                              geometry.sensor_ids, geometry.mount_azimuth,
-                              geometry.mount_elevation, geometry.unit_angle)
+    values = {spec.name: driver.get_parameter(spec.name).value for spec in SIMULATOR_PARAMETERS}
+    simulator = HeadSimulator(sim_config(values), geometry)
     if first.cycle:
         simulator.simulate_batch(first.cycle)
     expected = simulator.step()
@@ -105,10 +106,9 @@ def write_candump(path: Path, cycles: int) -> None:
     """A head's frames as python-can's candump writer records them (the sim's exact voltages)."""
     geometry = HeadGeometry.from_degrees(HEAD["sensor_ids"], HEAD["mount_azimuth_deg"],
                                          HEAD["mount_elevation_deg"], HEAD["unit_angle_deg"])
-    values = {spec.name: spec.default for spec in SIM_PARAMETERS}
-    values.update({k: v for k, v in SIM.items() if k in values})
-    simulator = HeadSimulator(sim_config(values), geometry.sensor_ids, geometry.mount_azimuth,
-                              geometry.mount_elevation, geometry.unit_angle)
+    values = {spec.name: spec.default for spec in SIMULATOR_PARAMETERS}
+    values.update({k: v for k, v in {**HEAD, **SIM}.items() if k in values})
+    simulator = HeadSimulator(sim_config(values), geometry)
     protocol = HeadProtocol.from_dbc(DBC)
     with can.Logger(str(path)) as writer:
         for k in range(cycles):

@@ -21,8 +21,9 @@ from geometry_msgs.msg import QuaternionStamped, Vector3Stamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 
+from polsun_core.head import EstimateStatus
 from polsun_core.head_sim import HeadSimulator
-from polsun_core.pipeline import STATUS_OK, SunEstimator
+from polsun_core.pipeline import SunEstimator
 from polsun_driver.driver_node import DriverNode
 from polsun_estimator.estimator_node import EstimatorNode, estimator_config
 from polsun_msgs.msg import SensorVoltages, SunEstimate
@@ -108,9 +109,8 @@ def _seconds(stamp) -> float:
 
 def _core_run(values: dict):
     """The core's own run of the simulator (same seed, no CAN quantisation) and its estimates."""
-    batch = HeadSimulator(rs.sim_config(RUN, NOISE_V, SIM_SEED), rs.GEOMETRY.sensor_ids,
-                          rs.GEOMETRY.mount_azimuth, rs.GEOMETRY.mount_elevation,
-                          rs.GEOMETRY.unit_angle).simulate_batch(rs.POSITIONS)
+    batch = HeadSimulator(rs.sim_config(RUN, NOISE_V, SIM_SEED),
+                          rs.GEOMETRY).simulate_batch(rs.POSITIONS)
     core = SunEstimator(rs.GEOMETRY, estimator_config(values))
     return batch, [core.estimate(rs.GEOMETRY.sensor_ids, batch.u1[k], batch.u2[k],
                                  batch.status[k], batch.attitude[k])
@@ -144,7 +144,7 @@ def test_the_chain_runs_the_seeds_dusk_experiment_like_the_core(chain):
     truth = np.array([[t.vector.x, t.vector.y, t.vector.z] for t in got["truth"]])
     np.testing.assert_allclose(truth, batch.sun_head, atol=1e-12)
     for k, e in enumerate(estimates):
-        assert e.status == expected[k].status == STATUS_OK
+        assert e.status == expected[k].status == EstimateStatus.OK
         sigma = math.degrees(math.hypot(e.azimuth_stddev, e.elevation_stddev))
         assert _angle_deg(_direction(e), batch.sun_head[k]) < 3.0 * sigma
 

@@ -30,11 +30,14 @@ from rosbags.rosbag2 import Reader, StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+from polsun_common.stamps import NS_PER_S
+
 MSGS_PACKAGE = "polsun_msgs"
 STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 # rosbag2 Jazzy writes metadata version 9 (QoS profiles as a list, the type description hash).
 BAG_VERSION = 9
-NS_PER_S = 1_000_000_000
+EXIT_BAG_ERROR = 1
+"""Exit code of a bag tool whose bag cannot be read or written."""
 
 
 class BagError(Exception):

@@ -1,7 +1,7 @@
 """Parameters declared from one table per node, with descriptors and ranges."""
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
@@ -56,7 +56,28 @@ HEAD_PARAMETERS = (
     ParameterSpec("unit_angle_deg", Parameter.Type.DOUBLE,
                   "α, deg, in (0, 90): polarizer angle of the second unit (seed eq. 2).",
                   default=45.0, read_only=True, floating_range=(0.0, 90.0)),
+    ParameterSpec("voltage_noise_stddev", Parameter.Type.DOUBLE_ARRAY,
+                  "V, 1σ of each log-amplifier channel, one value for all sensors or one per "
+                  "sensor: the simulated head's noise and the estimator's noise model "
+                  "(tunable in the estimator).", default=[0.005]),
 )
+
+# Where the head is, for the ephemeris: the simulated head and the sun compass.
+SITE_PARAMETERS = (
+    ParameterSpec("latitude_deg", Parameter.Type.DOUBLE,
+                  "deg, WGS-84 latitude of the site.", read_only=True,
+                  floating_range=(-90.0, 90.0)),
+    ParameterSpec("longitude_deg", Parameter.Type.DOUBLE,
+                  "deg, WGS-84 longitude of the site, east positive.", read_only=True,
+                  floating_range=(-180.0, 180.0)),
+    ParameterSpec("altitude_m", Parameter.Type.DOUBLE, "m, height of the site.", default=0.0,
+                  read_only=True, floating_range=(-1000.0, 100000.0)),
+)
+
+
+def read_only(specs: tuple[ParameterSpec, ...]) -> tuple[ParameterSpec, ...]:
+    """The same parameters, not changeable at run time (for a node that reads them once)."""
+    return tuple(replace(spec, read_only=True) for spec in specs)
 
 
 def declare(node: Node, specs: tuple[ParameterSpec, ...]) -> dict[str, Any]:

@@ -26,6 +26,7 @@ from collections.abc import Sequence
 from math import atan2, hypot, isfinite, sqrt, tanh
 
 from polsun_core import sensor_model as sm
+from polsun_core.head import CHANNEL_REASON
 from polsun_core.solvers import ML_MAX_ITERATIONS, ML_STEP_TOLERANCE, SEED_RCOND
 
 Vec = tuple[float, float, float]
@@ -40,8 +41,7 @@ _RAIL = sm.RAIL_VOLTAGE
 _NONE = sm.REASON_NONE
 _INVALID = sm.REASON_INVALID_VOLTAGE
 _LOW = sm.REASON_LOW_DEGREE
-# Driver channel status 0..3 -> reason (pipeline.CHANNEL_*); anything else is invalid.
-_CHANNEL_REASON = (sm.REASON_NONE, sm.REASON_MISSING, sm.REASON_SATURATED, sm.REASON_INVALID_VOLTAGE)
+_CHANNEL_REASON = CHANNEL_REASON
 
 
 def _sqrt(x: float) -> float:

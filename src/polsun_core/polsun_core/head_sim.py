@@ -17,24 +17,22 @@ import time as _time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
+from typing import Any
 
 import numpy as np
 
 from polsun_core import sensor_model as sm
 from polsun_core.ephemeris import sun_direction_enu
 from polsun_core.geometry import quaternion_from_matrix, rotation_from_ypr, view_direction, wrap_half_turn
-from polsun_core.pipeline import CHANNEL_MISSING, CHANNEL_OK, CHANNEL_SATURATED, HeadGeometry
+from polsun_core.head import ChannelStatus, HeadGeometry
 from polsun_core.sky import SKY_MODELS, make_sky_model
+from polsun_core.validation import invalid
 
 _ENU_ZENITH = np.array([0.0, 0.0, 1.0])
 # The SPA costs ~0.3 ms per time, too much for a 1 kHz head; the sun moves ~7e-5 rad/s, so
 # linear interpolation between knots 1 s apart is off by a few 1e-9 rad (tested < 1e-8).
 EPHEMERIS_KNOT_S = 1.0
 _KNOT_CACHE_SIZE = 64
-
-
-def _fail(name: str, message: str) -> None:
-    raise ValueError(f"{name}: {message}")
 
 
 def parse_utc_iso8601(text: str) -> float:
@@ -48,6 +46,12 @@ def parse_utc_iso8601(text: str) -> float:
     return parsed.timestamp()
 
 
+def _setting(default: Any, description: str,
+             limits: tuple[float, float] | None = None) -> Any:
+    """A field that is also a parameter of the driver's simulator: its description and range."""
+    return field(default=default, metadata={"description": description, "range": limits})
+
+
 @dataclass(frozen=True)
 class HeadSimConfig:
     """Simulator settings (degrees where suffixed ``_deg``); validated on construction.
@@ -58,87 +62,104 @@ class HeadSimConfig:
     are (sensor_id, start_s, end_s), seconds since the start, half-open [start_s, end_s).
     """
 
+    # Settings with a `_setting` description are the driver's simulator parameters, declared
+    # from this table (polsun_driver.simulated_head); the site and the noise are the head's own
+    # shared parameters (polsun_common.parameters), the explicit error arrays are for tests.
     latitude_deg: float = 34.1447  # the seed's site, Xi'an (34°8′41″ N, 108°32′48″ E)
     longitude_deg: float = 108.5467
     altitude_m: float = 400.0
-    sim_start_time: str = ""
-    """ISO-8601 UTC; empty = wall-clock time of the first simulated cycle."""
-    rate_hz: float = 10.0
-    head_yaw_deg: float = 0.0
-    head_pitch_deg: float = 0.0
-    head_roll_deg: float = 0.0
-    turntable_step_deg: float = 0.0
-    """0 = turntable off. Clockwise seen from above, i.e. yaw decreases."""
-    turntable_dwell_s: float = 12.0
-    turntable_max_deg: float = 180.0
-    """Positions 0, step, ..., ≤ max (the seed: 10° steps, 0–180°), then again from 0."""
-    sky_model: str = "rayleigh"
-    max_degree_of_polarization: float = 0.6
-    neutral_point_distance_deg: float = 20.0
-    """Berry sky only: neutral points' distance from the sun and antisun."""
-    voltage_noise_stddev: float = 0.0
-    polarizer_offset_stddev_deg: float = 0.0
-    gain_error_stddev: float = 0.0
-    offset_error_stddev_v: float = 0.0
+    sim_start_time: str = _setting(
+        "", "ISO-8601 UTC time of the first simulated cycle; empty = now (the wall clock at "
+        "the first cycle, and the cycles go out at their stamps).")
+    rate_hz: float = _setting(10.0, "Hz, simulated acquisition rate.", (0.001, 100000.0))
+    head_yaw_deg: float = _setting(0.0, "deg, head yaw in ENU (counter-clockwise from east).",
+                                   (-360.0, 360.0))
+    head_pitch_deg: float = _setting(0.0, "deg, head pitch.", (-90.0, 90.0))
+    head_roll_deg: float = _setting(0.0, "deg, head roll.", (-180.0, 180.0))
+    turntable_step_deg: float = _setting(
+        0.0, "deg per turntable step, clockwise seen from above (yaw decreases); 0 = no turntable.",
+        (0.0, 360.0))
+    turntable_dwell_s: float = _setting(12.0, "s at each turntable position.", (0.001, 1e6))
+    turntable_max_deg: float = _setting(
+        180.0, "deg, last turntable position (0, step, ..., <= max; the seed: 10° steps, "
+        "0-180°) before it starts again at 0.", (0.0, 360.0))
+    sky_model: str = _setting("rayleigh", "rayleigh or berry.")
+    max_degree_of_polarization: float = _setting(
+        0.6, "Sky's maximum degree of polarization (seed eq. 1).", (0.001, 1.0))
+    neutral_point_distance_deg: float = _setting(
+        20.0, "deg, berry sky only: the neutral points' distance from the sun and antisun.",
+        (0.0, 89.9))
+    voltage_noise_stddev: float | tuple[float, ...] = 0.0
+    """V, 1σ of each channel: one value, or one per sensor."""
+    polarizer_offset_stddev_deg: float = _setting(
+        0.0, "deg, 1σ of each sensor's polarizer mounting error.", (0.0, 45.0))
+    gain_error_stddev: float = _setting(0.0, "1σ relative gain error of each channel.", (0.0, 1.0))
+    offset_error_stddev_v: float = _setting(0.0, "V, 1σ offset error of each channel.", (0.0, 1.0))
     polarizer_offset_deg: Sequence[float] | None = None
     gain_error: Sequence[float] | Sequence[Sequence[float]] | None = None
     offset_error_v: Sequence[float] | Sequence[Sequence[float]] | None = None
-    clouded_sensors: Sequence[int] = ()
-    """Sensors under cloud throughout: d uniform in cloud_degree_range, random E-vector."""
-    cloud_probability: float = 0.0
-    """Per sensor and cycle, independent of clouded_sensors."""
-    cloud_degree_range: tuple[float, float] = (0.02, 0.05)
-    dropout: Sequence[tuple[int, float, float]] = ()
-    seed: int = 0
+    clouded_sensors: Sequence[int] = _setting(
+        (), "Sensors under cloud throughout: d uniform in cloud_degree_range, random E-vector.")
+    cloud_probability: float = _setting(
+        0.0, "Chance per sensor and cycle of a passing cloud (independent of clouded_sensors).",
+        (0.0, 1.0))
+    cloud_degree_range: tuple[float, float] = _setting(
+        (0.02, 0.05), "Degree of polarization under a cloud: low, high.")
+    dropout: Sequence[tuple[int, float, float]] = _setting(
+        (), "Triples sensor_id, start_s, end_s (since the start, half-open): the sensor sends "
+        "nothing then.")
+    seed: int = _setting(0, "Seed of the simulator's random numbers.", (0, 2**31 - 1))
 
     def __post_init__(self) -> None:
         if not -90.0 <= self.latitude_deg <= 90.0:
-            _fail("latitude_deg", f"must be in [-90, 90], got {self.latitude_deg}")
-        if not -180.0 <= self.longitude_deg <= 360.0:
-            _fail("longitude_deg", f"must be in [-180, 360], got {self.longitude_deg}")
+            invalid("latitude_deg", f"must be in [-90, 90], got {self.latitude_deg}")
+        if not -180.0 <= self.longitude_deg <= 180.0:
+            invalid("longitude_deg", f"must be in [-180, 180], got {self.longitude_deg}")
         if not np.isfinite(self.altitude_m):
-            _fail("altitude_m", f"must be finite, got {self.altitude_m}")
+            invalid("altitude_m", f"must be finite, got {self.altitude_m}")
         if self.sim_start_time:
             parse_utc_iso8601(self.sim_start_time)
         if not (np.isfinite(self.rate_hz) and self.rate_hz > 0.0):
-            _fail("rate_hz", f"must be positive, got {self.rate_hz}")
+            invalid("rate_hz", f"must be positive, got {self.rate_hz}")
         for name in ("head_yaw_deg", "head_pitch_deg", "head_roll_deg"):
             if not np.isfinite(getattr(self, name)):
-                _fail(name, f"must be finite, got {getattr(self, name)}")
+                invalid(name, f"must be finite, got {getattr(self, name)}")
         if not 0.0 <= self.turntable_step_deg <= 360.0:
-            _fail("turntable_step_deg", f"must be in [0, 360], got {self.turntable_step_deg}")
+            invalid("turntable_step_deg", f"must be in [0, 360], got {self.turntable_step_deg}")
         if self.turntable_step_deg > 0.0 and not self.turntable_dwell_s > 0.0:
-            _fail("turntable_dwell_s", f"must be positive, got {self.turntable_dwell_s}")
+            invalid("turntable_dwell_s", f"must be positive, got {self.turntable_dwell_s}")
         if not 0.0 <= self.turntable_max_deg <= 360.0:
-            _fail("turntable_max_deg", f"must be in [0, 360], got {self.turntable_max_deg}")
+            invalid("turntable_max_deg", f"must be in [0, 360], got {self.turntable_max_deg}")
         if self.sky_model not in SKY_MODELS:
-            _fail("sky_model", f"must be one of {sorted(SKY_MODELS)}, got {self.sky_model!r}")
+            invalid("sky_model", f"must be one of {sorted(SKY_MODELS)}, got {self.sky_model!r}")
         if not 0.0 < self.max_degree_of_polarization <= 1.0:
-            _fail("max_degree_of_polarization",
+            invalid("max_degree_of_polarization",
                   f"must be in (0, 1], got {self.max_degree_of_polarization}")
         if not 0.0 <= self.neutral_point_distance_deg < 90.0:
-            _fail("neutral_point_distance_deg",
+            invalid("neutral_point_distance_deg",
                   f"must be in [0, 90), got {self.neutral_point_distance_deg}")
-        for name in ("voltage_noise_stddev", "polarizer_offset_stddev_deg", "gain_error_stddev",
-                     "offset_error_stddev_v"):
+        noise = np.atleast_1d(np.asarray(self.voltage_noise_stddev, dtype=float))
+        if noise.ndim != 1 or noise.size == 0 or not np.all(np.isfinite(noise) & (noise >= 0.0)):
+            invalid("voltage_noise_stddev", f"must be >= 0 V, got {self.voltage_noise_stddev}")
+        for name in ("polarizer_offset_stddev_deg", "gain_error_stddev", "offset_error_stddev_v"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0.0):
-                _fail(name, f"must be >= 0, got {value}")
+                invalid(name, f"must be >= 0, got {value}")
         if not 0.0 <= self.cloud_probability <= 1.0:
-            _fail("cloud_probability", f"must be in [0, 1], got {self.cloud_probability}")
+            invalid("cloud_probability", f"must be in [0, 1], got {self.cloud_probability}")
         low, high = self.cloud_degree_range
         if not 0.0 <= low <= high < 1.0:
-            _fail("cloud_degree_range", f"need 0 <= low <= high < 1, got {self.cloud_degree_range}")
+            invalid("cloud_degree_range", f"need 0 <= low <= high < 1, got {self.cloud_degree_range}")
         for entry in self.dropout:
             if len(entry) != 3 or not entry[1] <= entry[2]:
-                _fail("dropout", f"entries are (sensor_id, start_s, end_s), start <= end; got {entry}")
+                invalid("dropout", f"entries are (sensor_id, start_s, end_s), start <= end; got {entry}")
 
 
 @dataclass(frozen=True)
 class SimCycle:
     """One acquisition cycle: what the head sends, and the truth.
 
-    ``status`` uses the pipeline's channel codes (OK, MISSING, SATURATED); u1, u2 are NaN
+    ``status`` holds `ChannelStatus` codes (OK, MISSING, SATURATED); u1, u2 are NaN
     where the sensor is not present. ``phi``/``degree`` are the light's (after any cloud,
     before the polarizer offset); ``attitude`` is the head → ENU quaternion (x, y, z, w).
     """
@@ -195,14 +216,11 @@ class SimBatch:
 
 
 class HeadSimulator:
-    """Simulated head for a sensor layout (ids; mount azimuth λ, elevation θ, unit angle α
-    in radians, as for :class:`polsun_core.pipeline.HeadGeometry`)."""
+    """Simulated head of a sensor layout (the forward model the estimator inverts)."""
 
-    def __init__(self, config: HeadSimConfig, sensor_ids: Sequence[int],
-                 mount_azimuth: Sequence[float], mount_elevation: Sequence[float],
-                 unit_angle: Sequence[float]) -> None:
+    def __init__(self, config: HeadSimConfig, geometry: HeadGeometry) -> None:
         self.config = config
-        self.geometry = HeadGeometry(tuple(sensor_ids), mount_azimuth, mount_elevation, unit_angle)
+        self.geometry = geometry
         ids = self.geometry.sensor_ids
         n = len(ids)
         # Empty sim_start_time: the wall clock at the first cycle (not at construction), so a
@@ -213,11 +231,11 @@ class HeadSimulator:
         self._sky = make_sky_model(config.sky_model, **self._sky_params(config))
         for sid in config.clouded_sensors:
             if sid not in ids:
-                _fail("clouded_sensors", f"unknown sensor id {sid}, ids are {list(ids)}")
+                invalid("clouded_sensors", f"unknown sensor id {sid}, ids are {list(ids)}")
         self._always_clouded = np.isin(ids, list(config.clouded_sensors))
         for sid, _, _ in config.dropout:
             if sid not in ids:
-                _fail("dropout", f"unknown sensor id {sid}, ids are {list(ids)}")
+                invalid("dropout", f"unknown sensor id {sid}, ids are {list(ids)}")
 
         seeds = np.random.SeedSequence(config.seed).spawn(3)
         calibration = np.random.default_rng(seeds[0])
@@ -229,6 +247,10 @@ class HeadSimulator:
             "polarizer_offset_deg", config.polarizer_offset_deg, (n,), drawn_offset, np.radians)
         self.gain_error = self._explicit("gain_error", config.gain_error, (n, 2), drawn_gain)
         self.offset_error = self._explicit("offset_error_v", config.offset_error_v, (n, 2), drawn_bias)
+        noise_stddev = np.atleast_1d(np.asarray(config.voltage_noise_stddev, dtype=float))
+        if noise_stddev.size not in (1, n):
+            invalid("voltage_noise_stddev", f"expected 1 or {n} values, got {noise_stddev.size}")
+        self._noise_stddev = np.broadcast_to(noise_stddev, (n,))[:, None]
         self._noise_rng = np.random.default_rng(seeds[1])
         self._cloud_rng = np.random.default_rng(seeds[2])
         self._next_index = 0
@@ -275,7 +297,7 @@ class HeadSimulator:
         if len(shape) == 2 and arr.shape == shape[:1]:
             arr = np.repeat(arr[:, None], 2, axis=1)  # one value for both channels
         if arr.shape != shape or not np.all(np.isfinite(arr)):
-            _fail(name, f"expected finite values of shape {shape}, got {np.shape(value)}")
+            invalid(name, f"expected finite values of shape {shape}, got {np.shape(value)}")
         return arr
 
     def turntable_angle(self, elapsed_s: np.ndarray) -> np.ndarray:
@@ -302,7 +324,7 @@ class HeadSimulator:
     def simulate_batch(self, n_cycles: int) -> SimBatch:
         """The next `n_cycles` cycles at once (identical to as many `step()` calls)."""
         if n_cycles < 1:
-            _fail("n_cycles", f"must be >= 1, got {n_cycles}")
+            invalid("n_cycles", f"must be >= 1, got {n_cycles}")
         cfg, geo = self.config, self.geometry
         n = geo.size
         index = np.arange(self._next_index, self._next_index + n_cycles)
@@ -336,7 +358,7 @@ class HeadSimulator:
         with np.errstate(divide="ignore"):  # d cos 2φ = ±1 gives ±inf, clipped at the rail
             u1, u2 = sm.forward(phi + self.polarizer_offset, degree, geo.unit_angle)
         volts = np.stack([u1, u2], axis=-1)
-        volts = (1.0 + self.gain_error) * volts + self.offset_error + cfg.voltage_noise_stddev * noise
+        volts = (1.0 + self.gain_error) * volts + self.offset_error + self._noise_stddev * noise
         saturated = np.any(np.abs(volts) >= sm.RAIL_VOLTAGE, axis=-1)
         volts = np.clip(volts, -sm.RAIL_VOLTAGE, sm.RAIL_VOLTAGE)
 
@@ -344,8 +366,8 @@ class HeadSimulator:
         for sid, start_s, end_s in cfg.dropout:
             column = geo.sensor_ids.index(sid)
             present[:, column] &= ~((elapsed >= start_s) & (elapsed < end_s))
-        status = np.where(~present, CHANNEL_MISSING,
-                          np.where(saturated, CHANNEL_SATURATED, CHANNEL_OK)).astype(np.int64)
+        status = np.where(~present, ChannelStatus.MISSING,
+                          np.where(saturated, ChannelStatus.SATURATED, ChannelStatus.OK)).astype(np.int64)
         volts = np.where(present[..., None], volts, np.nan)
         return SimBatch(
             index=index, time=times, sensor_ids=geo.sensor_ids, u1=volts[..., 0],

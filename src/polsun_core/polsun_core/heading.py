@@ -12,6 +12,7 @@ hence the zenith limit. All functions broadcast over leading batch axes.
 """
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -19,22 +20,26 @@ from functools import lru_cache
 import numpy as np
 
 from polsun_core.information import chi2_quantile
+from polsun_core.validation import invalid
 
-STATUS_OK = 0
-STATUS_SUN_TOO_HIGH = 1
-"""The ephemeris sun is above max_sun_elevation: its azimuth, hence the yaw, is ill-defined."""
-STATUS_SUN_TOO_LOW = 2
-"""The ephemeris sun is below min_sun_elevation (near or below the horizon)."""
-STATUS_INCONSISTENT = 3
-"""The levelled measured sun's elevation disagrees with the ephemeris beyond the χ² gate."""
-STATUS_NAMES = {STATUS_OK: "ok", STATUS_SUN_TOO_HIGH: "sun_too_high",
-                STATUS_SUN_TOO_LOW: "sun_too_low", STATUS_INCONSISTENT: "inconsistent"}
+
+class HeadingStatus(enum.IntEnum):
+    """Why a sun estimate does or does not give a heading."""
+
+    OK = 0
+    SUN_TOO_HIGH = 1
+    """The ephemeris sun is above max_sun_elevation: its azimuth, hence the yaw, is ill-defined."""
+    SUN_TOO_LOW = 2
+    """The ephemeris sun is below min_sun_elevation (near or below the horizon)."""
+    INCONSISTENT = 3
+    """The levelled measured sun's elevation disagrees with the ephemeris beyond the χ² gate."""
+
+    @property
+    def label(self) -> str:
+        return self.name.lower()
+
 
 _TINY = 1e-300
-
-
-def _fail(name: str, message: str) -> None:
-    raise ValueError(f"{name}: {message}")
 
 
 @dataclass(frozen=True)
@@ -51,16 +56,16 @@ class HeadingConfig:
 
     def __post_init__(self) -> None:
         if not 0.0 < self.max_sun_elevation < 0.5 * math.pi:
-            _fail("max_sun_elevation", f"must be in (0, pi/2) rad, got {self.max_sun_elevation}")
+            invalid("max_sun_elevation", f"must be in (0, pi/2) rad, got {self.max_sun_elevation}")
         if not -0.5 * math.pi <= self.min_sun_elevation < self.max_sun_elevation:
-            _fail("min_sun_elevation",
+            invalid("min_sun_elevation",
                   f"must be in [-pi/2, max_sun_elevation) rad, got {self.min_sun_elevation}")
         if not 0.0 <= self.consistency_significance < 1.0:
-            _fail("consistency_significance",
+            invalid("consistency_significance",
                   f"must be in [0, 1), got {self.consistency_significance}")
         # Positive, so the consistency test never divides by a zero variance.
         if not (math.isfinite(self.ephemeris_stddev) and self.ephemeris_stddev > 0.0):
-            _fail("ephemeris_stddev", f"must be positive rad, got {self.ephemeris_stddev}")
+            invalid("ephemeris_stddev", f"must be positive rad, got {self.ephemeris_stddev}")
 
 
 @dataclass(frozen=True)
@@ -192,11 +197,11 @@ def solve_heading(sun_head: np.ndarray, sun_covariance: np.ndarray, sun_enu: np.
     bottom = np.concatenate((cross, yaw_variance[..., None]), -1)[..., None, :]
     covariance = np.concatenate((top, bottom), -2)
 
-    status = np.where(sun_elevation > config.max_sun_elevation, STATUS_SUN_TOO_HIGH,
-                      np.where(sun_elevation < config.min_sun_elevation, STATUS_SUN_TOO_LOW,
+    status = np.where(sun_elevation > config.max_sun_elevation, HeadingStatus.SUN_TOO_HIGH,
+                      np.where(sun_elevation < config.min_sun_elevation, HeadingStatus.SUN_TOO_LOW,
                                np.where(chi2 > _chi2_limit(config.consistency_significance),
-                                        STATUS_INCONSISTENT, STATUS_OK)))
-    return Heading(status=status, yaw=np.where(status == STATUS_OK, yaw, np.nan),
+                                        HeadingStatus.INCONSISTENT, HeadingStatus.OK)))
+    return Heading(status=status, yaw=np.where(status == HeadingStatus.OK, yaw, np.nan),
                    yaw_variance=yaw_variance, covariance=covariance,
                    sun_elevation=sun_elevation, elevation_residual=residual,
                    elevation_residual_variance=residual_variance, consistency_chi2=chi2)

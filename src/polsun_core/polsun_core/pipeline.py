@@ -14,37 +14,30 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, fields
 
 import numpy as np
 
 from polsun_core import fast_cycle as fc
 from polsun_core import information as info
 from polsun_core import sensor_model as sm
-from polsun_core.geometry import azimuth_elevation, matrix_from_quaternion, mount_matrix
+from polsun_core.geometry import azimuth_elevation, matrix_from_quaternion
+from polsun_core.head import CHANNEL_REASON, ChannelStatus, EstimateStatus, HeadGeometry
 from polsun_core.solvers import SOLVERS, e_vectors, solve
+from polsun_core.validation import invalid
 
-# Estimate status, mirroring the message constants.
-STATUS_OK = 0
-STATUS_DEGENERATE = 1
-STATUS_INSUFFICIENT = 2
-STATUS_AMBIGUOUS = 3
-STATUS_NAMES = {STATUS_OK: "ok", STATUS_DEGENERATE: "degenerate",
-                STATUS_INSUFFICIENT: "insufficient", STATUS_AMBIGUOUS: "ambiguous"}
-
-# Per-channel status from the driver.
-CHANNEL_OK = 0
-CHANNEL_MISSING = 1
-CHANNEL_SATURATED = 2
-CHANNEL_INVALID = 3
-
-_CHANNEL_REASON = np.array([sm.REASON_NONE, sm.REASON_MISSING, sm.REASON_SATURATED,
-                            sm.REASON_INVALID_VOLTAGE])
+# Temporary names for the head's vocabulary (polsun_core.head), until the estimator's body is
+# rewritten against the enums.
+STATUS_OK = EstimateStatus.OK
+STATUS_DEGENERATE = EstimateStatus.DEGENERATE
+STATUS_INSUFFICIENT = EstimateStatus.INSUFFICIENT
+STATUS_AMBIGUOUS = EstimateStatus.AMBIGUOUS
+CHANNEL_OK = ChannelStatus.OK
+CHANNEL_MISSING = ChannelStatus.MISSING
+CHANNEL_INVALID = ChannelStatus.INVALID
+_CHANNEL_REASON = np.array(CHANNEL_REASON)
+_fail = invalid
 _MIN_RESIDUAL_DOF_FOR_TEST = 2  # chi2 test from 4 measurements: dof = n - 2 >= 2
-
-
-def _fail(name: str, message: str) -> None:
-    raise ValueError(f"{name}: {message}")
 
 
 @dataclass(frozen=True)
@@ -89,71 +82,6 @@ class EstimatorConfig:
             _fail("horizon_margin", f"must be in [0, pi/2) rad, got {self.horizon_margin}")
         if not 0.0 < self.continuity_max_angle < 0.5 * math.pi:
             _fail("continuity_max_angle", f"must be in (0, pi/2) rad, got {self.continuity_max_angle}")
-
-
-@dataclass(frozen=True)
-class HeadGeometry:
-    """Sensor layout: ids, mount azimuth lambda and elevation theta (rad), unit angle alpha (rad)."""
-
-    sensor_ids: tuple[int, ...]
-    mount_azimuth: np.ndarray
-    mount_elevation: np.ndarray
-    unit_angle: np.ndarray
-    rows: np.ndarray = field(init=False, repr=False, compare=False)
-    """Mount matrices M_i (n, 3, 3)."""
-
-    def __post_init__(self) -> None:
-        ids = tuple(self.sensor_ids)
-        az, el, alpha = (np.atleast_1d(np.asarray(v, dtype=float)).copy()
-                         for v in (self.mount_azimuth, self.mount_elevation, self.unit_angle))
-        _check_head(ids, az, el, alpha, ("mount_azimuth", "mount_elevation", "unit_angle"),
-                    0.5 * math.pi)
-        for name, value in (("sensor_ids", ids), ("mount_azimuth", az), ("mount_elevation", el),
-                            ("unit_angle", alpha)):
-            if isinstance(value, np.ndarray):
-                value.setflags(write=False)
-            object.__setattr__(self, name, value)
-        m = mount_matrix(az, el)
-        m.setflags(write=False)
-        object.__setattr__(self, "rows", m)
-
-    @classmethod
-    def from_degrees(cls, sensor_ids: Sequence[int], mount_azimuth_deg: Sequence[float],
-                     mount_elevation_deg: Sequence[float],
-                     unit_angle_deg: float | Sequence[float] = 45.0) -> HeadGeometry:
-        """Build from degrees; unit_angle_deg may be one value for all sensors."""
-        ids = tuple(sensor_ids)
-        az, el = (np.atleast_1d(np.asarray(v, dtype=float)) for v in (mount_azimuth_deg, mount_elevation_deg))
-        alpha = np.atleast_1d(np.asarray(unit_angle_deg, dtype=float))
-        if alpha.size == 1 and len(ids) > 1:
-            alpha = np.full(len(ids), alpha[0])
-        _check_head(ids, az, el, alpha, ("mount_azimuth_deg", "mount_elevation_deg", "unit_angle_deg"), 90.0)
-        return cls(ids, np.radians(az), np.radians(el), np.radians(alpha))
-
-    @property
-    def size(self) -> int:
-        return len(self.sensor_ids)
-
-
-def _check_head(ids: tuple, az: np.ndarray, el: np.ndarray, alpha: np.ndarray,
-                names: tuple[str, str, str], right_angle: float) -> None:
-    """Validate a head layout in degrees (right_angle=90) or radians (right_angle=pi/2)."""
-    n = len(ids)
-    if n < 1:
-        _fail("sensor_ids", "at least one sensor is required")
-    if len(set(ids)) != n:
-        _fail("sensor_ids", f"ids must be unique, got {list(ids)}")
-    for name, value in zip(names, (az, el, alpha)):
-        if value.ndim != 1 or value.size != n:
-            _fail(name, f"expected {n} values (one per sensor id), got {value.size}")
-        if not np.all(np.isfinite(value)):
-            _fail(name, f"values must be finite, got {value.tolist()}")
-    if np.any(np.abs(el) > right_angle):
-        _fail(names[1], f"must be within [-{right_angle:g}, {right_angle:g}], got {el.tolist()}")
-    tol = 1e-6 * right_angle / 90.0
-    if np.any((alpha <= tol) | (alpha >= right_angle - tol)):
-        _fail(names[2], f"must be strictly between 0 and {right_angle:g} (1e-6 deg away), "
-                        f"got {alpha.tolist()}")
 
 
 @dataclass(frozen=True)

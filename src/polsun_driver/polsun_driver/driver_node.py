@@ -7,11 +7,9 @@ bus read never stalls the executor; the executor only runs the diagnostics timer
 """
 from __future__ import annotations
 
-import math
 import threading
 import time
 import traceback
-from collections import OrderedDict, deque
 from collections.abc import Callable
 from pathlib import Path
 
@@ -24,29 +22,32 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Header
 
 from polsun_common import diagnostics
-from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, ParameterSpec, declare
+from polsun_common.parameters import (
+    HEAD_PARAMETERS,
+    SITE_PARAMETERS,
+    ConfigError,
+    ParameterSpec,
+    declare,
+    read_only,
+)
 from polsun_common.runner import main_of
 from polsun_common.stamps import time_msg_from_seconds
-from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimCycle
-from polsun_core.pipeline import HeadGeometry
+from polsun_core.head import HeadGeometry
+from polsun_core.head_sim import HeadSimulator
 from polsun_core.sensor_model import RAIL_VOLTAGE
 from polsun_driver.can_protocol import HeadProtocol
 from polsun_driver.cycle_assembly import Cycle, CycleAssembler
 from polsun_driver.errors import LogCorrupted, SourceError
+from polsun_driver.simulated_head import SIM_PARAMETERS, SimulatedHead, sim_config
 from polsun_driver.sources import SOURCES, FrameSource, open_source
 from polsun_msgs.msg import SensorChannels, SensorVoltages
 
 NODE_NAME = "polsun_driver"
 UINT32 = 2**32
 RECV_TIMEOUT_S = 0.05
-TRUTH_BUFFER = 4096
 EXIT_SOURCE_FAILED = 1
 # After a finite source ends, reliable subscribers get this long to take the last cycles.
 END_LINGER_S = 1.0
-# Simulated time per batch of the head simulator: live, and as fast as possible / log pace.
-LIVE_BATCH_S = 0.01
-FAST_BATCH_S = 0.1
-MAX_BATCH = 1000
 
 DRIVER_PARAMETERS = (
     ParameterSpec("source", Parameter.Type.STRING, "can, log or sim.", default="sim",
@@ -84,163 +85,11 @@ DRIVER_PARAMETERS = (
                   floating_range=(0.05, 60.0)),
 )
 
-# Defaults are the simulator's own, so the two never drift apart.
-SIM_DEFAULTS = HeadSimConfig()
-SIM_PARAMETERS = (
-    ParameterSpec("rate_hz", Parameter.Type.DOUBLE, "Hz, simulated acquisition rate.",
-                  default=SIM_DEFAULTS.rate_hz, read_only=True,
-                  floating_range=(0.001, 100000.0)),
-    ParameterSpec("latitude_deg", Parameter.Type.DOUBLE, "deg, simulated site.",
-                  default=SIM_DEFAULTS.latitude_deg, read_only=True,
-                  floating_range=(-90.0, 90.0)),
-    ParameterSpec("longitude_deg", Parameter.Type.DOUBLE, "deg east, simulated site.",
-                  default=SIM_DEFAULTS.longitude_deg, read_only=True,
-                  floating_range=(-180.0, 360.0)),
-    ParameterSpec("altitude_m", Parameter.Type.DOUBLE, "m, simulated site.",
-                  default=SIM_DEFAULTS.altitude_m,
-                  read_only=True, floating_range=(-500.0, 100000.0)),
-    ParameterSpec("sim_start_time", Parameter.Type.STRING,
-                  "ISO-8601 UTC time of the first simulated cycle; empty = now.",
-                  default=SIM_DEFAULTS.sim_start_time,
-                  read_only=True),
-    ParameterSpec("sim_duration_s", Parameter.Type.DOUBLE,
-                  "s of simulated time, then the driver stops; 0 = no end.", default=0.0,
-                  read_only=True, floating_range=(0.0, 1e9)),
-    ParameterSpec("publish_clock", Parameter.Type.BOOL,
-                  "Publish /clock from the simulated observation time (run nodes with "
-                  "use_sim_time).", default=False, read_only=True),
-    ParameterSpec("head_yaw_deg", Parameter.Type.DOUBLE,
-                  "deg, head yaw in ENU (counter-clockwise from east).",
-                  default=SIM_DEFAULTS.head_yaw_deg,
-                  read_only=True, floating_range=(-360.0, 360.0)),
-    ParameterSpec("head_pitch_deg", Parameter.Type.DOUBLE, "deg, head pitch.",
-                  default=SIM_DEFAULTS.head_pitch_deg,
-                  read_only=True, floating_range=(-90.0, 90.0)),
-    ParameterSpec("head_roll_deg", Parameter.Type.DOUBLE, "deg, head roll.",
-                  default=SIM_DEFAULTS.head_roll_deg,
-                  read_only=True, floating_range=(-180.0, 180.0)),
-    ParameterSpec("turntable_step_deg", Parameter.Type.DOUBLE,
-                  "deg per turntable step, clockwise; 0 = no turntable.",
-                  default=SIM_DEFAULTS.turntable_step_deg,
-                  read_only=True, floating_range=(0.0, 360.0)),
-    ParameterSpec("turntable_dwell_s", Parameter.Type.DOUBLE, "s at each turntable position.",
-                  default=SIM_DEFAULTS.turntable_dwell_s, read_only=True,
-                  floating_range=(0.001, 1e6)),
-    ParameterSpec("turntable_max_deg", Parameter.Type.DOUBLE,
-                  "deg, last turntable position before it starts again at 0.",
-                  default=SIM_DEFAULTS.turntable_max_deg,
-                  read_only=True, floating_range=(0.0, 360.0)),
-    ParameterSpec("sky_model", Parameter.Type.STRING, "rayleigh or berry.",
-                  default=SIM_DEFAULTS.sky_model,
-                  read_only=True),
-    ParameterSpec("max_degree_of_polarization", Parameter.Type.DOUBLE,
-                  "Sky's maximum degree of polarization (seed eq. 1).",
-                  default=SIM_DEFAULTS.max_degree_of_polarization,
-                  read_only=True, floating_range=(0.001, 1.0)),
-    ParameterSpec("voltage_noise_stddev", Parameter.Type.DOUBLE_ARRAY,
-                  "V, 1σ Gaussian noise of every channel (one value).", default=[0.0],
-                  read_only=True),
-    ParameterSpec("polarizer_offset_stddev_deg", Parameter.Type.DOUBLE,
-                  "deg, 1σ of each sensor's polarizer mounting error.",
-                  default=SIM_DEFAULTS.polarizer_offset_stddev_deg,
-                  read_only=True, floating_range=(0.0, 45.0)),
-    ParameterSpec("gain_error_stddev", Parameter.Type.DOUBLE,
-                  "1σ relative gain error of each channel.",
-                  default=SIM_DEFAULTS.gain_error_stddev, read_only=True,
-                  floating_range=(0.0, 1.0)),
-    ParameterSpec("offset_error_stddev_v", Parameter.Type.DOUBLE,
-                  "V, 1σ offset error of each channel.",
-                  default=SIM_DEFAULTS.offset_error_stddev_v, read_only=True,
-                  floating_range=(0.0, 1.0)),
-    ParameterSpec("clouded_sensors", Parameter.Type.INTEGER_ARRAY,
-                  "Sensors under cloud (low d, random E-vector).", default=[-1],
-                  read_only=True),
-    ParameterSpec("cloud_probability", Parameter.Type.DOUBLE,
-                  "Chance per sensor and cycle of a passing cloud.",
-                  default=SIM_DEFAULTS.cloud_probability,
-                  read_only=True, floating_range=(0.0, 1.0)),
-    ParameterSpec("sensor_dropout", Parameter.Type.DOUBLE_ARRAY,
-                  "Triples sensor_id, start_s, end_s: the sensor sends nothing then.",
-                  default=[-1.0], read_only=True),
-    ParameterSpec("sim_seed", Parameter.Type.INTEGER, "Seed of the simulator's noise.",
-                  default=0, read_only=True, integer_range=(0, 2**31 - 1)),
-)
-
-
 def installed_dbc() -> str:
     try:
         return str(Path(get_package_share_directory("polsun_driver")) / "config" / "polsun.dbc")
     except PackageNotFoundError:
         return str(Path(__file__).resolve().parents[1] / "config" / "polsun.dbc")
-
-
-def sim_config(values: dict) -> HeadSimConfig:
-    """The simulator's config from parameter values; ValueError names the bad field."""
-    noise = list(values["voltage_noise_stddev"])
-    if len(noise) != 1:
-        raise ConfigError(f"parameter 'voltage_noise_stddev': the simulator takes one value, "
-                          f"got {noise}")
-    dropout = list(values["sensor_dropout"])
-    if dropout == [-1.0]:
-        dropout = []
-    if len(dropout) % 3:
-        raise ConfigError("parameter 'sensor_dropout': expected triples sensor_id, start_s, "
-                          f"end_s, got {len(dropout)} values")
-    clouded = [s for s in values["clouded_sensors"] if s != -1]
-    return HeadSimConfig(
-        latitude_deg=values["latitude_deg"], longitude_deg=values["longitude_deg"],
-        altitude_m=values["altitude_m"], sim_start_time=values["sim_start_time"],
-        rate_hz=values["rate_hz"], head_yaw_deg=values["head_yaw_deg"],
-        head_pitch_deg=values["head_pitch_deg"], head_roll_deg=values["head_roll_deg"],
-        turntable_step_deg=values["turntable_step_deg"],
-        turntable_dwell_s=values["turntable_dwell_s"],
-        turntable_max_deg=values["turntable_max_deg"], sky_model=values["sky_model"],
-        max_degree_of_polarization=values["max_degree_of_polarization"],
-        voltage_noise_stddev=noise[0],
-        polarizer_offset_stddev_deg=values["polarizer_offset_stddev_deg"],
-        gain_error_stddev=values["gain_error_stddev"],
-        offset_error_stddev_v=values["offset_error_stddev_v"],
-        clouded_sensors=tuple(clouded), cloud_probability=values["cloud_probability"],
-        dropout=tuple((int(dropout[i]), dropout[i + 1], dropout[i + 2])
-                      for i in range(0, len(dropout), 3)),
-        seed=values["sim_seed"])
-
-
-class SimulatedHead:
-    """The simulator as the sim source's step function, remembering each cycle's truth.
-
-    Cycles are simulated many at a time: a batch costs little more than one cycle (a
-    fixed ~0.5 ms plus ~10 µs per cycle), which is what lets the simulated head run at 1 kHz.
-    A live head (the source paced to the wall clock) takes batches of 10 ms of cycles, so
-    simulating one fits in the idle time between two cycles instead of delaying the next.
-    """
-
-    def __init__(self, simulator: HeadSimulator, duration_s: float, live: bool) -> None:
-        self._simulator = simulator
-        self._duration_s = duration_s if duration_s > 0 else math.inf
-        batch_s = LIVE_BATCH_S if live else FAST_BATCH_S
-        self._chunk = max(1, min(MAX_BATCH, round(simulator.config.rate_hz * batch_s)))
-        self._pending: deque[SimCycle] = deque()
-        self._truths: OrderedDict[float, SimCycle] = OrderedDict()
-        self._lock = threading.Lock()
-
-    def __call__(self):
-        if not self._pending:
-            batch = self._simulator.simulate_batch(self._chunk)
-            self._pending.extend(batch[k] for k in range(len(batch)))
-        cycle = self._pending.popleft()
-        if cycle.time >= self._simulator.start_time + self._duration_s:
-            return None
-        with self._lock:
-            self._truths[cycle.time] = cycle
-            while len(self._truths) > TRUTH_BUFFER:
-                self._truths.popitem(last=False)
-        return cycle.time, cycle.sensor_ids, cycle.u1, cycle.u2, cycle.present
-
-    def truth(self, stamp: float) -> SimCycle | None:
-        """The truth of the cycle observed at `stamp` (the frames carry the simulated time)."""
-        with self._lock:
-            return self._truths.pop(stamp, None)
 
 
 class DriverNode(Node):
@@ -250,7 +99,8 @@ class DriverNode(Node):
         it is published: the composed head's estimator, spared a trip through DDS."""
         super().__init__(NODE_NAME, **kwargs)
         self._voltages_listener = voltages_listener
-        head = declare(self, HEAD_PARAMETERS)
+        # The simulator reads the head's noise once: read-only here, tunable in the estimator.
+        head = declare(self, read_only(HEAD_PARAMETERS))
         self._values = declare(self, DRIVER_PARAMETERS)
         values = self._values
         if values["source"] not in SOURCES:
@@ -274,10 +124,9 @@ class DriverNode(Node):
         self._simulated: SimulatedHead | None = None
         self._publish_clock = False
         if values["source"] == "sim":
-            sim_values = declare(self, SIM_PARAMETERS)
-            simulator = HeadSimulator(sim_config(sim_values), geometry.sensor_ids,
-                                      geometry.mount_azimuth, geometry.mount_elevation,
-                                      geometry.unit_angle)
+            sim_values = {**head, **declare(self, SITE_PARAMETERS),
+                          **declare(self, SIM_PARAMETERS)}
+            simulator = HeadSimulator(sim_config(sim_values), geometry)
             live = not sim_values["sim_start_time"] and values["playback_rate"] == 1.0
             self._simulated = SimulatedHead(simulator, sim_values["sim_duration_s"], live)
             self._publish_clock = sim_values["publish_clock"]

@@ -20,11 +20,10 @@ from rclpy.qos import QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock
 
-from polsun_common.bags import BagError, BagReader, message_class, topic_name
+from polsun_common.bags import EXIT_BAG_ERROR, BagError, BagReader, message_class, topic_name
 from polsun_common.stamps import NS_PER_S, time_msg
 
 NAME = "play_bag"
-EXIT_BAG_ERROR = 1
 CLOCK = "/clock"
 # Reliable with a deep history, so a subscriber that falls behind for a moment loses nothing.
 PLAYBACK_QOS = QoSProfile(depth=1000)

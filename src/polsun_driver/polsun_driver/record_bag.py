@@ -18,12 +18,11 @@ from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
 
-from polsun_common.bags import STORAGES, BagError, BagWriter, message_class
+from polsun_common.bags import EXIT_BAG_ERROR, STORAGES, BagError, BagWriter, message_class
 from polsun_common.runner import run
 
 NAME = "record_bag"
 NODE_NAME = "polsun_record_bag"
-EXIT_BAG_ERROR = 1
 NOT_RECORDED_BY_DEFAULT = frozenset({"/rosout", "/parameter_events"})
 DISCOVERY_PERIOD_S = 0.2
 # Deep enough that a slow write does not make the reader's history drop samples.

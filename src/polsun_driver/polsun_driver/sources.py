@@ -30,8 +30,8 @@ from polsun_driver.errors import LogCorrupted, SourceFailed, SourceUnavailable
 STANDARD_ID_MASK = 0x7FF
 WAKE_EARLY_S = 0.0002
 
-SimCycle = tuple[float, Sequence[int], Sequence[float], Sequence[float], Sequence[bool]]
-"""(time, sensor_ids, u1, u2, present) of one simulated acquisition cycle."""
+FrameCycle = tuple[float, Sequence[int], Sequence[float], Sequence[float], Sequence[bool]]
+"""(time, sensor_ids, u1, u2, present): what the simulated head sends in one cycle."""
 
 
 class FrameSource(Protocol):
@@ -255,7 +255,7 @@ class LogSource(_Closing):
 class SimSource(_Closing):
     """Simulated head: `step()` cycles, encoded by `HeadProtocol` into the frames a head sends.
 
-    `step` returns a `SimCycle` ``(time, sensor_ids, u1, u2, present)`` per call, or None
+    `step` returns a `FrameCycle` ``(time, sensor_ids, u1, u2, present)`` per call, or None
     when the simulation is over. Absent sensors send no frame; a present sensor with a
     non-finite voltage sends an ADC-fault frame. Frames are stamped with the simulated time
     and go through the node's decode and assembly path like a bus's. A cycle is simulated and
@@ -267,7 +267,7 @@ class SimSource(_Closing):
     def __init__(
         self,
         protocol: HeadProtocol,
-        step: Callable[[], SimCycle | None],
+        step: Callable[[], FrameCycle | None],
         playback_rate: float = 0.0,
         wall_clock: bool = False,
     ) -> None:
@@ -333,7 +333,7 @@ class SimSource(_Closing):
         self.finished = True
         self._due.clear()
 
-    def _frames(self, cycle: SimCycle) -> Iterator[can.Message]:
+    def _frames(self, cycle: FrameCycle) -> Iterator[can.Message]:
         sim_time, sensor_ids, u1, u2, present = cycle
         for sensor_id, v1, v2, here in zip(sensor_ids, u1, u2, present):
             if not here:
@@ -342,16 +342,6 @@ class SimSource(_Closing):
                 yield self._protocol.encode(sensor_id, v1, v2, self._counter, 0, sim_time)
             else:
                 yield self._protocol.encode(sensor_id, 0.0, 0.0, self._counter, StatusBit.ADC_FAULT, sim_time)
-
-
-def simulator_step(simulator: object) -> Callable[[], SimCycle]:
-    """Adapt an object whose `step()` result has time, sensor_ids, u1, u2, present."""
-
-    def step() -> SimCycle:
-        r = simulator.step()  # type: ignore[attr-defined]
-        return (r.time, r.sensor_ids, r.u1, r.u2, r.present)
-
-    return step
 
 
 SOURCES: dict[str, Callable[..., FrameSource]] = {"can": CanSource, "log": LogSource, "sim": SimSource}

@@ -7,14 +7,12 @@ driver hands its voltages to `on_voltages` directly instead of through the `volt
 """
 from __future__ import annotations
 
-import bisect
-import math
 import threading
 import time
 from collections import Counter, deque
 
 from diagnostic_msgs.msg import DiagnosticArray
-from geometry_msgs.msg import QuaternionStamped, Vector3, Vector3Stamped
+from geometry_msgs.msg import QuaternionStamped, Vector3Stamped
 from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -22,20 +20,15 @@ from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPo
 from std_msgs.msg import Header
 
 from polsun_common import diagnostics
-from polsun_common.parameters import HEAD_PARAMETERS, ParameterSpec, declare
+from polsun_common.messages import estimate_messages
+from polsun_common.parameters import HEAD_PARAMETERS, declare
 from polsun_common.runner import main_of
-from polsun_common.stamps import nanoseconds
-from polsun_core.pipeline import (
-    STATUS_NAMES,
-    STATUS_OK,
-    Estimate,
-    EstimatorConfig,
-    HeadGeometry,
-    SunEstimator,
-)
-from polsun_msgs.msg import PolarizationArray, PolarizationMeasurement, SensorVoltages, SunEstimate
+from polsun_common.stamps import StampBuffer, nanoseconds
+from polsun_core.head import EstimateStatus, HeadGeometry, status_label
+from polsun_core.pipeline import Estimate, SunEstimator
+from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, NODE_NAME, TUNABLE, estimator_config
+from polsun_msgs.msg import PolarizationArray, SensorVoltages, SunEstimate
 
-NODE_NAME = "polsun_estimator"
 ORIENTATION_BUFFER = 256
 # The SensorData profile (best effort, REP-2003) with a deep queue: after a stall of the
 # machine (a few hundred ms seen here) the driver catches up in a burst faster than this node
@@ -44,115 +37,6 @@ VOLTAGES_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
                           durability=DurabilityPolicy.VOLATILE,
                           history=HistoryPolicy.KEEP_LAST, depth=1000)
 
-ESTIMATOR_PARAMETERS = (
-    ParameterSpec("solver", Parameter.Type.STRING,
-                  "seed_lsq (seed eqs. 13-15), eigen (weighted TLS) or ml (maximum likelihood).",
-                  default="ml"),
-    ParameterSpec("min_degree_of_polarization", Parameter.Type.DOUBLE,
-                  "Sensors seeing a degree of polarization below this are not used (cloud).",
-                  default=0.05, floating_range=(0.0, 0.99)),
-    ParameterSpec("voltage_noise_stddev", Parameter.Type.DOUBLE_ARRAY,
-                  "V, 1σ of each channel: one value for all sensors or one per sensor.",
-                  default=[0.005]),
-    ParameterSpec("window_cycles", Parameter.Type.INTEGER,
-                  "Cycles fused (needs head_orientation; 1 = current cycle only).",
-                  default=1, integer_range=(1, 1000)),
-    ParameterSpec("hemisphere_prior_axis", Parameter.Type.DOUBLE_ARRAY,
-                  "The sun is taken on this axis' side when continuity cannot decide (head frame).",
-                  default=[0.0, 0.0, 1.0]),
-    ParameterSpec("horizon_margin_deg", Parameter.Type.DOUBLE,
-                  "deg: nearer than this to the prior's horizon the sign is AMBIGUOUS.",
-                  default=2.0, floating_range=(0.0, 45.0)),
-    ParameterSpec("degeneracy_threshold", Parameter.Type.DOUBLE,
-                  "Smallest accepted reciprocal condition of the Fisher information.",
-                  default=1e-3, floating_range=(1e-12, 0.5)),
-    ParameterSpec("chi2_significance", Parameter.Type.DOUBLE,
-                  "False-alarm probability of the residual test that drops outlier sensors.",
-                  default=1e-3, floating_range=(1e-12, 0.5)),
-    ParameterSpec("orientation_wait_s", Parameter.Type.DOUBLE,
-                  "s that voltages wait for the head orientation of their stamp when fusing "
-                  "epochs (the two topics arrive in no fixed order).", default=0.2,
-                  read_only=True, floating_range=(0.0, 10.0)),
-    ParameterSpec("input_timeout_s", Parameter.Type.DOUBLE,
-                  "s without voltages before diagnostics report the input lost.",
-                  default=1.0, read_only=True, floating_range=(0.01, 3600.0)),
-    ParameterSpec("diagnostics_period_s", Parameter.Type.DOUBLE,
-                  "s, period of the /diagnostics status.", default=1.0, read_only=True,
-                  floating_range=(0.05, 60.0)),
-)
-TUNABLE = {spec.name for spec in ESTIMATOR_PARAMETERS if not spec.read_only}
-
-
-def estimator_config(values: dict) -> EstimatorConfig:
-    """The core's config from parameter values; raises ValueError naming the bad field."""
-    noise = tuple(values["voltage_noise_stddev"])
-    return EstimatorConfig(
-        solver=values["solver"],
-        min_degree_of_polarization=values["min_degree_of_polarization"],
-        voltage_noise_stddev=noise[0] if len(noise) == 1 else noise,
-        window_cycles=values["window_cycles"],
-        hemisphere_prior_axis=tuple(values["hemisphere_prior_axis"]),
-        horizon_margin=math.radians(values["horizon_margin_deg"]),
-        degeneracy_threshold=values["degeneracy_threshold"],
-        chi2_significance=values["chi2_significance"],
-    )
-
-
-def estimate_messages(estimate: Estimate, header: Header, with_polarization: bool = True
-                      ) -> tuple[PolarizationArray | None, SunEstimate, Vector3Stamped | None]:
-    """The outputs of one cycle; process_bag uses it too, so live and offline give equal messages.
-
-    The sun_vector is None unless the status is OK: only a vector the estimator stands
-    behind goes to consumers of the plain vector. The polarization array, the costliest to
-    build, is None unless asked for.
-    """
-    polarization = PolarizationArray(header=header, measurements=[
-        PolarizationMeasurement(
-            sensor_id=m.sensor_id, angle=m.phi, angle_stddev=m.phi_stddev, degree=m.degree,
-            e_vector=Vector3(x=m.e_vector[0], y=m.e_vector[1], z=m.e_vector[2]), used=m.used)
-        for m in estimate.measurements]) if with_polarization else None
-    direction = Vector3(x=float(estimate.direction[0]), y=float(estimate.direction[1]),
-                        z=float(estimate.direction[2]))
-    sun_estimate = SunEstimate(
-        header=header, direction=direction,
-        covariance=[float(c) for c in estimate.covariance],
-        azimuth=estimate.azimuth, elevation=estimate.elevation,
-        azimuth_stddev=estimate.azimuth_stddev, elevation_stddev=estimate.elevation_stddev,
-        sensors_used=[m.sensor_id for m in estimate.measurements if m.used],
-        solver=estimate.solver, status=estimate.status, chi2=estimate.chi2)
-    sun_vector = (Vector3Stamped(header=header, vector=direction)
-                  if estimate.status == STATUS_OK else None)
-    return polarization, sun_estimate, sun_vector
-
-
-class OrientationBuffer:
-    """Recent head orientations by stamp (ns), matched to the voltages of the same instant."""
-
-    def __init__(self, size: int = ORIENTATION_BUFFER) -> None:
-        self._stamps: deque[int] = deque(maxlen=size)
-        self._quaternions: deque[tuple[float, float, float, float]] = deque(maxlen=size)
-
-    def add(self, stamp: int, quaternion: tuple[float, float, float, float]) -> None:
-        if self._stamps and stamp < self._stamps[-1]:
-            # Time went backwards (a replay restarted): the old attitudes no longer apply.
-            self._stamps.clear()
-            self._quaternions.clear()
-        self._stamps.append(stamp)
-        self._quaternions.append(quaternion)
-
-    def at(self, stamp: int) -> tuple[float, float, float, float] | None:
-        """The latest orientation at or before the stamp; None without any."""
-        index = bisect.bisect_right(self._stamps, stamp) - 1
-        return self._quaternions[index] if index >= 0 else None
-
-    def reached(self, stamp: int) -> bool:
-        """True once an orientation stamped at or after `stamp` has arrived."""
-        return bool(self._stamps) and self._stamps[-1] >= stamp
-
-    def __bool__(self) -> bool:
-        return bool(self._stamps)
-
-
 class EstimatorNode(Node):
     def __init__(self, subscribe_voltages: bool = True, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
@@ -160,7 +44,7 @@ class EstimatorNode(Node):
         # timers and parameter callbacks run on the executor: one lock over the estimate path.
         self._lock = threading.Lock()
         head = declare(self, HEAD_PARAMETERS)
-        self._values = declare(self, ESTIMATOR_PARAMETERS)
+        self._values = {**head, **declare(self, ESTIMATOR_PARAMETERS)}
         self._frame_id = head["frame_id"]
         self._geometry = HeadGeometry.from_degrees(
             head["sensor_ids"], head["mount_azimuth_deg"], head["mount_elevation_deg"],
@@ -177,7 +61,8 @@ class EstimatorNode(Node):
         if subscribe_voltages:
             self.create_subscription(SensorVoltages, "voltages", self.on_voltages, VOLTAGES_QOS)
         self._orientation_sub = None
-        self._orientations = OrientationBuffer()
+        self._orientations: StampBuffer[tuple[float, float, float, float]] = \
+            StampBuffer(ORIENTATION_BUFFER)
         self._sync_orientation_subscription()
         # Voltages waiting for their head orientation, oldest first, with their arrival time.
         self._waiting: deque[tuple[SensorVoltages, float]] = deque()
@@ -287,9 +172,9 @@ class EstimatorNode(Node):
         if polarization is not None:
             self._polarization_pub.publish(polarization)
 
-    def _count(self, estimate) -> None:
+    def _count(self, estimate: Estimate) -> None:
         self._cycles += 1
-        self._status_counts[STATUS_NAMES.get(estimate.status, str(estimate.status))] += 1
+        self._status_counts[status_label(estimate.status)] += 1
         self._ignored_sensors += estimate.sensors_ignored
         for m in estimate.measurements:
             if not m.used:
@@ -321,7 +206,7 @@ class EstimatorNode(Node):
                   "solver": self._values["solver"],
                   "sensors_not_in_geometry": self._ignored_sensors}
         values.update({f"status.{name}": self._status_counts[name]
-                       for name in STATUS_NAMES.values()})
+                       for name in (status.label for status in EstimateStatus)})
         values.update({f"dropped.{key}": count for key, count in sorted(self._dropped.items())})
         self._diagnostics_pub.publish(diagnostics.array(
             Header(stamp=now.to_msg()),

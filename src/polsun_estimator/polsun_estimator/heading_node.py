@@ -14,9 +14,8 @@ assumed level head when the IMU it was configured with stops.
 """
 from __future__ import annotations
 
-import bisect
 import math
-from collections import Counter, deque
+from collections import Counter
 
 import numpy as np
 from diagnostic_msgs.msg import DiagnosticArray
@@ -28,13 +27,13 @@ from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
 from std_msgs.msg import Header
 
 from polsun_common import diagnostics
-from polsun_common.parameters import ConfigError, ParameterSpec, declare
+from polsun_common.parameters import SITE_PARAMETERS, ConfigError, ParameterSpec, declare
 from polsun_common.runner import main_of
-from polsun_common.stamps import NS_PER_S, nanoseconds
+from polsun_common.stamps import NS_PER_S, StampBuffer, nanoseconds
 from polsun_core.ephemeris import sun_direction_enu
 from polsun_core.geometry import matrix_from_quaternion, quaternion_from_matrix, rotation_from_ypr
-from polsun_core.heading import STATUS_NAMES, STATUS_OK, HeadingConfig, Tilt, solve_heading
-from polsun_estimator.estimator_node import STATUS_NAMES as ESTIMATE_STATUS_NAMES
+from polsun_core.head import status_label
+from polsun_core.heading import HeadingConfig, HeadingStatus, Tilt, solve_heading
 from polsun_msgs.msg import SunEstimate
 
 NODE_NAME = "polsun_heading"
@@ -43,15 +42,6 @@ IMU_BUFFER = 256
 NOT_REPORTED = [-1.0] + [0.0] * 8
 
 HEADING_PARAMETERS = (
-    ParameterSpec("latitude_deg", Parameter.Type.DOUBLE,
-                  "deg, WGS-84 latitude of the site (until a fix arrives on `fix`).",
-                  read_only=True, floating_range=(-90.0, 90.0)),
-    ParameterSpec("longitude_deg", Parameter.Type.DOUBLE,
-                  "deg, WGS-84 longitude of the site, east positive (until a fix arrives).",
-                  read_only=True, floating_range=(-180.0, 180.0)),
-    ParameterSpec("altitude_m", Parameter.Type.DOUBLE,
-                  "m, height of the site (until a fix arrives).", default=0.0, read_only=True,
-                  floating_range=(-1000.0, 100000.0)),
     ParameterSpec("roll_deg", Parameter.Type.DOUBLE,
                   "deg, roll of the head (R = Rz Ry Rx) when use_imu_tilt is false.",
                   default=0.0, read_only=True, floating_range=(-90.0, 90.0)),
@@ -105,7 +95,7 @@ def heading_config(values: dict) -> HeadingConfig:
 class HeadingNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self._values = declare(self, HEADING_PARAMETERS)
+        self._values = {**declare(self, SITE_PARAMETERS), **declare(self, HEADING_PARAMETERS)}
         self._config = heading_config(self._values)
         v = self._values
         self._position = (v["latitude_deg"], v["longitude_deg"], v["altitude_m"])
@@ -123,8 +113,7 @@ class HeadingNode(Node):
                                  qos_profile_sensor_data)
         self.create_subscription(NavSatFix, "fix", self._on_fix, qos_profile_sensor_data)
         # Imu tilts by stamp (ns), for matching to the sun estimate of the same instant.
-        self._imu_stamps: deque[int] = deque(maxlen=IMU_BUFFER)
-        self._imu_tilts: deque[Tilt] = deque(maxlen=IMU_BUFFER)
+        self._imu_tilts: StampBuffer[Tilt] = StampBuffer(IMU_BUFFER)
         if v["use_imu_tilt"]:
             self.create_subscription(Imu, "imu", self._on_imu, qos_profile_sensor_data)
 
@@ -167,25 +156,13 @@ class HeadingNode(Node):
             return
         # All zeros = covariance unknown (sensor_msgs/Imu): fall back to tilt_stddev_deg.
         tilt_cov = cov[:2, :2] if np.any(cov) else self._default_tilt_covariance
-        stamp = nanoseconds(msg.header.stamp)
-        if self._imu_stamps and stamp < self._imu_stamps[-1]:
-            # Time went backwards (a replay restarted): the old tilts no longer apply.
-            self._imu_stamps.clear()
-            self._imu_tilts.clear()
-        self._imu_stamps.append(stamp)
-        self._imu_tilts.append(Tilt.from_rotation(rotation, tilt_cov))
+        self._imu_tilts.add(nanoseconds(msg.header.stamp), Tilt.from_rotation(rotation, tilt_cov))
 
     def _tilt_at(self, stamp: int) -> Tilt | None:
         """The tilt in force at the stamp; None when the imu has none close enough."""
         if not self._values["use_imu_tilt"]:
             return self._parameter_tilt
-        index = bisect.bisect_left(self._imu_stamps, stamp)
-        nearest = min((i for i in (index - 1, index) if 0 <= i < len(self._imu_stamps)),
-                      key=lambda i: abs(self._imu_stamps[i] - stamp), default=None)
-        if nearest is None or abs(self._imu_stamps[nearest] - stamp) > \
-                self._values["imu_max_age_s"] * NS_PER_S:
-            return None
-        return self._imu_tilts[nearest]
+        return self._imu_tilts.nearest(stamp, round(self._values["imu_max_age_s"] * NS_PER_S))
 
     def _reject(self, reason: str) -> None:
         self._rejected[reason] += 1
@@ -195,7 +172,7 @@ class HeadingNode(Node):
         self._received += 1
         self._frame_id = msg.header.frame_id
         if msg.status != SunEstimate.STATUS_OK:
-            self._reject(f"estimate_{ESTIMATE_STATUS_NAMES.get(msg.status, str(msg.status))}")
+            self._reject(f"estimate_{status_label(msg.status)}")
             return
         stamp = nanoseconds(msg.header.stamp)
         if stamp == 0:
@@ -214,8 +191,8 @@ class HeadingNode(Node):
             return
         sun_enu = sun_direction_enu(stamp / NS_PER_S, *self._position)
         heading = solve_heading(direction, covariance, sun_enu, tilt, self._config)
-        if heading.status != STATUS_OK:
-            self._reject(STATUS_NAMES[int(heading.status)])
+        if heading.status != HeadingStatus.OK:
+            self._reject(HeadingStatus(int(heading.status)).label)
             return
         yaw, roll, pitch = float(heading.yaw), float(tilt.roll), float(tilt.pitch)
         q = quaternion_from_matrix(rotation_from_ypr(yaw, pitch, roll))

@@ -19,7 +19,7 @@ from polsun_common.runner import main_of
 from polsun_common.stamps import nanoseconds
 from polsun_core import information
 from polsun_core.geometry import azimuth_elevation
-from polsun_core.pipeline import STATUS_NAMES
+from polsun_core.head import status_label
 from polsun_msgs.msg import SunEstimate
 
 NODE_NAME = "polsun_monitor"
@@ -106,7 +106,7 @@ class MonitorNode(Node):
         direction = np.array([d.x, d.y, d.z])
         az_true, el_true = (math.degrees(float(a)) for a in azimuth_elevation(truth))
         stamp = nanoseconds(estimate.header.stamp) * 1e-9
-        status = STATUS_NAMES.get(estimate.status, str(estimate.status))
+        status = status_label(estimate.status)
         if estimate.status == SunEstimate.STATUS_OK:
             error = math.degrees(math.acos(min(1.0, max(-1.0, float(direction @ truth)))))
             sigma = math.degrees(math.sqrt(max(0.0, float(np.trace(

@@ -29,31 +29,18 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Header
 
-from polsun_common.bags import STORAGES, BagError, BagReader, BagWriter
+from polsun_common.bags import EXIT_BAG_ERROR, STORAGES, BagError, BagReader, BagWriter
+from polsun_common.messages import estimate_messages
 from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, declare
 from polsun_common.runner import EXIT_BAD_CONFIG
-from polsun_common.stamps import nanoseconds
+from polsun_common.stamps import StampBuffer, nanoseconds
 from polsun_core import sensor_model as sm
-from polsun_core.pipeline import (
-    CHANNEL_MISSING,
-    BatchEstimate,
-    Estimate,
-    HeadGeometry,
-    SensorMeasurement,
-    SunEstimator,
-)
-from polsun_estimator.estimator_node import (
-    ESTIMATOR_PARAMETERS,
-    NODE_NAME,
-    STATUS_NAMES,
-    OrientationBuffer,
-    estimate_messages,
-    estimator_config,
-)
+from polsun_core.head import ChannelStatus, HeadGeometry, status_label
+from polsun_core.pipeline import BatchEstimate, Estimate, SensorMeasurement, SunEstimator
+from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, NODE_NAME, estimator_config
 from polsun_msgs.msg import SensorVoltages
 
 NAME = "process_bag"
-EXIT_BAG_ERROR = 1
 EXIT_INTERRUPTED = 130
 VOLTAGES = ("/voltages", "polsun_msgs/msg/SensorVoltages")
 ORIENTATION = ("/head_orientation", "geometry_msgs/msg/QuaternionStamped")
@@ -62,6 +49,7 @@ SUN_ESTIMATE = ("/sun_estimate", "polsun_msgs/msg/SunEstimate")
 SUN_VECTOR = ("/sun_vector", "geometry_msgs/msg/Vector3Stamped")
 # The live estimator's publishers: reliable, volatile, keep last 10.
 OUTPUT_QOS = QoSProfile(depth=10)
+ORIENTATION_BUFFER = 256
 BLOCK_CYCLES = 4096
 """Cycles per estimate_batch call: large enough for numpy to pay off, small enough for progress."""
 
@@ -82,7 +70,8 @@ def load_parameters(params_files: list[str], args: list[str] | None) -> tuple[di
         node = Node(NODE_NAME, context=context, cli_args=cli_args, enable_rosout=False,
                     start_parameter_services=False)
         try:
-            return declare(node, HEAD_PARAMETERS), declare(node, ESTIMATOR_PARAMETERS)
+            head = declare(node, HEAD_PARAMETERS)
+            return head, {**head, **declare(node, ESTIMATOR_PARAMETERS)}
         finally:
             node.destroy_node()
     finally:
@@ -135,7 +124,8 @@ class BagProcessor:
         self._window = values["window_cycles"] > 1
         self._per_cycle = False
         self._index = {sid: i for i, sid in enumerate(self._geometry.sensor_ids)}
-        self._orientations = OrientationBuffer()
+        self._orientations: StampBuffer[tuple[float, float, float, float]] = \
+            StampBuffer(ORIENTATION_BUFFER)
         self._pending: list[tuple[int, SensorVoltages]] = []
         self._writer: BagWriter | None = None
         self.summary = Summary()
@@ -178,7 +168,7 @@ class BagProcessor:
         pending, self._pending = self._pending, []
         shape = (len(pending), self._geometry.size)
         u1, u2 = np.full(shape, np.nan), np.full(shape, np.nan)
-        status = np.full(shape, CHANNEL_MISSING, dtype=np.int64)
+        status = np.full(shape, ChannelStatus.MISSING, dtype=np.int64)
         ignored = [0] * len(pending)
         # The same mapping as SunEstimator.estimate: geometry order, absent sensors MISSING,
         # sensors the geometry does not know counted as ignored.
@@ -207,7 +197,7 @@ class BagProcessor:
         if sun_vector is not None:
             self._writer.write(SUN_VECTOR[0], log_time, serialize_message(sun_vector))
         self.summary.cycles += 1
-        self.summary.statuses[STATUS_NAMES.get(estimate.status, str(estimate.status))] += 1
+        self.summary.statuses[status_label(estimate.status)] += 1
 
 
 def process_bag(source: str | Path, target: str | Path, head: dict, values: dict,

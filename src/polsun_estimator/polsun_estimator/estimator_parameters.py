@@ -1,0 +1,63 @@
+"""The estimator's parameters, one table for the live node, process_bag and every tool that
+runs the estimator's core with the estimator's settings, and their mapping onto the core's
+EstimatorConfig."""
+from __future__ import annotations
+
+import math
+
+from rclpy.parameter import Parameter
+
+from polsun_common.parameters import HEAD_PARAMETERS, ParameterSpec
+from polsun_core.pipeline import EstimatorConfig
+
+NODE_NAME = "polsun_estimator"
+
+ESTIMATOR_PARAMETERS = (
+    ParameterSpec("solver", Parameter.Type.STRING,
+                  "seed_lsq (seed eqs. 13-15), eigen (weighted TLS) or ml (maximum likelihood).",
+                  default="ml"),
+    ParameterSpec("min_degree_of_polarization", Parameter.Type.DOUBLE,
+                  "Sensors seeing a degree of polarization below this are not used (cloud).",
+                  default=0.05, floating_range=(0.0, 0.99)),
+    ParameterSpec("window_cycles", Parameter.Type.INTEGER,
+                  "Cycles fused (needs head_orientation; 1 = current cycle only).",
+                  default=1, integer_range=(1, 1000)),
+    ParameterSpec("hemisphere_prior_axis", Parameter.Type.DOUBLE_ARRAY,
+                  "The sun is taken on this axis' side when continuity cannot decide (head frame).",
+                  default=[0.0, 0.0, 1.0]),
+    ParameterSpec("horizon_margin_deg", Parameter.Type.DOUBLE,
+                  "deg: nearer than this to the prior's horizon the sign is AMBIGUOUS.",
+                  default=2.0, floating_range=(0.0, 45.0)),
+    ParameterSpec("degeneracy_threshold", Parameter.Type.DOUBLE,
+                  "Smallest accepted reciprocal condition of the Fisher information.",
+                  default=1e-3, floating_range=(1e-12, 0.5)),
+    ParameterSpec("chi2_significance", Parameter.Type.DOUBLE,
+                  "False-alarm probability of the residual test that drops outlier sensors.",
+                  default=1e-3, floating_range=(1e-12, 0.5)),
+    ParameterSpec("orientation_wait_s", Parameter.Type.DOUBLE,
+                  "s that voltages wait for the head orientation of their stamp when fusing "
+                  "epochs (the two topics arrive in no fixed order).", default=0.2,
+                  read_only=True, floating_range=(0.0, 10.0)),
+    ParameterSpec("input_timeout_s", Parameter.Type.DOUBLE,
+                  "s without voltages before diagnostics report the input lost.",
+                  default=1.0, read_only=True, floating_range=(0.01, 3600.0)),
+    ParameterSpec("diagnostics_period_s", Parameter.Type.DOUBLE,
+                  "s, period of the /diagnostics status.", default=1.0, read_only=True,
+                  floating_range=(0.05, 60.0)),
+)
+TUNABLE = {spec.name for spec in HEAD_PARAMETERS + ESTIMATOR_PARAMETERS if not spec.read_only}
+
+
+def estimator_config(values: dict) -> EstimatorConfig:
+    """The core's config from parameter values; raises ValueError naming the bad field."""
+    noise = tuple(values["voltage_noise_stddev"])
+    return EstimatorConfig(
+        solver=values["solver"],
+        min_degree_of_polarization=values["min_degree_of_polarization"],
+        voltage_noise_stddev=noise[0] if len(noise) == 1 else noise,
+        window_cycles=values["window_cycles"],
+        hemisphere_prior_axis=tuple(values["hemisphere_prior_axis"]),
+        horizon_margin=math.radians(values["horizon_margin_deg"]),
+        degeneracy_threshold=values["degeneracy_threshold"],
+        chi2_significance=values["chi2_significance"],
+    )
