@@ -72,20 +72,22 @@ def run(head: HeadGeometry, sun: np.ndarray, u1: np.ndarray, u2: np.ndarray, sig
     raw = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma, min_degree_of_polarization=0.0,
                                              chi2_significance=1e-15)).estimate_batch(u1, u2, status)
     valid = np.isfinite(raw.phi_stddev)
-    for model in ("rayleigh", "berry"):
-        fit = SkyFit(SkyFitConfig(sky_model=model, neutral_point_distance_deg=DELTA_DEG + delta_offset),
-                     head.rows[:, 0], head.rows[:, 1])
+    fits = {"sky fit, sky_model rayleigh": SkyFitConfig(sky_model="rayleigh"),
+            "sky fit, sky_model berry (δ fitted)": SkyFitConfig(
+                sky_model="berry", neutral_point_distance_deg=DELTA_DEG + delta_offset),
+            "sky fit, sky_model berry (δ known)": SkyFitConfig(
+                sky_model="berry", neutral_point_distance_deg=DELTA_DEG, fit_neutral_point_distance=False)}
+    for name, config in fits.items():
+        fit = SkyFit(config, head.rows[:, 0], head.rows[:, 1])
         oks, dirs, covs = [], [], []
         for k in range(0, u1.shape[0], batch):
             sl = slice(k, k + batch)
             used = fit.usable(valid[sl], np.nan_to_num(raw.degree[sl]))
             res = fit.fit(raw.phi[sl], raw.phi_stddev[sl] ** 2, used, raw.direction[sl])
-            ok = res["sign_ok"] & (res["count"] >= 2) & (res["rcond"] >= 1e-3)
-            oks.append(ok)
+            oks.append(res["sign_ok"] & (res["count"] >= 2) & (res["rcond"] >= 1e-3))
             dirs.append(res["direction"])
             covs.append(res["covariance"])
-        out[f"sky fit, sky_model {model}"] = (np.concatenate(oks), np.concatenate(dirs), np.concatenate(covs))
-        out[f"sky fit, sky_model {model}"] += (fit.state(),)
+        out[name] = (np.concatenate(oks), np.concatenate(dirs), np.concatenate(covs))
     return out
 
 
@@ -145,7 +147,7 @@ def main() -> None:
             sd = np.sqrt(sm.phi_variance_eq5(phi, degree, head.unit_angle, sigma))
             bounds.append(float(info.crlb_model(BerrySky(D_MAX, DELTA_DEG), sun, head.rows[:, 0],
                                                 head.rows[:, 1], sd)))
-            for name, (ok, s, cov, *_state) in run(head, sun, u1, u2, sigma, args.delta_offset,
+            for name, (ok, s, cov) in run(head, sun, u1, u2, sigma, args.delta_offset,
                                                    args.batch).items():
                 err2, nees = tangent_errors(s[ok], np.broadcast_to(sun, s[ok].shape), cov[ok])
                 per.setdefault(name, []).append((err2, nees, ok, np.full(err2.shape, bounds[-1])))

@@ -100,25 +100,21 @@ def model_residuals(model: SkyModel, phi: np.ndarray, a: np.ndarray, b: np.ndarr
     return wrap_half_turn(phi - predicted), jac, basis, degree
 
 
-UNIFORM_ANGLE_STDDEV = math.pi / math.sqrt(12.0)
-"""rad, 1σ of an axial angle uniform over half a turn: a sensor cannot be less informative
-than that, so the model-error angle is capped there."""
-
-
 def model_error_variance(degree: np.ndarray, model_error: float) -> np.ndarray:
     """Variance (rad²) of the sky model's angle error at sensors whose model degree (d_max = 1)
-    is `degree`: (model_error / d)², capped at UNIFORM_ANGLE_STDDEV².
+    is `degree`: (model_error / d)².
 
     Why 1/d: a model error is an error of the polarization field w, whose angle is ½ arg w;
     a fixed error of w turns the angle by ~1/|w|. Rayleigh against Berry (δ = 20°) bears this
     out: the angle difference times Rayleigh's d is 0.6–1.3° from 20° to 160° from the sun
     (bench/sky_accuracy.py --model-error-profile), where the difference itself runs from
-    0.3° to 15°. So `model_error` is the error at d = 1, i.e. 90° from the sun.
+    0.3° to 15°. So `model_error` is the error at d = 1, i.e. 90° from the sun. Not capped at
+    the spread of a uniform angle: where the model's φ turns fastest (|dφ/ds| ~ 1/ρ at a
+    distance ρ from the sun, d ~ ρ²) the weight must vanish faster than the Jacobian grows,
+    or an estimate sitting on a sensor's view would claim that sensor's infinite information.
     """
-    d = np.maximum(np.asarray(degree, dtype=float), model_error / UNIFORM_ANGLE_STDDEV)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        var = np.where(d > 0.0, (model_error / np.where(d > 0.0, d, 1.0)) ** 2, 0.0)
-    return np.minimum(var, UNIFORM_ANGLE_STDDEV**2)
+    d = np.maximum(np.asarray(degree, dtype=float), 1e-12)
+    return (model_error / d) ** 2
 
 
 def fisher_information(jac: np.ndarray, weight: np.ndarray) -> np.ndarray:

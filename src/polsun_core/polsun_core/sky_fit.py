@@ -3,21 +3,28 @@
 Given the gated polarization angles of a batch of cycles (φ and its noise variance from seed
 eq. 5), `SkyFit.fit`:
 
-1. weights each sensor by 1 / (σ_φ² + k σ_m²), σ_m = model_error / d the model-error angle
-   at the sensor's model degree d (information.model_error_variance: large near the sun, the
-   antisun and, for Berry, the neutral points), k ≥ 0 its scale fitted over a window;
+1. weights each sensor by 1 / (σ_φ² + σ_m²), σ_m = model_error / d the model-error angle at
+   the sensor's model degree d (information.model_error_variance: large near the sun, the
+   antisun and, for Berry, the neutral points);
 2. solves maximum likelihood under the sky model (solvers.ml_model, the model of
    polsun_core.sky, which the simulator uses too), re-weighting once at the solution;
 3. drops χ² outliers (clouds: random E-vectors) one at a time, worst leverage-corrected
    standardized residual first; low degree of polarization is weighted by eq. 5, not gated,
    except where fewer than 4 sensors leave no χ² test to catch a cloud;
-4. inflates the covariance by λ = max(1, χ²/dof over the window) (the Birge ratio);
+4. inflates the covariance by λ = max(1, χ²/dof over the window) (the Birge ratio), and for
+   Berry adds the fitted δ's own uncertainty carried into the sun;
 5. picks the sign from the probability of a wrong sign (polsun_core.signs).
 
 Slowly varying nuisances tracked over a window of ``window_cycles`` (exponential forgetting,
-factor 1 − 1/window): the model-error scale k (a MINQUE-type moment equation), λ, and for
-Berry the neutral-point distance δ (recursive Gauss-Newton on δ with the sun marginalised,
-its 1σ from the accumulated information). A batch uses the state at its start; the state then
+factor 1 − 1/window): λ, and for Berry the neutral-point distance δ (recursive Gauss-Newton on
+δ with the sun marginalised, from a prior of NEUTRAL_POINT_PRIOR_STDDEV_DEG about the
+configured δ; its 1σ from the accumulated information).
+
+Why the model error is a fixed parameter and not also fitted from the residuals: a model
+error that is smooth over the sky (Rayleigh on a Berry sky near the sun) looks much like a
+shifted sun, so most of it goes into the estimate and little into the residuals. Fitting its
+scale to the residuals gave a mean NEES of 13 there, the fixed 1° and λ 2.9
+(bench/sky_accuracy.py). A batch uses the state at its start; the state then
 takes each cycle in order, so results depend on how the cycles are split into batches, as a
 slowly varying estimate does.
 """
@@ -30,8 +37,14 @@ import numpy as np
 
 from polsun_core import information as info
 from polsun_core.signs import SignChain, elevation_and_stddev, prior_log_odds
-from polsun_core.sky import (SKY_MODELS, BerrySky, SkyModel, Zenith, angle_neutral_point_derivative,
-                             make_sky_model)
+from polsun_core.sky import (
+    SKY_MODELS,
+    BerrySky,
+    SkyModel,
+    Zenith,
+    angle_neutral_point_derivative,
+    make_sky_model,
+)
 from polsun_core.solvers import ml_model
 
 MIN_SENSORS_FOR_SOFT_DEGREE = 4
@@ -40,6 +53,17 @@ down-weighted; below that the `min_degree_of_polarization` gate stays."""
 
 NEUTRAL_POINT_RANGE_DEG = (0.0, 45.0)
 """Fitted δ is kept within this range (observed values are 15–25°)."""
+
+MODEL_ERROR_DEFAULT_DEG = {"rayleigh": 1.0, "berry": 0.0}
+"""Default model-error angle (1σ at degree 1) per sky model. Rayleigh: its angles differ from
+Berry's (δ = 20°) by 0.6–1.3° × 1/d (bench/sky_accuracy.py --model-error-profile), and
+measured skies differ from Rayleigh by < 1° at 40 % and < 5° at 90 % of points (Wang et al.,
+Sensors 2014). Berry: 0, it is the simulator's sky and no measured residual of it is at
+hand; on a real sky set it from data, the covariance inflation covers what residuals show."""
+
+NEUTRAL_POINT_PRIOR_STDDEV_DEG = 5.0
+"""1σ of the configured δ as a prior of the fit (observed skies: 15–25°): it keeps the first
+cycles' steps, when the data say little, from throwing δ (and with it the sun) about."""
 
 
 @dataclass(frozen=True)
@@ -50,8 +74,9 @@ class SkyFitConfig:
     neutral_point_distance_deg: float = 20.0
     """Berry: δ, the start of the fit (or the value, if not fitted)."""
     fit_neutral_point_distance: bool = True
-    model_error_deg: float = 1.0
-    """1σ of the model's E-vector angle at model degree 1 (90° from the sun); the start of k."""
+    model_error_deg: float = -1.0
+    """1σ of the model's E-vector angle at model degree 1 (90° from the sun); < 0: the sky
+    model's own default (MODEL_ERROR_DEFAULT_DEG)."""
     window_cycles: int = 200
     """Effective length of the window of the χ²/dof, k and δ trackers."""
     min_degree_of_polarization: float = 0.05
@@ -66,8 +91,9 @@ class SkyFitConfig:
         if not low <= self.neutral_point_distance_deg <= high:
             raise ValueError(f"neutral_point_distance_deg: must be in [{low:g}, {high:g}], got "
                              f"{self.neutral_point_distance_deg}")
-        if not (math.isfinite(self.model_error_deg) and 0.0 <= self.model_error_deg <= 30.0):
-            raise ValueError(f"model_error_deg: must be in [0, 30], got {self.model_error_deg}")
+        if not (math.isfinite(self.model_error_deg) and self.model_error_deg <= 30.0):
+            raise ValueError(f"model_error_deg: must be finite and <= 30 (< 0: the model's "
+                             f"default), got {self.model_error_deg}")
         if isinstance(self.window_cycles, bool) or not isinstance(self.window_cycles, int) \
                 or self.window_cycles < 1:
             raise ValueError(f"window_cycles: must be an integer >= 1, got {self.window_cycles!r}")
@@ -90,7 +116,7 @@ class SkyFitState:
     chi2_per_dof: float
     """Window mean of χ²/dof with the current weights (NaN before any cycle)."""
     model_error_deg: float
-    """√k × model_error_deg: the fitted model-error angle at degree 1."""
+    """The model-error angle in use (at degree 1)."""
     neutral_point_distance_deg: float
     neutral_point_distance_stddev_deg: float
     """1σ of the fitted δ (inf while not fitted or not identifiable)."""
@@ -114,9 +140,6 @@ class SkyFit:
         """Back to the configured δ and model error; forget the window and the sign chain."""
         self._delta = self.config.neutral_point_distance_deg
         self._delta_information = 0.0
-        self._k = 1.0
-        self._k_num = 0.0
-        self._k_den = 0.0
         self._chi2_sum = 0.0
         self._dof_sum = 0.0
         self.signs.reset()
@@ -129,17 +152,30 @@ class SkyFit:
         return make_sky_model(self.config.sky_model)
 
     @property
+    def model_error_deg(self) -> float:
+        configured = self.config.model_error_deg
+        return MODEL_ERROR_DEFAULT_DEG[self.config.sky_model] if configured < 0.0 else configured
+
+    @property
+    def _fits_delta(self) -> bool:
+        return self.config.sky_model == "berry" and self.config.fit_neutral_point_distance
+
+    @property
+    def _delta_total_information(self) -> float:
+        """rad⁻² of δ: the prior's and the window's."""
+        return math.radians(NEUTRAL_POINT_PRIOR_STDDEV_DEG) ** -2 + self._delta_information
+
+    @property
     def inflation(self) -> float:
         return max(1.0, self._chi2_sum / self._dof_sum) if self._dof_sum > 0.0 else 1.0
 
     def state(self) -> SkyFitState:
-        berry_fit = self.config.sky_model == "berry" and self.config.fit_neutral_point_distance
-        sd = (math.degrees(math.sqrt(self.inflation / self._delta_information))
-              if berry_fit and self._delta_information > 0.0 else math.inf)
+        sd = (math.degrees(math.sqrt(self.inflation / self._delta_total_information))
+              if self._fits_delta else math.inf)
         return SkyFitState(
             covariance_inflation=self.inflation,
             chi2_per_dof=self._chi2_sum / self._dof_sum if self._dof_sum > 0.0 else math.nan,
-            model_error_deg=math.sqrt(self._k) * self.config.model_error_deg,
+            model_error_deg=self.model_error_deg,
             neutral_point_distance_deg=self._delta if self.config.sky_model == "berry" else math.nan,
             neutral_point_distance_stddev_deg=sd)
 
@@ -152,12 +188,12 @@ class SkyFit:
 
     def _weights(self, s: np.ndarray, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray,
                  zenith: Zenith) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Weights at sun s, the model-error variance at k = 1 and the residuals."""
+        """Weights at sun s and the residuals."""
         r, _, _, degree = info.model_residuals(self.model, phi, self.a, self.b, s, zenith)
-        unit_var = info.model_error_variance(degree, math.radians(self.config.model_error_deg))
+        model_var = info.model_error_variance(degree, math.radians(self.model_error_deg))
         with np.errstate(invalid="ignore", divide="ignore"):
-            w = np.where(used, 1.0 / (noise_var + self._k * unit_var), 0.0)
-        return w, unit_var, r
+            w = np.where(used, 1.0 / (noise_var + model_var), 0.0)
+        return w, r
 
     def fit(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
             zenith: Zenith = (0.0, 0.0, 1.0), prior_axis: np.ndarray | None = None
@@ -178,9 +214,9 @@ class SkyFit:
         noise_var = np.where(used, noise_var, 1.0)
         s = np.array(start, dtype=float)
         for _ in range(2):  # weights at the start, then at the solution
-            w, model_var, _ = self._weights(s, phi, noise_var, used, zenith)
+            w, _ = self._weights(s, phi, noise_var, used, zenith)
             s = ml_model(model, self.a, self.b, phi, w, s, zenith)
-        w, model_var, r = self._weights(s, phi, noise_var, used, zenith)
+        w, r = self._weights(s, phi, noise_var, used, zenith)
         outlier = np.zeros(used.shape, dtype=bool)
         check = np.arange(s.shape[0])
         limits = np.asarray(self._chi2_limits)
@@ -202,7 +238,7 @@ class SkyFit:
             outlier[idx, worst] = True
             s[idx] = ml_model(model, self.a, self.b, phi[idx], np.where(used[idx], w[idx], 0.0), s[idx],
                               at(idx))
-            w[idx], model_var[idx], r[idx] = self._weights(s[idx], phi[idx], noise_var[idx], used[idx],
+            w[idx], r[idx] = self._weights(s[idx], phi[idx], noise_var[idx], used[idx],
                                                            at(idx))
             check = idx
         r, jac, basis, _ = info.model_residuals(model, phi, self.a, self.b, s, zenith)
@@ -210,10 +246,21 @@ class SkyFit:
         chi2 = np.sum(w * np.where(used, r, 0.0) ** 2, axis=-1)
         count = np.count_nonzero(used, axis=-1)
         rcond = info.reciprocal_condition(f)
-        cov = info.covariance(basis, f) * self.inflation
+        finv = info.inverse_2x2(f)
+        cov_t = finv
+        g = None
+        if self._fits_delta:
+            assert isinstance(model, BerrySky)
+            g = np.where(used, angle_neutral_point_derivative(model, s, self.a, self.b, zenith), 0.0)
+            # The fitted δ's own 1σ, carried into the sun: ds/dδ = F⁻¹ Jᵀ W g on the tangent plane.
+            with np.errstate(invalid="ignore"):
+                sens = np.einsum("...ij,...j->...i", finv, np.einsum("...ni,...n->...i", jac, w * g))
+                cov_t = finv + np.einsum("...i,...j->...ij", sens, sens) / self._delta_total_information
+        with np.errstate(invalid="ignore"):  # inf * 0 where F is singular
+            cov = basis @ cov_t @ np.swapaxes(basis, -1, -2) * self.inflation
         direction, p_wrong, sign_ok = self._signs(s, cov, zenith if prior_axis is None else prior_axis,
                                                   count >= 2)
-        self._update(r, jac, w, noise_var, model_var, used, chi2, count, s, zenith)
+        self._update(r, jac, w, used, chi2, count, g)
         return {"direction": direction, "covariance": cov, "chi2": chi2, "count": count,
                 "outlier": outlier, "rcond": rcond, "p_wrong_sign": p_wrong, "sign_ok": sign_ok,
                 "used": used}
@@ -231,47 +278,31 @@ class SkyFit:
             out[k] = sign * s[k]
         return out, p_wrong, ok
 
-    def _update(self, r: np.ndarray, jac: np.ndarray, w: np.ndarray, noise_var: np.ndarray,
-                model_var: np.ndarray, used: np.ndarray, chi2: np.ndarray, count: np.ndarray,
-                s: np.ndarray, zenith: Zenith) -> None:
-        """Take the cycles' residuals into the window, in order."""
+    def _update(self, r: np.ndarray, jac: np.ndarray, w: np.ndarray, used: np.ndarray,
+                chi2: np.ndarray, count: np.ndarray, g: np.ndarray | None) -> None:
+        """Take the cycles' residuals into the window, in order (g = dφ/dδ when δ is fitted)."""
         rows = np.flatnonzero(count >= 3)
         if rows.size == 0:
             return
-        f = info.fisher_information(jac[rows], w[rows])
-        finv = info.inverse_2x2(f)
-        wr = w[rows]
-        lev = wr * np.einsum("...ni,...ij,...nj->...n", jac[rows], finv, jac[rows])
-        # MINQUE-type moment equation for k: Σ w² (r² − σ_φ² (1 − h)) = k Σ w² σ_m² (1 − h).
-        keep = np.where(used[rows], wr * wr * (1.0 - np.clip(lev, 0.0, 1.0)), 0.0)
-        k_num = np.sum(keep * (r[rows] ** 2 / np.maximum(1.0 - lev, 1e-12) - noise_var[rows]), axis=-1)
-        k_den = np.sum(keep * model_var[rows], axis=-1)
+        jr, wr = jac[rows], w[rows]
+        finv = info.inverse_2x2(info.fisher_information(jr, wr))
         dof = (count[rows] - 2).astype(float)
-        berry_fit = self.config.sky_model == "berry" and self.config.fit_neutral_point_distance
-        if berry_fit:
-            model = self.model
-            assert isinstance(model, BerrySky)
-            zen = np.asarray(zenith, dtype=float)
-            g = angle_neutral_point_derivative(model, s[rows], self.a, self.b,
-                                               zen if zen.ndim == 1 else zen[rows])
-            g = np.where(used[rows], g, 0.0)
-            jwg = np.einsum("...ni,...n->...i", jac[rows], wr * g)
-            info_d = np.sum(wr * g * g, axis=-1) - np.einsum("...i,...ij,...j->...", jwg, finv, jwg)
-            score_d = np.sum(wr * g * r[rows], axis=-1)
+        if g is not None:
+            # δ's information with the sun marginalised (Schur complement) and its score.
+            gr = g[rows]
+            jwg = np.einsum("...ni,...n->...i", jr, wr * gr)
+            info_d = np.sum(wr * gr * gr, axis=-1) - np.einsum("...i,...ij,...j->...", jwg, finv, jwg)
+            score_d = np.sum(wr * gr * r[rows], axis=-1)
         lam = self._forget
         start = math.radians(self._delta)  # the residuals of the whole batch are at this δ
         for j in range(rows.size):
-            self._k_num = lam * self._k_num + k_num[j]
-            self._k_den = lam * self._k_den + k_den[j]
             self._chi2_sum = lam * self._chi2_sum + chi2[rows[j]]
             self._dof_sum = lam * self._dof_sum + dof[j]
-            if berry_fit and np.isfinite(info_d[j]) and info_d[j] > 0.0:
+            if g is not None and np.isfinite(info_d[j]) and info_d[j] > 0.0:
                 self._delta_information = lam * self._delta_information + info_d[j]
                 # the score at the current δ, from the one at the batch's δ (linearised)
                 score = score_d[j] - info_d[j] * (math.radians(self._delta) - start)
                 low, high = NEUTRAL_POINT_RANGE_DEG
-                self._delta = min(max(self._delta + math.degrees(score / self._delta_information), low),
-                                  high)
-        if self._k_den > 0.0:
-            self._k = max(0.0, self._k_num / self._k_den)
+                step = math.degrees(score / self._delta_total_information)
+                self._delta = min(max(self._delta + step, low), high)
 
