@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from polsun_driver.can_protocol import ChannelStatus, HeadProtocol, RejectReason, StatusBit
+from polsun_core.head import ChannelStatus
+from polsun_driver.can_protocol import HeadProtocol, RejectReason, StatusBit
 from polsun_driver.cycle_assembly import CycleAssembler
 
 DBC = Path(__file__).resolve().parents[2] / "config" / "polsun.dbc"

@@ -15,7 +15,8 @@ import can
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
-from polsun_driver.can_protocol import ChannelStatus, DecodedFrame, HeadProtocol, Rejection, RejectReason
+from polsun_core.head import ChannelStatus
+from polsun_driver.can_protocol import DecodedFrame, HeadProtocol, Rejection, RejectReason
 from polsun_driver.cycle_assembly import CycleAssembler
 
 DBC = Path(__file__).resolve().parents[2] / "config" / "polsun.dbc"

@@ -9,7 +9,8 @@ from pathlib import Path
 import can
 import pytest
 
-from polsun_driver.can_protocol import ChannelStatus, HeadProtocol
+from polsun_core.head import ChannelStatus
+from polsun_driver.can_protocol import HeadProtocol
 from polsun_driver.cycle_assembly import CycleAssembler
 from polsun_driver.errors import LogCorrupted, SourceError, SourceFailed, SourceUnavailable
 from polsun_driver.sources import CanSource, LogSource, SimSource, head_filters, open_source

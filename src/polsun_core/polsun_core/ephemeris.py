@@ -20,14 +20,18 @@ and temperature): the polarization pattern is set by the geometric sun direction
 from __future__ import annotations
 
 from datetime import datetime
+from typing import Any
 
 import numpy as np
 import sunposition
+from numpy.typing import ArrayLike
 
 _SECONDS_PER_YEAR = 365.2425 * 86400.0
+TimeLike = datetime | ArrayLike
+"""A UTC time or times: tz-aware datetime(s), numpy datetime64 or POSIX seconds."""
 
 
-def posix_seconds(time_utc) -> np.ndarray:
+def posix_seconds(time_utc: TimeLike) -> np.ndarray:
     """UTC time(s) as POSIX seconds (float64 array; scalar input gives a 0-d array).
 
     Accepts a tz-aware ``datetime`` (or a sequence of them), ``numpy.datetime64`` (UTC) or
@@ -48,7 +52,7 @@ def posix_seconds(time_utc) -> np.ndarray:
     raise ValueError(f"time_utc: unsupported type {arr.dtype}")
 
 
-def delta_t_seconds(time_utc) -> np.ndarray:
+def delta_t_seconds(time_utc: TimeLike) -> np.ndarray:
     """ΔT = TT − UT1 [s] from the Espenak & Meeus (2006) polynomials (NASA Five Millennium
     Canon of Solar Eclipses), segments 1961–1986, 1986–2005, 2005–2050, 2050–2150 and
     their long-term parabola outside. Within ~1 s of the IERS values 1961–2005; the
@@ -73,15 +77,15 @@ def delta_t_seconds(time_utc) -> np.ndarray:
 
 
 def sun_azimuth_elevation(
-    time_utc,
-    latitude_deg: float,
-    longitude_deg: float,
-    altitude_m: float,
+    time_utc: TimeLike,
+    latitude_deg: ArrayLike,
+    longitude_deg: ArrayLike,
+    altitude_m: ArrayLike,
     *,
     refraction: bool = False,
     pressure_hpa: float = 1013.25,
     temperature_c: float = 10.0,
-    delta_t_s=None,
+    delta_t_s: ArrayLike | None = None,
     dut1_s: float = 0.0,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Topocentric sun azimuth and elevation [rad] at a site (WGS-84 lat/lon, height in m).
@@ -106,11 +110,11 @@ def sun_azimuth_elevation(
 
 
 def sun_direction_enu(
-    time_utc,
-    latitude_deg: float,
-    longitude_deg: float,
-    altitude_m: float,
-    **kwargs,
+    time_utc: TimeLike,
+    latitude_deg: ArrayLike,
+    longitude_deg: ArrayLike,
+    altitude_m: ArrayLike,
+    **kwargs: Any,
 ) -> np.ndarray:
     """Unit sun vector(s) in the local ENU frame (x east, y north, z up), shape (..., 3).
 

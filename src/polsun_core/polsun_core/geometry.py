@@ -96,9 +96,8 @@ def quaternion_from_matrix(r: np.ndarray) -> np.ndarray:
     else:
         t = np.sqrt(1.0 - r[0, 0] - r[1, 1] + r[2, 2]) * 2.0
         q = ((r[0, 2] + r[2, 0]) / t, (r[1, 2] + r[2, 1]) / t, 0.25 * t, (r[1, 0] - r[0, 1]) / t)
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0.0 else q
+    unit = np.array(q) / np.linalg.norm(q)
+    return -unit if unit[3] < 0.0 else unit
 
 
 def matrix_from_quaternion(q: np.ndarray) -> np.ndarray:

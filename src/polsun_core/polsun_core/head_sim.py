@@ -14,12 +14,13 @@ number of draws per cycle, so `simulate_batch(n)` gives the same numbers as n `s
 from __future__ import annotations
 
 import time as _time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from polsun_core import sensor_model as sm
 from polsun_core.ephemeris import sun_direction_enu
@@ -283,14 +284,15 @@ class HeadSimulator:
         return sun / np.linalg.norm(sun, axis=-1, keepdims=True)
 
     @staticmethod
-    def _sky_params(config: HeadSimConfig) -> dict:
+    def _sky_params(config: HeadSimConfig) -> dict[str, float]:
         params = {"max_degree_of_polarization": config.max_degree_of_polarization}
         if config.sky_model == "berry":
             params["neutral_point_distance_deg"] = config.neutral_point_distance_deg
         return params
 
     @staticmethod
-    def _explicit(name, value, shape, drawn, convert=np.asarray) -> np.ndarray:
+    def _explicit(name: str, value: ArrayLike | None, shape: tuple[int, ...], drawn: np.ndarray,
+                  convert: Callable[[np.ndarray], np.ndarray] = np.asarray) -> np.ndarray:
         if value is None:
             return drawn
         arr = np.asarray(convert(np.asarray(value, dtype=float)), dtype=float)

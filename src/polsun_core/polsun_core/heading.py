@@ -18,6 +18,7 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from polsun_core.information import chi2_quantile
 from polsun_core.validation import invalid
@@ -77,7 +78,8 @@ class Tilt:
     covariance: np.ndarray
 
     @classmethod
-    def from_stddev(cls, roll, pitch, roll_stddev, pitch_stddev) -> Tilt:
+    def from_stddev(cls, roll: ArrayLike, pitch: ArrayLike, roll_stddev: ArrayLike,
+                    pitch_stddev: ArrayLike) -> Tilt:
         """Uncorrelated roll and pitch."""
         roll, pitch, sr, sp = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in
                                                     (roll, pitch, roll_stddev, pitch_stddev)))
@@ -133,7 +135,7 @@ def tilt_matrices(roll: np.ndarray, pitch: np.ndarray
     cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
     zero, one = np.zeros_like(roll), np.ones_like(roll)
 
-    def matrix(rows):
+    def matrix(rows: tuple[tuple[np.ndarray, ...], ...]) -> np.ndarray:
         return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
 
     ry = matrix(((cp, zero, sp), (zero, one, zero), (-sp, zero, cp)))

@@ -19,6 +19,7 @@ from dataclasses import dataclass
 from typing import Protocol
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 _ZENITH = (0.0, 0.0, 1.0)
 
@@ -28,7 +29,8 @@ class SkyModel(Protocol):
 
     max_degree_of_polarization: float
 
-    def polarization(self, sun, views, zenith=_ZENITH) -> tuple[np.ndarray, np.ndarray]:
+    def polarization(self, sun: ArrayLike, views: ArrayLike,
+                     zenith: ArrayLike = _ZENITH) -> tuple[np.ndarray, np.ndarray]:
         """(degree (...,), unit E-vector (..., 3) perpendicular to each view)."""
         ...
 
@@ -63,7 +65,8 @@ class RayleighSky:
     def __post_init__(self) -> None:
         _validate_max_degree(self.max_degree_of_polarization)
 
-    def polarization(self, sun, views, zenith=_ZENITH) -> tuple[np.ndarray, np.ndarray]:
+    def polarization(self, sun: ArrayLike, views: ArrayLike,
+                     zenith: ArrayLike = _ZENITH) -> tuple[np.ndarray, np.ndarray]:
         """``zenith`` is unused: single scattering depends on the sun only."""
         sun = _unit(np.asarray(sun, dtype=float))
         views = _unit(np.asarray(views, dtype=float))
@@ -110,7 +113,7 @@ class BerrySky:
                 "neutral_point_distance_deg must be in [0, 90), got "
                 f"{self.neutral_point_distance_deg}")
 
-    def neutral_points(self, sun, zenith=_ZENITH) -> dict[str, np.ndarray]:
+    def neutral_points(self, sun: ArrayLike, zenith: ArrayLike = _ZENITH) -> dict[str, np.ndarray]:
         """Unit directions of the Babinet, Brewster, Arago and fourth neutral points."""
         ex, _ey, ez, theta_sun = self._sky_frame(sun, zenith)
         delta = np.radians(self.neutral_point_distance_deg)
@@ -122,7 +125,8 @@ class BerrySky:
         return {"babinet": babinet, "brewster": brewster, "arago": -brewster,
                 "fourth": -babinet}
 
-    def polarization(self, sun, views, zenith=_ZENITH) -> tuple[np.ndarray, np.ndarray]:
+    def polarization(self, sun: ArrayLike, views: ArrayLike,
+                     zenith: ArrayLike = _ZENITH) -> tuple[np.ndarray, np.ndarray]:
         ex, ey, ez, theta_sun = self._sky_frame(sun, zenith)
         views = _unit(np.asarray(views, dtype=float))
         basis = np.stack(np.broadcast_arrays(ex, ey, ez), axis=-2)  # rows: sky-frame axes
@@ -156,7 +160,8 @@ class BerrySky:
         return (zeta - zeta_p) * (1.0 + zeta_p * zeta) / ((1.0 + zeta_p**2) * (1.0 + np.abs(zeta) ** 2))
 
     @staticmethod
-    def _sky_frame(sun, zenith) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def _sky_frame(sun: ArrayLike, zenith: ArrayLike
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """Axes (x towards the sun's azimuth, y, z = zenith), each (..., 3), and the sun's
         zenith angle (...,), for suns of shape (..., 3)."""
         sun = _unit(np.asarray(sun, dtype=float))
@@ -175,7 +180,7 @@ class BerrySky:
 SKY_MODELS: dict[str, type] = {"rayleigh": RayleighSky, "berry": BerrySky}
 
 
-def make_sky_model(name: str, **params) -> SkyModel:
+def make_sky_model(name: str, **params: float) -> SkyModel:
     """Sky model by name from :data:`SKY_MODELS` with its parameters."""
     try:
         cls = SKY_MODELS[name]

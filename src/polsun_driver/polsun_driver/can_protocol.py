@@ -23,20 +23,12 @@ import can
 import cantools
 from cantools.database.can import Database, Message
 
+from polsun_core.head import ChannelStatus
 from polsun_core.sensor_model import RAIL_VOLTAGE
 
 _NAME = re.compile(r"SensorChannels_(\d+)$")
 _SIGNALS = ("U1", "U2", "Counter", "Status", "Checksum")
 FRAME_LENGTH = 8
-
-
-class ChannelStatus(enum.IntEnum):
-    """Per-sensor status; values mirror polsun_msgs/SensorChannels STATUS_*."""
-
-    OK = 0
-    MISSING = 1
-    SATURATED = 2
-    INVALID = 3
 
 
 class StatusBit(enum.IntFlag):

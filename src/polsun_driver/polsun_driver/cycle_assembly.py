@@ -32,7 +32,8 @@ from collections import Counter
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
-from polsun_driver.can_protocol import ChannelStatus, DecodedFrame, Rejection, RejectReason
+from polsun_core.head import ChannelStatus
+from polsun_driver.can_protocol import DecodedFrame, Rejection, RejectReason
 
 
 @dataclass(frozen=True, slots=True)
