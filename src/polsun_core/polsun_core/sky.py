@@ -28,9 +28,10 @@ _ZENITH = (0.0, 0.0, 1.0)
 
 
 class SkyModel(Protocol):
-    """What the head simulator needs from a sky model."""
+    """What the head simulator and the estimator's sky fit need from a sky model."""
 
-    max_degree_of_polarization: float
+    @property
+    def max_degree_of_polarization(self) -> float: ...
 
     def polarization(self, sun: ArrayLike, views: ArrayLike,
                      zenith: ArrayLike = _ZENITH) -> tuple[np.ndarray, np.ndarray]:

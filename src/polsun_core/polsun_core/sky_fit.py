@@ -45,7 +45,7 @@ from polsun_core.sky import (
     angle_neutral_point_derivative,
     make_sky_model,
 )
-from polsun_core.solvers import ml_model
+from polsun_core.solvers import e_vectors, eigen, ml_model
 
 MIN_SENSORS_FOR_SOFT_DEGREE = 4
 """From 4 usable sensors the χ² test (2 residual dof) can catch a cloud, so low degree is only
@@ -132,6 +132,7 @@ class SkyFit:
         self._forget = 1.0 - 1.0 / config.window_cycles
         self._chi2_limits = [math.inf] * 2 + [info.chi2_quantile(1.0 - config.chi2_significance, k)
                                               for k in range(2, self.a.shape[0] + 1)]
+        self._chi2_limit_one = info.chi2_quantile(1.0 - config.chi2_significance, 1)
         self.signs = SignChain(config.max_sign_error_probability,
                                math.cos(config.continuity_max_angle))
         self.reset()
@@ -187,12 +188,26 @@ class SkyFit:
         return np.where(soft[..., None], valid, high)
 
     def _weights(self, s: np.ndarray, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray,
-                 zenith: Zenith) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """Weights at sun s and the residuals."""
-        r, _, _, degree = info.model_residuals(self.model, phi, self.a, self.b, s, zenith)
+                 zenith: Zenith) -> tuple[np.ndarray, np.ndarray]:
+        """Weights at sun s and the residuals.
+
+        Besides noise and model error, each sensor's variance has the curvature term
+        ½ (|J_i|² σ_s,−i²)², σ_s,−i² = ½ tr F_−i⁻¹ the sun's variance from the other sensors:
+        the second-order error of the predicted φ over the sun's uncertainty (|∂²φ| ~ |J|²
+        near a singular point, where φ turns about the sun or a neutral point). It vanishes
+        for ordinary sensors (~1e-9 rad² against σ_φ² ~ 1e-4) and keeps an estimate that
+        sits on a sensor's singular point from claiming that sensor's unbounded information.
+        """
+        r, jac, _, degree = info.model_residuals(self.model, phi, self.a, self.b, s, zenith)
         model_var = info.model_error_variance(degree, math.radians(self.model_error_deg))
         with np.errstate(invalid="ignore", divide="ignore"):
             w = np.where(used, 1.0 / (noise_var + model_var), 0.0)
+            own = w[..., None, None] * np.einsum("...ni,...nj->...nij", jac, jac)
+            others = info.inverse_2x2(info.fisher_information(jac, w)[..., None, :, :] - own)
+            sun_var = 0.5 * (others[..., 0, 0] + others[..., 1, 1])
+            curvature = 0.5 * (np.sum(jac * jac, axis=-1) * sun_var) ** 2
+            curvature = np.where(np.isfinite(curvature), curvature, 0.0)
+            w = np.where(used, 1.0 / (noise_var + model_var + curvature), 0.0)
         return w, r
 
     def fit(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
@@ -201,8 +216,9 @@ class SkyFit:
         """Fit N cycles: φ, noise variance σ_φ², use mask (N, n) in the rows' order; a start
         direction (N, 3) of either sign (e.g. the Rayleigh ml solution); the local vertical
         (head frame); the hemisphere prior's axis (default `zenith`). Returns direction (sign
-        chosen), covariance (N, 3, 3), chi2, count, outlier mask, rcond, p_wrong_sign and
-        sign_ok, and updates the window state cycle by cycle."""
+        chosen), covariance (N, 3, 3), chi2, count, consistent (the residuals pass the χ² test
+        at their dof), outlier mask, rcond, p_wrong_sign and sign_ok, and updates the window
+        state cycle by cycle."""
         model = self.model
         zen = np.asarray(zenith, dtype=float)
 
@@ -236,15 +252,24 @@ class SkyFit:
             worst = np.argmax(score, axis=-1)
             used[idx, worst] = False
             outlier[idx, worst] = True
-            s[idx] = ml_model(model, self.a, self.b, phi[idx], np.where(used[idx], w[idx], 0.0), s[idx],
-                              at(idx))
-            w[idx], r[idx] = self._weights(s[idx], phi[idx], noise_var[idx], used[idx],
-                                                           at(idx))
+            # Afresh from the rest's eigenvector: the old solution was pulled by the outlier,
+            # and from there the next worst residual can be a good sensor's (masking).
+            wi = np.where(used[idx], w[idx], 0.0)
+            s[idx] = eigen(e_vectors(self.a, self.b, phi[idx]), wi)
+            for _ in range(2):
+                s[idx] = ml_model(model, self.a, self.b, phi[idx], wi, s[idx], at(idx))
+                w[idx], r[idx] = self._weights(s[idx], phi[idx], noise_var[idx], used[idx], at(idx))
+                wi = w[idx]
             check = idx
         r, jac, basis, _ = info.model_residuals(model, phi, self.a, self.b, s, zenith)
         f = info.fisher_information(jac, w)
         chi2 = np.sum(w * np.where(used, r, 0.0) ** 2, axis=-1)
         count = np.count_nonzero(used, axis=-1)
+        # What the outlier test left must itself pass a χ² test (dof 1 too, where no sensor can
+        # be singled out): else the cycle is inconsistent and must not count as good.
+        dof = count - 2
+        consistent = ~(chi2 > np.where(dof == 1, self._chi2_limit_one,
+                                       np.asarray(self._chi2_limits)[np.clip(dof, 0, None)]))
         rcond = info.reciprocal_condition(f)
         finv = info.inverse_2x2(f)
         cov_t = finv
@@ -262,6 +287,7 @@ class SkyFit:
                                                   count >= 2)
         self._update(r, jac, w, used, chi2, count, g)
         return {"direction": direction, "covariance": cov, "chi2": chi2, "count": count,
+                "consistent": consistent,
                 "outlier": outlier, "rcond": rcond, "p_wrong_sign": p_wrong, "sign_ok": sign_ok,
                 "used": used}
 

@@ -1,0 +1,281 @@
+"""The estimator's side of the sky models: predicted angles and their derivatives (polsun_core.sky),
+the model's residuals, ML and CRLB (information, solvers), the sky fit (polsun_core.sky_fit)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from polsun_core import geometry as g
+from polsun_core import information as info
+from polsun_core import sensor_model as sm
+from polsun_core.head import HeadGeometry
+from polsun_core.sky import (BerrySky, RayleighSky, angle_jacobian, angle_neutral_point_derivative,
+                             predicted_angles)
+from polsun_core.sky_fit import SkyFit, SkyFitConfig
+from polsun_core.solvers import ml, ml_model
+
+HEAD = HeadGeometry.from_degrees(range(6), [0, 0, 72, 144, 216, 288], [90, 60, 60, 60, 60, 60])
+A, B = HEAD.rows[:, 0], HEAD.rows[:, 1]
+
+
+def _suns(count, seed, low_deg=5.0, high_deg=80.0):
+    rng = np.random.default_rng(seed)
+    return g.from_azimuth_elevation(rng.uniform(-math.pi, math.pi, count),
+                                    np.radians(rng.uniform(low_deg, high_deg, count)))
+
+
+def _angle_deg(s, t):
+    return np.degrees(np.arctan2(np.linalg.norm(np.cross(s, t), axis=-1), np.abs(np.sum(s * t, axis=-1))))
+
+
+def test_rayleigh_predicted_angle_is_the_seeds_phi_of_the_sun():
+    suns = _suns(200, 1)
+    phi, degree = predicted_angles(RayleighSky(0.7), suns, A, B)
+    expected = np.stack([g.phi_from_sun(s, HEAD.mount_azimuth, HEAD.mount_elevation) for s in suns])
+    np.testing.assert_allclose(g.wrap_half_turn(phi - expected), 0.0, atol=1e-12)
+    gamma_cos = np.cross(A, B) @ suns.T
+    np.testing.assert_allclose(degree, 0.7 * (1 - gamma_cos.T**2) / (1 + gamma_cos.T**2), atol=1e-12)
+
+
+def test_berry_predicted_angle_is_the_simulators_e_vector_in_the_sensor_frame():
+    # The simulator's rule (head_sim): phi = atan2(-e_Ax, e_Ay) with e_A = M e.
+    sky = BerrySky(0.6, 18.0)
+    zenith = np.array([0.1, -0.2, 1.0]) / math.sqrt(1.05)  # a tilted head
+    for sun in _suns(20, 2):
+        phi, _ = predicted_angles(sky, sun, A, B, zenith)
+        _, e = sky.polarization(sun, np.cross(A, B), zenith)
+        e_a = np.einsum("nij,nj->ni", HEAD.rows, e)
+        np.testing.assert_allclose(g.wrap_half_turn(phi - np.arctan2(-e_a[:, 0], e_a[:, 1])), 0.0,
+                                   atol=1e-12)
+
+
+def test_rayleigh_jacobian_matches_the_analytic_one():
+    suns = _suns(500, 3)
+    basis = info.tangent_basis(suns)
+    _, _, jac = angle_jacobian(RayleighSky(), suns, A, B, basis)
+    _, exact, _ = info.residuals(np.zeros((500, 6)), A, B, suns)
+    np.testing.assert_allclose(jac, exact, atol=1e-6 * max(1.0, np.abs(exact).max()))
+
+
+@pytest.mark.parametrize("delta", [10.0, 20.0])
+def test_berry_jacobian_matches_geodesic_differences_in_any_direction(delta):
+    # Oracle: phi along the great circle cos(h) s + sin(h) t, a route the central differences
+    # along the basis columns do not take, with a 100x larger step.
+    sky = BerrySky(1.0, delta)
+    suns = _suns(300, 4)
+    basis = info.tangent_basis(suns)
+    rng = np.random.default_rng(5)
+    c = rng.normal(size=(300, 2))
+    c /= np.linalg.norm(c, axis=1, keepdims=True)
+    t = np.einsum("nij,nj->ni", basis, c)
+    phi0, degree, jac = angle_jacobian(sky, suns, A, B, basis)
+    h = 1e-4
+    up, _ = predicted_angles(sky, math.cos(h) * suns + math.sin(h) * t, A, B)
+    down, _ = predicted_angles(sky, math.cos(h) * suns - math.sin(h) * t, A, B)
+    numeric = g.wrap_half_turn(up - down) / (2 * h)
+    ok = degree > 0.05  # away from the neutral points, where phi turns fast
+    err = np.abs(np.einsum("nki,ni->nk", jac, c) - numeric)[ok]
+    assert err.max() < 1e-5 * max(1.0, np.abs(numeric[ok]).max())
+
+
+def test_berry_with_no_neutral_point_split_is_rayleigh():
+    suns = _suns(100, 6)
+    basis = info.tangent_basis(suns)
+    phi_b, d_b, j_b = angle_jacobian(BerrySky(1.0, 0.0), suns, A, B, basis)
+    phi_r, d_r, j_r = angle_jacobian(RayleighSky(), suns, A, B, basis)
+    np.testing.assert_allclose(g.wrap_half_turn(phi_b - phi_r), 0.0, atol=1e-12)
+    np.testing.assert_allclose(j_b, j_r, atol=1e-9)
+    np.testing.assert_allclose(d_b, d_r, atol=1e-12)
+
+
+def test_neutral_point_derivative_matches_a_coarse_difference():
+    suns = _suns(50, 7)
+    fine = angle_neutral_point_derivative(BerrySky(1.0, 20.0), suns, A, B)
+    step = 0.05  # deg
+    up, _ = predicted_angles(BerrySky(1.0, 20.0 + step), suns, A, B)
+    down, _ = predicted_angles(BerrySky(1.0, 20.0 - step), suns, A, B)
+    coarse = g.wrap_half_turn(up - down) / math.radians(2 * step)
+    np.testing.assert_allclose(fine, coarse, atol=2e-3 * max(1.0, np.abs(coarse).max()))
+    # The zenith sensor sees the E-vector across the solar meridian whatever δ is (symmetry).
+    np.testing.assert_allclose(fine[:, 0], 0.0, atol=1e-6)
+
+
+def test_model_residuals_of_rayleigh_are_the_analytic_residuals():
+    suns = _suns(50, 8)
+    phi = np.random.default_rng(9).uniform(-1.5, 1.5, (50, 6))
+    r, jac, basis, degree = info.model_residuals(RayleighSky(), phi, A, B, suns)
+    r0, jac0, basis0 = info.residuals(phi, A, B, suns)
+    np.testing.assert_array_equal(r, r0)
+    np.testing.assert_array_equal(jac, jac0)
+    np.testing.assert_allclose(degree, predicted_angles(RayleighSky(), suns, A, B)[1], atol=1e-12)
+
+
+def test_model_error_variance_follows_one_over_degree():
+    d = np.array([1.0, 0.5, 0.1, 0.0])
+    var = info.model_error_variance(d, math.radians(1.0))
+    np.testing.assert_allclose(np.sqrt(var[:3]), np.radians([1.0, 2.0, 10.0]))
+    assert var[3] > 1e10  # no information at all where the model has no polarization
+    assert not np.any(info.model_error_variance(d, 0.0))
+
+
+def test_ml_model_recovers_a_noise_free_berry_sun_from_a_rayleigh_start():
+    sky = BerrySky(1.0, 20.0)
+    suns = _suns(200, 10)
+    phi, degree = predicted_angles(sky, suns, A, B)
+    # Weights as eq. 5 gives them (~d²). With equal weights a sensor near a neutral point can
+    # put Rayleigh's start 17° off and Gauss-Newton into a local minimum (1 sun in 200 here).
+    weight = degree**2
+    start = ml(A, B, phi, weight, suns)  # Rayleigh's answer to Berry's angles: degrees off
+    assert np.sqrt(np.mean(_angle_deg(start, suns) ** 2)) > 1.0
+    s = ml_model(sky, A, B, phi, weight, start)
+    assert np.max(_angle_deg(s, suns)) < 1e-5
+    np.testing.assert_array_equal(ml_model(RayleighSky(), A, B, phi, weight, start),
+                                  ml(A, B, phi, weight, start))
+
+
+def _berry_voltages(suns, sigma, rng, delta=20.0):
+    phi, degree = predicted_angles(BerrySky(0.6, delta), suns, A, B)
+    u1, u2 = sm.forward(phi, degree, HEAD.unit_angle)
+    return phi, degree, u1 + rng.normal(0, sigma, u1.shape), u2 + rng.normal(0, sigma, u2.shape)
+
+
+def _measure(u1, u2, sigma):
+    inv = sm.inverse(u1, u2, HEAD.unit_angle)
+    var = sm.phi_variance(u1, u2, HEAD.unit_angle, sigma)
+    return inv.phi, var, np.isfinite(inv.phi) & np.isfinite(var), inv.degree
+
+
+def test_berry_ml_meets_the_berry_crlb():
+    # Oracle: the Cramer-Rao bound of the Berry measurement model at the true sun. (Its NEES
+    # is the sky fit's business: plain ML's F claims unbounded information from a sensor at a
+    # neutral point, see SkyFit._weights.)
+    rng = np.random.default_rng(11)
+    sigma = 0.002
+    suns = _suns(3000, 12)
+    phi_true, degree, u1, u2 = _berry_voltages(suns, sigma, rng)
+    phi, var, used, _ = _measure(u1, u2, sigma)
+    sky = BerrySky(1.0, 20.0)
+    w = np.where(used, 1.0 / var, 0.0)
+    start = ml(A, B, np.nan_to_num(phi), w, suns)
+    s = ml_model(sky, A, B, np.nan_to_num(phi), w, start)
+    bound = info.crlb_model(sky, suns, A, B, np.sqrt(sm.phi_variance_eq5(phi_true, degree, HEAD.unit_angle,
+                                                                         sigma)))
+    ratio = math.sqrt(np.mean(np.radians(_angle_deg(s, suns)) ** 2) / np.mean(bound))
+    assert 0.95 < ratio < 1.08
+
+
+def test_crlb_model_of_rayleigh_is_crlb():
+    suns = _suns(100, 13)
+    sd = np.full((100, 6), 0.01)
+    a = np.broadcast_to(A, (100, 6, 3))
+    b = np.broadcast_to(B, (100, 6, 3))
+    np.testing.assert_allclose(info.crlb_model(RayleighSky(), suns, A, B, sd), info.crlb(suns, a, b, sd),
+                               rtol=1e-12)
+
+
+def _run_fit(config, suns_per_run, cycles, sigma, rng, delta=20.0):
+    """(squared errors rad², NEES, fits) over runs of a static sun, fitted in batches of 20."""
+    err2, nees, fits = [], [], []
+    for sun in suns_per_run:
+        fit = SkyFit(config, A, B)
+        _, _, u1, u2 = _berry_voltages(np.broadcast_to(sun, (cycles, 3)), sigma, rng, delta)
+        phi, var, valid, degree = _measure(u1, u2, sigma)
+        start = ml(A, B, np.nan_to_num(phi), np.where(valid, 1.0 / np.where(valid, var, 1.0), 0.0),
+                   np.broadcast_to(sun, (cycles, 3)) + 0.05)
+        for k in range(0, cycles, 20):
+            sl = slice(k, k + 20)
+            res = fit.fit(phi[sl], var[sl], fit.usable(valid[sl], np.nan_to_num(degree[sl])), start[sl])
+            truth = np.broadcast_to(sun, res["direction"].shape)
+            err2.append(np.radians(_angle_deg(res["direction"], truth)) ** 2)
+            basis = info.tangent_basis(res["direction"])
+            e = np.einsum("nij,ni->nj", basis, np.sign(np.sum(res["direction"] * truth, -1))[:, None] * truth)
+            c2 = np.einsum("nia,nij,njb->nab", basis, res["covariance"], basis)
+            nees.append(np.einsum("na,nab,nb->n", e, np.linalg.inv(c2), e))
+        fits.append(fit)
+    return np.concatenate(err2), np.concatenate(nees), fits
+
+
+def test_sky_fit_berry_is_accurate_and_honest_and_rayleigh_on_berry_is_honest():
+    rng = np.random.default_rng(14)
+    suns = _suns(12, 15, 10.0, 70.0)
+    err2, nees, fits = _run_fit(SkyFitConfig(sky_model="berry"), suns, 100, 0.002, rng)
+    assert 1.5 < nees.mean() < 2.4
+    assert all(abs(f.state().neutral_point_distance_deg - 20.0) < 4 * f.state().neutral_point_distance_stddev_deg
+               for f in fits)
+    assert all(f.state().covariance_inflation < 1.3 for f in fits)
+    err2_r, nees_r, fits_r = _run_fit(SkyFitConfig(sky_model="rayleigh"), suns, 100, 0.002, rng)
+    assert err2_r.mean() > 10 * err2.mean()  # Rayleigh's model is wrong here ...
+    assert nees_r.mean() < 3.5  # ... and its covariance says so (it would be ~50 without)
+    plain = SkyFitConfig(sky_model="rayleigh", model_error_deg=0.0)
+    _, nees_plain, fits_plain = _run_fit(plain, suns[:4], 40, 0.002, rng)
+    assert nees_plain.mean() > 10
+    # Without a model error the residuals exceed the noise model, and the covariance grows.
+    assert max(f.state().covariance_inflation for f in fits_plain) > 2.0
+
+
+def test_sky_fit_finds_the_neutral_point_distance():
+    rng = np.random.default_rng(16)
+    suns = _suns(3, 17, 10.0, 30.0)
+    _, nees, fits = _run_fit(SkyFitConfig(sky_model="berry", neutral_point_distance_deg=24.0), suns, 200,
+                             0.002, rng, delta=17.0)
+    for f in fits:
+        state = f.state()
+        assert state.neutral_point_distance_stddev_deg < 1.5
+        assert abs(state.neutral_point_distance_deg - 17.0) < 4 * state.neutral_point_distance_stddev_deg
+    assert nees.mean() < 3.0
+
+
+def test_clouded_sensor_with_random_e_vectors_is_caught_by_the_chi2_test():
+    # A cloud: d in [0.02, 0.1] with a random E-vector on one sensor of six; no d gate applies
+    # (six valid sensors), so only the chi-squared test can catch it.
+    rng = np.random.default_rng(18)
+    sigma, cycles = 0.002, 2000
+    suns = _suns(cycles, 19, 10.0, 70.0)
+    phi, degree = predicted_angles(BerrySky(0.6, 20.0), suns, A, B)
+    cloud = rng.integers(0, 6, cycles)
+    rows = np.arange(cycles)
+    phi[rows, cloud] = rng.uniform(-math.pi / 2, math.pi / 2, cycles)
+    degree[rows, cloud] = rng.uniform(0.02, 0.1, cycles)
+    u1, u2 = sm.forward(phi, degree, HEAD.unit_angle)
+    u1, u2 = u1 + rng.normal(0, sigma, u1.shape), u2 + rng.normal(0, sigma, u2.shape)
+    p, var, valid, d = _measure(u1, u2, sigma)
+    fit = SkyFit(SkyFitConfig(sky_model="berry", fit_neutral_point_distance=False), A, B)
+    used = fit.usable(valid, np.nan_to_num(d))
+    assert used[rows, cloud].all()  # soft weights: low degree alone drops nothing
+    start = ml(A, B, np.nan_to_num(p), np.where(used, 1.0 / np.where(valid, var, 1.0), 0.0), suns)
+    res = fit.fit(p, var, used, start)
+    # A random angle is harmless (and undetectable) when it happens to be near the true one.
+    true_phi, _ = predicted_angles(BerrySky(0.6, 20.0), suns, A, B)
+    off = np.abs(g.wrap_half_turn(phi[rows, cloud] - true_phi[rows, cloud])) > math.radians(15.0)
+    caught = res["outlier"][rows, cloud]
+    assert caught[off].mean() > 0.97
+    assert res["outlier"].sum() - caught.sum() < 0.01 * cycles  # good sensors rarely dropped
+    err = _angle_deg(res["direction"], suns)
+    good = res["consistent"] & (res["rcond"] >= 1e-3)  # what the estimator would call OK
+    assert good.mean() > 0.995
+    # Oracle: the Berry CRLB of the five clear sensors.
+    sd = np.sqrt(sm.phi_variance_eq5(true_phi, degree, HEAD.unit_angle, sigma))
+    sd[rows, cloud] = np.inf
+    bound = info.crlb_model(BerrySky(1.0, 20.0), suns, A, B, sd)
+    assert np.mean(np.radians(err[good]) ** 2) < 1.25**2 * np.mean(bound[good])
+    assert err[good].max() < 5.0
+
+
+def test_few_sensors_keep_the_degree_gate_and_many_do_not():
+    fit = SkyFit(SkyFitConfig(min_degree_of_polarization=0.05), A, B)
+    valid = np.array([[True] * 6, [True, True, True, False, False, False]])
+    degree = np.array([[0.01, 0.3, 0.3, 0.3, 0.3, 0.3], [0.01, 0.3, 0.3, 0.3, 0.3, 0.3]])
+    np.testing.assert_array_equal(fit.usable(valid, degree),
+                                  [[True] * 6, [False, True, True, False, False, False]])
+
+
+def test_config_validation_names_the_parameter():
+    for kwargs, name in (({"sky_model": "mie"}, "sky_model"),
+                         ({"neutral_point_distance_deg": 60.0}, "neutral_point_distance_deg"),
+                         ({"model_error_deg": math.nan}, "model_error_deg"),
+                         ({"window_cycles": 0}, "window_cycles"),
+                         ({"max_sign_error_probability": 0.6}, "max_sign_error_probability")):
+        with pytest.raises(ValueError, match=name):
+            SkyFitConfig(**kwargs)
