@@ -7,8 +7,14 @@ import numpy as np
 import pytest
 
 from polsun_core import information as info
-from polsun_core.signs import (MAX_LOG_ODDS, SignChain, elevation_and_stddev, ephemeris_log_odds,
-                               prior_log_odds, wrong_sign_probability)
+from polsun_core.signs import (
+    MAX_LOG_ODDS,
+    SignChain,
+    elevation_and_stddev,
+    ephemeris_log_odds,
+    prior_log_odds,
+    wrong_sign_probability,
+)
 
 
 def _phi(x):

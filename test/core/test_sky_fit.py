@@ -11,8 +11,13 @@ from polsun_core import geometry as g
 from polsun_core import information as info
 from polsun_core import sensor_model as sm
 from polsun_core.head import HeadGeometry
-from polsun_core.sky import (BerrySky, RayleighSky, angle_jacobian, angle_neutral_point_derivative,
-                             predicted_angles)
+from polsun_core.sky import (
+    BerrySky,
+    RayleighSky,
+    angle_jacobian,
+    angle_neutral_point_derivative,
+    predicted_angles,
+)
 from polsun_core.sky_fit import SkyFit, SkyFitConfig
 from polsun_core.solvers import ml, ml_model
 
@@ -70,7 +75,7 @@ def test_berry_jacobian_matches_geodesic_differences_in_any_direction(delta):
     c = rng.normal(size=(300, 2))
     c /= np.linalg.norm(c, axis=1, keepdims=True)
     t = np.einsum("nij,nj->ni", basis, c)
-    phi0, degree, jac = angle_jacobian(sky, suns, A, B, basis)
+    _, degree, jac = angle_jacobian(sky, suns, A, B, basis)
     h = 1e-4
     up, _ = predicted_angles(sky, math.cos(h) * suns + math.sin(h) * t, A, B)
     down, _ = predicted_angles(sky, math.cos(h) * suns - math.sin(h) * t, A, B)
@@ -105,8 +110,8 @@ def test_neutral_point_derivative_matches_a_coarse_difference():
 def test_model_residuals_of_rayleigh_are_the_analytic_residuals():
     suns = _suns(50, 8)
     phi = np.random.default_rng(9).uniform(-1.5, 1.5, (50, 6))
-    r, jac, basis, degree = info.model_residuals(RayleighSky(), phi, A, B, suns)
-    r0, jac0, basis0 = info.residuals(phi, A, B, suns)
+    r, jac, _, degree = info.model_residuals(RayleighSky(), phi, A, B, suns)
+    r0, jac0, _ = info.residuals(phi, A, B, suns)
     np.testing.assert_array_equal(r, r0)
     np.testing.assert_array_equal(jac, jac0)
     np.testing.assert_allclose(degree, predicted_angles(RayleighSky(), suns, A, B)[1], atol=1e-12)
@@ -202,10 +207,10 @@ def test_sky_fit_berry_is_accurate_and_honest_and_rayleigh_on_berry_is_honest():
     suns = _suns(12, 15, 10.0, 70.0)
     err2, nees, fits = _run_fit(SkyFitConfig(sky_model="berry"), suns, 100, 0.002, rng)
     assert 1.5 < nees.mean() < 2.4
-    assert all(abs(f.state().neutral_point_distance_deg - 20.0) < 4 * f.state().neutral_point_distance_stddev_deg
-               for f in fits)
+    assert all(abs(f.state().neutral_point_distance_deg - 20.0)
+               < 4 * f.state().neutral_point_distance_stddev_deg for f in fits)
     assert all(f.state().covariance_inflation < 1.3 for f in fits)
-    err2_r, nees_r, fits_r = _run_fit(SkyFitConfig(sky_model="rayleigh"), suns, 100, 0.002, rng)
+    err2_r, nees_r, _ = _run_fit(SkyFitConfig(sky_model="rayleigh"), suns, 100, 0.002, rng)
     assert err2_r.mean() > 10 * err2.mean()  # Rayleigh's model is wrong here ...
     assert nees_r.mean() < 3.5  # ... and its covariance says so (it would be ~50 without)
     plain = SkyFitConfig(sky_model="rayleigh", model_error_deg=0.0)
