@@ -9,6 +9,7 @@ Estimators: today's `SunEstimator` (Rayleigh, hard gates), and the sky fit
 The CRLB is the Berry model's (information.crlb_model) at the true sun, every sensor, δ known.
 Usage: python bench/sky_accuracy.py [--runs 6] [--cycles 200] [--sigma-mv 2] [--seed 1]
        python bench/sky_accuracy.py --model-error-profile
+       python bench/sky_accuracy.py --random-layouts 20000 --sigma-mv 3
 """
 
 from __future__ import annotations
@@ -114,6 +115,54 @@ def model_error_profile() -> None:
               f"{math.sqrt(np.mean((diff[m] * d_r[m]) ** 2)):.2f} |")
 
 
+def random_layouts(trials: int, sigma: float, rng: np.random.Generator) -> None:
+    """Clear Rayleigh sky, a random head per trial (4–8 sensors, mounts uniform over the dome
+    above 20°), a random sun: the soft weights against today's hard gates, with the CRLB of
+    every sensor (the information there is)."""
+    print(f"{trials} trials: random heads of 4–8 sensors (elevation ≥ 20°), Rayleigh sky d_max = 0.7, "
+          f"σ_U = {sigma * 1e3:g} mV, suns uniform over elevation ≥ 5°\n")
+    print("| estimator | RMS error (deg) | RMS / CRLB | mean NEES | share of the squared error in the "
+          "worst 1 % | OK |")
+    print("|---|---|---|---|---|---|")
+    rows: dict[str, list] = {}
+    sky = RayleighSky(0.7)
+    for _ in range(trials // 100):
+        n = int(rng.integers(4, 9))
+        head = HeadGeometry.from_degrees(range(n), rng.uniform(0, 360, n),
+                                         np.degrees(np.arcsin(rng.uniform(math.sin(math.radians(20)), 1, n))))
+        suns = g.from_azimuth_elevation(rng.uniform(-math.pi, math.pi, 100),
+                                        np.arcsin(rng.uniform(math.sin(math.radians(5.0)), 1.0, 100)))
+        a, b = head.rows[:, 0], head.rows[:, 1]
+        phi, degree = predicted_angles(sky, suns, a, b)
+        u1, u2 = sm.forward(phi, degree, head.unit_angle)
+        u1, u2 = u1 + rng.normal(0, sigma, u1.shape), u2 + rng.normal(0, sigma, u2.shape)
+        sd_true = np.sqrt(sm.phi_variance_eq5(phi, degree, head.unit_angle, sigma))
+        bound = info.crlb_model(sky, suns, a, b, sd_true)
+        status = np.zeros(u1.shape, dtype=int)
+        today = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma)).estimate_batch(u1, u2, status)
+        raw = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma, min_degree_of_polarization=0.0,
+                                                 chi2_significance=1e-15)).estimate_batch(u1, u2, status)
+        results = {"today (hard gates)": (today.status == STATUS_OK, today.direction,
+                                          today.covariance.reshape(-1, 3, 3))}
+        valid = np.isfinite(raw.phi_stddev)
+        for label, me in (("sky fit, soft weights, model error 0", 0.0),
+                          ("sky fit, soft weights, model error 1° (default)", -1.0)):
+            fit = SkyFit(SkyFitConfig(sky_model="rayleigh", model_error_deg=me), a, b)
+            res = fit.fit(raw.phi, raw.phi_stddev**2, fit.usable(valid, np.nan_to_num(raw.degree)),
+                          raw.direction)
+            ok = res["sign_ok"] & res["consistent"] & (res["count"] >= 2) & (res["rcond"] >= 1e-3)
+            results[label] = (ok, res["direction"], res["covariance"])
+        for label, (ok, s, cov) in results.items():
+            err2, nees = tangent_errors(s[ok], suns[ok], cov[ok])
+            rows.setdefault(label, []).append((err2, nees, bound[ok], ok))
+    for label, parts in rows.items():
+        err2, nees, bound, ok = (np.concatenate(x) for x in zip(*parts))
+        worst = np.sort(err2)[-max(1, err2.size // 100):].sum() / err2.sum()
+        print(f"| {label} | {math.degrees(math.sqrt(err2.mean())):.3f} | "
+              f"{math.sqrt(err2.mean() / bound.mean()):.3f} | {nees.mean():.2f} | {100 * worst:.0f} % | "
+              f"{100 * ok.mean():.1f} % |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=6, help="runs (random sun azimuths) per elevation")
@@ -124,9 +173,14 @@ def main() -> None:
                         help="deg added to the true δ as the fit's start")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--model-error-profile", action="store_true")
+    parser.add_argument("--random-layouts", type=int, default=0, metavar="TRIALS",
+                        help="clear Rayleigh sky on random heads instead (σ_U 3 mV unless --sigma-mv)")
     args = parser.parse_args()
     if args.model_error_profile:
         model_error_profile()
+        return
+    if args.random_layouts:
+        random_layouts(args.random_layouts, args.sigma_mv * 1e-3, np.random.default_rng(args.seed))
         return
     head = config_head()
     sigma = args.sigma_mv * 1e-3

@@ -16,6 +16,8 @@ channel noise of σ_U and four estimators are compared per turntable position:
   ml_window   polsun `ml` with multi-epoch fusion (`window_cycles=2` and the head orientation):
               the same readings as seed_multi
   ml_window3  the same with the two previous positions (`window_cycles=3`)
+  sky_*       the same three through polsun_core.sky_fit (sky_model rayleigh, soft weights,
+              the sign from the probability of a wrong sign)
 
 Writes docs/figures/seed_*.png and docs/seed_reproduction.md (regenerated from nothing) and
 prints the elapsed time. Deterministic for a given --seed.
@@ -42,7 +44,8 @@ from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimBatch, parse_utc_iso8601
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
 from polsun_core.sky import RayleighSky
-from polsun_core.solvers import e_vectors, seed_lsq
+from polsun_core.sky_fit import SkyFit, SkyFitConfig
+from polsun_core.solvers import e_vectors, eigen, seed_lsq
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -97,13 +100,18 @@ class Method:
     """Turntable positions whose readings are combined (current + window − 1 previous)."""
     seed: bool
     """The seed's eq. 15, bare: no gating, outlier test or status (so nothing is flagged)."""
+    sky_fit: bool = False
+    """polsun_core.sky_fit instead of SunEstimator."""
 
 
 METHODS = (Method("seed_two", "seed eq. 15, two sensors", 1, True),
            Method("seed_multi", "seed eq. 15, 4 E-vectors (+ previous position)", 2, True),
            Method("ml_two", "polsun ml, two sensors", 1, False),
            Method("ml_window", "polsun ml, window of 2 positions", 2, False),
-           Method("ml_window3", "polsun ml, window of 3 positions", 3, False))
+           Method("ml_window3", "polsun ml, window of 3 positions", 3, False),
+           Method("sky_two", "polsun sky fit, two sensors", 1, False, True),
+           Method("sky_window", "polsun sky fit, window of 2 positions", 2, False, True),
+           Method("sky_window3", "polsun sky fit, window of 3 positions", 3, False, True))
 METHOD = {m.key: m for m in METHODS}
 
 GEOMETRY = HeadGeometry.from_degrees(SENSOR_IDS, MOUNT_AZIMUTH_DEG, MOUNT_ELEVATION_DEG,
@@ -205,6 +213,71 @@ def seed_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float
     return Estimates(s, az, el, az_sd, el_sd, np.full(az.shape, EstimateStatus.OK))
 
 
+def window_rows(batch: SimBatch, phi: np.ndarray, weight: np.ndarray, window: int
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Rows a, b (..., positions, window × n, 3), angles and weights of each position with the
+    window − 1 previous ones, rotated into the current head frame (a R_prev^T R_now, as the
+    pipeline's window does); positions before the first have weight 0."""
+    rows = GEOMETRY.rows
+    a = [np.broadcast_to(rows[:, 0], (*phi.shape, 3))]
+    b = [np.broadcast_to(rows[:, 1], (*phi.shape, 3))]
+    ph, w = [phi], [weight]
+    for lag in range(1, window):
+        relative = np.einsum("pji,pjk->pik", batch.rotation[:-lag], batch.rotation[lag:])
+        a_k, b_k = np.zeros_like(a[0]), np.zeros_like(b[0])
+        a_k[..., lag:, :, :] = np.einsum("nj,pjk->pnk", rows[:, 0], relative)
+        b_k[..., lag:, :, :] = np.einsum("nj,pjk->pnk", rows[:, 1], relative)
+        phi_k, weight_k = np.zeros_like(phi), np.zeros_like(weight)
+        phi_k[..., lag:, :] = phi[..., :-lag, :]
+        weight_k[..., lag:, :] = weight[..., :-lag, :]
+        a.append(a_k)
+        b.append(b_k)
+        ph.append(phi_k)
+        w.append(weight_k)
+    return (np.concatenate(a, -2), np.concatenate(b, -2), np.concatenate(ph, -1),
+            np.concatenate(w, -1))
+
+
+def sky_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float,
+                  window: int) -> Estimates:
+    """polsun_core.sky_fit with sky_model rayleigh, no model error (the simulated sky is
+    Rayleigh; with the 1° default the two sensors' dusk elevation is too uncertain for any
+    sign and every cycle is AMBIGUOUS) and the other defaults, one fit state per trial,
+    positions in order; status as the estimator would set it (INSUFFICIENT, DEGENERATE at the
+    default threshold, AMBIGUOUS where the wrong-sign probability exceeds its bound or the
+    residuals fail the χ² test)."""
+    inv = sm.inverse(u1, u2, GEOMETRY.unit_angle)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        var = sm.phi_variance(u1, u2, GEOMETRY.unit_angle, sigma)
+    valid = (inv.reason == sm.REASON_NONE) & np.isfinite(var) & (var > 0.0)
+    phi = np.where(valid, inv.phi, 0.0)
+    weight = np.where(valid, 1.0 / np.where(valid, var, 1.0), 0.0)
+    a, b, ph, w = window_rows(batch, phi, weight, window)
+    trials, positions = u1.shape[:2]
+    out = Estimates(np.empty((trials, positions, 3)), *(np.empty((trials, positions))
+                                                         for _ in range(4)),
+                    np.empty((trials, positions), dtype=np.int64))
+    fit = SkyFit(SkyFitConfig(sky_model="rayleigh", model_error_deg=0.0), GEOMETRY.rows[:, 0],
+                 GEOMETRY.rows[:, 1])
+    for k in range(trials):
+        fit.reset()
+        used = fit.usable(w[k] > 0.0, np.nan_to_num(np.concatenate([inv.degree[k]] * window, -1)))
+        var_k = np.where(used, 1.0 / np.where(used, w[k], 1.0), 1.0)
+        start = eigen(e_vectors(a[k], b[k], ph[k]), np.where(used, w[k], 0.0))
+        r = fit.fit(ph[k], var_k, used, start, rows=(a[k], b[k]))
+        status = np.where(r["count"] < 2, EstimateStatus.INSUFFICIENT,
+                          np.where(r["rcond"] < 1e-3, EstimateStatus.DEGENERATE,
+                                   np.where(r["sign_ok"] & r["consistent"], EstimateStatus.OK,
+                                            EstimateStatus.AMBIGUOUS)))
+        s = r["direction"]
+        az_sd, el_sd = info.azimuth_elevation_stddev(s, r["covariance"])
+        az, el = azimuth_elevation(s)
+        for name, value in zip(("direction", "azimuth", "elevation", "azimuth_stddev",
+                                "elevation_stddev", "status"), (s, az, el, az_sd, el_sd, status)):
+            getattr(out, name)[k] = value
+    return out
+
+
 def ml_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float,
                  window: int) -> Estimates:
     """polsun's SunEstimator, one run per trial (reset between trials, positions in order);
@@ -239,6 +312,7 @@ def estimate_all(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float
                  ) -> dict[str, Estimates]:
     """Every method on the same noisy voltages."""
     return {m.key: seed_estimates(batch, u1, u2, sigma, previous=m.window > 1) if m.seed
+            else sky_estimates(batch, u1, u2, sigma, m.window) if m.sky_fit
             else ml_estimates(batch, u1, u2, sigma, m.window) for m in METHODS}
 
 
@@ -304,6 +378,7 @@ def summarize(err: Errors) -> dict:
         "estimates": err.flagged.size, "trials": trials,
         "positions_flagged": [int(x) for x in mostly],
         "gross": int(np.sum(err.angle > GROSS_ERROR_DEG)),
+        "wrong_sign": int(np.sum(err.angle > 90.0)),
     }
 
 
@@ -322,9 +397,10 @@ def per_position(est: Estimates, err: Errors) -> dict[str, np.ndarray]:
 
 # --- figures -----------------------------------------------------------------------------------
 COLORS = {"seed_two": "tab:blue", "seed_multi": "tab:blue", "ml_two": "tab:orange",
-          "ml_window": "tab:orange", "ml_window3": "tab:green"}
+          "ml_window": "tab:orange", "ml_window3": "tab:green", "sky_two": "tab:red",
+          "sky_window": "tab:red", "sky_window3": "tab:purple"}
 MARKERS = {"seed_two": "o", "seed_multi": "o", "ml_two": "s", "ml_window": "s",
-           "ml_window3": "^"}
+           "ml_window3": "^", "sky_two": "D", "sky_window": "D", "sky_window3": "v"}
 
 
 def _plot_errors(plt, results: dict, batches: list[SimBatch], methods: tuple[str, ...],
@@ -514,8 +590,8 @@ def _fmt(value: float) -> str:
 def _table(rows: list[tuple[str, str, str, dict, bool]]) -> list[str]:
     lines = ["| run | σ_U | method | max \\|Δλ\\| | RMS Δλ | max \\|Δθ\\| | RMS Δθ "
              "| max \\|Δλ\\|, \\|Δθ\\| away from 90° | flagged DEG / AMB | positions flagged "
-             "| unflagged errors > 5° |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| unflagged errors > 5° | of them wrong signs |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for run, sigma, label, s, flags in rows:
         flagged = (f"{s['degenerate']} / {s['ambiguous']} of {s['estimates']}" if flags
                    else "— (no flags)")
@@ -525,7 +601,7 @@ def _table(rows: list[tuple[str, str, str, dict, bool]]) -> list[str]:
             f"| {run} | {sigma} | {label} | {_fmt(s['az_max'])}° | {_fmt(s['az_rms'])}° "
             f"| {_fmt(s['el_max'])}° | {_fmt(s['el_rms'])}° "
             f"| {_fmt(s['az_max_away'])}°, {_fmt(s['el_max_away'])}° | {flagged} | {positions} "
-            f"| {s['gross']} |")
+            f"| {s['gross']} | {s['wrong_sign']} |")
     return lines
 
 

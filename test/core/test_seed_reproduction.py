@@ -117,3 +117,21 @@ def test_one_millivolt_is_already_beyond_fig6():
         worst.append(rs.summarize(rs.errors(est, batch, flags=False))["el_max_away"])
     assert rs.CHOSEN_SIGMA_MV == 0.5
     assert max(worst) > rs.SEED_FIG6_BOUND_DEG[1]
+
+
+def test_the_dusk_run_publishes_no_wrong_sign_as_ok_through_the_sky_fit():
+    """The sun 2.5° up: SunEstimator's fixed 2° margin lets wrong signs out at 5 mV (the
+    oracle that the count can fail); the wrong-sign probability of the sky fit flags them."""
+    batch = rs.simulate(rs.RUNS[0])
+    u1, u2 = rs.noisy_voltages(batch, 5e-3, TRIALS, np.random.default_rng(7))
+    wrong = {}
+    for key, window in (("ml_two", 1), ("sky_two", 1), ("sky_window", 2), ("sky_window3", 3)):
+        method = rs.ml_estimates if key.startswith("ml") else rs.sky_estimates
+        est = method(batch, u1, u2, 5e-3, window)
+        summary = rs.summarize(rs.errors(est, batch, True))
+        wrong[key] = summary["wrong_sign"]
+        # not by flagging everything:
+        published = summary["estimates"] - summary["ambiguous"] - summary["degenerate"]
+        assert published > 0.3 * summary["estimates"]
+    assert wrong["ml_two"] > 0
+    assert wrong["sky_two"] == wrong["sky_window"] == wrong["sky_window3"] == 0

@@ -51,6 +51,10 @@ MIN_SENSORS_FOR_SOFT_DEGREE = 4
 """From 4 usable sensors the χ² test (2 residual dof) can catch a cloud, so low degree is only
 down-weighted; below that the `min_degree_of_polarization` gate stays."""
 
+LOCATED_RCOND = 1e-3
+"""Reciprocal condition of the other sensors' information from which they locate the sun well
+enough for the curvature term (the estimator's default degeneracy threshold)."""
+
 NEUTRAL_POINT_RANGE_DEG = (0.0, 45.0)
 """Fitted δ is kept within this range (observed values are 15–25°)."""
 
@@ -130,9 +134,7 @@ class SkyFit:
         self.a = np.asarray(a, dtype=float)
         self.b = np.asarray(b, dtype=float)
         self._forget = 1.0 - 1.0 / config.window_cycles
-        self._chi2_limits = [math.inf] * 2 + [info.chi2_quantile(1.0 - config.chi2_significance, k)
-                                              for k in range(2, self.a.shape[0] + 1)]
-        self._chi2_limit_one = info.chi2_quantile(1.0 - config.chi2_significance, 1)
+        self._chi2_limits = [math.inf, info.chi2_quantile(1.0 - config.chi2_significance, 1)]
         self.signs = SignChain(config.max_sign_error_probability,
                                math.cos(config.continuity_max_angle))
         self.reset()
@@ -187,8 +189,16 @@ class SkyFit:
         soft = np.count_nonzero(valid, axis=-1) >= MIN_SENSORS_FOR_SOFT_DEGREE
         return np.where(soft[..., None], valid, high)
 
-    def _weights(self, s: np.ndarray, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray,
-                 zenith: Zenith) -> tuple[np.ndarray, np.ndarray]:
+    def _limits(self, size: int) -> np.ndarray:
+        """χ² limits by residual dof 0..size (dof 0: none; dof 1 only for the final check)."""
+        while len(self._chi2_limits) <= size:
+            self._chi2_limits.append(info.chi2_quantile(1.0 - self.config.chi2_significance,
+                                                        len(self._chi2_limits)))
+        return np.asarray(self._chi2_limits)
+
+    def _weights(self, a: np.ndarray, b: np.ndarray, s: np.ndarray, phi: np.ndarray,
+                 noise_var: np.ndarray, used: np.ndarray, zenith: Zenith
+                 ) -> tuple[np.ndarray, np.ndarray]:
         """Weights at sun s and the residuals.
 
         Besides noise and model error, each sensor's variance has the curvature term
@@ -198,50 +208,61 @@ class SkyFit:
         for ordinary sensors (~1e-9 rad² against σ_φ² ~ 1e-4) and keeps an estimate that
         sits on a sensor's singular point from claiming that sensor's unbounded information.
         """
-        r, jac, _, degree = info.model_residuals(self.model, phi, self.a, self.b, s, zenith)
+        r, jac, _, degree = info.model_residuals(self.model, phi, a, b, s, zenith)
         model_var = info.model_error_variance(degree, math.radians(self.model_error_deg))
         with np.errstate(invalid="ignore", divide="ignore"):
             w = np.where(used, 1.0 / (noise_var + model_var), 0.0)
             own = w[..., None, None] * np.einsum("...ni,...nj->...nij", jac, jac)
-            others = info.inverse_2x2(info.fisher_information(jac, w)[..., None, :, :] - own)
+            f_others = info.fisher_information(jac, w)[..., None, :, :] - own
+            others = info.inverse_2x2(f_others)
             sun_var = 0.5 * (others[..., 0, 0] + others[..., 1, 1])
             curvature = 0.5 * (np.sum(jac * jac, axis=-1) * sun_var) ** 2
-            curvature = np.where(np.isfinite(curvature), curvature, 0.0)
+            # Only where the others do locate the sun (not with two sensors, say): else their
+            # "variance" is that of a degenerate geometry, not of the sun.
+            located = info.reciprocal_condition(f_others) >= LOCATED_RCOND
+            curvature = np.where(located & np.isfinite(curvature), curvature, 0.0)
             w = np.where(used, 1.0 / (noise_var + model_var + curvature), 0.0)
         return w, r
 
     def fit(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
-            zenith: Zenith = (0.0, 0.0, 1.0), prior_axis: np.ndarray | None = None
-            ) -> dict[str, np.ndarray]:
+            zenith: Zenith = (0.0, 0.0, 1.0), prior_axis: np.ndarray | None = None,
+            rows: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, np.ndarray]:
         """Fit N cycles: φ, noise variance σ_φ², use mask (N, n) in the rows' order; a start
         direction (N, 3) of either sign (e.g. the Rayleigh ml solution); the local vertical
         (head frame); the hemisphere prior's axis (default `zenith`). Returns direction (sign
         chosen), covariance (N, 3, 3), chi2, count, consistent (the residuals pass the χ² test
         at their dof), outlier mask, rcond, p_wrong_sign and sign_ok, and updates the window
-        state cycle by cycle."""
+        state cycle by cycle. `rows` = (a, b) of shape (N, m, 3) replace the head's rows, e.g.
+        with a window's older epochs rotated into the current head frame."""
         model = self.model
         zen = np.asarray(zenith, dtype=float)
 
+        a, b = (self.a, self.b) if rows is None else (np.asarray(rows[0]), np.asarray(rows[1]))
+
         def at(idx: np.ndarray) -> np.ndarray:
             return zen if zen.ndim == 1 else zen[idx]
+
+        def rows_at(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+            return (a, b) if a.ndim == 2 else (a[idx], b[idx])
 
         used = np.array(used, dtype=bool)
         phi = np.where(used, phi, 0.0)
         noise_var = np.where(used, noise_var, 1.0)
         s = np.array(start, dtype=float)
         for _ in range(2):  # weights at the start, then at the solution
-            w, _ = self._weights(s, phi, noise_var, used, zenith)
-            s = ml_model(model, self.a, self.b, phi, w, s, zenith)
-        w, r = self._weights(s, phi, noise_var, used, zenith)
+            w, _ = self._weights(a, b, s, phi, noise_var, used, zenith)
+            s = ml_model(model, a, b, phi, w, s, zenith)
+        w, r = self._weights(a, b, s, phi, noise_var, used, zenith)
         outlier = np.zeros(used.shape, dtype=bool)
         check = np.arange(s.shape[0])
-        limits = np.asarray(self._chi2_limits)
+        limits = self._limits(used.shape[-1])
+        limits_test = np.where(np.arange(limits.size) >= 2, limits, np.inf)
         while check.size:
-            _, jac, _, _ = info.model_residuals(model, phi[check], self.a, self.b, s[check], at(check))
+            _, jac, _, _ = info.model_residuals(model, phi[check], *rows_at(check), s[check], at(check))
             wc = w[check]
             chi2 = np.sum(wc * r[check] ** 2, axis=-1)
             dof = np.count_nonzero(wc > 0.0, axis=-1) - 2
-            fail = chi2 > limits[np.clip(dof, 0, limits.size - 1)]
+            fail = chi2 > limits_test[np.clip(dof, 0, None)]
             if not np.any(fail):
                 break
             idx = check[fail]
@@ -255,28 +276,28 @@ class SkyFit:
             # Afresh from the rest's eigenvector: the old solution was pulled by the outlier,
             # and from there the next worst residual can be a good sensor's (masking).
             wi = np.where(used[idx], w[idx], 0.0)
-            s[idx] = eigen(e_vectors(self.a, self.b, phi[idx]), wi)
+            ai, bi = rows_at(idx)
+            s[idx] = eigen(e_vectors(ai, bi, phi[idx]), wi)
             for _ in range(2):
-                s[idx] = ml_model(model, self.a, self.b, phi[idx], wi, s[idx], at(idx))
-                w[idx], r[idx] = self._weights(s[idx], phi[idx], noise_var[idx], used[idx], at(idx))
+                s[idx] = ml_model(model, ai, bi, phi[idx], wi, s[idx], at(idx))
+                w[idx], r[idx] = self._weights(ai, bi, s[idx], phi[idx], noise_var[idx], used[idx], at(idx))
                 wi = w[idx]
             check = idx
-        r, jac, basis, _ = info.model_residuals(model, phi, self.a, self.b, s, zenith)
+        r, jac, basis, _ = info.model_residuals(model, phi, a, b, s, zenith)
         f = info.fisher_information(jac, w)
         chi2 = np.sum(w * np.where(used, r, 0.0) ** 2, axis=-1)
         count = np.count_nonzero(used, axis=-1)
         # What the outlier test left must itself pass a χ² test (dof 1 too, where no sensor can
         # be singled out): else the cycle is inconsistent and must not count as good.
         dof = count - 2
-        consistent = ~(chi2 > np.where(dof == 1, self._chi2_limit_one,
-                                       np.asarray(self._chi2_limits)[np.clip(dof, 0, None)]))
+        consistent = ~(chi2 > limits[np.clip(dof, 0, None)])
         rcond = info.reciprocal_condition(f)
         finv = info.inverse_2x2(f)
         cov_t = finv
         g = None
         if self._fits_delta:
             assert isinstance(model, BerrySky)
-            g = np.where(used, angle_neutral_point_derivative(model, s, self.a, self.b, zenith), 0.0)
+            g = np.where(used, angle_neutral_point_derivative(model, s, a, b, zenith), 0.0)
             # The fitted δ's own 1σ, carried into the sun: ds/dδ = F⁻¹ Jᵀ W g on the tangent plane.
             with np.errstate(invalid="ignore"):
                 sens = np.einsum("...ij,...j->...i", finv, np.einsum("...ni,...n->...i", jac, w * g))
