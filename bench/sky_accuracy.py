@@ -10,6 +10,7 @@ The CRLB is the Berry model's (information.crlb_model) at the true sun, every se
 Usage: python bench/sky_accuracy.py [--runs 6] [--cycles 200] [--sigma-mv 2] [--seed 1]
        python bench/sky_accuracy.py --model-error-profile
        python bench/sky_accuracy.py --random-layouts 20000 --sigma-mv 3
+       python bench/sky_accuracy.py --throughput
 """
 
 from __future__ import annotations
@@ -163,6 +164,39 @@ def random_layouts(trials: int, sigma: float, rng: np.random.Generator) -> None:
               f"{100 * ok.mean():.1f} % |")
 
 
+def throughput(repeat: int) -> None:
+    """SkyFit.fit calls per second on one cycle and cycles per second in batches of 1000 (head of
+    config/polsun.yaml, Berry sky at 2 mV, best of `repeat` 1-s runs)."""
+    import time
+
+    head = config_head()
+    rng = np.random.default_rng(0)
+    sun = g.from_azimuth_elevation(0.3, math.radians(30.0))
+    _, _, u1, u2 = simulate(head, sun, 1000, 0.002, rng)
+    raw = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=0.002, min_degree_of_polarization=0.0,
+                                             chi2_significance=1e-15)).estimate_batch(
+        u1, u2, np.zeros(u1.shape, dtype=int))
+    valid = np.isfinite(raw.phi_stddev)
+    print("| sky_model | one cycle (calls/s) | batch of 1000 (cycles/s) |")
+    print("|---|---|---|")
+    for model in ("rayleigh", "berry"):
+        fit = SkyFit(SkyFitConfig(sky_model=model), head.rows[:, 0], head.rows[:, 1])
+        used = fit.usable(valid, np.nan_to_num(raw.degree))
+        rates = []
+        for size in (1, 1000):
+            best = 0.0
+            for _ in range(repeat):
+                calls, start = 0, time.perf_counter()
+                while time.perf_counter() - start < 1.0:
+                    k = calls % (1000 // size) * size
+                    sl = slice(k, k + size)
+                    fit.fit(raw.phi[sl], raw.phi_stddev[sl] ** 2, used[sl], raw.direction[sl])
+                    calls += 1
+                best = max(best, calls * size / (time.perf_counter() - start))
+            rates.append(best)
+        print(f"| {model} | {rates[0]:,.0f} | {rates[1]:,.0f} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--runs", type=int, default=6, help="runs (random sun azimuths) per elevation")
@@ -175,7 +209,11 @@ def main() -> None:
     parser.add_argument("--model-error-profile", action="store_true")
     parser.add_argument("--random-layouts", type=int, default=0, metavar="TRIALS",
                         help="clear Rayleigh sky on random heads instead (σ_U 3 mV unless --sigma-mv)")
+    parser.add_argument("--throughput", action="store_true", help="speed of SkyFit.fit instead")
     args = parser.parse_args()
+    if args.throughput:
+        throughput(3)
+        return
     if args.model_error_profile:
         model_error_profile()
         return

@@ -677,6 +677,10 @@ def markdown(summaries: dict, sweep_summaries: dict, batches: list[SimBatch], tr
         "- **polsun ml, window of 2 positions**: `SunEstimator(solver=ml, window_cycles=2)` with "
         "the head orientation of each cycle (multi-epoch fusion): the seed's Fig. 7 readings.",
         "- **polsun ml, window of 3 positions**: the same with `window_cycles=3`.",
+        "- **polsun sky fit, …**: the same three through `polsun_core.sky_fit` (sky_model "
+        "rayleigh with no model error, as the simulated sky is Rayleigh; soft weights; the sign "
+        "from the probability of a wrong sign, not the fixed 2° margin; flagged AMBIGUOUS "
+        "when that exceeds 1e-3 or the residuals fail their χ² test).",
         "",
         "The seed's methods are run bare, not through `SunEstimator(solver=seed_lsq)`: the "
         "pipeline's χ² outlier test, fed the unweighted seed_lsq estimate near the singularity, "
@@ -735,11 +739,23 @@ def markdown(summaries: dict, sweep_summaries: dict, batches: list[SimBatch], tr
         "",
         "All methods at the other σ_U of the sweep. From 1 mV on, polsun has unflagged errors "
         "> 5°: elevation errors of 2.5σ and more next to the singularity, where its own 1σ is "
-        "already ~2°, and at dusk from 2 mV on wrong signs (the sun 2.5° up, its elevation "
-        "1σ near 1°), which continuity then carries on. The seed's z_s = 1 sign rule fails the "
-        "same way at dusk, already at 0.5 mV for the 4-E-vector fit (8 of 9500).",
+        "already ~2°. At dusk (the sun 2.5° up) SunEstimator's fixed 2° horizon margin lets wrong "
+        "signs out as OK, which continuity then carries on. The seed's z_s = 1 sign rule fails "
+        "the same way at dusk, already at 0.5 mV for the 4-E-vector fit.",
         "",
         *_table(sweep_rows),
+        "",
+        "**Wrong signs published as OK** (sum over both runs; the sky fit takes the sign from the "
+        "probability of a wrong sign, `polsun_core.signs`, at most 1e-3, and re-checks "
+        "continuity against it):",
+        "",
+        "| method | " + " | ".join(f"{s:g} mV" for s in SWEEP_SIGMA_MV) + " |",
+        "|---|" + "---|" * len(SWEEP_SIGMA_MV),
+        *[f"| {m.label} | " + " | ".join(
+            str(sum((summaries if s == CHOSEN_SIGMA_MV else {k[:1] + k[2:]: v for k, v in
+                     sweep_summaries.items() if k[1] == s})[(i, m.key)]["wrong_sign"]
+                    for i in range(len(RUNS)))) for s in SWEEP_SIGMA_MV) + " |"
+          for m in METHODS if not m.seed],
         "",
     ]
     return "\n".join(lines)
