@@ -17,7 +17,8 @@ channel noise of σ_U and four estimators are compared per turntable position:
               the same readings as seed_multi
   ml_window3  the same with the two previous positions (`window_cycles=3`)
   sky_*       the same three through polsun_core.sky_fit (sky_model rayleigh, soft weights,
-              the sign from the probability of a wrong sign)
+              the sign from the probability of a wrong sign), and the two-sensor one with the
+              ephemeris sun's elevation as the sign's evidence
 
 Writes docs/figures/seed_*.png and docs/seed_reproduction.md (regenerated from nothing) and
 prints the elapsed time. Deterministic for a given --seed.
@@ -87,6 +88,8 @@ CHOSEN_SIGMA_MV = 0.5
 """σ_U of the main table; see `σ_U` in docs/seed_reproduction.md for why."""
 SWEEP_SIGMA_MV = (0.5, 1.0, 2.0, 5.0)
 GROSS_ERROR_DEG = 5.0
+EPHEMERIS_STDDEV_RAD = math.radians(0.01)
+"""1σ of the ephemeris sun's elevation for the sign (the heading node's default is 0.004°)."""
 SEED_FIG6_BOUND_DEG = (0.5, 2.0)
 SEED_FIG7_BOUND_DEG = (0.2, 1.0)
 """The seed's reported error bounds (azimuth, elevation), two sensors and multi-sensor."""
@@ -102,6 +105,8 @@ class Method:
     """The seed's eq. 15, bare: no gating, outlier test or status (so nothing is flagged)."""
     sky_fit: bool = False
     """polsun_core.sky_fit instead of SunEstimator."""
+    ephemeris: bool = False
+    """The sky fit's sign from the ephemeris sun's elevation (site and tilt known)."""
 
 
 METHODS = (Method("seed_two", "seed eq. 15, two sensors", 1, True),
@@ -111,7 +116,9 @@ METHODS = (Method("seed_two", "seed eq. 15, two sensors", 1, True),
            Method("ml_window3", "polsun ml, window of 3 positions", 3, False),
            Method("sky_two", "polsun sky fit, two sensors", 1, False, True),
            Method("sky_window", "polsun sky fit, window of 2 positions", 2, False, True),
-           Method("sky_window3", "polsun sky fit, window of 3 positions", 3, False, True))
+           Method("sky_window3", "polsun sky fit, window of 3 positions", 3, False, True),
+           Method("sky_two_ephemeris", "polsun sky fit, two sensors, sign from the ephemeris", 1,
+                  False, True, True))
 METHOD = {m.key: m for m in METHODS}
 
 GEOMETRY = HeadGeometry.from_degrees(SENSOR_IDS, MOUNT_AZIMUTH_DEG, MOUNT_ELEVATION_DEG,
@@ -239,13 +246,14 @@ def window_rows(batch: SimBatch, phi: np.ndarray, weight: np.ndarray, window: in
 
 
 def sky_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float,
-                  window: int) -> Estimates:
+                  window: int, ephemeris: bool = False) -> Estimates:
     """polsun_core.sky_fit with sky_model rayleigh, no model error (the simulated sky is
     Rayleigh; with the 1° default the two sensors' dusk elevation is too uncertain for any
     sign and every cycle is AMBIGUOUS) and the other defaults, one fit state per trial,
     positions in order; status as the estimator would set it (INSUFFICIENT, DEGENERATE at the
     default threshold, AMBIGUOUS where the wrong-sign probability exceeds its bound or the
-    residuals fail the χ² test)."""
+    residuals fail the χ² test). With `ephemeris`, the sign's evidence is the ephemeris sun's
+    elevation (the head is level: the head's +z is the zenith) instead of the hemisphere prior."""
     inv = sm.inverse(u1, u2, GEOMETRY.unit_angle)
     with np.errstate(divide="ignore", invalid="ignore"):
         var = sm.phi_variance(u1, u2, GEOMETRY.unit_angle, sigma)
@@ -257,6 +265,7 @@ def sky_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float,
     out = Estimates(np.empty((trials, positions, 3)), *(np.empty((trials, positions))
                                                          for _ in range(4)),
                     np.empty((trials, positions), dtype=np.int64))
+    reference = np.arcsin(batch.sun_enu[:, 2]) if ephemeris else None
     fit = SkyFit(SkyFitConfig(sky_model="rayleigh", model_error_deg=0.0), GEOMETRY.rows[:, 0],
                  GEOMETRY.rows[:, 1])
     for k in range(trials):
@@ -264,7 +273,8 @@ def sky_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float,
         used = fit.usable(w[k] > 0.0, np.nan_to_num(np.concatenate([inv.degree[k]] * window, -1)))
         var_k = np.where(used, 1.0 / np.where(used, w[k], 1.0), 1.0)
         start = eigen(e_vectors(a[k], b[k], ph[k]), np.where(used, w[k], 0.0))
-        r = fit.fit(ph[k], var_k, used, start, rows=(a[k], b[k]))
+        r = fit.fit(ph[k], var_k, used, start, rows=(a[k], b[k]), sun_elevation=reference,
+                    sun_elevation_stddev=EPHEMERIS_STDDEV_RAD)
         status = np.where(r["count"] < 2, EstimateStatus.INSUFFICIENT,
                           np.where(r["rcond"] < 1e-3, EstimateStatus.DEGENERATE,
                                    np.where(r["sign_ok"] & r["consistent"], EstimateStatus.OK,
@@ -312,7 +322,7 @@ def estimate_all(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float
                  ) -> dict[str, Estimates]:
     """Every method on the same noisy voltages."""
     return {m.key: seed_estimates(batch, u1, u2, sigma, previous=m.window > 1) if m.seed
-            else sky_estimates(batch, u1, u2, sigma, m.window) if m.sky_fit
+            else sky_estimates(batch, u1, u2, sigma, m.window, m.ephemeris) if m.sky_fit
             else ml_estimates(batch, u1, u2, sigma, m.window) for m in METHODS}
 
 
@@ -398,9 +408,10 @@ def per_position(est: Estimates, err: Errors) -> dict[str, np.ndarray]:
 # --- figures -----------------------------------------------------------------------------------
 COLORS = {"seed_two": "tab:blue", "seed_multi": "tab:blue", "ml_two": "tab:orange",
           "ml_window": "tab:orange", "ml_window3": "tab:green", "sky_two": "tab:red",
-          "sky_window": "tab:red", "sky_window3": "tab:purple"}
+          "sky_window": "tab:red", "sky_window3": "tab:purple", "sky_two_ephemeris": "tab:brown"}
 MARKERS = {"seed_two": "o", "seed_multi": "o", "ml_two": "s", "ml_window": "s",
-           "ml_window3": "^", "sky_two": "D", "sky_window": "D", "sky_window3": "v"}
+           "ml_window3": "^", "sky_two": "D", "sky_window": "D", "sky_window3": "v",
+           "sky_two_ephemeris": "x"}
 
 
 def _plot_errors(plt, results: dict, batches: list[SimBatch], methods: tuple[str, ...],
@@ -680,7 +691,9 @@ def markdown(summaries: dict, sweep_summaries: dict, batches: list[SimBatch], tr
         "- **polsun sky fit, …**: the same three through `polsun_core.sky_fit` (sky_model "
         "rayleigh with no model error, as the simulated sky is Rayleigh; soft weights; the sign "
         "from the probability of a wrong sign, not the fixed 2° margin; flagged AMBIGUOUS "
-        "when that exceeds 1e-3 or the residuals fail their χ² test).",
+        "when that exceeds 1e-3 or the residuals fail their χ² test); *sign from the "
+        "ephemeris*: the evidence for the sign is the ephemeris sun's elevation (site, time and "
+        "the level head known) instead of the hemisphere prior.",
         "",
         "The seed's methods are run bare, not through `SunEstimator(solver=seed_lsq)`: the "
         "pipeline's χ² outlier test, fed the unweighted seed_lsq estimate near the singularity, "

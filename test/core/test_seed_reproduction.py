@@ -135,3 +135,17 @@ def test_the_dusk_run_publishes_no_wrong_sign_as_ok_through_the_sky_fit():
         assert published > 0.3 * summary["estimates"]
     assert wrong["ml_two"] > 0
     assert wrong["sky_two"] == wrong["sky_window"] == wrong["sky_window3"] == 0
+
+
+def test_the_ephemeris_sign_publishes_more_of_the_dusk_run_and_still_no_wrong_sign():
+    """The ephemeris' sun elevation (site, time and a level head known) is far stronger evidence
+    of the sign than the hemisphere prior when the sun is 2.5° up."""
+    batch = rs.simulate(rs.RUNS[0])
+    u1, u2 = rs.noisy_voltages(batch, 5e-3, TRIALS, np.random.default_rng(8))
+    flagged = {}
+    for ephemeris in (False, True):
+        est = rs.sky_estimates(batch, u1, u2, 5e-3, 1, ephemeris=ephemeris)
+        summary = rs.summarize(rs.errors(est, batch, True))
+        assert summary["wrong_sign"] == 0
+        flagged[ephemeris] = summary["ambiguous"]
+    assert flagged[True] < 0.2 * flagged[False]

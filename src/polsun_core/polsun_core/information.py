@@ -106,9 +106,9 @@ def model_error_variance(degree: np.ndarray, model_error: float) -> np.ndarray:
 
     Why 1/d: a model error is an error of the polarization field w, whose angle is ½ arg w;
     a fixed error of w turns the angle by ~1/|w|. Rayleigh against Berry (δ = 20°) bears this
-    out: the angle difference times Rayleigh's d is 0.6–1.3° from 20° to 160° from the sun
+    out: the angle difference times Rayleigh's d is 0.25–1.4° from 20° to 160° from the sun
     (bench/sky_accuracy.py --model-error-profile), where the difference itself runs from
-    0.3° to 15°. So `model_error` is the error at d = 1, i.e. 90° from the sun. Not capped at
+    0.26° to 11°. So `model_error` is the error at d = 1, i.e. 90° from the sun. Not capped at
     the spread of a uniform angle: where the model's φ turns fastest (|dφ/ds| ~ 1/ρ at a
     distance ρ from the sun, d ~ ρ²) the weight must vanish faster than the Jacobian grows,
     or an estimate sitting on a sensor's view would claim that sensor's infinite information.

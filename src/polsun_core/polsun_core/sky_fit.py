@@ -36,7 +36,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from polsun_core import information as info
-from polsun_core.signs import SignChain, elevation_and_stddev, prior_log_odds
+from polsun_core.signs import SignChain, elevation_and_stddev, ephemeris_log_odds, prior_log_odds
 from polsun_core.sky import (
     SKY_MODELS,
     BerrySky,
@@ -60,7 +60,7 @@ NEUTRAL_POINT_RANGE_DEG = (0.0, 45.0)
 
 MODEL_ERROR_DEFAULT_DEG = {"rayleigh": 1.0, "berry": 0.0}
 """Default model-error angle (1σ at degree 1) per sky model. Rayleigh: its angles differ from
-Berry's (δ = 20°) by 0.6–1.3° × 1/d (bench/sky_accuracy.py --model-error-profile), and
+Berry's (δ = 20°) by 0.25–1.4° × 1/d (bench/sky_accuracy.py --model-error-profile), and
 measured skies differ from Rayleigh by < 1° at 40 % and < 5° at 90 % of points (Wang et al.,
 Sensors 2014). Berry: 0, it is the simulator's sky and no measured residual of it is at
 hand; on a real sky set it from data, the covariance inflation covers what residuals show."""
@@ -226,14 +226,18 @@ class SkyFit:
 
     def fit(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
             zenith: Zenith = (0.0, 0.0, 1.0), prior_axis: np.ndarray | None = None,
-            rows: tuple[np.ndarray, np.ndarray] | None = None) -> dict[str, np.ndarray]:
+            rows: tuple[np.ndarray, np.ndarray] | None = None,
+            sun_elevation: np.ndarray | None = None, sun_elevation_stddev: float = 0.0
+            ) -> dict[str, np.ndarray]:
         """Fit N cycles: φ, noise variance σ_φ², use mask (N, n) in the rows' order; a start
         direction (N, 3) of either sign (e.g. the Rayleigh ml solution); the local vertical
         (head frame); the hemisphere prior's axis (default `zenith`). Returns direction (sign
         chosen), covariance (N, 3, 3), chi2, count, consistent (the residuals pass the χ² test
         at their dof), outlier mask, rcond, p_wrong_sign and sign_ok, and updates the window
         state cycle by cycle. `rows` = (a, b) of shape (N, m, 3) replace the head's rows, e.g.
-        with a window's older epochs rotated into the current head frame."""
+        with a window's older epochs rotated into the current head frame. `sun_elevation` (N,)
+        (rad, against `zenith`; from the ephemeris, a known site and the head's tilt) replaces
+        the hemisphere prior as the sign's evidence."""
         model = self.model
         zen = np.asarray(zenith, dtype=float)
 
@@ -305,14 +309,15 @@ class SkyFit:
         with np.errstate(invalid="ignore"):  # inf * 0 where F is singular
             cov = basis @ cov_t @ np.swapaxes(basis, -1, -2) * self.inflation
         direction, p_wrong, sign_ok = self._signs(s, cov, zenith if prior_axis is None else prior_axis,
-                                                  count >= 2)
+                                                  count >= 2, sun_elevation, sun_elevation_stddev)
         self._update(r, jac, w, used, chi2, count, g)
         return {"direction": direction, "covariance": cov, "chi2": chi2, "count": count,
                 "consistent": consistent,
                 "outlier": outlier, "rcond": rcond, "p_wrong_sign": p_wrong, "sign_ok": sign_ok,
                 "used": used}
 
-    def _signs(self, s: np.ndarray, cov: np.ndarray, axis: Zenith, candidate: np.ndarray
+    def _signs(self, s: np.ndarray, cov: np.ndarray, axis: Zenith, candidate: np.ndarray,
+               reference: np.ndarray | None, reference_stddev: float
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         axes = np.broadcast_to(np.asarray(axis, dtype=float), s.shape)
         p_wrong = np.full(s.shape[0], math.nan)
@@ -321,7 +326,9 @@ class SkyFit:
         for k in np.flatnonzero(candidate):
             z = axes[k] / np.linalg.norm(axes[k])
             elevation, sd = elevation_and_stddev(s[k], cov[k], z)
-            sign, p_wrong[k], ok[k] = self.signs.decide(s[k], prior_log_odds(elevation, sd))
+            evidence = (prior_log_odds(elevation, sd) if reference is None else
+                        ephemeris_log_odds(elevation, sd, float(reference[k]), reference_stddev))
+            sign, p_wrong[k], ok[k] = self.signs.decide(s[k], evidence)
             out[k] = sign * s[k]
         return out, p_wrong, ok
 
