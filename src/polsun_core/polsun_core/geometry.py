@@ -7,6 +7,7 @@ Sensor frame A_i: x_A = M_i x_P, z_A is the view direction.  Quaternions are (x,
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 HALF_PI = 0.5 * np.pi
 
@@ -100,7 +101,7 @@ def quaternion_from_matrix(r: np.ndarray) -> np.ndarray:
     return -unit if unit[3] < 0.0 else unit
 
 
-def matrix_from_quaternion(q: np.ndarray) -> np.ndarray:
+def matrix_from_quaternion(q: ArrayLike) -> np.ndarray:
     """Rotation matrix of quaternion(s) (..., 4) = (x, y, z, w); normalises; shape (..., 3, 3)."""
     q = np.asarray(q, dtype=float)
     norm = np.linalg.norm(q, axis=-1, keepdims=True)

@@ -32,7 +32,9 @@ _NONE = -1
 
 
 def _spec(f: dataclasses.Field[Any]) -> ParameterSpec:
-    default = f.default
+    default: Any = f.default
+    kind: Parameter.Type
+    value: Any
     low_high = f.metadata["range"]
     name = _RENAMED.get(f.name, f.name)
     if isinstance(default, bool):
@@ -114,7 +116,9 @@ class SimulatedHead:
             batch = self._simulator.simulate_batch(self._chunk)
             self._pending.extend(batch[k] for k in range(len(batch)))
         cycle = self._pending.popleft()
-        if cycle.time >= self._simulator.start_time + self._duration_s:
+        start = self._simulator.start_time
+        assert start is not None  # simulate_batch has set it
+        if cycle.time >= start + self._duration_s:
             return None
         with self._lock:
             self._truths[cycle.time] = cycle

@@ -21,6 +21,7 @@ from types import TracebackType
 from typing import Protocol, Self
 
 import can
+import numpy as np
 from can.io.generic import TextIOMessageReader
 from can.io.player import MESSAGE_READERS
 
@@ -30,7 +31,8 @@ from polsun_driver.errors import LogCorrupted, SourceFailed, SourceUnavailable
 STANDARD_ID_MASK = 0x7FF
 WAKE_EARLY_S = 0.0002
 
-FrameCycle = tuple[float, Sequence[int], Sequence[float], Sequence[float], Sequence[bool]]
+FrameCycle = tuple[float, Sequence[int], "Sequence[float] | np.ndarray", "Sequence[float] | np.ndarray",
+                   "Sequence[bool] | np.ndarray"]
 """(time, sensor_ids, u1, u2, present): what the simulated head sends in one cycle."""
 
 

@@ -17,6 +17,7 @@ from rcl_interfaces.msg import SetParametersResult
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+from rclpy.subscription import Subscription
 from std_msgs.msg import Header
 
 from polsun_common import diagnostics
@@ -60,7 +61,7 @@ class EstimatorNode(Node):
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         if subscribe_voltages:
             self.create_subscription(SensorVoltages, "voltages", self.on_voltages, VOLTAGES_QOS)
-        self._orientation_sub = None
+        self._orientation_sub: Subscription | None = None
         self._orientations: StampBuffer[tuple[float, float, float, float]] = \
             StampBuffer(ORIENTATION_BUFFER)
         self._sync_orientation_subscription()

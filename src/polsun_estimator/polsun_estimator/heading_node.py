@@ -103,8 +103,8 @@ class HeadingNode(Node):
         self._frame_id = ""
         tilt_variance = math.radians(v["tilt_stddev_deg"]) ** 2
         self._default_tilt_covariance = np.diag([tilt_variance, tilt_variance])
-        self._parameter_tilt = Tilt(np.float64(math.radians(v["roll_deg"])),
-                                    np.float64(math.radians(v["pitch_deg"])),
+        self._parameter_tilt = Tilt(np.asarray(math.radians(v["roll_deg"])),
+                                    np.asarray(math.radians(v["pitch_deg"])),
                                     self._default_tilt_covariance)
 
         self._heading_pub = self.create_publisher(Imu, "heading", 10)

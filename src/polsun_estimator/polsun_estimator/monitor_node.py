@@ -77,7 +77,8 @@ class MonitorNode(Node):
             if estimate is None:
                 self._remember(self._truths, stamp, truth)
                 return
-        self._score(estimate, truth)
+        if truth is not None:
+            self._score(estimate, truth)
 
     @staticmethod
     def _remember(pending: OrderedDict, stamp: int, value) -> None:
