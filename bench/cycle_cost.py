@@ -20,12 +20,12 @@ from geometry_msgs.msg import Vector3Stamped
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Header
 
+from polsun_common.messages import estimate_messages
 from polsun_core.head import HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
 from polsun_driver.can_protocol import HeadProtocol
 from polsun_driver.cycle_assembly import CycleAssembler
-from polsun_estimator.estimator_node import estimate_messages
 from polsun_msgs.msg import SensorChannels, SensorVoltages, SunEstimate
 
 ROOT = Path(__file__).resolve().parent.parent

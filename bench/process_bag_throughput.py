@@ -28,7 +28,7 @@ from polsun_common.stamps import time_msg
 from polsun_core.head import HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimBatch
 from polsun_core.pipeline import SunEstimator
-from polsun_estimator.estimator_node import estimator_config
+from polsun_estimator.estimator_parameters import estimator_config
 from polsun_estimator.process_bag import load_parameters, process_bag
 from polsun_msgs.msg import SensorChannels, SensorVoltages
 

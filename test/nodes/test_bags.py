@@ -28,7 +28,8 @@ from polsun_common.bags import BagReader, typestore
 from polsun_common.stamps import nanoseconds
 from polsun_core.head import HeadGeometry
 from polsun_core.pipeline import SunEstimator
-from polsun_estimator.estimator_node import EstimatorNode, estimator_config
+from polsun_estimator.estimator_node import EstimatorNode
+from polsun_estimator.estimator_parameters import estimator_config
 from polsun_estimator.process_bag import load_parameters, process_bag, terminal_progress
 from polsun_msgs.msg import PolarizationArray, SensorVoltages, SunEstimate
 

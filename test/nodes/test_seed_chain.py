@@ -25,7 +25,8 @@ from polsun_core.head import EstimateStatus
 from polsun_core.head_sim import HeadSimulator
 from polsun_core.pipeline import SunEstimator
 from polsun_driver.driver_node import DriverNode
-from polsun_estimator.estimator_node import EstimatorNode, estimator_config
+from polsun_estimator.estimator_node import EstimatorNode
+from polsun_estimator.estimator_parameters import estimator_config
 from polsun_msgs.msg import SensorVoltages, SunEstimate
 
 ROOT = Path(__file__).resolve().parents[2]
