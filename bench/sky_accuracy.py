@@ -147,7 +147,7 @@ def random_layouts(trials: int, sigma: float, rng: np.random.Generator) -> None:
                                           today.covariance.reshape(-1, 3, 3))}
         valid = np.isfinite(raw.phi_stddev)
         for label, me in (("sky fit, soft weights, model error 0", 0.0),
-                          ("sky fit, soft weights, model error 1° (default)", -1.0)):
+                          ("sky fit, soft weights, model error 1.5° (default)", -1.0)):
             fit = SkyFit(SkyFitConfig(sky_model="rayleigh", model_error_deg=me), a, b)
             res = fit.fit(raw.phi, raw.phi_stddev**2, fit.usable(valid, np.nan_to_num(raw.degree)),
                           raw.direction)

@@ -23,7 +23,7 @@ configured δ; its 1σ from the accumulated information).
 Why the model error is a fixed parameter and not also fitted from the residuals: a model
 error that is smooth over the sky (Rayleigh on a Berry sky near the sun) looks much like a
 shifted sun, so most of it goes into the estimate and little into the residuals. Fitting its
-scale to the residuals gave a mean NEES of 13 there, the fixed 1° and λ 2.9
+scale to the residuals gave a mean NEES of 13 there, a fixed 1° with λ 2.9, 1.5° 1.4
 (bench/sky_accuracy.py). A batch uses the state at its start; the state then
 takes each cycle in order, so results depend on how the cycles are split into batches, as a
 slowly varying estimate does.
@@ -58,12 +58,14 @@ enough for the curvature term (the estimator's default degeneracy threshold)."""
 NEUTRAL_POINT_RANGE_DEG = (0.0, 45.0)
 """Fitted δ is kept within this range (observed values are 15–25°)."""
 
-MODEL_ERROR_DEFAULT_DEG = {"rayleigh": 1.0, "berry": 0.0}
+MODEL_ERROR_DEFAULT_DEG = {"rayleigh": 1.5, "berry": 0.0}
 """Default model-error angle (1σ at degree 1) per sky model. Rayleigh: its angles differ from
-Berry's (δ = 20°) by 0.25–1.4° × 1/d (bench/sky_accuracy.py --model-error-profile), and
-measured skies differ from Rayleigh by < 1° at 40 % and < 5° at 90 % of points (Wang et al.,
-Sensors 2014). Berry: 0, it is the simulator's sky and no measured residual of it is at
-hand; on a real sky set it from data, the covariance inflation covers what residuals show."""
+Berry's (δ = 20°) by 0.25–1.8° × 1/d, 1.1–1.8° away from 90° from the sun
+(bench/sky_accuracy.py --model-error-profile), and measured skies differ from Rayleigh by < 1°
+at 40 % and < 5° at 90 % of points (Wang et al., Sensors 2014); 1.5° keeps Rayleigh's NEES on
+a Berry sky ≤ 3 at every sun elevation of the config head (1° did on the mean only, with 5.5
+at 45°). Berry: 0, it is the simulator's sky and no measured residual of it is at hand; on a
+real sky set it from data, the covariance inflation covers what residuals show."""
 
 NEUTRAL_POINT_PRIOR_STDDEV_DEG = 5.0
 """1σ of the configured δ as a prior of the fit (observed skies: 15–25°): it keeps the first
