@@ -1,7 +1,7 @@
-"""Fast single-cycle path (polsun_core.fast_cycle) == numpy array path, over random cycles.
+"""Fast kernel (polsun_core.fast_cycle) == numpy array kernel, over random cycles.
 
-The array path (`SunEstimator._estimate_arrays`, the code behind `estimate_batch`) is the
-oracle: random heads of 3-12 sensors, random suns, noise, missing/bad channels, low degree,
+The array kernel (`SunEstimator(..., kernel="arrays")`, the code behind `estimate_batch`) is
+the oracle: random heads of 3-12 sensors, random suns, noise, missing/bad channels, low degree,
 outliers, all three solvers, multi-epoch windows with orientations.  Also: the chunked batch
 path equals one pass.
 """
@@ -13,9 +13,11 @@ import math
 import numpy as np
 import pytest
 
+from polsun_core import fast_cycle as fc
 from polsun_core import geometry as g
 from polsun_core import pipeline
 from polsun_core import sensor_model as sm
+from polsun_core.estimate import SensorOrder
 from polsun_core.pipeline import (
     FAST_PATH_MAX_MEASUREMENTS,
     STATUS_AMBIGUOUS,
@@ -25,6 +27,7 @@ from polsun_core.pipeline import (
     EstimatorConfig,
     HeadGeometry,
     SunEstimator,
+    choose_sign,
 )
 
 TOL = 1e-9
@@ -109,10 +112,10 @@ def test_fast_path_equals_array_path_on_random_cycles(solver):
     for trial in range(120):
         head = _random_head(rng)
         config = _random_config(rng, solver, head.size)
-        fast, ref = SunEstimator(head, config), SunEstimator(head, config)
+        fast, ref = SunEstimator(head, config, "fast"), SunEstimator(head, config, "arrays")
         for k, (ids, u1, u2, status, q) in enumerate(_cycles(rng, head, config, 8)):
             est = fast.estimate(ids, u1, u2, status, q)
-            _assert_same(est, ref._estimate_arrays(ids, u1, u2, status, q), f"trial {trial} cycle {k}")
+            _assert_same(est, ref.estimate(ids, u1, u2, status, q), f"trial {trial} cycle {k}")
             seen.add(est.status)
             cycles += 1
     assert cycles >= 900
@@ -123,7 +126,7 @@ def test_sign_and_window_states_agree_through_ambiguous_and_rotating_sequences()
     # Sun near the head's horizon: AMBIGUOUS until continuity takes over; the window fuses epochs.
     head = HeadGeometry.from_degrees([1, 2, 3], [0, 0, 120], [90, 45, 45])
     config = EstimatorConfig(window_cycles=3, horizon_margin=math.radians(4.0))
-    fast, ref = SunEstimator(head, config), SunEstimator(head, config)
+    fast, ref = SunEstimator(head, config, "fast"), SunEstimator(head, config, "arrays")
     rng = np.random.default_rng(5)
     seen = set()
     for k in range(60):
@@ -137,7 +140,7 @@ def test_sign_and_window_states_agree_through_ambiguous_and_rotating_sequences()
         u1, u2 = (u1 + rng.normal(0, 0.005, 3)).tolist(), (u2 + rng.normal(0, 0.005, 3)).tolist()
         q = None if k % 17 == 16 else g.quaternion_from_matrix(r).tolist()
         est = fast.estimate([1, 2, 3], u1, u2, [0, 0, 0], q)
-        _assert_same(est, ref._estimate_arrays([1, 2, 3], u1, u2, [0, 0, 0], q), f"cycle {k}")
+        _assert_same(est, ref.estimate([1, 2, 3], u1, u2, [0, 0, 0], q), f"cycle {k}")
         seen.add(est.status)
     assert STATUS_AMBIGUOUS in seen and STATUS_OK in seen
 
@@ -160,9 +163,10 @@ def test_large_windows_use_the_array_path_with_the_same_state():
 
 def test_bad_orientation_is_rejected_by_both_paths():
     head = HeadGeometry.from_degrees([1, 2, 3], [0, 0, 120], [90, 45, 45])
-    for call in (SunEstimator(head).estimate, SunEstimator(head)._estimate_arrays):
+    for kernel in ("fast", "arrays"):
         with pytest.raises(ValueError, match=r"^orientation: "):
-            call([1, 2, 3], [0.1] * 3, [0.1] * 3, [0] * 3, [0.0, 0.0, 0.0, 0.0])
+            SunEstimator(head, kernel=kernel).estimate([1, 2, 3], [0.1] * 3, [0.1] * 3, [0] * 3,
+                                                       [0.0, 0.0, 0.0, 0.0])
 
 
 def test_batch_chunks_equal_one_pass_including_the_sign_state(monkeypatch):
@@ -185,9 +189,119 @@ def test_batch_chunks_equal_one_pass_including_the_sign_state(monkeypatch):
     parts = chunked.estimate_batch(u1, u2, status)
     assert STATUS_AMBIGUOUS in one.status and STATUS_OK in one.status
     for name in one.__dataclass_fields__:
-        if getattr(one, name).dtype.kind == "f":  # BLAS rounding depends on the matrix size
+        if not isinstance(getattr(one, name), np.ndarray):
+            assert getattr(parts, name) == getattr(one, name), name
+        elif getattr(one, name).dtype.kind == "f":  # BLAS rounding depends on the matrix size
             np.testing.assert_allclose(getattr(parts, name), getattr(one, name), rtol=1e-12, atol=1e-12,
                                        equal_nan=True, err_msg=name)
         else:
             np.testing.assert_array_equal(getattr(parts, name), getattr(one, name), err_msg=name)
     np.testing.assert_allclose(chunked._last_good, whole._last_good, rtol=0, atol=1e-12)
+
+
+def test_batch_cycle_k_equals_estimate_cycle_by_cycle():
+    # Ragged input as from messages (any order, missing and unknown sensors), one block through
+    # SensorOrder.batch + estimate_batch, and cycle by cycle through estimate (no orientation).
+    rng = np.random.default_rng(8)
+    compared, seen = 0, set()
+    for trial in range(40):
+        head = _random_head(rng)
+        solver = ("ml", "eigen", "seed_lsq")[trial % 3]
+        config = _random_config(rng, solver, head.size)
+        cycles = [(ids, u1, u2, status) for ids, u1, u2, status, _ in _cycles(rng, head, config, 25)]
+        u1, u2, status, ignored = SensorOrder(head.sensor_ids).batch(cycles)
+        batch = SunEstimator(head, config).estimate_batch(u1, u2, status, ignored)
+        scalar = SunEstimator(head, config)
+        assert len(batch) == len(cycles)
+        for k, cycle in enumerate(cycles):
+            est = scalar.estimate(*cycle)
+            _assert_same(batch.cycle(k), est, f"trial {trial} cycle {k}")
+            assert batch.cycle(k).sensors_ignored == len(cycle[0]) - sum(i in head.sensor_ids for i in cycle[0])
+            seen.add(est.status)
+            compared += 1
+    assert compared == 1000
+    assert {STATUS_OK, STATUS_INSUFFICIENT, STATUS_DEGENERATE} <= seen
+
+
+def test_sensor_order_maps_ragged_input_to_the_geometry():
+    order = SensorOrder((7, 3, 5))
+    v1, v2, codes, ignored = order.cycle([5, 9, 7], [0.5, 0.9, 0.7], [-0.5, -0.9, -0.7], [2, 0, 0])
+    assert v1[0] == 0.7 and math.isnan(v1[1]) and v1[2] == 0.5
+    assert v2[0] == -0.7 and math.isnan(v2[1]) and v2[2] == -0.5
+    assert codes == [0, pipeline.CHANNEL_MISSING, 2] and ignored == 1
+    u1, u2, status, ignored_n = order.batch([([3], [0.3], [0.1], [0]), ([1, 2], [0.0, 0.0], [0.0, 0.0], [0, 0])])
+    np.testing.assert_array_equal(u1, [[np.nan, 0.3, np.nan], [np.nan] * 3])
+    np.testing.assert_array_equal(status, [[1, 0, 1], [1, 1, 1]])
+    assert ignored_n.tolist() == [0, 2] and u2[0, 1] == 0.1
+    assert order.batch([])[0].shape == (0, 3)
+    with pytest.raises(ValueError, match=r"^sensor_ids: .*equal lengths"):
+        order.cycle([7, 3], [0.1], [0.1, 0.2], [0, 0])
+
+
+def test_the_state_rotations_equal_numpy():
+    # The estimator's state turns quaternions into matrices and rotates the window and the last
+    # good estimate with fast_cycle's plain-float helpers, for both kernels: numpy is the oracle.
+    rng = np.random.default_rng(9)
+    for _ in range(200):
+        q = rng.normal(size=4) * 10.0 ** rng.uniform(-3, 3)
+        v = tuple(rng.normal(size=3).tolist())
+        r = fc.matrix_from_quaternion(q.tolist())
+        np.testing.assert_allclose(r, g.matrix_from_quaternion(q), rtol=0, atol=1e-14)
+        np.testing.assert_allclose(fc.rotate(r, v), np.asarray(r) @ v, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(fc.rotate_transposed(r, v), np.asarray(r).T @ v, rtol=0, atol=1e-14)
+    for bad in ([0.0] * 4, [math.nan, 0.0, 0.0, 1.0], [math.inf, 0.0, 0.0, 1.0]):
+        with pytest.raises(ValueError, match=r"^orientation: "):
+            g.matrix_from_quaternion(bad)
+        with pytest.raises(ValueError, match=r"^orientation: "):
+            fc.matrix_from_quaternion(bad)
+
+
+def test_sign_rule_cases():
+    z, margin, cont = (0.0, 0.0, 1.0), math.sin(math.radians(2.0)), math.cos(math.radians(30.0))
+    high, low = g.from_azimuth_elevation(0.3, 0.5).tolist(), g.from_azimuth_elevation(0.3, -0.01).tolist()
+    assert choose_sign(high, None, z, margin, cont) == (1.0, False)
+    assert choose_sign([-c for c in high], None, z, margin, cont) == (-1.0, False)
+    assert choose_sign(low, None, z, margin, cont) == (-1.0, True)  # within the margin: ambiguous
+    # Continuity wins over the prior when the reference is within 30 deg of +-s ...
+    below = [-c for c in g.from_azimuth_elevation(0.3 + math.radians(25.0), 0.5).tolist()]
+    assert choose_sign(high, below, z, margin, cont) == (-1.0, False)
+    near = g.from_azimuth_elevation(0.3 + math.radians(10.0), 0.2).tolist()
+    assert choose_sign(low, near, z, margin, cont) == (1.0, False)
+    # ... and does not decide beyond it.
+    far_below = [-c for c in g.from_azimuth_elevation(0.3 + math.radians(45.0), 0.5).tolist()]
+    assert choose_sign(high, far_below, z, margin, cont) == (1.0, False)
+    assert choose_sign(low, [-c for c in far_below], z, margin, cont) == (-1.0, True)
+
+
+@pytest.mark.parametrize("ambiguous", [False, True])
+def test_vectorised_signs_equal_the_rule_applied_in_order(ambiguous):
+    # Random walks of s around the prior's great circle, some cycles not candidates; without
+    # ambiguous cycles _signs takes its vectorised form, with them the sequential loop.
+    rng = np.random.default_rng(10 + ambiguous)
+    head = HeadGeometry.from_degrees([1, 2, 3], [0, 0, 120], [90, 45, 45])
+    config = EstimatorConfig(horizon_margin=math.radians(3.0))
+    est = SunEstimator(head, config)
+    axis, margin, cont = (0.0, 0.0, 1.0), math.sin(config.horizon_margin), math.cos(config.continuity_max_angle)
+    checked, flagged = 0, 0
+    for _ in range(50):
+        count = 60
+        el = np.cumsum(rng.normal(0, 0.04, count)) + rng.uniform(-0.1, 0.1)
+        if not ambiguous:  # keep every cycle either off the margin or continuous with its predecessor
+            el = np.where(np.abs(el) < math.radians(3.5), np.sign(el + 1e-12) * math.radians(3.5), el)
+        # Mostly small steps (continuity decides), some jumps (the prior decides).
+        steps = np.where(rng.random(count) < 0.1, rng.uniform(-np.pi, np.pi, count), rng.normal(0, 0.1, count))
+        s = g.from_azimuth_elevation(np.cumsum(steps), el)
+        s *= np.where(rng.random(count) < 0.5, -1.0, 1.0)[:, None]
+        candidate = rng.random(count) < 0.9
+        reference = None if rng.random() < 0.5 else tuple(s[0].tolist())
+        sign, flags = est._signs(s, candidate, reference)
+        last = reference
+        for k in range(count):
+            rule, amb = choose_sign(s[k].tolist(), last if candidate[k] else None, axis, margin, cont)
+            assert sign[k] == rule and flags[k] == (amb and candidate[k]), k
+            if candidate[k] and not amb:
+                last = tuple((rule * s[k]).tolist())
+            checked += 1
+        flagged += bool(np.any(flags))
+    assert checked == 3000
+    assert flagged == 0 if not ambiguous else flagged > 10

@@ -1,0 +1,181 @@
+"""What the sun estimator takes and gives: ragged sensor input and the result records.
+
+`SensorOrder` maps a message's sensor list (any order, any subset, unknown ids) onto the
+geometry's order, for one cycle or for a block of cycles.  `Estimate` is one cycle's result,
+`BatchEstimate` the same fields stacked over many cycles; `BatchEstimate.cycle(k)` gives back
+cycle k as an `Estimate`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Sequence
+from dataclasses import dataclass
+from functools import cached_property
+from typing import Any, TypeVar
+
+import numpy as np
+
+from polsun_core import sensor_model as sm
+
+Vec = tuple[float, float, float]
+_T = TypeVar("_T")
+# Channel status of a sensor absent from a cycle's message (pipeline.CHANNEL_MISSING).
+_MISSING = 1
+
+
+class SensorOrder:
+    """A cycle's sensors in geometry order: absent sensors MISSING, unknown ids counted."""
+
+    def __init__(self, sensor_ids: Sequence[int]) -> None:
+        self.size = len(sensor_ids)
+        self._index = {sid: i for i, sid in enumerate(sensor_ids)}
+
+    def cycle(self, sensor_ids: Sequence[int], u1: Sequence[float], u2: Sequence[float],
+              status: Sequence[int]) -> tuple[list[float], list[float], list[int], int]:
+        """Voltages u1, u2 and channel status in geometry order, and the count of ignored ids.
+
+        Raises ValueError when the four sequences differ in length.
+        """
+        n = self.size
+        if not len(sensor_ids) == len(u1) == len(u2) == len(status):
+            raise ValueError("sensor_ids: sensor_ids, u1, u2 and channel_status must have equal lengths")
+        v1 = [math.nan] * n
+        v2 = [math.nan] * n
+        codes = [_MISSING] * n
+        ignored = 0
+        index = self._index
+        for sid, x1, x2, st in zip(sensor_ids, u1, u2, status):
+            i = index.get(sid)
+            if i is None:
+                ignored += 1
+                continue
+            v1[i], v2[i], codes[i] = float(x1), float(x2), int(st)
+        return v1, v2, codes, ignored
+
+    def batch(self, cycles: Iterable[tuple[Sequence[int], Sequence[float], Sequence[float], Sequence[int]]]
+              ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`cycle` over many cycles: u1, u2 (N, n), status (N, n) int64, ignored (N,) int64."""
+        rows = [self.cycle(*c) for c in cycles]
+        shape = (len(rows), self.size)
+        return (np.array([r[0] for r in rows], dtype=float).reshape(shape),
+                np.array([r[1] for r in rows], dtype=float).reshape(shape),
+                np.array([r[2] for r in rows], dtype=np.int64).reshape(shape),
+                np.array([r[3] for r in rows], dtype=np.int64))
+
+
+@dataclass(frozen=True)
+class SensorMeasurement:
+    """One sensor of one cycle: phi (rad), its stddev, degree d, E-vector (head frame), use."""
+
+    sensor_id: int
+    phi: float
+    phi_stddev: float
+    degree: float
+    e_vector: Vec
+    used: bool
+    reason: str
+    """'' when used, else invalid_voltage, saturated, low_degree, outlier or missing."""
+
+
+@dataclass(frozen=True)
+class Estimate:
+    """Sun estimate of one cycle in the head frame."""
+
+    measurements: tuple[SensorMeasurement, ...]
+    direction: np.ndarray
+    covariance: np.ndarray
+    """3x3 row-major float64[9] of the unit vector (rank 2)."""
+    azimuth: float
+    elevation: float
+    azimuth_stddev: float
+    elevation_stddev: float
+    sensors_used: int
+    solver: str
+    status: int
+    chi2: float
+    reciprocal_condition: float
+    measurements_used: int
+    """Measurements in the solution, including older cycles of the window."""
+    epochs_used: int
+    sensors_ignored: int
+    """Input sensors that are not in the geometry."""
+
+
+def _new(cls: type[_T], **fields: object) -> _T:
+    """Instance of a frozen dataclass without running its __init__, which sets each field through
+    object.__setattr__ and is a tenth of the fast path's time for the 7 objects of a cycle.
+    Only for classes whose __init__ does nothing else (no __post_init__, no defaults needed)."""
+    obj = object.__new__(cls)
+    obj.__dict__.update(fields)
+    return obj
+
+
+def build_estimate(sensor_ids: Sequence[int], phi: Sequence[float], sigma: Sequence[float],
+                   degree: Sequence[float], e_vector: Sequence[Vec], reason: list[int],
+                   direction: np.ndarray, covariance: np.ndarray, angles: Sequence[float],
+                   solver: str, status: int, chi2: float, rcond: float, measurements_used: int,
+                   epochs_used: int, sensors_ignored: int) -> Estimate:
+    """The one place an `Estimate` is assembled (per-sensor lists in geometry order, reason
+    codes sensor_model.REASON_*; angles = azimuth, elevation and their stddevs)."""
+    names = sm.REASON_NAMES
+    measurements = tuple([
+        _new(SensorMeasurement, sensor_id=sid, phi=p, phi_stddev=sd, degree=d, e_vector=u,
+             used=why == sm.REASON_NONE, reason=names[why])
+        for sid, p, sd, d, u, why in zip(sensor_ids, phi, sigma, degree, e_vector, reason)])
+    az, el, az_sd, el_sd = angles
+    return _new(
+        Estimate, measurements=measurements, direction=direction, covariance=covariance,
+        azimuth=az, elevation=el, azimuth_stddev=az_sd, elevation_stddev=el_sd,
+        sensors_used=reason.count(sm.REASON_NONE), solver=solver,
+        status=status, chi2=chi2, reciprocal_condition=rcond, measurements_used=measurements_used,
+        epochs_used=epochs_used, sensors_ignored=sensors_ignored)
+
+
+@dataclass(frozen=True)
+class BatchEstimate:
+    """`Estimate` fields stacked over N cycles (per-sensor fields (N, n) in geometry order)."""
+
+    phi: np.ndarray
+    phi_stddev: np.ndarray
+    degree: np.ndarray
+    e_vector: np.ndarray
+    used: np.ndarray
+    reason: np.ndarray
+    """Reason codes (sensor_model.REASON_*), names in sensor_model.REASON_NAMES."""
+    direction: np.ndarray
+    covariance: np.ndarray
+    azimuth: np.ndarray
+    elevation: np.ndarray
+    azimuth_stddev: np.ndarray
+    elevation_stddev: np.ndarray
+    sensors_used: np.ndarray
+    status: np.ndarray
+    chi2: np.ndarray
+    reciprocal_condition: np.ndarray
+    sensors_ignored: np.ndarray
+    """Input sensors per cycle that are not in the geometry (0 for input already in its order)."""
+    sensor_ids: tuple[int, ...]
+    solver: str
+
+    def __len__(self) -> int:
+        return int(self.status.shape[0])
+
+    def cycle(self, k: int) -> Estimate:
+        """Cycle k as the `Estimate` that `SunEstimator.estimate` gives for it (to rounding)."""
+        rows = self._rows
+        phi, sigma, degree, e_vec, reason, az, el, az_sd, el_sd, status, chi2, rcond, used, ignored = (
+            column[k] for column in rows)
+        return build_estimate(
+            self.sensor_ids, phi, sigma, degree, [(u[0], u[1], u[2]) for u in e_vec], reason,
+            self.direction[k].copy(), self.covariance[k].copy(), (az, el, az_sd, el_sd),
+            # One epoch: the batch path runs without the window.
+            self.solver, status, chi2, rcond, used, 1, ignored)
+
+    @cached_property
+    def _rows(self) -> list[list[Any]]:
+        """The arrays `cycle` reads, as Python lists once: per-row conversion costs 10x more."""
+        return [getattr(self, name).tolist() for name in (
+            "phi", "phi_stddev", "degree", "e_vector", "reason", "azimuth", "elevation",
+            "azimuth_stddev", "elevation_stddev", "status", "chi2", "reciprocal_condition",
+            "sensors_used", "sensors_ignored")]

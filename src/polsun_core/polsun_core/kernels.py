@@ -1,0 +1,300 @@
+"""The numerics of one estimator cycle behind one narrow interface, in two implementations.
+
+A `CycleKernel` does what needs no memory of earlier cycles:
+  measure  voltages in geometry order -> per-sensor phi, sigma, degree, reason, weight, E-vector;
+  solve    those plus the window's older epochs (rotated into the current head frame) -> the
+           unsigned sun vector, the measurements used, F, chi2, tangent basis, the rejected
+           measurements (chi-squared outlier loop) and the reciprocal condition of F;
+  spread   covariance and azimuth/elevation with their stddevs of the signed sun vector.
+Everything that remembers (the window, the last good estimate, the sign decision, statuses)
+is `pipeline.SunEstimator`'s, the same for both kernels.
+
+`ArrayKernel` runs the numpy array code (the reference implementation, also behind
+`SunEstimator.estimate_batch`, which calls `measure_arrays` and `solve_arrays` on many cycles at
+once); `FastKernel` runs polsun_core.fast_cycle on plain floats, for small cycles where numpy's
+per-call overhead dominates.  test/core/test_fast_cycle.py checks one against the other.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import NamedTuple, Protocol
+
+import numpy as np
+
+from polsun_core import fast_cycle as fc
+from polsun_core import information as info
+from polsun_core import sensor_model as sm
+from polsun_core.geometry import azimuth_elevation
+from polsun_core.solvers import e_vectors, solve
+
+Vec = fc.Vec
+Matrix = tuple[Vec, Vec, Vec]
+Fisher = tuple[float, float, float]
+"""Symmetric 2x2 F on the tangent plane as (f00, f01, f11)."""
+Angles = tuple[float, float, float, float]
+"""Azimuth, elevation and their stddevs (rad)."""
+
+_MIN_RESIDUAL_DOF_FOR_TEST = 2  # chi2 test from 4 measurements: dof = n - 2 >= 2
+# fast_cycle's table of the driver's channel status -> reason, so both kernels read one.
+_CHANNEL_REASON = np.array(fc._CHANNEL_REASON)
+
+
+class Measured(NamedTuple):
+    """Per-sensor results of one cycle, geometry order; NaN phi/sigma where not usable."""
+
+    phi: list[float]
+    sigma: list[float]
+    degree: list[float]
+    reason: list[int]
+    """sensor_model.REASON_* (the outlier test comes later, in `solve`)."""
+    weight: list[float]
+    """1 / sigma^2 of usable sensors, else 0."""
+    e_vector: list[Vec]
+
+
+class Solution(NamedTuple):
+    """A solved cycle; measurements are indexed current sensors first, then older epochs."""
+
+    direction: Vec
+    """Unit sun vector up to sign (the sign is the estimator's decision)."""
+    used: int
+    """Measurements in the solution."""
+    fisher: Fisher
+    chi2: float
+    basis: tuple[Vec, Vec]
+    rejected: list[int]
+    rcond: float
+    """lambda_min / lambda_max of F."""
+
+
+@dataclass
+class Epoch:
+    """Used measurements of an older cycle, rows rotated into the fixed frame (plain floats)."""
+
+    a: list[Vec]
+    b: list[Vec]
+    z: list[Vec]
+    """View directions a x b."""
+    phi: list[float]
+    weight: list[float]
+
+
+class CycleKernel(Protocol):
+    """One cycle's numerics; see the module docstring."""
+
+    def measure(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int]) -> Measured: ...
+
+    def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None
+              ) -> Solution: ...
+
+    def spread(self, s: Vec, solution: Solution) -> tuple[list[float], Angles]: ...
+
+
+class Chi2Limits:
+    """chi2 test limits indexed by residual dof (inf where the test does not apply), grown on demand."""
+
+    def __init__(self, significance: float) -> None:
+        self._p = 1.0 - significance
+        self._array = np.zeros(0)
+        self._floats: list[float] = []
+
+    def array(self, size: int) -> np.ndarray:
+        """Limits for dof 0..size-1 at least."""
+        if self._array.size < size:
+            self._array = np.array([info.chi2_quantile(self._p, k) if k >= _MIN_RESIDUAL_DOF_FOR_TEST
+                                    else np.inf for k in range(size)])
+        return self._array
+
+    def floats(self, size: int) -> list[float]:
+        """`array` as floats, for the fast path."""
+        if len(self._floats) < size:
+            self._floats = self.array(size).tolist()
+        return self._floats
+
+
+@dataclass(frozen=True)
+class KernelSettings:
+    """What both kernels need of the head and the configuration."""
+
+    rows: np.ndarray
+    """Mount matrices (n, 3, 3): rows a = x_A, b = y_A, z = view direction."""
+    unit_angle: np.ndarray
+    noise: np.ndarray
+    """Voltage noise stddev per sensor (V)."""
+    solver: str
+    min_degree: float
+    chi2: Chi2Limits
+
+
+# ----------------------------------------------------------------- the array code
+def measure_arrays(u1: np.ndarray, u2: np.ndarray, status: np.ndarray, unit_angle: np.ndarray,
+                   noise: np.ndarray, min_degree: float
+                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Invert and gate (N, n) voltages: phi, sigma_phi, d, reason, weight (NaN where not valid)."""
+    inv = sm.inverse(u1, u2, unit_angle)
+    known = (status >= 0) & (status < _CHANNEL_REASON.size)
+    # The driver's verdict wins; an unknown status code is treated as invalid.
+    reason = np.where(known, _CHANNEL_REASON[np.where(known, status, 0)], sm.REASON_INVALID_VOLTAGE)
+    reason = np.where(reason == sm.REASON_NONE, inv.reason, reason)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        sigma = np.sqrt(sm.phi_variance(u1, u2, unit_angle, noise))
+    low = (reason == sm.REASON_NONE) & ~(inv.degree >= min_degree)
+    # A zero or non-finite sigma cannot weight a measurement: treat it as too weakly polarized.
+    low |= (reason == sm.REASON_NONE) & ~(np.isfinite(sigma) & (sigma > 0.0))
+    reason = np.where(low, sm.REASON_LOW_DEGREE, reason)
+    bad = reason != sm.REASON_NONE
+    sigma = np.where(bad, np.nan, sigma)
+    return inv.phi, sigma, inv.degree, reason, np.where(bad, 0.0, 1.0 / sigma**2)
+
+
+class ArraySolution(NamedTuple):
+    """`solve_arrays` for N cycles: s (N, 3) unsigned, F (N, 2, 2), basis (N, 3, 2), ..."""
+
+    direction: np.ndarray
+    fisher: np.ndarray
+    chi2: np.ndarray
+    basis: np.ndarray
+    outlier: np.ndarray
+    """(N, m) rejected measurements."""
+    used: np.ndarray
+    """(N,) measurements in the solution."""
+    rcond: np.ndarray
+
+
+def solve_arrays(solver: str, a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray,
+                 chi2: Chi2Limits) -> ArraySolution:
+    """Solve (N, m) measurements and reject outliers until the chi-squared test passes.
+
+    a, b are (N, m, 3), or (m, 3) when all cycles share the rows.
+    """
+    weight = weight.copy()
+    # Unused angles are NaN; the solvers need finite numbers even where the weight is 0.
+    phi = np.where(weight > 0.0, phi, 0.0)
+    outlier = np.zeros(weight.shape, dtype=bool)
+    s = solve(solver, a, b, phi, weight)
+    r, jac, basis = info.residuals(phi, a, b, s)
+    f = info.fisher_information(jac, weight)
+    chi2_value = np.einsum("...n,...n->...", weight, np.where(weight > 0.0, r, 0.0) ** 2)
+    limits = chi2.array(weight.shape[-1] + 1)
+    check = np.arange(weight.shape[0])  # cycles whose solution changed since the last test
+    while True:
+        dof = np.count_nonzero(weight[check] > 0.0, axis=-1) - 2
+        fail = check[chi2_value[check] > limits[np.maximum(dof, 0)]]
+        if fail.size == 0:
+            break
+        # Worst = largest leverage-corrected standardized residual w r^2 / (1 - h).
+        jf, wf = jac[fail], weight[fail]
+        lev = wf * np.einsum("...ni,...ij,...nj->...n", jf, info.inverse_2x2(f[fail]), jf)
+        score = np.where(wf > 0.0, wf * r[fail] ** 2 / np.maximum(1.0 - lev, 1e-12), -1.0)
+        worst = np.argmax(score, axis=-1)
+        weight[fail, worst] = 0.0
+        outlier[fail, worst] = True
+        # Only the failing cycles are solved and linearized again.
+        sub_a, sub_b = (a, b) if a.ndim == 2 else (a[fail], b[fail])
+        wf, pf = weight[fail], phi[fail]
+        s[fail] = solve(solver, sub_a, sub_b, pf, wf)
+        r[fail], jac[fail], basis[fail] = info.residuals(pf, sub_a, sub_b, s[fail])
+        f[fail] = info.fisher_information(jac[fail], wf)
+        chi2_value[fail] = np.einsum("...n,...n->...", wf, np.where(wf > 0.0, r[fail], 0.0) ** 2)
+        check = fail
+    return ArraySolution(s, f, chi2_value, basis, outlier, np.count_nonzero(weight > 0.0, axis=-1),
+                         info.reciprocal_condition(f))
+
+
+def angles_arrays(s: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Azimuth, elevation and their first-order stddevs of s (..., 3) with covariance (..., 3, 3)."""
+    az, el = azimuth_elevation(s)
+    az_sd, el_sd = info.azimuth_elevation_stddev(s, cov)
+    return az, el, az_sd, el_sd
+
+
+class ArrayKernel:
+    """`CycleKernel` on the array code with N = 1: the reference, and faster for large windows."""
+
+    def __init__(self, settings: KernelSettings) -> None:
+        self._s = settings
+
+    def measure(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int]) -> Measured:
+        s = self._s
+        phi, sigma, degree, reason, weight = measure_arrays(
+            np.array([v1], dtype=float), np.array([v2], dtype=float), np.array([status], dtype=np.int64),
+            s.unit_angle, s.noise, s.min_degree)
+        e_vec = e_vectors(s.rows[:, 0], s.rows[:, 1], phi[0])
+        return Measured(phi[0].tolist(), sigma[0].tolist(), degree[0].tolist(), reason[0].tolist(),
+                        weight[0].tolist(), [(u[0], u[1], u[2]) for u in e_vec.tolist()])
+
+    def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None) -> Solution:
+        a, b = self._s.rows[:, 0], self._s.rows[:, 1]
+        phi, weight = np.array(measured.phi), np.array(measured.weight)
+        if rotation is not None and window:
+            # Older E-vector constraints rotated into the current head frame: u_now = R_now^T R_k u_k.
+            r = np.array(rotation)
+            a = np.concatenate([a] + [np.reshape(e.a, (-1, 3)) @ r for e in window])
+            b = np.concatenate([b] + [np.reshape(e.b, (-1, 3)) @ r for e in window])
+            phi = np.concatenate([phi] + [np.asarray(e.phi) for e in window])
+            weight = np.concatenate([weight] + [np.asarray(e.weight) for e in window])
+        out = solve_arrays(self._s.solver, a[None], b[None], phi[None], weight[None], self._s.chi2)
+        s, f, e = out.direction[0].tolist(), out.fisher[0].tolist(), out.basis[0].T.tolist()
+        return Solution((s[0], s[1], s[2]), int(out.used[0]), (f[0][0], f[0][1], f[1][1]),
+                        float(out.chi2[0]), ((e[0][0], e[0][1], e[0][2]), (e[1][0], e[1][1], e[1][2])),
+                        np.flatnonzero(out.outlier[0]).tolist(), float(out.rcond[0]))
+
+    def spread(self, s: Vec, solution: Solution) -> tuple[list[float], Angles]:
+        f00, f01, f11 = solution.fisher
+        cov = info.covariance(np.array(solution.basis).T, np.array([[f00, f01], [f01, f11]]))
+        az, el, az_sd, el_sd = angles_arrays(np.array(s), cov)
+        return cov.reshape(9).tolist(), (float(az), float(el), float(az_sd), float(el_sd))
+
+
+# ----------------------------------------------------------------- the fast path
+class FastKernel:
+    """`CycleKernel` on polsun_core.fast_cycle (plain floats)."""
+
+    def __init__(self, settings: KernelSettings) -> None:
+        rows = settings.rows
+        self._a: list[Vec] = [(r[0], r[1], r[2]) for r in rows[:, 0].tolist()]
+        self._b: list[Vec] = [(r[0], r[1], r[2]) for r in rows[:, 1].tolist()]
+        self._geometry = [tuple(r) for r in rows.reshape(-1, 9).tolist()]
+        """a + b + z of each sensor, the head of its fast_cycle.Measurement."""
+        # cos/sin 2alpha from numpy, so that both kernels start from the same bits.
+        self._sensors = list(zip(np.cos(2.0 * settings.unit_angle).tolist(),
+                                 np.sin(2.0 * settings.unit_angle).tolist(), settings.noise.tolist()))
+        self._solver = settings.solver
+        self._min_degree = settings.min_degree
+        self._chi2 = settings.chi2
+
+    def measure(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int]) -> Measured:
+        min_degree = self._min_degree
+        measure = fc.measure_sensor
+        phi, sigma, degree, reason, weight = [], [], [], [], []
+        for x1, x2, st, (cos2a, sin2a, noise) in zip(v1, v2, status, self._sensors):
+            p, sd, d, why = measure(x1, x2, st, cos2a, sin2a, noise, min_degree)
+            phi.append(p)
+            sigma.append(sd)
+            degree.append(d)
+            reason.append(why)
+            weight.append(1.0 / (sd * sd) if why == sm.REASON_NONE else 0.0)
+        e_vec = [fc.e_vector(ai, bi, p) for ai, bi, p in zip(self._a, self._b, phi)]
+        return Measured(phi, sigma, degree, reason, weight, e_vec)
+
+    def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None) -> Solution:
+        meas: list[fc.Measurement] = [(*g, p, wi) for g, p, wi in
+                                      zip(self._geometry, measured.phi, measured.weight)]
+        u = list(measured.e_vector)
+        if rotation is not None:
+            # Older E-vector constraints rotated into the current head frame: u_now = R_now^T R_k u_k.
+            for e in window:
+                ea = [fc.rotate_transposed(rotation, v) for v in e.a]
+                eb = [fc.rotate_transposed(rotation, v) for v in e.b]
+                ez = [fc.rotate_transposed(rotation, v) for v in e.z]
+                meas += fc.pack(ea, eb, ez, e.phi, e.weight)
+                u += [fc.e_vector(ai, bi, p) for ai, bi, p in zip(ea, eb, e.phi)]
+        s, used, f, chi2, basis, rejected = fc.solve_outliers(self._solver, meas, u,
+                                                              self._chi2.floats(len(meas) + 1))
+        return Solution(s, len(used), f, chi2, basis, rejected, fc.reciprocal_condition(*f))
+
+    def spread(self, s: Vec, solution: Solution) -> tuple[list[float], Angles]:
+        cov = fc.covariance(solution.basis, solution.fisher)
+        return cov, fc.azimuth_elevation(s, cov)
