@@ -216,7 +216,8 @@ def test_batch_cycle_k_equals_estimate_cycle_by_cycle():
         for k, cycle in enumerate(cycles):
             est = scalar.estimate(*cycle)
             _assert_same(batch.cycle(k), est, f"trial {trial} cycle {k}")
-            assert batch.cycle(k).sensors_ignored == len(cycle[0]) - sum(i in head.sensor_ids for i in cycle[0])
+            unknown = sum(i not in head.sensor_ids for i in cycle[0])
+            assert batch.cycle(k).sensors_ignored == unknown
             seen.add(est.status)
             compared += 1
     assert compared == 1000
@@ -229,7 +230,8 @@ def test_sensor_order_maps_ragged_input_to_the_geometry():
     assert v1[0] == 0.7 and math.isnan(v1[1]) and v1[2] == 0.5
     assert v2[0] == -0.7 and math.isnan(v2[1]) and v2[2] == -0.5
     assert codes == [0, pipeline.CHANNEL_MISSING, 2] and ignored == 1
-    u1, u2, status, ignored_n = order.batch([([3], [0.3], [0.1], [0]), ([1, 2], [0.0, 0.0], [0.0, 0.0], [0, 0])])
+    u1, u2, status, ignored_n = order.batch([([3], [0.3], [0.1], [0]),
+                                             ([1, 2], [0.0, 0.0], [0.0, 0.0], [0, 0])])
     np.testing.assert_array_equal(u1, [[np.nan, 0.3, np.nan], [np.nan] * 3])
     np.testing.assert_array_equal(status, [[1, 0, 1], [1, 1, 1]])
     assert ignored_n.tolist() == [0, 2] and u2[0, 1] == 0.1
@@ -281,7 +283,8 @@ def test_vectorised_signs_equal_the_rule_applied_in_order(ambiguous):
     head = HeadGeometry.from_degrees([1, 2, 3], [0, 0, 120], [90, 45, 45])
     config = EstimatorConfig(horizon_margin=math.radians(3.0))
     est = SunEstimator(head, config)
-    axis, margin, cont = (0.0, 0.0, 1.0), math.sin(config.horizon_margin), math.cos(config.continuity_max_angle)
+    axis = (0.0, 0.0, 1.0)
+    margin, cont = math.sin(config.horizon_margin), math.cos(config.continuity_max_angle)
     checked, flagged = 0, 0
     for _ in range(50):
         count = 60
@@ -289,7 +292,8 @@ def test_vectorised_signs_equal_the_rule_applied_in_order(ambiguous):
         if not ambiguous:  # keep every cycle either off the margin or continuous with its predecessor
             el = np.where(np.abs(el) < math.radians(3.5), np.sign(el + 1e-12) * math.radians(3.5), el)
         # Mostly small steps (continuity decides), some jumps (the prior decides).
-        steps = np.where(rng.random(count) < 0.1, rng.uniform(-np.pi, np.pi, count), rng.normal(0, 0.1, count))
+        steps = np.where(rng.random(count) < 0.1, rng.uniform(-np.pi, np.pi, count),
+                         rng.normal(0, 0.1, count))
         s = g.from_azimuth_elevation(np.cumsum(steps), el)
         s *= np.where(rng.random(count) < 0.5, -1.0, 1.0)[:, None]
         candidate = rng.random(count) < 0.9

@@ -97,3 +97,46 @@ def test_reciprocal_condition_of_2x2():
                           (0.99, 10, 23.209251158954356), (0.999, 40, 73.40195751899103)])
 def test_chi2_quantile_matches_tables(p, dof, expected):
     assert info.chi2_quantile(p, dof) == pytest.approx(expected, rel=1e-8)
+
+
+def _tangent_case(rng, count):
+    """Estimates s, an orthonormal tangent basis built from a random vector (not tangent_basis),
+    SPD 2x2 covariances P and the published C = B P B^T (rank 2)."""
+    s = rng.normal(size=(count, 3))
+    s /= np.linalg.norm(s, axis=1, keepdims=True)
+    e1 = np.cross(s, rng.normal(size=(count, 3)))
+    e1 /= np.linalg.norm(e1, axis=1, keepdims=True)
+    basis = np.stack([e1, np.cross(s, e1)], axis=-1)
+    root = rng.normal(size=(count, 2, 2)) * 10.0 ** rng.uniform(-4, -2, (count, 1, 1))
+    p = root @ np.swapaxes(root, 1, 2) + 1e-10 * np.eye(2)
+    return s, basis, p, basis @ p @ np.swapaxes(basis, 1, 2)
+
+
+def test_nees_from_covariance_equals_the_pseudo_inverse_form():
+    # Oracle: e^T C^+ e with numpy's pseudo-inverse of the 3x3 C, e the truth's tangent part.
+    rng = np.random.default_rng(17)
+    s, basis, _, cov = _tangent_case(rng, 200)
+    truth = s + np.einsum("nij,nj->ni", basis, rng.normal(0.0, 0.01, (200, 2)))
+    truth /= np.linalg.norm(truth, axis=1, keepdims=True)
+    e = truth - np.sum(truth * s, axis=1, keepdims=True) * s
+    expected = [ek @ np.linalg.pinv(c, rcond=1e-9, hermitian=True) @ ek for ek, c in zip(e, cov)]
+    got = info.nees_from_covariance(s, truth, cov.reshape(200, 9))
+    np.testing.assert_allclose(got, expected, rtol=1e-7)
+    # Axial: the truth on the other side gives the same NEES; one cycle works unbatched.
+    np.testing.assert_allclose(info.nees_from_covariance(s, -truth, cov), got, rtol=1e-12)
+    one = float(info.nees_from_covariance(s[0], truth[0], cov[0].ravel()))
+    assert one == pytest.approx(got[0], rel=1e-12)
+
+
+def test_nees_from_covariance_is_chi2_with_two_dof_on_sampled_errors():
+    # Monte Carlo: tangent errors drawn from each P; the NEES must average 2 and exceed the 95 %
+    # quantile of chi2(2) (5.991) in 5 % of the draws.
+    rng = np.random.default_rng(18)
+    count = 20000
+    s, basis, p, cov = _tangent_case(rng, count)
+    err = np.einsum("nij,nj->ni", np.linalg.cholesky(p), rng.normal(size=(count, 2)))
+    truth = s + np.einsum("nij,nj->ni", basis, err)
+    truth /= np.linalg.norm(truth, axis=1, keepdims=True)
+    nees = info.nees_from_covariance(s, truth, cov.reshape(count, 9))
+    assert 1.95 < float(np.mean(nees)) < 2.05
+    assert 0.045 < float(np.mean(nees > 5.991)) < 0.055

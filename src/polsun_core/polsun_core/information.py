@@ -154,6 +154,18 @@ def nees(estimate: np.ndarray, truth: np.ndarray, f: np.ndarray) -> np.ndarray:
     return np.einsum("...i,...ij,...j->...", e, f, e)
 
 
+def nees_from_covariance(estimate: np.ndarray, truth: np.ndarray, covariance: np.ndarray) -> np.ndarray:
+    """`nees` with F from a published rank-2 covariance C (..., 9) or (..., 3, 3) of the unit vector.
+
+    C = B P B^T lives on the estimate's tangent plane, so B^T C B is P (2x2) and e^T P^-1 e the
+    NEES (2 DOF); the pseudo-inverse of C is not needed.
+    """
+    estimate = np.asarray(estimate, dtype=float)
+    basis = tangent_basis(estimate)
+    c = np.reshape(covariance, (*estimate.shape[:-1], 3, 3))
+    return nees(estimate, truth, inverse_2x2(np.swapaxes(basis, -1, -2) @ c @ basis))
+
+
 def _regularized_gamma_p(a: float, x: float) -> float:
     """P(a, x), series for x < a + 1, Lentz continued fraction otherwise."""
     if x <= 0.0:

@@ -31,13 +31,6 @@ MONITOR_PARAMETERS = (
 )
 
 
-def nees_from_covariance(direction: np.ndarray, truth: np.ndarray, covariance: np.ndarray) -> float:
-    """eᵀ C⁺ e on the estimate's tangent plane (2 DOF) from the published rank-2 covariance."""
-    basis = information.tangent_basis(direction)
-    tangent_cov = basis.T @ covariance.reshape(3, 3) @ basis
-    return float(information.nees(direction, truth, information.inverse_2x2(tangent_cov)))
-
-
 class MonitorNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
@@ -95,7 +88,8 @@ class MonitorNode(Node):
         error = math.acos(min(1.0, max(-1.0, float(direction @ truth))))
         self._paired += 1
         self._sum_error2 += error**2
-        self._sum_nees += nees_from_covariance(direction, truth, np.asarray(estimate.covariance))
+        self._sum_nees += float(information.nees_from_covariance(direction, truth,
+                                                                  np.asarray(estimate.covariance)))
 
     def _print(self) -> None:
         if self._last is None:

@@ -18,7 +18,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
-import numpy as np
 import rclpy
 from geometry_msgs.msg import QuaternionStamped
 from rclpy.context import Context
@@ -33,15 +32,8 @@ from polsun_common.bags import STORAGES, BagError, BagReader, BagWriter
 from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, declare
 from polsun_common.runner import EXIT_BAD_CONFIG
 from polsun_common.stamps import nanoseconds
-from polsun_core import sensor_model as sm
-from polsun_core.pipeline import (
-    CHANNEL_MISSING,
-    BatchEstimate,
-    Estimate,
-    HeadGeometry,
-    SensorMeasurement,
-    SunEstimator,
-)
+from polsun_core.estimate import Estimate, SensorOrder
+from polsun_core.pipeline import HeadGeometry, SunEstimator
 from polsun_estimator.estimator_node import (
     ESTIMATOR_PARAMETERS,
     NODE_NAME,
@@ -102,26 +94,6 @@ class Summary:
         return f"{self.cycles} of {self.total} cycles ({counts or 'none'})"
 
 
-def batch_estimate_at(batch: BatchEstimate, k: int, sensor_ids: tuple[int, ...], solver: str,
-                      ignored: int, lists: dict[str, list]) -> Estimate:
-    """Cycle k of a batch as the per-cycle `Estimate` (lists: the batch's arrays as lists)."""
-    phi, sigma, degree, e_vec = (lists[name][k] for name in ("phi", "phi_stddev", "degree",
-                                                               "e_vector"))
-    used, reason = lists["used"][k], lists["reason"][k]
-    return Estimate(
-        measurements=tuple(
-            SensorMeasurement(sid, phi[i], sigma[i], degree[i], tuple(e_vec[i]), used[i],
-                              sm.REASON_NAMES[reason[i]])
-            for i, sid in enumerate(sensor_ids)),
-        direction=batch.direction[k], covariance=batch.covariance[k],
-        azimuth=lists["azimuth"][k], elevation=lists["elevation"][k],
-        azimuth_stddev=lists["azimuth_stddev"][k], elevation_stddev=lists["elevation_stddev"][k],
-        sensors_used=lists["sensors_used"][k], solver=solver, status=lists["status"][k],
-        chi2=lists["chi2"][k], reciprocal_condition=lists["reciprocal_condition"][k],
-        # One epoch: the batch path runs without the window.
-        measurements_used=lists["sensors_used"][k], epochs_used=1, sensors_ignored=ignored)
-
-
 class BagProcessor:
     """Voltages messages in, the estimator's three outputs into a bag writer."""
 
@@ -134,7 +106,7 @@ class BagProcessor:
         self._estimator = SunEstimator(self._geometry, estimator_config(values))
         self._window = values["window_cycles"] > 1
         self._per_cycle = False
-        self._index = {sid: i for i, sid in enumerate(self._geometry.sensor_ids)}
+        self._order = SensorOrder(self._geometry.sensor_ids)
         self._orientations = OrientationBuffer()
         self._pending: list[tuple[int, SensorVoltages]] = []
         self._writer: BagWriter | None = None
@@ -176,28 +148,13 @@ class BagProcessor:
         if not self._pending:
             return
         pending, self._pending = self._pending, []
-        shape = (len(pending), self._geometry.size)
-        u1, u2 = np.full(shape, np.nan), np.full(shape, np.nan)
-        status = np.full(shape, CHANNEL_MISSING, dtype=np.int64)
-        ignored = [0] * len(pending)
-        # The same mapping as SunEstimator.estimate: geometry order, absent sensors MISSING,
-        # sensors the geometry does not know counted as ignored.
-        for k, (_, msg) in enumerate(pending):
-            for c in msg.sensors:
-                i = self._index.get(c.sensor_id)
-                if i is None:
-                    ignored[k] += 1
-                    continue
-                u1[k, i], u2[k, i], status[k, i] = c.u1, c.u2, c.status
-        batch = self._estimator.estimate_batch(u1, u2, status)
-        lists = {name: getattr(batch, name).tolist() for name in (
-            "phi", "phi_stddev", "degree", "e_vector", "used", "reason", "azimuth", "elevation",
-            "azimuth_stddev", "elevation_stddev", "sensors_used", "status", "chi2",
-            "reciprocal_condition")}
-        ids, solver = self._geometry.sensor_ids, self._estimator.config.solver
+        # SensorOrder: the mapping of SunEstimator.estimate (geometry order, absent sensors
+        # MISSING, unknown ones counted as ignored), for the whole block.
+        batch = self._estimator.estimate_batch(*self._order.batch(
+            ([c.sensor_id for c in s], [c.u1 for c in s], [c.u2 for c in s], [c.status for c in s])
+            for s in (msg.sensors for _, msg in pending)))
         for k, (log_time, msg) in enumerate(pending):
-            self._write(log_time, msg,
-                        batch_estimate_at(batch, k, ids, solver, ignored[k], lists))
+            self._write(log_time, msg, batch.cycle(k))
 
     def _write(self, log_time: int, msg: SensorVoltages, estimate: Estimate) -> None:
         header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id or self._frame_id)
