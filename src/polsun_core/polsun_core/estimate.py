@@ -112,20 +112,22 @@ def _new(cls: type[_T], **fields: object) -> _T:
 
 
 def build_estimate(sensor_ids: Sequence[int], phi: Sequence[float], sigma: Sequence[float],
-                   degree: Sequence[float], e_vector: Sequence[Vec], reason: list[int],
+                   degree: Sequence[float], e_vector: Sequence[Vec], reason: Sequence[int],
                    direction: np.ndarray, covariance: np.ndarray, angles: Sequence[float],
                    solver: str, status: int, chi2: float, rcond: float, measurements_used: int,
                    epochs_used: int, sensors_ignored: int) -> Estimate:
     """The one place an `Estimate` is assembled (per-sensor lists in geometry order, reason
     codes sensor_model.REASON_*; angles = azimuth, elevation and their stddevs)."""
-    names = sm.REASON_NAMES
-    measurements = tuple([
-        _new(SensorMeasurement, sensor_id=sid, phi=p, phi_stddev=sd, degree=d, e_vector=u,
-             used=why == sm.REASON_NONE, reason=names[why])
-        for sid, p, sd, d, u, why in zip(sensor_ids, phi, sigma, degree, e_vector, reason)])
+    names, new, none = sm.REASON_NAMES, object.__new__, sm.REASON_NONE
+    measurements = []
+    for sid, p, sd, d, u, why in zip(sensor_ids, phi, sigma, degree, e_vector, reason):
+        m = new(SensorMeasurement)  # `_new` written out: one call less per sensor
+        m.__dict__.update({"sensor_id": sid, "phi": p, "phi_stddev": sd, "degree": d, "e_vector": u,
+                           "used": why == none, "reason": names[why]})
+        measurements.append(m)
     az, el, az_sd, el_sd = angles
     return _new(
-        Estimate, measurements=measurements, direction=direction, covariance=covariance,
+        Estimate, measurements=tuple(measurements), direction=direction, covariance=covariance,
         azimuth=az, elevation=el, azimuth_stddev=az_sd, elevation_stddev=el_sd,
         sensors_used=reason.count(sm.REASON_NONE), solver=solver,
         status=status, chi2=chi2, reciprocal_condition=rcond, measurements_used=measurements_used,

@@ -51,8 +51,8 @@ def _sqrt(x: float) -> float:
 
 # ----------------------------------------------------------------- sensor model
 def measure_sensor(u1: float, u2: float, status: int, cos2a: float, sin2a: float, noise: float,
-                   min_degree: float) -> tuple[float, float, float, int]:
-    """sensor_model.inverse + phi_variance + pipeline gating for one sensor: phi, sigma, d, reason."""
+                   min_degree: float) -> tuple[float, float, float, int, float]:
+    """kernels.measure_arrays for one sensor: phi, sigma, d, reason, weight 1/sigma^2 (0 unused)."""
     x = -tanh(u1 * _LN10)
     c2 = -tanh(u2 * _LN10)
     y = (x * cos2a - c2) / sin2a
@@ -83,8 +83,8 @@ def measure_sensor(u1: float, u2: float, status: int, cos2a: float, sin2a: float
     if reason == _NONE and (not degree >= min_degree or not (isfinite(sigma) and sigma > 0.0)):
         reason = _LOW
     if reason != _NONE:
-        sigma = _NAN
-    return phi, sigma, degree, reason
+        return phi, _NAN, degree, reason, 0.0
+    return phi, sigma, degree, reason, 1.0 / (sigma * sigma)
 
 
 def e_vector(a: Vec, b: Vec, phi: float) -> Vec:
@@ -313,8 +313,11 @@ def solve_outliers(name: str, meas: list[Measurement], u: list[Vec],
     used = [k for k, m in enumerate(meas) if m[10] > 0.0]
     rejected: list[int] = []
     while True:
-        um = [meas[k] for k in used]
-        s = solve(name, um, [u[k] for k in used])
+        if len(used) == len(meas):  # the common case: no copies
+            um, uu = meas, u
+        else:
+            um, uu = [meas[k] for k in used], [u[k] for k in used]
+        s = solve(name, um, uu)
         f, _, _, chi2, basis = linearize(um, s)
         if not chi2 > chi2_limits[max(len(used) - 2, 0)]:
             return s, used, f, chi2, basis, rejected

@@ -44,14 +44,14 @@ _CHANNEL_REASON = np.array(fc._CHANNEL_REASON)
 class Measured(NamedTuple):
     """Per-sensor results of one cycle, geometry order; NaN phi/sigma where not usable."""
 
-    phi: list[float]
-    sigma: list[float]
-    degree: list[float]
-    reason: list[int]
+    phi: Sequence[float]
+    sigma: Sequence[float]
+    degree: Sequence[float]
+    reason: Sequence[int]
     """sensor_model.REASON_* (the outlier test comes later, in `solve`)."""
-    weight: list[float]
+    weight: Sequence[float]
     """1 / sigma^2 of usable sensors, else 0."""
-    e_vector: list[Vec]
+    e_vector: Sequence[Vec]
 
 
 class Solution(NamedTuple):
@@ -266,16 +266,15 @@ class FastKernel:
         self._chi2 = settings.chi2
 
     def measure(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int]) -> Measured:
-        min_degree = self._min_degree
-        measure = fc.measure_sensor
+        min_degree, measure = self._min_degree, fc.measure_sensor
         phi, sigma, degree, reason, weight = [], [], [], [], []
         for x1, x2, st, (cos2a, sin2a, noise) in zip(v1, v2, status, self._sensors):
-            p, sd, d, why = measure(x1, x2, st, cos2a, sin2a, noise, min_degree)
+            p, sd, d, why, w = measure(x1, x2, st, cos2a, sin2a, noise, min_degree)
             phi.append(p)
             sigma.append(sd)
             degree.append(d)
             reason.append(why)
-            weight.append(1.0 / (sd * sd) if why == sm.REASON_NONE else 0.0)
+            weight.append(w)
         e_vec = [fc.e_vector(ai, bi, p) for ai, bi, p in zip(self._a, self._b, phi)]
         return Measured(phi, sigma, degree, reason, weight, e_vec)
 

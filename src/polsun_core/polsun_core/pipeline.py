@@ -230,6 +230,8 @@ class SunEstimator:
             Chi2Limits(self.config.chi2_significance))
         self._fast: CycleKernel = FastKernel(self._settings)
         self._arrays: CycleKernel = ArrayKernel(self._settings)
+        self._small = self._fast if geometry.size <= FAST_PATH_MAX_MEASUREMENTS else self._arrays
+        """The kernel of a cycle without older epochs."""
         self._order = SensorOrder(geometry.sensor_ids)
         axis = np.asarray(self.config.hemisphere_prior_axis, dtype=float)
         self._axis = axis / np.linalg.norm(axis)
@@ -297,7 +299,9 @@ class SunEstimator:
         than FAST_PATH_MAX_MEASUREMENTS measurements (the window is empty without orientation)."""
         if self._choice != "auto":
             return self._fast if self._choice == "fast" else self._arrays
-        older = sum(len(e.phi) for e in self._window) if self._window else 0
+        if not self._window:
+            return self._small
+        older = sum(len(e.phi) for e in self._window)
         return self._fast if self.geometry.size + older <= FAST_PATH_MAX_MEASUREMENTS else self._arrays
 
     def _remember(self, rotation: Matrix, measured: Measured) -> None:
