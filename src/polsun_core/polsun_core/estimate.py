@@ -17,11 +17,11 @@ from typing import Any, TypeVar
 import numpy as np
 
 from polsun_core import sensor_model as sm
+from polsun_core.head import ChannelStatus
+from polsun_core.validation import invalid
 
 Vec = tuple[float, float, float]
 _T = TypeVar("_T")
-# Channel status of a sensor absent from a cycle's message (pipeline.CHANNEL_MISSING).
-_MISSING = 1
 
 
 class SensorOrder:
@@ -39,10 +39,10 @@ class SensorOrder:
         """
         n = self.size
         if not len(sensor_ids) == len(u1) == len(u2) == len(status):
-            raise ValueError("sensor_ids: sensor_ids, u1, u2 and channel_status must have equal lengths")
+            invalid("sensor_ids", "sensor_ids, u1, u2 and channel_status must have equal lengths")
         v1 = [math.nan] * n
         v2 = [math.nan] * n
-        codes = [_MISSING] * n
+        codes = [int(ChannelStatus.MISSING)] * n
         ignored = 0
         index = self._index
         for sid, x1, x2, st in zip(sensor_ids, u1, u2, status):

@@ -7,6 +7,7 @@ Sensor frame A_i: x_A = M_i x_P, z_A is the view direction.  Quaternions are (x,
 from __future__ import annotations
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 HALF_PI = 0.5 * np.pi
 
@@ -96,12 +97,11 @@ def quaternion_from_matrix(r: np.ndarray) -> np.ndarray:
     else:
         t = np.sqrt(1.0 - r[0, 0] - r[1, 1] + r[2, 2]) * 2.0
         q = ((r[0, 2] + r[2, 0]) / t, (r[1, 2] + r[2, 1]) / t, 0.25 * t, (r[1, 0] - r[0, 1]) / t)
-    q = np.array(q)
-    q /= np.linalg.norm(q)
-    return -q if q[3] < 0.0 else q
+    unit = np.array(q) / np.linalg.norm(q)
+    return -unit if unit[3] < 0.0 else unit
 
 
-def matrix_from_quaternion(q: np.ndarray) -> np.ndarray:
+def matrix_from_quaternion(q: ArrayLike) -> np.ndarray:
     """Rotation matrix of quaternion(s) (..., 4) = (x, y, z, w); normalises; shape (..., 3, 3)."""
     q = np.asarray(q, dtype=float)
     norm = np.linalg.norm(q, axis=-1, keepdims=True)

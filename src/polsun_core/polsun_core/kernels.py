@@ -27,6 +27,7 @@ from polsun_core import fast_cycle as fc
 from polsun_core import information as info
 from polsun_core import sensor_model as sm
 from polsun_core.geometry import azimuth_elevation
+from polsun_core.head import CHANNEL_REASON
 from polsun_core.solvers import e_vectors, solve
 
 Vec = fc.Vec
@@ -37,8 +38,7 @@ Angles = tuple[float, float, float, float]
 """Azimuth, elevation and their stddevs (rad)."""
 
 _MIN_RESIDUAL_DOF_FOR_TEST = 2  # chi2 test from 4 measurements: dof = n - 2 >= 2
-# fast_cycle's table of the driver's channel status -> reason, so both kernels read one.
-_CHANNEL_REASON = np.array(fc._CHANNEL_REASON)
+_CHANNEL_REASON = np.array(CHANNEL_REASON)
 
 
 class Measured(NamedTuple):

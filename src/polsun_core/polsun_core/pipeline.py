@@ -14,7 +14,7 @@ from __future__ import annotations
 import math
 from collections import deque
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -25,7 +25,7 @@ from polsun_core.estimate import BatchEstimate as BatchEstimate  # re-exported f
 from polsun_core.estimate import Estimate as Estimate
 from polsun_core.estimate import SensorMeasurement as SensorMeasurement
 from polsun_core.estimate import SensorOrder, build_estimate
-from polsun_core.geometry import mount_matrix
+from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.kernels import (
     ArrayKernel,
     Chi2Limits,
@@ -41,24 +41,14 @@ from polsun_core.kernels import (
     solve_arrays,
 )
 from polsun_core.solvers import SOLVERS, e_vectors
+from polsun_core.validation import invalid
 
-# Estimate status, mirroring the message constants.
-STATUS_OK = 0
-STATUS_DEGENERATE = 1
-STATUS_INSUFFICIENT = 2
-STATUS_AMBIGUOUS = 3
-STATUS_NAMES = {STATUS_OK: "ok", STATUS_DEGENERATE: "degenerate",
-                STATUS_INSUFFICIENT: "insufficient", STATUS_AMBIGUOUS: "ambiguous"}
-
-# Per-channel status from the driver.
-CHANNEL_OK = 0
-CHANNEL_MISSING = 1
-CHANNEL_SATURATED = 2
-CHANNEL_INVALID = 3
-
-
-def _fail(name: str, message: str) -> None:
-    raise ValueError(f"{name}: {message}")
+# The statuses as module constants for `estimate`: an attribute of an enum class costs
+# 0.16 us a read on Python 3.11, ten times a global's.
+_OK = EstimateStatus.OK
+_DEGENERATE = EstimateStatus.DEGENERATE
+_INSUFFICIENT = EstimateStatus.INSUFFICIENT
+_AMBIGUOUS = EstimateStatus.AMBIGUOUS
 
 
 @dataclass(frozen=True)
@@ -82,92 +72,27 @@ class EstimatorConfig:
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
-            _fail("solver", f"unknown solver {self.solver!r}, expected one of {sorted(SOLVERS)}")
+            invalid("solver", f"unknown solver {self.solver!r}, expected one of {sorted(SOLVERS)}")
         if not 0.0 <= self.min_degree_of_polarization < 1.0:
-            _fail("min_degree_of_polarization", f"must be in [0, 1), got {self.min_degree_of_polarization}")
+            invalid("min_degree_of_polarization", f"must be in [0, 1), got {self.min_degree_of_polarization}")
         noise = np.atleast_1d(np.asarray(self.voltage_noise_stddev, dtype=float))
         if noise.ndim != 1 or noise.size == 0 or not np.all(np.isfinite(noise) & (noise > 0.0)):
-            _fail("voltage_noise_stddev", f"must be positive finite volts, got {self.voltage_noise_stddev}")
+            invalid("voltage_noise_stddev", f"must be positive finite volts, got {self.voltage_noise_stddev}")
         if isinstance(self.window_cycles, bool) or not isinstance(self.window_cycles, int) \
                 or self.window_cycles < 1:
-            _fail("window_cycles", f"must be an integer >= 1, got {self.window_cycles!r}")
+            invalid("window_cycles", f"must be an integer >= 1, got {self.window_cycles!r}")
         axis = np.asarray(self.hemisphere_prior_axis, dtype=float)
         if axis.shape != (3,) or not np.all(np.isfinite(axis)) or not np.linalg.norm(axis) > 0.0:
-            _fail("hemisphere_prior_axis",
+            invalid("hemisphere_prior_axis",
                   f"must be a finite non-zero 3-vector, got {self.hemisphere_prior_axis}")
         if not 0.0 < self.degeneracy_threshold < 1.0:
-            _fail("degeneracy_threshold", f"must be in (0, 1), got {self.degeneracy_threshold}")
+            invalid("degeneracy_threshold", f"must be in (0, 1), got {self.degeneracy_threshold}")
         if not 0.0 < self.chi2_significance < 1.0:
-            _fail("chi2_significance", f"must be in (0, 1), got {self.chi2_significance}")
+            invalid("chi2_significance", f"must be in (0, 1), got {self.chi2_significance}")
         if not 0.0 <= self.horizon_margin < 0.5 * math.pi:
-            _fail("horizon_margin", f"must be in [0, pi/2) rad, got {self.horizon_margin}")
+            invalid("horizon_margin", f"must be in [0, pi/2) rad, got {self.horizon_margin}")
         if not 0.0 < self.continuity_max_angle < 0.5 * math.pi:
-            _fail("continuity_max_angle", f"must be in (0, pi/2) rad, got {self.continuity_max_angle}")
-
-
-@dataclass(frozen=True)
-class HeadGeometry:
-    """Sensor layout: ids, mount azimuth lambda and elevation theta (rad), unit angle alpha (rad)."""
-
-    sensor_ids: tuple[int, ...]
-    mount_azimuth: np.ndarray
-    mount_elevation: np.ndarray
-    unit_angle: np.ndarray
-    rows: np.ndarray = field(init=False, repr=False, compare=False)
-    """Mount matrices M_i (n, 3, 3)."""
-
-    def __post_init__(self) -> None:
-        ids = tuple(self.sensor_ids)
-        az, el, alpha = (np.atleast_1d(np.asarray(v, dtype=float)).copy()
-                         for v in (self.mount_azimuth, self.mount_elevation, self.unit_angle))
-        _check_head(ids, az, el, alpha, ("mount_azimuth", "mount_elevation", "unit_angle"),
-                    0.5 * math.pi)
-        for name, value in (("sensor_ids", ids), ("mount_azimuth", az), ("mount_elevation", el),
-                            ("unit_angle", alpha)):
-            if isinstance(value, np.ndarray):
-                value.setflags(write=False)
-            object.__setattr__(self, name, value)
-        m = mount_matrix(az, el)
-        m.setflags(write=False)
-        object.__setattr__(self, "rows", m)
-
-    @classmethod
-    def from_degrees(cls, sensor_ids: Sequence[int], mount_azimuth_deg: Sequence[float],
-                     mount_elevation_deg: Sequence[float],
-                     unit_angle_deg: float | Sequence[float] = 45.0) -> HeadGeometry:
-        """Build from degrees; unit_angle_deg may be one value for all sensors."""
-        ids = tuple(sensor_ids)
-        az, el = (np.atleast_1d(np.asarray(v, dtype=float)) for v in (mount_azimuth_deg, mount_elevation_deg))
-        alpha = np.atleast_1d(np.asarray(unit_angle_deg, dtype=float))
-        if alpha.size == 1 and len(ids) > 1:
-            alpha = np.full(len(ids), alpha[0])
-        _check_head(ids, az, el, alpha, ("mount_azimuth_deg", "mount_elevation_deg", "unit_angle_deg"), 90.0)
-        return cls(ids, np.radians(az), np.radians(el), np.radians(alpha))
-
-    @property
-    def size(self) -> int:
-        return len(self.sensor_ids)
-
-
-def _check_head(ids: tuple, az: np.ndarray, el: np.ndarray, alpha: np.ndarray,
-                names: tuple[str, str, str], right_angle: float) -> None:
-    """Validate a head layout in degrees (right_angle=90) or radians (right_angle=pi/2)."""
-    n = len(ids)
-    if n < 1:
-        _fail("sensor_ids", "at least one sensor is required")
-    if len(set(ids)) != n:
-        _fail("sensor_ids", f"ids must be unique, got {list(ids)}")
-    for name, value in zip(names, (az, el, alpha)):
-        if value.ndim != 1 or value.size != n:
-            _fail(name, f"expected {n} values (one per sensor id), got {value.size}")
-        if not np.all(np.isfinite(value)):
-            _fail(name, f"values must be finite, got {value.tolist()}")
-    if np.any(np.abs(el) > right_angle):
-        _fail(names[1], f"must be within [-{right_angle:g}, {right_angle:g}], got {el.tolist()}")
-    tol = 1e-6 * right_angle / 90.0
-    if np.any((alpha <= tol) | (alpha >= right_angle - tol)):
-        _fail(names[2], f"must be strictly between 0 and {right_angle:g} (1e-6 deg away), "
-                        f"got {alpha.tolist()}")
+            invalid("continuity_max_angle", f"must be in (0, pi/2) rad, got {self.continuity_max_angle}")
 
 
 FAST_PATH_MAX_MEASUREMENTS = 300
@@ -217,13 +142,13 @@ class SunEstimator:
                  kernel: str = "auto") -> None:
         """kernel: `auto`, or `fast` / `arrays` for every cycle (the tests compare the two)."""
         if kernel not in KERNELS:
-            _fail("kernel", f"unknown kernel {kernel!r}, expected one of {list(KERNELS)}")
+            invalid("kernel", f"unknown kernel {kernel!r}, expected one of {list(KERNELS)}")
         self.geometry = geometry
         self.config = config or EstimatorConfig()
         self._choice = kernel
         noise = np.atleast_1d(np.asarray(self.config.voltage_noise_stddev, dtype=float))
         if noise.size not in (1, geometry.size):
-            _fail("voltage_noise_stddev", f"expected 1 or {geometry.size} values, got {noise.size}")
+            invalid("voltage_noise_stddev", f"expected 1 or {geometry.size} values, got {noise.size}")
         self._settings = KernelSettings(
             geometry.rows, geometry.unit_angle, np.broadcast_to(noise, (geometry.size,)).copy(),
             self.config.solver, self.config.min_degree_of_polarization,
@@ -269,17 +194,17 @@ class SunEstimator:
                 if k < n:
                     reason[k] = sm.REASON_OUTLIER
         count, rcond = solution.used, solution.rcond
-        code = (STATUS_INSUFFICIENT if count < 2 else
-                STATUS_DEGENERATE if rcond < self.config.degeneracy_threshold else STATUS_OK)
+        code = (_INSUFFICIENT if count < 2 else
+                _DEGENERATE if rcond < self.config.degeneracy_threshold else _OK)
         s = solution.direction
-        sign, ambiguous = choose_sign(s, self._reference(rotation) if code == STATUS_OK else None,
+        sign, ambiguous = choose_sign(s, self._reference(rotation) if code == _OK else None,
                                       self._axis_floats, self._sin_margin, self._cos_continuity)
-        if code == STATUS_INSUFFICIENT:
+        if code == _INSUFFICIENT:
             nan = math.nan
             s, cov, angles, chi2 = (nan, nan, nan), [nan] * 9, (nan, nan, nan, nan), nan
         else:
-            if ambiguous and code == STATUS_OK:
-                code = STATUS_AMBIGUOUS
+            if ambiguous and code == _OK:
+                code = _AMBIGUOUS
             s = (sign * s[0], sign * s[1], sign * s[2])
             cov, angles = kernel.spread(s, solution)
             chi2 = solution.chi2
@@ -287,7 +212,7 @@ class SunEstimator:
         if rotation is not None:
             epochs += len(self._window)
             self._remember(rotation, measured)
-        if code == STATUS_OK:
+        if code == _OK:
             self._last_good = s
             self._last_rotation = rotation
         return build_estimate(self.geometry.sensor_ids, measured.phi, measured.sigma, measured.degree,
@@ -333,15 +258,17 @@ class SunEstimator:
         u1 = np.asarray(u1, dtype=float)
         u2 = np.asarray(u2, dtype=float)
         status = np.asarray(channel_status, dtype=np.int64)
-        shape = (u1.shape[0], self.geometry.size) if u1.ndim == 2 else None
+        expected = f"expected shape (N, {self.geometry.size}), got"
+        if u1.ndim != 2:
+            invalid("u1", f"{expected} {u1.shape}")
+        shape = (u1.shape[0], self.geometry.size)
         for name, arr in (("u1", u1), ("u2", u2), ("channel_status", status)):
-            if shape is None or arr.shape != shape:
-                _fail(name, f"expected shape (N, {self.geometry.size}), got {arr.shape}")
-        assert shape is not None  # _fail raised otherwise
+            if arr.shape != shape:
+                invalid(name, f"{expected} {arr.shape}")
         ignored = np.zeros(shape[0], dtype=np.int64) if sensors_ignored is None else \
             np.asarray(sensors_ignored, dtype=np.int64)
         if ignored.shape != shape[:1]:
-            _fail("sensors_ignored", f"expected shape ({shape[0]},), got {ignored.shape}")
+            invalid("sensors_ignored", f"expected shape ({shape[0]},), got {ignored.shape}")
         self._window.clear()
         # Chunks keep the (cycles, sensors) temporaries in cache; the continuity state carries
         # over from chunk to chunk exactly as from cycle to cycle.
@@ -363,17 +290,17 @@ class SunEstimator:
         # projections are matrix products.
         out = solve_arrays(st.solver, rows[:, 0], rows[:, 1], phi, weight, st.chi2)
         reason = np.where(out.outlier, sm.REASON_OUTLIER, reason)
-        code = np.where(out.used < 2, STATUS_INSUFFICIENT,
-                        np.where(out.rcond < self.config.degeneracy_threshold, STATUS_DEGENERATE,
-                                 STATUS_OK))
+        code = np.where(out.used < 2, _INSUFFICIENT,
+                        np.where(out.rcond < self.config.degeneracy_threshold, _DEGENERATE,
+                                 _OK))
         reference = self._last_good  # batch cycles carry no attitude
-        sign, ambiguous = self._signs(out.direction, code == STATUS_OK, reference)
-        code = np.where(ambiguous, STATUS_AMBIGUOUS, code)
-        insufficient = code == STATUS_INSUFFICIENT
+        sign, ambiguous = self._signs(out.direction, code == _OK, reference)
+        code = np.where(ambiguous, _AMBIGUOUS, code)
+        insufficient = code == _INSUFFICIENT
         s = np.where(insufficient[..., None], np.nan, out.direction * sign[..., None])
         cov = np.where(insufficient[..., None, None], np.nan, info.covariance(out.basis, out.fisher))
         az, el, az_sd, el_sd = angles_arrays(s, cov)
-        good = np.flatnonzero(code == STATUS_OK)
+        good = np.flatnonzero(code == _OK)
         if good.size:
             last = s[good[-1]].tolist()
             self._last_good = (last[0], last[1], last[2])
