@@ -1,15 +1,15 @@
-"""Single-cycle fast path of `SunEstimator.estimate`, in plain Python floats.
+"""The numerics of one small cycle in plain Python floats (kernels.FastKernel).
 
 Why it exists: one cycle has a handful of sensors, and the numpy array code (sensor_model,
-solvers, information, pipeline._solve) spends almost all of its time in per-call overhead
+solvers, information, kernels.solve_arrays) spends almost all of its time in per-call overhead
 when N = 1 (about 1 ms a cycle against a 50 us budget for a 20 kHz cycle rate).  This module
 implements the same equations a second time on Python floats: inversion and gating (seed
 eqs. 2-5), E-vectors (eq. 12), the three solvers, the chi-squared outlier loop, degeneracy,
-sign, covariance and azimuth/elevation stddevs.
+covariance and azimuth/elevation stddevs; plus the small rotations the estimator's state uses.
 
-The array code stays the reference implementation (it serves `estimate_batch` and large
-windows); test/core/test_fast_cycle.py is this module's oracle, comparing both paths over
-thousands of random cycles.  Every step mirrors the array code's formulas (same basis choice,
+The array code stays the reference implementation (kernels.ArrayKernel, and `estimate_batch`);
+test/core/test_fast_cycle.py is this module's oracle, comparing both kernels over thousands of
+random cycles.  Every step mirrors the array code's formulas (same basis choice,
 same Gauss-Newton iterates and stopping rule, same IEEE handling of singular matrices), so the
 two agree to rounding; only rare slowly converging cycles (large residuals, little redundancy)
 can differ by up to the Gauss-Newton step tolerance when a step straddles it.  A change to the
@@ -142,7 +142,7 @@ def linearize(meas: Sequence[Measurement], s: Vec
     """Normal equations at s: F (f00, f01, f11), gradient J^T W r (g0, g1), chi2, basis (e1, e2).
 
     Same quantities as information.residuals + fisher_information in solvers.ml and
-    pipeline._solve.  With the view direction z = a x b, d phi / d s = (p b - q a) / rho^2
+    kernels.solve_arrays.  With the view direction z = a x b, d phi / d s = (p b - q a) / rho^2
     = (z x s) / rho^2, so on the basis (e1, e2 = s x e1) J = (z.e2, -z.e1) / rho^2.
     """
     sx, sy, sz = s
@@ -279,7 +279,7 @@ def solve(name: str, meas: Sequence[Measurement], u: Sequence[Vec]) -> Vec:
     return gauss_newton(meas, start)
 
 
-# ----------------------------------------------------------------- pipeline._solve
+# ----------------------------------------------------------------- kernels.solve_arrays
 def _argmax_nan_first(values: Sequence[float]) -> int:
     """np.argmax: the first NaN if there is one, else the first maximum."""
     best = 0
