@@ -302,7 +302,7 @@ def reciprocal_condition(f00: float, f01: float, f11: float) -> float:
     return rc if isfinite(rc) and rc > 0.0 else 0.0
 
 
-def solve_outliers(name: str, meas: list[Measurement], u: list[Vec],
+def solve_outliers(name: str, meas: Sequence[Measurement], u: Sequence[Vec],
                    chi2_limits: Sequence[float]) -> tuple[Vec, list[int], tuple[float, float, float],
                                                           float, tuple[Vec, Vec], list[int]]:
     """Solver + chi-squared rejection of the worst measurement until the test passes.

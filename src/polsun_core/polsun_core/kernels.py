@@ -281,8 +281,9 @@ class FastKernel:
     def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None) -> Solution:
         meas: list[fc.Measurement] = [(*g, p, wi) for g, p, wi in
                                       zip(self._geometry, measured.phi, measured.weight)]
-        u = list(measured.e_vector)
-        if rotation is not None:
+        u = measured.e_vector
+        if rotation is not None and window:
+            u = list(u)
             # Older E-vector constraints rotated into the current head frame: u_now = R_now^T R_k u_k.
             for e in window:
                 ea = [fc.rotate_transposed(rotation, v) for v in e.a]
