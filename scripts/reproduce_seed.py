@@ -16,7 +16,7 @@ channel noise of σ_U and four estimators are compared per turntable position:
   ml_window   polsun `ml` with multi-epoch fusion (`window_cycles=2` and the head orientation):
               the same readings as seed_multi
   ml_window3  the same with the two previous positions (`window_cycles=3`)
-  sky_*       the same three through polsun_core.sky_fit (sky_model rayleigh, soft weights,
+  sky_*       the same three with SunEstimator(fit_sky_model=rayleigh) (soft weights,
               the sign from the probability of a wrong sign), and the two-sensor one with the
               ephemeris sun's elevation as the sign's evidence
 
@@ -220,63 +220,33 @@ def seed_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float
     return Estimates(s, az, el, az_sd, el_sd, np.full(az.shape, EstimateStatus.OK))
 
 
-def window_rows(batch: SimBatch, phi: np.ndarray, weight: np.ndarray, window: int
-                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Rows a, b (..., positions, window × n, 3), angles and weights of each position with the
-    window − 1 previous ones, rotated into the current head frame (a R_prev^T R_now, as the
-    pipeline's window does); positions before the first have weight 0."""
-    rows = GEOMETRY.rows
-    a = [np.broadcast_to(rows[:, 0], (*phi.shape, 3))]
-    b = [np.broadcast_to(rows[:, 1], (*phi.shape, 3))]
-    ph, w = [phi], [weight]
-    for lag in range(1, window):
-        relative = np.einsum("pji,pjk->pik", batch.rotation[:-lag], batch.rotation[lag:])
-        a_k, b_k = np.zeros_like(a[0]), np.zeros_like(b[0])
-        a_k[..., lag:, :, :] = np.einsum("nj,pjk->pnk", rows[:, 0], relative)
-        b_k[..., lag:, :, :] = np.einsum("nj,pjk->pnk", rows[:, 1], relative)
-        phi_k, weight_k = np.zeros_like(phi), np.zeros_like(weight)
-        phi_k[..., lag:, :] = phi[..., :-lag, :]
-        weight_k[..., lag:, :] = weight[..., :-lag, :]
-        a.append(a_k)
-        b.append(b_k)
-        ph.append(phi_k)
-        w.append(weight_k)
-    return (np.concatenate(a, -2), np.concatenate(b, -2), np.concatenate(ph, -1),
-            np.concatenate(w, -1))
-
-
-def sky_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float,
-                  window: int, ephemeris: bool = False) -> Estimates:
-    """polsun_core.sky_fit with sky_model rayleigh, no model error (the simulated sky is
-    Rayleigh; with the 1° default the two sensors' dusk elevation is too uncertain for any
-    sign and every cycle is AMBIGUOUS) and the other defaults, one fit state per trial,
-    positions in order; status as the estimator would set it (INSUFFICIENT, DEGENERATE at the
-    default threshold, AMBIGUOUS where the wrong-sign probability exceeds its bound or the
-    residuals fail the χ² test). With `ephemeris`, the sign's evidence is the ephemeris sun's
-    elevation (the head is level: the head's +z is the zenith) instead of the hemisphere prior."""
+def ephemeris_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float) -> Estimates:
+    """The two sensors through polsun_core.sky_fit as `SunEstimator(fit_sky_model=rayleigh)` runs
+    it, but with the ephemeris sun's elevation (the head is level: its +z is the zenith) as the
+    sign's evidence instead of the hemisphere prior; one fit state per trial, positions in
+    order, the estimator's statuses."""
     inv = sm.inverse(u1, u2, GEOMETRY.unit_angle)
     with np.errstate(divide="ignore", invalid="ignore"):
         var = sm.phi_variance(u1, u2, GEOMETRY.unit_angle, sigma)
     valid = (inv.reason == sm.REASON_NONE) & np.isfinite(var) & (var > 0.0)
     phi = np.where(valid, inv.phi, 0.0)
-    weight = np.where(valid, 1.0 / np.where(valid, var, 1.0), 0.0)
-    a, b, ph, w = window_rows(batch, phi, weight, window)
     trials, positions = u1.shape[:2]
     out = Estimates(np.empty((trials, positions, 3)), *(np.empty((trials, positions))
                                                          for _ in range(4)),
                     np.empty((trials, positions), dtype=np.int64))
-    reference = np.arcsin(batch.sun_enu[:, 2]) if ephemeris else None
-    fit = SkyFit(SkyFitConfig(sky_model="rayleigh", model_error_deg=0.0), GEOMETRY.rows[:, 0],
-                 GEOMETRY.rows[:, 1])
+    reference = np.arcsin(batch.sun_enu[:, 2])
+    a, b = GEOMETRY.rows[:, 0], GEOMETRY.rows[:, 1]
+    fit = SkyFit(sky_config(), a, b)
     for k in range(trials):
         fit.reset()
-        used = fit.usable(w[k] > 0.0, np.nan_to_num(np.concatenate([inv.degree[k]] * window, -1)))
-        var_k = np.where(used, 1.0 / np.where(used, w[k], 1.0), 1.0)
-        start = eigen(e_vectors(a[k], b[k], ph[k]), np.where(used, w[k], 0.0))
-        r = fit.fit(ph[k], var_k, used, start, rows=(a[k], b[k]), sun_elevation=reference,
+        used = fit.usable(valid[k], np.nan_to_num(inv.degree[k]))
+        var_k = np.where(used, var[k], 1.0)
+        start = eigen(e_vectors(a, b, phi[k]), np.where(used, 1.0 / var_k, 0.0))
+        r = fit.fit(phi[k], var_k, used, start, sun_elevation=reference,
                     sun_elevation_stddev=EPHEMERIS_STDDEV_RAD)
         status = np.where(r["count"] < 2, EstimateStatus.INSUFFICIENT,
-                          np.where(r["rcond"] < 1e-3, EstimateStatus.DEGENERATE,
+                          np.where(r["rcond"] < EstimatorConfig.degeneracy_threshold,
+                                   EstimateStatus.DEGENERATE,
                                    np.where(r["sign_ok"] & r["consistent"], EstimateStatus.OK,
                                             EstimateStatus.AMBIGUOUS)))
         s = r["direction"]
@@ -288,11 +258,22 @@ def sky_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float,
     return out
 
 
+def sky_config() -> SkyFitConfig:
+    """The sky fit of the sky_* methods: `rayleigh` without model error (the simulated sky is
+    Rayleigh; with the 1.5° default the two sensors' dusk elevation is too uncertain for a sign
+    and nearly every cycle is AMBIGUOUS), the other settings the estimator's defaults."""
+    return EstimatorConfig(fit_sky_model="rayleigh", model_error_deg=0.0).sky_fit_config()
+
+
 def ml_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float,
-                 window: int) -> Estimates:
+                 window: int, sky_fit: bool = False) -> Estimates:
     """polsun's SunEstimator, one run per trial (reset between trials, positions in order);
-    with a window, each cycle also gets the head orientation."""
-    config = EstimatorConfig(solver="ml", voltage_noise_stddev=sigma, window_cycles=window)
+    with a window, each cycle also gets the head orientation. `sky_fit`: through the sky fit
+    (`sky_config`)."""
+    sky = sky_config() if sky_fit else None
+    config = EstimatorConfig(solver="ml", voltage_noise_stddev=sigma, window_cycles=window,
+                             fit_sky_model=sky.sky_model if sky else "",
+                             model_error_deg=sky.model_error_deg if sky else -1.0)
     estimator = SunEstimator(GEOMETRY, config)
     trials, positions = u1.shape[:2]
     out = Estimates(np.empty((trials, positions, 3)), *(np.empty((trials, positions))
@@ -322,8 +303,8 @@ def estimate_all(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float
                  ) -> dict[str, Estimates]:
     """Every method on the same noisy voltages."""
     return {m.key: seed_estimates(batch, u1, u2, sigma, previous=m.window > 1) if m.seed
-            else sky_estimates(batch, u1, u2, sigma, m.window, m.ephemeris) if m.sky_fit
-            else ml_estimates(batch, u1, u2, sigma, m.window) for m in METHODS}
+            else ephemeris_estimates(batch, u1, u2, sigma) if m.ephemeris
+            else ml_estimates(batch, u1, u2, sigma, m.window, m.sky_fit) for m in METHODS}
 
 
 def monte_carlo(run_index: int, sigma_mv: float, trials: int, seed: int
@@ -688,8 +669,8 @@ def markdown(summaries: dict, sweep_summaries: dict, batches: list[SimBatch], tr
         "- **polsun ml, window of 2 positions**: `SunEstimator(solver=ml, window_cycles=2)` with "
         "the head orientation of each cycle (multi-epoch fusion): the seed's Fig. 7 readings.",
         "- **polsun ml, window of 3 positions**: the same with `window_cycles=3`.",
-        "- **polsun sky fit, …**: the same three through `polsun_core.sky_fit` (sky_model "
-        "rayleigh with no model error, as the simulated sky is Rayleigh; soft weights; the sign "
+        "- **polsun sky fit, …**: the same three with `SunEstimator(fit_sky_model=rayleigh, "
+        "model_error_deg=0)` (no model error, as the simulated sky is Rayleigh; soft weights; the sign "
         "from the probability of a wrong sign, not the fixed 2° margin; flagged AMBIGUOUS "
         "when that exceeds 1e-3 or the residuals fail their χ² test); *sign from the "
         "ephemeris*: the evidence for the sign is the ephemeris sun's elevation (site, time and "

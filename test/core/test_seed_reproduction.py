@@ -126,8 +126,7 @@ def test_the_dusk_run_publishes_no_wrong_sign_as_ok_through_the_sky_fit():
     u1, u2 = rs.noisy_voltages(batch, 5e-3, TRIALS, np.random.default_rng(7))
     wrong = {}
     for key, window in (("ml_two", 1), ("sky_two", 1), ("sky_window", 2), ("sky_window3", 3)):
-        method = rs.ml_estimates if key.startswith("ml") else rs.sky_estimates
-        est = method(batch, u1, u2, 5e-3, window)
+        est = rs.ml_estimates(batch, u1, u2, 5e-3, window, sky_fit=key.startswith("sky"))
         summary = rs.summarize(rs.errors(est, batch, True))
         wrong[key] = summary["wrong_sign"]
         # not by flagging everything:
@@ -144,7 +143,8 @@ def test_the_ephemeris_sign_publishes_more_of_the_dusk_run_and_still_no_wrong_si
     u1, u2 = rs.noisy_voltages(batch, 5e-3, TRIALS, np.random.default_rng(8))
     flagged = {}
     for ephemeris in (False, True):
-        est = rs.sky_estimates(batch, u1, u2, 5e-3, 1, ephemeris=ephemeris)
+        est = (rs.ephemeris_estimates(batch, u1, u2, 5e-3) if ephemeris else
+               rs.ml_estimates(batch, u1, u2, 5e-3, 1, sky_fit=True))
         summary = rs.summarize(rs.errors(est, batch, True))
         assert summary["wrong_sign"] == 0
         flagged[ephemeris] = summary["ambiguous"]

@@ -40,6 +40,8 @@ from polsun_core.kernels import (
     measure_arrays,
     solve_arrays,
 )
+from polsun_core.sky_fit import SkyFitConfig, SkyFitState
+from polsun_core.sky_kernel import SkyKernel
 from polsun_core.solvers import SOLVERS, e_vectors
 from polsun_core.validation import invalid
 
@@ -69,6 +71,18 @@ class EstimatorConfig:
     """The prior decides the sign only if the sun is this far from the prior's great circle."""
     continuity_max_angle: float = math.radians(30.0)
     """The last good estimate decides the sign only if within this angle of +-(new estimate)."""
+    fit_sky_model: str = ""
+    """'' = the single-scattering estimator above (hard gates, fixed horizon margin, the fast
+    path); rayleigh | berry = the sky fit under that model (polsun_core.sky_kernel: model
+    error, covariance inflation, soft weights, the sign from the probability of a wrong sign)."""
+    neutral_point_distance_deg: float = 20.0
+    """Berry: the neutral points' distance from the sun (the fit's start, or its value)."""
+    fit_neutral_point_distance: bool = True
+    model_error_deg: float = -1.0
+    """1σ model-error angle at degree 1; < 0: the sky model's default (sky_fit)."""
+    max_sign_error_probability: float = 1e-3
+    nuisance_window_cycles: int = 200
+    """Effective window of the sky fit's χ²/dof and neutral-point trackers."""
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
@@ -93,6 +107,19 @@ class EstimatorConfig:
             invalid("horizon_margin", f"must be in [0, pi/2) rad, got {self.horizon_margin}")
         if not 0.0 < self.continuity_max_angle < 0.5 * math.pi:
             invalid("continuity_max_angle", f"must be in (0, pi/2) rad, got {self.continuity_max_angle}")
+        if self.fit_sky_model:
+            self.sky_fit_config()  # validates the sky fit's fields
+
+    def sky_fit_config(self) -> SkyFitConfig:
+        """The sky fit's settings (fit_sky_model must be set)."""
+        return SkyFitConfig(
+            sky_model=self.fit_sky_model, neutral_point_distance_deg=self.neutral_point_distance_deg,
+            fit_neutral_point_distance=self.fit_neutral_point_distance,
+            model_error_deg=self.model_error_deg, window_cycles=self.nuisance_window_cycles,
+            min_degree_of_polarization=self.min_degree_of_polarization,
+            chi2_significance=self.chi2_significance,
+            max_sign_error_probability=self.max_sign_error_probability,
+            continuity_max_angle=self.continuity_max_angle)
 
 
 FAST_PATH_MAX_MEASUREMENTS = 300
@@ -168,12 +195,21 @@ class SunEstimator:
         self._last_good: Vec | None = None
         self._last_rotation: Matrix | None = None
         self._window: deque[Epoch] = deque(maxlen=self.config.window_cycles - 1)
+        self._sky = (SkyKernel(self._settings, self.config.sky_fit_config(), self._axis,
+                               self.config.degeneracy_threshold)
+                     if self.config.fit_sky_model else None)
 
     def reset(self) -> None:
-        """Forget the last good estimate and the window."""
+        """Forget the last good estimate and the window (and the sky fit's trackers)."""
         self._last_good = None
         self._last_rotation = None
         self._window.clear()
+        if self._sky is not None:
+            self._sky.reset()
+
+    def sky_state(self) -> SkyFitState | None:
+        """The sky fit's covariance inflation, neutral-point distance and its 1σ (None without)."""
+        return None if self._sky is None else self._sky.state()
 
     # ----------------------------------------------------------------- one cycle
     def estimate(self, sensor_ids: Sequence[int], u1: Sequence[float], u2: Sequence[float],
@@ -181,9 +217,11 @@ class SunEstimator:
         """Estimate the sun from one cycle; orientation = quaternion (x, y, z, w) head -> fixed."""
         if orientation is None:
             self._window.clear()
-        kernel = self._kernel()
         v1, v2, status, ignored = self._order.cycle(sensor_ids, u1, u2, channel_status)
         rotation = None if orientation is None else fc.matrix_from_quaternion(orientation)
+        if self._sky is not None:
+            return self._estimate_sky(v1, v2, status, rotation, ignored)
+        kernel = self._kernel()
         measured = kernel.measure(v1, v2, status)
         solution = kernel.solve(measured, self._window, rotation)
         n = self.geometry.size
@@ -218,6 +256,23 @@ class SunEstimator:
         return build_estimate(self.geometry.sensor_ids, measured.phi, measured.sigma, measured.degree,
                               measured.e_vector, reason, np.array(s), np.array(cov), angles,
                               self.config.solver, code, chi2, rcond, count, epochs, ignored)
+
+    def _estimate_sky(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int],
+                      rotation: Matrix | None, ignored: int) -> Estimate:
+        """`estimate` through the sky fit, which decides status and sign itself."""
+        assert self._sky is not None
+        c = self._sky.cycle(v1, v2, status, self._window, rotation)
+        epochs = 1
+        if rotation is not None:
+            epochs += len(self._window)
+            self._remember(rotation, c.measured)
+        if c.status == _OK:
+            self._last_good = c.direction
+            self._last_rotation = rotation
+        m = c.measured
+        return build_estimate(self.geometry.sensor_ids, m.phi, m.sigma, m.degree, m.e_vector, c.reason,
+                              np.array(c.direction), np.array(c.covariance), c.angles, self.config.solver,
+                              c.status, c.chi2, c.rcond, c.used, epochs, ignored)
 
     def _kernel(self) -> CycleKernel:
         """The chosen kernel; `auto`: the fast one unless the cycle and its window hold more
@@ -282,6 +337,8 @@ class SunEstimator:
 
     def _estimate_chunk(self, u1: np.ndarray, u2: np.ndarray, status: np.ndarray) -> dict[str, np.ndarray]:
         """The array fields of `estimate_batch` for consecutive cycles, continuing the state."""
+        if self._sky is not None:
+            return self._sky.batch(u1, u2, status)
         st = self._settings
         phi, sigma, degree, reason, weight = measure_arrays(u1, u2, status, st.unit_angle, st.noise,
                                                             st.min_degree)
