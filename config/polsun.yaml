@@ -32,3 +32,5 @@
     # -- estimator --
     solver: ml                  # seed_lsq | eigen | ml
     min_degree_of_polarization: 0.1
+    # "" = the single-scattering estimator; rayleigh | berry = the sky fit (docs/sky.md)
+    fit_sky_model: ""

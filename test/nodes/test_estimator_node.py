@@ -156,3 +156,32 @@ def test_structural_parameters_are_read_only(estimator):
     result = estimator.set_parameters([Parameter("sensor_ids", value=[1, 2])])[0]
     assert not result.successful
     assert list(estimator.get_parameter("sensor_ids").value) == HEAD["sensor_ids"]
+
+
+def test_the_sky_fit_is_a_parameter_and_its_state_is_on_diagnostics(estimator, probe, executor):
+    from diagnostic_msgs.msg import DiagnosticArray
+
+    result = estimator.set_parameters([Parameter("fit_sky_model", value="mie")])[0]
+    assert not result.successful and "sky_model" in result.reason
+    assert estimator.set_parameters([Parameter("fit_sky_model", value="berry")])[0].successful
+    estimates, reports = [], []
+    probe.create_subscription(SunEstimate, "sun_estimate", estimates.append, 10)
+    probe.create_subscription(DiagnosticArray, "/diagnostics", reports.append, 10)
+    publisher = probe.create_publisher(SensorVoltages, "voltages", 10)
+    sun = geometry.from_azimuth_elevation(math.radians(40.0), math.radians(30.0))
+    msg = voltages_for(sun)  # a Rayleigh sky, i.e. Berry's with no neutral-point split
+
+    def latest() -> dict[str, str]:
+        return {v.key: v.value for s in reports[-1].status for v in s.values} if reports else {}
+
+    def sky_reported() -> bool:
+        publisher.publish(msg)
+        return "sky.covariance_inflation" in latest() and int(latest()["cycles"]) >= 20
+
+    assert spin_until(executor, sky_reported, timeout_s=10.0)
+    values = latest()
+    assert float(values["sky.covariance_inflation"]) >= 1.0
+    # The neutral-point fit moves from its start of 20° towards this sky's 0.
+    assert 0.0 <= float(values["sky.neutral_point_distance_deg"]) < 15.0
+    assert 0.0 < float(values["sky.neutral_point_distance_stddev_deg"]) < 5.0
+    assert estimates and estimates[-1].status in (SunEstimate.STATUS_OK, SunEstimate.STATUS_AMBIGUOUS)

@@ -209,6 +209,14 @@ class EstimatorNode(Node):
         values.update({f"status.{name}": self._status_counts[name]
                        for name in (status.label for status in EstimateStatus)})
         values.update({f"dropped.{key}": count for key, count in sorted(self._dropped.items())})
+        sky = self._estimator.sky_state()
+        if sky is not None:
+            values.update({"sky.covariance_inflation": f"{sky.covariance_inflation:.3f}",
+                           "sky.chi2_per_dof": f"{sky.chi2_per_dof:.3f}",
+                           "sky.model_error_deg": f"{sky.model_error_deg:.3f}",
+                           "sky.neutral_point_distance_deg": f"{sky.neutral_point_distance_deg:.3f}",
+                           "sky.neutral_point_distance_stddev_deg":
+                               f"{sky.neutral_point_distance_stddev_deg:.3f}"})
         self._diagnostics_pub.publish(diagnostics.array(
             Header(stamp=now.to_msg()),
             [diagnostics.status(f"{self.get_name()}: sun estimate", self._frame_id, level,

@@ -34,6 +34,25 @@ ESTIMATOR_PARAMETERS = (
     ParameterSpec("chi2_significance", Parameter.Type.DOUBLE,
                   "False-alarm probability of the residual test that drops outlier sensors.",
                   default=1e-3, floating_range=(1e-12, 0.5)),
+    ParameterSpec("fit_sky_model", Parameter.Type.STRING,
+                  "'' = the single-scattering estimator (fastest); rayleigh or berry = the sky fit "
+                  "under that model: model-error weights, covariance inflation, soft weights for low "
+                  "degree, the sign from the probability of a wrong sign (docs/sky.md).", default=""),
+    ParameterSpec("neutral_point_distance_deg", Parameter.Type.DOUBLE,
+                  "deg, berry: the neutral points' distance from the sun (the fit's start).",
+                  default=20.0, floating_range=(0.0, 45.0)),
+    ParameterSpec("fit_neutral_point_distance", Parameter.Type.BOOL,
+                  "berry: fit the neutral-point distance over the window (else keep it).", default=True),
+    ParameterSpec("model_error_deg", Parameter.Type.DOUBLE,
+                  "deg, 1σ of the sky model's angle at degree 1, growing as 1/d towards the sun, "
+                  "antisun and neutral points; -1 = the model's default (rayleigh 1.5, berry 0).",
+                  default=-1.0, floating_range=(-1.0, 30.0)),
+    ParameterSpec("max_sign_error_probability", Parameter.Type.DOUBLE,
+                  "Sky fit: above this probability of a wrong sign the estimate is AMBIGUOUS.",
+                  default=1e-3, floating_range=(1e-12, 0.49)),
+    ParameterSpec("nuisance_window_cycles", Parameter.Type.INTEGER,
+                  "Sky fit: effective window (cycles) of the chi2/dof inflation and the "
+                  "neutral-point fit.", default=200, integer_range=(1, 1000000)),
     ParameterSpec("orientation_wait_s", Parameter.Type.DOUBLE,
                   "s that voltages wait for the head orientation of their stamp when fusing "
                   "epochs (the two topics arrive in no fixed order).", default=0.2,
@@ -60,4 +79,10 @@ def estimator_config(values: dict) -> EstimatorConfig:
         horizon_margin=math.radians(values["horizon_margin_deg"]),
         degeneracy_threshold=values["degeneracy_threshold"],
         chi2_significance=values["chi2_significance"],
+        fit_sky_model=values["fit_sky_model"],
+        neutral_point_distance_deg=values["neutral_point_distance_deg"],
+        fit_neutral_point_distance=values["fit_neutral_point_distance"],
+        model_error_deg=values["model_error_deg"],
+        max_sign_error_probability=values["max_sign_error_probability"],
+        nuisance_window_cycles=values["nuisance_window_cycles"],
     )
