@@ -29,9 +29,9 @@ sys.path.insert(0, str(ROOT / "src" / "polsun_core"))
 from polsun_core import geometry as g  # noqa: E402
 from polsun_core import information as info  # noqa: E402
 from polsun_core import sensor_model as sm  # noqa: E402
-from polsun_core.pipeline import STATUS_OK, EstimatorConfig, HeadGeometry, SunEstimator  # noqa: E402
+from polsun_core.head import EstimateStatus, HeadGeometry  # noqa: E402
+from polsun_core.pipeline import EstimatorConfig, SunEstimator  # noqa: E402
 from polsun_core.sky import BerrySky, RayleighSky, predicted_angles  # noqa: E402
-from polsun_core.sky_fit import SkyFit, SkyFitConfig  # noqa: E402
 
 D_MAX = 0.6
 DELTA_DEG = 20.0
@@ -68,28 +68,21 @@ def run(head: HeadGeometry, sun: np.ndarray, u1: np.ndarray, u2: np.ndarray, sig
     """{estimator: (ok mask, direction, covariance)} for the cycles of one run."""
     status = np.zeros(u1.shape, dtype=int)
     today = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma)).estimate_batch(u1, u2, status)
-    out = {"today (rayleigh, hard gates)": (today.status == STATUS_OK, today.direction,
+    out = {"today (rayleigh, hard gates)": (today.status == EstimateStatus.OK, today.direction,
                                             today.covariance.reshape(-1, 3, 3))}
-    # Measurements without gates (min degree 0, no χ² test to speak of): the sky fit gates.
-    raw = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma, min_degree_of_polarization=0.0,
-                                             chi2_significance=1e-15)).estimate_batch(u1, u2, status)
-    valid = np.isfinite(raw.phi_stddev)
-    fits = {"sky fit, sky_model rayleigh": SkyFitConfig(sky_model="rayleigh"),
-            "sky fit, sky_model berry (δ fitted)": SkyFitConfig(
-                sky_model="berry", neutral_point_distance_deg=DELTA_DEG + delta_offset),
-            "sky fit, sky_model berry (δ known)": SkyFitConfig(
-                sky_model="berry", neutral_point_distance_deg=DELTA_DEG, fit_neutral_point_distance=False)}
-    for name, config in fits.items():
-        fit = SkyFit(config, head.rows[:, 0], head.rows[:, 1])
-        oks, dirs, covs = [], [], []
-        for k in range(0, u1.shape[0], batch):
-            sl = slice(k, k + batch)
-            used = fit.usable(valid[sl], np.nan_to_num(raw.degree[sl]))
-            res = fit.fit(raw.phi[sl], raw.phi_stddev[sl] ** 2, used, raw.direction[sl])
-            oks.append(res["sign_ok"] & (res["count"] >= 2) & (res["rcond"] >= 1e-3))
-            dirs.append(res["direction"])
-            covs.append(res["covariance"])
-        out[name] = (np.concatenate(oks), np.concatenate(dirs), np.concatenate(covs))
+    fits = {"sky fit, sky_model rayleigh": {"fit_sky_model": "rayleigh"},
+            "sky fit, sky_model berry (δ fitted)": {
+                "fit_sky_model": "berry", "neutral_point_distance_deg": DELTA_DEG + delta_offset},
+            "sky fit, sky_model berry (δ known)": {
+                "fit_sky_model": "berry", "neutral_point_distance_deg": DELTA_DEG,
+                "fit_neutral_point_distance": False}}
+    for name, settings in fits.items():
+        estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma, **settings))
+        parts = [estimator.estimate_batch(u1[k:k + batch], u2[k:k + batch], status[k:k + batch])
+                 for k in range(0, u1.shape[0], batch)]
+        out[name] = (np.concatenate([p.status == EstimateStatus.OK for p in parts]),
+                     np.concatenate([p.direction for p in parts]),
+                     np.concatenate([p.covariance.reshape(-1, 3, 3) for p in parts]))
     return out
 
 
@@ -141,18 +134,14 @@ def random_layouts(trials: int, sigma: float, rng: np.random.Generator) -> None:
         bound = info.crlb_model(sky, suns, a, b, sd_true)
         status = np.zeros(u1.shape, dtype=int)
         today = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma)).estimate_batch(u1, u2, status)
-        raw = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma, min_degree_of_polarization=0.0,
-                                                 chi2_significance=1e-15)).estimate_batch(u1, u2, status)
-        results = {"today (hard gates)": (today.status == STATUS_OK, today.direction,
+        results = {"today (hard gates)": (today.status == EstimateStatus.OK, today.direction,
                                           today.covariance.reshape(-1, 3, 3))}
-        valid = np.isfinite(raw.phi_stddev)
         for label, me in (("sky fit, soft weights, model error 0", 0.0),
                           ("sky fit, soft weights, model error 1.5° (default)", -1.0)):
-            fit = SkyFit(SkyFitConfig(sky_model="rayleigh", model_error_deg=me), a, b)
-            res = fit.fit(raw.phi, raw.phi_stddev**2, fit.usable(valid, np.nan_to_num(raw.degree)),
-                          raw.direction)
-            ok = res["sign_ok"] & res["consistent"] & (res["count"] >= 2) & (res["rcond"] >= 1e-3)
-            results[label] = (ok, res["direction"], res["covariance"])
+            res = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma, fit_sky_model="rayleigh",
+                                                     model_error_deg=me)).estimate_batch(u1, u2, status)
+            results[label] = (res.status == EstimateStatus.OK, res.direction,
+                              res.covariance.reshape(-1, 3, 3))
         for label, (ok, s, cov) in results.items():
             err2, nees = tangent_errors(s[ok], suns[ok], cov[ok])
             rows.setdefault(label, []).append((err2, nees, bound[ok], ok))
@@ -165,36 +154,37 @@ def random_layouts(trials: int, sigma: float, rng: np.random.Generator) -> None:
 
 
 def throughput(repeat: int) -> None:
-    """SkyFit.fit calls per second on one cycle and cycles per second in batches of 1000 (head of
-    config/polsun.yaml, Berry sky at 2 mV, best of `repeat` 1-s runs)."""
+    """SunEstimator.estimate calls per second on single cycles and estimate_batch cycles per
+    second on 1000 (head of config/polsun.yaml, Berry sky at 2 mV, best of `repeat` 1-s runs)."""
     import time
 
     head = config_head()
-    rng = np.random.default_rng(0)
     sun = g.from_azimuth_elevation(0.3, math.radians(30.0))
-    _, _, u1, u2 = simulate(head, sun, 1000, 0.002, rng)
-    raw = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=0.002, min_degree_of_polarization=0.0,
-                                             chi2_significance=1e-15)).estimate_batch(
-        u1, u2, np.zeros(u1.shape, dtype=int))
-    valid = np.isfinite(raw.phi_stddev)
-    print("| sky_model | one cycle (calls/s) | batch of 1000 (cycles/s) |")
+    _, _, u1, u2 = simulate(head, sun, 1000, 0.002, np.random.default_rng(0))
+    status = np.zeros(u1.shape, dtype=int)
+    ids = list(head.sensor_ids)
+    print("| fit_sky_model | estimate, one cycle (calls/s) | estimate_batch of 1000 (cycles/s) |")
     print("|---|---|---|")
-    for model in ("rayleigh", "berry"):
-        fit = SkyFit(SkyFitConfig(sky_model=model), head.rows[:, 0], head.rows[:, 1])
-        used = fit.usable(valid, np.nan_to_num(raw.degree))
+    for model in ("", "rayleigh", "berry"):
+        estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=0.002, fit_sky_model=model))
+        u1_rows, u2_rows, status_rows = u1.tolist(), u2.tolist(), status.tolist()
         rates = []
-        for size in (1, 1000):
+        for single in (True, False):
             best = 0.0
             for _ in range(repeat):
-                calls, start = 0, time.perf_counter()
+                cycles, start = 0, time.perf_counter()
                 while time.perf_counter() - start < 1.0:
-                    k = calls % (1000 // size) * size
-                    sl = slice(k, k + size)
-                    fit.fit(raw.phi[sl], raw.phi_stddev[sl] ** 2, used[sl], raw.direction[sl])
-                    calls += 1
-                best = max(best, calls * size / (time.perf_counter() - start))
+                    if single:
+                        k = cycles % 1000
+                        estimator.estimate(ids, u1_rows[k], u2_rows[k], status_rows[k])
+                        cycles += 1
+                    else:
+                        estimator.estimate_batch(u1, u2, status)
+                        cycles += 1000
+                best = max(best, cycles / (time.perf_counter() - start))
             rates.append(best)
-        print(f"| {model} | {rates[0]:,.0f} | {rates[1]:,.0f} |")
+        label = model or "'' (single scattering)"
+        print(f"| {label} | {rates[0]:,.0f} | {rates[1]:,.0f} |")
 
 
 def main() -> None:
@@ -209,7 +199,8 @@ def main() -> None:
     parser.add_argument("--model-error-profile", action="store_true")
     parser.add_argument("--random-layouts", type=int, default=0, metavar="TRIALS",
                         help="clear Rayleigh sky on random heads instead (σ_U 3 mV unless --sigma-mv)")
-    parser.add_argument("--throughput", action="store_true", help="speed of SkyFit.fit instead")
+    parser.add_argument("--throughput", action="store_true",
+                        help="speed of the estimator with each fit_sky_model instead")
     args = parser.parse_args()
     if args.throughput:
         throughput(3)
