@@ -33,6 +33,11 @@ from polsun_core.kernels import (
 from polsun_core.sky_fit import SkyFit, SkyFitConfig, SkyFitState
 from polsun_core.solvers import e_vectors, eigen, ml
 
+BATCH_CYCLES = 20
+"""Cycles of a batch fitted with one window state (inflation, δ): fewer would cost time, more
+would leave the early cycles of a bag with the configured δ's prior uncertainty in their
+covariance (NEES 1.2 at 300 cycles in one fit, tested)."""
+
 
 class SkyCycle(NamedTuple):
     """One cycle through the sky fit, in the estimator's terms."""
@@ -129,7 +134,13 @@ class SkyKernel:
                         float(out["rcond"][0]), count)
 
     def batch(self, u1: np.ndarray, u2: np.ndarray, status: np.ndarray) -> dict[str, np.ndarray]:
-        """`SunEstimator.estimate_batch`'s fields for consecutive cycles without orientation."""
+        """`SunEstimator.estimate_batch`'s fields for consecutive cycles without orientation, fitted
+        BATCH_CYCLES at a time so that the window state follows the cycles."""
+        parts = [self._batch(u1[k:k + BATCH_CYCLES], u2[k:k + BATCH_CYCLES], status[k:k + BATCH_CYCLES])
+                 for k in range(0, max(u1.shape[0], 1), BATCH_CYCLES)]
+        return {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
+
+    def _batch(self, u1: np.ndarray, u2: np.ndarray, status: np.ndarray) -> dict[str, np.ndarray]:
         st = self._settings
         phi, sigma, degree, reason, _ = measure_arrays(u1, u2, status, st.unit_angle, st.noise, 0.0)
         valid = reason == sm.REASON_NONE

@@ -1,0 +1,91 @@
+"""SunEstimator with fit_sky_model: the sky fit behind the estimator, on the simulator's sky."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from polsun_core import information as info
+from polsun_core.head import EstimateStatus, HeadGeometry
+from polsun_core.head_sim import HeadSimConfig, HeadSimulator
+from polsun_core.pipeline import EstimatorConfig, SunEstimator
+
+HEAD = HeadGeometry.from_degrees(range(6), [0, 0, 72, 144, 216, 288], [90, 60, 60, 60, 60, 60])
+SIGMA = 0.002
+
+
+def _nees(direction, truth, cov):
+    basis = info.tangent_basis(direction)
+    sign = np.where(np.sum(direction * truth, axis=-1) < 0, -1.0, 1.0)[:, None]
+    e = np.einsum("nij,ni->nj", basis, sign * truth)
+    c2 = np.einsum("nia,nij,njb->nab", basis, cov.reshape(-1, 3, 3), basis)
+    return np.einsum("na,nab,nb->n", e, np.linalg.inv(c2), e)
+
+
+@pytest.fixture(scope="module")
+def berry_morning():
+    """The simulator's Berry sky over the config head, a tilted head turning on a turntable
+    (so the local vertical is not the head's +z), 10 Hz for 60 s of a July morning."""
+    config = HeadSimConfig(sim_start_time="2015-07-07T01:00:00Z", sky_model="berry",
+                           voltage_noise_stddev=SIGMA, head_pitch_deg=8.0, head_roll_deg=-5.0,
+                           turntable_step_deg=20.0, turntable_dwell_s=5.0, seed=3)
+    return HeadSimulator(config, HEAD).simulate_batch(600)
+
+
+@pytest.mark.parametrize("window", [1, 3])
+def test_berry_fit_is_honest_on_the_simulators_berry_sky_with_the_orientation(berry_morning, window):
+    batch = berry_morning
+    estimator = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA, fit_sky_model="berry",
+                                                   window_cycles=window))
+    out = [estimator.estimate(HEAD.sensor_ids, batch.u1[k], batch.u2[k], batch.status[k],
+                              batch.attitude[k]) for k in range(len(batch))]
+    ok = np.array([e.status == EstimateStatus.OK for e in out])
+    s = np.array([e.direction for e in out])[ok]
+    truth = batch.sun_head[ok]
+    assert ok.mean() > 0.95
+    assert np.all(np.sum(s * truth, axis=-1) > 0.99)  # no wrong sign, no gross error
+    nees = _nees(s, truth, np.array([e.covariance for e in out])[ok])
+    assert 1.4 < nees.mean() < 2.6
+    state = estimator.sky_state()
+    assert abs(state.neutral_point_distance_deg - 20.0) < 3 * state.neutral_point_distance_stddev_deg + 0.5
+
+
+def test_without_the_orientation_a_tilted_head_costs_accuracy_but_not_honesty(berry_morning):
+    # The Berry model needs the local vertical: taking the head's +z for it on a head tilted by
+    # ~9° is a model error, which the covariance inflation has to cover.
+    batch = berry_morning
+    results = {}
+    for with_orientation in (True, False):
+        estimator = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA, fit_sky_model="berry",
+                                                       fit_neutral_point_distance=False))
+        out = [estimator.estimate(HEAD.sensor_ids, batch.u1[k], batch.u2[k], batch.status[k],
+                                  batch.attitude[k] if with_orientation else None)
+               for k in range(len(batch))]
+        ok = np.array([e.status == EstimateStatus.OK for e in out])
+        s = np.array([e.direction for e in out])[ok]
+        err = np.arccos(np.clip(np.abs(np.sum(s * batch.sun_head[ok], axis=-1)), -1, 1))
+        nees = _nees(s, batch.sun_head[ok], np.array([e.covariance for e in out])[ok])
+        results[with_orientation] = (math.sqrt(np.mean(err**2)), nees.mean(),
+                                     estimator.sky_state().covariance_inflation)
+    assert results[False][0] > 1.2 * results[True][0]
+    assert results[False][2] > results[True][2]
+    assert results[False][1] < 3.0
+
+
+def test_batch_path_runs_the_sky_fit_too():
+    rng = np.random.default_rng(4)
+    config = HeadSimConfig(sim_start_time="2015-07-07T02:00:00Z", sky_model="berry",
+                           voltage_noise_stddev=SIGMA, seed=int(rng.integers(1000)))
+    batch = HeadSimulator(config, HEAD).simulate_batch(300)
+    fitted = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA, fit_sky_model="berry"))
+    plain = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA))
+    errors = {}
+    for name, estimator in (("fitted", fitted), ("plain", plain)):
+        out = estimator.estimate_batch(batch.u1, batch.u2, batch.status)
+        ok = out.status == EstimateStatus.OK
+        cos = np.abs(np.sum(out.direction[ok] * batch.sun_head[ok], -1))
+        errors[name] = (np.sqrt(np.mean(np.arccos(np.clip(cos, -1, 1)) ** 2)),
+                        _nees(out.direction[ok], batch.sun_head[ok], out.covariance[ok]).mean())
+    assert errors["fitted"][0] < 0.3 * errors["plain"][0]
+    assert 1.4 < errors["fitted"][1] < 2.6 and errors["plain"][1] > 5.0
