@@ -81,11 +81,14 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for label, head in LAYOUTS.items():
         data = simulate(head, args.trials, rng)
-        for solver in ("ml", "eigen", "seed_lsq"):
-            config = EstimatorConfig(solver=solver, voltage_noise_stddev=SIGMA_U)
+        for solver, sky in (("ml", ""), ("eigen", ""), ("seed_lsq", ""), ("ml", "rayleigh")):
+            # The sky fit without model error: this sky is Rayleigh's (docs/sky.md).
+            config = EstimatorConfig(solver=solver, voltage_noise_stddev=SIGMA_U, fit_sky_model=sky,
+                                     model_error_deg=0.0 if sky else -1.0)
             ratio, nees, ok, rms = evaluate(head, config,
                                             *data)
-            print(f"| {label} | {solver} | {rms:.3f} | {ratio:.3f} | {nees:.3f} | {100 * ok:.1f} % |")
+            name = f"{solver}, fit_sky_model {sky}" if sky else solver
+            print(f"| {label} | {name} | {rms:.3f} | {ratio:.3f} | {nees:.3f} | {100 * ok:.1f} % |")
 
 
 if __name__ == "__main__":
