@@ -8,6 +8,7 @@ import uuid
 from pathlib import Path
 
 import can
+import numpy as np
 import pytest
 import yaml
 from conftest import spin_until
@@ -72,11 +73,13 @@ def probe(ros_context, executor):
     probe.node.destroy_node()
 
 
-def run_chain(ros_context, executor, probe, until_s: float, **driver_overrides):
+def run_chain(ros_context, executor, probe, until_s: float, estimator_overrides=None,
+              **driver_overrides):
     """Driver (sim) → estimator until an estimate stamped until_s after the start arrives."""
     driver = DriverNode(context=ros_context, **node_args(**{**SIM, **driver_overrides}))
     estimator = EstimatorNode(context=ros_context, **node_args(diagnostics_period_s=0.1,
-                                                               input_timeout_s=0.5))
+                                                               input_timeout_s=0.5,
+                                                               **(estimator_overrides or {})))
     executor.add_node(driver)
     executor.add_node(estimator)
     start = 1436227200.0
@@ -135,6 +138,29 @@ def test_clouded_sensor_is_dropped_for_low_degree(ros_context, executor, probe):
                for e in probe.estimates)
     warning = probe.diagnostic("sun estimate", DiagnosticStatus.WARN)
     assert any(kv.key == "dropped.4:low_degree" for kv in warning.values)
+
+
+def test_clouded_sensor_is_caught_by_the_sky_fits_chi2_test_without_a_degree_gate(ros_context, executor,
+                                                                                    probe):
+    # The sky fit weights low degree instead of gating it (six sensors leave a χ² test), so a
+    # cloud's random E-vector must be caught as an outlier; it does not make it into the sun.
+    run_chain(ros_context, executor, probe, 2.0, estimator_overrides={"fit_sky_model": "rayleigh"},
+              clouded_sensors=[4], cloud_degree_range=[0.02, 0.1])
+    assert len(probe.estimates) >= 40
+    ok = [e for e in probe.estimates if e.status == SunEstimate.STATUS_OK]
+    assert len(ok) >= 0.9 * len(probe.estimates)
+    # Kept only where it is harmless: a random angle near the true one, or weighted to nothing
+    # (d = 0.02 gives it ~10°): those estimates agree with the ones without it.
+    without = [e for e in ok if 4 not in e.sensors_used]
+    assert len(without) >= 0.7 * len(ok)
+    reference = sum(np.array([e.direction.x, e.direction.y, e.direction.z]) for e in without)
+    reference /= np.linalg.norm(reference)
+    for e in ok:
+        d = np.array([e.direction.x, e.direction.y, e.direction.z])
+        sigma = math.sqrt(e.covariance[0] + e.covariance[4] + e.covariance[8])
+        assert math.acos(min(1.0, float(d @ reference))) < 4.0 * sigma + 0.002
+    warning = probe.diagnostic("sun estimate", DiagnosticStatus.WARN)
+    assert any(kv.key == "dropped.4:outlier" for kv in warning.values)
 
 
 def voltages(sun, stuck: dict[int, tuple[float, float]] | None = None,
