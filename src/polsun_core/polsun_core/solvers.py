@@ -109,34 +109,14 @@ def ml(a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray,
     gives the same iterates as solving each cycle alone; only the cycles still moving are
     linearized again.
     """
-    s = np.array(start, dtype=float)
-    shape = s.shape
-    n = np.shape(phi)[-1]
-    s = s.reshape(-1, 3)
-    phi = np.broadcast_to(phi, (*shape[:-1], n)).reshape(-1, n)
-    weight = np.broadcast_to(weight, (*shape[:-1], n)).reshape(-1, n)
+    s, shape, a, b, phi, weight = _flat(start, a, b, phi, weight)
     shared = np.ndim(a) == 2  # (n, 3) rows common to all cycles stay unindexed
-    if not shared:
-        a = np.broadcast_to(a, (*shape[:-1], n, 3)).reshape(-1, n, 3)
-        b = np.broadcast_to(b, (*shape[:-1], n, 3)).reshape(-1, n, 3)
-    active = np.arange(s.shape[0])
-    for _ in range(ML_MAX_ITERATIONS):
-        every = active.size == s.shape[0]  # no copies while every cycle is still moving
-        sub = slice(None) if every else active
+
+    def linearize(sub: slice | np.ndarray, s_sub: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         sa, sb = (a, b) if shared else (a[sub], b[sub])
-        w = weight[sub]
-        r, jac, basis = residuals(phi[sub], sa, sb, s[sub])
-        f = fisher_information(jac, w)
-        grad = np.einsum("...ni,...n->...i", jac, w * r)
-        step = np.einsum("...ij,...j->...i", inverse_2x2(f), grad)
-        step = np.where(np.isfinite(step), step, 0.0)
-        moved = s[sub] + np.einsum("...ij,...j->...i", basis, step)
-        moved /= np.linalg.norm(moved, axis=-1, keepdims=True)
-        s[sub] = moved
-        active = active[np.linalg.norm(step, axis=-1) > ML_STEP_TOLERANCE]
-        if active.size == 0:
-            break
-    return s.reshape(shape)
+        return residuals(phi[sub], sa, sb, s_sub)
+
+    return _gauss_newton(s, weight, linearize).reshape(shape)
 
 
 def ml_model(model: SkyModel, a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray,
@@ -149,31 +129,54 @@ def ml_model(model: SkyModel, a: np.ndarray, b: np.ndarray, phi: np.ndarray, wei
     """
     if isinstance(model, RayleighSky):
         return ml(a, b, phi, weight, start)
+    s, shape, a, b, phi, weight = _flat(start, a, b, phi, weight)
+    zen = np.broadcast_to(np.asarray(zenith, dtype=float), (*shape[:-1], 3)).reshape(-1, 3)
+    shared = np.ndim(a) == 2
+
+    def linearize(sub: slice | np.ndarray, s_sub: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        sa, sb = (a, b) if shared else (a[sub], b[sub])
+        r, jac, basis, _ = model_residuals(model, phi[sub], sa, sb, s_sub, zen[sub])
+        return r, jac, basis
+
+    return _gauss_newton(s, weight, linearize).reshape(shape)
+
+
+def _flat(start: np.ndarray, a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray
+          ) -> tuple[np.ndarray, tuple[int, ...], np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Cycles flattened to one axis: s (N, 3), the start's shape, rows (shared (n, 3) kept),
+    phi and weight (N, n)."""
     s = np.array(start, dtype=float)
     shape = s.shape
     n = np.shape(phi)[-1]
-    s = s.reshape(-1, 3)
     phi = np.broadcast_to(phi, (*shape[:-1], n)).reshape(-1, n)
     weight = np.broadcast_to(weight, (*shape[:-1], n)).reshape(-1, n)
-    zen = np.broadcast_to(np.asarray(zenith, dtype=float), (*shape[:-1], 3)).reshape(-1, 3)
-    shared = np.ndim(a) == 2
-    if not shared:
+    if np.ndim(a) != 2:
         a = np.broadcast_to(a, (*shape[:-1], n, 3)).reshape(-1, n, 3)
         b = np.broadcast_to(b, (*shape[:-1], n, 3)).reshape(-1, n, 3)
+    return s.reshape(-1, 3), shape, a, b, phi, weight
+
+
+def _gauss_newton(s: np.ndarray, weight: np.ndarray,
+                  linearize: Callable[[slice | np.ndarray, np.ndarray],
+                                      tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
+    """The iterations of `ml` and `ml_model`: linearize(cycles, their s) -> r, J, B."""
     active = np.arange(s.shape[0])
     for _ in range(ML_MAX_ITERATIONS):
-        sa, sb = (a, b) if shared else (a[active], b[active])
-        w = weight[active]
-        r, jac, basis, _ = model_residuals(model, phi[active], sa, sb, s[active], zen[active])
+        every = active.size == s.shape[0]  # no copies while every cycle is still moving
+        sub: slice | np.ndarray = slice(None) if every else active
+        r, jac, basis = linearize(sub, s[sub])
+        w = weight[sub]
         f = fisher_information(jac, w)
-        step = np.einsum("...ij,...j->...i", inverse_2x2(f), np.einsum("...ni,...n->...i", jac, w * r))
+        grad = np.einsum("...ni,...n->...i", jac, w * r)
+        step = np.einsum("...ij,...j->...i", inverse_2x2(f), grad)
         step = np.where(np.isfinite(step), step, 0.0)
-        moved = s[active] + np.einsum("...ij,...j->...i", basis, step)
-        s[active] = moved / np.linalg.norm(moved, axis=-1, keepdims=True)
+        moved = s[sub] + np.einsum("...ij,...j->...i", basis, step)
+        moved /= np.linalg.norm(moved, axis=-1, keepdims=True)
+        s[sub] = moved
         active = active[np.linalg.norm(step, axis=-1) > ML_STEP_TOLERANCE]
         if active.size == 0:
             break
-    return s.reshape(shape)
+    return s
 
 
 def solve(name: str, a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray) -> np.ndarray:
