@@ -26,7 +26,7 @@ from polsun_core.head_sim import HeadSimulator
 from polsun_core.pipeline import SunEstimator
 from polsun_driver.driver_node import DriverNode
 from polsun_estimator.estimator_node import EstimatorNode
-from polsun_estimator.estimator_parameters import estimator_config
+from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, estimator_config
 from polsun_msgs.msg import SensorVoltages, SunEstimate
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -119,10 +119,9 @@ def _core_run(values: dict):
 
 
 def _values(estimator) -> dict:
-    return {name: estimator.get_parameter(name).value for name in (
-        "solver", "min_degree_of_polarization", "voltage_noise_stddev", "window_cycles",
-        "hemisphere_prior_axis", "horizon_margin_deg", "degeneracy_threshold",
-        "chi2_significance")}
+    # Every estimator parameter, from the one table, and the head's noise.
+    return {name: estimator.get_parameter(name).value
+            for name in [spec.name for spec in ESTIMATOR_PARAMETERS] + ["voltage_noise_stddev"]}
 
 
 def _direction(msg: SunEstimate) -> np.ndarray:
