@@ -22,6 +22,7 @@ from polsun_core.validation import invalid
 
 Vec = tuple[float, float, float]
 _T = TypeVar("_T")
+_MISSING = int(ChannelStatus.MISSING)  # read once: an enum attribute costs 0.16 us a read
 
 
 class SensorOrder:
@@ -42,7 +43,7 @@ class SensorOrder:
             invalid("sensor_ids", "sensor_ids, u1, u2 and channel_status must have equal lengths")
         v1 = [math.nan] * n
         v2 = [math.nan] * n
-        codes = [int(ChannelStatus.MISSING)] * n
+        codes = [_MISSING] * n
         ignored = 0
         index = self._index
         for sid, x1, x2, st in zip(sensor_ids, u1, u2, status):
