@@ -25,6 +25,7 @@ setup(
             "driver = polsun_driver.driver_node:main",
             "play_bag = polsun_driver.play_bag:main",
             "record_bag = polsun_driver.record_bag:main",
+            "recover_bag = polsun_driver.recover_bag:main",
         ],
     },
 )

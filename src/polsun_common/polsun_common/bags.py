@@ -18,9 +18,11 @@ from ament_index_python.packages import PackageNotFoundError, get_package_share_
 from rclpy.qos import QoSProfile
 from rosbags.interfaces import (Connection, Qos, QosDurability, QosHistory, QosLiveliness,
                                 QosReliability, QosTime)
-from rosbags.rosbag2 import Reader, StoragePlugin, Writer, WriterError
+from rosbags.rosbag2 import Reader, StoragePlugin, WriterError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
+
+from polsun_common.bag_storage import DurableWriter, WriteFailed
 
 MSGS_PACKAGE = "polsun_msgs"
 STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
@@ -31,6 +33,36 @@ NS_PER_S = 1_000_000_000
 
 class BagError(Exception):
     """A bag that cannot be opened, read or written; the message names the file."""
+
+
+class BagWriteError(BagError):
+    """A write failed (disk full, I/O error); the bag keeps `kept` messages."""
+
+    def __init__(self, failure: WriteFailed) -> None:
+        super().__init__(str(failure))
+        self.kept = failure.kept
+
+
+RECOVER_HINT = "run `recover_bag {path} OUT` to recover what it holds"
+
+
+def unfinished_recording(path: Path) -> str | None:
+    """Why `path` looks like a recording that was never closed (killed, power cut), else None.
+
+    A bag directory with a storage file but no metadata.yaml, or an mcap file without the
+    magic that ends a finished one.
+    """
+    files = [path] if path.is_file() else (
+        [] if (path / "metadata.yaml").exists() else
+        sorted(path.glob("*.mcap")) + sorted(path.glob("*.db3")))
+    if path.is_dir() and files:
+        return f"no metadata.yaml next to {files[0].name}"
+    if path.is_file() and path.suffix == ".mcap" and path.stat().st_size >= 8:
+        with path.open("rb") as file:
+            file.seek(-8, 2)
+            if file.read(8) != b"\x89MCAP0\r\n":
+                return "the mcap file has no footer"
+    return None
 
 
 def msg_directory(package: str) -> Path:
@@ -112,6 +144,9 @@ class BagReader:
             self._reader = Reader(self.path)
             self._reader.open()
         except Exception as error:  # rosbags raises several types for unreadable files
+            if (why := unfinished_recording(self.path)) is not None:
+                raise BagError(f"{self.path}: an unfinished recording ({why}); "
+                               f"{RECOVER_HINT.format(path=self.path)}") from None
             raise BagError(f"{self.path}: cannot open bag: {error}") from None
 
     def topics(self) -> dict[str, tuple[str, int]]:
@@ -143,19 +178,28 @@ class BagReader:
 
 
 class BagWriter:
-    """A new bag (mcap by default) with rosbag2 Jazzy metadata; close() makes it readable."""
+    """A new bag (mcap by default) with rosbag2 Jazzy metadata; close() makes it readable.
+
+    With `max_loss_s`, a crash loses at most that much of the recording (log time): messages
+    are flushed to disk (mcap chunk closed and fsynced, sqlite3 committed) once the oldest one
+    not on disk is half that old, and by `flush_due`, which a recorder calls from a timer
+    every quarter of it. A failed write raises `BagWriteError` with the bag cut back to what
+    was flushed and closed if there is room.
+    """
 
     def __init__(self, path: str | Path, storage: str = "mcap",
-                 store: Typestore | None = None) -> None:
+                 store: Typestore | None = None, max_loss_s: float | None = None) -> None:
         self.path = Path(path)
         if storage not in STORAGES:
             raise BagError(f"{self.path}: unknown storage '{storage}', expected one of "
                            f"{sorted(STORAGES)}")
         self.store = store or typestore()
-        self.count = 0
         self._connections: dict[str, Connection] = {}
+        flush_after_ns = 0 if max_loss_s is None else round(max_loss_s * NS_PER_S / 2)
         try:
-            self._writer = Writer(self.path, version=BAG_VERSION, storage_plugin=STORAGES[storage])
+            self._writer = DurableWriter(self.path, version=BAG_VERSION,
+                                         storage_plugin=STORAGES[storage],
+                                         flush_after_ns=flush_after_ns)
             self._writer.open()
         except (WriterError, OSError) as error:
             raise BagError(f"{self.path}: cannot create bag: {error}") from None
@@ -170,14 +214,35 @@ class BagWriter:
     def has_topic(self, topic: str) -> bool:
         return topic_name(topic) in self._connections
 
+    @property
+    def count(self) -> int:
+        """Messages in the bag (after a failed write: those kept)."""
+        return sum(self._writer.counts.values())
+
+    @property
+    def flushes(self) -> int:
+        return self._writer.flushes
+
     def write(self, topic: str, log_time: int, data: bytes) -> None:
-        self._writer.write(self._connections[topic_name(topic)], log_time, data)
-        self.count += 1
+        try:
+            self._writer.write(self._connections[topic_name(topic)], log_time, data)
+        except WriteFailed as failure:
+            raise BagWriteError(failure) from None
+
+    def flush_due(self, now_ns: int) -> None:
+        """Flush if the oldest message not on disk is half of `max_loss_s` old at `now_ns`."""
+        try:
+            self._writer.flush_due(now_ns)
+        except WriteFailed as failure:
+            raise BagWriteError(failure) from None
 
     def close(self) -> None:
         """Write the index and metadata.yaml; safe to call twice."""
         if self._writer.storage is not None:
-            self._writer.close()
+            try:
+                self._writer.close()
+            except WriteFailed as failure:
+                raise BagWriteError(failure) from None
 
     def __enter__(self) -> BagWriter:
         return self

@@ -6,6 +6,12 @@ under use_sim_time:=true) as log time; the types come from the ROS graph, their 
 and hashes go into the bag. Topics that appear later are picked up. Without topics every topic
 is recorded except rclpy's own chatter. SIGINT or SIGTERM ends the recording with a complete,
 readable bag.
+
+A crash (SIGKILL, power cut) loses at most `--max-loss-s` of the recording (its own time): the
+bag is flushed to disk at least that often (mcap chunks closed and fsynced, sqlite3 committed),
+and `recover_bag` turns what is on disk into a bag. A write that fails (disk full, I/O error)
+stops the recording with the bag cut back to what was flushed and closed if there is room: one
+ERROR line, ERROR on /diagnostics, exit code 1.
 """
 from __future__ import annotations
 
@@ -14,11 +20,15 @@ import sys
 from functools import partial
 from pathlib import Path
 
+from diagnostic_msgs.msg import DiagnosticArray
+from rclpy.duration import Duration
 from rclpy.node import Node
 from rclpy.qos import DurabilityPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.utilities import remove_ros_args
+from std_msgs.msg import Header
 
-from polsun_common.bags import STORAGES, BagError, BagWriter, message_class
+from polsun_common import diagnostics
+from polsun_common.bags import STORAGES, BagError, BagWriteError, BagWriter, message_class
 from polsun_common.runner import run
 
 NAME = "record_bag"
@@ -28,6 +38,10 @@ NOT_RECORDED_BY_DEFAULT = frozenset({"/rosout", "/parameter_events"})
 DISCOVERY_PERIOD_S = 0.2
 # Deep enough that a slow write does not make the reader's history drop samples.
 DEPTH = 1000
+DEFAULT_MAX_LOSS_S = 1.0
+DIAGNOSTICS_PERIOD_S = 1.0
+# How long the last /diagnostics status gets to reach its subscribers before the node goes.
+DIAGNOSTICS_ACK = Duration(seconds=1)
 
 
 def subscription_qos(offered: list[QoSProfile]) -> QoSProfile:
@@ -41,12 +55,21 @@ def subscription_qos(offered: list[QoSProfile]) -> QoSProfile:
 
 
 class Recorder(Node):
-    def __init__(self, writer: BagWriter, topics: list[str], **kwargs) -> None:
+    def __init__(self, writer: BagWriter, topics: list[str], max_loss_s: float = 0.0,
+                 **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
         self._writer = writer
+        self.exit_code = 0
+        self._failure: str | None = None
         # Names resolve as for any node: relative ones in its namespace, remaps applied.
         self._wanted = {self.resolve_topic_name(t) for t in topics}
         self._skipped: set[str] = set()
+        self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
+        if max_loss_s > 0.0:
+            # On the node's clock (the log time's), so a quiet topic is flushed in time too;
+            # with the flush at half the bound on write, the oldest message is on disk by 3/4.
+            self.create_timer(max_loss_s / 4, self._flush_due)
         self.create_timer(DISCOVERY_PERIOD_S, self._discover)
         self._discover()
         if self._wanted:
@@ -78,7 +101,38 @@ class Recorder(Node):
             self.get_logger().info(f"recording {topic} ({types[0]})")
 
     def _on_message(self, topic: str, data: bytes) -> None:
-        self._writer.write(topic, self.get_clock().now().nanoseconds, data)
+        if self._failure is not None:
+            return  # callbacks still queued after the failure
+        try:
+            self._writer.write(topic, self.get_clock().now().nanoseconds, data)
+        except BagWriteError as error:
+            self._fail(error)
+
+    def _flush_due(self) -> None:
+        if self._failure is not None:
+            return
+        try:
+            self._writer.flush_due(self.get_clock().now().nanoseconds)
+        except BagWriteError as error:
+            self._fail(error)
+
+    def _fail(self, error: BagWriteError) -> None:
+        """Stop recording: one ERROR line, ERROR on /diagnostics, exit code 1."""
+        self._failure = str(error)
+        self.exit_code = EXIT_BAG_ERROR
+        self.get_logger().error(self._failure)
+        self._publish_diagnostics()
+        self._diagnostics.wait_for_all_acked(DIAGNOSTICS_ACK)
+        self.context.try_shutdown()
+
+    def _publish_diagnostics(self) -> None:
+        level, message = ((diagnostics.ERROR, self._failure) if self._failure is not None
+                          else (diagnostics.OK, "recording"))
+        self._diagnostics.publish(diagnostics.array(
+            Header(stamp=self.get_clock().now().to_msg()),
+            [diagnostics.status(f"{self.get_name()}: recorder", str(self._writer.path), level,
+                                message, {"messages": self._writer.count,
+                                          "flushes": self._writer.flushes})]))
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -88,15 +142,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("topics", nargs="*", help="topics to record (default: all)")
     parser.add_argument("--storage", choices=sorted(STORAGES), default="mcap",
                         help="storage of the bag (default mcap)")
+    parser.add_argument("--max-loss-s", type=float, default=DEFAULT_MAX_LOSS_S,
+                        metavar="SECONDS",
+                        help="most of the recording (its time) a crash may lose: flush to disk "
+                             f"at least this often (default {DEFAULT_MAX_LOSS_S}; 0 = only when "
+                             "an mcap chunk is full, 1 MiB, or at the end)")
     args = parser.parse_args(remove_ros_args(argv)[1:])
+    if not args.max_loss_s >= 0.0:
+        parser.error(f"--max-loss-s must be >= 0, got {args.max_loss_s}")
     try:
-        writer = BagWriter(args.output, args.storage)
+        writer = BagWriter(args.output, args.storage, max_loss_s=args.max_loss_s or None)
     except BagError as error:
         print(f"{NAME}: {error}", file=sys.stderr, flush=True)
         return EXIT_BAG_ERROR
+    code = EXIT_BAG_ERROR
     try:
-        return run(NAME, lambda: Recorder(writer, args.topics), argv)
+        code = run(NAME, lambda: Recorder(writer, args.topics, args.max_loss_s), argv)
     finally:
         # After spinning ends (SIGINT, SIGTERM or an error): index and metadata make it readable.
-        writer.close()
+        try:
+            writer.close()
+        except BagWriteError as error:
+            if code == 0:  # not reported yet: the disk filled while writing the index
+                print(f"{NAME}: {error}", file=sys.stderr, flush=True)
+            code = EXIT_BAG_ERROR
         print(f"{NAME}: {writer.count} messages in {args.output}", flush=True)
+    return code

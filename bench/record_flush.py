@@ -1,0 +1,221 @@
+"""What bounded flushing costs and what it saves: record_bag killed, recovered, counted.
+
+`--crash`: the simulated head (6 sensors at 1 kHz, paced in real time) and `record_bag` run as
+executables while a subscriber in this process keeps every `voltages` message it gets; after
+`--seconds` the recorder is SIGKILLed, `recover_bag` recovers its bag, and each recovered
+message is compared byte for byte with the one sent. Prints recovered/sent and the loss in
+cycles and seconds, for each storage.
+
+Default: the writer's throughput (messages/s through BagWriter, best of `--repeat`) at several
+`--max-loss-s`, each message 1 ms of recording time after the last, as at 1 kHz; the flush
+interval's cost is the drop against no flushing. Noisy on a shared machine: best of N.
+
+    python bench/record_flush.py [--repeat 5]
+    python bench/record_flush.py --crash [--seconds 30] [--storage mcap sqlite3]
+"""
+from __future__ import annotations
+
+import argparse
+import os
+import random
+import signal
+import subprocess
+import sys
+import tempfile
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+NS_PER_S = 1_000_000_000
+SIM_START = "2015-07-07T00:00:00Z"
+
+
+def executable(package: str, name: str) -> str:
+    from ament_index_python.packages import get_package_prefix
+    return str(Path(get_package_prefix(package)) / "lib" / package / name)
+
+
+def sample_messages(count: int) -> list[bytes]:
+    """SensorVoltages of 6 sensors as the driver publishes them, serialized."""
+    from polsun_msgs.msg import SensorChannels, SensorVoltages
+    from rclpy.serialization import serialize_message
+    rng = random.Random(1)
+    return [serialize_message(SensorVoltages(cycle=k, sensors=[
+        SensorChannels(sensor_id=s, u1=rng.uniform(-2, 2), u2=rng.uniform(-2, 2), status=0)
+        for s in range(6)])) for k in range(count)]
+
+
+def writer_throughput(storage: str, max_loss_s: float, messages: list[bytes],
+                      directory: Path) -> tuple[float, int]:
+    """Messages/s through BagWriter at 1 ms of log time each, and the flushes it made."""
+    from polsun_common.bags import BagWriter
+    path = directory / f"{storage}-{max_loss_s}-{time.monotonic_ns()}"
+    start = time.perf_counter()
+    with BagWriter(path, storage, max_loss_s=max_loss_s or None) as writer:
+        writer.add_topic("voltages", "polsun_msgs/msg/SensorVoltages")
+        for k, data in enumerate(messages):
+            writer.write("voltages", k * 1_000_000, data)
+    elapsed = time.perf_counter() - start
+    return len(messages) / elapsed, writer.flushes
+
+
+def throughput_table(repeat: int, count: int, losses: list[float]) -> None:
+    messages = sample_messages(count)
+    print(f"BagWriter, {count} SensorVoltages (6 sensors, {len(messages[0])} bytes), 1 ms of "
+          f"log time apart; best of {repeat}; this machine is shared, so the figures are noisy")
+    print()
+    print("| storage | --max-loss-s | flushes | messages/s | cost vs. no flushing |")
+    print("|---|---|---|---|---|")
+    with tempfile.TemporaryDirectory(dir=os.environ.get("RECORD_FLUSH_DIR")) as tmp:
+        for storage in ("mcap", "sqlite3"):
+            base = None
+            for loss in losses:
+                runs = [writer_throughput(storage, loss, messages, Path(tmp))
+                        for _ in range(repeat)]
+                rate, flushes = max(runs)
+                base = rate if base is None else base
+                label = "0 (no flushing)" if loss == 0 else f"{loss:g}"
+                print(f"| {storage} | {label} | {flushes} | {rate:,.0f} | "
+                      f"{100 * (1 - rate / base):+.1f} % |")
+
+
+@dataclass
+class CrashResult:
+    storage: str
+    max_loss_s: float
+    rate_hz: float
+    sent: int            # cycles the subscriber got from the first recorded one to the kill
+    recovered: int
+    identical: bool      # every recovered message byte-identical to the one sent
+    contiguous: bool     # the recovered cycles are one run, no gap
+    recover_exit: int
+    report: str
+
+    @property
+    def lost(self) -> int:
+        return self.sent - self.recovered
+
+    @property
+    def lost_s(self) -> float:
+        return self.lost / self.rate_hz
+
+
+def crash_params(directory: Path, rate_hz: float, seconds: float) -> Path:
+    config = yaml.safe_load((ROOT / "config" / "polsun.yaml").read_text())
+    config["/**"]["ros__parameters"].update({
+        "source": "sim", "rate_hz": rate_hz, "playback_rate": 1.0, "sim_start_time": SIM_START,
+        "sim_duration_s": seconds + 60.0, "cycle_timeout": 0.5 / rate_hz})
+    path = directory / "crash.yaml"
+    path.write_text(yaml.safe_dump(config))
+    return path
+
+
+def _cycle(data: bytes) -> int:
+    from polsun_msgs.msg import SensorVoltages
+    from rclpy.serialization import deserialize_message
+    return deserialize_message(data, SensorVoltages).cycle
+
+
+def crash_run(storage: str, seconds: float = 30.0, max_loss_s: float = 1.0,
+              rate_hz: float = 1000.0, directory: Path | None = None) -> CrashResult:
+    """Record the simulated head, SIGKILL the recorder after `seconds`, recover, compare."""
+    import rclpy
+    from polsun_msgs.msg import SensorVoltages
+    from rclpy.context import Context
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.node import Node
+    from rclpy.qos import QoSProfile
+
+    from polsun_common.bags import BagReader
+
+    with tempfile.TemporaryDirectory(dir=directory) as tmp:
+        tmp_path = Path(tmp)
+        params = crash_params(tmp_path, rate_hz, seconds)
+        bag, recovered_bag = tmp_path / "field", tmp_path / "recovered"
+        context = Context()
+        rclpy.init(context=context)
+        node = Node("record_flush_probe", context=context)
+        got: list[bytes] = []
+        node.create_subscription(SensorVoltages, "voltages", got.append,
+                                 QoSProfile(depth=100000), raw=True)
+        executor = SingleThreadedExecutor(context=context)
+        executor.add_node(node)
+        quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.PIPE, "text": True}
+        recorder = subprocess.Popen([executable("polsun_driver", "record_bag"), str(bag),
+                                     "voltages", "--storage", storage, "--max-loss-s",
+                                     str(max_loss_s)], **quiet)
+        driver = subprocess.Popen([executable("polsun_driver", "driver"), "--ros-args",
+                                   "--params-file", str(params)], **quiet)
+        try:
+            def spin(until: float) -> None:
+                while time.monotonic() < until:
+                    executor.spin_once(timeout_sec=0.01)
+
+            deadline = time.monotonic() + 60.0
+            while not got and time.monotonic() < deadline:
+                executor.spin_once(timeout_sec=0.05)
+            if not got:
+                raise RuntimeError("the driver published nothing within 60 s")
+            spin(time.monotonic() + seconds)
+            recorder.send_signal(signal.SIGKILL)
+            sent_at_kill = len(got)
+            recorder.wait(timeout=10)
+            spin(time.monotonic() + 0.5)  # what was in flight, for the byte comparison
+        finally:
+            for process in (recorder, driver):
+                if process.poll() is None:
+                    process.send_signal(signal.SIGINT)
+                process.communicate(timeout=20)
+            executor.shutdown()
+            node.destroy_node()
+            rclpy.try_shutdown(context=context)
+        result = subprocess.run([executable("polsun_driver", "recover_bag"), str(bag),
+                                 str(recovered_bag)], capture_output=True, text=True,
+                                timeout=300)
+        with BagReader(recovered_bag) as reader:
+            recovered = [data for _, _, _, data in reader.messages(["/voltages"])]
+    sent = {_cycle(data): data for data in got}
+    cycles = [_cycle(data) for data in recovered]
+    first = cycles[0] if cycles else None
+    sent_count = sum(1 for data in got[:sent_at_kill] if first is not None
+                     and _cycle(data) >= first)
+    return CrashResult(
+        storage, max_loss_s, rate_hz, sent_count, len(recovered),
+        all(sent.get(c) == data for c, data in zip(cycles, recovered)),
+        cycles == list(range(cycles[0], cycles[0] + len(cycles))) if cycles else True,
+        result.returncode, result.stdout.strip() + result.stderr.strip())
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--crash", action="store_true", help="the SIGKILL run (see above)")
+    parser.add_argument("--seconds", type=float, default=30.0)
+    parser.add_argument("--rate", type=float, default=1000.0)
+    parser.add_argument("--max-loss-s", type=float, default=1.0)
+    parser.add_argument("--storage", nargs="+", default=["mcap", "sqlite3"])
+    parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--messages", type=int, default=30000)
+    args = parser.parse_args()
+    if not args.crash:
+        throughput_table(args.repeat, args.messages, [0.0, 1.0, 0.1, 0.01])
+        return 0
+    os.environ.setdefault("ROS_DOMAIN_ID", str(random.randint(120, 200)))
+    print(f"record_bag SIGKILLed after {args.seconds:g} s of 6 sensors at {args.rate:g} Hz, "
+          f"--max-loss-s {args.max_loss_s:g}, then recover_bag")
+    print()
+    print("| storage | sent | recovered | lost (cycles) | lost (s) | bound (s) | "
+          "byte-identical | no gap |")
+    print("|---|---|---|---|---|---|---|---|")
+    for storage in args.storage:
+        r = crash_run(storage, args.seconds, args.max_loss_s, args.rate)
+        print(f"| {storage} | {r.sent} | {r.recovered} | {r.lost} | {r.lost_s:.3f} | "
+              f"{r.max_loss_s:g} | {'yes' if r.identical else 'NO'} | "
+              f"{'yes' if r.contiguous else 'NO'} |", flush=True)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
