@@ -1,6 +1,7 @@
 """Frame sources: virtual bus, log replay equal to the live run, damaged logs, the simulator."""
 from __future__ import annotations
 
+import errno
 import math
 import time
 import uuid
@@ -12,8 +13,10 @@ import pytest
 
 from polsun_driver.can_protocol import ChannelStatus, HeadProtocol
 from polsun_driver.cycle_assembly import CycleAssembler
-from polsun_driver.errors import LogCorrupted, SourceError, SourceFailed, SourceUnavailable
-from polsun_driver.sources import CanSource, LogSource, SimSource, head_filters, open_source, simulator_step
+from polsun_driver.errors import (LogCorrupted, SourceError, SourceFailed, SourceMisconfigured,
+                                  SourceUnavailable)
+from polsun_driver.sources import (CanSource, LogSource, SimSource, head_filters, open_source,
+                                   permanent_bus_error, simulator_step)
 
 DBC = Path(__file__).resolve().parents[2] / "config" / "polsun.dbc"
 PROTOCOL = HeadProtocol.from_dbc(DBC)
@@ -222,8 +225,9 @@ def test_head_filters_are_exact():
 
 
 def test_can_errors_map_to_source_errors():
-    with pytest.raises(SourceUnavailable):
+    with pytest.raises(SourceMisconfigured) as error:
         CanSource(PROTOCOL, interface="no-such-interface", channel="x")
+    assert error.value.parameter == "can_interface"
     source = CanSource(PROTOCOL, interface="virtual", channel=f"test-{uuid.uuid4().hex}")
     source.close()
     with pytest.raises(SourceFailed):
@@ -262,3 +266,59 @@ def test_sim_source_on_the_wall_clock_delivers_each_frame_at_its_stamp():
     lateness = [arrived - stamp for arrived, stamp in delivered]
     assert min(lateness) >= 0.0  # never before the head sent it
     assert sorted(lateness)[len(lateness) // 2] < 0.005  # and on time, not batched
+
+
+def _caused(error: Exception, cause: BaseException) -> Exception:
+    """`error` raised from `cause`, as python-can's error_check wraps a backend's failure."""
+    try:
+        raise error from cause
+    except Exception as raised:  # noqa: BLE001 - returning what was raised
+        return raised
+
+
+# What python-can raises when a bus cannot be opened, and whether the driver gives up (the
+# parameter named) or retries with back-off (None): the README's table.
+OPEN_ERRORS = [
+    ("unknown interface type", can.CanInterfaceNotImplementedError('Unknown interface type "x"'),
+     "can_interface"),
+    ("backend module missing", can.CanInterfaceNotImplementedError("No module named 'usb'"),
+     "can_interface"),
+    ("backend library missing (neovi)", ImportError("Please install python-ics"), "can_interface"),
+    ("backend library missing (kvaser)", NameError("canGetNumberOfChannels"), "can_interface"),
+    ("driver library missing (pcan)", OSError("pcanbasic library not found."), "can_interface"),
+    ("kernel without SocketCAN", OSError(errno.EAFNOSUPPORT, "Address family not supported"),
+     "can_interface"),
+    ("no permission", _caused(can.CanInitializationError("x"), PermissionError(errno.EACCES, "x")),
+     "can_channel"),
+    ("invalid channel name", OSError(errno.EINVAL, "Invalid argument"), "can_channel"),
+    ("option rejected", TypeError("unexpected keyword argument 'bitrate'"), "can_channel"),
+    ("no such interface yet (can0)", OSError(errno.ENODEV, "No such device"), None),
+    ("interface down", OSError(errno.ENETDOWN, "Network is down"), None),
+    ("no such tty yet", _caused(can.CanInitializationError("x"),
+                                FileNotFoundError(errno.ENOENT, "x")), None),
+    ("device busy", OSError(errno.EBUSY, "Device or resource busy"), None),
+    ("adapter not found", can.CanInitializationError("No PCAN device found"), None),
+    ("server not up (socketcand)", TimeoutError("connect_to_server: Failed"), None),
+]
+
+
+@pytest.mark.parametrize(("error", "parameter"), [(e, p) for _, e, p in OPEN_ERRORS],
+                         ids=[name for name, _, _ in OPEN_ERRORS])
+def test_permanent_bus_errors_name_a_parameter_transient_ones_none(error, parameter):
+    assert permanent_bus_error(error) == parameter
+
+
+@pytest.mark.parametrize("interface", ["bogus", "socketcan", "gs_usb", "pcan"])
+def test_interfaces_that_cannot_open_here_are_configuration_errors(interface):
+    # This machine: no SocketCAN in the kernel, no pyusb, no PCAN-Basic library.
+    with pytest.raises(SourceMisconfigured) as error:
+        CanSource(PROTOCOL, interface=interface, channel="can0")
+    assert error.value.parameter == "can_interface" and interface in str(error.value)
+
+
+def test_a_bus_that_may_appear_later_is_unavailable_not_misconfigured(monkeypatch):
+    def no_device(**kwargs):
+        raise OSError(errno.ENODEV, "No such device")
+    monkeypatch.setattr(can, "Bus", no_device)
+    with pytest.raises(SourceUnavailable, match="No such device"):
+        CanSource(PROTOCOL, interface="socketcan", channel="can0")

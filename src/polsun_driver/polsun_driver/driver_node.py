@@ -29,11 +29,11 @@ from std_msgs.msg import Header
 
 from polsun_common import diagnostics
 from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, ParameterSpec, declare
-from polsun_common.runner import main_of
+from polsun_common.runner import EXIT_BAD_CONFIG, main_of
 from polsun_common.stamps import time_msg_from_seconds
 from polsun_driver.can_protocol import HeadProtocol
 from polsun_driver.cycle_assembly import Cycle, CycleAssembler
-from polsun_driver.errors import LogCorrupted, SourceError
+from polsun_driver.errors import LogCorrupted, SourceError, SourceMisconfigured
 from polsun_driver.sources import SOURCES, FrameSource, open_source
 
 NODE_NAME = "polsun_driver"
@@ -321,6 +321,9 @@ class DriverNode(Node):
     def _open_source(self) -> FrameSource | None:
         try:
             source = open_source(self._values["source"], self._protocol, **self._source_params)
+        except SourceMisconfigured as error:
+            raise ConfigError(f"parameter '{error.parameter}' "
+                              f"({self._values[error.parameter]!r}): {error}") from None
         except SourceError as error:
             if self._values["source"] != "can":
                 raise ConfigError(f"parameter 'source' ({self._values['source']}): {error}") \
@@ -339,6 +342,8 @@ class DriverNode(Node):
     def _read_frames(self) -> None:
         try:
             self._read_until_stopped()
+        except ConfigError as error:  # a reopened bus that can never work as configured
+            self._finish(str(error), EXIT_BAD_CONFIG)
         except Exception:
             if self._stop.is_set() or not self.context.ok():
                 return  # shutting down: a publish into the closed context fails, as it may

@@ -23,3 +23,13 @@ class LogCorrupted(SourceFailed):
         self.path = str(path)
         self.frames_read = frames_read
         super().__init__(f"{self.path}: {detail} after {frames_read} frames")
+
+
+class SourceMisconfigured(Exception):
+    """A source that can never open as configured (unknown interface type, backend library
+    missing, no SocketCAN in the kernel, no permission): a configuration error, not a bus
+    fault, so the node stops (exit code 2) instead of retrying. `parameter` is the one to fix."""
+
+    def __init__(self, parameter: str, message: str) -> None:
+        self.parameter = parameter
+        super().__init__(message)

@@ -11,6 +11,8 @@ subclasses; a source that raised is not reused: the node logs once, closes it an
 """
 from __future__ import annotations
 
+import errno
+import logging
 import math
 import os
 import time
@@ -24,10 +26,43 @@ from can.io.generic import TextIOMessageReader
 from can.io.player import MESSAGE_READERS
 
 from polsun_driver.can_protocol import HeadProtocol, StatusBit
-from polsun_driver.errors import LogCorrupted, SourceFailed, SourceUnavailable
+from polsun_driver.errors import LogCorrupted, SourceFailed, SourceMisconfigured, SourceUnavailable
 
 STANDARD_ID_MASK = 0x7FF
 WAKE_EARLY_S = 0.0002
+# python-can logs some failures itself (to stderr, unformatted, when nothing is configured);
+# the node reports each in one line of its own.
+logging.getLogger("can").addHandler(logging.NullHandler())
+
+# errno of a bus that cannot work as configured, whatever is plugged in later, and the
+# parameter to fix. Any other errno (ENODEV: no such interface yet, ENETDOWN: interface down,
+# ENOENT: no such tty yet, EBUSY, EIO, ...) is a bus that may come back: retried with back-off.
+PERMANENT_ERRNOS = {
+    errno.EAFNOSUPPORT: "can_interface",     # socketcan: the kernel has no SocketCAN
+    errno.EPROTONOSUPPORT: "can_interface",
+    errno.EACCES: "can_channel",             # no permission for the device
+    errno.EPERM: "can_channel",
+    errno.EINVAL: "can_channel",             # not a valid channel name
+    errno.ENAMETOOLONG: "can_channel",
+}
+
+
+def permanent_bus_error(error: BaseException) -> str | None:
+    """The parameter to blame if `error` from opening a bus is permanent, else None."""
+    if isinstance(error, (can.CanInterfaceNotImplementedError, ImportError, NameError)):
+        # Unknown interface type, or its backend's module or library is missing (python-can
+        # raises NameError for kvaser without canlib).
+        return "can_interface"
+    if isinstance(error, (TypeError, ValueError)):
+        return "can_channel"  # a channel or option the backend rejects outright
+    os_error = error if isinstance(error, OSError) else error.__cause__
+    if isinstance(os_error, OSError):
+        if os_error.errno is None:
+            # A backend's own OSError: a driver library not found (pcan), unless it is about
+            # reaching something that may come up later (socketcand's server).
+            return None if isinstance(os_error, (TimeoutError, ConnectionError)) else "can_interface"
+        return PERMANENT_ERRNOS.get(os_error.errno)
+    return None
 
 SimCycle = tuple[float, Sequence[int], Sequence[float], Sequence[float], Sequence[bool]]
 """(time, sensor_ids, u1, u2, present) of one simulated acquisition cycle."""
@@ -93,7 +128,11 @@ def head_filters(frame_ids: Sequence[int]) -> list[can.typechecking.CanFilter]:
 
 
 class CanSource(_Closing):
-    """A python-can bus (socketcan, virtual, ...) with kernel filters for the head's IDs."""
+    """A python-can bus (socketcan, virtual, ...) with kernel filters for the head's IDs.
+
+    Opening raises `SourceMisconfigured` for a bus that can never open as configured
+    (`permanent_bus_error`) and `SourceUnavailable` for one that may appear later.
+    """
 
     finished = False
 
@@ -112,8 +151,11 @@ class CanSource(_Closing):
             self._bus = can.Bus(
                 interface=interface, channel=channel, can_filters=head_filters(protocol.frame_ids), **bus_kwargs
             )
-        except (can.CanError, OSError) as exc:
-            raise SourceUnavailable(f"cannot open CAN {self.description}: {exc}") from exc
+        except (can.CanError, OSError, ImportError, NameError, TypeError, ValueError) as exc:
+            message = f"cannot open CAN {self.description}: {exc}"
+            if (parameter := permanent_bus_error(exc)) is not None:
+                raise SourceMisconfigured(parameter, message) from exc
+            raise SourceUnavailable(message) from exc
 
     def recv(self, timeout: float | None) -> can.Message | None:
         try:
