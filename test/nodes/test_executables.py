@@ -73,6 +73,22 @@ def test_bad_parameter_exits_with_one_line_naming_it(package, name, parameter, v
     assert len(lines) == 1 and parameter in lines[0], stderr
 
 
+# None of these can ever open on this machine (no SocketCAN in the kernel, no pyusb, no
+# PCAN-Basic library): configuration errors, not a bus to wait for.
+NEVER_OPENS = ["bogus", "socketcan", "gs_usb", "pcan"]
+
+
+@pytest.mark.parametrize("interface", NEVER_OPENS)
+def test_can_interface_that_can_never_open_exits_2_naming_it(interface):
+    process = start("polsun_driver", "driver", "-p", "source:=can", "-p",
+                    f"can_interface:={interface}")
+    stdout, stderr = process.communicate(timeout=30)
+    assert process.returncode == 2, stderr
+    assert "Traceback" not in stderr + stdout
+    lines = [line for line in stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "can_interface" in lines[0] and interface in lines[0], stderr
+
+
 def test_missing_log_file_is_named(tmp_path):
     missing = tmp_path / "absent.log"
     process = start("polsun_driver", "driver", "-p", "source:=log", "-p", f"log_file:={missing}")

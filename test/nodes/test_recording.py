@@ -1,0 +1,156 @@
+"""record_bag in the field: a SIGKILL loses at most --max-loss-s, a full disk stops it cleanly
+with what was written readable."""
+from __future__ import annotations
+
+import errno
+import os
+import signal
+import subprocess
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
+from rclpy.node import Node
+
+from polsun_common import bag_storage
+from polsun_common.bags import BagError, BagReader, BagWriteError, BagWriter
+from polsun_common.recovery import recover
+
+from conftest import spin_until
+from test_recovery import VOLTAGES, executable, load_bench, read_all, sample_messages
+
+RATE_HZ = 1000.0
+MAX_LOSS_S = 1.0
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_sigkill_after_30_s_at_1_khz_loses_at_most_max_loss(storage):
+    result = load_bench("record_flush").crash_run(storage, 30.0, MAX_LOSS_S, RATE_HZ)
+    assert result.recover_exit == 0, result.report
+    assert result.sent > 25 * RATE_HZ, result  # the head ran and was heard
+    assert result.identical, "a recovered message differs from the one sent"
+    assert result.contiguous, "a gap in the recovered cycles"
+    assert result.recovered >= result.sent - MAX_LOSS_S * RATE_HZ, result
+    assert result.recovered <= result.sent + 0.1 * RATE_HZ  # in flight at the kill, at most
+
+
+class FakeDisk:
+    """Wraps the storage's writes: a disk with `capacity` bytes for the bag's file.
+
+    Cutting the file frees its bytes, as on a real disk; `stays_full` refuses every write
+    after the first failure instead (something else takes the freed space).
+    """
+
+    def __init__(self, capacity: int, stays_full: bool = False) -> None:
+        self.capacity = capacity
+        self.stays_full = stays_full
+        self.failed = False
+        self._real = bag_storage._write_all
+
+    def __call__(self, fd: int, data: memoryview) -> int:
+        position = os.lseek(fd, 0, os.SEEK_CUR)
+        room = self.capacity - position
+        if (self.failed and self.stays_full) or room < len(data):
+            if not self.failed or not self.stays_full:
+                if room > 0:
+                    self._real(fd, data[:room])
+            self.failed = True
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        return self._real(fd, data)
+
+
+@pytest.mark.parametrize("stays_full", [False, True], ids=["room-freed-by-the-cut", "stays-full"])
+def test_full_disk_stops_the_mcap_at_the_last_flush_and_keeps_it_readable(tmp_path, monkeypatch,
+                                                                          stays_full):
+    messages = sample_messages(4000)
+    disk = FakeDisk(capacity=300_000, stays_full=stays_full)
+    monkeypatch.setattr(bag_storage, "_write_all", disk)
+    bag = tmp_path / "field"
+    writer = BagWriter(bag, "mcap", max_loss_s=0.2)
+    writer.add_topic("voltages", VOLTAGES)
+    written = 0
+    with pytest.raises(BagWriteError) as failure:
+        for k, data in enumerate(messages):
+            writer.write("voltages", k * 10**6, data)
+            written += 1
+    writer.close()  # already closed: nothing more happens
+    line = str(failure.value)
+    assert str(bag) in line and "No space left on device" in line and "\n" not in line
+    kept = failure.value.kept
+    # What was flushed before the failure is all kept: at most 0.1 s (100 messages) pending.
+    assert written - 100 <= kept <= written
+    if stays_full:
+        assert "recover_bag" in line
+        with pytest.raises(BagError, match="recover_bag"):
+            BagReader(bag)
+        monkeypatch.setattr(bag_storage, "_write_all", disk._real)
+        report = recover(bag, tmp_path / "recovered")
+        assert read_all(tmp_path / "recovered") == messages[:kept]
+        assert report.bytes_lost == 0  # cut back to a chunk boundary
+    else:
+        assert "closed, readable" in line
+        assert read_all(bag) == messages[:kept]
+        with BagReader(bag) as reader:
+            assert reader.topics()["/voltages"][1] == kept  # the metadata counts what is there
+
+
+def _mount_tmpfs(path: Path, size: str) -> bool:
+    path.mkdir()
+    return subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size}", "tmpfs", str(path)],
+                          capture_output=True).returncode == 0
+
+
+@pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
+def test_recorder_on_a_full_disk_exits_1_with_one_error_line_and_error_diagnostics(
+        tmp_path, ros_context, executor, storage):
+    disk = tmp_path / "disk"
+    if not _mount_tmpfs(disk, "400k"):
+        pytest.skip("cannot mount a tmpfs here (needs root)")
+    bench = load_bench("record_flush")
+    params = bench.crash_params(tmp_path, RATE_HZ, 30.0)
+    probe = Node(f"full_disk_probe_{uuid.uuid4().hex[:8]}", context=ros_context)
+    errors: list[DiagnosticStatus] = []
+    probe.create_subscription(
+        DiagnosticArray, "/diagnostics",
+        lambda a: errors.extend(s for s in a.status
+                                if "recorder" in s.name and s.level == DiagnosticStatus.ERROR),
+        10)
+    executor.add_node(probe)
+    bag = disk / "field"
+    recorder = subprocess.Popen([executable("polsun_driver", "record_bag"), str(bag), "voltages",
+                                 "--storage", storage], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+    driver = subprocess.Popen([executable("polsun_driver", "driver"), "--ros-args",
+                               "--params-file", str(params)], stdout=subprocess.DEVNULL,
+                              stderr=subprocess.DEVNULL)
+    try:
+        assert spin_until(executor, lambda: recorder.poll() is not None, 60.0)
+        spin_until(executor, lambda: bool(errors), 2.0)
+        stdout, stderr = recorder.communicate(timeout=10)
+    finally:
+        for process in (recorder, driver):
+            if process.poll() is None:
+                process.send_signal(signal.SIGINT)
+            process.communicate(timeout=20)
+        probe.destroy_node()
+    try:
+        assert recorder.returncode == 1, stderr
+        assert "Traceback" not in stderr + stdout
+        error_lines = [line for line in stderr.splitlines() if "ERROR" in line]
+        assert len(error_lines) == 1 and str(bag) in error_lines[0], stderr
+        assert "No space left on device" in error_lines[0] or "full" in error_lines[0], stderr
+        assert errors and str(bag) in errors[0].message
+        # What was written stays readable: by the readers, or by recover_bag when the disk
+        # had no room left for the index.
+        if "recover_bag" in error_lines[0]:
+            recover(bag, tmp_path / "recovered")
+            kept = read_all(tmp_path / "recovered")
+        else:
+            kept = read_all(bag)
+        assert len(kept) > 500
+        assert f"{len(kept)} messages in {bag}" in stdout
+    finally:
+        time.sleep(0.2)
+        subprocess.run(["umount", str(disk)], check=False)
