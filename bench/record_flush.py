@@ -1,10 +1,11 @@
 """What bounded flushing costs and what it saves: record_bag killed, recovered, counted.
 
 `--crash`: the simulated head (6 sensors at 1 kHz, paced in real time) and `record_bag` run as
-executables while a subscriber in this process keeps every `voltages` message it gets; after
-`--seconds` the recorder is SIGKILLed, `recover_bag` recovers its bag, and each recovered
-message is compared byte for byte with the one sent. Prints recovered/sent and the loss in
-cycles and seconds, for each storage.
+executables while a subscriber in this process follows the cycle numbers; after `--seconds`
+the recorder is SIGKILLed, `recover_bag` recovers its bag, and each recovered message is
+compared byte for byte with the one sent, which the deterministic simulation (fixed start time
+and seed) gives again when the driver is run here as fast as possible. Prints recovered/sent
+and the loss in cycles and seconds, for each storage.
 
 Default: the writer's throughput (messages/s through BagWriter, best of `--repeat`) at several
 `--max-loss-s`, each message 1 ms of recording time after the last, as at 1 kHz; the flush
@@ -87,9 +88,11 @@ class CrashResult:
     storage: str
     max_loss_s: float
     rate_hz: float
-    sent: int            # cycles the subscriber got from the first recorded one to the kill
+    sent: int            # cycles sent from the first recorded one to the kill
     recovered: int
-    identical: bool      # every recovered message byte-identical to the one sent
+    identical: bool      # every recovered message the subscriber got byte-identical to its copy
+    compared: int        # recovered messages the subscriber got (compared byte for byte)
+    mismatched: list[int]  # cycles of recovered messages unlike the simulation's (field by field)
     contiguous: bool     # the recovered cycles are one run, no gap
     recover_exit: int
     report: str
@@ -113,6 +116,37 @@ def crash_params(directory: Path, rate_hz: float, seconds: float) -> Path:
     return path
 
 
+def simulated_messages(params: Path, cycles: int) -> dict[int, bytes]:
+    """The first `cycles` voltages messages of the driver run with `params`, cycle -> bytes.
+
+    The simulation is deterministic (a fixed start time and seed): the driver run here as fast
+    as possible publishes, byte for byte, what the live one did; this is what was sent.
+    """
+    import rclpy
+    from rclpy.context import Context
+    from rclpy.serialization import serialize_message
+
+    from polsun_driver.driver_node import DriverNode
+
+    sent: list[bytes] = []
+    context = Context()
+    rclpy.init(context=context)
+    rate = yaml.safe_load(params.read_text())["/**"]["ros__parameters"]["rate_hz"]
+    driver = DriverNode(context=context, cli_args=[
+        "--ros-args", "--params-file", str(params), "-p", "playback_rate:=0.0",
+        "-p", f"sim_duration_s:={(cycles + 10) / rate}"],
+        voltages_listener=lambda msg: sent.append(serialize_message(msg)))
+    try:
+        deadline = time.monotonic() + 600.0
+        while len(sent) < cycles + 10 and context.ok() and time.monotonic() < deadline:
+            time.sleep(0.05)
+    finally:
+        driver.close()
+        driver.destroy_node()
+        rclpy.try_shutdown(context=context)
+    return {_cycle(data): data for data in sent[:cycles + 10]}
+
+
 def _cycle(data: bytes) -> int:
     from polsun_msgs.msg import SensorVoltages
     from rclpy.serialization import deserialize_message
@@ -125,7 +159,7 @@ def crash_run(storage: str, seconds: float = 30.0, max_loss_s: float = 1.0,
     import rclpy
     from polsun_msgs.msg import SensorVoltages
     from rclpy.context import Context
-    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.experimental import EventsExecutor
     from rclpy.node import Node
     from rclpy.qos import QoSProfile
 
@@ -141,7 +175,8 @@ def crash_run(storage: str, seconds: float = 30.0, max_loss_s: float = 1.0,
         got: list[bytes] = []
         node.create_subscription(SensorVoltages, "voltages", got.append,
                                  QoSProfile(depth=100000), raw=True)
-        executor = SingleThreadedExecutor(context=context)
+        # Only to know the last cycle sent before the kill; what was sent is simulated again.
+        executor = EventsExecutor(context=context)
         executor.add_node(node)
         quiet = {"stdout": subprocess.DEVNULL, "stderr": subprocess.PIPE, "text": True}
         recorder = subprocess.Popen([executable("polsun_driver", "record_bag"), str(bag),
@@ -177,16 +212,32 @@ def crash_run(storage: str, seconds: float = 30.0, max_loss_s: float = 1.0,
                                 timeout=300)
         with BagReader(recovered_bag) as reader:
             recovered = [data for _, _, _, data in reader.messages(["/voltages"])]
-    sent = {_cycle(data): data for data in got}
+    heard = {_cycle(data): data for data in got}
     cycles = [_cycle(data) for data in recovered]
-    first = cycles[0] if cycles else None
-    sent_count = sum(1 for data in got[:sent_at_kill] if first is not None
-                     and _cycle(data) >= first)
+    # The driver numbers its cycles one by one: the last the subscriber had at the kill tells
+    # how many were sent since the first one recorded.
+    last_sent = max(_cycle(data) for data in got[:sent_at_kill])
+    first = cycles[0] if cycles else last_sent + 1
+    with tempfile.TemporaryDirectory() as tmp:
+        sent = simulated_messages(crash_params(Path(tmp), rate_hz, seconds),
+                                  max(cycles + [last_sent]) + 1)
+    pairs = list(zip(cycles, recovered, strict=True))
     return CrashResult(
-        storage, max_loss_s, rate_hz, sent_count, len(recovered),
-        all(sent.get(c) == data for c, data in zip(cycles, recovered)),
-        cycles == list(range(cycles[0], cycles[0] + len(cycles))) if cycles else True,
+        storage, max_loss_s, rate_hz, last_sent - first + 1, len(recovered),
+        all(heard[c] == data for c, data in pairs if c in heard),
+        sum(1 for c, _ in pairs if c in heard),
+        [c for c, data in pairs if not _same_message(sent.get(c), data)],
+        cycles == list(range(first, first + len(cycles))),
         result.returncode, result.stdout.strip() + result.stderr.strip())
+
+
+def _same_message(simulated: bytes | None, received: bytes) -> bool:
+    """Field for field: rclpy leaves CDR's alignment gaps uninitialized, so two serializations
+    of one message differ in those bytes (the recorder keeps the wire's bytes unchanged)."""
+    from polsun_msgs.msg import SensorVoltages
+    from rclpy.serialization import deserialize_message
+    return simulated is not None and (deserialize_message(simulated, SensorVoltages)
+                                      == deserialize_message(received, SensorVoltages))
 
 
 def main() -> int:
@@ -207,13 +258,14 @@ def main() -> int:
           f"--max-loss-s {args.max_loss_s:g}, then recover_bag")
     print()
     print("| storage | sent | recovered | lost (cycles) | lost (s) | bound (s) | "
-          "byte-identical | no gap |")
-    print("|---|---|---|---|---|---|---|---|")
+          "byte-identical to the subscriber's copy | equal to the simulation | no gap |")
+    print("|---|---|---|---|---|---|---|---|---|")
     for storage in args.storage:
         r = crash_run(storage, args.seconds, args.max_loss_s, args.rate)
         print(f"| {storage} | {r.sent} | {r.recovered} | {r.lost} | {r.lost_s:.3f} | "
-              f"{r.max_loss_s:g} | {'yes' if r.identical else 'NO'} | "
-              f"{'yes' if r.contiguous else 'NO'} |", flush=True)
+              f"{r.max_loss_s:g} | {'all' if r.identical else 'NO'} {r.compared} | "
+              f"{'NO' if r.mismatched else 'all'} | {'yes' if r.contiguous else 'NO'} |",
+              flush=True)
     return 0
 
 

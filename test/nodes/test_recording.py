@@ -30,7 +30,9 @@ def test_sigkill_after_30_s_at_1_khz_loses_at_most_max_loss(storage):
     result = load_bench("record_flush").crash_run(storage, 30.0, MAX_LOSS_S, RATE_HZ)
     assert result.recover_exit == 0, result.report
     assert result.sent > 25 * RATE_HZ, result  # the head ran and was heard
-    assert result.identical, "a recovered message differs from the one sent"
+    assert result.identical, "a recovered message differs from the subscriber's copy"
+    assert result.compared > 25 * RATE_HZ  # all but what it missed while DDS matched it
+    assert not result.mismatched, f"not the simulation's: cycles {result.mismatched[:10]}"
     assert result.contiguous, "a gap in the recovered cycles"
     assert result.recovered >= result.sent - MAX_LOSS_S * RATE_HZ, result
     assert result.recovered <= result.sent + 0.1 * RATE_HZ  # in flight at the kill, at most

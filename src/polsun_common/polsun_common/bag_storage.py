@@ -21,7 +21,8 @@ from collections import defaultdict
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
-from typing import TYPE_CHECKING, Literal, Protocol
+from contextlib import suppress
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk
@@ -216,6 +217,12 @@ class DurableWriter(Writer):
         assert self.storage is not None
         return self.storage  # type: ignore[return-value]
 
+    def add_connection(self, *args: Any, **kwargs: Any) -> Connection:
+        try:
+            return super().add_connection(*args, **kwargs)
+        except WRITE_ERRORS as error:  # sqlite3 inserts the topic at once
+            raise self._salvage(error) from error
+
     def write(self, connection: Connection, timestamp: int, data: bytes | memoryview) -> None:
         try:
             super().write(connection, timestamp, data)
@@ -263,9 +270,10 @@ class DurableWriter(Writer):
         except WRITE_ERRORS:
             # No room for the index either: leave the storage as salvage() cut it.
             if self.storage is not None:
-                if isinstance(storage, DurableMcapWriter):
-                    storage.salvage()
-                storage.abort()
+                with suppress(*WRITE_ERRORS):
+                    if isinstance(storage, DurableMcapWriter):
+                        storage.salvage()
+                    storage.abort()
                 self.storage = None
             return WriteFailed(self.path, error, kept, False)
         return WriteFailed(self.path, error, kept, True)

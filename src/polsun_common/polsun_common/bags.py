@@ -13,6 +13,7 @@ import importlib
 from collections.abc import Iterable, Iterator
 from pathlib import Path
 from types import TracebackType
+from typing import Literal
 
 from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from rclpy.qos import QoSProfile
@@ -27,7 +28,7 @@ from polsun_common.bag_storage import DurableWriter, WriteFailed
 MSGS_PACKAGE = "polsun_msgs"
 STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 # rosbag2 Jazzy writes metadata version 9 (QoS profiles as a list, the type description hash).
-BAG_VERSION = 9
+BAG_VERSION: Literal[9] = 9
 NS_PER_S = 1_000_000_000
 
 
@@ -207,9 +208,12 @@ class BagWriter:
     def add_topic(self, topic: str, type_name: str, qos: Iterable[QoSProfile] = ()) -> None:
         """Declare a topic; its definition and type hash go into the bag."""
         ensure_type(self.store, type_name)
-        self._connections[topic_name(topic)] = self._writer.add_connection(
-            topic_name(topic), type_name, typestore=self.store,
-            offered_qos_profiles=[bag_qos(p) for p in qos])
+        try:
+            self._connections[topic_name(topic)] = self._writer.add_connection(
+                topic_name(topic), type_name, typestore=self.store,
+                offered_qos_profiles=[bag_qos(p) for p in qos])
+        except WriteFailed as failure:
+            raise BagWriteError(failure) from None
 
     def has_topic(self, topic: str) -> bool:
         return topic_name(topic) in self._connections

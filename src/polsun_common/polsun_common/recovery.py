@@ -30,18 +30,15 @@ from typing import BinaryIO
 from mcap.exceptions import McapError
 from mcap.records import Channel, Chunk, Message, Schema
 from mcap.stream_reader import StreamReader, get_chunk_data_stream
-from rosbags.rosbag2 import StoragePlugin
 from rosbags.rosbag2.metadata import parse_qos
 from rosbags.typesys import Stores, get_types_from_idl, get_types_from_msg, get_typestore
 
 from polsun_common.bag_storage import DurableWriter
+from polsun_common.bags import BAG_VERSION, NS_PER_S, STORAGES
 
 MAGIC = b"\x89MCAP0\r\n"
 CHUNK_OPCODE = 0x06
-STORAGES = {"mcap": StoragePlugin.MCAP, "sqlite3": StoragePlugin.SQLITE3}
 SUFFIXES = {".mcap": "mcap", ".db3": "sqlite3"}
-BAG_VERSION = 9
-NS_PER_S = 1_000_000_000
 # Chunk header after opcode and length: start, end, uncompressed size, crc, compression length.
 _CHUNK_HEAD = struct.Struct("<QQQII")
 # What the mcap reader raises on bytes that are not a record.
@@ -153,9 +150,9 @@ class _Output:
 def type_hash(msgtype: str, encoding: str, msgdef: str) -> str:
     """RIHS01 hash of a type from its definition text (with its dependencies, as bags keep it)."""
     store = get_typestore(Stores.EMPTY)
-    parse = get_types_from_idl if encoding == "ros2idl" else get_types_from_msg
     try:
-        store.register(parse(msgdef, msgtype) if parse is get_types_from_msg else parse(msgdef))
+        store.register(get_types_from_idl(msgdef) if encoding == "ros2idl"
+                       else get_types_from_msg(msgdef, msgtype))
         return store.hash_rihs01(msgtype)
     except Exception as error:  # the parsers raise several types on a damaged definition
         raise RecoveryError(f"definition of {msgtype} cannot be parsed: {error}") from None

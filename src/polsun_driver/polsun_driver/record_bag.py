@@ -76,6 +76,8 @@ class Recorder(Node):
             self.get_logger().info(f"waiting for {', '.join(sorted(self._wanted))}")
 
     def _discover(self) -> None:
+        if self._failure is not None:
+            return
         for topic, types in self.get_topic_names_and_types():
             if self._writer.has_topic(topic) or topic in self._skipped:
                 continue
@@ -92,6 +94,9 @@ class Recorder(Node):
             try:
                 msg_type = message_class(types[0])
                 self._writer.add_topic(topic, types[0], offered)
+            except BagWriteError as error:
+                self._fail(error)
+                return
             except BagError as error:
                 self._skipped.add(topic)
                 self.get_logger().error(f"not recording {topic}: {error}")
