@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from polsun_driver.can_protocol import ChannelStatus, HeadProtocol, RejectReason, StatusBit
+from polsun_core.head import ChannelStatus
+from polsun_driver.can_protocol import HeadProtocol, RejectReason, StatusBit
 from polsun_driver.cycle_assembly import CycleAssembler
 
 DBC = Path(__file__).resolve().parents[2] / "config" / "polsun.dbc"
@@ -159,7 +160,8 @@ def test_head_restart_resynchronises_numbering(asm):
     for k in range(60):
         push_all(asm, [frame(s, k, k * 0.01) for s in SENSORS])
     # The head reboots: its counter starts again at 0, a second later.
-    after = [c.number for k in range(3) for c in push_all(asm, [frame(s, k, 2.0 + k * 0.01) for s in SENSORS])]
+    after = [c.number for k in range(3)
+             for c in push_all(asm, [frame(s, k, 2.0 + k * 0.01) for s in SENSORS])]
     assert after == [256, 257, 258]
     assert asm.stats()["resyncs"] == 1 and asm.stats()["late"] == 0
 
