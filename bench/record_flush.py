@@ -41,8 +41,9 @@ def executable(package: str, name: str) -> str:
 
 def sample_messages(count: int) -> list[bytes]:
     """SensorVoltages of 6 sensors as the driver publishes them, serialized."""
-    from polsun_msgs.msg import SensorChannels, SensorVoltages
     from rclpy.serialization import serialize_message
+
+    from polsun_msgs.msg import SensorChannels, SensorVoltages
     rng = random.Random(1)
     return [serialize_message(SensorVoltages(cycle=k, sensors=[
         SensorChannels(sensor_id=s, u1=rng.uniform(-2, 2), u2=rng.uniform(-2, 2), status=0)
@@ -148,8 +149,9 @@ def simulated_messages(params: Path, cycles: int) -> dict[int, bytes]:
 
 
 def _cycle(data: bytes) -> int:
-    from polsun_msgs.msg import SensorVoltages
     from rclpy.serialization import deserialize_message
+
+    from polsun_msgs.msg import SensorVoltages
     return deserialize_message(data, SensorVoltages).cycle
 
 
@@ -157,13 +159,13 @@ def crash_run(storage: str, seconds: float = 30.0, max_loss_s: float = 1.0,
               rate_hz: float = 1000.0, directory: Path | None = None) -> CrashResult:
     """Record the simulated head, SIGKILL the recorder after `seconds`, recover, compare."""
     import rclpy
-    from polsun_msgs.msg import SensorVoltages
     from rclpy.context import Context
     from rclpy.experimental import EventsExecutor
     from rclpy.node import Node
     from rclpy.qos import QoSProfile
 
     from polsun_common.bags import BagReader
+    from polsun_msgs.msg import SensorVoltages
 
     with tempfile.TemporaryDirectory(dir=directory) as tmp:
         tmp_path = Path(tmp)
@@ -220,7 +222,7 @@ def crash_run(storage: str, seconds: float = 30.0, max_loss_s: float = 1.0,
     first = cycles[0] if cycles else last_sent + 1
     with tempfile.TemporaryDirectory() as tmp:
         sent = simulated_messages(crash_params(Path(tmp), rate_hz, seconds),
-                                  max(cycles + [last_sent]) + 1)
+                                  max([*cycles, last_sent]) + 1)
     pairs = list(zip(cycles, recovered, strict=True))
     return CrashResult(
         storage, max_loss_s, rate_hz, last_sent - first + 1, len(recovered),
@@ -234,8 +236,9 @@ def crash_run(storage: str, seconds: float = 30.0, max_loss_s: float = 1.0,
 def _same_message(simulated: bytes | None, received: bytes) -> bool:
     """Field for field: rclpy leaves CDR's alignment gaps uninitialized, so two serializations
     of one message differ in those bytes (the recorder keeps the wire's bytes unchanged)."""
-    from polsun_msgs.msg import SensorVoltages
     from rclpy.serialization import deserialize_message
+
+    from polsun_msgs.msg import SensorVoltages
     return simulated is not None and (deserialize_message(simulated, SensorVoltages)
                                       == deserialize_message(received, SensorVoltages))
 

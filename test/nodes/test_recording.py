@@ -11,15 +11,14 @@ import uuid
 from pathlib import Path
 
 import pytest
+from conftest import spin_until
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
+from test_recovery import VOLTAGES, executable, load_bench, read_all, sample_messages
 
 from polsun_common import bag_storage
 from polsun_common.bags import BagError, BagReader, BagWriteError, BagWriter
 from polsun_common.recovery import recover
-
-from conftest import spin_until
-from test_recovery import VOLTAGES, executable, load_bench, read_all, sample_messages
 
 RATE_HZ = 1000.0
 MAX_LOSS_S = 1.0
@@ -54,10 +53,10 @@ class FakeDisk:
     def __call__(self, fd: int, data: memoryview) -> int:
         position = os.lseek(fd, 0, os.SEEK_CUR)
         room = self.capacity - position
-        if (self.failed and self.stays_full) or room < len(data):
-            if not self.failed or not self.stays_full:
-                if room > 0:
-                    self._real(fd, data[:room])
+        if self.failed and self.stays_full:
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+        if room < len(data):
+            self._real(fd, data[: max(0, room)])  # a short write, then the error
             self.failed = True
             raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
         return self._real(fd, data)

@@ -18,10 +18,10 @@ from __future__ import annotations
 import os
 import sqlite3
 from collections import defaultdict
+from contextlib import suppress
 from dataclasses import dataclass, field
 from io import BytesIO
 from pathlib import Path
-from contextlib import suppress
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 from rosbags.rosbag2 import StoragePlugin, Writer

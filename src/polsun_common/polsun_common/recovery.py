@@ -154,7 +154,7 @@ def type_hash(msgtype: str, encoding: str, msgdef: str) -> str:
         store.register(get_types_from_idl(msgdef) if encoding == "ros2idl"
                        else get_types_from_msg(msgdef, msgtype))
         return store.hash_rihs01(msgtype)
-    except Exception as error:  # the parsers raise several types on a damaged definition
+    except Exception as error:  # noqa: BLE001 - the parsers raise several types on a damaged definition
         raise RecoveryError(f"definition of {msgtype} cannot be parsed: {error}") from None
 
 
