@@ -67,21 +67,28 @@ def writer_throughput(storage: str, max_loss_s: float, messages: list[bytes],
 def throughput_table(repeat: int, count: int, losses: list[float]) -> None:
     messages = sample_messages(count)
     print(f"BagWriter, {count} SensorVoltages (6 sensors, {len(messages[0])} bytes), 1 ms of "
-          f"log time apart; best of {repeat}; this machine is shared, so the figures are noisy")
+          f"log time apart; best of {repeat} rounds; on a shared machine the figures are noisy")
     print()
-    print("| storage | --max-loss-s | flushes | messages/s | cost vs. no flushing |")
-    print("|---|---|---|---|---|")
-    with tempfile.TemporaryDirectory(dir=os.environ.get("RECORD_FLUSH_DIR")) as tmp:
-        for storage in ("mcap", "sqlite3"):
-            base = None
-            for loss in losses:
-                runs = [writer_throughput(storage, loss, messages, Path(tmp))
-                        for _ in range(repeat)]
-                rate, flushes = max(runs)
-                base = rate if base is None else base
-                label = "0 (no flushing)" if loss == 0 else f"{loss:g}"
-                print(f"| {storage} | {label} | {flushes} | {rate:,.0f} | "
-                      f"{100 * (1 - rate / base):+.1f} % |")
+    print("| storage | --max-loss-s | flushes | messages/s | writer time per second recorded "
+          "at 1 kHz | of which flushing |")
+    print("|---|---|---|---|---|---|")
+    configs = [(storage, loss) for storage in ("mcap", "sqlite3") for loss in losses]
+    best: dict[tuple[str, float], tuple[float, int]] = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        # Rounds over all settings, so a busy moment of the machine hits them alike.
+        for _ in range(repeat):
+            for config in configs:
+                run = writer_throughput(*config, messages, Path(tmp))
+                best[config] = max(best.get(config, run), run)
+    for storage, loss in configs:
+        rate, flushes = best[storage, loss]
+        base = best[storage, losses[0]][0]
+        label = "0 (no flushing)" if loss == 0 else f"{loss:g}"
+        # 1000 messages make a second of the head's recording.
+        per_second_ms = 1000 * 1000 / rate
+        flushing_ms = per_second_ms - 1000 * 1000 / base
+        print(f"| {storage} | {label} | {flushes} | {rate:,.0f} | {per_second_ms:.1f} ms "
+              f"| {flushing_ms:.1f} ms |")
 
 
 @dataclass
@@ -219,7 +226,8 @@ def crash_run(storage: str, seconds: float = 30.0, max_loss_s: float = 1.0,
     # The driver numbers its cycles one by one: the last the subscriber had at the kill tells
     # how many were sent since the first one recorded.
     last_sent = max(_cycle(data) for data in got[:sent_at_kill])
-    first = cycles[0] if cycles else last_sent + 1
+    # Nothing recovered: count from the first cycle the subscriber had, the best estimate.
+    first = cycles[0] if cycles else min(heard)
     with tempfile.TemporaryDirectory() as tmp:
         sent = simulated_messages(crash_params(Path(tmp), rate_hz, seconds),
                                   max([*cycles, last_sent]) + 1)
@@ -265,8 +273,9 @@ def main() -> int:
     print("|---|---|---|---|---|---|---|---|---|")
     for storage in args.storage:
         r = crash_run(storage, args.seconds, args.max_loss_s, args.rate)
-        print(f"| {storage} | {r.sent} | {r.recovered} | {r.lost} | {r.lost_s:.3f} | "
-              f"{r.max_loss_s:g} | {'all' if r.identical else 'NO'} {r.compared} | "
+        bound = f"{r.max_loss_s:g}" if r.max_loss_s else "none (no flushing)"
+        print(f"| {storage} | {r.sent} | {r.recovered} | {r.lost} | {r.lost_s:.3f} | {bound} | "
+              f"{'all' if r.identical else 'NO'} {r.compared} | "
               f"{'NO' if r.mismatched else 'all'} | {'yes' if r.contiguous else 'NO'} |",
               flush=True)
     return 0

@@ -23,6 +23,7 @@ import tempfile
 from collections.abc import Iterator
 from contextlib import suppress
 from dataclasses import dataclass, field
+from datetime import UTC, datetime
 from io import BytesIO
 from pathlib import Path
 from typing import BinaryIO
@@ -108,8 +109,8 @@ class RecoveryReport:
         span = self.span_s()
         lines = [f"{self.source} ({self.storage}, {self.size} bytes) -> {self.target}: "
                  f"{self.messages} messages recovered"
-                 + (f", {span[0]:.3f} to {span[1]:.3f} s ({span[1] - span[0]:.3f} s)"
-                    if span else "")]
+                 + (f", {span[0]:.3f} to {span[1]:.3f} s ({span[1] - span[0]:.3f} s, from "
+                    f"{_utc(span[0])} to {_utc(span[1])})" if span else "")]
         lines += [f"  {name} ({t.msgtype}): {t.messages} messages"
                   + (f", {t.first_ns / NS_PER_S:.3f} to {t.last_ns / NS_PER_S:.3f} s"
                      if t.first_ns is not None and t.last_ns is not None else "")
@@ -120,6 +121,10 @@ class RecoveryReport:
             lines.append(f"  messages dropped, their channel or schema lost: {self.orphans}")
         lines += [f"  {problem}" for problem in self.problems] or ["  nothing was cut"]
         return lines
+
+
+def _utc(seconds: float) -> str:
+    return datetime.fromtimestamp(seconds, UTC).isoformat(timespec="milliseconds")
 
 
 class _Output:
