@@ -8,7 +8,7 @@ import pytest
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
 
 EXECUTABLES = {
-    "polsun_driver": ["driver"],
+    "polsun_driver": ["driver", "record_bag", "play_bag", "recover_bag"],
     "polsun_estimator": ["estimator", "monitor"],
 }
 
