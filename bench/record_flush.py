@@ -155,6 +155,14 @@ def simulated_messages(params: Path, cycles: int) -> dict[int, bytes]:
     return {_cycle(data): data for data in sent[:cycles + 10]}
 
 
+def stop(*processes: subprocess.Popen) -> None:
+    """SIGINT to those still running, and wait for all."""
+    for process in processes:
+        if process.poll() is None:
+            process.send_signal(signal.SIGINT)
+        process.communicate(timeout=20)
+
+
 def _cycle(data: bytes) -> int:
     from rclpy.serialization import deserialize_message
 
@@ -209,10 +217,7 @@ def crash_run(storage: str, seconds: float = 30.0, max_loss_s: float = 1.0,
             recorder.wait(timeout=10)
             spin(time.monotonic() + 0.5)  # what was in flight, for the byte comparison
         finally:
-            for process in (recorder, driver):
-                if process.poll() is None:
-                    process.send_signal(signal.SIGINT)
-                process.communicate(timeout=20)
+            stop(recorder, driver)
             executor.shutdown()
             node.destroy_node()
             rclpy.try_shutdown(context=context)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import errno
 import os
-import signal
 import subprocess
 import time
 import uuid
@@ -131,10 +130,7 @@ def test_recorder_on_a_full_disk_exits_1_with_one_error_line_and_error_diagnosti
         spin_until(executor, lambda: bool(errors), 2.0)
         stdout, stderr = recorder.communicate(timeout=10)
     finally:
-        for process in (recorder, driver):
-            if process.poll() is None:
-                process.send_signal(signal.SIGINT)
-            process.communicate(timeout=20)
+        bench.stop(recorder, driver)
         probe.destroy_node()
     try:
         assert recorder.returncode == 1, stderr
