@@ -1,15 +1,15 @@
-"""Single-cycle fast path of `SunEstimator.estimate`, in plain Python floats.
+"""The numerics of one small cycle in plain Python floats (kernels.FastKernel).
 
 Why it exists: one cycle has a handful of sensors, and the numpy array code (sensor_model,
-solvers, information, pipeline._solve) spends almost all of its time in per-call overhead
+solvers, information, kernels.solve_arrays) spends almost all of its time in per-call overhead
 when N = 1 (about 1 ms a cycle against a 50 us budget for a 20 kHz cycle rate).  This module
 implements the same equations a second time on Python floats: inversion and gating (seed
 eqs. 2-5), E-vectors (eq. 12), the three solvers, the chi-squared outlier loop, degeneracy,
-sign, covariance and azimuth/elevation stddevs.
+covariance and azimuth/elevation stddevs; plus the small rotations the estimator's state uses.
 
-The array code stays the reference implementation (it serves `estimate_batch` and large
-windows); test/core/test_fast_cycle.py is this module's oracle, comparing both paths over
-thousands of random cycles.  Every step mirrors the array code's formulas (same basis choice,
+The array code stays the reference implementation (kernels.ArrayKernel, and `estimate_batch`);
+test/core/test_fast_cycle.py is this module's oracle, comparing both kernels over thousands of
+random cycles.  Every step mirrors the array code's formulas (same basis choice,
 same Gauss-Newton iterates and stopping rule, same IEEE handling of singular matrices), so the
 two agree to rounding; only rare slowly converging cycles (large residuals, little redundancy)
 can differ by up to the Gauss-Newton step tolerance when a step straddles it.  A change to the
@@ -51,8 +51,8 @@ def _sqrt(x: float) -> float:
 
 # ----------------------------------------------------------------- sensor model
 def measure_sensor(u1: float, u2: float, status: int, cos2a: float, sin2a: float, noise: float,
-                   min_degree: float) -> tuple[float, float, float, int]:
-    """sensor_model.inverse + phi_variance + pipeline gating for one sensor: phi, sigma, d, reason."""
+                   min_degree: float) -> tuple[float, float, float, int, float]:
+    """kernels.measure_arrays for one sensor: phi, sigma, d, reason, weight 1/sigma^2 (0 unused)."""
     x = -tanh(u1 * _LN10)
     c2 = -tanh(u2 * _LN10)
     y = (x * cos2a - c2) / sin2a
@@ -83,8 +83,8 @@ def measure_sensor(u1: float, u2: float, status: int, cos2a: float, sin2a: float
     if reason == _NONE and (not degree >= min_degree or not (isfinite(sigma) and sigma > 0.0)):
         reason = _LOW
     if reason != _NONE:
-        sigma = _NAN
-    return phi, sigma, degree, reason
+        return phi, _NAN, degree, reason, 0.0
+    return phi, sigma, degree, reason, 1.0 / (sigma * sigma)
 
 
 def e_vector(a: Vec, b: Vec, phi: float) -> Vec:
@@ -142,7 +142,7 @@ def linearize(meas: Sequence[Measurement], s: Vec
     """Normal equations at s: F (f00, f01, f11), gradient J^T W r (g0, g1), chi2, basis (e1, e2).
 
     Same quantities as information.residuals + fisher_information in solvers.ml and
-    pipeline._solve.  With the view direction z = a x b, d phi / d s = (p b - q a) / rho^2
+    kernels.solve_arrays.  With the view direction z = a x b, d phi / d s = (p b - q a) / rho^2
     = (z x s) / rho^2, so on the basis (e1, e2 = s x e1) J = (z.e2, -z.e1) / rho^2.
     """
     sx, sy, sz = s
@@ -279,7 +279,7 @@ def solve(name: str, meas: Sequence[Measurement], u: Sequence[Vec]) -> Vec:
     return gauss_newton(meas, start)
 
 
-# ----------------------------------------------------------------- pipeline._solve
+# ----------------------------------------------------------------- kernels.solve_arrays
 def _argmax_nan_first(values: Sequence[float]) -> int:
     """np.argmax: the first NaN if there is one, else the first maximum."""
     best = 0
@@ -302,7 +302,7 @@ def reciprocal_condition(f00: float, f01: float, f11: float) -> float:
     return rc if isfinite(rc) and rc > 0.0 else 0.0
 
 
-def solve_outliers(name: str, meas: list[Measurement], u: list[Vec],
+def solve_outliers(name: str, meas: Sequence[Measurement], u: Sequence[Vec],
                    chi2_limits: Sequence[float]) -> tuple[Vec, list[int], tuple[float, float, float],
                                                           float, tuple[Vec, Vec], list[int]]:
     """Solver + chi-squared rejection of the worst measurement until the test passes.
@@ -313,8 +313,11 @@ def solve_outliers(name: str, meas: list[Measurement], u: list[Vec],
     used = [k for k, m in enumerate(meas) if m[10] > 0.0]
     rejected: list[int] = []
     while True:
-        um = [meas[k] for k in used]
-        s = solve(name, um, [u[k] for k in used])
+        if len(used) == len(meas):  # the common case: no copies
+            um, uu = meas, u
+        else:
+            um, uu = [meas[k] for k in used], [u[k] for k in used]
+        s = solve(name, um, uu)
         f, _, _, chi2, basis = linearize(um, s)
         if not chi2 > chi2_limits[max(len(used) - 2, 0)]:
             return s, used, f, chi2, basis, rejected
