@@ -179,6 +179,10 @@ class DurableMcapWriter(McapWriter):
 class DurableSqlite3Writer(Sqlite3Writer):
     """Sqlite3Writer that can commit on demand and roll back to the last commit on failure."""
 
+    def __init__(self, path: Path, compression: CompressionMode) -> None:
+        super().__init__(path, compression)
+        _sync_directory(path)
+
     def flush(self) -> None:
         # The default synchronous=FULL fsyncs the commit.
         self.conn.commit()

@@ -202,13 +202,16 @@ def recover(source: str | Path, target: str | Path, storage: str | None = None) 
 
 # -- mcap ---------------------------------------------------------------------------------------
 class _McapState:
-    """Schemas and channels seen so far, and the output connection of each channel."""
+    """Schemas and channels seen so far, and the output connection of each channel.
 
-    def __init__(self, output: _Output, report: RecoveryReport) -> None:
+    Without an output it only follows the records: to try whether a chunk parses.
+    """
+
+    def __init__(self, output: _Output | None, report: RecoveryReport) -> None:
         self.output = output
         self.report = report
         self.schemas: dict[int, Schema] = {}
-        self.connections: dict[int, tuple[object, str, str]] = {}
+        self.connections: dict[int, tuple[object | None, str, str]] = {}
 
     def take(self, record: object) -> None:
         if isinstance(record, Schema):
@@ -217,16 +220,19 @@ class _McapState:
             schema = self.schemas.get(record.schema_id)
             if schema is None:
                 return  # its messages count as orphans
-            self.connections[record.id] = (self.output.connection(
+            connection = None if self.output is None else self.output.connection(
                 record.topic, schema.name, schema.encoding, schema.data.decode(),
                 record.metadata.get("topic_type_hash", ""), record.message_encoding,
-                record.metadata.get("offered_qos_profiles", "")), record.topic, schema.name)
+                record.metadata.get("offered_qos_profiles", ""))
+            self.connections[record.id] = (connection, record.topic, schema.name)
         elif isinstance(record, Message):
             known = self.connections.get(record.channel_id)
             if known is None:
                 self.report.orphans += 1
                 return
             connection, topic, msgtype = known
+            if self.output is None:
+                return
             self.output.write(connection, record.log_time, record.data)
             self.report.topics.setdefault(topic, TopicReport(msgtype)).add(record.log_time)
 
@@ -246,10 +252,11 @@ def _records(stream: _Exact, size: int, state: _McapState) -> int:
                 data = get_chunk_data_stream(record)[0].read(record.uncompressed_size)
                 if len(data) != record.uncompressed_size:
                     return end
-                inner = _Exact(BytesIO(data))
-                if _records(inner, len(data), state) != len(data):
+                kept = _records(_Exact(BytesIO(data)), len(data), state)
+                if kept != len(data):
+                    state.report.bytes_lost += len(data) - kept
                     state.report.problems.append(
-                        f"damaged chunk at byte {end}: kept its first {inner.position} bytes")
+                        f"damaged chunk at byte {end}: kept its first {kept} of {len(data)} bytes")
             else:
                 state.take(record)
             end = stream.position
@@ -290,27 +297,13 @@ def _next_chunk(data: mmap.mmap, offset: int, state: _McapState) -> int | None:
         if not _plausible_chunk(data, position):
             continue
         (length,) = struct.unpack_from("<Q", data, position + 1)
-        probe = _McapState(_NullOutput(), RecoveryReport(state.report.source, state.report.target,
-                                                         "mcap"))
+        probe = _McapState(None, RecoveryReport(state.report.source, state.report.target, "mcap"))
         probe.schemas, probe.connections = dict(state.schemas), dict(state.connections)
         record_end = position + 9 + length
         if _records(_Exact(BytesIO(data[position:record_end]), position), record_end,
                     probe) == record_end and not probe.report.problems:
             return position
     return None
-
-
-class _NullOutput(_Output):
-    """An output that takes nothing: for trying whether a chunk parses."""
-
-    def __init__(self) -> None:  # no bag to create
-        self._connections = {}
-
-    def connection(self, *args: str) -> object:
-        return args[0]
-
-    def write(self, connection: object, log_time: int, data: bytes) -> None:
-        pass
 
 
 def _recover_mcap(path: Path, output: _Output, report: RecoveryReport) -> None:
