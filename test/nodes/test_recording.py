@@ -13,11 +13,13 @@ import pytest
 from conftest import spin_until
 from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from rclpy.node import Node
+from rclpy.qos import QoSProfile
 from test_recovery import VOLTAGES, executable, load_bench, read_all, sample_messages
 
 from polsun_common import bag_storage
 from polsun_common.bags import BagError, BagReader, BagWriteError, BagWriter
 from polsun_common.recovery import recover
+from polsun_msgs.msg import SensorVoltages
 
 RATE_HZ = 1000.0
 MAX_LOSS_S = 1.0
@@ -151,3 +153,28 @@ def test_recorder_on_a_full_disk_exits_1_with_one_error_line_and_error_diagnosti
     finally:
         time.sleep(0.2)
         subprocess.run(["umount", str(disk)], check=False)
+
+
+def test_a_topic_gone_quiet_is_flushed_by_the_timer_and_survives_a_sigkill(tmp_path, ros_context,
+                                                                             executor):
+    bag = tmp_path / "field"
+    recorder = subprocess.Popen([executable("polsun_driver", "record_bag"), str(bag), "voltages",
+                                 "--max-loss-s", "0.4"], stdout=subprocess.PIPE,
+                                stderr=subprocess.PIPE, text=True)
+    node = Node("quiet_publisher", context=ros_context)
+    executor.add_node(node)
+    try:
+        publisher = node.create_publisher(SensorVoltages, "voltages", QoSProfile(depth=100))
+        assert spin_until(executor, lambda: publisher.get_subscription_count() > 0, 20.0)
+        for cycle in range(50):  # all within a few ms: no write comes late enough to flush
+            publisher.publish(SensorVoltages(cycle=cycle))
+        assert publisher.wait_for_all_acked()
+        time.sleep(1.0)  # > 0.4 s: the recorder's timer has flushed them
+        recorder.kill()
+        recorder.communicate(timeout=10)
+    finally:
+        if recorder.poll() is None:
+            recorder.kill()
+        node.destroy_node()
+    recover(bag, tmp_path / "recovered")
+    assert len(read_all(tmp_path / "recovered")) == 50

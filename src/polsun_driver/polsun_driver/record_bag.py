@@ -16,6 +16,7 @@ ERROR line, ERROR on /diagnostics, exit code 1.
 from __future__ import annotations
 
 import argparse
+import math
 import sys
 from functools import partial
 from pathlib import Path
@@ -152,8 +153,8 @@ def main(argv: list[str] | None = None) -> int:
                              f"at least this often (default {DEFAULT_MAX_LOSS_S}; 0 = only when "
                              "an mcap chunk is full, 1 MiB, or at the end)")
     args = parser.parse_args(remove_ros_args(argv)[1:])
-    if not args.max_loss_s >= 0.0:
-        parser.error(f"--max-loss-s must be >= 0, got {args.max_loss_s}")
+    if not 0.0 <= args.max_loss_s < math.inf:
+        parser.error(f"--max-loss-s must be >= 0 and finite, got {args.max_loss_s}")
     try:
         writer = BagWriter(args.output, args.storage, max_loss_s=args.max_loss_s or None)
     except BagError as error:
