@@ -30,14 +30,14 @@ from polsun_common.parameters import (
     declare,
     read_only,
 )
-from polsun_common.runner import main_of
+from polsun_common.runner import EXIT_BAD_CONFIG, main_of
 from polsun_common.stamps import time_msg_from_seconds
 from polsun_core.head import HeadGeometry
 from polsun_core.head_sim import HeadSimulator
 from polsun_core.sensor_model import RAIL_VOLTAGE
 from polsun_driver.can_protocol import HeadProtocol
 from polsun_driver.cycle_assembly import Cycle, CycleAssembler
-from polsun_driver.errors import LogCorrupted, SourceError
+from polsun_driver.errors import LogCorrupted, SourceError, SourceMisconfigured
 from polsun_driver.simulated_head import SIM_PARAMETERS, SimulatedHead, sim_config
 from polsun_driver.sources import SOURCES, FrameSource, open_source
 from polsun_msgs.msg import SensorChannels, SensorVoltages
@@ -170,6 +170,9 @@ class DriverNode(Node):
     def _open_source(self) -> FrameSource | None:
         try:
             source = open_source(self._values["source"], self._protocol, **self._source_params)
+        except SourceMisconfigured as error:
+            raise ConfigError(f"parameter '{error.parameter}' "
+                              f"({self._values[error.parameter]!r}): {error}") from None
         except SourceError as error:
             if self._values["source"] != "can":
                 raise ConfigError(f"parameter 'source' ({self._values['source']}): {error}") \
@@ -188,6 +191,8 @@ class DriverNode(Node):
     def _read_frames(self) -> None:
         try:
             self._read_until_stopped()
+        except ConfigError as error:  # a reopened bus that can never work as configured
+            self._finish(str(error), EXIT_BAD_CONFIG)
         except Exception:  # noqa: BLE001 - a bug in the reader must stop the node loudly
             if self._stop.is_set() or not self.context.ok():
                 return  # shutting down: a publish into the closed context fails, as it may
