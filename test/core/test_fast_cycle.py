@@ -19,7 +19,7 @@ from polsun_core import pipeline
 from polsun_core import sensor_model as sm
 from polsun_core.estimate import SensorOrder
 from polsun_core.head import ChannelStatus, EstimateStatus, HeadGeometry
-from polsun_core.pipeline import FAST_PATH_MAX_MEASUREMENTS, EstimatorConfig, SunEstimator, choose_sign
+from polsun_core.pipeline import FAST_PATH_MAX_MEASUREMENTS, EstimatorConfig, SunEstimator
 
 TOL = 1e-9
 
@@ -37,7 +37,7 @@ def _random_config(rng: np.random.Generator, solver: str, n: int) -> EstimatorCo
                            voltage_noise_stddev=noise, window_cycles=int(rng.integers(1, 4)),
                            hemisphere_prior_axis=axis, degeneracy_threshold=float(10 ** rng.uniform(-4, -2)),
                            chi2_significance=float(10 ** rng.uniform(-3, -1)),
-                           horizon_margin=math.radians(rng.uniform(0, 5)))
+                           max_sign_error_probability=float(10 ** rng.uniform(-6, -1)))
 
 
 def _cycles(rng: np.random.Generator, head: HeadGeometry, config: EstimatorConfig, count: int):
@@ -116,7 +116,7 @@ def test_fast_path_equals_array_path_on_random_cycles(solver):
 def test_sign_and_window_states_agree_through_ambiguous_and_rotating_sequences():
     # Sun near the head's horizon: AMBIGUOUS until continuity takes over; the window fuses epochs.
     head = HeadGeometry.from_degrees([1, 2, 3], [0, 0, 120], [90, 45, 45])
-    config = EstimatorConfig(window_cycles=3, horizon_margin=math.radians(4.0))
+    config = EstimatorConfig(window_cycles=3)
     fast, ref = SunEstimator(head, config, "fast"), SunEstimator(head, config, "arrays")
     rng = np.random.default_rng(5)
     seen = set()
@@ -172,7 +172,7 @@ def test_batch_chunks_equal_one_pass_including_the_sign_state(monkeypatch):
     u1 = u1 + rng.normal(0, 0.005, u1.shape)
     u2 = u2 + rng.normal(0, 0.005, u2.shape)
     status = np.zeros(u1.shape, dtype=int)
-    config = EstimatorConfig(horizon_margin=math.radians(2.0))
+    config = EstimatorConfig()
     whole = SunEstimator(head, config)
     one = whole.estimate_batch(u1, u2, status)
     monkeypatch.setattr(pipeline, "BATCH_CHUNK_ELEMENTS", 4 * 7)
@@ -187,7 +187,8 @@ def test_batch_chunks_equal_one_pass_including_the_sign_state(monkeypatch):
                                        equal_nan=True, err_msg=name)
         else:
             np.testing.assert_array_equal(getattr(parts, name), getattr(one, name), err_msg=name)
-    np.testing.assert_allclose(chunked._last_good, whole._last_good, rtol=0, atol=1e-12)
+    np.testing.assert_allclose(chunked._signs.last, whole._signs.last, rtol=0, atol=1e-12)
+    assert chunked._signs.log_odds == pytest.approx(whole._signs.log_odds, rel=1e-9)
 
 
 def test_batch_cycle_k_equals_estimate_cycle_by_cycle():
@@ -249,54 +250,48 @@ def test_the_state_rotations_equal_numpy():
             fc.matrix_from_quaternion(bad)
 
 
-def test_sign_rule_cases():
-    z, margin, cont = (0.0, 0.0, 1.0), math.sin(math.radians(2.0)), math.cos(math.radians(30.0))
-    high, low = g.from_azimuth_elevation(0.3, 0.5).tolist(), g.from_azimuth_elevation(0.3, -0.01).tolist()
-    assert choose_sign(high, None, z, margin, cont) == (1.0, False)
-    assert choose_sign([-c for c in high], None, z, margin, cont) == (-1.0, False)
-    assert choose_sign(low, None, z, margin, cont) == (-1.0, True)  # within the margin: ambiguous
-    # Continuity wins over the prior when the reference is within 30 deg of +-s ...
-    below = [-c for c in g.from_azimuth_elevation(0.3 + math.radians(25.0), 0.5).tolist()]
-    assert choose_sign(high, below, z, margin, cont) == (-1.0, False)
-    near = g.from_azimuth_elevation(0.3 + math.radians(10.0), 0.2).tolist()
-    assert choose_sign(low, near, z, margin, cont) == (1.0, False)
-    # ... and does not decide beyond it.
-    far_below = [-c for c in g.from_azimuth_elevation(0.3 + math.radians(45.0), 0.5).tolist()]
-    assert choose_sign(high, far_below, z, margin, cont) == (1.0, False)
-    assert choose_sign(low, [-c for c in far_below], z, margin, cont) == (-1.0, True)
-
-
-@pytest.mark.parametrize("ambiguous", [False, True])
-def test_vectorised_signs_equal_the_rule_applied_in_order(ambiguous):
-    # Random walks of s around the prior's great circle, some cycles not candidates; without
-    # ambiguous cycles _signs takes its vectorised form, with them the sequential loop.
-    rng = np.random.default_rng(10 + ambiguous)
+@pytest.mark.parametrize("decisive", [True, False])
+def test_vectorised_batch_signs_equal_the_rule_applied_in_order(decisive):
+    # Random walks of s, some cycles not candidates, covariances from a tangent basis and a
+    # Fisher information: all decisive (|elevation| / 1σ large, no contradicting continuity)
+    # takes _batch_signs' vectorised form; otherwise its loop.  The oracle is `_sign` applied
+    # cycle by cycle on a second estimator.
+    rng = np.random.default_rng(10 + decisive)
     head = HeadGeometry.from_degrees([1, 2, 3], [0, 0, 120], [90, 45, 45])
-    config = EstimatorConfig(horizon_margin=math.radians(3.0))
-    est = SunEstimator(head, config)
-    axis = (0.0, 0.0, 1.0)
-    margin, cont = math.sin(config.horizon_margin), math.cos(config.continuity_max_angle)
     checked, flagged = 0, 0
     for _ in range(50):
         count = 60
-        el = np.cumsum(rng.normal(0, 0.04, count)) + rng.uniform(-0.1, 0.1)
-        if not ambiguous:  # keep every cycle either off the margin or continuous with its predecessor
-            el = np.where(np.abs(el) < math.radians(3.5), np.sign(el + 1e-12) * math.radians(3.5), el)
-        # Mostly small steps (continuity decides), some jumps (the prior decides).
+        el = np.cumsum(rng.normal(0, 0.04, count)) + rng.uniform(-0.3, 0.3)
+        if decisive:  # the sun stays on one side, far from the prior's horizon
+            el = np.abs(el) + 0.2
         steps = np.where(rng.random(count) < 0.1, rng.uniform(-np.pi, np.pi, count),
                          rng.normal(0, 0.1, count))
         s = g.from_azimuth_elevation(np.cumsum(steps), el)
         s *= np.where(rng.random(count) < 0.5, -1.0, 1.0)[:, None]
+        e0 = np.cross(s, [0.0, 0.0, 1.0])
+        e0 /= np.linalg.norm(e0, axis=1)[:, None]
+        basis = np.stack([e0, np.cross(s, e0)], axis=-1)
+        scale = 10.0 ** (rng.uniform(4, 6, count) if decisive else rng.uniform(1, 5, count))
+        f01 = rng.uniform(-0.3, 0.3, count) * scale
+        fisher = np.stack([np.stack([scale, f01], -1), np.stack([f01, scale * 1.3], -1)], axis=-2)
         candidate = rng.random(count) < 0.9
-        reference = None if rng.random() < 0.5 else tuple(s[0].tolist())
-        sign, flags = est._signs(s, candidate, reference)
-        last = reference
+        batch, scalar = SunEstimator(head), SunEstimator(head)
+        if rng.random() < 0.5:  # a chain from earlier cycles
+            odds = float(rng.uniform(0, 30))
+            for est in (batch, scalar):
+                est._signs.last, est._signs.log_odds = tuple(s[0].tolist()), odds
+        sign, flags = batch._batch_signs(s, basis, fisher, candidate)
         for k in range(count):
-            rule, amb = choose_sign(s[k].tolist(), last if candidate[k] else None, axis, margin, cont)
-            assert sign[k] == rule and flags[k] == (amb and candidate[k]), k
-            if candidate[k] and not amb:
-                last = tuple((rule * s[k]).tolist())
+            if candidate[k]:
+                b = basis[k].T.tolist()
+                rule, amb = scalar._sign(s[k].tolist(), (b[0], b[1]),
+                                         (fisher[k, 0, 0], fisher[k, 0, 1], fisher[k, 1, 1]), None, 1, None)
+            else:
+                rule, amb = (-1.0 if s[k, 2] < 0.0 else 1.0), False
+            assert sign[k] == rule and flags[k] == amb, k
             checked += 1
+        assert batch._signs.log_odds == pytest.approx(scalar._signs.log_odds, rel=1e-9, abs=1e-12)
+        np.testing.assert_allclose(batch._signs.last, scalar._signs.last, rtol=0, atol=1e-15)
         flagged += bool(np.any(flags))
     assert checked == 3000
-    assert flagged == 0 if not ambiguous else flagged > 10
+    assert flagged == 0 if decisive else flagged > 10

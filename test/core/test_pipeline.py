@@ -57,7 +57,9 @@ def test_head_geometry_from_degrees_names_the_bad_parameter(kwargs, field):
     ({"hemisphere_prior_axis": (0, 0, 0)}, "hemisphere_prior_axis"),
     ({"degeneracy_threshold": 0.0}, "degeneracy_threshold"),
     ({"chi2_significance": 1.5}, "chi2_significance"),
-    ({"horizon_margin": -0.1}, "horizon_margin"), ({"continuity_max_angle": 2.0}, "continuity_max_angle"),
+    ({"max_sign_error_probability": 0.5}, "max_sign_error_probability"),
+    ({"sun_elevation_stddev": 0.0}, "sun_elevation_stddev"),
+    ({"continuity_max_angle": 2.0}, "continuity_max_angle"),
 ])
 def test_config_validation_names_the_field(kwargs, field):
     with pytest.raises(ValueError, match=f"^{field}: "):
@@ -143,8 +145,22 @@ def test_sign_follows_hemisphere_prior_axis():
     assert _angle(up.direction, sun) < 1e-9 and _angle(down.direction, -sun) < 1e-9
 
 
+@pytest.mark.parametrize(("noise", "status"), [(0.0005, EstimateStatus.OK),
+                                              (0.02, EstimateStatus.AMBIGUOUS)])
+def test_sun_near_the_priors_horizon_is_ok_with_a_small_sigma_and_ambiguous_with_a_large_one(noise, status):
+    # 1° above the prior's horizon: the sign is wrong with probability Φ(−1° / σ_el) (signs.py),
+    # σ_el from the cycle's own covariance, which scales with the configured noise.
+    estimator = SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=noise))
+    sun = g.from_azimuth_elevation(0.5, math.radians(1.0))
+    est = _run(estimator, SIX, *_voltages(SIX, sun))
+    p_wrong = 0.5 * math.erfc(math.radians(1.0) / est.elevation_stddev / math.sqrt(2.0))
+    assert est.status == status
+    assert (p_wrong <= 1e-3) == (status == EstimateStatus.OK)
+    assert _angle(est.direction, sun) < 1e-9  # the prior's side either way
+
+
 def test_sun_on_head_horizon_without_history_is_ambiguous_then_continuity_resolves():
-    estimator = SunEstimator(SIX, EstimatorConfig(horizon_margin=math.radians(3.0)))
+    estimator = SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=0.02))
     on_horizon = g.from_azimuth_elevation(0.5, math.radians(1.0))
     assert _run(estimator, SIX, *_voltages(SIX, on_horizon)).status == EstimateStatus.AMBIGUOUS
     # A clear sun first, then the horizon sun: continuity with the last good estimate decides.
@@ -155,6 +171,28 @@ def test_sun_on_head_horizon_without_history_is_ambiguous_then_continuity_resolv
     assert est.status == EstimateStatus.OK and _angle(est.direction, below) < 1e-9
 
 
+def test_a_wrong_sign_carried_by_continuity_is_dropped_once_the_evidence_turns():
+    # Two sensors at dusk (the seed's head): the sun 3° up with σ_el ≈ 1°.  The chain starts
+    # from a wrong sign at full odds (a noisy cycle that went out OK); noisy cycles each give
+    # ~3σ evidence for the true side.  The wrong sign must be dropped via AMBIGUOUS, never
+    # flip straight to OK, and never come back.
+    head = HeadGeometry.from_degrees([1, 2], [0, 0], [90, 60], [45, 45])
+    estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=0.002))
+    rng = np.random.default_rng(13)
+    sun = g.from_azimuth_elevation(0.3, math.radians(3.0))
+    estimator._signs.last, estimator._signs.log_odds = tuple((-sun).tolist()), 30.0
+    history = []
+    for _ in range(60):
+        est = _run(estimator, head, *_voltages(head, sun, rng=rng, sigma=0.002))
+        if est.status in (EstimateStatus.OK, EstimateStatus.AMBIGUOUS):
+            history.append((float(np.dot(est.direction, sun)) > 0.0, est.status == EstimateStatus.OK))
+    assert len(history) >= 50
+    right = [r for r, _ in history]
+    first_right = right.index(True)
+    assert 0 < first_right < 20
+    assert all(right[first_right:])
+    assert not history[first_right][1]  # the turn itself is AMBIGUOUS
+    assert any(ok for _, ok in history[first_right:])  # and the right sign is OK again later
 # ------------------------------------------------------------------ outliers
 def test_chi2_rejects_one_wrong_e_vector_among_six():
     rng = np.random.default_rng(3)
@@ -185,7 +223,9 @@ def test_consistent_noisy_cycles_rarely_lose_sensors():
 # ------------------------------------------------------------------ multi-epoch window
 def test_three_epochs_of_rotating_two_sensor_head_give_non_degenerate_fix():
     head = HeadGeometry.from_degrees([1, 2], [0, 0], [90, 60], 45.0)
-    sun_enu = g.from_azimuth_elevation(math.radians(180.0), math.radians(5.0))
+    # 15° up: the fused fix's elevation 1σ is ~2.5°, so the prior decides the sign (at 5° it
+    # would be wrong with probability ~2 %: AMBIGUOUS).
+    sun_enu = g.from_azimuth_elevation(math.radians(180.0), math.radians(15.0))
     single = SunEstimator(head)
     fused = SunEstimator(head, EstimatorConfig(window_cycles=3))
     for yaw in (20.0, 10.0, 0.0):

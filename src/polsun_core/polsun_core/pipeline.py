@@ -2,7 +2,8 @@
 
 Stages: sensor-model inversion and gating (channel status, rails, d >= 1, low degree), optional
 multi-epoch window (needs the head orientation), solver, chi-squared outlier rejection,
-degeneracy test on the Fisher information, sign (hemisphere prior + continuity).
+degeneracy test on the Fisher information, sign (polsun_core.signs: the probability of a wrong
+sign from the hemisphere prior or the ephemeris, chained by continuity).
 `SunEstimator` holds what carries from cycle to cycle (window, last good estimate) and decides
 status and sign; the numerics of a cycle are a kernel's (polsun_core.kernels: the plain-Python
 fast path, or the numpy array code, the reference implementation, which `estimate_batch` runs
@@ -40,6 +41,14 @@ from polsun_core.kernels import (
     measure_arrays,
     solve_arrays,
 )
+from polsun_core.signs import (
+    MAX_LOG_ODDS,
+    SignChain,
+    decisive_ratio,
+    ephemeris_log_odds,
+    prior_log_odds,
+    tangent_elevation_and_stddev,
+)
 from polsun_core.sky_fit import SkyFitConfig, SkyFitState
 from polsun_core.sky_kernel import SkyKernel
 from polsun_core.solvers import SOLVERS, e_vectors
@@ -67,20 +76,24 @@ class EstimatorConfig:
     degeneracy_threshold: float = 1e-3
     """Minimum lambda_min / lambda_max of the Fisher information; below it: DEGENERATE."""
     chi2_significance: float = 1e-3
-    horizon_margin: float = math.radians(2.0)
-    """The prior decides the sign only if the sun is this far from the prior's great circle."""
     continuity_max_angle: float = math.radians(30.0)
-    """The last good estimate decides the sign only if within this angle of +-(new estimate)."""
+    """The sign chain (polsun_core.signs) continues only if its last estimate is within this
+    angle of +-(new estimate)."""
+    max_sign_error_probability: float = 1e-3
+    """Above this probability of a wrong sign (hemisphere prior or ephemeris, and the chain's
+    continuity) the estimate is AMBIGUOUS."""
+    sun_elevation_stddev: float = math.radians(0.5)
+    """1σ of the ephemeris sun's elevation in the head frame when `estimate` is given it: the
+    tilt of the head orientation dominates (the ephemeris itself is good to 0.004°)."""
     fit_sky_model: str = ""
-    """'' = the single-scattering estimator above (hard gates, fixed horizon margin, the fast
-    path); rayleigh | berry = the sky fit under that model (polsun_core.sky_kernel: model
-    error, covariance inflation, soft weights, the sign from the probability of a wrong sign)."""
+    """'' = the single-scattering estimator above (hard gates, the fast path); rayleigh | berry
+    = the sky fit under that model (polsun_core.sky_kernel: model error, covariance inflation,
+    soft weights)."""
     neutral_point_distance_deg: float = 20.0
     """Berry: the neutral points' distance from the sun (the fit's start, or its value)."""
     fit_neutral_point_distance: bool = True
     model_error_deg: float = -1.0
     """1σ model-error angle at degree 1; < 0: the sky model's default (sky_fit)."""
-    max_sign_error_probability: float = 1e-3
     nuisance_window_cycles: int = 200
     """Effective window of the sky fit's χ²/dof and neutral-point trackers."""
 
@@ -103,8 +116,11 @@ class EstimatorConfig:
             invalid("degeneracy_threshold", f"must be in (0, 1), got {self.degeneracy_threshold}")
         if not 0.0 < self.chi2_significance < 1.0:
             invalid("chi2_significance", f"must be in (0, 1), got {self.chi2_significance}")
-        if not 0.0 <= self.horizon_margin < 0.5 * math.pi:
-            invalid("horizon_margin", f"must be in [0, pi/2) rad, got {self.horizon_margin}")
+        if not 0.0 < self.max_sign_error_probability < 0.5:
+            invalid("max_sign_error_probability",
+                    f"must be in (0, 0.5), got {self.max_sign_error_probability}")
+        if not (math.isfinite(self.sun_elevation_stddev) and self.sun_elevation_stddev > 0.0):
+            invalid("sun_elevation_stddev", f"must be positive rad, got {self.sun_elevation_stddev}")
         if not 0.0 < self.continuity_max_angle < 0.5 * math.pi:
             invalid("continuity_max_angle", f"must be in (0, pi/2) rad, got {self.continuity_max_angle}")
         if self.fit_sky_model:
@@ -136,33 +152,17 @@ BATCH_CHUNK_ELEMENTS = 65536
 page faults and cache misses.  The results depend on it only through BLAS rounding."""
 
 
-def choose_sign(s: Sequence[float], reference: Sequence[float] | None, axis: Sequence[float],
-                sin_margin: float, cos_continuity: float) -> tuple[float, bool]:
-    """The sign rule of one cycle: (sign of s, ambiguous).
-
-    Continuity with the reference (the last good estimate) if it is within continuity_max_angle
-    of +-s; else the hemisphere prior if s is at least horizon_margin off the prior's great
-    circle; else the prior's sign, flagged ambiguous.  Without a reference: the prior.
-    """
-    if reference is not None:
-        dot = s[0] * reference[0] + s[1] * reference[1] + s[2] * reference[2]
-        if abs(dot) >= cos_continuity:
-            return (-1.0 if dot < 0.0 else 1.0), False
-    prior = s[0] * axis[0] + s[1] * axis[1] + s[2] * axis[2]
-    return (-1.0 if prior < 0.0 else 1.0), not abs(prior) >= sin_margin
-
-
 class SunEstimator:
     """The estimator's state around the kernels (polsun_core.kernels).
 
-    State: the multi-epoch window (used measurements of older cycles in the fixed frame), the
-    last good estimate and its head rotation (continuity of the sign).  A cycle of `estimate`:
-    input to geometry order (estimate.SensorOrder) -> kernel.measure -> kernel.solve with the
-    window -> status (insufficient, degenerate) and the sign (`choose_sign`: continuity, prior,
-    else ambiguous) -> kernel.spread -> Estimate; then the window and the last good estimate are
-    updated.  The kernel is the fast one up to FAST_PATH_MAX_MEASUREMENTS, else the array one;
-    both see the same state.  `estimate_batch` runs the array code on many cycles at once with
-    the same state and the vectorised form of the same sign rule (`_signs`).
+    State: the multi-epoch window (used measurements of older cycles in the fixed frame) and
+    the sign chain (polsun_core.signs.SignChain: last direction, its head rotation and log-odds).
+    A cycle of `estimate`: input to geometry order (estimate.SensorOrder) -> kernel.measure ->
+    kernel.solve with the window -> status (insufficient, degenerate) and the sign (`_sign`:
+    the probability of a wrong sign, else AMBIGUOUS) -> kernel.spread -> Estimate; then the
+    window is updated.  The kernel is the fast one up to FAST_PATH_MAX_MEASUREMENTS, else the
+    array one; both see the same state.  `estimate_batch` runs the array code on many cycles at
+    once with the same state and the same `_sign`, cycle by cycle.
     """
 
     def __init__(self, geometry: HeadGeometry, config: EstimatorConfig | None = None,
@@ -188,12 +188,15 @@ class SunEstimator:
         axis = np.asarray(self.config.hemisphere_prior_axis, dtype=float)
         self._axis = axis / np.linalg.norm(axis)
         self._axis_floats = tuple(self._axis.tolist())
-        self._sin_margin = math.sin(self.config.horizon_margin)
-        self._cos_continuity = math.cos(self.config.continuity_max_angle)
+        self._signs = SignChain(self.config.max_sign_error_probability,
+                                math.cos(self.config.continuity_max_angle))
+        self._decisive_t = decisive_ratio(MAX_LOG_ODDS + math.log(1.0 / self.config.max_sign_error_probability))
+        """|elevation / 1σ| whose prior evidence outweighs a full chain against it with margin
+        (`_batch_signs`' vectorised case)."""
         self._rows: list[tuple[Vec, Vec, Vec]] = [((a[0], a[1], a[2]), (b[0], b[1], b[2]), (z[0], z[1], z[2]))
                                                   for a, b, z in geometry.rows.tolist()]
-        self._last_good: Vec | None = None
         self._last_rotation: Matrix | None = None
+        """Head rotation of the sign chain's last direction (None: the current head frame)."""
         self._window: deque[Epoch] = deque(maxlen=self.config.window_cycles - 1)
         self._sky = (SkyKernel(self._settings, self.config.sky_fit_config(), self._axis,
                                self.config.degeneracy_threshold)
@@ -201,7 +204,7 @@ class SunEstimator:
 
     def reset(self) -> None:
         """Forget the last good estimate and the window (and the sky fit's trackers)."""
-        self._last_good = None
+        self._signs.reset()
         self._last_rotation = None
         self._window.clear()
         if self._sky is not None:
@@ -213,8 +216,14 @@ class SunEstimator:
 
     # ----------------------------------------------------------------- one cycle
     def estimate(self, sensor_ids: Sequence[int], u1: Sequence[float], u2: Sequence[float],
-                 channel_status: Sequence[int], orientation: Sequence[float] | None = None) -> Estimate:
-        """Estimate the sun from one cycle; orientation = quaternion (x, y, z, w) head -> fixed."""
+                 channel_status: Sequence[int], orientation: Sequence[float] | None = None,
+                 sun_elevation: float | None = None) -> Estimate:
+        """Estimate the sun from one cycle; orientation = quaternion (x, y, z, w) head -> ENU.
+
+        sun_elevation: the ephemeris sun's elevation (rad, ENU) at the time of observation; with
+        an orientation it is the sign's evidence instead of the hemisphere prior (ignored
+        without one).
+        """
         if orientation is None:
             self._window.clear()
         v1, v2, status, ignored = self._order.cycle(sensor_ids, u1, u2, channel_status)
@@ -235,8 +244,12 @@ class SunEstimator:
         code = (_INSUFFICIENT if count < 2 else
                 _DEGENERATE if rcond < self.config.degeneracy_threshold else _OK)
         s = solution.direction
-        sign, ambiguous = choose_sign(s, self._reference(rotation) if code == _OK else None,
-                                      self._axis_floats, self._sin_margin, self._cos_continuity)
+        epochs = 1 if rotation is None else 1 + len(self._window)
+        if code == _OK:
+            sign, ambiguous = self._sign(s, solution.basis, solution.fisher, rotation, epochs,
+                                         sun_elevation)
+        else:
+            sign, ambiguous = self._prior_sign(s), False
         if code == _INSUFFICIENT:
             nan = math.nan
             s, cov, angles, chi2 = (nan, nan, nan), [nan] * 9, (nan, nan, nan, nan), nan
@@ -246,13 +259,8 @@ class SunEstimator:
             s = (sign * s[0], sign * s[1], sign * s[2])
             cov, angles = kernel.spread(s, solution)
             chi2 = solution.chi2
-        epochs = 1
         if rotation is not None:
-            epochs += len(self._window)
             self._remember(rotation, measured)
-        if code == _OK:
-            self._last_good = s
-            self._last_rotation = rotation
         return build_estimate(self.geometry.sensor_ids, measured.phi, measured.sigma, measured.degree,
                               measured.e_vector, reason, np.array(s), np.array(cov), angles,
                               self.config.solver, code, chi2, rcond, count, epochs, ignored)
@@ -266,9 +274,6 @@ class SunEstimator:
         if rotation is not None:
             epochs += len(self._window)
             self._remember(rotation, c.measured)
-        if c.status == _OK:
-            self._last_good = c.direction
-            self._last_rotation = rotation
         m = c.measured
         return build_estimate(self.geometry.sensor_ids, m.phi, m.sigma, m.degree, m.e_vector, c.reason,
                               np.array(c.direction), np.array(c.covariance), c.angles, self.config.solver,
@@ -293,13 +298,39 @@ class SunEstimator:
                                       [rotate(rotation, rows[i][2]) for i in keep],
                                       [measured.phi[i] for i in keep], [measured.weight[i] for i in keep]))
 
-    def _reference(self, rotation: Matrix | None) -> Vec | None:
-        """Last good estimate in the current head frame (rotated when both cycles have attitude)."""
-        ref = self._last_good
-        if ref is not None and rotation is not None and self._last_rotation is not None:
-            # u_now = R_now^T R_then u_then
-            return fc.rotate_transposed(rotation, fc.rotate(self._last_rotation, ref))
-        return ref
+    def _prior_sign(self, s: Sequence[float]) -> float:
+        """The hemisphere prior's side of s, for cycles that are not OK (no chain, no flag)."""
+        a = self._axis_floats
+        return -1.0 if s[0] * a[0] + s[1] * a[1] + s[2] * a[2] < 0.0 else 1.0
+
+    def _sign(self, s: Sequence[float], basis: tuple[Vec, Vec], fisher: tuple[float, float, float],
+              rotation: Matrix | None, epochs: int, sun_elevation: float | None) -> tuple[float, bool]:
+        """(sign of s, ambiguous) of an otherwise OK cycle, through the sign chain.
+
+        The evidence is the log-odds of +s from its elevation against its own 1σ (the cycle's
+        covariance E F^-1 E^T): above the hemisphere prior's horizon, or, with the ephemeris
+        sun's elevation and the orientation, above the true horizon (polsun_core.signs).  The
+        chain adds its own log-odds when its last direction is within continuity_max_angle of
+        +-s and drops a sign the evidence turns against; AMBIGUOUS when the probability of a
+        wrong sign exceeds max_sign_error_probability.  A window's epochs enter the evidence
+        of consecutive cycles again, so the evidence counts 1/epochs.
+        """
+        chain = self._signs
+        last = chain.last
+        if last is not None and rotation is not None and self._last_rotation is not None:
+            # Into the current head frame: u_now = R_now^T R_then u_then
+            chain.last = fc.rotate_transposed(rotation, fc.rotate(self._last_rotation, last))
+        self._last_rotation = rotation
+        if sun_elevation is not None and rotation is not None:
+            # R^T e_z, the ENU vertical in the head frame, is the third row of R.
+            elevation, stddev = tangent_elevation_and_stddev(s, basis, fisher, rotation[2])
+            evidence = ephemeris_log_odds(elevation, stddev, sun_elevation,
+                                          self.config.sun_elevation_stddev)
+        else:
+            elevation, stddev = tangent_elevation_and_stddev(s, basis, fisher, self._axis_floats)
+            evidence = prior_log_odds(elevation, stddev)
+        sign, _, good = chain.decide(s, evidence, evidence_weight=1.0 / epochs)
+        return sign, not good
 
     # ----------------------------------------------------------------- many cycles
     def estimate_batch(self, u1: np.ndarray, u2: np.ndarray, channel_status: np.ndarray,
@@ -350,18 +381,12 @@ class SunEstimator:
         code = np.where(out.used < 2, _INSUFFICIENT,
                         np.where(out.rcond < self.config.degeneracy_threshold, _DEGENERATE,
                                  _OK))
-        reference = self._last_good  # batch cycles carry no attitude
-        sign, ambiguous = self._signs(out.direction, code == _OK, reference)
+        sign, ambiguous = self._batch_signs(out.direction, out.basis, out.fisher, code == _OK)
         code = np.where(ambiguous, _AMBIGUOUS, code)
         insufficient = code == _INSUFFICIENT
         s = np.where(insufficient[..., None], np.nan, out.direction * sign[..., None])
         cov = np.where(insufficient[..., None, None], np.nan, info.covariance(out.basis, out.fisher))
         az, el, az_sd, el_sd = angles_arrays(s, cov)
-        good = np.flatnonzero(code == _OK)
-        if good.size:
-            last = s[good[-1]].tolist()
-            self._last_good = (last[0], last[1], last[2])
-            self._last_rotation = None
         used = reason == sm.REASON_NONE
         return {"phi": phi, "phi_stddev": sigma, "degree": degree,
                 "e_vector": e_vectors(rows[:, 0], rows[:, 1], phi), "used": used, "reason": reason,
@@ -370,39 +395,43 @@ class SunEstimator:
                 "sensors_used": np.count_nonzero(used, axis=-1), "status": code,
                 "chi2": np.where(insufficient, np.nan, out.chi2), "reciprocal_condition": out.rcond}
 
-    def _signs(self, s: np.ndarray, candidate: np.ndarray, reference: Vec | None
-               ) -> tuple[np.ndarray, np.ndarray]:
-        """`choose_sign` over consecutive cycles: sign per cycle and AMBIGUOUS flags.
+    def _batch_signs(self, s: np.ndarray, basis: np.ndarray, fisher: np.ndarray, candidate: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray]:
+        """`_sign` over consecutive cycles (no attitude): sign per cycle and AMBIGUOUS flags; the
+        cycles that are not candidates (not OK otherwise) take the prior's side unflagged.
 
-        Only candidate (otherwise good) cycles take part in continuity.  Vectorised as a
-        segmented product of sign flips; if some cycle is ambiguous the 'last good' of the
-        following cycles changes, and `choose_sign` is applied cycle by cycle instead.
+        Vectorised when every candidate's prior evidence alone outweighs a full chain against it
+        and no continuity contradicts the prior: then `_sign` keeps the prior's side, flags
+        nothing and leaves the chain at MAX_LOG_ODDS.  Otherwise `_sign` cycle by cycle.
         """
         sign = np.where(s @ self._axis < 0.0, -1.0, 1.0)
         ambiguous = np.zeros(s.shape[0], dtype=bool)
         idx = np.flatnonzero(candidate)
         if idx.size == 0:
             return sign, ambiguous
-        sc = s[idx]
-        prior_dot = sc @ self._axis
-        prior_ok = np.abs(prior_dot) >= self._sin_margin
-        prev = np.empty_like(sc)
-        prev[1:] = sc[:-1]
-        prev[0] = np.nan if reference is None else reference
-        dot = np.einsum("ij,ij->i", sc, prev)
-        cont_ok = np.abs(dot) >= self._cos_continuity  # NaN compares False
-        if np.all(cont_ok | prior_ok):
-            flips = np.cumsum(cont_ok & (dot < 0.0))
-            start = np.maximum.accumulate(np.where(cont_ok, -1, np.arange(idx.size)))
-            base = np.where(start >= 0, np.where(prior_dot[start] < 0.0, -1.0, 1.0), 1.0)
-            parity = flips - np.where(start >= 0, flips[np.maximum(start, 0)], 0)
-            sign[idx] = base * np.where(parity % 2 == 1, -1.0, 1.0)
+        sc, e, f = s[idx], np.swapaxes(basis[idx], -1, -2), fisher[idx]
+        g = e @ self._axis
+        det = f[:, 0, 0] * f[:, 1, 1] - f[:, 0, 1] ** 2
+        with np.errstate(divide="ignore", invalid="ignore"):
+            var = (f[:, 1, 1] * g[:, 0] ** 2 - 2.0 * f[:, 0, 1] * g[:, 0] * g[:, 1]
+                   + f[:, 0, 0] * g[:, 1] ** 2) / det
+            dot = np.clip(sc @ self._axis, -1.0, 1.0)
+            t = np.arcsin(dot) * np.sqrt(1.0 - dot * dot) / np.sqrt(var)
+        signed = sc * sign[idx, None]
+        prev = np.empty_like(signed)
+        prev[1:] = signed[:-1]
+        chain = self._signs
+        prev[0] = np.nan if chain.last is None else chain.last
+        cont = np.einsum("ij,ij->i", signed, prev)
+        contradicted = cont <= -chain.cos_continuity  # NaN compares False
+        if np.all((det > 0.0) & (np.abs(t) >= self._decisive_t)) and not np.any(contradicted):
+            last = signed[-1].tolist()
+            chain.last, chain.log_odds = (last[0], last[1], last[2]), MAX_LOG_ODDS
+            self._last_rotation = None
             return sign, ambiguous
-        last: Sequence[float] | None = reference
-        for k, v in zip(idx.tolist(), sc.tolist()):
-            sk, ambiguous[k] = choose_sign(v, last, self._axis_floats, self._sin_margin,
-                                           self._cos_continuity)
-            sign[k] = sk
-            if not ambiguous[k]:
-                last = (sk * v[0], sk * v[1], sk * v[2])
+        # Plain floats, as `estimate` gives them to `_sign`: both paths take the same decisions.
+        el, fl = e.tolist(), f.tolist()
+        for j, (k, v) in enumerate(zip(idx.tolist(), sc.tolist())):
+            (f00, f01), (_, f11) = fl[j]
+            sign[k], ambiguous[k] = self._sign(v, (el[j][0], el[j][1]), (f00, f01, f11), None, 1, None)
         return sign, ambiguous

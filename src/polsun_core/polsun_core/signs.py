@@ -16,6 +16,7 @@ Log-odds are those of "+ŝ is the sun" (positive: keep ŝ, negative: flip it).
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
 import numpy as np
 
@@ -24,10 +25,11 @@ MAX_LOG_ODDS = 30.0
 be overturned by a few cycles of strong evidence against it."""
 
 
-def _log_ndtr(x: float) -> float:
-    """log Φ(x), accurate in the far lower tail (asymptotic series) and near 0."""
-    if x > -20.0:
-        return math.log(0.5 * math.erfc(-x / math.sqrt(2.0)))
+_SQRT_HALF = math.sqrt(0.5)
+
+
+def _log_lower_tail(x: float) -> float:
+    """log Φ(x) for x ≤ −20, where erfc underflows (asymptotic series, exact to ~1e-8)."""
     return -0.5 * x * x - math.log(-x) - 0.5 * math.log(2.0 * math.pi) + math.log1p(-1.0 / (x * x))
 
 
@@ -35,8 +37,28 @@ def elevation_and_stddev(s: np.ndarray, cov: np.ndarray, zenith: np.ndarray) -> 
     """Elevation asin(s·z) (rad) of unit s against unit `zenith` and its first-order 1σ from the
     3×3 covariance `cov` of s."""
     z = np.asarray(zenith, dtype=float)
-    dot = float(np.clip(s @ z, -1.0, 1.0))
-    var = float(z @ cov @ z)
+    return _elevation(float(s @ z), float(z @ cov @ z))
+
+
+def tangent_elevation_and_stddev(s: Sequence[float], basis: tuple[Sequence[float], Sequence[float]],
+                                 fisher: tuple[float, float, float], zenith: Sequence[float]
+                                 ) -> tuple[float, float]:
+    """`elevation_and_stddev` with the covariance E F⁻¹ Eᵀ given by its tangent basis E = (e0, e1)
+    and the 2×2 Fisher information F = (f00, f01, f11), in plain floats (the estimator's fast
+    path): var(s·z) = gᵀ F⁻¹ g with g = Eᵀ z."""
+    z0, z1, z2 = zenith[0], zenith[1], zenith[2]
+    e0, e1 = basis
+    g0 = e0[0] * z0 + e0[1] * z1 + e0[2] * z2
+    g1 = e1[0] * z0 + e1[1] * z1 + e1[2] * z2
+    f00, f01, f11 = fisher
+    det = f00 * f11 - f01 * f01
+    var = (f11 * g0 * g0 - 2.0 * f01 * g0 * g1 + f00 * g1 * g1) / det if det > 0.0 else math.inf
+    return _elevation(s[0] * z0 + s[1] * z1 + s[2] * z2, var)
+
+
+def _elevation(dot: float, var: float) -> tuple[float, float]:
+    """asin(dot) and the 1σ of the elevation from var(dot) (first order: d asin = d dot / cos)."""
+    dot = min(max(dot, -1.0), 1.0)
     cos_e = math.sqrt(max(1.0 - dot * dot, 1e-300))
     return math.asin(dot), math.sqrt(max(var, 0.0)) / cos_e
 
@@ -46,7 +68,24 @@ def prior_log_odds(elevation: float, stddev: float) -> float:
     if not stddev > 0.0 or not math.isfinite(stddev):
         return 0.0 if not math.isfinite(stddev) else math.copysign(MAX_LOG_ODDS, elevation)
     t = elevation / stddev
-    return _log_ndtr(t) - _log_ndtr(-t)
+    a = abs(t)
+    if a < 20.0:
+        # One tail q = Φ(−|t|) gives both terms (this runs once a cycle in the fast path).
+        q = 0.5 * math.erfc(a * _SQRT_HALF)
+        return math.copysign(math.log1p(-q) - math.log(q), t)
+    return math.copysign(-_log_lower_tail(-a), t)  # log Φ(|t|) = log1p(−q) rounds to 0 here
+
+
+def decisive_ratio(log_odds: float) -> float:
+    """The smallest elevation / 1σ whose `prior_log_odds` is at least `log_odds` (> 0), with a
+    relative margin of 1e-6 for rounding (bisection; the log-odds grow with the ratio)."""
+    low, high = 0.0, 1.0
+    while prior_log_odds(high, 1.0) < log_odds:
+        low, high = high, 2.0 * high
+    for _ in range(100):
+        mid = 0.5 * (low + high)
+        low, high = (mid, high) if prior_log_odds(mid, 1.0) < log_odds else (low, mid)
+    return high * (1.0 + 1e-6)
 
 
 def ephemeris_log_odds(elevation: float, stddev: float, reference: float, reference_stddev: float
@@ -81,20 +120,22 @@ class SignChain:
                              f"{max_error_probability}")
         self.max_error_probability = max_error_probability
         self.cos_continuity = cos_continuity
-        self.last: np.ndarray | None = None
+        self.last: Sequence[float] | None = None
+        """The chain's last direction (signed), plain floats."""
         self.log_odds = 0.0
 
     def reset(self) -> None:
         self.last = None
         self.log_odds = 0.0
 
-    def decide(self, s: np.ndarray, evidence: float, reference: np.ndarray | None = None,
+    def decide(self, s: Sequence[float], evidence: float, reference: Sequence[float] | None = None,
                evidence_weight: float = 1.0) -> tuple[float, float, bool]:
         """(sign, wrong-sign probability, good) for candidate s; `reference` overrides the
         chain's last good direction (e.g. rotated into the current head frame)."""
         last = self.last if reference is None else reference
         total = evidence_weight * evidence
-        dot = math.nan if last is None else float(s @ last)
+        # Plain floats: this runs in the estimator's fast path (numpy rows index the same way).
+        dot = math.nan if last is None else s[0] * last[0] + s[1] * last[1] + s[2] * last[2]
         continued = abs(dot) >= self.cos_continuity
         if continued:
             total += math.copysign(self.log_odds, dot)
@@ -105,6 +146,6 @@ class SignChain:
             # Sequential Bayes: the chain now holds the combined odds, also when they fell
             # below the threshold or turned against its old sign (it then has to be rebuilt
             # by evidence before the next good cycle).
-            self.last = sign * np.asarray(s, dtype=float)
+            self.last = (sign * s[0], sign * s[1], sign * s[2])
             self.log_odds = min(abs(total), MAX_LOG_ODDS)
         return sign, p_wrong, good

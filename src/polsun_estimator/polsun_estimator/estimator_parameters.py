@@ -25,9 +25,17 @@ ESTIMATOR_PARAMETERS = (
     ParameterSpec("hemisphere_prior_axis", Parameter.Type.DOUBLE_ARRAY,
                   "The sun is taken on this axis' side when continuity cannot decide (head frame).",
                   default=[0.0, 0.0, 1.0]),
-    ParameterSpec("horizon_margin_deg", Parameter.Type.DOUBLE,
-                  "deg: nearer than this to the prior's horizon the sign is AMBIGUOUS.",
-                  default=2.0, floating_range=(0.0, 45.0)),
+    ParameterSpec("max_sign_error_probability", Parameter.Type.DOUBLE,
+                  "Above this probability of a wrong sign (the sun's elevation against its own "
+                  "1σ, the hemisphere prior or the ephemeris, and continuity) the estimate is "
+                  "AMBIGUOUS.", default=1e-3, floating_range=(1e-12, 0.49)),
+    ParameterSpec("ephemeris_sign", Parameter.Type.BOOL,
+                  "Take the sign's evidence from the ephemeris sun's elevation (needs "
+                  "head_orientation and the site parameters) instead of the hemisphere prior.",
+                  default=False, read_only=True),
+    ParameterSpec("ephemeris_elevation_stddev_deg", Parameter.Type.DOUBLE,
+                  "deg, 1σ of the ephemeris sun's elevation in the head frame (the tilt of "
+                  "head_orientation dominates).", default=0.5, floating_range=(1e-6, 30.0)),
     ParameterSpec("degeneracy_threshold", Parameter.Type.DOUBLE,
                   "Smallest accepted reciprocal condition of the Fisher information.",
                   default=1e-3, floating_range=(1e-12, 0.5)),
@@ -47,9 +55,6 @@ ESTIMATOR_PARAMETERS = (
                   "deg, 1σ of the sky model's angle at degree 1, growing as 1/d towards the sun, "
                   "antisun and neutral points; -1 = the model's default (rayleigh 1.5, berry 0).",
                   default=-1.0, floating_range=(-1.0, 30.0)),
-    ParameterSpec("max_sign_error_probability", Parameter.Type.DOUBLE,
-                  "Sky fit: above this probability of a wrong sign the estimate is AMBIGUOUS.",
-                  default=1e-3, floating_range=(1e-12, 0.49)),
     ParameterSpec("nuisance_window_cycles", Parameter.Type.INTEGER,
                   "Sky fit: effective window (cycles) of the chi2/dof inflation and the "
                   "neutral-point fit.", default=200, integer_range=(1, 1000000)),
@@ -76,13 +81,13 @@ def estimator_config(values: dict) -> EstimatorConfig:
         voltage_noise_stddev=noise[0] if len(noise) == 1 else noise,
         window_cycles=values["window_cycles"],
         hemisphere_prior_axis=tuple(values["hemisphere_prior_axis"]),
-        horizon_margin=math.radians(values["horizon_margin_deg"]),
+        max_sign_error_probability=values["max_sign_error_probability"],
+        sun_elevation_stddev=math.radians(values["ephemeris_elevation_stddev_deg"]),
         degeneracy_threshold=values["degeneracy_threshold"],
         chi2_significance=values["chi2_significance"],
         fit_sky_model=values["fit_sky_model"],
         neutral_point_distance_deg=values["neutral_point_distance_deg"],
         fit_neutral_point_distance=values["fit_neutral_point_distance"],
         model_error_deg=values["model_error_deg"],
-        max_sign_error_probability=values["max_sign_error_probability"],
         nuisance_window_cycles=values["nuisance_window_cycles"],
     )
