@@ -16,9 +16,10 @@ channel noise of σ_U and four estimators are compared per turntable position:
   ml_window   polsun `ml` with multi-epoch fusion (`window_cycles=2` and the head orientation):
               the same readings as seed_multi
   ml_window3  the same with the two previous positions (`window_cycles=3`)
-  sky_*       the same three with SunEstimator(fit_sky_model=rayleigh) (soft weights,
-              the sign from the probability of a wrong sign), and the two-sensor one with the
-              ephemeris sun's elevation as the sign's evidence
+  ml_two_ephemeris  ml_two with the ephemeris sun's elevation and the head orientation as the
+              sign's evidence (the node's `ephemeris_sign`)
+  sky_*       the same three with SunEstimator(fit_sky_model=rayleigh) (soft weights), and the
+              two-sensor one with the ephemeris sun's elevation as the sign's evidence
 
 Writes docs/figures/seed_*.png and docs/seed_reproduction.md (regenerated from nothing) and
 prints the elapsed time. Deterministic for a given --seed.
@@ -106,7 +107,7 @@ class Method:
     sky_fit: bool = False
     """polsun_core.sky_fit instead of SunEstimator."""
     ephemeris: bool = False
-    """The sky fit's sign from the ephemeris sun's elevation (site and tilt known)."""
+    """The sign from the ephemeris sun's elevation (site and tilt known)."""
 
 
 METHODS = (Method("seed_two", "seed eq. 15, two sensors", 1, True),
@@ -114,6 +115,8 @@ METHODS = (Method("seed_two", "seed eq. 15, two sensors", 1, True),
            Method("ml_two", "polsun ml, two sensors", 1, False),
            Method("ml_window", "polsun ml, window of 2 positions", 2, False),
            Method("ml_window3", "polsun ml, window of 3 positions", 3, False),
+           Method("ml_two_ephemeris", "polsun ml, two sensors, sign from the ephemeris", 1, False,
+                  ephemeris=True),
            Method("sky_two", "polsun sky fit, two sensors", 1, False, True),
            Method("sky_window", "polsun sky fit, window of 2 positions", 2, False, True),
            Method("sky_window3", "polsun sky fit, window of 3 positions", 3, False, True),
@@ -266,14 +269,17 @@ def sky_config() -> SkyFitConfig:
 
 
 def ml_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float,
-                 window: int, sky_fit: bool = False) -> Estimates:
+                 window: int, sky_fit: bool = False, ephemeris: bool = False) -> Estimates:
     """polsun's SunEstimator, one run per trial (reset between trials, positions in order);
-    with a window, each cycle also gets the head orientation. `sky_fit`: through the sky fit
-    (`sky_config`)."""
+    with a window or `ephemeris`, each cycle also gets the head orientation (and with
+    `ephemeris` the ephemeris sun's elevation, as the node's `ephemeris_sign` gives it).
+    `sky_fit`: through the sky fit (`sky_config`)."""
     sky = sky_config() if sky_fit else None
     config = EstimatorConfig(solver="ml", voltage_noise_stddev=sigma, window_cycles=window,
                              fit_sky_model=sky.sky_model if sky else "",
-                             model_error_deg=sky.model_error_deg if sky else -1.0)
+                             model_error_deg=sky.model_error_deg if sky else -1.0,
+                             sun_elevation_stddev=EPHEMERIS_STDDEV_RAD)
+    reference = np.arcsin(batch.sun_enu[:, 2]).tolist() if ephemeris else [None] * len(batch.status)
     estimator = SunEstimator(GEOMETRY, config)
     trials, positions = u1.shape[:2]
     out = Estimates(np.empty((trials, positions, 3)), *(np.empty((trials, positions))
@@ -282,13 +288,13 @@ def ml_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float,
     status = batch.status
     for k in range(trials):
         estimator.reset()
-        if window == 1:
+        if window == 1 and not ephemeris:
             r = estimator.estimate_batch(u1[k], u2[k], status)
             fields = (r.direction, r.azimuth, r.elevation, r.azimuth_stddev,
                       r.elevation_stddev, r.status)
         else:
             cycles = [estimator.estimate(GEOMETRY.sensor_ids, u1[k, j], u2[k, j], status[j],
-                                         batch.attitude[j]) for j in range(positions)]
+                                         batch.attitude[j], reference[j]) for j in range(positions)]
             fields = (np.array([e.direction for e in cycles]),
                       *(np.array([getattr(e, name) for e in cycles])
                         for name in ("azimuth", "elevation", "azimuth_stddev",
@@ -303,8 +309,9 @@ def estimate_all(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float
                  ) -> dict[str, Estimates]:
     """Every method on the same noisy voltages."""
     return {m.key: seed_estimates(batch, u1, u2, sigma, previous=m.window > 1) if m.seed
-            else ephemeris_estimates(batch, u1, u2, sigma) if m.ephemeris
-            else ml_estimates(batch, u1, u2, sigma, m.window, m.sky_fit) for m in METHODS}
+            else ephemeris_estimates(batch, u1, u2, sigma) if m.ephemeris and m.sky_fit
+            else ml_estimates(batch, u1, u2, sigma, m.window, m.sky_fit, m.ephemeris)
+            for m in METHODS}
 
 
 def monte_carlo(run_index: int, sigma_mv: float, trials: int, seed: int
@@ -389,10 +396,11 @@ def per_position(est: Estimates, err: Errors) -> dict[str, np.ndarray]:
 # --- figures -----------------------------------------------------------------------------------
 COLORS = {"seed_two": "tab:blue", "seed_multi": "tab:blue", "ml_two": "tab:orange",
           "ml_window": "tab:orange", "ml_window3": "tab:green", "sky_two": "tab:red",
-          "sky_window": "tab:red", "sky_window3": "tab:purple", "sky_two_ephemeris": "tab:brown"}
+          "sky_window": "tab:red", "sky_window3": "tab:purple", "sky_two_ephemeris": "tab:brown",
+          "ml_two_ephemeris": "tab:olive"}
 MARKERS = {"seed_two": "o", "seed_multi": "o", "ml_two": "s", "ml_window": "s",
            "ml_window3": "^", "sky_two": "D", "sky_window": "D", "sky_window3": "v",
-           "sky_two_ephemeris": "x"}
+           "sky_two_ephemeris": "x", "ml_two_ephemeris": "+"}
 
 
 def _plot_errors(plt, results: dict, batches: list[SimBatch], methods: tuple[str, ...],
@@ -648,9 +656,11 @@ def markdown(summaries: dict, sweep_summaries: dict, batches: list[SimBatch], tr
         "",
         "**The dusk run's sun is above the horizon, but barely**: 2.9° at the first position and "
         "2.2° at the last (geometric; refraction would add ~0.3°). The seed's measurements were "
-        "at dusk; the Rayleigh model applies unchanged. Polsun's sign rule needs the sun at "
-        "least `horizon_margin` (2°) above the head's horizon when continuity cannot decide, so "
-        "this run is close to where AMBIGUOUS flags start.",
+        "at dusk; the Rayleigh model applies unchanged. Polsun takes the sign from the "
+        "probability that it is wrong (`polsun_core.signs`: the sun's elevation against its own "
+        "1σ, the hemisphere prior, continuity re-checked), at most `max_sign_error_probability` "
+        "(1e-3), else AMBIGUOUS: with two sensors at dusk the 1σ is of the order of the "
+        "elevation, so this run is where AMBIGUOUS flags start.",
         "",
         "The turntable's heading is not in the seed. Fig. 6 jumps at Δφ_P = 90°, where the two "
         "E-vectors are parallel, i.e. the sun lies in the plane of both views (the head's x-z "
@@ -669,10 +679,13 @@ def markdown(summaries: dict, sweep_summaries: dict, batches: list[SimBatch], tr
         "- **polsun ml, window of 2 positions**: `SunEstimator(solver=ml, window_cycles=2)` with "
         "the head orientation of each cycle (multi-epoch fusion): the seed's Fig. 7 readings.",
         "- **polsun ml, window of 3 positions**: the same with `window_cycles=3`.",
+        "- **polsun ml, two sensors, sign from the ephemeris**: `SunEstimator(solver=ml)` given "
+        "each cycle's head orientation and the ephemeris sun's elevation (the estimator node's "
+        "`ephemeris_sign`), which replace the hemisphere prior as the sign's evidence.",
         "- **polsun sky fit, …**: the same three with `SunEstimator(fit_sky_model=rayleigh, "
-        "model_error_deg=0)` (no model error, as the simulated sky is Rayleigh; soft weights; the sign "
-        "from the probability of a wrong sign, not the fixed 2° margin; flagged AMBIGUOUS "
-        "when that exceeds 1e-3 or the residuals fail their χ² test); *sign from the "
+        "model_error_deg=0)` (no model error, as the simulated sky is Rayleigh; soft weights; the "
+        "same sign rule on the fit's covariance; also flagged AMBIGUOUS when the residuals fail "
+        "their χ² test); *sign from the "
         "ephemeris*: the evidence for the sign is the ephemeris sun's elevation (site, time and "
         "the level head known) instead of the hemisphere prior.",
         "",
@@ -733,22 +746,25 @@ def markdown(summaries: dict, sweep_summaries: dict, batches: list[SimBatch], tr
         "",
         "All methods at the other σ_U of the sweep. From 1 mV on, polsun has unflagged errors "
         "> 5°: elevation errors of 2.5σ and more next to the singularity, where its own 1σ is "
-        "already ~2°. At dusk (the sun 2.5° up) SunEstimator's fixed 2° horizon margin lets wrong "
-        "signs out as OK, which continuity then carries on. The seed's z_s = 1 sign rule fails "
-        "the same way at dusk, already at 0.5 mV for the 4-E-vector fit.",
+        "already ~2°. At dusk (the sun 2.5° up) a fixed 2° horizon margin (polsun before the sign "
+        "rule of `polsun_core.signs`) let wrong signs out as OK, which continuity then carried "
+        "on. The seed's z_s = 1 sign rule fails the same way at dusk, already at 0.5 mV for the "
+        "4-E-vector fit.",
         "",
         *_table(sweep_rows),
         "",
-        "**Wrong signs published as OK** (sum over both runs; the sky fit takes the sign from the "
-        "probability of a wrong sign, `polsun_core.signs`, at most 1e-3, and re-checks "
-        "continuity against it):",
+        "**Wrong signs published as OK, and the estimates flagged AMBIGUOUS instead** (sum over "
+        "both runs, wrong / AMBIGUOUS; every polsun method takes the sign from the probability "
+        "of a wrong sign, `polsun_core.signs`, at most 1e-3, and re-checks continuity against "
+        "it):",
         "",
         "| method | " + " | ".join(f"{s:g} mV" for s in SWEEP_SIGMA_MV) + " |",
         "|---|" + "---|" * len(SWEEP_SIGMA_MV),
         *[f"| {m.label} | " + " | ".join(
-            str(sum((summaries if s == CHOSEN_SIGMA_MV else {k[:1] + k[2:]: v for k, v in
-                     sweep_summaries.items() if k[1] == s})[(i, m.key)]["wrong_sign"]
-                    for i in range(len(RUNS)))) for s in SWEEP_SIGMA_MV) + " |"
+            " / ".join(str(sum((summaries if s == CHOSEN_SIGMA_MV else {
+                k[:1] + k[2:]: v for k, v in sweep_summaries.items() if k[1] == s})[(i, m.key)][field]
+                for i in range(len(RUNS)))) for field in ("wrong_sign", "ambiguous"))
+            for s in SWEEP_SIGMA_MV) + " |"
           for m in METHODS if not m.seed],
         "",
     ]

@@ -119,21 +119,24 @@ def test_one_millivolt_is_already_beyond_fig6():
     assert max(worst) > rs.SEED_FIG6_BOUND_DEG[1]
 
 
-def test_the_dusk_run_publishes_no_wrong_sign_as_ok_through_the_sky_fit():
-    """The sun 2.5° up: SunEstimator's fixed 2° margin lets wrong signs out at 5 mV (the
-    oracle that the count can fail); the wrong-sign probability of the sky fit flags them."""
+@pytest.mark.parametrize("sigma", [2e-3, 5e-3])
+def test_the_dusk_run_publishes_no_wrong_sign_as_ok(sigma):
+    """The sun 2.5° up: every polsun method takes the sign from the probability of a wrong sign
+    and flags instead; the seed's z_s = 1 rule on the same voltages publishes wrong signs (the
+    oracle that the count can fail)."""
     batch = rs.simulate(rs.RUNS[0])
-    u1, u2 = rs.noisy_voltages(batch, 5e-3, TRIALS, np.random.default_rng(7))
-    wrong = {}
-    for key, window in (("ml_two", 1), ("sky_two", 1), ("sky_window", 2), ("sky_window3", 3)):
-        est = rs.ml_estimates(batch, u1, u2, 5e-3, window, sky_fit=key.startswith("sky"))
+    u1, u2 = rs.noisy_voltages(batch, sigma, TRIALS, np.random.default_rng(7))
+    seed = rs.summarize(rs.errors(rs.seed_estimates(batch, u1, u2, sigma, previous=False), batch, False))
+    assert seed["wrong_sign"] > 0
+    for key in ("ml_two", "ml_window", "ml_window3", "ml_two_ephemeris", "sky_two", "sky_window",
+                "sky_window3"):
+        m = rs.METHOD[key]
+        est = rs.ml_estimates(batch, u1, u2, sigma, m.window, m.sky_fit, m.ephemeris)
         summary = rs.summarize(rs.errors(est, batch, True))
-        wrong[key] = summary["wrong_sign"]
+        assert summary["wrong_sign"] == 0, key
         # not by flagging everything:
         published = summary["estimates"] - summary["ambiguous"] - summary["degenerate"]
-        assert published > 0.3 * summary["estimates"]
-    assert wrong["ml_two"] > 0
-    assert wrong["sky_two"] == wrong["sky_window"] == wrong["sky_window3"] == 0
+        assert published > 0.3 * summary["estimates"], key
 
 
 def test_the_ephemeris_sign_publishes_more_of_the_dusk_run_and_still_no_wrong_sign():
@@ -141,11 +144,12 @@ def test_the_ephemeris_sign_publishes_more_of_the_dusk_run_and_still_no_wrong_si
     of the sign than the hemisphere prior when the sun is 2.5° up."""
     batch = rs.simulate(rs.RUNS[0])
     u1, u2 = rs.noisy_voltages(batch, 5e-3, TRIALS, np.random.default_rng(8))
-    flagged = {}
-    for ephemeris in (False, True):
-        est = (rs.ephemeris_estimates(batch, u1, u2, 5e-3) if ephemeris else
-               rs.ml_estimates(batch, u1, u2, 5e-3, 1, sky_fit=True))
-        summary = rs.summarize(rs.errors(est, batch, True))
-        assert summary["wrong_sign"] == 0
-        flagged[ephemeris] = summary["ambiguous"]
-    assert flagged[True] < 0.2 * flagged[False]
+    for sky_fit in (True, False):  # the sky fit, and the default estimator (ephemeris_sign)
+        flagged = {}
+        for ephemeris in (False, True):
+            est = (rs.ephemeris_estimates(batch, u1, u2, 5e-3) if ephemeris and sky_fit else
+                   rs.ml_estimates(batch, u1, u2, 5e-3, 1, sky_fit=sky_fit, ephemeris=ephemeris))
+            summary = rs.summarize(rs.errors(est, batch, True))
+            assert summary["wrong_sign"] == 0
+            flagged[ephemeris] = summary["ambiguous"]
+        assert flagged[True] < 0.2 * flagged[False], sky_fit

@@ -9,13 +9,17 @@ import pytest
 import yaml
 from builtin_interfaces.msg import Time
 from conftest import spin_until
-from geometry_msgs.msg import Vector3Stamped
+from diagnostic_msgs.msg import DiagnosticArray
+from geometry_msgs.msg import QuaternionStamped, Vector3Stamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
 from std_msgs.msg import Header
 
 from polsun_core import geometry, sensor_model
+from polsun_core.ephemeris import sun_direction_enu
+from polsun_core.head import HeadGeometry
+from polsun_core.pipeline import SunEstimator
 from polsun_estimator.estimator_node import EstimatorNode
 from polsun_msgs.msg import PolarizationArray, SensorChannels, SensorVoltages, SunEstimate
 
@@ -159,8 +163,6 @@ def test_structural_parameters_are_read_only(estimator):
 
 
 def test_the_sky_fit_is_a_parameter_and_its_state_is_on_diagnostics(estimator, probe, executor):
-    from diagnostic_msgs.msg import DiagnosticArray
-
     result = estimator.set_parameters([Parameter("fit_sky_model", value="mie")])[0]
     assert not result.successful and "sky_model" in result.reason
     assert estimator.set_parameters([Parameter("fit_sky_model", value="berry")])[0].successful
@@ -185,3 +187,59 @@ def test_the_sky_fit_is_a_parameter_and_its_state_is_on_diagnostics(estimator, p
     assert 0.0 <= float(values["sky.neutral_point_distance_deg"]) < 15.0
     assert 0.0 < float(values["sky.neutral_point_distance_stddev_deg"]) < 5.0
     assert estimates and estimates[-1].status in (SunEstimate.STATUS_OK, SunEstimate.STATUS_AMBIGUOUS)
+
+
+def test_the_sign_from_the_ephemeris_given_the_head_orientation(ros_context, executor, probe):
+    # The seed's site at STAMP (sun ~21° up), the head tilted 40° away from the sun: in the head
+    # frame the sun is below the head's horizon, where the hemisphere prior (head +z) would
+    # confidently take the wrong sign.  With ephemeris_sign the node takes the ephemeris sun's
+    # elevation at the stamp and the orientation's tilt as the evidence: the right sign, OK.
+    site = (34.144722, 108.546667, 400.0)
+    sun_enu = sun_direction_enu(STAMP.sec + STAMP.nanosec * 1e-9, *site)
+    away = math.atan2(sun_enu[1], sun_enu[0]) + math.pi  # tilt the head's +z away from the sun
+    tilt = np.array([math.cos(away), math.sin(away), 0.0])
+    axis = np.cross([0.0, 0.0, 1.0], tilt)  # rotating +z towards `tilt` by 40°
+    k = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    r = np.eye(3) + math.sin(math.radians(40.0)) * k + (1.0 - math.cos(math.radians(40.0))) * k @ k
+    sun_head = r.T @ sun_enu
+    assert sun_head[2] < -0.2  # below the head's horizon
+    q = geometry.quaternion_from_matrix(r)
+
+    node = EstimatorNode(context=ros_context, cli_args=[
+        "--ros-args", "--params-file", str(CONFIG), "-p", "ephemeris_sign:=true",
+        "-p", f"latitude_deg:={site[0]}", "-p", f"longitude_deg:={site[1]}",
+        "-p", f"altitude_m:={site[2]}"])
+    executor.add_node(node)
+    try:
+        estimates, reports = [], []
+        probe.create_subscription(SunEstimate, "sun_estimate", estimates.append, 10)
+        probe.create_subscription(DiagnosticArray, "/diagnostics", reports.append, 10)
+        attitude = probe.create_publisher(QuaternionStamped, "head_orientation", QoSProfile(depth=10))
+        publisher = probe.create_publisher(SensorVoltages, "voltages", 10)
+        msg = voltages_for(sun_head)
+        orientation = QuaternionStamped(header=Header(stamp=STAMP, frame_id="enu"))
+        orientation.quaternion.x, orientation.quaternion.y, orientation.quaternion.z, \
+            orientation.quaternion.w = (float(c) for c in q)
+
+        def arrived() -> bool:
+            if not estimates:
+                attitude.publish(orientation)
+                publisher.publish(msg)
+            return bool(estimates) and bool(reports)
+
+        assert spin_until(executor, arrived, timeout_s=10.0)
+        estimate = estimates[0]
+        assert estimate.status == SunEstimate.STATUS_OK
+        direction = np.array([estimate.direction.x, estimate.direction.y, estimate.direction.z])
+        assert float(direction @ sun_head) > 1.0 - 1e-9
+        values = {v.key: v.value for s in reports[-1].status for v in s.values}
+        assert int(values["sign_evidence.ephemeris"]) >= 1
+    finally:
+        node.destroy_node()
+
+    # The same cycle through the default estimator (the prior): the wrong sign, as claimed above.
+    head = HeadGeometry.from_degrees(HEAD["sensor_ids"], HEAD["mount_azimuth_deg"],
+                                     HEAD["mount_elevation_deg"], HEAD["unit_angle_deg"])
+    prior = SunEstimator(head).estimate([c.sensor_id for c in msg.sensors], [c.u1 for c in msg.sensors],
+                                        [c.u2 for c in msg.sensors], [0] * len(msg.sensors))
+    assert float(np.dot(prior.direction, sun_head)) < -1.0 + 1e-9

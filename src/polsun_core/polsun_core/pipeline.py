@@ -190,7 +190,8 @@ class SunEstimator:
         self._axis_floats = tuple(self._axis.tolist())
         self._signs = SignChain(self.config.max_sign_error_probability,
                                 math.cos(self.config.continuity_max_angle))
-        self._decisive_t = decisive_ratio(MAX_LOG_ODDS + math.log(1.0 / self.config.max_sign_error_probability))
+        self._decisive_t = decisive_ratio(
+            MAX_LOG_ODDS + math.log(1.0 / self.config.max_sign_error_probability))
         """|elevation / 1σ| whose prior evidence outweighs a full chain against it with margin
         (`_batch_signs`' vectorised case)."""
         self._rows: list[tuple[Vec, Vec, Vec]] = [((a[0], a[1], a[2]), (b[0], b[1], b[2]), (z[0], z[1], z[2]))

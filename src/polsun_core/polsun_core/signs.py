@@ -120,7 +120,7 @@ class SignChain:
                              f"{max_error_probability}")
         self.max_error_probability = max_error_probability
         self.cos_continuity = cos_continuity
-        self.last: Sequence[float] | None = None
+        self.last: tuple[float, float, float] | None = None
         """The chain's last direction (signed), plain floats."""
         self.log_odds = 0.0
 
@@ -142,10 +142,11 @@ class SignChain:
         sign = -1.0 if total < 0.0 else 1.0
         p_wrong = wrong_sign_probability(total)
         good = p_wrong <= self.max_error_probability
-        if good or continued:
+        if good or continued or last is None:
             # Sequential Bayes: the chain now holds the combined odds, also when they fell
             # below the threshold or turned against its old sign (it then has to be rebuilt
-            # by evidence before the next good cycle).
+            # by evidence before the next good cycle); without a chain, weak evidence starts
+            # one, so that weak cycles add up.
             self.last = (sign * s[0], sign * s[1], sign * s[2])
             self.log_odds = min(abs(total), MAX_LOG_ODDS)
         return sign, p_wrong, good

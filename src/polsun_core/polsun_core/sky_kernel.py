@@ -107,7 +107,8 @@ class SkyKernel:
                 degree = np.concatenate([degree, np.full(older_phi.size, np.inf)])
             last = self.fit.signs.last
             if last is not None and self._last_rotation is not None:
-                self.fit.signs.last = r.T @ (self._last_rotation @ last)
+                x, y, z = (r.T @ (self._last_rotation @ last)).tolist()
+                self.fit.signs.last = (x, y, z)
         used = self.fit.usable(valid, degree)
         start_w = np.where(used, 1.0 / noise_var, 0.0)
         start = ml(a, b, phi, start_w, eigen(e_vectors(a, b, phi), start_w))

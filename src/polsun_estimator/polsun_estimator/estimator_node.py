@@ -4,9 +4,12 @@ A thin shell over polsun_core.pipeline: parameters → SunEstimator → messages
 stamped with the voltages' stamp (the time of observation), so live, replayed and simulated
 runs behave the same whatever the node clock is. In the composed head (`head_node`) the
 driver hands its voltages to `on_voltages` directly instead of through the `voltages` topic.
+With `ephemeris_sign` the sign's evidence is the ephemeris sun's elevation at the stamp and
+site, given the head orientation of the stamp (else the hemisphere prior decides).
 """
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections import Counter, deque
@@ -22,15 +25,19 @@ from std_msgs.msg import Header
 
 from polsun_common import diagnostics
 from polsun_common.messages import estimate_messages
-from polsun_common.parameters import HEAD_PARAMETERS, declare
+from polsun_common.parameters import HEAD_PARAMETERS, SITE_PARAMETERS, declare
 from polsun_common.runner import main_of
-from polsun_common.stamps import StampBuffer, nanoseconds
+from polsun_common.stamps import NS_PER_S, StampBuffer, nanoseconds
+from polsun_core.ephemeris import sun_direction_enu
 from polsun_core.head import EstimateStatus, HeadGeometry, status_label
 from polsun_core.pipeline import Estimate, SunEstimator
 from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, NODE_NAME, TUNABLE, estimator_config
 from polsun_msgs.msg import PolarizationArray, SensorVoltages, SunEstimate
 
 ORIENTATION_BUFFER = 256
+EPHEMERIS_REFRESH_NS = NS_PER_S
+"""The ephemeris sun's elevation is recomputed once its stamp is this far off: it changes by at
+most 0.0042° a second, far below its 1σ for the sign (SPA takes ~0.1 ms, a 1 kHz head's cycle)."""
 # The SensorData profile (best effort, REP-2003) with a deep queue: after a stall of the
 # machine (a few hundred ms seen here) the driver catches up in a burst faster than this node
 # estimates, and at 1 kHz a second of cycles must wait here rather than be dropped.
@@ -46,6 +53,13 @@ class EstimatorNode(Node):
         self._lock = threading.Lock()
         head = declare(self, HEAD_PARAMETERS)
         self._values = {**head, **declare(self, ESTIMATOR_PARAMETERS)}
+        # The site is needed (and declared) only for the ephemeris sign.
+        self._site: tuple[float, float, float] | None = None
+        if self._values["ephemeris_sign"]:
+            site = declare(self, SITE_PARAMETERS)
+            self._site = (site["latitude_deg"], site["longitude_deg"], site["altitude_m"])
+        self._ephemeris: tuple[int, float] | None = None
+        """(stamp ns, sun elevation rad) of the last ephemeris evaluation."""
         self._frame_id = head["frame_id"]
         self._geometry = HeadGeometry.from_degrees(
             head["sensor_ids"], head["mount_azimuth_deg"], head["mount_elevation_deg"],
@@ -75,6 +89,7 @@ class EstimatorNode(Node):
         self._status_counts: Counter[str] = Counter()
         self._dropped: Counter[str] = Counter()
         self._ignored_sensors = 0
+        self._sign_evidence: Counter[str] = Counter()
         self._last_report = self.get_clock().now()
         self._last_input = self._last_report
         self.create_timer(self._values["diagnostics_period_s"], self._publish_diagnostics)
@@ -107,9 +122,13 @@ class EstimatorNode(Node):
                     f"{p.name}={p.value}" for p in parameters if p.name in TUNABLE))
 
     # -- inputs -------------------------------------------------------------------------------
+    def _uses_orientation(self) -> bool:
+        return self._values["window_cycles"] > 1 or self._site is not None
+
     def _sync_orientation_subscription(self) -> None:
-        """Listen to head_orientation only while epochs are fused: at 1 kHz it is not free."""
-        fusing = self._values["window_cycles"] > 1
+        """Listen to head_orientation only while epochs are fused or the ephemeris gives the
+        sign: at 1 kHz it is not free."""
+        fusing = self._uses_orientation()
         if fusing and self._orientation_sub is None:
             # Reliable and deep: a dropped attitude would rotate an epoch into the wrong frame.
             self._orientation_sub = self.create_subscription(
@@ -126,8 +145,8 @@ class EstimatorNode(Node):
             self._release_ready()
 
     def _orientation_at(self, stamp: int) -> tuple[float, float, float, float] | None:
-        """The head orientation for the window (None when the window is off)."""
-        if self._values["window_cycles"] <= 1:
+        """The head orientation for the window or the ephemeris sign (None when neither is on)."""
+        if not self._uses_orientation():
             return None
         return self._orientations.at(stamp)
 
@@ -147,7 +166,7 @@ class EstimatorNode(Node):
         """Estimate the waiting voltages, in order, as their orientation arrives or times out."""
         # Before the first orientation, ask the graph whether one is coming (once one has
         # arrived, the cheap test decides).
-        fusing = self._values["window_cycles"] > 1 and (
+        fusing = self._uses_orientation() and (
             bool(self._orientations) or self.count_publishers("head_orientation") > 0)
         while self._waiting:
             msg, arrived = self._waiting[0]
@@ -159,9 +178,11 @@ class EstimatorNode(Node):
 
     def _estimate(self, msg: SensorVoltages) -> None:
         sensors = msg.sensors
+        stamp = nanoseconds(msg.header.stamp)
+        orientation = self._orientation_at(stamp)
         estimate = self._estimator.estimate(
             [c.sensor_id for c in sensors], [c.u1 for c in sensors], [c.u2 for c in sensors],
-            [c.status for c in sensors], self._orientation_at(nanoseconds(msg.header.stamp)))
+            [c.status for c in sensors], orientation, self._sun_elevation(stamp, orientation))
         header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id or self._frame_id)
         self._count(estimate)
         polarization, sun_estimate, sun_vector = estimate_messages(
@@ -172,6 +193,20 @@ class EstimatorNode(Node):
         self._sun_estimate_pub.publish(sun_estimate)
         if polarization is not None:
             self._polarization_pub.publish(polarization)
+
+    def _sun_elevation(self, stamp: int, orientation: tuple[float, ...] | None) -> float | None:
+        """The ephemeris sun's elevation for the sign, when `ephemeris_sign` is on and the cycle
+        has an orientation and a stamp (without one the ephemeris would be 1970's)."""
+        if self._site is None:
+            return None
+        if orientation is None or stamp == 0:
+            self._sign_evidence["prior"] += 1
+            return None
+        self._sign_evidence["ephemeris"] += 1
+        if self._ephemeris is None or abs(stamp - self._ephemeris[0]) > EPHEMERIS_REFRESH_NS:
+            up = float(sun_direction_enu(stamp / NS_PER_S, *self._site)[2])
+            self._ephemeris = (stamp, math.asin(min(1.0, max(-1.0, up))))
+        return self._ephemeris[1]
 
     def _count(self, estimate: Estimate) -> None:
         self._cycles += 1
@@ -209,6 +244,9 @@ class EstimatorNode(Node):
         values.update({f"status.{name}": self._status_counts[name]
                        for name in (status.label for status in EstimateStatus)})
         values.update({f"dropped.{key}": count for key, count in sorted(self._dropped.items())})
+        if self._site is not None:
+            values.update({f"sign_evidence.{key}": self._sign_evidence[key]
+                           for key in ("ephemeris", "prior")})
         sky = self._estimator.sky_state()
         if sky is not None:
             values.update({"sky.covariance_inflation": f"{sky.covariance_inflation:.3f}",
