@@ -11,6 +11,12 @@ if [ "${ROS_DISTRO:-}" != jazzy ]; then
   export AMENT_PREFIX_PATH="$_polsun_venv${AMENT_PREFIX_PATH:+:$AMENT_PREFIX_PATH}"
   export CMAKE_PREFIX_PATH="$_polsun_venv${CMAKE_PREFIX_PATH:+:$CMAKE_PREFIX_PATH}"
 fi
+# The real ros2 command line (ros2 launch, lifecycle, ...) for the pip path, once installed into
+# the venv with ../shared/ros2-tools/install.sh (apt ROS has it already).
+if [ -f "$_polsun_venv/ros2-tools/install/setup.bash" ]; then
+  # shellcheck disable=SC1091
+  source "$_polsun_venv/ros2-tools/install/setup.bash"
+fi
 if [ -f "$_polsun_root/install/setup.bash" ]; then
   # shellcheck disable=SC1091
   source "$_polsun_root/install/setup.bash"

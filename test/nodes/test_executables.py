@@ -1,9 +1,12 @@
 """Every installed executable, as `ros2 run` starts it: SIGINT and SIGTERM end it with exit 0
-and no traceback; a bad parameter ends it with one line naming the parameter and exit 2."""
+and no traceback, however many of them arrive (a terminal's Ctrl-C reaches the whole process
+group, and `ros2 launch` adds its own SIGINT); a bad parameter ends it with one line naming the
+parameter and exit 2."""
 from __future__ import annotations
 
 import signal
 import subprocess
+import threading
 import time
 from pathlib import Path
 
@@ -15,6 +18,17 @@ NODES = [("polsun_driver", "driver"), ("polsun_estimator", "estimator"),
          ("polsun_estimator", "head"), ("polsun_estimator", "monitor"),
          ("polsun_estimator", "heading")]
 STARTED = "[INFO]"  # every node logs one line once it is up
+# ... except the monitor, which prints (flushed) once its timer runs.
+UP = {"monitor": "waiting for"}
+# What stops a process: one signal, and the bursts of a Ctrl-C under `ros2 launch` (the
+# terminal's SIGINT, launch's SIGINT a few ms later) or of an impatient user.
+SIGNAL_BURSTS = {
+    "SIGINT": (signal.SIGINT,),
+    "SIGTERM": (signal.SIGTERM,),
+    "SIGINTx3": (signal.SIGINT, signal.SIGINT, signal.SIGINT),
+    "SIGINT+SIGTERM": (signal.SIGINT, signal.SIGTERM),
+}
+BURST_GAP_S = 0.05
 
 
 def executable(package: str, name: str) -> str:
@@ -27,16 +41,58 @@ def start(package: str, name: str, *ros_args: str) -> subprocess.Popen:
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+class Output:
+    """A process's stdout and stderr read on threads, so a test can wait for a line."""
+
+    def __init__(self, process: subprocess.Popen) -> None:
+        self._process = process
+        self._lines: list[str] = []
+        self._readers = [threading.Thread(target=self._read, args=(stream,), daemon=True)
+                         for stream in (process.stdout, process.stderr)]
+        for reader in self._readers:
+            reader.start()
+
+    def _read(self, stream) -> None:
+        for line in stream:
+            self._lines.append(line)
+
+    def wait_for(self, text: str, timeout_s: float = 30.0) -> bool:
+        deadline = time.monotonic() + timeout_s
+        while time.monotonic() < deadline and self._process.poll() is None:
+            if any(text in line for line in self._lines):
+                return True
+            time.sleep(0.05)
+        return any(text in line for line in self._lines)
+
+    def finish(self, timeout_s: float = 20.0) -> str:
+        """Wait for the process to end; everything it wrote."""
+        self._process.wait(timeout=timeout_s)
+        for reader in self._readers:
+            reader.join(timeout=5.0)
+        return "".join(self._lines)
+
+
+def send_burst(process: subprocess.Popen, burst: tuple[int, ...]) -> None:
+    for sig in burst:
+        process.send_signal(sig)
+        time.sleep(BURST_GAP_S)
+
+
+@pytest.mark.parametrize("burst", SIGNAL_BURSTS.values(), ids=SIGNAL_BURSTS.keys())
 @pytest.mark.parametrize(("package", "name"), NODES, ids=[n for _, n in NODES])
-def test_signal_ends_the_node_cleanly(package, name, sig):
+def test_signals_end_the_node_cleanly(package, name, burst):
     process = start(package, name)
-    time.sleep(3.0)  # up and spinning (start-up takes about a second here)
-    assert process.poll() is None, process.communicate()
-    process.send_signal(sig)
-    stdout, stderr = process.communicate(timeout=20)
-    assert process.returncode == 0, stderr
-    assert "Traceback" not in stderr + stdout
+    output = Output(process)
+    try:
+        assert output.wait_for(UP.get(name, STARTED)), output.finish()
+        time.sleep(0.5)  # spinning
+        assert process.poll() is None, output.finish()
+        send_burst(process, burst)
+        text = output.finish()
+    finally:
+        process.kill()
+    assert process.returncode == 0, text
+    assert "Traceback" not in text
 
 
 BAD_PARAMETERS = [
@@ -80,19 +136,19 @@ def test_missing_log_file_is_named(tmp_path):
     assert process.returncode == 2 and str(missing) in stderr and "Traceback" not in stderr
 
 
-def small_bag(path: Path) -> Path:
+def small_bag(path: Path, cycles: int = 20) -> Path:
     """A bag of simulated voltages, written with the same helper the bag tests use."""
     import importlib.util
     spec = importlib.util.spec_from_file_location(
         "process_bag_throughput", CONFIG.parents[1] / "bench" / "process_bag_throughput.py")
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    bench.write_simulated_bag(path, bench.simulate(20))
+    bench.write_simulated_bag(path, bench.repeated(bench.simulate(min(cycles, 1000)), cycles))
     return path
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_signal_ends_the_bag_tools_cleanly_and_leaves_a_readable_bag(tmp_path, sig):
+@pytest.mark.parametrize("burst", SIGNAL_BURSTS.values(), ids=SIGNAL_BURSTS.keys())
+def test_signals_end_the_bag_tools_cleanly_and_leave_a_readable_bag(tmp_path, burst):
     from polsun_common.bags import BagReader
     bag = small_bag(tmp_path / "in")
     player = subprocess.Popen([executable("polsun_driver", "play_bag"), str(bag), "--loop"],
@@ -100,16 +156,52 @@ def test_signal_ends_the_bag_tools_cleanly_and_leaves_a_readable_bag(tmp_path, s
     recorder = subprocess.Popen([executable("polsun_driver", "record_bag"),
                                  str(tmp_path / "out"), "voltages"],
                                 stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    time.sleep(4.0)
-    for process in (recorder, player):
-        assert process.poll() is None, process.communicate()
-        process.send_signal(sig)
-        stdout, stderr = process.communicate(timeout=20)
-        assert process.returncode == 0, stderr
-        assert "Traceback" not in stderr + stdout
+    outputs = {recorder: Output(recorder), player: Output(player)}
+    try:
+        assert outputs[recorder].wait_for("recording /voltages"), outputs[recorder].finish()
+        time.sleep(1.0)
+        for process in (recorder, player):
+            assert process.poll() is None, outputs[process].finish()
+            send_burst(process, burst)
+            text = outputs[process].finish()
+            assert process.returncode == 0, text
+            assert "Traceback" not in text
+    finally:
+        recorder.kill()
+        player.kill()
     reader = BagReader(tmp_path / "out")
     try:
         recorded = sum(1 for _ in reader.messages(["/voltages"]))
     finally:
         reader.close()
     assert recorded > 0
+
+
+@pytest.mark.parametrize("burst", [SIGNAL_BURSTS["SIGINTx3"], SIGNAL_BURSTS["SIGTERM"]],
+                         ids=["SIGINTx3", "SIGTERM"])
+def test_signals_stop_process_bag_with_a_readable_shorter_output(tmp_path, burst):
+    from polsun_common.bags import BagReader
+    bag = small_bag(tmp_path / "in", cycles=40000)  # some 10 s of processing here
+    out = tmp_path / "out"
+    process = subprocess.Popen([executable("polsun_estimator", "process_bag"), str(bag), str(out),
+                                "--params-file", str(CONFIG)],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    output = Output(process)
+    try:
+        deadline = time.monotonic() + 30.0
+        while not out.exists() and time.monotonic() < deadline and process.poll() is None:
+            time.sleep(0.05)
+        time.sleep(1.0)
+        assert process.poll() is None, output.finish()
+        send_burst(process, burst)
+        text = output.finish(timeout_s=60.0)
+    finally:
+        process.kill()
+    assert process.returncode == 0, text
+    assert "Traceback" not in text and "stopped by a signal" in text, text
+    reader = BagReader(out)
+    try:
+        written = sum(1 for _ in reader.messages(["/sun_estimate"]))
+    finally:
+        reader.close()
+    assert 0 < written < 40000

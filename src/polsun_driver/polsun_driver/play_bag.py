@@ -14,13 +14,14 @@ from pathlib import Path
 
 import rclpy
 from rclpy.duration import Duration
-from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.qos import QoSProfile, ReliabilityPolicy
+from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock
 
 from polsun_common.bags import BagError, BagReader, message_class, topic_name
+from polsun_common.shutdown import StopRequest
 from polsun_common.stamps import NS_PER_S, time_msg
 
 NAME = "play_bag"
@@ -39,8 +40,8 @@ class Player:
     """Publishers for a bag's topics and the loop that plays them."""
 
     def __init__(self, node: Node, reader: BagReader, topics: list[str] | None,
-                 clock: bool) -> None:
-        self._node = node
+                 clock: bool, stop: StopRequest) -> None:
+        self._stop = stop
         self._reader = reader
         recorded = reader.topics()
         wanted = [topic_name(t) for t in topics] if topics else sorted(recorded)
@@ -57,8 +58,8 @@ class Player:
         self.published = 0
 
     def wait_for_subscribers(self, count: int) -> bool:
-        """Until every played topic has `count` subscribers; False if shut down first."""
-        while self._node.context.ok():
+        """Until every played topic has `count` subscribers; False if stopped first."""
+        while not self._stop.requested:
             if all(p.get_subscription_count() >= count for p in self._publishers.values()):
                 return True
             time.sleep(POLL_S)
@@ -69,7 +70,7 @@ class Player:
         start_wall, first, published = time.monotonic(), None, 0
         for topic, _, log_time, data in self._reader.messages(self._publishers):
             first = log_time if first is None else first
-            if not _sleep_until(self._node, start_wall + (log_time - first) / NS_PER_S / rate):
+            if not _sleep_until(self._stop, start_wall + (log_time - first) / NS_PER_S / rate):
                 break
             if self._clock is not None:
                 self._clock.publish(Clock(clock=time_msg(log_time)))
@@ -84,16 +85,16 @@ class Player:
             publisher.wait_for_all_acked(ACK_TIMEOUT)
         # Best-effort subscribers (SensorData QoS) send no acks: give the last samples a
         # moment to leave before the participant goes.
-        _sleep_until(self._node, time.monotonic() + BEST_EFFORT_LINGER_S)
+        _sleep_until(self._stop, time.monotonic() + BEST_EFFORT_LINGER_S)
 
 
-def _sleep_until(node: Node, deadline: float) -> bool:
-    """Sleep in short steps, so a shutdown (SIGINT, SIGTERM) is seen; False if shut down."""
+def _sleep_until(stop: StopRequest, deadline: float) -> bool:
+    """Sleep in short steps, so a stop (SIGINT, SIGTERM) is seen; False if stopped."""
     while (remaining := deadline - time.monotonic()) > 0.0:
-        if not node.context.ok():
+        if stop.requested:
             return False
         time.sleep(min(remaining, POLL_S))
-    return node.context.ok()
+    return not stop.requested
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -114,41 +115,38 @@ def main(argv: list[str] | None = None) -> int:
     if not args.rate > 0.0:
         parser.error(f"--rate must be positive, got {args.rate}")
 
+    # SIGINT and SIGTERM set `stop`, which every wait and the playing loop look at.
+    with StopRequest() as stop:
+        return _play(args, argv, stop)
+
+
+def _play(args: argparse.Namespace, argv: list[str], stop: StopRequest) -> int:
     try:
         reader = BagReader(args.bag)
     except BagError as error:
         print(f"{NAME}: {error}", file=sys.stderr, flush=True)
         return EXIT_BAG_ERROR
-    # rclpy's handlers turn SIGINT and SIGTERM into a context shutdown, which the loop sees.
-    rclpy.init(args=argv)
+    rclpy.init(args=argv, signal_handler_options=SignalHandlerOptions.NO)
     node = Node("polsun_play_bag")
     player = None
     try:
-        player = Player(node, reader, args.topics, args.clock)
+        player = Player(node, reader, args.topics, args.clock, stop)
         if args.wait_for_subscribers and not player.wait_for_subscribers(
                 args.wait_for_subscribers):
             return 0
-        if not _sleep_until(node, time.monotonic() + args.delay):
+        if not _sleep_until(stop, time.monotonic() + args.delay):
             return 0
         # An empty pass ends a loop too: nothing to wait for.
-        while player.play(args.rate) and args.loop and node.context.ok():
+        while player.play(args.rate) and args.loop and not stop.requested:
             pass
-        if node.context.ok():
+        if not stop.requested:
             player.drain()
         return 0
     except BagError as error:
         print(f"{NAME}: {error}", file=sys.stderr, flush=True)
         return EXIT_BAG_ERROR
-    except (KeyboardInterrupt, ExternalShutdownException):
-        return 0
-    except RuntimeError:
-        # A publish racing the shutdown by a signal fails in rcl; that is a normal end.
-        if node.context.ok():
-            raise
-        return 0
     finally:
         if player is not None:
-            # stdout, not the node's logger: after a signal the context (and rosout) is gone.
             print(f"{NAME}: played {player.published} messages from {args.bag}", flush=True)
         reader.close()
         node.destroy_node()

@@ -36,6 +36,7 @@ from std_msgs.msg import Header
 from polsun_common.bags import STORAGES, BagError, BagReader, BagWriter
 from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, declare
 from polsun_common.runner import EXIT_BAD_CONFIG
+from polsun_common.shutdown import StopRequest
 from polsun_common.stamps import nanoseconds
 from polsun_estimator.estimator_node import (ESTIMATOR_PARAMETERS, NODE_NAME, STATUS_NAMES,
                                              OrientationBuffer, estimate_messages,
@@ -43,7 +44,6 @@ from polsun_estimator.estimator_node import (ESTIMATOR_PARAMETERS, NODE_NAME, ST
 
 NAME = "process_bag"
 EXIT_BAG_ERROR = 1
-EXIT_INTERRUPTED = 130
 VOLTAGES = ("/voltages", "polsun_msgs/msg/SensorVoltages")
 ORIENTATION = ("/head_orientation", "geometry_msgs/msg/QuaternionStamped")
 POLARIZATION = ("/polarization", "polsun_msgs/msg/PolarizationArray")
@@ -85,6 +85,7 @@ class Summary:
     cycles: int = 0
     total: int = 0
     statuses: Counter[str] = field(default_factory=Counter)
+    stopped: bool = False
 
     def __str__(self) -> str:
         counts = ", ".join(f"{name} {count}" for name, count in sorted(self.statuses.items()))
@@ -201,8 +202,12 @@ class BagProcessor:
 
 def process_bag(source: str | Path, target: str | Path, head: dict, values: dict,
                 storage: str = "mcap", per_cycle: bool = False,
-                progress: Progress | None = None) -> Summary:
+                progress: Progress | None = None,
+                stop: Callable[[], bool] | None = None) -> Summary:
     """Process the bag at source into a new bag at target; return what was done.
+
+    `stop`, asked between messages, ends the run early (summary.stopped) with the cycles read
+    so far processed and target closed.
 
     Raises ValueError on bad settings (before any file is touched), BagError naming the file
     on an unreadable or corrupt input; then the cycles read before the failure are processed
@@ -225,6 +230,9 @@ def process_bag(source: str | Path, target: str | Path, head: dict, values: dict
             read = 0
             try:
                 for topic, _, log_time, data in reader.messages(wanted):
+                    if stop is not None and stop():
+                        summary.stopped = True
+                        break
                     if topic == ORIENTATION[0]:
                         processor.orientation(_deserialize(reader, data, QuaternionStamped, topic))
                         continue
@@ -285,9 +293,10 @@ def main(argv: list[str] | None = None) -> int:
     # After a progress line, the closing message starts on a line of its own.
     newline = "\n" if progress is not None else ""
     try:
-        head, values = load_parameters(args.params_file, argv)
-        summary = process_bag(args.input, args.output, head, values, args.storage,
-                              args.per_cycle, progress)
+        with StopRequest() as stop:
+            head, values = load_parameters(args.params_file, argv)
+            summary = process_bag(args.input, args.output, head, values, args.storage,
+                                  args.per_cycle, progress, lambda: stop.requested)
     except (ConfigError, ValueError) as error:
         # ValueError: polsun_core's validation of the head and estimator settings.
         print(f"{NAME}: {error}", file=sys.stderr, flush=True)
@@ -295,9 +304,9 @@ def main(argv: list[str] | None = None) -> int:
     except BagError as error:
         print(f"{newline}{NAME}: {error}", file=sys.stderr, flush=True)
         return EXIT_BAG_ERROR
-    except KeyboardInterrupt:
-        print(f"{newline}{NAME}: interrupted; {args.output} holds the cycles processed so far",
-              file=sys.stderr, flush=True)
-        return EXIT_INTERRUPTED
+    if summary.stopped:
+        # Asked to stop (SIGINT, SIGTERM): a normal end, with a readable, shorter output.
+        print(f"{newline}{NAME}: stopped by a signal; {args.output} holds {summary}", flush=True)
+        return 0
     print(f"{newline}{NAME}: {args.input} -> {args.output}: {summary}", flush=True)
     return 0
