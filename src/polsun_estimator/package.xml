@@ -17,6 +17,9 @@
   <exec_depend>polsun_common</exec_depend>
   <exec_depend>polsun_driver</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
+  <!-- the launch files (launch/) -->
+  <exec_depend>launch</exec_depend>
+  <exec_depend>launch_ros</exec_depend>
 
   <test_depend>python3-pytest</test_depend>
 
