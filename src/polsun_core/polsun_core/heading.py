@@ -12,29 +12,35 @@ hence the zenith limit. All functions broadcast over leading batch axes.
 """
 from __future__ import annotations
 
+import enum
 import math
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from polsun_core.information import chi2_quantile
+from polsun_core.validation import invalid
 
-STATUS_OK = 0
-STATUS_SUN_TOO_HIGH = 1
-"""The ephemeris sun is above max_sun_elevation: its azimuth, hence the yaw, is ill-defined."""
-STATUS_SUN_TOO_LOW = 2
-"""The ephemeris sun is below min_sun_elevation (near or below the horizon)."""
-STATUS_INCONSISTENT = 3
-"""The levelled measured sun's elevation disagrees with the ephemeris beyond the χ² gate."""
-STATUS_NAMES = {STATUS_OK: "ok", STATUS_SUN_TOO_HIGH: "sun_too_high",
-                STATUS_SUN_TOO_LOW: "sun_too_low", STATUS_INCONSISTENT: "inconsistent"}
+
+class HeadingStatus(enum.IntEnum):
+    """Why a sun estimate does or does not give a heading."""
+
+    OK = 0
+    SUN_TOO_HIGH = 1
+    """The ephemeris sun is above max_sun_elevation: its azimuth, hence the yaw, is ill-defined."""
+    SUN_TOO_LOW = 2
+    """The ephemeris sun is below min_sun_elevation (near or below the horizon)."""
+    INCONSISTENT = 3
+    """The levelled measured sun's elevation disagrees with the ephemeris beyond the χ² gate."""
+
+    @property
+    def label(self) -> str:
+        return self.name.lower()
+
 
 _TINY = 1e-300
-
-
-def _fail(name: str, message: str) -> None:
-    raise ValueError(f"{name}: {message}")
 
 
 @dataclass(frozen=True)
@@ -51,16 +57,16 @@ class HeadingConfig:
 
     def __post_init__(self) -> None:
         if not 0.0 < self.max_sun_elevation < 0.5 * math.pi:
-            _fail("max_sun_elevation", f"must be in (0, pi/2) rad, got {self.max_sun_elevation}")
+            invalid("max_sun_elevation", f"must be in (0, pi/2) rad, got {self.max_sun_elevation}")
         if not -0.5 * math.pi <= self.min_sun_elevation < self.max_sun_elevation:
-            _fail("min_sun_elevation",
+            invalid("min_sun_elevation",
                   f"must be in [-pi/2, max_sun_elevation) rad, got {self.min_sun_elevation}")
         if not 0.0 <= self.consistency_significance < 1.0:
-            _fail("consistency_significance",
+            invalid("consistency_significance",
                   f"must be in [0, 1), got {self.consistency_significance}")
         # Positive, so the consistency test never divides by a zero variance.
         if not (math.isfinite(self.ephemeris_stddev) and self.ephemeris_stddev > 0.0):
-            _fail("ephemeris_stddev", f"must be positive rad, got {self.ephemeris_stddev}")
+            invalid("ephemeris_stddev", f"must be positive rad, got {self.ephemeris_stddev}")
 
 
 @dataclass(frozen=True)
@@ -72,7 +78,8 @@ class Tilt:
     covariance: np.ndarray
 
     @classmethod
-    def from_stddev(cls, roll, pitch, roll_stddev, pitch_stddev) -> Tilt:
+    def from_stddev(cls, roll: ArrayLike, pitch: ArrayLike, roll_stddev: ArrayLike,
+                    pitch_stddev: ArrayLike) -> Tilt:
         """Uncorrelated roll and pitch."""
         roll, pitch, sr, sp = np.broadcast_arrays(*(np.asarray(v, dtype=float) for v in
                                                     (roll, pitch, roll_stddev, pitch_stddev)))
@@ -128,7 +135,7 @@ def tilt_matrices(roll: np.ndarray, pitch: np.ndarray
     cr, sr, cp, sp = np.cos(roll), np.sin(roll), np.cos(pitch), np.sin(pitch)
     zero, one = np.zeros_like(roll), np.ones_like(roll)
 
-    def matrix(rows):
+    def matrix(rows: tuple[tuple[np.ndarray, ...], ...]) -> np.ndarray:
         return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
 
     ry = matrix(((cp, zero, sp), (zero, one, zero), (-sp, zero, cp)))
@@ -149,7 +156,7 @@ def solve_heading(sun_head: np.ndarray, sun_covariance: np.ndarray, sun_enu: np.
     s = np.asarray(sun_head, dtype=float)
     s = s / np.linalg.norm(s, axis=-1, keepdims=True)
     cov_s = np.asarray(sun_covariance, dtype=float)
-    cov_s = cov_s.reshape(cov_s.shape[:-1] + (3, 3)) if cov_s.shape[-1] == 9 else cov_s
+    cov_s = cov_s.reshape((*cov_s.shape[:-1], 3, 3)) if cov_s.shape[-1] == 9 else cov_s
     e = np.asarray(sun_enu, dtype=float)
     e = e / np.linalg.norm(e, axis=-1, keepdims=True)
 
@@ -187,16 +194,16 @@ def solve_heading(sun_head: np.ndarray, sun_covariance: np.ndarray, sun_enu: np.
 
     # (roll, pitch, yaw) = (roll, pitch, f(roll, pitch, s)): the tilt block, its cross terms.
     cross = np.einsum("...ij,...j->...i", cov_tilt, jac_tilt[..., 0, :])
-    cov_tilt = np.broadcast_to(cov_tilt, cross.shape + (2,))
+    cov_tilt = np.broadcast_to(cov_tilt, (*cross.shape, 2))
     top = np.concatenate((cov_tilt, cross[..., :, None]), -1)
     bottom = np.concatenate((cross, yaw_variance[..., None]), -1)[..., None, :]
     covariance = np.concatenate((top, bottom), -2)
 
-    status = np.where(sun_elevation > config.max_sun_elevation, STATUS_SUN_TOO_HIGH,
-                      np.where(sun_elevation < config.min_sun_elevation, STATUS_SUN_TOO_LOW,
+    status = np.where(sun_elevation > config.max_sun_elevation, HeadingStatus.SUN_TOO_HIGH,
+                      np.where(sun_elevation < config.min_sun_elevation, HeadingStatus.SUN_TOO_LOW,
                                np.where(chi2 > _chi2_limit(config.consistency_significance),
-                                        STATUS_INCONSISTENT, STATUS_OK)))
-    return Heading(status=status, yaw=np.where(status == STATUS_OK, yaw, np.nan),
+                                        HeadingStatus.INCONSISTENT, HeadingStatus.OK)))
+    return Heading(status=status, yaw=np.where(status == HeadingStatus.OK, yaw, np.nan),
                    yaw_variance=yaw_variance, covariance=covariance,
                    sun_elevation=sun_elevation, elevation_residual=residual,
                    elevation_residual_variance=residual_variance, consistency_chi2=chi2)
