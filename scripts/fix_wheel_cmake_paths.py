@@ -23,6 +23,8 @@ PATTERNS = (
 def main(venv: str) -> int:
     fixed = 0
     for path in Path(venv).rglob("*.cmake"):
+        if not path.is_file():  # a colcon build in the venv (ros2-tools) has .cmake/ folders
+            continue
         text = path.read_text(encoding="utf-8", errors="surrogateescape")
         if "/opt/python/" not in text:
             continue

@@ -16,6 +16,7 @@ from __future__ import annotations
 import ctypes
 import signal
 from types import FrameType, TracebackType
+from typing import Self
 
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 _LIBC = ctypes.CDLL(None)
@@ -30,7 +31,7 @@ class StopRequest:
     def __init__(self) -> None:
         self.requested = False
 
-    def __enter__(self) -> StopRequest:
+    def __enter__(self) -> Self:
         for signum in STOP_SIGNALS:
             signal.signal(signum, self._on_signal)
         return self
