@@ -19,8 +19,10 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.subscription import Subscription
 from std_msgs.msg import Header
+from visualization_msgs.msg import MarkerArray
 
 from polsun_common import diagnostics
+from polsun_common.markers import sun_markers
 from polsun_common.messages import estimate_messages
 from polsun_common.parameters import HEAD_PARAMETERS, declare
 from polsun_common.runner import main_of
@@ -58,6 +60,8 @@ class EstimatorNode(Node):
         self._polarization_pub = self.create_publisher(PolarizationArray, "polarization", 10)
         self._sun_vector_pub = self.create_publisher(Vector3Stamped, "sun_vector", 10)
         self._sun_estimate_pub = self.create_publisher(SunEstimate, "sun_estimate", 10)
+        self._markers_pub = self.create_publisher(MarkerArray, "sun_markers", 10)
+        self._markers_due_ns = 0
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         if subscribe_voltages:
             self.create_subscription(SensorVoltages, "voltages", self.on_voltages, VOLTAGES_QOS)
@@ -172,6 +176,19 @@ class EstimatorNode(Node):
         self._sun_estimate_pub.publish(sun_estimate)
         if polarization is not None:
             self._polarization_pub.publish(polarization)
+        self._publish_markers(estimate, header)
+
+    def _publish_markers(self, estimate: Estimate, header: Header) -> None:
+        """Built only while someone looks, and at most once per markers_period_s of stamps."""
+        if not self._markers_pub.get_subscription_count():
+            return
+        stamp = nanoseconds(header.stamp)
+        if self._markers_due_ns - stamp > 1e9 * self._values["markers_period_s"]:
+            self._markers_due_ns = 0  # the stamps went back (a replay restarted)
+        if stamp < self._markers_due_ns:
+            return
+        self._markers_due_ns = stamp + round(1e9 * self._values["markers_period_s"])
+        self._markers_pub.publish(sun_markers(estimate, self._geometry, header))
 
     def _count(self, estimate: Estimate) -> None:
         self._cycles += 1
