@@ -87,9 +87,9 @@ def test_markers_of_an_ok_estimate():
     lines = {m.id: m for m in found["e_vector"]}
     labels = {m.id: m for m in found["sensor_label"]}
     assert set(views) == set(lines) == set(labels) == set(HEAD["sensor_ids"])
-    for sid, lam, theta in zip(HEAD["sensor_ids"], HEAD["mount_azimuth_deg"],
-                               HEAD["mount_elevation_deg"]):
-        lam, theta = math.radians(lam), math.radians(theta)
+    for sid, lam_deg, theta_deg in zip(HEAD["sensor_ids"], HEAD["mount_azimuth_deg"],
+                                       HEAD["mount_elevation_deg"]):
+        lam, theta = math.radians(lam_deg), math.radians(theta_deg)
         z_a = np.array([math.cos(theta) * math.cos(lam), math.cos(theta) * math.sin(lam),
                         math.sin(theta)])
         view_tip = xyz(views[sid].points[1])
