@@ -139,3 +139,28 @@ def test_estimator_publishes_markers_only_to_a_subscriber_at_their_period(ros_co
     finally:
         for node in (estimator, probe):
             node.destroy_node()
+
+
+@pytest.mark.parametrize("yaw_deg", [0.0, 30.0, -120.0])
+def test_heading_markers_point_north_and_east_from_the_head(yaw_deg):
+    from polsun_common.markers import COMPASS_LENGTH, heading_markers
+    yaw = math.radians(yaw_deg)
+    rotation = geometry.rotation_from_ypr(yaw, 0.0, 0.0)
+    found = by_namespace(heading_markers(rotation, yaw, math.radians(0.5), HEADER))
+    arrows = {ns: next(m for m in found[ns] if m.type == Marker.ARROW) for ns in ("north", "east")}
+    # A level head turned by yaw (counter-clockwise from east): north, the ENU y axis, is at
+    # (sin yaw, cos yaw, 0) in the head frame, east at (cos yaw, -sin yaw, 0).
+    north = xyz(arrows["north"].points[1])
+    east = xyz(arrows["east"].points[1])
+    assert np.allclose(north, COMPASS_LENGTH * np.array([math.sin(yaw), math.cos(yaw), 0.0]))
+    assert np.allclose(east, COMPASS_LENGTH * np.array([math.cos(yaw), -math.sin(yaw), 0.0]))
+    texts = [m.text for m in found["north"] if m.type == Marker.TEXT_VIEW_FACING]
+    assert f"yaw {yaw_deg:.2f}° ± 0.50°" in texts
+
+
+def test_marker_throttle_keeps_one_per_period_and_restarts_on_a_jump_back():
+    from polsun_common.markers import MarkerThrottle
+    throttle = MarkerThrottle(0.5)
+    stamps = [0, 100, 499, 500, 900, 1000, 1100, 200, 300, 700]  # ms; replay restarts at 200
+    kept = [t for t in stamps if throttle.due(t * 1_000_000)]
+    assert kept == [0, 500, 1000, 200, 700]

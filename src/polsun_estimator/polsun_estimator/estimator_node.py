@@ -22,7 +22,7 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
 from polsun_common import diagnostics
-from polsun_common.markers import sun_markers
+from polsun_common.markers import MARKER_PARAMETERS, MarkerThrottle, sun_markers
 from polsun_common.messages import estimate_messages
 from polsun_common.parameters import HEAD_PARAMETERS, declare
 from polsun_common.runner import main_of
@@ -47,7 +47,8 @@ class EstimatorNode(Node):
         # timers and parameter callbacks run on the executor: one lock over the estimate path.
         self._lock = threading.Lock()
         head = declare(self, HEAD_PARAMETERS)
-        self._values = {**head, **declare(self, ESTIMATOR_PARAMETERS)}
+        self._values = {**head, **declare(self, ESTIMATOR_PARAMETERS),
+                        **declare(self, MARKER_PARAMETERS)}
         self._frame_id = head["frame_id"]
         self._geometry = HeadGeometry.from_degrees(
             head["sensor_ids"], head["mount_azimuth_deg"], head["mount_elevation_deg"],
@@ -61,7 +62,7 @@ class EstimatorNode(Node):
         self._sun_vector_pub = self.create_publisher(Vector3Stamped, "sun_vector", 10)
         self._sun_estimate_pub = self.create_publisher(SunEstimate, "sun_estimate", 10)
         self._markers_pub = self.create_publisher(MarkerArray, "sun_markers", 10)
-        self._markers_due_ns = 0
+        self._markers_throttle = MarkerThrottle(self._values["markers_period_s"])
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         if subscribe_voltages:
             self.create_subscription(SensorVoltages, "voltages", self.on_voltages, VOLTAGES_QOS)
@@ -180,15 +181,9 @@ class EstimatorNode(Node):
 
     def _publish_markers(self, estimate: Estimate, header: Header) -> None:
         """Built only while someone looks, and at most once per markers_period_s of stamps."""
-        if not self._markers_pub.get_subscription_count():
-            return
-        stamp = nanoseconds(header.stamp)
-        if self._markers_due_ns - stamp > 1e9 * self._values["markers_period_s"]:
-            self._markers_due_ns = 0  # the stamps went back (a replay restarted)
-        if stamp < self._markers_due_ns:
-            return
-        self._markers_due_ns = stamp + round(1e9 * self._values["markers_period_s"])
-        self._markers_pub.publish(sun_markers(estimate, self._geometry, header))
+        if self._markers_pub.get_subscription_count() and \
+                self._markers_throttle.due(nanoseconds(header.stamp)):
+            self._markers_pub.publish(sun_markers(estimate, self._geometry, header))
 
     def _count(self, estimate: Estimate) -> None:
         self._cycles += 1

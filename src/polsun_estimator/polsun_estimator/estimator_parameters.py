@@ -44,10 +44,6 @@ ESTIMATOR_PARAMETERS = (
     ParameterSpec("diagnostics_period_s", Parameter.Type.DOUBLE,
                   "s, period of the /diagnostics status.", default=1.0, read_only=True,
                   floating_range=(0.05, 60.0)),
-    ParameterSpec("markers_period_s", Parameter.Type.DOUBLE,
-                  "s of observation time between two sun_markers arrays (for eyes, not for "
-                  "the 1 kHz head); 0 = every cycle.", default=0.1, read_only=True,
-                  floating_range=(0.0, 60.0)),
 )
 TUNABLE = {spec.name for spec in HEAD_PARAMETERS + ESTIMATOR_PARAMETERS if not spec.read_only}
 

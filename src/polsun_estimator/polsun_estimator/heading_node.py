@@ -25,8 +25,10 @@ from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
 from std_msgs.msg import Header
+from visualization_msgs.msg import MarkerArray
 
 from polsun_common import diagnostics
+from polsun_common.markers import MARKER_PARAMETERS, MarkerThrottle, heading_markers
 from polsun_common.parameters import SITE_PARAMETERS, ConfigError, ParameterSpec, declare
 from polsun_common.runner import main_of
 from polsun_common.stamps import NS_PER_S, StampBuffer, nanoseconds
@@ -95,7 +97,8 @@ def heading_config(values: dict) -> HeadingConfig:
 class HeadingNode(Node):
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
-        self._values = {**declare(self, SITE_PARAMETERS), **declare(self, HEADING_PARAMETERS)}
+        self._values = {**declare(self, SITE_PARAMETERS), **declare(self, HEADING_PARAMETERS),
+                        **declare(self, MARKER_PARAMETERS)}
         self._config = heading_config(self._values)
         v = self._values
         self._position = (v["latitude_deg"], v["longitude_deg"], v["altitude_m"])
@@ -108,6 +111,8 @@ class HeadingNode(Node):
                                     self._default_tilt_covariance)
 
         self._heading_pub = self.create_publisher(Imu, "heading", 10)
+        self._markers_pub = self.create_publisher(MarkerArray, "heading_markers", 10)
+        self._markers_throttle = MarkerThrottle(self._values["markers_period_s"])
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(SunEstimate, "sun_estimate", self._on_sun_estimate,
                                  qos_profile_sensor_data)
@@ -195,15 +200,19 @@ class HeadingNode(Node):
             self._reject(HeadingStatus(int(heading.status)).label)
             return
         yaw, roll, pitch = float(heading.yaw), float(tilt.roll), float(tilt.pitch)
-        q = quaternion_from_matrix(rotation_from_ypr(yaw, pitch, roll))
+        rotation = rotation_from_ypr(yaw, pitch, roll)
+        q = quaternion_from_matrix(rotation)
+        header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id)
         self._heading_pub.publish(Imu(
-            header=Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id),
+            header=header,
             orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
             orientation_covariance=[float(c) for c in heading.covariance.ravel()],
             angular_velocity_covariance=NOT_REPORTED,
             linear_acceleration_covariance=NOT_REPORTED))
         self._published += 1
         self._last = (yaw, math.sqrt(float(heading.yaw_variance)), float(heading.sun_elevation))
+        if self._markers_pub.get_subscription_count() and self._markers_throttle.due(stamp):
+            self._markers_pub.publish(heading_markers(rotation, yaw, self._last[1], header))
 
     # -- diagnostics --------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
