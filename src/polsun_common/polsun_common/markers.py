@@ -149,8 +149,3 @@ def heading_markers(head_to_enu: np.ndarray, yaw: float, yaw_stddev: float,
                          f"yaw {math.degrees(yaw):.2f}° ± {math.degrees(yaw_stddev):.2f}°"))
     return MarkerArray(markers=markers)
 
-
-def cone_half_angles_deg(estimate: Estimate) -> dict[float, tuple[float, float]]:
-    """deg, the major and minor half-angles of each drawn cone (for captions and logs)."""
-    return {sigma: tuple(math.degrees(a) for a in cones.half_angles(
-        estimate.direction, estimate.covariance, sigma)) for sigma in SIGMAS}
