@@ -1,8 +1,8 @@
 """The system as a ROS 2 user runs it, through the real `ros2` command line: `ros2 launch` of
-each launch file, `ros2 topic hz`, `ros2 param set`, `ros2 lifecycle set`, `ros2 interface
-show`, and Ctrl-C to the launch's process group (exit 0, every node finished cleanly, no
-traceback). Skipped where `ros2` is not installed (apt ROS 2 Jazzy has it; on the pip path,
-`../shared/ros2-tools/install.sh .venv`, which CI runs)."""
+each launch file, `ros2 topic hz`, `ros2 param set`, `ros2 lifecycle set` on the managed
+driver, `ros2 interface show`, and Ctrl-C to the launch's process group (exit 0, every node
+finished cleanly, no traceback). Skipped where `ros2` is not installed (apt ROS 2 Jazzy has
+it; on the pip path, `../shared/ros2-tools/install.sh .venv`, which CI runs)."""
 from __future__ import annotations
 
 import os
@@ -14,6 +14,7 @@ import threading
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytestmark = pytest.mark.skipif(
@@ -152,6 +153,8 @@ def test_head_launch_runs_two_nodes_takes_a_calibration_file_and_parameter_chang
     rejected = ros2("param", "set", "/polsun_estimator", "solver", "newton")
     assert "Setting parameter failed: solver: unknown solver" in rejected.stderr, rejected
     assert "eigen" in ros2("param", "get", "/polsun_estimator", "solver").stdout
+    # autostart (the default): the managed driver is active, as `ros2 run` users expect.
+    assert ros2("lifecycle", "get", "/polsun_driver").stdout.startswith("active")
     assert_clean_end(launched, processes=2)
 
 
@@ -162,7 +165,37 @@ def test_composed_head_launch_in_a_namespace(launch):
     assert {"/roof/polsun_driver", "/roof/polsun_estimator"} <= nodes, nodes
     assert abs(topic_rate("/roof/sun_vector") - RATE_HZ) < 1.0
     assert not re.search(UP, launched.output)  # the driver's info line, below warn
+    # The composed head's driver is managed too.
+    assert "Transitioning successful" in ros2("lifecycle", "set", "/roof/polsun_driver",
+                                              "deactivate").stdout
+    assert ros2("lifecycle", "get", "/roof/polsun_driver").stdout.startswith("inactive")
     assert_clean_end(launched, processes=1)
+
+
+def lifecycle_set(node: str, transition: str) -> None:
+    result = ros2("lifecycle", "set", node, transition)
+    assert "Transitioning successful" in result.stdout, result.stdout + result.stderr
+
+
+def test_managed_driver_through_ros2_lifecycle(launch):
+    launched = launch("head.launch.py", "autostart:=false")
+    assert launched.wait_for(r"estimating the sun"), launched.output
+    node_list({"/polsun_driver"})
+    assert ros2("lifecycle", "get", "/polsun_driver").stdout.startswith("unconfigured")
+    lifecycle_set("/polsun_driver", "configure")
+    assert launched.wait_for(UP), launched.output  # configure opened the simulated head
+    assert ros2("lifecycle", "get", "/polsun_driver").stdout.startswith("inactive")
+    lifecycle_set("/polsun_driver", "activate")
+    assert abs(topic_rate("/sun_vector") - RATE_HZ) < 1.0
+    lifecycle_set("/polsun_driver", "deactivate")
+    assert np.isnan(topic_rate("/voltages", reports=1, timeout_s=4.0))  # nothing published
+    lifecycle_set("/polsun_driver", "activate")
+    assert abs(topic_rate("/voltages") - RATE_HZ) < 1.0
+    refused = ros2("lifecycle", "set", "/polsun_driver", "configure")  # not from active
+    assert refused.returncode != 0 and "Unknown transition" in refused.stderr + refused.stdout
+    lifecycle_set("/polsun_driver", "shutdown")
+    assert ros2("lifecycle", "get", "/polsun_driver").stdout.startswith("finalized")
+    assert_clean_end(launched, processes=2)
 
 
 def test_compass_launch_publishes_heading(launch):

@@ -13,9 +13,9 @@ import yaml
 from conftest import spin_until
 from rosidl_runtime_py.utilities import get_message
 from std_msgs.msg import Header
+from test_markers import GEOMETRY, estimate_of
 
 from polsun_common.markers import heading_markers, sun_markers
-from test_markers import GEOMETRY, estimate_of
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 RVIZ = yaml.safe_load((CONFIG_DIR / "polsun.rviz").read_text())

@@ -12,11 +12,13 @@ import time
 import traceback
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Quaternion, QuaternionStamped, Vector3, Vector3Stamped
-from rclpy.node import Node
+from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
+from rclpy.lifecycle.publisher import LifecyclePublisher
 from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Header
@@ -50,6 +52,9 @@ EXIT_SOURCE_FAILED = 1
 END_LINGER_S = 1.0
 
 DRIVER_PARAMETERS = (
+    ParameterSpec("autostart", Parameter.Type.BOOL,
+                  "Configure and activate at start-up; false = wait in the unconfigured state "
+                  "for `ros2 lifecycle set`.", default=True, read_only=True),
     ParameterSpec("source", Parameter.Type.STRING, "can, log or sim.", default="sim",
                   read_only=True),
     ParameterSpec("dbc_file", Parameter.Type.STRING,
@@ -92,21 +97,103 @@ def installed_dbc() -> str:
         return str(Path(__file__).resolve().parents[1] / "config" / "polsun.dbc")
 
 
-class DriverNode(Node):
+class DriverNode(LifecycleNode):
+    """A managed node, as hardware drivers in ROS 2 are (`ros2 lifecycle set /polsun_driver
+    TRANSITION`): configure validates the parameters and opens the bus, the log or the
+    simulator; activate starts reading and publishing; deactivate stops publishing, while the
+    source stays open and is still read (its cycles counted and dropped); cleanup closes it;
+    shutdown works from any state. With `autostart` (the default) it configures and
+    activates itself at start-up, as `ros2 run` users expect, and a bad parameter ends the
+    process with exit 2."""
+
     def __init__(self, voltages_listener: Callable[[SensorVoltages], None] | None = None,
-                 **kwargs) -> None:
+                 **kwargs: Any) -> None:
         """`voltages_listener`, when given, gets each cycle's message on the frame thread before
-        it is published: the composed head's estimator, spared a trip through DDS."""
+        it is published (while active): the composed head's estimator, spared a trip through
+        DDS."""
         super().__init__(NODE_NAME, **kwargs)
         self._voltages_listener = voltages_listener
         # The simulator reads the head's noise once: read-only here, tunable in the estimator.
-        head = declare(self, read_only(HEAD_PARAMETERS))
+        self._head = declare(self, read_only(HEAD_PARAMETERS))
         self._values = declare(self, DRIVER_PARAMETERS)
+        self._sim_values = ({**self._head, **declare(self, SITE_PARAMETERS),
+                             **declare(self, SIM_PARAMETERS)}
+                            if self._values["source"] == "sim" else {})
+        self._frame_id = self._head["frame_id"]
+        # Reported on /diagnostics in every state, so an unconfigured driver says so.
+        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        self.create_timer(self._values["diagnostics_period_s"], self._publish_diagnostics)
+        self.exit_code = 0
+        self._lock = threading.Lock()
+        self._active = threading.Event()
+        self._configured = False
+        self._simulated: SimulatedHead | None = None
+        self._source: FrameSource | None = None
+        self._reader: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._lifecycle_publishers: list[LifecyclePublisher] = []
+        self._failure: BaseException | None = None
+        self._autostarting = self._values["autostart"]
+        if self._autostarting:
+            if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
+                assert self._failure is not None
+                raise self._failure
+            self._autostarting = False
+            self.trigger_activate()
+
+    # -- lifecycle transitions ----------------------------------------------------------------
+    def on_configure(self, state: LifecycleState) -> TransitionCallbackReturn:
+        try:
+            self._configure()
+        except Exception as error:  # noqa: BLE001 - rclpy would turn it into a silent ERROR
+            self._failure = error
+            # ValueError: polsun_core's validation of the simulator's settings.
+            if isinstance(error, ValueError):
+                if not self._autostarting:  # at start-up the runner prints it, once
+                    self.get_logger().error(f"configure failed: {error}")
+                return TransitionCallbackReturn.FAILURE
+            self.get_logger().fatal(f"configure failed:\n{traceback.format_exc()}")
+            return TransitionCallbackReturn.ERROR
+        self.get_logger().info(
+            f"reading {len(self._sensor_ids)} sensors from source '{self._values['source']}'")
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_activate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        result = super().on_activate(state)
+        self._active.set()
+        if self._reader is None:
+            # Reading starts with the first activation, so no cycle of a log or a simulated
+            # run goes unpublished; from then on the source is read in every state until
+            # cleanup, so a bus is drained and a log or the simulator keeps its pace.
+            self._reader = threading.Thread(target=self._read_frames, name="polsun_can_reader",
+                                            daemon=True)
+            self._reader.start()
+        return result
+
+    def on_deactivate(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self._active.clear()
+        return super().on_deactivate(state)
+
+    def on_cleanup(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.close()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_shutdown(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.close()
+        return TransitionCallbackReturn.SUCCESS
+
+    def on_error(self, state: LifecycleState) -> TransitionCallbackReturn:
+        self.close()
+        return TransitionCallbackReturn.SUCCESS
+
+    def _configure(self) -> None:
+        """Validate the parameters, open the source and start reading it; ConfigError names a
+        bad parameter."""
         values = self._values
         if values["source"] not in SOURCES:
             raise ConfigError(f"parameter 'source': unknown source {values['source']!r}; "
                               f"choose one of {sorted(SOURCES)}")
-        self._frame_id = head["frame_id"]
+        head = self._head
         geometry = HeadGeometry.from_degrees(
             head["sensor_ids"], head["mount_azimuth_deg"], head["mount_elevation_deg"],
             head["unit_angle_deg"])
@@ -119,13 +206,11 @@ class DriverNode(Node):
             raise ConfigError(f"parameter 'sensor_ids': {unknown} have no frame in {dbc}")
         self._sensor_ids = geometry.sensor_ids
         self._assembler = CycleAssembler(self._sensor_ids, values["cycle_timeout"])
-        self._lock = threading.Lock()
 
-        self._simulated: SimulatedHead | None = None
+        self._simulated = None
         self._publish_clock = False
         if values["source"] == "sim":
-            sim_values = {**head, **declare(self, SITE_PARAMETERS),
-                          **declare(self, SIM_PARAMETERS)}
+            sim_values = self._sim_values
             simulator = HeadSimulator(sim_config(sim_values), geometry)
             live = not sim_values["sim_start_time"] and values["playback_rate"] == 1.0
             self._simulated = SimulatedHead(simulator, sim_values["sim_duration_s"], live)
@@ -141,30 +226,28 @@ class DriverNode(Node):
             self._source_params = {"interface": values["can_interface"],
                                    "channel": values["can_channel"],
                                    "bitrate": values["can_bitrate"] or None}
-
-        self._voltages_pub = self.create_publisher(SensorVoltages, "voltages", 10)
-        self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        if self._simulated is not None:
-            self._truth_pub = self.create_publisher(Vector3Stamped, "sun_vector_truth", 10)
-            self._orientation_pub = self.create_publisher(
-                QuaternionStamped, "head_orientation", 10)
-        if self._publish_clock:
-            self._clock_pub = self.create_publisher(Clock, "/clock", 10)
-
-        self.exit_code = 0
         self._bus_state = "opening"
+        # Opened here, so a source that cannot start at all fails the configure transition.
+        self._source = self._open_source()
+
+        # Lifecycle publishers publish only while the node is active.
+        self._voltages_pub = self._publisher(SensorVoltages, "voltages")
+        if self._simulated is not None:
+            self._truth_pub = self._publisher(Vector3Stamped, "sun_vector_truth")
+            self._orientation_pub = self._publisher(QuaternionStamped, "head_orientation")
+        if self._publish_clock:
+            self._clock_pub = self._publisher(Clock, "/clock")
         self._cycles_published = 0
+        self._cycles_inactive = 0
         self._frames_at_last_report = 0
         self._last_report = time.monotonic()
         self._stop = threading.Event()
-        # Opened here, so a source that cannot start at all is reported before spinning.
-        self._source: FrameSource | None = self._open_source()
-        self._reader = threading.Thread(target=self._read_frames, name="polsun_can_reader",
-                                        daemon=True)
-        self._reader.start()
-        self.create_timer(values["diagnostics_period_s"], self._publish_diagnostics)
-        self.get_logger().info(
-            f"reading {len(self._sensor_ids)} sensors from source '{values['source']}'")
+        self._configured = True
+
+    def _publisher(self, msg_type: Any, topic: str) -> LifecyclePublisher:
+        publisher = self.create_lifecycle_publisher(msg_type, topic, 10)
+        self._lifecycle_publishers.append(publisher)
+        return publisher
 
     # -- the frame thread ---------------------------------------------------------------------
     def _open_source(self) -> FrameSource | None:
@@ -249,6 +332,10 @@ class DriverNode(Node):
 
     # -- outputs ------------------------------------------------------------------------------
     def _publish_cycle(self, cycle: Cycle) -> None:
+        if not self._active.is_set():
+            # Inactive: the source is read and drained, its cycles counted and dropped.
+            self._cycles_inactive += 1
+            return
         if self._values["use_bus_time"]:
             stamp = time_msg_from_seconds(cycle.stamp)
         else:
@@ -280,6 +367,14 @@ class DriverNode(Node):
                 header=header, vector=Vector3(x=float(s[0]), y=float(s[1]), z=float(s[2]))))
 
     def _publish_diagnostics(self) -> None:
+        state = ("unconfigured" if not self._configured
+                 else "active" if self._active.is_set() else "inactive")
+        if not self._configured:
+            self._diagnostics_pub.publish(diagnostics.array(
+                Header(stamp=self.get_clock().now().to_msg()),
+                [diagnostics.status(f"{self.get_name()}: sensor head", self._frame_id,
+                                    diagnostics.WARN, state, {"lifecycle_state": state})]))
+            return
         with self._lock:
             stats = self._assembler.stats()
         now = time.monotonic()
@@ -292,7 +387,8 @@ class DriverNode(Node):
             level, message = diagnostics.WARN, "frames rejected or sensors missing"
         else:
             level, message = diagnostics.OK, self._bus_state
-        values = {"source": self._values["source"], "bus_state": self._bus_state,
+        values = {"lifecycle_state": state, "cycles_dropped_inactive": self._cycles_inactive,
+                  "source": self._values["source"], "bus_state": self._bus_state,
                   "frames_per_second": f"{fps:.1f}", "frames_received": stats["received"],
                   "frames_accepted": stats["accepted"],
                   "frames_rejected": stats["rejected_total"],
@@ -308,12 +404,21 @@ class DriverNode(Node):
                                 message, values)]))
 
     def close(self) -> None:
+        """Stop reading, close the source and drop the publishers (cleanup, shutdown, and the
+        runner's end); the node is unconfigured after it."""
+        self._active.clear()
         self._stop.set()
-        if self._reader.is_alive() and self._reader is not threading.current_thread():
+        if self._reader is not None and self._reader.is_alive() \
+                and self._reader is not threading.current_thread():
             self._reader.join(timeout=2.0)
+        self._reader = None
         if self._source is not None:
             self._source.close()
             self._source = None
+        for publisher in self._lifecycle_publishers:
+            self.destroy_lifecycle_publisher(publisher)
+        self._lifecycle_publishers.clear()
+        self._configured = False
 
 
 main = main_of(NODE_NAME, DriverNode)

@@ -30,6 +30,8 @@ ARGUMENTS: dict[str, tuple[str, tuple[str, ...] | None, str]] = {
     "composed": ("false", BOOLEAN, "Driver and estimator in one process (the `head` executable) "
                                    "instead of two."),
     "log_level": ("info", LOG_LEVELS, "Logging level of every node."),
+    "autostart": ("true", BOOLEAN, "The managed driver configures and activates itself; false "
+                                   "= it waits, unconfigured, for `ros2 lifecycle set`."),
 }
 
 
@@ -65,10 +67,13 @@ def parameter_files(context: LaunchContext) -> list[str]:
     return files
 
 
-def node_options(context: LaunchContext, namespaced: bool = True) -> dict[str, Any]:
-    """Keyword arguments of launch_ros' Node for a polsun node under these arguments."""
+def node_options(context: LaunchContext, namespaced: bool = True,
+                 **parameters: Any) -> dict[str, Any]:
+    """Keyword arguments of launch_ros' Node for a polsun node under these arguments, with
+    `parameters` set on top of the files."""
     options: dict[str, Any] = {
-        "parameters": [*parameter_files(context), {"use_sim_time": flag(context, "use_sim_time")}],
+        "parameters": [*parameter_files(context),
+                       {"use_sim_time": flag(context, "use_sim_time"), **parameters}],
         "ros_arguments": ["--log-level", value(context, "log_level")],
         "output": "screen",
     }
