@@ -22,9 +22,9 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "driver = polsun_driver.driver_node:main",
-            "play_bag = polsun_driver.play_bag:main",
-            "record_bag = polsun_driver.record_bag:main",
+            "driver = polsun_driver.entry_points:driver",
+            "play_bag = polsun_driver.entry_points:play_bag",
+            "record_bag = polsun_driver.entry_points:record_bag",
         ],
     },
 )

@@ -24,11 +24,11 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "estimator = polsun_estimator.estimator_node:main",
-            "head = polsun_estimator.head_node:main",
-            "monitor = polsun_estimator.monitor_node:main",
-            "heading = polsun_estimator.heading_node:main",
-            "process_bag = polsun_estimator.process_bag:main",
+            "estimator = polsun_estimator.entry_points:estimator",
+            "head = polsun_estimator.entry_points:head",
+            "monitor = polsun_estimator.entry_points:monitor",
+            "heading = polsun_estimator.entry_points:heading",
+            "process_bag = polsun_estimator.entry_points:process_bag",
         ],
     },
 )

@@ -205,3 +205,43 @@ def test_signals_stop_process_bag_with_a_readable_shorter_output(tmp_path, burst
     finally:
         reader.close()
     assert 0 < written < 40000
+
+
+def caught_signals(pid: int) -> int:
+    """The process's mask of caught signals (/proc/PID/status SigCgt)."""
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("SigCgt:"):
+            return int(line.split()[1], 16)
+    return 0
+
+
+EARLY = [(package, name, ["--ros-args", "--params-file", str(CONFIG)]) for package, name in NODES]
+
+
+@pytest.mark.parametrize(("package", "name", "arguments"), [
+    *EARLY,
+    ("polsun_driver", "play_bag", ["BAG", "--loop"]),
+    ("polsun_driver", "record_bag", ["OUT", "voltages"]),
+    ("polsun_estimator", "process_bag", ["BAG", "OUT", "--params-file", str(CONFIG)]),
+], ids=[n for _, n in NODES] + ["play_bag", "record_bag", "process_bag"])
+def test_ctrl_c_while_the_modules_import_is_a_clean_stop(tmp_path, package, name, arguments):
+    # Python catches SIGINT from its start, SIGTERM only once polsun's handlers are in: the
+    # burst goes out the moment they are, while rclpy and the node's modules still import.
+    bag = small_bag(tmp_path / "in") if "BAG" in arguments else None
+    arguments = [str(bag) if a == "BAG" else str(tmp_path / "out") if a == "OUT" else a
+                 for a in arguments]
+    process = subprocess.Popen([executable(package, name), *arguments],
+                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 10.0
+        while not caught_signals(process.pid) & (1 << (signal.SIGTERM - 1)) \
+                and time.monotonic() < deadline and process.poll() is None:
+            time.sleep(0.002)
+        # Still importing: rclpy's extension is not loaded yet.
+        assert "_rclpy_pybind11" not in Path(f"/proc/{process.pid}/maps").read_text()
+        send_burst(process, SIGNAL_BURSTS["SIGINTx3"])
+        stdout, stderr = process.communicate(timeout=30)
+    finally:
+        process.kill()
+    assert process.returncode == 0, stderr
+    assert "Traceback" not in stdout + stderr

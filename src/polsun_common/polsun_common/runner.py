@@ -14,7 +14,7 @@ from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
 from polsun_common.parameters import ConfigError
-from polsun_common.shutdown import StopRequest
+from polsun_common.shutdown import stop_request
 
 try:
     # The C++ events executor dispatches a callback in a fraction of the Python executor's
@@ -30,7 +30,7 @@ def run(name: str, make_node: Callable[[], Node | Sequence[Node]],
         args: list[str] | None = None) -> int:
     """rclpy.init, build the node(s), spin until a stop signal or shutdown; return the process
     exit code."""
-    with StopRequest() as stop:
+    with stop_request() as stop:
         try:
             rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
         except RCLError as error:  # malformed --ros-args: rcl has already said what it could

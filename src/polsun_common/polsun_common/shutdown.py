@@ -26,15 +26,19 @@ _SIG_IGN = 1
 
 
 class StopRequest:
-    """`with StopRequest() as stop:` (main thread only); `stop.requested` once a signal came."""
+    """The process's stop request (`stop_request()`), used as `with stop_request() as stop:`
+    in the main thread; `stop.requested` once a signal came."""
 
     def __init__(self) -> None:
         self.requested = False
 
-    def __enter__(self) -> Self:
+    def install(self) -> Self:
         for signum in STOP_SIGNALS:
             signal.signal(signum, self._on_signal)
         return self
+
+    def __enter__(self) -> Self:
+        return self.install()
 
     def __exit__(self, exc_type: type[BaseException] | None, exc: BaseException | None,
                  traceback: TracebackType | None) -> None:
@@ -49,3 +53,12 @@ class StopRequest:
 
     def _on_signal(self, _signum: int, _frame: FrameType | None) -> None:
         self.requested = True
+
+
+_PROCESS_REQUEST = StopRequest()
+
+
+def stop_request() -> StopRequest:
+    """The one stop request of this process: a signal caught by the entry point while the
+    node's modules were still importing (`polsun_common.entry_points`) is seen by the run."""
+    return _PROCESS_REQUEST

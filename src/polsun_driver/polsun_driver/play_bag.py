@@ -21,7 +21,7 @@ from rclpy.utilities import remove_ros_args
 from rosgraph_msgs.msg import Clock
 
 from polsun_common.bags import EXIT_BAG_ERROR, BagError, BagReader, message_class, topic_name
-from polsun_common.shutdown import StopRequest
+from polsun_common.shutdown import StopRequest, stop_request
 from polsun_common.stamps import NS_PER_S, time_msg
 
 NAME = "play_bag"
@@ -115,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         parser.error(f"--rate must be positive, got {args.rate}")
 
     # SIGINT and SIGTERM set `stop`, which every wait and the playing loop look at.
-    with StopRequest() as stop:
+    with stop_request() as stop:
         return _play(args, argv, stop)
 
 

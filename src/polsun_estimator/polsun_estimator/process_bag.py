@@ -33,7 +33,7 @@ from polsun_common.bags import EXIT_BAG_ERROR, STORAGES, BagError, BagReader, Ba
 from polsun_common.messages import estimate_messages
 from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, declare
 from polsun_common.runner import EXIT_BAD_CONFIG
-from polsun_common.shutdown import StopRequest
+from polsun_common.shutdown import stop_request
 from polsun_common.stamps import StampBuffer, nanoseconds
 from polsun_core import sensor_model as sm
 from polsun_core.head import ChannelStatus, HeadGeometry, status_label
@@ -294,7 +294,7 @@ def main(argv: list[str] | None = None) -> int:
     # After a progress line, the closing message starts on a line of its own.
     newline = "\n" if progress is not None else ""
     try:
-        with StopRequest() as stop:
+        with stop_request() as stop:
             head, values = load_parameters(args.params_file, argv)
             summary = process_bag(args.input, args.output, head, values, args.storage,
                                   args.per_cycle, progress, lambda: stop.requested)
