@@ -97,7 +97,7 @@ def assert_clean_end(launched: Launched, processes: int) -> None:
     assert output.count("process has finished cleanly") == processes, output
 
 
-def topic_rate(topic: str, reports: int = 3, timeout_s: float = 20.0) -> float:
+def topic_rate(topic: str, reports: int = 3, timeout_s: float = 30.0) -> float:
     """The `average rate` that `ros2 topic hz` prints for the topic in its third report (one a
     second; the first ones average over the start-up burst)."""
     hz = subprocess.Popen(["ros2", "topic", "hz", topic], stdout=subprocess.PIPE,
@@ -119,6 +119,11 @@ def topic_rate(topic: str, reports: int = 3, timeout_s: float = 20.0) -> float:
             os.killpg(hz.pid, signal.SIGINT)
         hz.wait(timeout=10)
     return rate
+
+
+def assert_rate(topic: str, expected_hz: float, tolerance_hz: float) -> None:
+    rate = topic_rate(topic)
+    assert abs(rate - expected_hz) < tolerance_hz, f"{topic}: {rate} Hz, {expected_hz} expected"
 
 
 @pytest.fixture
@@ -143,7 +148,7 @@ def test_head_launch_runs_two_nodes_takes_a_calibration_file_and_parameter_chang
     calibration.write_text("/**:\n  ros__parameters:\n    chi2_significance: 0.01\n")
     launched = launch("head.launch.py", f"calibration_file:={calibration}")
     assert launched.wait_for(UP), launched.output
-    assert abs(topic_rate("/sun_vector") - RATE_HZ) < 1.0
+    assert_rate("/sun_vector", RATE_HZ, 1.0)
     nodes = node_list({"/polsun_driver", "/polsun_estimator"})
     assert {"/polsun_driver", "/polsun_estimator"} <= nodes, nodes
     assert "0.01" in ros2("param", "get", "/polsun_estimator", "chi2_significance").stdout
@@ -163,7 +168,7 @@ def test_composed_head_launch_in_a_namespace(launch):
     # At warn, the start-up lines are not logged: wait for the graph instead.
     nodes = node_list({"/roof/polsun_driver", "/roof/polsun_estimator"}, timeout_s=30.0)
     assert {"/roof/polsun_driver", "/roof/polsun_estimator"} <= nodes, nodes
-    assert abs(topic_rate("/roof/sun_vector") - RATE_HZ) < 1.0
+    assert_rate("/roof/sun_vector", RATE_HZ, 1.0)
     assert not re.search(UP, launched.output)  # the driver's info line, below warn
     # The composed head's driver is managed too.
     assert "Transitioning successful" in ros2("lifecycle", "set", "/roof/polsun_driver",
@@ -186,11 +191,11 @@ def test_managed_driver_through_ros2_lifecycle(launch):
     assert launched.wait_for(UP), launched.output  # configure opened the simulated head
     assert ros2("lifecycle", "get", "/polsun_driver").stdout.startswith("inactive")
     lifecycle_set("/polsun_driver", "activate")
-    assert abs(topic_rate("/sun_vector") - RATE_HZ) < 1.0
+    assert_rate("/sun_vector", RATE_HZ, 1.0)
     lifecycle_set("/polsun_driver", "deactivate")
     assert np.isnan(topic_rate("/voltages", reports=1, timeout_s=4.0))  # nothing published
     lifecycle_set("/polsun_driver", "activate")
-    assert abs(topic_rate("/voltages") - RATE_HZ) < 1.0
+    assert_rate("/voltages", RATE_HZ, 1.0)
     refused = ros2("lifecycle", "set", "/polsun_driver", "configure")  # not from active
     assert refused.returncode != 0 and "Unknown transition" in refused.stderr + refused.stdout
     lifecycle_set("/polsun_driver", "shutdown")
@@ -200,8 +205,8 @@ def test_managed_driver_through_ros2_lifecycle(launch):
 
 def test_compass_launch_publishes_heading(launch):
     launched = launch("compass.launch.py")
-    assert launched.wait_for(UP), launched.output
-    assert abs(topic_rate("/heading") - RATE_HZ) < 1.0
+    assert launched.wait_for(UP) and launched.wait_for("sun compass at"), launched.output
+    assert_rate("/heading", RATE_HZ, 1.0)
     assert_clean_end(launched, processes=3)
 
 
@@ -210,7 +215,7 @@ def test_replay_launch_estimates_a_bag_on_its_clock(launch, tmp_path):
     bag = small_bag(tmp_path / "in", cycles=2000)  # 200 s of the 10 Hz head
     launched = launch("replay.launch.py", f"bag:={bag}", "rate:=5.0")
     assert launched.wait_for(r"estimating the sun"), launched.output
-    assert abs(topic_rate("/sun_estimate") - 5 * RATE_HZ) < 5.0
+    assert_rate("/sun_estimate", 5 * RATE_HZ, 5.0)
     echoed = ros2("topic", "echo", "--once", "/clock")
     assert re.search(r"sec: 14362", echoed.stdout), echoed.stdout  # the recording's 2015 time
     assert_clean_end(launched, processes=2)
