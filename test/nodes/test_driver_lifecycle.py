@@ -90,6 +90,7 @@ def test_shutdown_from_any_state_closes_the_source(managed, executor, steps):
         assert getattr(driver, f"trigger_{step}")() == SUCCESS
     assert driver.trigger_shutdown() == SUCCESS
     assert driver._source is None and driver._reader is None
+    spin_until(executor, lambda: False, timeout_s=0.2)  # what was in flight
     assert count_during(executor, got, 0.5) == 0
 
 

@@ -151,7 +151,9 @@ def small_bag(path: Path, cycles: int = 20) -> Path:
 def test_signals_end_the_bag_tools_cleanly_and_leave_a_readable_bag(tmp_path, burst):
     from polsun_common.bags import BagReader
     bag = small_bag(tmp_path / "in")
-    player = subprocess.Popen([executable("polsun_driver", "play_bag"), str(bag), "--loop"],
+    # The player starts once the recorder subscribes, so the recording cannot be empty.
+    player = subprocess.Popen([executable("polsun_driver", "play_bag"), str(bag), "--loop",
+                               "--wait-for-subscribers", "1"],
                               stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     recorder = subprocess.Popen([executable("polsun_driver", "record_bag"),
                                  str(tmp_path / "out"), "voltages"],

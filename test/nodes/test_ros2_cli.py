@@ -27,8 +27,20 @@ MSG_DIR = ROOT / "src" / "polsun_msgs" / "msg"
 RATE_HZ = 10.0  # config/polsun.yaml's simulated head
 
 
-def ros2(*args: str, timeout_s: float = 30.0) -> subprocess.CompletedProcess:
-    return subprocess.run(["ros2", *args], capture_output=True, text=True, timeout=timeout_s)
+# The verbs that ask the graph through the ros2 daemon.
+GRAPH_VERBS = {"node", "param", "lifecycle", "topic"}
+
+
+def ros2(*args: str, timeout_s: float = 20.0) -> subprocess.CompletedProcess:
+    try:
+        return subprocess.run(["ros2", *args], capture_output=True, text=True, timeout=timeout_s)
+    except subprocess.TimeoutExpired:
+        if args[0] not in GRAPH_VERBS:
+            raise
+    # On a loaded machine the ros2 daemon was seen to stall for over 30 s (twice in a full
+    # run of the suite here): once more without it, which is slower (about 7 s) but direct.
+    return subprocess.run(["ros2", *args, "--no-daemon", "--spin-time", "3"],
+                          capture_output=True, text=True, timeout=2 * timeout_s)
 
 
 @pytest.fixture(scope="module", autouse=True)

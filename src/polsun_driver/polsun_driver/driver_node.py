@@ -136,8 +136,7 @@ class DriverNode(LifecycleNode):
         self._autostarting = self._values["autostart"]
         if self._autostarting:
             if self.trigger_configure() != TransitionCallbackReturn.SUCCESS:
-                assert self._failure is not None
-                raise self._failure
+                raise self._failure or RuntimeError("configure failed")
             self._autostarting = False
             self.trigger_activate()
 
@@ -187,8 +186,8 @@ class DriverNode(LifecycleNode):
         return TransitionCallbackReturn.SUCCESS
 
     def _configure(self) -> None:
-        """Validate the parameters, open the source and start reading it; ConfigError names a
-        bad parameter."""
+        """Validate the parameters, open the source and make the publishers; ConfigError
+        names a bad parameter."""
         values = self._values
         if values["source"] not in SOURCES:
             raise ConfigError(f"parameter 'source': unknown source {values['source']!r}; "
