@@ -25,6 +25,8 @@ setup(
             "driver = polsun_driver.entry_points:driver",
             "play_bag = polsun_driver.entry_points:play_bag",
             "record_bag = polsun_driver.entry_points:record_bag",
+            # Not through entry_points: it does not read the stop request (no rclpy).
+            "recover_bag = polsun_driver.recover_bag:main",
         ],
     },
 )
