@@ -64,8 +64,10 @@ class Launched:
     runs it; `interrupt()` is the terminal's Ctrl-C: SIGINT to every process of the group."""
 
     def __init__(self, launch_file: str, *arguments: str) -> None:
+        # A path is launched as it is, a bare name from polsun_estimator's share/.
+        where = [] if "/" in launch_file else ["polsun_estimator"]
         self.process = subprocess.Popen(
-            ["ros2", "launch", "polsun_estimator", launch_file, *arguments],
+            ["ros2", "launch", *where, launch_file, *arguments],
             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
         self._lines: list[str] = []
         self._reader = threading.Thread(target=self._read, daemon=True)
@@ -231,6 +233,44 @@ def test_replay_launch_estimates_a_bag_on_its_clock(launch, tmp_path):
     echoed = ros2("topic", "echo", "--once", "/clock")
     assert re.search(r"sec: 14362", echoed.stdout), echoed.stdout  # the recording's 2015 time
     assert_clean_end(launched, processes=2)
+
+
+USER_LAUNCH = """
+from launch import LaunchDescription
+from launch_ros.actions import Node
+
+
+def generate_launch_description():
+    params = [{config!r}]
+    return LaunchDescription([
+        Node(package="polsun_driver", executable="driver", parameters=params, output="screen"),
+        Node(package="polsun_estimator", executable="estimator", parameters=params,
+             output="screen"),
+        Node(package="polsun_estimator", executable="monitor", parameters=params,
+             output="screen"),
+        Node(package="polsun_driver", executable="record_bag",
+             arguments=[{bag!r}, "voltages", "sun_estimate"], output="screen"),
+    ])
+"""
+
+
+def test_ctrl_c_to_a_users_launch_with_monitor_and_recorder_leaves_a_readable_bag(tmp_path):
+    from polsun_common.bags import BagReader
+    launch_file = tmp_path / "user.launch.py"
+    bag = tmp_path / "recording"
+    launch_file.write_text(USER_LAUNCH.format(config=str(ROOT / "config" / "polsun.yaml"),
+                                              bag=str(bag)))
+    launched = Launched(str(launch_file))
+    try:
+        assert launched.wait_for(r"recording /sun_estimate"), launched.output
+        assert launched.wait_for(r"waiting for sun_estimate|\bok\b"), launched.output
+        time.sleep(2.0)
+        assert_clean_end(launched, processes=4)
+    finally:
+        launched.kill()
+    with BagReader(bag) as reader:
+        counts = {topic: count for topic, (_, count) in reader.topics().items()}
+    assert counts["/voltages"] > 0 and counts["/sun_estimate"] > 0, counts
 
 
 def test_launch_names_a_missing_calibration_file(tmp_path):
