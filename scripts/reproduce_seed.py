@@ -16,6 +16,9 @@ channel noise of σ_U and four estimators are compared per turntable position:
   ml_window   polsun `ml` with multi-epoch fusion (`window_cycles=2` and the head orientation):
               the same readings as seed_multi
   ml_window3  the same with the two previous positions (`window_cycles=3`)
+  sky_*       the same three with SunEstimator(fit_sky_model=rayleigh) (soft weights,
+              the sign from the probability of a wrong sign), and the two-sensor one with the
+              ephemeris sun's elevation as the sign's evidence
 
 Writes docs/figures/seed_*.png and docs/seed_reproduction.md (regenerated from nothing) and
 prints the elapsed time. Deterministic for a given --seed.
@@ -42,7 +45,8 @@ from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimBatch, parse_utc_iso8601
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
 from polsun_core.sky import RayleighSky
-from polsun_core.solvers import e_vectors, seed_lsq
+from polsun_core.sky_fit import SkyFit, SkyFitConfig
+from polsun_core.solvers import e_vectors, eigen, seed_lsq
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -84,6 +88,8 @@ CHOSEN_SIGMA_MV = 0.5
 """σ_U of the main table; see `σ_U` in docs/seed_reproduction.md for why."""
 SWEEP_SIGMA_MV = (0.5, 1.0, 2.0, 5.0)
 GROSS_ERROR_DEG = 5.0
+EPHEMERIS_STDDEV_RAD = math.radians(0.01)
+"""1σ of the ephemeris sun's elevation for the sign (the heading node's default is 0.004°)."""
 SEED_FIG6_BOUND_DEG = (0.5, 2.0)
 SEED_FIG7_BOUND_DEG = (0.2, 1.0)
 """The seed's reported error bounds (azimuth, elevation), two sensors and multi-sensor."""
@@ -97,13 +103,22 @@ class Method:
     """Turntable positions whose readings are combined (current + window − 1 previous)."""
     seed: bool
     """The seed's eq. 15, bare: no gating, outlier test or status (so nothing is flagged)."""
+    sky_fit: bool = False
+    """polsun_core.sky_fit instead of SunEstimator."""
+    ephemeris: bool = False
+    """The sky fit's sign from the ephemeris sun's elevation (site and tilt known)."""
 
 
 METHODS = (Method("seed_two", "seed eq. 15, two sensors", 1, True),
            Method("seed_multi", "seed eq. 15, 4 E-vectors (+ previous position)", 2, True),
            Method("ml_two", "polsun ml, two sensors", 1, False),
            Method("ml_window", "polsun ml, window of 2 positions", 2, False),
-           Method("ml_window3", "polsun ml, window of 3 positions", 3, False))
+           Method("ml_window3", "polsun ml, window of 3 positions", 3, False),
+           Method("sky_two", "polsun sky fit, two sensors", 1, False, True),
+           Method("sky_window", "polsun sky fit, window of 2 positions", 2, False, True),
+           Method("sky_window3", "polsun sky fit, window of 3 positions", 3, False, True),
+           Method("sky_two_ephemeris", "polsun sky fit, two sensors, sign from the ephemeris", 1,
+                  False, True, True))
 METHOD = {m.key: m for m in METHODS}
 
 GEOMETRY = HeadGeometry.from_degrees(SENSOR_IDS, MOUNT_AZIMUTH_DEG, MOUNT_ELEVATION_DEG,
@@ -205,11 +220,60 @@ def seed_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float
     return Estimates(s, az, el, az_sd, el_sd, np.full(az.shape, EstimateStatus.OK))
 
 
+def ephemeris_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float) -> Estimates:
+    """The two sensors through polsun_core.sky_fit as `SunEstimator(fit_sky_model=rayleigh)` runs
+    it, but with the ephemeris sun's elevation (the head is level: its +z is the zenith) as the
+    sign's evidence instead of the hemisphere prior; one fit state per trial, positions in
+    order, the estimator's statuses."""
+    inv = sm.inverse(u1, u2, GEOMETRY.unit_angle)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        var = sm.phi_variance(u1, u2, GEOMETRY.unit_angle, sigma)
+    valid = (inv.reason == sm.REASON_NONE) & np.isfinite(var) & (var > 0.0)
+    phi = np.where(valid, inv.phi, 0.0)
+    trials, positions = u1.shape[:2]
+    out = Estimates(np.empty((trials, positions, 3)), *(np.empty((trials, positions))
+                                                         for _ in range(4)),
+                    np.empty((trials, positions), dtype=np.int64))
+    reference = np.arcsin(batch.sun_enu[:, 2])
+    a, b = GEOMETRY.rows[:, 0], GEOMETRY.rows[:, 1]
+    fit = SkyFit(sky_config(), a, b)
+    for k in range(trials):
+        fit.reset()
+        used = fit.usable(valid[k], np.nan_to_num(inv.degree[k]))
+        var_k = np.where(used, var[k], 1.0)
+        start = eigen(e_vectors(a, b, phi[k]), np.where(used, 1.0 / var_k, 0.0))
+        r = fit.fit(phi[k], var_k, used, start, sun_elevation=reference,
+                    sun_elevation_stddev=EPHEMERIS_STDDEV_RAD)
+        status = np.where(r["count"] < 2, EstimateStatus.INSUFFICIENT,
+                          np.where(r["rcond"] < EstimatorConfig.degeneracy_threshold,
+                                   EstimateStatus.DEGENERATE,
+                                   np.where(r["sign_ok"] & r["consistent"], EstimateStatus.OK,
+                                            EstimateStatus.AMBIGUOUS)))
+        s = r["direction"]
+        az_sd, el_sd = info.azimuth_elevation_stddev(s, r["covariance"])
+        az, el = azimuth_elevation(s)
+        for name, value in zip(("direction", "azimuth", "elevation", "azimuth_stddev",
+                                "elevation_stddev", "status"), (s, az, el, az_sd, el_sd, status)):
+            getattr(out, name)[k] = value
+    return out
+
+
+def sky_config() -> SkyFitConfig:
+    """The sky fit of the sky_* methods: `rayleigh` without model error (the simulated sky is
+    Rayleigh; with the 1.5° default the two sensors' dusk elevation is too uncertain for a sign
+    and nearly every cycle is AMBIGUOUS), the other settings the estimator's defaults."""
+    return EstimatorConfig(fit_sky_model="rayleigh", model_error_deg=0.0).sky_fit_config()
+
+
 def ml_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float,
-                 window: int) -> Estimates:
+                 window: int, sky_fit: bool = False) -> Estimates:
     """polsun's SunEstimator, one run per trial (reset between trials, positions in order);
-    with a window, each cycle also gets the head orientation."""
-    config = EstimatorConfig(solver="ml", voltage_noise_stddev=sigma, window_cycles=window)
+    with a window, each cycle also gets the head orientation. `sky_fit`: through the sky fit
+    (`sky_config`)."""
+    sky = sky_config() if sky_fit else None
+    config = EstimatorConfig(solver="ml", voltage_noise_stddev=sigma, window_cycles=window,
+                             fit_sky_model=sky.sky_model if sky else "",
+                             model_error_deg=sky.model_error_deg if sky else -1.0)
     estimator = SunEstimator(GEOMETRY, config)
     trials, positions = u1.shape[:2]
     out = Estimates(np.empty((trials, positions, 3)), *(np.empty((trials, positions))
@@ -239,7 +303,8 @@ def estimate_all(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: float
                  ) -> dict[str, Estimates]:
     """Every method on the same noisy voltages."""
     return {m.key: seed_estimates(batch, u1, u2, sigma, previous=m.window > 1) if m.seed
-            else ml_estimates(batch, u1, u2, sigma, m.window) for m in METHODS}
+            else ephemeris_estimates(batch, u1, u2, sigma) if m.ephemeris
+            else ml_estimates(batch, u1, u2, sigma, m.window, m.sky_fit) for m in METHODS}
 
 
 def monte_carlo(run_index: int, sigma_mv: float, trials: int, seed: int
@@ -304,6 +369,7 @@ def summarize(err: Errors) -> dict:
         "estimates": err.flagged.size, "trials": trials,
         "positions_flagged": [int(x) for x in mostly],
         "gross": int(np.sum(err.angle > GROSS_ERROR_DEG)),
+        "wrong_sign": int(np.sum(err.angle > 90.0)),
     }
 
 
@@ -322,9 +388,11 @@ def per_position(est: Estimates, err: Errors) -> dict[str, np.ndarray]:
 
 # --- figures -----------------------------------------------------------------------------------
 COLORS = {"seed_two": "tab:blue", "seed_multi": "tab:blue", "ml_two": "tab:orange",
-          "ml_window": "tab:orange", "ml_window3": "tab:green"}
+          "ml_window": "tab:orange", "ml_window3": "tab:green", "sky_two": "tab:red",
+          "sky_window": "tab:red", "sky_window3": "tab:purple", "sky_two_ephemeris": "tab:brown"}
 MARKERS = {"seed_two": "o", "seed_multi": "o", "ml_two": "s", "ml_window": "s",
-           "ml_window3": "^"}
+           "ml_window3": "^", "sky_two": "D", "sky_window": "D", "sky_window3": "v",
+           "sky_two_ephemeris": "x"}
 
 
 def _plot_errors(plt, results: dict, batches: list[SimBatch], methods: tuple[str, ...],
@@ -514,8 +582,8 @@ def _fmt(value: float) -> str:
 def _table(rows: list[tuple[str, str, str, dict, bool]]) -> list[str]:
     lines = ["| run | σ_U | method | max \\|Δλ\\| | RMS Δλ | max \\|Δθ\\| | RMS Δθ "
              "| max \\|Δλ\\|, \\|Δθ\\| away from 90° | flagged DEG / AMB | positions flagged "
-             "| unflagged errors > 5° |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             "| unflagged errors > 5° | of them wrong signs |",
+             "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     for run, sigma, label, s, flags in rows:
         flagged = (f"{s['degenerate']} / {s['ambiguous']} of {s['estimates']}" if flags
                    else "— (no flags)")
@@ -525,7 +593,7 @@ def _table(rows: list[tuple[str, str, str, dict, bool]]) -> list[str]:
             f"| {run} | {sigma} | {label} | {_fmt(s['az_max'])}° | {_fmt(s['az_rms'])}° "
             f"| {_fmt(s['el_max'])}° | {_fmt(s['el_rms'])}° "
             f"| {_fmt(s['az_max_away'])}°, {_fmt(s['el_max_away'])}° | {flagged} | {positions} "
-            f"| {s['gross']} |")
+            f"| {s['gross']} | {s['wrong_sign']} |")
     return lines
 
 
@@ -601,6 +669,12 @@ def markdown(summaries: dict, sweep_summaries: dict, batches: list[SimBatch], tr
         "- **polsun ml, window of 2 positions**: `SunEstimator(solver=ml, window_cycles=2)` with "
         "the head orientation of each cycle (multi-epoch fusion): the seed's Fig. 7 readings.",
         "- **polsun ml, window of 3 positions**: the same with `window_cycles=3`.",
+        "- **polsun sky fit, …**: the same three with `SunEstimator(fit_sky_model=rayleigh, "
+        "model_error_deg=0)` (no model error, as the simulated sky is Rayleigh; soft weights; the sign "
+        "from the probability of a wrong sign, not the fixed 2° margin; flagged AMBIGUOUS "
+        "when that exceeds 1e-3 or the residuals fail their χ² test); *sign from the "
+        "ephemeris*: the evidence for the sign is the ephemeris sun's elevation (site, time and "
+        "the level head known) instead of the hemisphere prior.",
         "",
         "The seed's methods are run bare, not through `SunEstimator(solver=seed_lsq)`: the "
         "pipeline's χ² outlier test, fed the unweighted seed_lsq estimate near the singularity, "
@@ -659,11 +733,23 @@ def markdown(summaries: dict, sweep_summaries: dict, batches: list[SimBatch], tr
         "",
         "All methods at the other σ_U of the sweep. From 1 mV on, polsun has unflagged errors "
         "> 5°: elevation errors of 2.5σ and more next to the singularity, where its own 1σ is "
-        "already ~2°, and at dusk from 2 mV on wrong signs (the sun 2.5° up, its elevation "
-        "1σ near 1°), which continuity then carries on. The seed's z_s = 1 sign rule fails the "
-        "same way at dusk, already at 0.5 mV for the 4-E-vector fit (8 of 9500).",
+        "already ~2°. At dusk (the sun 2.5° up) SunEstimator's fixed 2° horizon margin lets wrong "
+        "signs out as OK, which continuity then carries on. The seed's z_s = 1 sign rule fails "
+        "the same way at dusk, already at 0.5 mV for the 4-E-vector fit.",
         "",
         *_table(sweep_rows),
+        "",
+        "**Wrong signs published as OK** (sum over both runs; the sky fit takes the sign from the "
+        "probability of a wrong sign, `polsun_core.signs`, at most 1e-3, and re-checks "
+        "continuity against it):",
+        "",
+        "| method | " + " | ".join(f"{s:g} mV" for s in SWEEP_SIGMA_MV) + " |",
+        "|---|" + "---|" * len(SWEEP_SIGMA_MV),
+        *[f"| {m.label} | " + " | ".join(
+            str(sum((summaries if s == CHOSEN_SIGMA_MV else {k[:1] + k[2:]: v for k, v in
+                     sweep_summaries.items() if k[1] == s})[(i, m.key)]["wrong_sign"]
+                    for i in range(len(RUNS)))) for s in SWEEP_SIGMA_MV) + " |"
+          for m in METHODS if not m.seed],
         "",
     ]
     return "\n".join(lines)

@@ -1,0 +1,253 @@
+"""Accuracy and honesty on a Berry sky: RMS error / Berry CRLB and mean NEES against sun elevation.
+
+The head of config/polsun.yaml, a Berry, Dennis & Lee (2004) sky (polsun_core.sky, the
+simulator's) with d_max = 0.6 and neutral points 20° from the sun, Gaussian channel noise.
+Per sun elevation (5–80°) several runs, each a static sun at a random azimuth for --cycles
+cycles (the window trackers start fresh each run and see the cycles in batches of --batch).
+Estimators: today's `SunEstimator` (Rayleigh, hard gates), and the sky fit
+(polsun_core.sky_fit) with sky_model rayleigh and berry (δ fitted from 20° + --delta-offset).
+The CRLB is the Berry model's (information.crlb_model) at the true sun, every sensor, δ known.
+Usage: python bench/sky_accuracy.py [--runs 6] [--cycles 200] [--sigma-mv 2] [--seed 1]
+       python bench/sky_accuracy.py --model-error-profile
+       python bench/sky_accuracy.py --random-layouts 20000 --sigma-mv 3
+       python bench/sky_accuracy.py --throughput
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "src" / "polsun_core"))
+
+from polsun_core import geometry as g  # noqa: E402
+from polsun_core import information as info  # noqa: E402
+from polsun_core import sensor_model as sm  # noqa: E402
+from polsun_core.head import EstimateStatus, HeadGeometry  # noqa: E402
+from polsun_core.pipeline import EstimatorConfig, SunEstimator  # noqa: E402
+from polsun_core.sky import BerrySky, RayleighSky, predicted_angles  # noqa: E402
+
+D_MAX = 0.6
+DELTA_DEG = 20.0
+ELEVATIONS_DEG = tuple(range(5, 81, 5))
+
+
+def config_head() -> HeadGeometry:
+    params = yaml.safe_load((ROOT / "config" / "polsun.yaml").read_text())["/**"]["ros__parameters"]
+    return HeadGeometry.from_degrees(params["sensor_ids"], params["mount_azimuth_deg"],
+                                     params["mount_elevation_deg"], params["unit_angle_deg"])
+
+
+def tangent_errors(estimate: np.ndarray, truth: np.ndarray, cov: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Squared angular error (sign-free) and NEES e^T C^+ e on the estimate's tangent plane."""
+    err2 = np.arctan2(np.linalg.norm(np.cross(estimate, truth), axis=-1),
+                      np.abs(np.sum(estimate * truth, axis=-1))) ** 2
+    sign = np.where(np.sum(estimate * truth, axis=-1) < 0, -1.0, 1.0)[..., None]
+    basis = info.tangent_basis(estimate)
+    e = np.einsum("nij,ni->nj", basis, sign * truth)
+    c2 = np.einsum("nia,nij,njb->nab", basis, cov.reshape(-1, 3, 3), basis)
+    return err2, np.einsum("na,nab,nb->n", e, np.linalg.inv(c2), e)
+
+
+def simulate(head: HeadGeometry, sun: np.ndarray, cycles: int, sigma: float, rng: np.random.Generator):
+    a, b = head.rows[:, 0], head.rows[:, 1]
+    phi, degree = predicted_angles(BerrySky(D_MAX, DELTA_DEG), sun, a, b)
+    u1, u2 = sm.forward(phi, degree, head.unit_angle)
+    noise = rng.normal(0.0, sigma, (2, cycles, head.size))
+    return phi, degree, u1 + noise[0], u2 + noise[1]
+
+
+def run(head: HeadGeometry, sun: np.ndarray, u1: np.ndarray, u2: np.ndarray, sigma: float,
+        delta_offset: float, batch: int) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """{estimator: (ok mask, direction, covariance)} for the cycles of one run."""
+    status = np.zeros(u1.shape, dtype=int)
+    today = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma)).estimate_batch(u1, u2, status)
+    out = {"today (rayleigh, hard gates)": (today.status == EstimateStatus.OK, today.direction,
+                                            today.covariance.reshape(-1, 3, 3))}
+    fits = {"sky fit, sky_model rayleigh": {"fit_sky_model": "rayleigh"},
+            "sky fit, sky_model berry (δ fitted)": {
+                "fit_sky_model": "berry", "neutral_point_distance_deg": DELTA_DEG + delta_offset},
+            "sky fit, sky_model berry (δ known)": {
+                "fit_sky_model": "berry", "neutral_point_distance_deg": DELTA_DEG,
+                "fit_neutral_point_distance": False}}
+    for name, settings in fits.items():
+        estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma, **settings))
+        parts = [estimator.estimate_batch(u1[k:k + batch], u2[k:k + batch], status[k:k + batch])
+                 for k in range(0, u1.shape[0], batch)]
+        out[name] = (np.concatenate([p.status == EstimateStatus.OK for p in parts]),
+                     np.concatenate([p.direction for p in parts]),
+                     np.concatenate([p.covariance.reshape(-1, 3, 3) for p in parts]))
+    return out
+
+
+def model_error_profile() -> None:
+    """Rayleigh against Berry (δ = 20°): the angle difference and it times Rayleigh's d by distance
+    from the sun (the shape information.model_error_variance assumes)."""
+    rng = np.random.default_rng(0)
+    print("| distance from the sun | RMS angle difference (deg) | RMS difference × d_Rayleigh (deg) |")
+    print("|---|---|---|")
+    rows = []
+    for el in ELEVATIONS_DEG:
+        sun = g.from_azimuth_elevation(0.0, math.radians(el))
+        v = rng.normal(size=(4000, 3))
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        v[:, 2] = np.abs(v[:, 2])
+        d_r, e_r = RayleighSky().polarization(sun, v)
+        _, e_b = BerrySky(1.0, DELTA_DEG).polarization(sun, v)
+        diff = np.degrees(np.arccos(np.clip(np.abs(np.sum(e_r * e_b, axis=1)), 0.0, 1.0)))
+        rows.append((np.degrees(np.arccos(np.clip(v @ sun, -1, 1))), diff, d_r))
+    gamma, diff, d_r = (np.concatenate(x) for x in zip(*rows))
+    for lo in range(0, 180, 20):
+        m = (gamma >= lo) & (gamma < lo + 20)
+        print(f"| {lo}–{lo + 20}° | {math.sqrt(np.mean(diff[m] ** 2)):.2f} | "
+              f"{math.sqrt(np.mean((diff[m] * d_r[m]) ** 2)):.2f} |")
+
+
+def random_layouts(trials: int, sigma: float, rng: np.random.Generator) -> None:
+    """Clear Rayleigh sky, a random head per trial (4–8 sensors, mounts uniform over the dome
+    above 20°), a random sun: the soft weights against today's hard gates, with the CRLB of
+    every sensor (the information there is)."""
+    print(f"{trials} trials: random heads of 4–8 sensors (elevation ≥ 20°), Rayleigh sky d_max = 0.7, "
+          f"σ_U = {sigma * 1e3:g} mV, suns uniform over elevation ≥ 5°\n")
+    print("| estimator | RMS error (deg) | RMS / CRLB | mean NEES | share of the squared error in the "
+          "worst 1 % | OK |")
+    print("|---|---|---|---|---|---|")
+    rows: dict[str, list] = {}
+    sky = RayleighSky(0.7)
+    for _ in range(trials // 100):
+        n = int(rng.integers(4, 9))
+        head = HeadGeometry.from_degrees(range(n), rng.uniform(0, 360, n),
+                                         np.degrees(np.arcsin(rng.uniform(math.sin(math.radians(20)), 1, n))))
+        suns = g.from_azimuth_elevation(rng.uniform(-math.pi, math.pi, 100),
+                                        np.arcsin(rng.uniform(math.sin(math.radians(5.0)), 1.0, 100)))
+        a, b = head.rows[:, 0], head.rows[:, 1]
+        phi, degree = predicted_angles(sky, suns, a, b)
+        u1, u2 = sm.forward(phi, degree, head.unit_angle)
+        u1, u2 = u1 + rng.normal(0, sigma, u1.shape), u2 + rng.normal(0, sigma, u2.shape)
+        sd_true = np.sqrt(sm.phi_variance_eq5(phi, degree, head.unit_angle, sigma))
+        bound = info.crlb_model(sky, suns, a, b, sd_true)
+        status = np.zeros(u1.shape, dtype=int)
+        today = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma)).estimate_batch(u1, u2, status)
+        results = {"today (hard gates)": (today.status == EstimateStatus.OK, today.direction,
+                                          today.covariance.reshape(-1, 3, 3))}
+        for label, me in (("sky fit, soft weights, model error 0", 0.0),
+                          ("sky fit, soft weights, model error 1.5° (default)", -1.0)):
+            res = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma, fit_sky_model="rayleigh",
+                                                     model_error_deg=me)).estimate_batch(u1, u2, status)
+            results[label] = (res.status == EstimateStatus.OK, res.direction,
+                              res.covariance.reshape(-1, 3, 3))
+        for label, (ok, s, cov) in results.items():
+            err2, nees = tangent_errors(s[ok], suns[ok], cov[ok])
+            rows.setdefault(label, []).append((err2, nees, bound[ok], ok))
+    for label, parts in rows.items():
+        err2, nees, bound, ok = (np.concatenate(x) for x in zip(*parts))
+        worst = np.sort(err2)[-max(1, err2.size // 100):].sum() / err2.sum()
+        print(f"| {label} | {math.degrees(math.sqrt(err2.mean())):.3f} | "
+              f"{math.sqrt(err2.mean() / bound.mean()):.3f} | {nees.mean():.2f} | {100 * worst:.0f} % | "
+              f"{100 * ok.mean():.1f} % |")
+
+
+def throughput(repeat: int) -> None:
+    """SunEstimator.estimate calls per second on single cycles and estimate_batch cycles per
+    second on 1000 (head of config/polsun.yaml, Berry sky at 2 mV, best of `repeat` 1-s runs)."""
+    import time
+
+    head = config_head()
+    sun = g.from_azimuth_elevation(0.3, math.radians(30.0))
+    _, _, u1, u2 = simulate(head, sun, 1000, 0.002, np.random.default_rng(0))
+    status = np.zeros(u1.shape, dtype=int)
+    ids = list(head.sensor_ids)
+    print("| fit_sky_model | estimate, one cycle (calls/s) | estimate_batch of 1000 (cycles/s) |")
+    print("|---|---|---|")
+    for model in ("", "rayleigh", "berry"):
+        estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=0.002, fit_sky_model=model))
+        u1_rows, u2_rows, status_rows = u1.tolist(), u2.tolist(), status.tolist()
+        rates = []
+        for single in (True, False):
+            best = 0.0
+            for _ in range(repeat):
+                cycles, start = 0, time.perf_counter()
+                while time.perf_counter() - start < 1.0:
+                    if single:
+                        k = cycles % 1000
+                        estimator.estimate(ids, u1_rows[k], u2_rows[k], status_rows[k])
+                        cycles += 1
+                    else:
+                        estimator.estimate_batch(u1, u2, status)
+                        cycles += 1000
+                best = max(best, cycles / (time.perf_counter() - start))
+            rates.append(best)
+        label = model or "'' (single scattering)"
+        print(f"| {label} | {rates[0]:,.0f} | {rates[1]:,.0f} |")
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--runs", type=int, default=6, help="runs (random sun azimuths) per elevation")
+    parser.add_argument("--cycles", type=int, default=200, help="cycles per run")
+    parser.add_argument("--batch", type=int, default=20, help="cycles per fit call")
+    parser.add_argument("--sigma-mv", type=float, default=2.0)
+    parser.add_argument("--delta-offset", type=float, default=0.0,
+                        help="deg added to the true δ as the fit's start")
+    parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--model-error-profile", action="store_true")
+    parser.add_argument("--random-layouts", type=int, default=0, metavar="TRIALS",
+                        help="clear Rayleigh sky on random heads instead (σ_U 3 mV unless --sigma-mv)")
+    parser.add_argument("--throughput", action="store_true",
+                        help="speed of the estimator with each fit_sky_model instead")
+    args = parser.parse_args()
+    if args.throughput:
+        throughput(3)
+        return
+    if args.model_error_profile:
+        model_error_profile()
+        return
+    if args.random_layouts:
+        random_layouts(args.random_layouts, args.sigma_mv * 1e-3, np.random.default_rng(args.seed))
+        return
+    head = config_head()
+    sigma = args.sigma_mv * 1e-3
+    rng = np.random.default_rng(args.seed)
+    print(f"head of config/polsun.yaml ({head.size} sensors), Berry sky d_max = {D_MAX}, δ = {DELTA_DEG}°, "
+          f"σ_U = {args.sigma_mv:g} mV; {args.runs} runs × {args.cycles} cycles per elevation "
+          f"(static sun, random azimuth), fit in batches of {args.batch}; δ start "
+          f"{DELTA_DEG + args.delta_offset:g}°\n")
+    totals: dict[str, list] = {}
+    print("| sun elevation | estimator | RMS error (deg) | RMS / Berry CRLB | mean NEES | OK |")
+    print("|---|---|---|---|---|---|")
+    for el in ELEVATIONS_DEG:
+        per: dict[str, list] = {}
+        bounds = []
+        for _ in range(args.runs):
+            sun = g.from_azimuth_elevation(rng.uniform(-math.pi, math.pi), math.radians(el))
+            phi, degree, u1, u2 = simulate(head, sun, args.cycles, sigma, rng)
+            sd = np.sqrt(sm.phi_variance_eq5(phi, degree, head.unit_angle, sigma))
+            bounds.append(float(info.crlb_model(BerrySky(D_MAX, DELTA_DEG), sun, head.rows[:, 0],
+                                                head.rows[:, 1], sd)))
+            for name, (ok, s, cov) in run(head, sun, u1, u2, sigma, args.delta_offset,
+                                                   args.batch).items():
+                err2, nees = tangent_errors(s[ok], np.broadcast_to(sun, s[ok].shape), cov[ok])
+                per.setdefault(name, []).append((err2, nees, ok, np.full(err2.shape, bounds[-1])))
+        for name, parts in per.items():
+            err2, nees, ok, bound = (np.concatenate(x) for x in zip(*parts))
+            totals.setdefault(name, []).append((err2, nees, ok, bound))
+            print(f"| {el}° | {name} | {math.degrees(math.sqrt(err2.mean())):.3f} | "
+                  f"{math.sqrt(err2.mean() / bound.mean()):.3f} | {nees.mean():.2f} | "
+                  f"{100 * ok.mean():.1f} % |")
+    print("\nAll elevations 5–80° (the ratio is RMS over all cycles / RMS of the CRLB over all cycles):\n")
+    print("| estimator | RMS error (deg) | RMS / Berry CRLB | mean NEES | OK |")
+    print("|---|---|---|---|---|")
+    for name, parts in totals.items():
+        err2, nees, ok, bound = (np.concatenate(x) for x in zip(*parts))
+        print(f"| {name} | {math.degrees(math.sqrt(err2.mean())):.3f} | "
+              f"{math.sqrt(err2.mean() / bound.mean()):.3f} | {nees.mean():.2f} | {100 * ok.mean():.1f} % |")
+
+
+if __name__ == "__main__":
+    main()
