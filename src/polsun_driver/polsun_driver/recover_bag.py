@@ -10,12 +10,15 @@ be read.
 from __future__ import annotations
 
 import argparse
+import signal
 import sys
 from pathlib import Path
+from types import FrameType
 
 from polsun_common.recovery import STORAGES, RecoveryError, recover
 
 NAME = "recover_bag"
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)
 EXIT_UNREADABLE = 1
 EXIT_CUT = 3
 
@@ -28,11 +31,29 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--storage", choices=sorted(STORAGES),
                         help="storage of the new bag (default: that of the input)")
     args = parser.parse_args(argv[1:])
+    for stop_signal in STOP_SIGNALS:
+        signal.signal(stop_signal, _stop)
     try:
         report = recover(args.input, args.output, args.storage)
     except (RecoveryError, OSError) as error:
         print(f"{NAME}: {error}", file=sys.stderr, flush=True)
         return EXIT_UNREADABLE
-    for line in report.lines():
-        print(line, flush=True)
+    except KeyboardInterrupt:
+        # recover() closed OUT on the way out: a readable bag of what was copied so far.
+        print(f"{NAME}: stopped by a signal; {args.output} holds the messages recovered so far",
+              file=sys.stderr, flush=True)
+        return 0
+    try:
+        for line in report.lines():
+            print(line, flush=True)
+    except BrokenPipeError:  # `recover_bag IN OUT | head`: the reader has all it wanted
+        sys.stderr.close()
     return EXIT_CUT if report.bytes_lost or report.orphans else 0
+
+
+def _stop(_signum: int, _frame: FrameType | None) -> None:
+    """The first SIGINT or SIGTERM stops the copy; any later one (a terminal's Ctrl-C and a
+    launcher's own SIGINT come together) is ignored, so closing OUT is never interrupted."""
+    for stop_signal in STOP_SIGNALS:
+        signal.signal(stop_signal, signal.SIG_IGN)
+    raise KeyboardInterrupt
