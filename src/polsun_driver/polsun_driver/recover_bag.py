@@ -10,6 +10,7 @@ be read.
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 from pathlib import Path
@@ -47,7 +48,8 @@ def main(argv: list[str] | None = None) -> int:
         for line in report.lines():
             print(line, flush=True)
     except BrokenPipeError:  # `recover_bag IN OUT | head`: the reader has all it wanted
-        sys.stderr.close()
+        # Python flushes stdout again at exit: point it at /dev/null so that is quiet too.
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return EXIT_CUT if report.bytes_lost or report.orphans else 0
 
 
