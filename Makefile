@@ -7,7 +7,12 @@ ENV := source scripts/env.sh
 WORKSPACE_SOURCES := $(shell find src config -not -path '*/__pycache__*' \( -type f -o -type l \))
 DEMO_SECONDS ?= 20
 
-.PHONY: build lint test demo reproduce bench clean
+# The real ros2 command line (ros2cli, launch) for the pip path: from ../shared/ros2-tools when it
+# is there (CI and every developer have it); apt ROS has it already. Without it the CLI tests skip.
+ROS2_TOOLS ?= ../shared/ros2-tools
+ROS2_TOOLS_STAMP := $(if $(filter jazzy,$(ROS_DISTRO)),,$(if $(wildcard $(ROS2_TOOLS)/install.sh),$(VENV)/.polsun-ros2-tools))
+
+.PHONY: build tools lint test demo reproduce bench clean
 
 build: install/.polsun-built
 
@@ -18,11 +23,17 @@ install/.polsun-built: $(VENV)/.polsun-bootstrap $(WORKSPACE_SOURCES)
 	$(ENV) && colcon build --symlink-install --event-handlers console_direct- console_start_end+
 	touch $@
 
+tools: build $(ROS2_TOOLS_STAMP)
+
+$(VENV)/.polsun-ros2-tools: $(VENV)/.polsun-bootstrap $(wildcard $(ROS2_TOOLS)/install.sh $(ROS2_TOOLS)/wheels/*)
+	$(ROS2_TOOLS)/install.sh $(VENV)
+	touch $@
+
 # ruff over everything; mypy strict on polsun_core, normal on the rest (pyproject.toml).
 lint: build
 	$(ENV) && ruff check src test bench scripts
 
-test: build lint
+test: build tools lint
 	$(ENV) && python -m pytest $(PYTEST_ARGS)
 
 demo: build
