@@ -78,8 +78,8 @@ def main() -> int:
     for cycle_frames in decoded:
         cycles += assemble(cycle_frames)
     voltages = [SensorVoltages(header=Header(), cycle=c.number, sensors=[
-        SensorChannels(sensor_id=ch.sensor_id, u1=ch.u1, u2=ch.u2, status=int(ch.status))
-        for ch in c.channels]) for c in cycles]
+        SensorChannels(sensor_id=i, u1=u1, u2=u2, status=int(s))
+        for i, u1, u2, s in zip(c.sensor_ids, c.u1, c.u2, c.status)]) for c in cycles]
     wire = [serialize_message(m) for m in voltages]
     estimator = SunEstimator(geometry, EstimatorConfig(solver=head.get("solver", "ml"),
                                                        voltage_noise_stddev=0.005))

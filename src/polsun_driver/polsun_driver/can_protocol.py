@@ -3,7 +3,10 @@
 `config/polsun.dbc` is the source of truth for the frame layout: one message per sensor,
 named ``SensorChannels_<k>`` (k = sensor id), DLC 8, signals ``U1``, ``U2`` (signed 16 bit,
 0.0001 V/bit), ``Counter`` (8-bit cycle counter), ``Status`` (4 flag bits, see `StatusBit`)
-and ``Checksum``. All bit packing goes through cantools.
+and ``Checksum``. Encoding goes through cantools; decoding, at up to 64 kframes/s on the live
+path, through `MessageDecoder`: each signal's bit position, width, sign, scale and offset are
+read from cantools once at start-up and applied to the frame read as one integer, which gives
+the values cantools gives (a property test checks every message of the DBC).
 
 Checksum (the byte holding the ``Checksum`` signal, byte 7 in the shipped DBC)::
 
@@ -18,10 +21,12 @@ import math
 import re
 from dataclasses import dataclass
 from os import PathLike
+from typing import NamedTuple
 
 import can
 import cantools
-from cantools.database.can import Database, Message
+from cantools.database.can import Database, Message, Signal
+from cantools.database.conversion import IdentityConversion
 from polsun_core.sensor_model import RAIL_VOLTAGE
 
 _NAME = re.compile(r"SensorChannels_(\d+)$")
@@ -47,6 +52,13 @@ class StatusBit(enum.IntFlag):
     RESERVED = 0x8
 
 
+# Plain ints and a lookup table: IntFlag arithmetic costs a microsecond a frame.
+_STATUS_WIDTH = 4
+_STATUS_FLAGS = tuple(StatusBit(bits) for bits in range(1 << _STATUS_WIDTH))
+_ADC_FAULT = int(StatusBit.ADC_FAULT)
+_SATURATION = int(StatusBit.SATURATION)
+
+
 class RejectReason(enum.Enum):
     """Why a frame did not contribute a reading.
 
@@ -66,9 +78,8 @@ class RejectReason(enum.Enum):
     UNCONFIGURED_SENSOR = "unconfigured_sensor"
 
 
-@dataclass(frozen=True, slots=True)
-class DecodedFrame:
-    """One sensor's reading from one valid frame."""
+class DecodedFrame(NamedTuple):
+    """One sensor's reading from one valid frame (a tuple: built once per frame, cheaply)."""
 
     sensor_id: int
     u1: float
@@ -89,6 +100,71 @@ class Rejection:
     sensor_id: int | None = None
 
 
+class SignalDecoder(NamedTuple):
+    """Where one signal sits in a frame read as one integer, and how its raw value scales.
+
+    `big_endian` selects the integer: the payload read little-endian (Intel signals) or
+    big-endian (Motorola). The raw value is ``(word >> shift) & mask``; a signed signal's sign
+    bit `sign` is extended by ``(raw ^ sign) - sign``; then ``raw * scale + offset``, which is
+    cantools' own linear conversion (skipped where cantools' is the identity).
+    """
+
+    name: str
+    big_endian: bool
+    shift: int
+    mask: int
+    sign: int
+    scale: int | float
+    offset: int | float
+    identity: bool
+
+    @classmethod
+    def of(cls, signal: Signal, frame_length: int) -> SignalDecoder:
+        """Raises ValueError for what the decoder does not handle: float or multiplexed signals."""
+        if signal.conversion.is_float or signal.is_multiplexer or signal.multiplexer_ids:
+            raise ValueError(f"signal {signal.name}: only plain integer signals can be decoded")
+        if signal.byte_order == "little_endian":
+            shift = signal.start
+        else:
+            # cantools numbers a Motorola signal's start by its most significant bit, in the
+            # DBC's sawtooth order; in network order (bit 0 = the first byte's MSB) that is:
+            msb = 8 * (signal.start // 8) + 7 - signal.start % 8
+            shift = 8 * frame_length - msb - signal.length
+        return cls(signal.name, signal.byte_order == "big_endian", shift,
+                   (1 << signal.length) - 1, 1 << (signal.length - 1) if signal.is_signed else 0,
+                   signal.conversion.scale, signal.conversion.offset,
+                   isinstance(signal.conversion, IdentityConversion))
+
+    def value(self, little: int, big: int) -> int | float:
+        """The scaled value, from the payload read little-endian and big-endian."""
+        raw = ((((big if self.big_endian else little) >> self.shift) & self.mask) ^ self.sign) - self.sign
+        return raw if self.identity else raw * self.scale + self.offset
+
+
+class MessageDecoder:
+    """Every signal of one DBC message, decoded without cantools (same values as cantools')."""
+
+    def __init__(self, message: Message) -> None:
+        """Raises ValueError for a message with signals the decoder does not handle."""
+        self.length = message.length
+        self.signals = {s.name: SignalDecoder.of(s, message.length) for s in message.signals}
+
+    def decode(self, data: bytes) -> dict[str, int | float]:
+        """All signals of a payload of the message's length (the caller checks the length)."""
+        little, big = int.from_bytes(data, "little"), int.from_bytes(data, "big")
+        return {name: signal.value(little, big) for name, signal in self.signals.items()}
+
+
+class _FrameDecoder(NamedTuple):
+    """What decoding one head frame ID needs: its sensor and its signals."""
+
+    sensor_id: int
+    u1: SignalDecoder
+    u2: SignalDecoder
+    counter: SignalDecoder
+    status: SignalDecoder
+
+
 def frame_checksum(frame_id: int, data: bytes, checksum_byte: int) -> int:
     """Checksum over every payload byte except `checksum_byte` plus both ID bytes."""
     total = sum(data) - data[checksum_byte] + (frame_id & 0xFF) + ((frame_id >> 8) & 0xFF)
@@ -100,8 +176,8 @@ class HeadProtocol:
 
     def __init__(self, db: Database, rail_voltage: float = RAIL_VOLTAGE) -> None:
         self.rail_voltage = rail_voltage
-        self._by_id: dict[int, tuple[int, Message]] = {}
         self._by_sensor: dict[int, Message] = {}
+        self._decoders: dict[int, _FrameDecoder] = {}
         checksum_bytes = set()
         for message in db.messages:
             match = _NAME.match(message.name)
@@ -114,9 +190,16 @@ class HeadProtocol:
             checksum = message.get_signal_by_name("Checksum")
             if checksum.length != 8 or checksum.start % 8 or checksum.byte_order != "little_endian":
                 raise ValueError(f"{message.name}: Checksum must be one whole byte")
+            status = message.get_signal_by_name("Status")
+            if (status.length > _STATUS_WIDTH or status.is_signed
+                    or not isinstance(status.conversion, IdentityConversion)):
+                raise ValueError(f"{message.name}: Status must be an unscaled unsigned field of at "
+                                 f"most {_STATUS_WIDTH} bits")
             checksum_bytes.add(checksum.start // 8)
-            self._by_id[message.frame_id] = (sensor_id, message)
             self._by_sensor[sensor_id] = message
+            signals = MessageDecoder(message).signals
+            self._decoders[message.frame_id] = _FrameDecoder(
+                sensor_id, signals["U1"], signals["U2"], signals["Counter"], signals["Status"])
         if not self._by_sensor or len(checksum_bytes) != 1:
             raise ValueError("DBC defines no SensorChannels_<k> messages or mixes checksum positions")
         self._checksum_byte = checksum_bytes.pop()
@@ -139,7 +222,7 @@ class HeadProtocol:
     @property
     def frame_ids(self) -> tuple[int, ...]:
         """Frame IDs of the head, ascending."""
-        return tuple(sorted(self._by_id))
+        return tuple(sorted(self._decoders))
 
     def frame_id(self, sensor_id: int) -> int:
         """The frame ID carrying `sensor_id`."""
@@ -197,21 +280,20 @@ class HeadProtocol:
                 return Rejection(RejectReason.FD_FRAME, timestamp, arbitration_id)
             if msg.is_extended_id:
                 return Rejection(RejectReason.EXTENDED_ID, timestamp, arbitration_id)
-            known = self._by_id.get(arbitration_id)
+            known = self._decoders.get(arbitration_id)
             if known is None:
                 return Rejection(RejectReason.UNKNOWN_ID, timestamp, arbitration_id)
-            sensor_id, message = known
             data = bytes(msg.data)
             if len(data) != FRAME_LENGTH or msg.dlc != FRAME_LENGTH:
-                return Rejection(RejectReason.BAD_DLC, timestamp, arbitration_id, sensor_id)
+                return Rejection(RejectReason.BAD_DLC, timestamp, arbitration_id, known.sensor_id)
             if data[self._checksum_byte] != frame_checksum(arbitration_id, data, self._checksum_byte):
-                return Rejection(RejectReason.BAD_CHECKSUM, timestamp, arbitration_id, sensor_id)
-            values = message.decode(data, decode_choices=False)
-            u1, u2 = float(values["U1"]), float(values["U2"])
-            bits = StatusBit(int(values["Status"]))
-            return DecodedFrame(
-                sensor_id, u1, u2, int(values["Counter"]), bits, timestamp, self._status(u1, u2, bits)
-            )
+                return Rejection(RejectReason.BAD_CHECKSUM, timestamp, arbitration_id,
+                                 known.sensor_id)
+            little, big = int.from_bytes(data, "little"), int.from_bytes(data, "big")
+            u1, u2 = float(known.u1.value(little, big)), float(known.u2.value(little, big))
+            bits = int(known.status.value(little, big))
+            return DecodedFrame(known.sensor_id, u1, u2, int(known.counter.value(little, big)),
+                                _STATUS_FLAGS[bits], timestamp, self._status(u1, u2, bits))
         except Exception:  # noqa: BLE001 - bus garbage must be counted, never crash the driver
             return Rejection(
                 RejectReason.DECODE_ERROR,
@@ -219,10 +301,11 @@ class HeadProtocol:
                 _attr_or(msg, "arbitration_id", int, -1),
             )
 
-    def _status(self, u1: float, u2: float, bits: StatusBit) -> ChannelStatus:
-        if bits & StatusBit.ADC_FAULT or not (math.isfinite(u1) and math.isfinite(u2)):
+    def _status(self, u1: float, u2: float, bits: int) -> ChannelStatus:
+        if bits & _ADC_FAULT or not (math.isfinite(u1) and math.isfinite(u2)):
             return ChannelStatus.INVALID
-        if bits & StatusBit.SATURATION or abs(u1) >= self.rail_voltage or abs(u2) >= self.rail_voltage:
+        rail = self.rail_voltage
+        if bits & _SATURATION or abs(u1) >= rail or abs(u2) >= rail:
             return ChannelStatus.SATURATED
         return ChannelStatus.OK
 

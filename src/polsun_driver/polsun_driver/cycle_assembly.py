@@ -24,13 +24,17 @@ Rules (all times are in the frames' time base; `poll(now)` takes a clock in that
   arrives. The frame itself is counted as rejected under `bad_checksum`.
 
 Every pushed item is counted once: ``received == accepted + sum(rejected.values())``.
+
+The open cycles live in `max_open_cycles` slots made once, each with one list entry per
+configured sensor, reused cycle after cycle: a frame is written into its slot by the sensor's
+index, so assembling allocates nothing per frame (the lists of released cycles aside) and a
+released cycle is three tuples (`Cycle.channels` builds per-sensor readings only on demand).
 """
 from __future__ import annotations
 
 import math
-from collections import Counter
-from dataclasses import dataclass, field
-from typing import Iterable
+from collections.abc import Iterable
+from dataclasses import dataclass
 
 from polsun_driver.can_protocol import ChannelStatus, DecodedFrame, RejectReason, Rejection
 
@@ -47,20 +51,55 @@ class ChannelReading:
 
 @dataclass(frozen=True, slots=True)
 class Cycle:
-    """An assembled cycle; `channels` follow the configured sensor order."""
+    """An assembled cycle; the per-sensor tuples follow the configured sensor order."""
 
     number: int
     stamp: float
     complete: bool
-    channels: tuple[ChannelReading, ...]
+    sensor_ids: tuple[int, ...]
+    u1: tuple[float, ...]
+    u2: tuple[float, ...]
+    status: tuple[ChannelStatus, ...]
+
+    @property
+    def channels(self) -> tuple[ChannelReading, ...]:
+        """The cycle as one reading per configured sensor."""
+        return tuple(map(ChannelReading, self.sensor_ids, self.u1, self.u2, self.status))
 
 
-@dataclass(slots=True)
-class _OpenCycle:
-    number: int
-    stamp: float
-    readings: dict[int, ChannelReading] = field(default_factory=dict)
-    guessed: set[int] = field(default_factory=set)  # sensors marked INVALID by a bad checksum
+class _Slot:
+    """One open cycle: a reading per configured sensor, at the sensor's index."""
+
+    __slots__ = ("number", "stamp", "count", "present", "guessed", "u1", "u2", "status", "_blank")
+
+    def __init__(self, size: int) -> None:
+        # Templates the lists are refilled from, in place, when the slot opens a cycle.
+        self._blank = ([False] * size, [math.nan] * size, [ChannelStatus.MISSING] * size)
+        self.present = [False] * size
+        self.guessed = [False] * size  # marked INVALID by a bad checksum, no frame of its own yet
+        self.u1 = [math.nan] * size
+        self.u2 = [math.nan] * size
+        self.status = [ChannelStatus.MISSING] * size
+        self.number = -1
+        self.stamp = math.inf
+        self.count = 0  # sensors with a reading, guessed ones included
+
+    def open(self, number: int, stamp: float) -> None:
+        no, nan, missing = self._blank
+        self.present[:] = no
+        self.guessed[:] = no
+        self.u1[:] = nan
+        self.u2[:] = nan
+        self.status[:] = missing
+        self.number, self.stamp, self.count = number, stamp, 0
+
+    def set(self, index: int, u1: float, u2: float, status: ChannelStatus) -> None:
+        if not self.present[index]:
+            self.present[index] = True
+            self.count += 1
+        self.u1[index] = u1
+        self.u2[index] = u2
+        self.status[index] = status
 
 
 class CycleAssembler:
@@ -81,93 +120,106 @@ class CycleAssembler:
         self.cycle_timeout_s = cycle_timeout_s
         self.counter_modulo = counter_modulo
         self.max_open_cycles = max_open_cycles
-        self._configured = frozenset(self.sensor_ids)
-        self._open: dict[int, _OpenCycle] = {}
+        self._index = {s: i for i, s in enumerate(self.sensor_ids)}
+        size = len(self.sensor_ids)
+        self._open: list[_Slot] = []  # ascending cycle numbers
+        self._free = [_Slot(size) for _ in range(max_open_cycles)]
         self._newest: int | None = None  # highest cycle number used so far
         self._released: int | None = None  # highest cycle number released
         self._last_accept_time = -math.inf
-        self._pending_invalid: dict[int, float] = {}  # sensor -> bad-checksum time, next cycle
+        self._pending_invalid: dict[int, float] = {}  # sensor index -> bad-checksum time
         self.received = 0
         self.accepted = 0
-        self.rejected: Counter[str] = Counter({r.value: 0 for r in RejectReason})
+        self._rejected = {r: 0 for r in RejectReason}
         self.cycles_complete = 0
         self.cycles_timed_out = 0
         self.resyncs = 0
         self.invalid_marks = 0
-        self.status_counts: dict[int, Counter[str]] = {
-            s: Counter({c.name: 0 for c in ChannelStatus}) for s in self.sensor_ids
-        }
+        self._status_counts = [[0] * len(ChannelStatus) for _ in self.sensor_ids]
 
     def push(self, item: DecodedFrame | Rejection) -> list[Cycle]:
         """Account for one decoded frame or rejection; returns the cycles it released."""
         self.received += 1
         if isinstance(item, Rejection):
-            self._reject(item.reason)
-            if item.reason is RejectReason.BAD_CHECKSUM and item.sensor_id in self._configured:
-                self._mark_invalid(item.sensor_id, item.timestamp)
-            return self._release_ready()
-        if item.sensor_id not in self._configured:
-            self._reject(RejectReason.UNCONFIGURED_SENSOR)
+            self._rejected[item.reason] += 1
+            index = self._index.get(item.sensor_id) if item.sensor_id is not None else None
+            if item.reason is RejectReason.BAD_CHECKSUM and index is not None:
+                self._mark_invalid(index, item.timestamp)
+            return self._release_ready([])
+        index = self._index.get(item.sensor_id)
+        if index is None:
+            self._rejected[RejectReason.UNCONFIGURED_SENSOR] += 1
             return []
-        number = self._cycle_number(item.counter, item.timestamp)
+        timestamp = item.timestamp
+        number = self._cycle_number(item.counter, timestamp)
         if number is None:
-            self._reject(RejectReason.LATE)
+            self._rejected[RejectReason.LATE] += 1
             return []
         released: list[Cycle] = []
-        cycle = self._open.get(number)
+        cycle = self._find(number)
         if cycle is None:
             if len(self._open) >= self.max_open_cycles:
-                if number < min(self._open):
+                if number < self._open[0].number:
                     # Older than a full window: opening it would force a release out of order.
-                    self._reject(RejectReason.LATE)
+                    self._rejected[RejectReason.LATE] += 1
                     return released
-                released += self._release_through(min(self._open))
-            cycle = self._open[number] = _OpenCycle(number, item.timestamp)
-            self._attach_pending(cycle)
-        elif item.sensor_id in cycle.readings and item.sensor_id not in cycle.guessed:
-            self._reject(RejectReason.DUPLICATE)
+                self._release_through(self._open[0].number, released)
+            cycle = self._open_cycle(number, timestamp)
+        elif cycle.present[index] and not cycle.guessed[index]:
+            self._rejected[RejectReason.DUPLICATE] += 1
             return released
-        cycle.guessed.discard(item.sensor_id)
-        cycle.readings[item.sensor_id] = ChannelReading(item.sensor_id, item.u1, item.u2, item.status)
-        cycle.stamp = min(cycle.stamp, item.timestamp)
+        cycle.guessed[index] = False
+        cycle.set(index, item.u1, item.u2, item.status)
+        if timestamp < cycle.stamp:
+            cycle.stamp = timestamp
         self.accepted += 1
-        self._last_accept_time = max(self._last_accept_time, item.timestamp)
-        return released + self._release_ready()
+        if timestamp > self._last_accept_time:
+            self._last_accept_time = timestamp
+        return self._release_ready(released)
 
     def poll(self, now: float) -> list[Cycle]:
         """Release cycles whose timeout has expired at `now` (frames' time base)."""
         timeout = self.cycle_timeout_s
-        self._pending_invalid = {s: t for s, t in self._pending_invalid.items() if now - t < timeout}
-        expired = [n for n, c in self._open.items() if now - c.stamp >= timeout]
-        # Older cycles go first so numbers stay monotonic, even if they have not expired yet.
-        released = self._release_through(max(expired)) if expired else []
-        return released + self._release_ready()
+        if self._pending_invalid:
+            self._pending_invalid = {i: t for i, t in self._pending_invalid.items()
+                                     if now - t < timeout}
+        released: list[Cycle] = []
+        expired = None
+        for cycle in self._open:
+            if now - cycle.stamp >= timeout:
+                expired = cycle.number
+        if expired is not None:
+            # Older cycles go first so numbers stay monotonic, even if they have not expired yet.
+            self._release_through(expired, released)
+        return self._release_ready(released)
 
     def flush(self) -> list[Cycle]:
         """Release every open cycle (end of a log or shutdown)."""
         self._pending_invalid.clear()
-        return self._release_through(max(self._open)) if self._open else []
+        released: list[Cycle] = []
+        if self._open:
+            self._release_through(self._open[-1].number, released)
+        return released
 
     def stats(self) -> dict[str, object]:
         """Snapshot of the counters for diagnostics."""
+        rejected = {reason.value: count for reason, count in self._rejected.items()}
         return {
             "received": self.received,
             "accepted": self.accepted,
-            "rejected": dict(self.rejected),
-            "rejected_total": sum(self.rejected.values()),
-            "duplicates": self.rejected[RejectReason.DUPLICATE.value],
-            "late": self.rejected[RejectReason.LATE.value],
+            "rejected": rejected,
+            "rejected_total": sum(rejected.values()),
+            "duplicates": rejected[RejectReason.DUPLICATE.value],
+            "late": rejected[RejectReason.LATE.value],
             "cycles_emitted": self.cycles_complete + self.cycles_timed_out,
             "cycles_complete": self.cycles_complete,
             "cycles_timed_out": self.cycles_timed_out,
             "resyncs": self.resyncs,
             "invalid_marks": self.invalid_marks,
             "open_cycles": len(self._open),
-            "per_sensor": {s: dict(c) for s, c in self.status_counts.items()},
+            "per_sensor": {s: {status.name: counts[status] for status in ChannelStatus}
+                           for s, counts in zip(self.sensor_ids, self._status_counts)},
         }
-
-    def _reject(self, reason: RejectReason) -> None:
-        self.rejected[reason.value] += 1
 
     def _cycle_number(self, counter: int, timestamp: float) -> int | None:
         """Extended cycle number of `counter`, or None when the frame is late."""
@@ -190,51 +242,61 @@ class CycleAssembler:
         self._newest = max(self._newest, number)
         return number
 
-    def _mark_invalid(self, sensor_id: int, timestamp: float) -> None:
-        if self._open:
-            newest = self._open[max(self._open)]
-            if sensor_id not in newest.readings:
-                self._set_invalid(newest, sensor_id, timestamp)
-                return
-        self._pending_invalid[sensor_id] = timestamp
+    def _find(self, number: int) -> _Slot | None:
+        for cycle in reversed(self._open):  # most frames belong to the newest cycle
+            if cycle.number == number:
+                return cycle
+        return None
 
-    def _attach_pending(self, cycle: _OpenCycle) -> None:
-        for sensor_id, timestamp in self._pending_invalid.items():
-            self._set_invalid(cycle, sensor_id, timestamp)
+    def _open_cycle(self, number: int, stamp: float) -> _Slot:
+        cycle = self._free.pop()
+        cycle.open(number, stamp)
+        position = len(self._open)
+        while position and self._open[position - 1].number > number:
+            position -= 1
+        self._open.insert(position, cycle)
+        for index, timestamp in self._pending_invalid.items():
+            self._set_invalid(cycle, index, timestamp)
         self._pending_invalid.clear()
+        return cycle
 
-    def _set_invalid(self, cycle: _OpenCycle, sensor_id: int, timestamp: float) -> None:
-        cycle.readings[sensor_id] = ChannelReading(sensor_id, math.nan, math.nan, ChannelStatus.INVALID)
-        cycle.guessed.add(sensor_id)
+    def _mark_invalid(self, index: int, timestamp: float) -> None:
+        if self._open:
+            newest = self._open[-1]
+            if not newest.present[index]:
+                self._set_invalid(newest, index, timestamp)
+                return
+        self._pending_invalid[index] = timestamp
+
+    def _set_invalid(self, cycle: _Slot, index: int, timestamp: float) -> None:
+        cycle.set(index, math.nan, math.nan, ChannelStatus.INVALID)
+        cycle.guessed[index] = True
         cycle.stamp = min(cycle.stamp, timestamp)
         self.invalid_marks += 1
 
-    def _release_ready(self) -> list[Cycle]:
-        """Release complete cycles from the oldest open one on."""
-        released = []
-        while self._open:
-            oldest = self._open[min(self._open)]
-            if len(oldest.readings) < len(self.sensor_ids):
-                break
-            released.append(self._release(oldest))
+    def _release_ready(self, released: list[Cycle]) -> list[Cycle]:
+        """Release complete cycles from the oldest open one on, appending to `released`."""
+        size = len(self.sensor_ids)
+        while self._open and self._open[0].count >= size:
+            released.append(self._release())
         return released
 
-    def _release_through(self, number: int) -> list[Cycle]:
+    def _release_through(self, number: int, released: list[Cycle]) -> None:
         """Release every open cycle numbered <= `number`, complete or not."""
-        return [self._release(self._open[n]) for n in sorted(self._open) if n <= number]
+        while self._open and self._open[0].number <= number:
+            released.append(self._release())
 
-    def _release(self, cycle: _OpenCycle) -> Cycle:
-        del self._open[cycle.number]
+    def _release(self) -> Cycle:
+        """Release the oldest open cycle and free its slot."""
+        cycle = self._open.pop(0)
+        self._free.append(cycle)
         self._released = cycle.number if self._released is None else max(self._released, cycle.number)
-        channels = tuple(
-            cycle.readings.get(s) or ChannelReading(s, math.nan, math.nan, ChannelStatus.MISSING)
-            for s in self.sensor_ids
-        )
-        for reading in channels:
-            self.status_counts[reading.sensor_id][reading.status.name] += 1
-        complete = len(cycle.readings) == len(self.sensor_ids)
+        for counts, status in zip(self._status_counts, cycle.status):
+            counts[status] += 1
+        complete = cycle.count == len(self.sensor_ids)
         if complete:
             self.cycles_complete += 1
         else:
             self.cycles_timed_out += 1
-        return Cycle(cycle.number, cycle.stamp, complete, channels)
+        return Cycle(cycle.number, cycle.stamp, complete, self.sensor_ids, tuple(cycle.u1),
+                     tuple(cycle.u2), tuple(cycle.status))

@@ -418,8 +418,8 @@ class DriverNode(Node):
                                       w=float(q[3]))))
         voltages = SensorVoltages(
             header=header, cycle=cycle.number % UINT32,
-            sensors=[SensorChannels(sensor_id=c.sensor_id, u1=c.u1, u2=c.u2, status=int(c.status))
-                     for c in cycle.channels])
+            sensors=[SensorChannels(sensor_id=i, u1=u1, u2=u2, status=int(s)) for i, u1, u2, s
+                     in zip(cycle.sensor_ids, cycle.u1, cycle.u2, cycle.status)])
         if self._voltages_listener is not None:
             self._voltages_listener(voltages)
         self._voltages_pub.publish(voltages)
