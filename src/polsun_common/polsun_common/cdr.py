@@ -1,0 +1,403 @@
+"""CDR of polsun's bag topics, many messages at a time, in numpy (no rclpy).
+
+The wire format is what rmw writes and rosbag2 stores: a 4-byte encapsulation header
+(``00 01 00 00``, plain CDR little-endian), then the fields in .msg order, each primitive
+aligned to its own size (at most 8) counted from the end of that header; a string is a uint32
+length including its NUL, the UTF-8 bytes and the NUL; a sequence a uint32 count and its
+elements; fixed arrays have no count; there is no padding after the last field.
+
+Apart from `frame_id` and the sequences every layout is fixed, so messages are grouped by
+their variable lengths (usually one group), the byte offset of every field is worked out once
+per group (`Layout`), and each field is read or written for the whole group as one numpy
+gather or scatter. Padding is written as zeros, as rosbags writes it; rclpy's
+`serialize_message` leaves it uninitialised (it differs from call to call), so the bytes equal
+rclpy's everywhere but there.
+"""
+from __future__ import annotations
+
+import functools
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+ENCAPSULATION = b"\x00\x01\x00\x00"
+"""CDR_LE, options 0: the only representation ROS 2 Jazzy's rmw write."""
+_HEADER = len(ENCAPSULATION)
+_U32 = np.dtype("<u4")
+
+
+class CdrError(ValueError):
+    """Bytes that are not a message of the expected type; the text says which and why."""
+
+
+class Layout:
+    """Byte offsets (from the start of the message, header included) of every field."""
+
+    def __init__(self) -> None:
+        self.size = _HEADER
+        self.fields: dict[str, tuple[np.dtype, list[int]]] = {}
+
+    def put(self, name: str, dtype: str) -> None:
+        """One primitive, aligned to its size; a name put again is the next element of a sequence."""
+        kind = np.dtype(dtype)
+        position = self.size - _HEADER
+        self.size += -position % kind.itemsize
+        self.fields.setdefault(name, (kind, []))[1].append(self.size)
+        self.size += kind.itemsize
+
+    def string(self, name: str, length: int) -> None:
+        """A string of `length` bytes including its NUL: its length field, then the bytes."""
+        self.put(f"{name}.length", "<u4")
+        self.fields[name] = (np.dtype("u1"), [self.size])
+        self.size += length
+
+    def header(self, frame_id_length: int) -> None:
+        """std_msgs/Header."""
+        self.put("stamp.sec", "<i4")
+        self.put("stamp.nanosec", "<u4")
+        self.string("frame_id", frame_id_length)
+
+    def indices(self, name: str) -> np.ndarray:
+        """Byte indices of the field, shape (elements, itemsize)."""
+        kind, offsets = self.fields[name]
+        return np.asarray(offsets)[:, None] + np.arange(kind.itemsize)
+
+    def read(self, rows: np.ndarray, name: str) -> np.ndarray:
+        """The field from rows (messages × size, uint8): shape (messages, elements)."""
+        kind = self.fields[name][0]
+        return np.ascontiguousarray(rows[:, self.indices(name)]).view(kind)[..., 0]
+
+    def write(self, rows: np.ndarray, name: str, values: np.ndarray | float | int) -> None:
+        """Set the field in rows; values broadcast to (messages, elements)."""
+        kind, offsets = self.fields[name]
+        typed = np.broadcast_to(np.asarray(values, dtype=kind), (len(rows), len(offsets)))
+        rows[:, self.indices(name)] = np.ascontiguousarray(typed).view(np.uint8).reshape(
+            len(rows), len(offsets), kind.itemsize)
+
+
+# -- layouts of the five topics' types, from src/polsun_msgs/msg and the ROS 2 interfaces ----
+
+@functools.cache
+def voltages_layout(frame_id_length: int, sensors: int) -> Layout:
+    """polsun_msgs/SensorVoltages."""
+    layout = Layout()
+    layout.header(frame_id_length)
+    layout.put("cycle", "<u4")
+    layout.put("sensors.count", "<u4")
+    for _ in range(sensors):
+        layout.put("sensor_id", "<u2")
+        layout.put("u1", "<f8")
+        layout.put("u2", "<f8")
+        layout.put("status", "u1")
+    return layout
+
+
+@functools.cache
+def quaternion_layout(frame_id_length: int) -> Layout:
+    """geometry_msgs/QuaternionStamped."""
+    layout = Layout()
+    layout.header(frame_id_length)
+    for axis in "xyzw":
+        layout.put(axis, "<f8")
+    return layout
+
+
+@functools.cache
+def vector3_layout(frame_id_length: int) -> Layout:
+    """geometry_msgs/Vector3Stamped."""
+    layout = Layout()
+    layout.header(frame_id_length)
+    for axis in "xyz":
+        layout.put(axis, "<f8")
+    return layout
+
+
+@functools.cache
+def sun_estimate_layout(frame_id_length: int, sensors_used: int, solver_length: int) -> Layout:
+    """polsun_msgs/SunEstimate."""
+    layout = Layout()
+    layout.header(frame_id_length)
+    for axis in "xyz":
+        layout.put("direction", "<f8")
+    for _ in range(9):
+        layout.put("covariance", "<f8")
+    for name in ("azimuth", "elevation", "azimuth_stddev", "elevation_stddev"):
+        layout.put(name, "<f8")
+    layout.put("sensors_used.count", "<u4")
+    for _ in range(sensors_used):
+        layout.put("sensors_used", "<u2")
+    layout.string("solver", solver_length)
+    layout.put("status", "u1")
+    layout.put("chi2", "<f8")
+    return layout
+
+
+@functools.cache
+def polarization_layout(frame_id_length: int, measurements: int) -> Layout:
+    """polsun_msgs/PolarizationArray."""
+    layout = Layout()
+    layout.header(frame_id_length)
+    layout.put("measurements.count", "<u4")
+    for _ in range(measurements):
+        layout.put("sensor_id", "<u2")
+        for name in ("angle", "angle_stddev", "degree", "e_vector.x", "e_vector.y",
+                     "e_vector.z"):
+            layout.put(name, "<f8")
+        layout.put("used", "u1")
+    return layout
+
+
+# -- decoding -----------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class Stamped:
+    """What every decoded batch has: per message its stamp and the index of its frame_id."""
+
+    sec: np.ndarray
+    """int32 seconds of header.stamp."""
+    nanosec: np.ndarray
+    """uint32 nanoseconds of header.stamp."""
+    frame: np.ndarray
+    """Index into `frame_ids` per message."""
+    frame_ids: tuple[str, ...]
+
+    @property
+    def stamp_ns(self) -> np.ndarray:
+        """header.stamp in int64 nanoseconds."""
+        return self.sec.astype(np.int64) * 1_000_000_000 + self.nanosec
+
+    def headers(self, which: np.ndarray | slice = slice(None)) -> Stamped:
+        """The stamps and frames of some messages (an index, mask or slice), for encoding."""
+        return Stamped(self.sec[which], self.nanosec[which], self.frame[which], self.frame_ids)
+
+
+@dataclass(frozen=True)
+class VoltagesBatch(Stamped):
+    """SensorVoltages messages as arrays; rows shorter than the longest are padded."""
+
+    cycle: np.ndarray
+    count: np.ndarray
+    """Sensors in each message; entries at and beyond it are padding (id 0, NaN, status 0)."""
+    sensor_id: np.ndarray
+    u1: np.ndarray
+    u2: np.ndarray
+    status: np.ndarray
+
+
+@dataclass(frozen=True)
+class QuaternionBatch(Stamped):
+    """QuaternionStamped messages as arrays; quaternion (x, y, z, w) per row."""
+
+    quaternion: np.ndarray
+
+
+class _Messages:
+    """Many messages in one buffer, with the checks and gathers every decoder needs."""
+
+    def __init__(self, messages: Sequence[bytes], what: str) -> None:
+        self.what = what
+        self.lengths = np.fromiter(map(len, messages), dtype=np.int64, count=len(messages))
+        self.starts = np.zeros(len(messages), dtype=np.int64)
+        np.cumsum(self.lengths[:-1], out=self.starts[1:])
+        # Spare zeros at the end so that reading a too-short message's fields stays in bounds;
+        # its length is checked against its layout before any field is used.
+        self.buffer = np.frombuffer(b"".join(messages) + bytes(64), dtype=np.uint8)
+        short = np.flatnonzero(self.lengths < _HEADER + 12)
+        if short.size:
+            self.fail(int(short[0]), f"{self.lengths[short[0]]} bytes is too short")
+        header = self.buffer[self.starts[:, None] + np.arange(_HEADER)]
+        wrong = np.flatnonzero((header != np.frombuffer(ENCAPSULATION, np.uint8)).any(axis=1))
+        if wrong.size:
+            self.fail(int(wrong[0]), f"encapsulation {header[wrong[0]].tobytes().hex()} is "
+                      f"not little-endian CDR ({ENCAPSULATION.hex()})")
+        self.frame_length = self.u32(np.full(len(messages), _HEADER + 8))
+        too_long = np.flatnonzero(self.frame_length > self.lengths - _HEADER - 12)
+        if too_long.size:
+            self.fail(int(too_long[0]), f"frame_id of {self.frame_length[too_long[0]]} bytes "
+                      "runs past the end")
+
+    def fail(self, index: int, why: str) -> None:
+        raise CdrError(f"{self.what} {index + 1}: {why}")
+
+    def u32(self, offsets: np.ndarray) -> np.ndarray:
+        """The uint32 at each message's offset, as int64."""
+        gathered = self.buffer[(self.starts + offsets)[:, None] + np.arange(4)]
+        return np.ascontiguousarray(gathered).view(_U32)[:, 0].astype(np.int64)
+
+    def after_header(self) -> np.ndarray:
+        """Offset just past each message's frame_id, before alignment."""
+        return _HEADER + 12 + self.frame_length
+
+    def groups(self, keys: np.ndarray, layout_of: Callable[..., Layout]
+               ) -> list[tuple[np.ndarray, Layout, np.ndarray]]:
+        """(message indices, their layout, their rows) for each distinct row of keys."""
+        distinct, inverse = np.unique(keys, axis=0, return_inverse=True)
+        inverse = inverse.reshape(-1)
+        result = []
+        for g, key in enumerate(distinct):
+            members = np.flatnonzero(inverse == g)
+            layout = layout_of(*(int(k) for k in key))
+            wrong = members[self.lengths[members] != layout.size]
+            if wrong.size:
+                self.fail(int(wrong[0]), f"{self.lengths[wrong[0]]} bytes, expected "
+                          f"{layout.size} for its frame_id and sequence lengths")
+            rows = self.buffer[self.starts[members][:, None] + np.arange(layout.size)]
+            result.append((members, layout, rows))
+        return result
+
+    def stamped(self, groups: list[tuple[np.ndarray, Layout, np.ndarray]]) -> dict[str, object]:
+        """Stamps and frame_ids of all messages, from their groups."""
+        count = len(self.lengths)
+        sec, nanosec = np.empty(count, np.int32), np.empty(count, np.uint32)
+        frame = np.empty(count, np.int64)
+        names: dict[bytes, int] = {}
+        for members, layout, rows in groups:
+            sec[members] = layout.read(rows, "stamp.sec")[:, 0]
+            nanosec[members] = layout.read(rows, "stamp.nanosec")[:, 0]
+            start = layout.fields["frame_id"][1][0]
+            text = rows[:, start:start + int(self.frame_length[members[0]])]
+            distinct, inverse = np.unique(text, axis=0, return_inverse=True)
+            codes = np.array([names.setdefault(bytes(row), len(names)) for row in distinct])
+            frame[members] = codes[inverse.reshape(-1)]
+        frame_ids = []
+        for raw in names:
+            if raw[-1:] != b"\x00":
+                self.fail(int(np.flatnonzero(frame == names[raw])[0]), "frame_id has no NUL")
+            try:
+                frame_ids.append(raw[:-1].decode())
+            except UnicodeDecodeError:
+                self.fail(int(np.flatnonzero(frame == names[raw])[0]), "frame_id is not UTF-8")
+        return {"sec": sec, "nanosec": nanosec, "frame": frame, "frame_ids": tuple(frame_ids)}
+
+
+def decode_voltages(messages: Sequence[bytes]) -> VoltagesBatch:
+    """SensorVoltages CDR messages as arrays. Raises CdrError naming the first bad message."""
+    batch = _Messages(messages, "SensorVoltages message")
+    cycle_at = batch.after_header() + (-(batch.after_header() - _HEADER) % 4)
+    count = batch.u32(cycle_at + 4)
+    too_many = np.flatnonzero(count * 24 > batch.lengths)
+    if too_many.size:
+        batch.fail(int(too_many[0]), f"{count[too_many[0]]} sensors do not fit in "
+                   f"{batch.lengths[too_many[0]]} bytes")
+    groups = batch.groups(np.stack([batch.frame_length, count], axis=1), voltages_layout)
+    size, width = len(messages), int(count.max(initial=0))
+    sensor_id, status = np.zeros((size, width), np.uint16), np.zeros((size, width), np.uint8)
+    u1, u2 = np.full((size, width), np.nan), np.full((size, width), np.nan)
+    cycles = np.empty(size, np.uint32)
+    for members, layout, rows in groups:
+        cycles[members] = layout.read(rows, "cycle")[:, 0]
+        n = len(layout.fields.get("u1", (None, []))[1])
+        if n:
+            for name, out in (("sensor_id", sensor_id), ("u1", u1), ("u2", u2),
+                              ("status", status)):
+                out[members, :n] = layout.read(rows, name)
+    return VoltagesBatch(**batch.stamped(groups), cycle=cycles, count=count, sensor_id=sensor_id,
+                         u1=u1, u2=u2, status=status)
+
+
+def decode_quaternions(messages: Sequence[bytes]) -> QuaternionBatch:
+    """QuaternionStamped CDR messages as arrays. Raises CdrError naming the first bad message."""
+    batch = _Messages(messages, "QuaternionStamped message")
+    groups = batch.groups(batch.frame_length[:, None], quaternion_layout)
+    quaternion = np.empty((len(messages), 4))
+    for members, layout, rows in groups:
+        quaternion[members] = np.concatenate([layout.read(rows, a) for a in "xyzw"], axis=1)
+    return QuaternionBatch(**batch.stamped(groups), quaternion=quaternion)
+
+
+# -- encoding -----------------------------------------------------------------------------
+
+def _encode(headers: Stamped, keys: list[np.ndarray], layout_of: Callable[..., Layout],
+            fill: Callable[[Layout, np.ndarray, np.ndarray], None]) -> list[bytes]:
+    """One CDR message per row of headers; fill(layout, rows, members) writes a group's fields.
+
+    keys are per-message integers that, with the frame_id, fix the layout.
+    """
+    names = [f.encode() + b"\x00" for f in headers.frame_ids]
+    count = len(headers.frame)
+    out: list[bytes] = [b""] * count
+    if not count:
+        return out
+    distinct, inverse = np.unique(np.stack([headers.frame, *keys], axis=1), axis=0,
+                                  return_inverse=True)
+    inverse = inverse.reshape(-1)
+    for g, (frame, *key) in enumerate(distinct.tolist()):
+        members = np.flatnonzero(inverse == g)
+        name = names[frame]
+        layout = layout_of(len(name), *key)
+        rows = np.zeros((len(members), layout.size), np.uint8)
+        rows[:, :_HEADER] = np.frombuffer(ENCAPSULATION, np.uint8)
+        layout.write(rows, "stamp.sec", headers.sec[members, None])
+        layout.write(rows, "stamp.nanosec", headers.nanosec[members, None])
+        layout.write(rows, "frame_id.length", len(name))
+        start = layout.fields["frame_id"][1][0]
+        rows[:, start:start + len(name)] = np.frombuffer(name, np.uint8)
+        fill(layout, rows, members)
+        blob, size = rows.tobytes(), layout.size
+        pieces = [blob[i:i + size] for i in range(0, len(blob), size)]
+        if len(members) == count:
+            return pieces
+        for index, piece in zip(members.tolist(), pieces):
+            out[index] = piece
+    return out
+
+
+def encode_vectors(headers: Stamped, vector: np.ndarray) -> list[bytes]:
+    """geometry_msgs/Vector3Stamped, vector (N, 3)."""
+    def fill(layout: Layout, rows: np.ndarray, members: np.ndarray) -> None:
+        for k, axis in enumerate("xyz"):
+            layout.write(rows, axis, vector[members, k, None])
+    return _encode(headers, [], vector3_layout, fill)
+
+
+def encode_sun_estimates(headers: Stamped, *, direction: np.ndarray, covariance: np.ndarray,
+                         azimuth: np.ndarray, elevation: np.ndarray,
+                         azimuth_stddev: np.ndarray, elevation_stddev: np.ndarray,
+                         used: np.ndarray, sensor_ids: Sequence[int], solver: str,
+                         status: np.ndarray, chi2: np.ndarray) -> list[bytes]:
+    """polsun_msgs/SunEstimate; sensors_used = the sensor_ids whose column of used (N, n) is set."""
+    solver_bytes = solver.encode() + b"\x00"
+    ids = np.asarray(sensor_ids, dtype=np.uint16)
+    used = np.asarray(used, dtype=bool)
+
+    def fill(layout: Layout, rows: np.ndarray, members: np.ndarray) -> None:
+        layout.write(rows, "direction", direction[members])
+        layout.write(rows, "covariance", covariance[members].reshape(len(members), 9))
+        for name, values in (("azimuth", azimuth), ("elevation", elevation),
+                             ("azimuth_stddev", azimuth_stddev),
+                             ("elevation_stddev", elevation_stddev), ("status", status),
+                             ("chi2", chi2)):
+            layout.write(rows, name, values[members, None])
+        chosen = used[members]
+        layout.write(rows, "sensors_used.count", chosen.sum(axis=1)[:, None])
+        if "sensors_used" in layout.fields:
+            # Every row of the group uses as many sensors; in geometry order, as the node lists them.
+            layout.write(rows, "sensors_used",
+                         np.broadcast_to(ids, chosen.shape)[chosen].reshape(len(members), -1))
+        layout.write(rows, "solver.length", len(solver_bytes))
+        start = layout.fields["solver"][1][0]
+        rows[:, start:start + len(solver_bytes)] = np.frombuffer(solver_bytes, np.uint8)
+
+    return _encode(headers, [used.sum(axis=1)],
+                   lambda frame, n: sun_estimate_layout(frame, n, len(solver_bytes)), fill)
+
+
+def encode_polarization(headers: Stamped, *, sensor_ids: Sequence[int], angle: np.ndarray,
+                        angle_stddev: np.ndarray, degree: np.ndarray, e_vector: np.ndarray,
+                        used: np.ndarray) -> list[bytes]:
+    """polsun_msgs/PolarizationArray, one measurement per sensor; per-sensor arrays (N, n)."""
+    n = len(sensor_ids)
+
+    def fill(layout: Layout, rows: np.ndarray, members: np.ndarray) -> None:
+        layout.write(rows, "measurements.count", n)
+        if not n:
+            return
+        layout.write(rows, "sensor_id", np.asarray(sensor_ids, dtype=np.uint16))
+        for name, values in (("angle", angle), ("angle_stddev", angle_stddev),
+                             ("degree", degree), ("used", used)):
+            layout.write(rows, name, values[members])
+        for k, axis in enumerate("xyz"):
+            layout.write(rows, f"e_vector.{axis}", e_vector[members, :, k])
+
+    return _encode(headers, [], lambda frame: polarization_layout(frame, n), fill)

@@ -1,0 +1,221 @@
+"""The vectorised CDR codec against rclpy's serialization (and rosbags', which zero-pads)."""
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from geometry_msgs.msg import Quaternion, QuaternionStamped, Vector3, Vector3Stamped
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+from polsun_msgs.msg import (PolarizationArray, PolarizationMeasurement, SensorChannels,
+                             SensorVoltages, SunEstimate)
+from rclpy.serialization import deserialize_message, serialize_message
+from std_msgs.msg import Header
+
+from polsun_common import cdr
+from polsun_common.bags import typestore
+
+SETTINGS = settings(max_examples=60, derandomize=True, deadline=None,
+                    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
+# Text without NUL (a C string ends there), with non-ASCII, up to well past any alignment.
+frame_ids = st.text(st.characters(blacklist_characters="\x00", blacklist_categories=("Cs",)),
+                    max_size=40) | st.sampled_from(("", "head", "x" * 300))
+doubles = st.floats(allow_nan=True, allow_infinity=True)
+stamps = st.tuples(st.integers(-2**31, 2**31 - 1), st.integers(0, 2**32 - 1))
+
+
+def plain(value: object) -> object:
+    """A message as nested tuples, NaN made comparable, for exact equality."""
+    if hasattr(value, "get_fields_and_field_types"):
+        return tuple(plain(getattr(value, f)) for f in value.get_fields_and_field_types())
+    if isinstance(value, float) and math.isnan(value):
+        return "nan"
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return tuple(plain(v) for v in value)
+    return value.item() if isinstance(value, np.generic) else value
+
+
+def header(stamp: tuple[int, int], frame_id: str) -> Header:
+    h = Header(frame_id=frame_id)
+    h.stamp.sec, h.stamp.nanosec = stamp
+    return h
+
+
+def assert_rclpy_bytes(ours: bytes, msg: object) -> None:
+    """ours is rclpy's serialization of msg on every byte rclpy's deserializer reads.
+
+    rclpy leaves alignment padding uninitialised: where the two differ, flipping rclpy's byte
+    must not change what rclpy deserializes, i.e. it is padding.
+    """
+    kind = type(msg)
+    assert plain(deserialize_message(ours, kind)) == plain(msg)
+    theirs = serialize_message(msg)
+    assert len(ours) == len(theirs)
+    for i in np.flatnonzero(np.frombuffer(ours, np.uint8) != np.frombuffer(theirs, np.uint8)):
+        flipped = bytearray(theirs)
+        flipped[i] ^= 0xFF
+        assert plain(deserialize_message(bytes(flipped), kind)) == plain(msg), f"byte {i}"
+
+
+def rosbags_bytes(msg: object, type_name: str) -> bytes:
+    """The same message serialized by rosbags, an independent implementation with zero padding."""
+    store = typestore()
+    return bytes(store.serialize_cdr(store.deserialize_cdr(serialize_message(msg), type_name),
+                                     type_name))
+
+
+# -- decoding ---------------------------------------------------------------------------------
+
+voltages = st.builds(
+    lambda stamp, frame_id, cycle, sensors: SensorVoltages(
+        header=header(stamp, frame_id), cycle=cycle,
+        sensors=[SensorChannels(sensor_id=i, u1=a, u2=b, status=s) for i, a, b, s in sensors]),
+    stamps, frame_ids, st.integers(0, 2**32 - 1),
+    st.lists(st.tuples(st.integers(0, 2**16 - 1), doubles, doubles, st.integers(0, 255)),
+             max_size=70))
+
+
+@SETTINGS
+@given(st.lists(voltages, min_size=1, max_size=25))
+def test_voltages_decode_to_the_messages_rclpy_serialized(messages):
+    batch = cdr.decode_voltages([serialize_message(m) for m in messages])
+    for k, msg in enumerate(messages):
+        n = int(batch.count[k])
+        decoded = SensorVoltages(
+            header=header((int(batch.sec[k]), int(batch.nanosec[k])),
+                          batch.frame_ids[batch.frame[k]]),
+            cycle=int(batch.cycle[k]),
+            sensors=[SensorChannels(sensor_id=int(i), u1=float(a), u2=float(b), status=int(s))
+                     for i, a, b, s in zip(batch.sensor_id[k, :n], batch.u1[k, :n],
+                                           batch.u2[k, :n], batch.status[k, :n])])
+        assert plain(decoded) == plain(msg)
+        assert batch.stamp_ns[k] == msg.header.stamp.sec * 10**9 + msg.header.stamp.nanosec
+    # Padding beyond a message's count stays NaN.
+    assert np.isnan(batch.u1[np.arange(batch.u1.shape[1]) >= batch.count[:, None]]).all()
+
+
+@SETTINGS
+@given(st.lists(st.tuples(stamps, frame_ids, st.tuples(doubles, doubles, doubles, doubles)),
+                min_size=1, max_size=25))
+def test_quaternions_decode_to_the_messages_rclpy_serialized(items):
+    messages = [QuaternionStamped(header=header(s, f), quaternion=Quaternion(x=x, y=y, z=z, w=w))
+                for s, f, (x, y, z, w) in items]
+    batch = cdr.decode_quaternions([serialize_message(m) for m in messages])
+    for k, msg in enumerate(messages):
+        q = msg.quaternion
+        assert plain(batch.quaternion[k]) == plain([q.x, q.y, q.z, q.w])
+        assert batch.frame_ids[batch.frame[k]] == msg.header.frame_id
+        assert (batch.sec[k], batch.nanosec[k]) == (msg.header.stamp.sec, msg.header.stamp.nanosec)
+
+
+def test_no_messages_decode_to_empty_arrays():
+    batch = cdr.decode_voltages([])
+    assert batch.u1.shape == (0, 0) and batch.frame_ids == ()
+
+
+@pytest.mark.parametrize(("damage", "why"), [
+    (lambda b: b[:-1], "bytes, expected"),
+    (lambda b: b + b"\x00", "bytes, expected"),
+    (lambda b: b"\x00\x00" + b[2:], "not little-endian CDR"),
+    (lambda b: b[:12] + (10**6).to_bytes(4, "little") + b[16:], "runs past the end"),
+    (lambda b: b[:10], "too short"),
+])
+def test_bad_bytes_name_the_message_and_the_fault(damage, why):
+    good = serialize_message(SensorVoltages(header=Header(frame_id="head"), sensors=[
+        SensorChannels(sensor_id=1)] * 3))
+    with pytest.raises(cdr.CdrError, match=f"SensorVoltages message 3: .*{why}"):
+        cdr.decode_voltages([good, good, damage(good), good])
+
+
+# -- encoding ---------------------------------------------------------------------------------
+
+@st.composite
+def estimates(draw):
+    """N cycles of estimator output for n sensors, statuses and frame_ids mixed."""
+    count, n = draw(st.integers(1, 12)), draw(st.integers(0, 9))
+    ids = draw(st.lists(st.integers(0, 2**16 - 1), min_size=n, max_size=n))
+    floats = st.lists(doubles, min_size=count * n * 6 + count * 17,
+                      max_size=count * n * 6 + count * 17)
+    values = iter(draw(floats))
+
+    def arr(*shape: int) -> np.ndarray:
+        size = int(np.prod(shape))
+        return np.array([next(values) for _ in range(size)]).reshape(shape)
+
+    names = draw(st.lists(frame_ids, min_size=1, max_size=3, unique=True))
+    chosen = draw(st.lists(st.sampled_from(range(len(names))), min_size=count, max_size=count))
+    stamp = draw(st.lists(stamps, min_size=count, max_size=count))
+    return dict(
+        headers=cdr.Stamped(np.array([s for s, _ in stamp], np.int32),
+                            np.array([ns for _, ns in stamp], np.uint32),
+                            np.array(chosen), tuple(names)),
+        ids=ids, direction=arr(count, 3), covariance=arr(count, 3, 3), azimuth=arr(count),
+        elevation=arr(count), azimuth_stddev=arr(count), elevation_stddev=arr(count),
+        chi2=arr(count), angle=arr(count, n), angle_stddev=arr(count, n), degree=arr(count, n),
+        e_vector=arr(count, n, 3),
+        used=np.array(draw(st.lists(st.booleans(), min_size=count * n, max_size=count * n)),
+                      dtype=bool).reshape(count, n),
+        status=np.array(draw(st.lists(st.integers(0, 255), min_size=count, max_size=count))),
+        solver=draw(st.sampled_from(("ml", "eigen", "seed_lsq", ""))))
+
+
+def headers_of(e: dict, k: int) -> Header:
+    h = e["headers"]
+    return header((int(h.sec[k]), int(h.nanosec[k])), h.frame_ids[h.frame[k]])
+
+
+@SETTINGS
+@given(estimates())
+def test_sun_estimates_encode_as_rclpy_and_rosbags(e):
+    ours = cdr.encode_sun_estimates(
+        e["headers"], direction=e["direction"], covariance=e["covariance"],
+        azimuth=e["azimuth"], elevation=e["elevation"], azimuth_stddev=e["azimuth_stddev"],
+        elevation_stddev=e["elevation_stddev"], used=e["used"], sensor_ids=e["ids"],
+        solver=e["solver"], status=e["status"], chi2=e["chi2"])
+    for k, data in enumerate(ours):
+        d = e["direction"][k].tolist()
+        msg = SunEstimate(
+            header=headers_of(e, k), direction=Vector3(x=d[0], y=d[1], z=d[2]),
+            covariance=e["covariance"][k].reshape(9).tolist(), azimuth=float(e["azimuth"][k]),
+            elevation=float(e["elevation"][k]), azimuth_stddev=float(e["azimuth_stddev"][k]),
+            elevation_stddev=float(e["elevation_stddev"][k]),
+            sensors_used=[i for i, u in zip(e["ids"], e["used"][k]) if u],
+            solver=e["solver"], status=int(e["status"][k]), chi2=float(e["chi2"][k]))
+        assert_rclpy_bytes(data, msg)
+        assert data == rosbags_bytes(msg, "polsun_msgs/msg/SunEstimate")
+
+
+@SETTINGS
+@given(estimates())
+def test_polarization_and_vectors_encode_as_rclpy_and_rosbags(e):
+    polarization = cdr.encode_polarization(
+        e["headers"], sensor_ids=e["ids"], angle=e["angle"], angle_stddev=e["angle_stddev"],
+        degree=e["degree"], e_vector=e["e_vector"], used=e["used"])
+    vectors = cdr.encode_vectors(e["headers"], e["direction"])
+    for k, (data, vector) in enumerate(zip(polarization, vectors)):
+        msg = PolarizationArray(header=headers_of(e, k), measurements=[
+            PolarizationMeasurement(sensor_id=i, angle=float(e["angle"][k, j]),
+                                    angle_stddev=float(e["angle_stddev"][k, j]),
+                                    degree=float(e["degree"][k, j]),
+                                    e_vector=Vector3(x=float(e["e_vector"][k, j, 0]),
+                                                     y=float(e["e_vector"][k, j, 1]),
+                                                     z=float(e["e_vector"][k, j, 2])),
+                                    used=bool(e["used"][k, j]))
+            for j, i in enumerate(e["ids"])])
+        assert_rclpy_bytes(data, msg)
+        assert data == rosbags_bytes(msg, "polsun_msgs/msg/PolarizationArray")
+        d = e["direction"][k].tolist()
+        stamped = Vector3Stamped(header=headers_of(e, k), vector=Vector3(x=d[0], y=d[1], z=d[2]))
+        assert_rclpy_bytes(vector, stamped)
+        assert vector == rosbags_bytes(stamped, "geometry_msgs/msg/Vector3Stamped")
+
+
+def test_a_selection_of_headers_encodes_only_those():
+    headers = cdr.Stamped(np.array([1, 2, 3], np.int32), np.array([4, 5, 6], np.uint32),
+                          np.array([0, 1, 0]), ("a", "bb"))
+    chosen = headers.headers(np.array([False, True, True]))
+    out = cdr.encode_vectors(chosen, np.ones((2, 3)))
+    got = [deserialize_message(b, Vector3Stamped) for b in out]
+    assert [(m.header.stamp.sec, m.header.frame_id) for m in got] == [(2, "bb"), (3, "a")]
+    assert cdr.encode_vectors(headers.headers(np.zeros(3, bool)), np.ones((0, 3))) == []
