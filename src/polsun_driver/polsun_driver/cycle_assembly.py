@@ -36,7 +36,8 @@ import math
 from collections.abc import Iterable
 from dataclasses import dataclass
 
-from polsun_driver.can_protocol import ChannelStatus, DecodedFrame, RejectReason, Rejection
+from polsun_core.head import ChannelStatus
+from polsun_driver.can_protocol import DecodedFrame, Rejection, RejectReason
 
 
 @dataclass(frozen=True, slots=True)
