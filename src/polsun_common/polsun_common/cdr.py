@@ -63,8 +63,21 @@ class Layout:
         kind, offsets = self.fields[name]
         return np.asarray(offsets)[:, None] + np.arange(kind.itemsize)
 
+    def view(self, rows: np.ndarray, name: str) -> np.ndarray | None:
+        """The field in rows (messages × size, uint8) as a strided (messages, elements) view,
+        or None when its elements are not evenly spaced (then it is gathered)."""
+        kind, offsets = self.fields[name]
+        step = offsets[1] - offsets[0] if len(offsets) > 1 else kind.itemsize
+        if not rows.flags.c_contiguous or any(b - a != step for a, b in zip(offsets, offsets[1:])):
+            return None
+        return np.ndarray((len(rows), len(offsets)), kind, buffer=rows, offset=offsets[0],
+                          strides=(rows.strides[0], step))
+
     def read(self, rows: np.ndarray, name: str) -> np.ndarray:
         """The field from rows (messages × size, uint8): shape (messages, elements)."""
+        view = self.view(rows, name)
+        if view is not None:
+            return view.copy()
         kind = self.fields[name][0]
         return np.ascontiguousarray(rows[:, self.indices(name)]).view(kind)[..., 0]
 
@@ -72,6 +85,10 @@ class Layout:
         """Set the field in rows; values broadcast to (messages, elements)."""
         kind, offsets = self.fields[name]
         typed = np.broadcast_to(np.asarray(values, dtype=kind), (len(rows), len(offsets)))
+        view = self.view(rows, name)
+        if view is not None:
+            view[...] = typed
+            return
         rows[:, self.indices(name)] = np.ascontiguousarray(typed).view(np.uint8).reshape(
             len(rows), len(offsets), kind.itemsize)
 
@@ -192,6 +209,14 @@ class QuaternionBatch(Stamped):
     quaternion: np.ndarray
 
 
+def _distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct rows and each row's index among them; fast when all rows are equal."""
+    if (rows == rows[:1]).all():
+        return rows[:1], np.zeros(len(rows), dtype=np.int64)
+    distinct, inverse = np.unique(rows, axis=0, return_inverse=True)
+    return distinct, inverse.reshape(-1)
+
+
 class _Messages:
     """Many messages in one buffer, with the checks and gathers every decoder needs."""
 
@@ -232,8 +257,7 @@ class _Messages:
     def groups(self, keys: np.ndarray, layout_of: Callable[..., Layout]
                ) -> list[tuple[np.ndarray, Layout, np.ndarray]]:
         """(message indices, their layout, their rows) for each distinct row of keys."""
-        distinct, inverse = np.unique(keys, axis=0, return_inverse=True)
-        inverse = inverse.reshape(-1)
+        distinct, inverse = _distinct_rows(keys)
         result = []
         for g, key in enumerate(distinct):
             members = np.flatnonzero(inverse == g)
@@ -242,7 +266,11 @@ class _Messages:
             if wrong.size:
                 self.fail(int(wrong[0]), f"{self.lengths[wrong[0]]} bytes, expected "
                           f"{layout.size} for its frame_id and sequence lengths")
-            rows = self.buffer[self.starts[members][:, None] + np.arange(layout.size)]
+            if len(members) == len(self.lengths):
+                # One layout for all: the joined messages are already the rows.
+                rows = self.buffer[:len(members) * layout.size].reshape(len(members), layout.size)
+            else:
+                rows = self.buffer[self.starts[members][:, None] + np.arange(layout.size)]
             result.append((members, layout, rows))
         return result
 
@@ -257,9 +285,9 @@ class _Messages:
             nanosec[members] = layout.read(rows, "stamp.nanosec")[:, 0]
             start = layout.fields["frame_id"][1][0]
             text = rows[:, start:start + int(self.frame_length[members[0]])]
-            distinct, inverse = np.unique(text, axis=0, return_inverse=True)
+            distinct, inverse = _distinct_rows(text)
             codes = np.array([names.setdefault(bytes(row), len(names)) for row in distinct])
-            frame[members] = codes[inverse.reshape(-1)]
+            frame[members] = codes[inverse]
         frame_ids = []
         for raw in names:
             if raw[-1:] != b"\x00":
@@ -319,9 +347,7 @@ def _encode(headers: Stamped, keys: list[np.ndarray], layout_of: Callable[..., L
     out: list[bytes] = [b""] * count
     if not count:
         return out
-    distinct, inverse = np.unique(np.stack([headers.frame, *keys], axis=1), axis=0,
-                                  return_inverse=True)
-    inverse = inverse.reshape(-1)
+    distinct, inverse = _distinct_rows(np.stack([headers.frame, *keys], axis=1))
     for g, (frame, *key) in enumerate(distinct.tolist()):
         members = np.flatnonzero(inverse == g)
         name = names[frame]
