@@ -9,11 +9,11 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from dataclasses import dataclass, field
 from collections.abc import Iterable
+from dataclasses import dataclass, field
 
 from polsun_core.head import ChannelStatus
-from polsun_driver.can_protocol import DecodedFrame, RejectReason, Rejection
+from polsun_driver.can_protocol import DecodedFrame, Rejection, RejectReason
 
 
 @dataclass(frozen=True, slots=True)

@@ -8,13 +8,18 @@ import pytest
 from geometry_msgs.msg import Quaternion, QuaternionStamped, Vector3, Vector3Stamped
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
-from polsun_msgs.msg import (PolarizationArray, PolarizationMeasurement, SensorChannels,
-                             SensorVoltages, SunEstimate)
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Header
 
 from polsun_common import cdr
 from polsun_common.bags import typestore
+from polsun_msgs.msg import (
+    PolarizationArray,
+    PolarizationMeasurement,
+    SensorChannels,
+    SensorVoltages,
+    SunEstimate,
+)
 
 SETTINGS = settings(max_examples=60, derandomize=True, deadline=None,
                     suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])
@@ -146,18 +151,18 @@ def estimates(draw):
     names = draw(st.lists(frame_ids, min_size=1, max_size=3, unique=True))
     chosen = draw(st.lists(st.sampled_from(range(len(names))), min_size=count, max_size=count))
     stamp = draw(st.lists(stamps, min_size=count, max_size=count))
-    return dict(
-        headers=cdr.Stamped(np.array([s for s, _ in stamp], np.int32),
+    return {
+        "headers": cdr.Stamped(np.array([s for s, _ in stamp], np.int32),
                             np.array([ns for _, ns in stamp], np.uint32),
                             np.array(chosen), tuple(names)),
-        ids=ids, direction=arr(count, 3), covariance=arr(count, 3, 3), azimuth=arr(count),
-        elevation=arr(count), azimuth_stddev=arr(count), elevation_stddev=arr(count),
-        chi2=arr(count), angle=arr(count, n), angle_stddev=arr(count, n), degree=arr(count, n),
-        e_vector=arr(count, n, 3),
-        used=np.array(draw(st.lists(st.booleans(), min_size=count * n, max_size=count * n)),
+        "ids": ids, "direction": arr(count, 3), "covariance": arr(count, 3, 3), "azimuth": arr(count),
+        "elevation": arr(count), "azimuth_stddev": arr(count), "elevation_stddev": arr(count),
+        "chi2": arr(count), "angle": arr(count, n), "angle_stddev": arr(count, n), "degree": arr(count, n),
+        "e_vector": arr(count, n, 3),
+        "used": np.array(draw(st.lists(st.booleans(), min_size=count * n, max_size=count * n)),
                       dtype=bool).reshape(count, n),
-        status=np.array(draw(st.lists(st.integers(0, 255), min_size=count, max_size=count))),
-        solver=draw(st.sampled_from(("ml", "eigen", "seed_lsq", ""))))
+        "status": np.array(draw(st.lists(st.integers(0, 255), min_size=count, max_size=count))),
+        "solver": draw(st.sampled_from(("ml", "eigen", "seed_lsq", "")))}
 
 
 def headers_of(e: dict, k: int) -> Header:

@@ -16,6 +16,7 @@ rclpy's everywhere but there.
 from __future__ import annotations
 
 import functools
+import itertools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -29,6 +30,11 @@ _U32 = np.dtype("<u4")
 
 class CdrError(ValueError):
     """Bytes that are not a message of the expected type; the text says which and why."""
+
+    def __init__(self, text: str, index: int = -1) -> None:
+        super().__init__(text)
+        self.index = index
+        """The message's position in the caller's numbering (see `first`), -1 if unknown."""
 
 
 class Layout:
@@ -68,7 +74,7 @@ class Layout:
         or None when its elements are not evenly spaced (then it is gathered)."""
         kind, offsets = self.fields[name]
         step = offsets[1] - offsets[0] if len(offsets) > 1 else kind.itemsize
-        if not rows.flags.c_contiguous or any(b - a != step for a, b in zip(offsets, offsets[1:])):
+        if not rows.flags.c_contiguous or any(b - a != step for a, b in itertools.pairwise(offsets)):
             return None
         return np.ndarray((len(rows), len(offsets)), kind, buffer=rows, offset=offsets[0],
                           strides=(rows.strides[0], step))
@@ -81,7 +87,7 @@ class Layout:
         kind = self.fields[name][0]
         return np.ascontiguousarray(rows[:, self.indices(name)]).view(kind)[..., 0]
 
-    def write(self, rows: np.ndarray, name: str, values: np.ndarray | float | int) -> None:
+    def write(self, rows: np.ndarray, name: str, values: np.ndarray | float) -> None:
         """Set the field in rows; values broadcast to (messages, elements)."""
         kind, offsets = self.fields[name]
         typed = np.broadcast_to(np.asarray(values, dtype=kind), (len(rows), len(offsets)))
@@ -135,7 +141,7 @@ def sun_estimate_layout(frame_id_length: int, sensors_used: int, solver_length: 
     """polsun_msgs/SunEstimate."""
     layout = Layout()
     layout.header(frame_id_length)
-    for axis in "xyz":
+    for _ in range(3):
         layout.put("direction", "<f8")
     for _ in range(9):
         layout.put("covariance", "<f8")
@@ -220,8 +226,8 @@ def _distinct_rows(rows: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 class _Messages:
     """Many messages in one buffer, with the checks and gathers every decoder needs."""
 
-    def __init__(self, messages: Sequence[bytes], what: str) -> None:
-        self.what = what
+    def __init__(self, messages: Sequence[bytes], what: str, first: int) -> None:
+        self.what, self.first = what, first
         self.lengths = np.fromiter(map(len, messages), dtype=np.int64, count=len(messages))
         self.starts = np.zeros(len(messages), dtype=np.int64)
         np.cumsum(self.lengths[:-1], out=self.starts[1:])
@@ -243,7 +249,7 @@ class _Messages:
                       "runs past the end")
 
     def fail(self, index: int, why: str) -> None:
-        raise CdrError(f"{self.what} {index + 1}: {why}")
+        raise CdrError(f"{self.what} {self.first + index + 1}: {why}", self.first + index)
 
     def u32(self, offsets: np.ndarray) -> np.ndarray:
         """The uint32 at each message's offset, as int64."""
@@ -299,9 +305,10 @@ class _Messages:
         return {"sec": sec, "nanosec": nanosec, "frame": frame, "frame_ids": tuple(frame_ids)}
 
 
-def decode_voltages(messages: Sequence[bytes]) -> VoltagesBatch:
-    """SensorVoltages CDR messages as arrays. Raises CdrError naming the first bad message."""
-    batch = _Messages(messages, "SensorVoltages message")
+def decode_voltages(messages: Sequence[bytes], first: int = 0) -> VoltagesBatch:
+    """SensorVoltages CDR messages as arrays. Raises CdrError naming the first bad message,
+    counted from `first` (the number of messages before these)."""
+    batch = _Messages(messages, "SensorVoltages message", first)
     cycle_at = batch.after_header() + (-(batch.after_header() - _HEADER) % 4)
     count = batch.u32(cycle_at + 4)
     too_many = np.flatnonzero(count * 24 > batch.lengths)
@@ -324,9 +331,10 @@ def decode_voltages(messages: Sequence[bytes]) -> VoltagesBatch:
                          u1=u1, u2=u2, status=status)
 
 
-def decode_quaternions(messages: Sequence[bytes]) -> QuaternionBatch:
-    """QuaternionStamped CDR messages as arrays. Raises CdrError naming the first bad message."""
-    batch = _Messages(messages, "QuaternionStamped message")
+def decode_quaternions(messages: Sequence[bytes], first: int = 0) -> QuaternionBatch:
+    """QuaternionStamped CDR messages as arrays. Raises CdrError naming the first bad message,
+    counted from `first`."""
+    batch = _Messages(messages, "QuaternionStamped message", first)
     groups = batch.groups(batch.frame_length[:, None], quaternion_layout)
     quaternion = np.empty((len(messages), 4))
     for members, layout, rows in groups:

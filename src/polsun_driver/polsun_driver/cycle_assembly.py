@@ -71,7 +71,7 @@ class Cycle:
 class _Slot:
     """One open cycle: a reading per configured sensor, at the sensor's index."""
 
-    __slots__ = ("number", "stamp", "count", "present", "guessed", "u1", "u2", "status", "_blank")
+    __slots__ = ("_blank", "count", "guessed", "number", "present", "stamp", "status", "u1", "u2")
 
     def __init__(self, size: int) -> None:
         # Templates the lists are refilled from, in place, when the slot opens a cycle.
@@ -131,7 +131,7 @@ class CycleAssembler:
         self._pending_invalid: dict[int, float] = {}  # sensor index -> bad-checksum time
         self.received = 0
         self.accepted = 0
-        self._rejected = {r: 0 for r in RejectReason}
+        self._rejected = dict.fromkeys(RejectReason, 0)
         self.cycles_complete = 0
         self.cycles_timed_out = 0
         self.resyncs = 0

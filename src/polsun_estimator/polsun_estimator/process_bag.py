@@ -11,12 +11,14 @@ recorded and the window fuses several cycles does the window need the per-cycle 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import rclpy
@@ -29,14 +31,14 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Header
 
+from polsun_common import cdr
 from polsun_common.bags import EXIT_BAG_ERROR, STORAGES, BagError, BagReader, BagWriter
 from polsun_common.messages import estimate_messages
 from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, declare
 from polsun_common.runner import EXIT_BAD_CONFIG
 from polsun_common.stamps import StampBuffer, nanoseconds
-from polsun_core import sensor_model as sm
-from polsun_core.head import ChannelStatus, HeadGeometry, status_label
-from polsun_core.pipeline import BatchEstimate, Estimate, SensorMeasurement, SunEstimator
+from polsun_core.head import ChannelStatus, EstimateStatus, HeadGeometry, status_label
+from polsun_core.pipeline import Estimate, SunEstimator
 from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, NODE_NAME, estimator_config
 from polsun_msgs.msg import SensorVoltages
 
@@ -51,6 +53,8 @@ SUN_VECTOR = ("/sun_vector", "geometry_msgs/msg/Vector3Stamped")
 OUTPUT_QOS = QoSProfile(depth=10)
 ORIENTATION_BUFFER = 256
 BLOCK_CYCLES = 4096
+PROGRESS_EVERY = 256
+"""Cycles between calls of the progress callback (it reads the clock)."""
 """Cycles per estimate_batch call: large enough for numpy to pay off, small enough for progress."""
 
 Progress = Callable[[int, int], None]
@@ -91,26 +95,6 @@ class Summary:
         return f"{self.cycles} of {self.total} cycles ({counts or 'none'})"
 
 
-def batch_estimate_at(batch: BatchEstimate, k: int, sensor_ids: tuple[int, ...], solver: str,
-                      ignored: int, lists: dict[str, list]) -> Estimate:
-    """Cycle k of a batch as the per-cycle `Estimate` (lists: the batch's arrays as lists)."""
-    phi, sigma, degree, e_vec = (lists[name][k] for name in ("phi", "phi_stddev", "degree",
-                                                               "e_vector"))
-    used, reason = lists["used"][k], lists["reason"][k]
-    return Estimate(
-        measurements=tuple(
-            SensorMeasurement(sid, phi[i], sigma[i], degree[i], tuple(e_vec[i]), used[i],
-                              sm.REASON_NAMES[reason[i]])
-            for i, sid in enumerate(sensor_ids)),
-        direction=batch.direction[k], covariance=batch.covariance[k],
-        azimuth=lists["azimuth"][k], elevation=lists["elevation"][k],
-        azimuth_stddev=lists["azimuth_stddev"][k], elevation_stddev=lists["elevation_stddev"][k],
-        sensors_used=lists["sensors_used"][k], solver=solver, status=lists["status"][k],
-        chi2=lists["chi2"][k], reciprocal_condition=lists["reciprocal_condition"][k],
-        # One epoch: the batch path runs without the window.
-        measurements_used=lists["sensors_used"][k], epochs_used=1, sensors_ignored=ignored)
-
-
 class BagProcessor:
     """Voltages messages in, the estimator's three outputs into a bag writer."""
 
@@ -123,10 +107,12 @@ class BagProcessor:
         self._estimator = SunEstimator(self._geometry, estimator_config(values))
         self._window = values["window_cycles"] > 1
         self._per_cycle = False
-        self._index = {sid: i for i, sid in enumerate(self._geometry.sensor_ids)}
+        # Column of each possible sensor id (uint16) in the geometry, -1 for unknown ones.
+        self._column = np.full(2**16, -1, dtype=np.int64)
+        self._column[list(self._geometry.sensor_ids)] = np.arange(self._geometry.size)
         self._orientations: StampBuffer[tuple[float, float, float, float]] = \
             StampBuffer(ORIENTATION_BUFFER)
-        self._pending: list[tuple[int, SensorVoltages]] = []
+        self._pending: list[tuple[int, bytes]] = []
         self._writer: BagWriter | None = None
         self.summary = Summary()
 
@@ -141,17 +127,21 @@ class BagProcessor:
         for topic, type_name in (POLARIZATION, SUN_ESTIMATE, SUN_VECTOR):
             writer.add_topic(topic, type_name, [OUTPUT_QOS])
 
-    def orientation(self, msg: QuaternionStamped) -> None:
+    def orientation(self, data: bytes) -> None:
+        """One recorded head_orientation message (CDR bytes); only the window uses them."""
         if self._per_cycle:
+            msg = _deserialize(data, QuaternionStamped)
             q = msg.quaternion
             self._orientations.add(nanoseconds(msg.header.stamp), (q.x, q.y, q.z, q.w))
 
-    def voltages(self, log_time: int, msg: SensorVoltages) -> None:
+    def voltages(self, log_time: int, data: bytes) -> None:
+        """One recorded voltages message (CDR bytes)."""
         if not self._per_cycle:
-            self._pending.append((log_time, msg))
+            self._pending.append((log_time, data))
             if len(self._pending) >= BLOCK_CYCLES:
                 self.flush()
             return
+        msg = _deserialize(data, SensorVoltages, self.summary.cycles)
         sensors = msg.sensors
         # As the live node: the window gets the orientation only when it fuses several cycles.
         orientation = (self._orientations.at(nanoseconds(msg.header.stamp))
@@ -162,32 +152,60 @@ class BagProcessor:
         self._write(log_time, msg, estimate)
 
     def flush(self) -> None:
-        """Estimate and write the cycles waiting for a batch."""
+        """Estimate and write the block of cycles waiting: CDR in, arrays through the core's
+        batch path, CDR out, with no message object on the way.
+
+        Raises cdr.CdrError naming the message (counted from the start of the bag)."""
         if not self._pending:
             return
         pending, self._pending = self._pending, []
+        first = self.summary.cycles
+        try:
+            voltages = cdr.decode_voltages([data for _, data in pending], first)
+        except cdr.CdrError as error:
+            # What came before the bad message is processed before the error goes on.
+            self._pending = pending[:error.index - first]
+            self.flush()
+            raise
+        # The same mapping as SunEstimator.estimate: geometry order, absent sensors MISSING,
+        # sensors the geometry does not know left out.
+        column = self._column[voltages.sensor_id]
+        column[np.arange(column.shape[1]) >= voltages.count[:, None]] = -1
+        cycle, sensor = np.nonzero(column >= 0)
         shape = (len(pending), self._geometry.size)
         u1, u2 = np.full(shape, np.nan), np.full(shape, np.nan)
         status = np.full(shape, ChannelStatus.MISSING, dtype=np.int64)
-        ignored = [0] * len(pending)
-        # The same mapping as SunEstimator.estimate: geometry order, absent sensors MISSING,
-        # sensors the geometry does not know counted as ignored.
-        for k, (_, msg) in enumerate(pending):
-            for c in msg.sensors:
-                i = self._index.get(c.sensor_id)
-                if i is None:
-                    ignored[k] += 1
-                    continue
-                u1[k, i], u2[k, i], status[k, i] = c.u1, c.u2, c.status
+        into = (cycle, column[cycle, sensor])
+        u1[into], u2[into] = voltages.u1[cycle, sensor], voltages.u2[cycle, sensor]
+        status[into] = voltages.status[cycle, sensor]
         batch = self._estimator.estimate_batch(u1, u2, status)
-        lists = {name: getattr(batch, name).tolist() for name in (
-            "phi", "phi_stddev", "degree", "e_vector", "used", "reason", "azimuth", "elevation",
-            "azimuth_stddev", "elevation_stddev", "sensors_used", "status", "chi2",
-            "reciprocal_condition")}
-        ids, solver = self._geometry.sensor_ids, self._estimator.config.solver
-        for k, (log_time, msg) in enumerate(pending):
-            self._write(log_time, msg,
-                        batch_estimate_at(batch, k, ids, solver, ignored[k], lists))
+
+        # An empty frame_id takes the configured one, as the live node's headers do.
+        headers = dataclasses.replace(voltages, frame_ids=tuple(
+            f or self._frame_id for f in voltages.frame_ids)).headers()
+        ids = self._geometry.sensor_ids
+        polarization = cdr.encode_polarization(
+            headers, sensor_ids=ids, angle=batch.phi, angle_stddev=batch.phi_stddev,
+            degree=batch.degree, e_vector=batch.e_vector, used=batch.used)
+        sun_estimate = cdr.encode_sun_estimates(
+            headers, direction=batch.direction, covariance=batch.covariance,
+            azimuth=batch.azimuth, elevation=batch.elevation,
+            azimuth_stddev=batch.azimuth_stddev, elevation_stddev=batch.elevation_stddev,
+            used=batch.used, sensor_ids=ids, solver=self._estimator.config.solver,
+            status=batch.status, chi2=batch.chi2)
+        ok = batch.status == EstimateStatus.OK
+        sun_vector = iter(cdr.encode_vectors(headers.headers(ok), batch.direction[ok]))
+        write = self._writer.write
+        for (log_time, _), pol, est, good in zip(pending, polarization, sun_estimate,
+                                                 ok.tolist()):
+            write(POLARIZATION[0], log_time, pol)
+            write(SUN_ESTIMATE[0], log_time, est)
+            if good:
+                write(SUN_VECTOR[0], log_time, next(sun_vector))
+        self.summary.cycles += len(pending)
+        codes, counts = np.unique(batch.status, return_counts=True)
+        for code, count in zip(codes.tolist(), counts.tolist()):
+            self.summary.statuses[status_label(code)] += count
 
     def _write(self, log_time: int, msg: SensorVoltages, estimate: Estimate) -> None:
         header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id or self._frame_id)
@@ -227,29 +245,34 @@ def process_bag(source: str | Path, target: str | Path, head: dict, values: dict
             try:
                 for topic, _, log_time, data in reader.messages(wanted):
                     if topic == ORIENTATION[0]:
-                        processor.orientation(_deserialize(reader, data, QuaternionStamped, topic))
+                        processor.orientation(data)
                         continue
-                    processor.voltages(log_time,
-                                       _deserialize(reader, data, SensorVoltages, topic, read))
+                    processor.voltages(log_time, data)
                     read += 1
-                    if progress is not None:
+                    if progress is not None and read % PROGRESS_EVERY == 0:
                         progress(read, summary.total)
+                processor.flush()
+            except cdr.CdrError as error:
+                raise BagError(f"{reader.path}: {error}; processed {summary}, written to "
+                               f"{writer.path}") from None
             except BagError as error:
                 processor.flush()
                 raise BagError(f"{error}; processed {summary}, written to {writer.path}") from None
             except KeyboardInterrupt:
                 processor.flush()  # the cycles read so far go into the output before it closes
                 raise
-            processor.flush()
+            if progress is not None:
+                progress(read, summary.total)
     return summary
 
 
-def _deserialize(reader: BagReader, data: bytes, msg_type: type, topic: str, index: int = -1):
+def _deserialize(data: bytes, msg_type: type, index: int = -1) -> Any:
+    """rclpy's deserialization, its failure (an RMWError) as a CdrError naming the message."""
     try:
         return deserialize_message(data, msg_type)
-    except RuntimeError as error:  # rmw's deserialisation failure (RMWError)
-        which = f"message {index + 1} on {topic}" if index >= 0 else f"a message on {topic}"
-        raise BagError(f"{reader.path}: {which} cannot be deserialized: {error}") from None
+    except RuntimeError as error:
+        which = f"{msg_type.__name__} message {index + 1}" if index >= 0 else msg_type.__name__
+        raise cdr.CdrError(f"{which} cannot be deserialized: {error}", index) from None
 
 
 def terminal_progress(stream=sys.stdout) -> Progress | None:
