@@ -13,6 +13,8 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import multiprocessing
+import resource
 import tempfile
 import time
 from pathlib import Path
@@ -86,6 +88,15 @@ def write_simulated_bag(path: Path, batch: SimBatch, storage: str = "mcap",
     return stamps
 
 
+def timed_process_bag(source: Path, target: Path, head: dict, values: dict, storage: str
+                      ) -> tuple[object, float, float]:
+    """process_bag's summary, wall time and peak RSS (MiB) of the process running it."""
+    start = time.perf_counter()
+    summary = process_bag(source, target, head, values, storage)
+    seconds = time.perf_counter() - start
+    return summary, seconds, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, default=100_000)
@@ -99,9 +110,10 @@ def main() -> None:
         write_simulated_bag(source, batch, args.storage)
         written = time.perf_counter() - start
 
-        start = time.perf_counter()
-        summary = process_bag(source, Path(tmp) / "out", head, values, args.storage)
-        end_to_end = time.perf_counter() - start
+        # In a process of its own, so that its peak RSS is its own (not the input's making).
+        with multiprocessing.get_context("spawn").Pool(1) as pool:
+            summary, end_to_end, rss_mib = pool.apply(
+                timed_process_bag, (source, Path(tmp) / "out", head, values, args.storage))
 
     geometry = HeadGeometry.from_degrees(head["sensor_ids"], head["mount_azimuth_deg"],
                                          head["mount_elevation_deg"], head["unit_angle_deg"])
@@ -118,6 +130,7 @@ def main() -> None:
                            ("process_bag end to end", end_to_end),
                            ("core (estimate_batch)", core)):
         print(f"| {stage} | {seconds:.2f} | {args.cycles / seconds:,.0f} |")
+    print(f"\npeak RSS of the process_bag process: {rss_mib:.0f} MiB")
 
 
 if __name__ == "__main__":

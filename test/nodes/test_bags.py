@@ -226,8 +226,14 @@ def test_progress_only_on_a_terminal():
 
     assert terminal_progress(io.StringIO()) is None
     stream = Terminal()
-    terminal_progress(stream)(50, 50)
-    assert stream.getvalue() == "\rprocess_bag: 50/50 cycles (100.0 %)"
+    times = iter([100.0, 102.0, 102.05, 104.0])
+    show = terminal_progress(stream, lambda: next(times))
+    show(1000, 4000)
+    assert stream.getvalue() == "\rprocess_bag: 1000/4000 cycles ( 25.0 %), 500 cycles/s, ETA 0:00:06"
+    show(1010, 4000)  # within 0.1 s of the last line: not redrawn
+    show(4000, 4000)
+    assert stream.getvalue().endswith("\rprocess_bag: 4000/4000 cycles (100.0 %), 1,000 cycles/s, "
+                                      "ETA 0:00:00")
 
 
 # -- live versus offline --------------------------------------------------------------------

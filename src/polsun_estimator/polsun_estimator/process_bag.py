@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import math
 import sys
 import time
 from collections import Counter
@@ -275,19 +276,27 @@ def _deserialize(data: bytes, msg_type: type, index: int = -1) -> Any:
         raise cdr.CdrError(f"{which} cannot be deserialized: {error}", index) from None
 
 
-def terminal_progress(stream=sys.stdout) -> Progress | None:
-    """A carriage-return progress line when stream is a terminal, else None."""
+def terminal_progress(stream: Any = sys.stdout, clock: Callable[[], float] = time.monotonic
+                      ) -> Progress | None:
+    """A carriage-return progress line (cycles, rate, time left) when stream is a terminal,
+    else None."""
     if not stream.isatty():
         return None
-    last = [0.0]
+    start, last = clock(), [-math.inf]
 
     def show(done: int, total: int) -> None:
-        now = time.monotonic()
+        now = clock()
         if done < total and now - last[0] < 0.1:
             return
         last[0] = now
-        percent = f" ({100.0 * done / total:5.1f} %)" if total else ""
-        stream.write(f"\r{NAME}: {done}/{total} cycles{percent}")
+        rate = done / (now - start) if now > start else 0.0
+        line = f"\r{NAME}: {done}/{total} cycles"
+        if total:
+            line += f" ({100.0 * done / total:5.1f} %)"
+        if rate > 0:
+            left = round(max(total - done, 0) / rate)
+            line += f", {rate:,.0f} cycles/s, ETA {left // 3600}:{left // 60 % 60:02}:{left % 60:02}"
+        stream.write(line)
         stream.flush()
     return show
 
