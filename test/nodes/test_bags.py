@@ -21,16 +21,17 @@ from conftest import spin_until
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
-from rclpy.serialization import deserialize_message
+from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.rosbag2 import Reader
+from std_msgs.msg import Header
 
-from polsun_common.bags import BagReader, typestore
+from polsun_common.bags import BagReader, BagWriter, typestore
 from polsun_common.stamps import nanoseconds
 from polsun_core.head import HeadGeometry
 from polsun_core.pipeline import SunEstimator
 from polsun_estimator.estimator_node import EstimatorNode, estimator_config
 from polsun_estimator.process_bag import load_parameters, process_bag, terminal_progress
-from polsun_msgs.msg import PolarizationArray, SensorVoltages, SunEstimate
+from polsun_msgs.msg import PolarizationArray, SensorChannels, SensorVoltages, SunEstimate
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "config" / "polsun.yaml"
@@ -155,6 +156,57 @@ def test_batch_and_per_cycle_paths_write_the_same_messages(tmp_path, voltages_ba
     assert summary.cycles == CYCLES
     assert summary.statuses["ok"] > 0 and summary.statuses["insufficient"] > 0
     got, expected = read_outputs(batch), read_outputs(single)
+    for topic in OUTPUT_TYPES:
+        assert [t for t, _ in got[topic]] == [t for t, _ in expected[topic]]
+        for (_, a), (_, b) in zip(got[topic], expected[topic]):
+            assert_same_message(a, b)
+
+
+def test_several_bags_in_parallel_equal_one_at_a_time(tmp_path, sim_batch, parameters):
+    inputs = []
+    for k, count in enumerate((300, 700, 500)):
+        inputs.append(tmp_path / f"day{k}")
+        bench.write_simulated_bag(inputs[-1], bench.repeated(sim_batch, count))
+    out = tmp_path / "out"
+    result = subprocess.run([executable("polsun_estimator", "process_bag"), *map(str, inputs),
+                             str(out), "--params-file", str(CONFIG), "--jobs", "2"],
+                            capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0, result.stderr
+    assert result.stderr == "" and len(result.stdout.splitlines()) == 3  # quiet off a terminal
+    for source, count in zip(inputs, (300, 700, 500)):
+        assert f"{source} -> {out / source.name}: {count} of {count} cycles" in result.stdout
+        alone = tmp_path / f"{source.name}_alone"
+        process_bag(source, alone, *parameters)
+        # The batch path's CDR is deterministic (zero padding): the bags hold the same bytes.
+        with BagReader(out / source.name) as got, BagReader(alone) as expected:
+            assert list(got.messages(OUTPUT_TYPES)) == list(expected.messages(OUTPUT_TYPES))
+
+
+def test_sensor_sets_that_change_within_a_bag(tmp_path, sim_batch, parameters):
+    """Cycles with sensors missing, reordered or unknown to the head go through the batch path
+    as through the per-cycle one (the live node's mapping)."""
+    source = tmp_path / "mixed"
+    rng = np.random.default_rng(5)
+    with BagWriter(source) as writer:
+        writer.add_topic("/voltages", "polsun_msgs/msg/SensorVoltages")
+        for k in range(600):
+            ids = [int(i) for i in rng.permutation(len(sim_batch.sensor_ids))[:rng.integers(0, 7)]]
+            c = k % len(sim_batch.time)
+            sensors = [SensorChannels(sensor_id=sim_batch.sensor_ids[i], u1=float(sim_batch.u1[c, i]),
+                                      u2=float(sim_batch.u2[c, i]),
+                                      status=int(sim_batch.status[c, i])) for i in ids]
+            if k % 5 == 0:
+                sensors.append(SensorChannels(sensor_id=999, u1=0.1, u2=0.2))
+            header = Header(frame_id="" if k % 7 == 0 else "other_frame")
+            header.stamp.sec = k
+            writer.write("/voltages", k, serialize_message(SensorVoltages(
+                header=header, cycle=k, sensors=sensors)))
+    batch, single = tmp_path / "batch", tmp_path / "single"
+    process_bag(source, batch, *parameters)
+    process_bag(source, single, *parameters, per_cycle=True)
+    got, expected = read_outputs(batch), read_outputs(single)
+    assert len(got["/sun_estimate"]) == 600 and len(got["/sun_vector"]) > 100
+    assert {m.header.frame_id for _, m in got["/sun_estimate"]} == {"polsun_head", "other_frame"}
     for topic in OUTPUT_TYPES:
         assert [t for t, _ in got[topic]] == [t for t, _ in expected[topic]]
         for (_, a), (_, b) in zip(got[topic], expected[topic]):

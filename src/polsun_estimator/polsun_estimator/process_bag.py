@@ -11,8 +11,10 @@ recorded and the window fuses several cycles does the window need the per-cycle 
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
 import dataclasses
 import math
+import multiprocessing
 import sys
 import time
 from collections import Counter
@@ -301,36 +303,128 @@ def terminal_progress(stream: Any = sys.stdout, clock: Callable[[], float] = tim
     return show
 
 
+def output_paths(inputs: list[str], output: str) -> list[Path]:
+    """Where each input goes: OUT itself for one input; for several, OUT/<input's name>, the name
+    without a .mcap or .db3 suffix. Raises ValueError when two inputs would share an output."""
+    if len(inputs) == 1:
+        return [Path(output)]
+    names = [Path(i).stem if Path(i).suffix in (".mcap", ".db3") else Path(i).name
+             for i in inputs]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ValueError(f"several inputs are named {', '.join(repeated)}; their outputs in "
+                         f"{output} would collide")
+    return [Path(output) / name for name in names]
+
+
+_queue: Any = None
+"""A worker's channel for progress reports (set by _init_worker), in parallel runs."""
+
+
+def _init_worker(queue: Any) -> None:
+    global _queue  # noqa: PLW0603 - one per worker process, set once as it starts
+    _queue = queue
+
+
+def _worker(index: int, source: str, target: Path, head: dict, values: dict, storage: str,
+            per_cycle: bool) -> tuple[int, Summary | str]:
+    """One bag in a worker process: its summary, or the one-line error."""
+    def report(done: int, total: int) -> None:
+        _queue.put((index, done, total))
+    try:
+        return index, process_bag(source, target, head, values, storage, per_cycle, report)
+    except BagError as error:
+        return index, str(error)
+    except KeyboardInterrupt:  # Ctrl-C reaches the whole process group; the output is closed
+        return index, f"{source}: interrupted; {target} holds the cycles processed so far"
+
+
+def run_all(inputs: list[str], targets: list[Path], head: dict, values: dict, storage: str,
+            per_cycle: bool, jobs: int, progress: Progress | None,
+            done: Callable[[int, Summary | str], None]) -> None:
+    """Process each input into its target, `jobs` bags at a time in worker processes (in this
+    process for one job); done(index, summary or error text) as each bag finishes."""
+    totals = [0] * len(inputs)
+    finished = [0] * len(inputs)
+
+    def update(index: int, cycles: int, total: int) -> None:
+        finished[index], totals[index] = cycles, total
+        if progress is not None:
+            progress(sum(finished), sum(totals))
+
+    if jobs == 1:
+        for index, (source, target) in enumerate(zip(inputs, targets)):
+            try:
+                done(index, process_bag(source, target, head, values, storage, per_cycle,
+                                        lambda c, t, i=index: update(i, c, t)))
+            except BagError as error:
+                done(index, str(error))
+        return
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    with concurrent.futures.ProcessPoolExecutor(jobs, context, _init_worker, (queue,)) as pool:
+        pending = {pool.submit(_worker, i, s, t, head, values, storage, per_cycle)
+                   for i, (s, t) in enumerate(zip(inputs, targets))}
+        try:
+            while pending:
+                ready, pending = concurrent.futures.wait(pending, timeout=0.1)
+                while not queue.empty():
+                    update(*queue.get())
+                for future in ready:
+                    done(*future.result())
+        except KeyboardInterrupt:
+            # Bags not started are not started; the running ones close what they wrote.
+            pool.shutdown(wait=True, cancel_futures=True)
+            raise
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv if argv is None else argv
     parser = argparse.ArgumentParser(
-        prog=NAME, description="Run a recorded bag's voltages through the sun estimator.")
-    parser.add_argument("input", help="bag to read: a rosbag2 directory, .mcap or .db3")
-    parser.add_argument("output", help="bag to write (must not exist)")
+        prog=NAME, description="Run recorded bags' voltages through the sun estimator.")
+    parser.add_argument("input", nargs="+",
+                        help="bags to read: rosbag2 directories, .mcap or .db3 files")
+    parser.add_argument("output", help="bag to write (must not exist); with several inputs a "
+                        "directory that gets one bag per input, named after it")
     parser.add_argument("--params-file", action="append", default=[],
                         help="parameter YAML, as for the estimator node (repeatable)")
     parser.add_argument("--storage", choices=sorted(STORAGES), default="mcap",
                         help="storage of the output bag (default mcap)")
     parser.add_argument("--per-cycle", action="store_true",
                         help="estimate cycle by cycle instead of in batches (same results, slower)")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="bags processed at once, each in a process of its own (default 1)")
     args = parser.parse_args(remove_ros_args(argv)[1:])
     progress = terminal_progress()
-    # After a progress line, the closing message starts on a line of its own.
+    # After a progress line, the closing messages start on a line of their own.
     newline = "\n" if progress is not None else ""
+    failed = []
+
+    def done(index: int, result: Summary | str) -> None:
+        if isinstance(result, str):
+            failed.append(index)
+            print(f"{newline}{NAME}: {result}", file=sys.stderr, flush=True)
+        else:
+            print(f"{newline}{NAME}: {args.input[index]} -> {targets[index]}: {result}",
+                  flush=True)
+
     try:
+        if args.jobs < 1:
+            raise ValueError(f"--jobs {args.jobs}: must be at least 1")
+        targets = output_paths(args.input, args.output)
         head, values = load_parameters(args.params_file, argv)
-        summary = process_bag(args.input, args.output, head, values, args.storage,
-                              args.per_cycle, progress)
+        # Settings are checked here, before any file is touched (a worker would fail per bag).
+        BagProcessor(head, values)
+        if len(targets) > 1:
+            Path(args.output).mkdir(parents=True, exist_ok=True)
+        run_all(args.input, targets, head, values, args.storage, args.per_cycle, args.jobs,
+                progress, done)
     except (ConfigError, ValueError) as error:
         # ValueError: polsun_core's validation of the head and estimator settings.
         print(f"{NAME}: {error}", file=sys.stderr, flush=True)
         return EXIT_BAD_CONFIG
-    except BagError as error:
-        print(f"{newline}{NAME}: {error}", file=sys.stderr, flush=True)
-        return EXIT_BAG_ERROR
     except KeyboardInterrupt:
         print(f"{newline}{NAME}: interrupted; {args.output} holds the cycles processed so far",
               file=sys.stderr, flush=True)
         return EXIT_INTERRUPTED
-    print(f"{newline}{NAME}: {args.input} -> {args.output}: {summary}", flush=True)
-    return 0
+    return EXIT_BAG_ERROR if failed else 0
