@@ -10,11 +10,12 @@ from __future__ import annotations
 
 import functools
 import importlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Self
 
+import numpy as np
 from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from rclpy.qos import QoSProfile
 from rosbags.interfaces import (
@@ -30,6 +31,7 @@ from rosbags.rosbag2 import Reader, StoragePlugin, Writer, WriterError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+from polsun_common import mcap_block
 from polsun_common.stamps import NS_PER_S
 
 MSGS_PACKAGE = "polsun_msgs"
@@ -184,6 +186,18 @@ class BagWriter:
     def write(self, topic: str, log_time: int, data: bytes) -> None:
         self._writer.write(self._connections[topic_name(topic)], log_time, data)
         self.count += 1
+
+    def write_block(self, topics: Sequence[str], topic: np.ndarray, log_times: np.ndarray,
+                    data: Sequence[bytes]) -> None:
+        """Write data[i] on topics[topic[i]] at log_times[i], in order; the same bag as that
+        many `write` calls, and for mcap several times faster (`mcap_block`)."""
+        if not mcap_block.supports_blocks(self._writer):
+            for index, log_time, payload in zip(topic.tolist(), log_times.tolist(), data):
+                self.write(topics[index], log_time, payload)
+            return
+        mcap_block.write_block(self._writer, [self._connections[topic_name(t)] for t in topics],
+                               topic, log_times, data)
+        self.count += len(data)
 
     def close(self) -> None:
         """Write the index and metadata.yaml; safe to call twice."""

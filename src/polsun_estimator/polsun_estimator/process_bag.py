@@ -52,6 +52,7 @@ ORIENTATION = ("/head_orientation", "geometry_msgs/msg/QuaternionStamped")
 POLARIZATION = ("/polarization", "polsun_msgs/msg/PolarizationArray")
 SUN_ESTIMATE = ("/sun_estimate", "polsun_msgs/msg/SunEstimate")
 SUN_VECTOR = ("/sun_vector", "geometry_msgs/msg/Vector3Stamped")
+OUTPUT_TOPICS = (POLARIZATION[0], SUN_ESTIMATE[0], SUN_VECTOR[0])
 # The live estimator's publishers: reliable, volatile, keep last 10.
 OUTPUT_QOS = QoSProfile(depth=10)
 ORIENTATION_BUFFER = 256
@@ -197,14 +198,17 @@ class BagProcessor:
             used=batch.used, sensor_ids=ids, solver=self._estimator.config.solver,
             status=batch.status, chi2=batch.chi2)
         ok = batch.status == EstimateStatus.OK
-        sun_vector = iter(cdr.encode_vectors(headers.headers(ok), batch.direction[ok]))
-        write = self._writer.write
-        for (log_time, _), pol, est, good in zip(pending, polarization, sun_estimate,
-                                                 ok.tolist()):
-            write(POLARIZATION[0], log_time, pol)
-            write(SUN_ESTIMATE[0], log_time, est)
-            if good:
-                write(SUN_VECTOR[0], log_time, next(sun_vector))
+        sun_vector = cdr.encode_vectors(headers.headers(ok), batch.direction[ok])
+        # Per cycle, as the node publishes: polarization, sun_estimate, sun_vector if OK.
+        count = len(pending)
+        data = np.empty(3 * count, dtype=object)
+        data[0::3], data[1::3] = polarization, sun_estimate
+        data[3 * np.flatnonzero(ok) + 2] = sun_vector
+        keep = np.ones(3 * count, dtype=bool)
+        keep[2::3] = ok
+        log_times = np.repeat(np.fromiter((t for t, _ in pending), np.int64, count), 3)
+        self._writer.write_block(OUTPUT_TOPICS, np.tile(np.arange(3), count)[keep],
+                                 log_times[keep], data[keep].tolist())
         self.summary.cycles += len(pending)
         codes, counts = np.unique(batch.status, return_counts=True)
         for code, count in zip(codes.tolist(), counts.tolist()):

@@ -1,0 +1,87 @@
+"""Many messages into a rosbags mcap bag at once: the records of rosbags' own writer, in numpy.
+
+rosbags' `Writer.write` costs about 15 µs a message in Python (a BytesIO and six small writes
+per record), three quarters of process_bag's time. `write_block` appends the same Message
+records to the same pending chunk, with the same per-channel index entries, statistics and
+chunk boundaries (a chunk closes after the record that takes it past 1 MiB), so the file is
+byte for byte the one the per-message writes give (a test checks this), rosbag2's metadata
+included; only the record headers are packed together, as one numpy structured array.
+
+It reaches into rosbags' writer state (its pending chunk and counters), which is why rosbags
+is pinned; the byte-identity test fails on a version that writes otherwise.
+"""
+from __future__ import annotations
+
+import itertools
+from collections.abc import Sequence
+
+import numpy as np
+from rosbags.interfaces import Connection
+from rosbags.rosbag2 import Writer
+from rosbags.rosbag2.enums import CompressionMode
+from rosbags.rosbag2.storage_mcap import McapWriter
+
+MESSAGE_OPCODE = 0x05
+CHUNK_LIMIT = 2**20
+"""rosbags closes a chunk once its records pass this many bytes."""
+# opcode, record length, channel id, sequence (0), log time, publish time (= log time)
+_RECORD_HEADER = np.dtype([("op", "u1"), ("length", "<u8"), ("channel", "<u2"),
+                           ("sequence", "<u4"), ("log_time", "<u8"), ("publish_time", "<u8")])
+
+
+def supports_blocks(writer: Writer) -> bool:
+    """True for an open mcap writer without per-message compression."""
+    return (isinstance(writer.storage, McapWriter)
+            and writer.compression_mode in (CompressionMode.NONE, CompressionMode.STORAGE))
+
+
+def write_block(writer: Writer, connections: Sequence[Connection], channel: np.ndarray,
+                log_times: np.ndarray, data: Sequence[bytes]) -> None:
+    """Write data[i] on connections[channel[i]] at log_times[i] (ns), in this order, as
+    `writer.write` would one by one. The writer must pass `supports_blocks`."""
+    storage = writer.storage
+    assert isinstance(storage, McapWriter)
+    count = len(data)
+    if count == 0:
+        return
+    ids = np.array([c.id for c in connections], dtype=np.int64)[channel]
+    times = np.asarray(log_times, dtype=np.int64)
+    headers = np.zeros(count, _RECORD_HEADER)
+    sizes = np.fromiter(map(len, data), dtype=np.int64, count=count)
+    headers["op"] = MESSAGE_OPCODE
+    headers["length"] = sizes + _RECORD_HEADER.itemsize - 9  # the record after op and length
+    headers["channel"] = ids
+    headers["log_time"] = headers["publish_time"] = times
+    record_sizes = sizes + _RECORD_HEADER.itemsize
+    packed = headers.tobytes()
+    step = _RECORD_HEADER.itemsize
+    start = 0
+    while start < count:
+        chunk = storage.chunk
+        filled = chunk.bio.tell()
+        # Records up to and including the one that takes the chunk past the limit.
+        ends = filled + np.cumsum(record_sizes[start:])
+        over = np.flatnonzero(ends > CHUNK_LIMIT)
+        stop = start + (int(over[0]) + 1 if over.size else len(ends))
+        offsets = np.concatenate(([filled], ends[:stop - start - 1]))
+        chunk.bio.write(b"".join(itertools.chain.from_iterable(zip(
+            (packed[i * step:(i + 1) * step] for i in range(start, stop)),
+            data[start:stop]))))
+        part_ids, part_times = ids[start:stop], times[start:stop]
+        distinct, first = np.unique(part_ids, return_index=True)
+        # Channels in the order they first appear, as the chunk's index lists them.
+        for cid in distinct[np.argsort(first)].tolist():
+            mine = part_ids == cid
+            chunk.msgs[cid].extend(zip(part_times[mine].tolist(), offsets[mine].tolist()))
+            storage.channel_stats[cid] += int(mine.sum())
+            writer.counts[cid] += int(mine.sum())
+        low, high = int(part_times.min()), int(part_times.max())
+        chunk.message_start_time = min(low, chunk.message_start_time)
+        chunk.message_end_time = max(high, chunk.message_end_time)
+        storage.message_start_time = min(low, storage.message_start_time)
+        storage.message_end_time = max(high, storage.message_end_time)
+        writer.min_timestamp = min(low, writer.min_timestamp)
+        writer.max_timestamp = max(high, writer.max_timestamp)
+        if chunk.bio.tell() > CHUNK_LIMIT:
+            storage.close_chunk()
+        start = stop
