@@ -5,7 +5,7 @@ per record), three quarters of process_bag's time. `write_block` appends the sam
 records to the same pending chunk, with the same per-channel index entries, statistics and
 chunk boundaries (a chunk closes after the record that takes it past 1 MiB), so the file is
 byte for byte the one the per-message writes give (a test checks this), rosbag2's metadata
-included; only the record headers are packed together, as one numpy structured array.
+included; only the record headers and the chunks' message indexes are packed by numpy.
 
 It reaches into rosbags' writer state (its pending chunk and counters), which is why rosbags
 is pinned; the byte-identity test fails on a version that writes otherwise.
@@ -13,13 +13,15 @@ is pinned; the byte-identity test fails on a version that writes otherwise.
 from __future__ import annotations
 
 import itertools
+from collections import defaultdict
 from collections.abc import Sequence
+from io import BytesIO
 
 import numpy as np
 from rosbags.interfaces import Connection
 from rosbags.rosbag2 import Writer
 from rosbags.rosbag2.enums import CompressionMode
-from rosbags.rosbag2.storage_mcap import McapWriter
+from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk
 
 MESSAGE_OPCODE = 0x05
 CHUNK_LIMIT = 2**20
@@ -83,5 +85,44 @@ def write_block(writer: Writer, connections: Sequence[Connection], channel: np.n
         writer.min_timestamp = min(low, writer.min_timestamp)
         writer.max_timestamp = max(high, writer.max_timestamp)
         if chunk.bio.tell() > CHUNK_LIMIT:
-            storage.close_chunk()
+            _close_chunk(storage)
         start = stop
+
+
+def _record(opcode: int, body: bytes) -> bytes:
+    return bytes((opcode,)) + len(body).to_bytes(8, "little") + body
+
+
+def _string(text: str) -> bytes:
+    data = text.encode()
+    return len(data).to_bytes(4, "little") + data
+
+
+def _close_chunk(storage: McapWriter) -> None:
+    """rosbags' `McapWriter.close_chunk`, the same records, with each channel's message index
+    packed by numpy rather than written entry by entry (a fifth of process_bag's time)."""
+    chunk, out = storage.chunk, storage.bio
+    uncompressed = chunk.bio.getvalue()
+    compressed = storage.compressor(uncompressed)
+    times = (np.array([chunk.message_start_time, chunk.message_end_time], "<u8").tobytes())
+    chunk_start = out.tell()
+    out.write(_record(0x06, times + len(uncompressed).to_bytes(8, "little") + bytes(4)
+                      + _string(storage.compression) + len(compressed).to_bytes(8, "little")
+                      + compressed))
+    chunk_end = out.tell()
+    offsets = []
+    for cid, msgs in chunk.msgs.items():
+        offsets.append((cid, out.tell()))
+        entries = np.array(msgs, dtype="<u8").tobytes()
+        out.write(_record(0x07, cid.to_bytes(2, "little") + len(entries).to_bytes(4, "little")
+                          + entries))
+    index = BytesIO()
+    index.write(times + chunk_start.to_bytes(8, "little")
+                + (chunk_end - chunk_start).to_bytes(8, "little")
+                + (len(offsets) * 10).to_bytes(4, "little"))
+    for cid, offset in offsets:
+        index.write(cid.to_bytes(2, "little") + offset.to_bytes(8, "little"))
+    index.write((out.tell() - chunk_end).to_bytes(8, "little") + _string(storage.compression)
+                + len(compressed).to_bytes(8, "little") + len(uncompressed).to_bytes(8, "little"))
+    storage.chunks.append(index)
+    storage.chunk = PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
