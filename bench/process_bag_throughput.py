@@ -26,6 +26,7 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Header
 
 from polsun_common.bags import BagWriter
+from polsun_common.cdr import Stamped, encode_voltages
 from polsun_common.stamps import time_msg
 from polsun_core.head import HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimBatch
@@ -41,6 +42,7 @@ SIM = {"sim_start_time": "2015-07-07T00:00:00Z", "voltage_noise_stddev": 0.002,
 
 
 SIM_BLOCK = 1000
+CORE_CYCLES = 1_000_000
 
 
 def simulate(cycles: int, **overrides) -> SimBatch:
@@ -52,14 +54,16 @@ def simulate(cycles: int, **overrides) -> SimBatch:
     return simulator.simulate_batch(cycles)
 
 
-def repeated(batch: SimBatch, cycles: int) -> SimBatch:
-    """The batch's cycles over and over, stamps and cycle numbers going on, to `cycles`."""
+def repeated(batch: SimBatch, cycles: int, first: int = 0) -> SimBatch:
+    """The batch's cycles over and over, stamps and cycle numbers going on: cycles first to
+    first + cycles of that endless sequence."""
     count = len(batch)
-    take = np.arange(cycles) % count
+    numbers = np.arange(first, first + cycles)
+    take = numbers % count
     period = count * (batch.time[1] - batch.time[0]) if count > 1 else 1.0
-    laps = np.arange(cycles) // count
+    laps = numbers // count
     return dataclasses.replace(
-        batch, index=np.arange(cycles), time=batch.time[take] + laps * period,
+        batch, index=numbers, time=batch.time[take] + laps * period,
         **{name: getattr(batch, name)[take] for name in (
             "u1", "u2", "present", "status", "sun_head", "sun_enu", "attitude",
             "turntable_angle", "phi", "degree", "clouded", "rotation")})
@@ -97,17 +101,35 @@ def timed_process_bag(source: Path, target: Path, head: dict, values: dict, stor
     return summary, seconds, resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
 
 
+def write_bag_fast(path: Path, batch: SimBatch, cycles: int, storage: str = "mcap",
+                   block: int = 100_000) -> None:
+    """What write_simulated_bag writes (no orientation) for `repeated(batch, cycles)`, made block
+    by block through the CDR codec and block writes: millions of cycles in seconds, in bounded
+    memory."""
+    with BagWriter(path, storage) as writer:
+        writer.add_topic("/voltages", "polsun_msgs/msg/SensorVoltages")
+        for first in range(0, cycles, block):
+            part = repeated(batch, min(block, cycles - first), first)
+            stamps = np.round(part.time * 1e9).astype(np.int64)
+            headers = Stamped(stamps // 10**9, stamps % 10**9, np.zeros(len(stamps), np.int64),
+                              (HEAD["frame_id"],))
+            writer.write_block(("/voltages",), np.zeros(len(stamps), np.int64), stamps,
+                               encode_voltages(headers, cycle=part.index,
+                                               sensor_ids=part.sensor_ids, u1=part.u1,
+                                               u2=part.u2, status=part.status))
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, default=100_000)
     parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
     args = parser.parse_args()
     head, values = load_parameters([str(CONFIG)], None)
-    batch = repeated(simulate(min(args.cycles, SIM_BLOCK)), args.cycles)
+    sim = simulate(min(args.cycles, SIM_BLOCK))
     with tempfile.TemporaryDirectory() as tmp:
         source = Path(tmp) / "in"
         start = time.perf_counter()
-        write_simulated_bag(source, batch, args.storage)
+        write_bag_fast(source, sim, args.cycles, args.storage)
         written = time.perf_counter() - start
 
         # In a process of its own, so that its peak RSS is its own (not the input's making).
@@ -118,9 +140,12 @@ def main() -> None:
     geometry = HeadGeometry.from_degrees(head["sensor_ids"], head["mount_azimuth_deg"],
                                          head["mount_elevation_deg"], head["unit_angle_deg"])
     estimator = SunEstimator(geometry, estimator_config(values))
+    # The core on at most a million of the same cycles (more would only fill memory).
+    core_cycles = min(args.cycles, CORE_CYCLES)
+    batch = repeated(sim, core_cycles)
     start = time.perf_counter()
     estimator.estimate_batch(batch.u1, batch.u2, batch.status)
-    core = time.perf_counter() - start
+    core = (time.perf_counter() - start) * args.cycles / core_cycles
 
     print(f"{args.cycles} simulated cycles of {geometry.size} sensors, solver "
           f"{values['solver']}, {args.storage} storage; {summary}\n")

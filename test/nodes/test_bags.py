@@ -182,6 +182,21 @@ def test_several_bags_in_parallel_equal_one_at_a_time(tmp_path, sim_batch, param
             assert list(got.messages(OUTPUT_TYPES)) == list(expected.messages(OUTPUT_TYPES))
 
 
+def test_the_benchmarks_fast_input_is_the_recorded_one(tmp_path, sim_batch):
+    slow, fast = tmp_path / "slow", tmp_path / "fast"
+    bench.write_simulated_bag(slow, bench.repeated(sim_batch, 250))
+    bench.write_bag_fast(fast, sim_batch, 250, block=100)
+    with BagReader(slow) as a, BagReader(fast) as b:
+        pairs = list(zip(a.messages(["/voltages"]), b.messages(["/voltages"]), strict=True))
+    assert len(pairs) == 250
+    for (_, _, time_a, data_a), (_, _, time_b, data_b) in pairs:
+        assert time_a == time_b
+        a, b = (deserialize_message(d, SensorVoltages) for d in (data_a, data_b))
+        # NaN (missing sensors) equal NaN; every other value exactly equal.
+        assert [(p, "nan" if v != v else v) for p, v in flatten(a)] == \
+               [(p, "nan" if v != v else v) for p, v in flatten(b)]
+
+
 def test_sensor_sets_that_change_within_a_bag(tmp_path, sim_batch, parameters):
     """Cycles with sensors missing, reordered or unknown to the head go through the batch path
     as through the per-cycle one (the live node's mapping)."""

@@ -216,6 +216,20 @@ def test_polarization_and_vectors_encode_as_rclpy_and_rosbags(e):
         assert vector == rosbags_bytes(stamped, "geometry_msgs/msg/Vector3Stamped")
 
 
+@SETTINGS
+@given(st.lists(voltages, min_size=1, max_size=10).filter(
+    lambda ms: len({tuple(c.sensor_id for c in m.sensors) for m in ms}) == 1))
+def test_voltages_encode_as_rclpy_and_rosbags(messages):
+    """Messages of one sensor list (the encoder's case: a head's simulated or decoded cycles)."""
+    batch = cdr.decode_voltages([serialize_message(m) for m in messages])
+    out = cdr.encode_voltages(batch.headers(), cycle=batch.cycle,
+                              sensor_ids=[c.sensor_id for c in messages[0].sensors],
+                              u1=batch.u1, u2=batch.u2, status=batch.status)
+    for data, msg in zip(out, messages):
+        assert_rclpy_bytes(data, msg)
+        assert data == rosbags_bytes(msg, "polsun_msgs/msg/SensorVoltages")
+
+
 def test_a_selection_of_headers_encodes_only_those():
     headers = cdr.Stamped(np.array([1, 2, 3], np.int32), np.array([4, 5, 6], np.uint32),
                           np.array([0, 1, 0]), ("a", "bb"))

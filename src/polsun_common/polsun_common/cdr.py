@@ -435,3 +435,19 @@ def encode_polarization(headers: Stamped, *, sensor_ids: Sequence[int], angle: n
             layout.write(rows, f"e_vector.{axis}", e_vector[members, :, k])
 
     return _encode(headers, [], lambda frame: polarization_layout(frame, n), fill)
+
+
+def encode_voltages(headers: Stamped, *, cycle: np.ndarray, sensor_ids: Sequence[int],
+                    u1: np.ndarray, u2: np.ndarray, status: np.ndarray) -> list[bytes]:
+    """polsun_msgs/SensorVoltages, every sensor of sensor_ids in every message (N, n)."""
+    n = len(sensor_ids)
+
+    def fill(layout: Layout, rows: np.ndarray, members: np.ndarray) -> None:
+        layout.write(rows, "cycle", cycle[members, None])
+        layout.write(rows, "sensors.count", n)
+        if n:
+            layout.write(rows, "sensor_id", np.asarray(sensor_ids, dtype=np.uint16))
+            for name, values in (("u1", u1), ("u2", u2), ("status", status)):
+                layout.write(rows, name, values[members])
+
+    return _encode(headers, [], lambda frame: voltages_layout(frame, n), fill)
