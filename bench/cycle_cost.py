@@ -20,12 +20,12 @@ from geometry_msgs.msg import Vector3Stamped
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Header
 
+from polsun_common.messages import estimate_messages
 from polsun_core.head import HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
 from polsun_driver.can_protocol import HeadProtocol
 from polsun_driver.cycle_assembly import CycleAssembler
-from polsun_estimator.estimator_node import estimate_messages
 from polsun_msgs.msg import SensorChannels, SensorVoltages, SunEstimate
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -56,42 +56,41 @@ def assembling(ids):
     return assemble
 
 
-def main() -> int:
-    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--cycles", type=int, default=5000)
-    parser.add_argument("--repeat", type=int, default=5)
-    args = parser.parse_args()
-    head = yaml.safe_load((ROOT / "config" / "polsun.yaml").read_text())["/**"]["ros__parameters"]
-    geometry = HeadGeometry.from_degrees(head["sensor_ids"], head["mount_azimuth_deg"],
-                                         head["mount_elevation_deg"], head["unit_angle_deg"])
+def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = "ml",
+                window_cycles: int = 1) -> list[tuple[str, float]]:
+    """(stage, µs per cycle) of each stage for a head of this geometry (ids within the DBC's)."""
     ids = list(geometry.sensor_ids)
     simulator = HeadSimulator(
         HeadSimConfig(rate_hz=1000.0, voltage_noise_stddev=0.005, sim_start_time="2015-07-07T04:00:00Z"),
         geometry)
-    batch = simulator.simulate_batch(args.cycles)
+    batch = simulator.simulate_batch(cycles)
     protocol = HeadProtocol.from_dbc(ROOT / "config" / "polsun.dbc")
     frames = [[protocol.encode(s, float(batch.u1[k, i]), float(batch.u2[k, i]), k % 256, 0,
                                float(batch.time[k])) for i, s in enumerate(ids)]
-              for k in range(args.cycles)]
+              for k in range(cycles)]
 
     decoded = [[protocol.decode(f) for f in cycle] for cycle in frames]
     assemble = assembling(ids)
-    cycles = []
+    assembled = []
     for cycle_frames in decoded:
-        cycles += assemble(cycle_frames)
+        assembled += assemble(cycle_frames)
     voltages = [SensorVoltages(header=Header(), cycle=c.number, sensors=[
         SensorChannels(sensor_id=i, u1=u1, u2=u2, status=int(s))
-        for i, u1, u2, s in zip(c.sensor_ids, c.u1, c.u2, c.status)]) for c in cycles]
+        for i, u1, u2, s in zip(c.sensor_ids, c.u1, c.u2, c.status)]) for c in assembled]
     wire = [serialize_message(m) for m in voltages]
-    estimator = SunEstimator(geometry, EstimatorConfig(solver=head.get("solver", "ml"),
-                                                       voltage_noise_stddev=0.005))
+    estimator = SunEstimator(geometry, EstimatorConfig(solver=solver, voltage_noise_stddev=0.005,
+                                                       window_cycles=window_cycles))
+    # A window fuses cycles rotated by the head's attitude, as the node passes it.
+    attitude = [tuple(q) for q in batch.attitude.tolist()] if window_cycles > 1 else [None] * cycles
 
-    def estimate(msg):
+    def estimate(item):
+        msg, orientation = item
         s = msg.sensors
         return estimator.estimate([c.sensor_id for c in s], [c.u1 for c in s], [c.u2 for c in s],
-                                  [c.status for c in s])
+                                  [c.status for c in s], orientation)
 
-    estimates = [estimate(m) for m in voltages]
+    inputs = list(zip(voltages, attitude))
+    estimates = [estimate(item) for item in inputs]
     outputs = [estimate_messages(e, Header(), False) for e in estimates]
 
     def serialize_outputs(out):
@@ -100,32 +99,51 @@ def main() -> int:
         if sun_vector is not None:
             serialize_message(sun_vector)
 
-    repeat = args.repeat
+    # The estimator keeps a window: time it on a fresh one, as the assembler.
+    fresh = SunEstimator(geometry, estimator.config)
+
+    def estimate_fresh(item):
+        msg, orientation = item
+        s = msg.sensors
+        return fresh.estimate([c.sensor_id for c in s], [c.u1 for c in s], [c.u2 for c in s],
+                              [c.status for c in s], orientation)
+
     rows = [  # label, stage, items, passes
-        ("decode 6 frames (HeadProtocol.decode)", lambda c: [protocol.decode(f) for f in c],
-         frames, repeat),
+        (f"decode {len(ids)} frames (HeadProtocol.decode)",
+         lambda c: [protocol.decode(f) for f in c], frames, repeat),
         # An assembler keeps state: one pass, over a fresh one.
         ("assemble the cycle (CycleAssembler)", assembling(ids), decoded, 1),
         ("serialize SensorVoltages (publish, driver)", serialize_message, voltages, repeat),
         ("deserialize SensorVoltages (take, estimator)",
          lambda w: deserialize_message(w, SensorVoltages), wire, repeat),
-        (f"estimate ({estimator.config.solver})", estimate, voltages, repeat),
+        (f"estimate ({solver})", estimate_fresh if window_cycles > 1 else estimate, inputs,
+         1 if window_cycles > 1 else repeat),
         ("build SunEstimate and Vector3Stamped", lambda e: estimate_messages(e, Header(), False),
          estimates, repeat),
         ("serialize SunEstimate and Vector3Stamped (publish)", serialize_outputs, outputs, repeat),
     ]
-    print(f"## Python cost per cycle, {len(ids)} sensors (best of {args.repeat} × "
+    costs = [(label, best_per_cycle(stage, items, passes)) for label, stage, items, passes in rows]
+    # The timed stages handled real data: every cycle complete, nearly every estimate OK.
+    assert len(assembled) == cycles and all(isinstance(o[1], SunEstimate) for o in outputs)
+    assert sum(isinstance(o[2], Vector3Stamped) for o in outputs) > 0.9 * len(outputs)
+    return costs
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cycles", type=int, default=5000)
+    parser.add_argument("--repeat", type=int, default=5)
+    args = parser.parse_args()
+    head = yaml.safe_load((ROOT / "config" / "polsun.yaml").read_text())["/**"]["ros__parameters"]
+    geometry = HeadGeometry.from_degrees(head["sensor_ids"], head["mount_azimuth_deg"],
+                                         head["mount_elevation_deg"], head["unit_angle_deg"])
+    costs = stage_costs(geometry, args.cycles, args.repeat, head.get("solver", "ml"))
+    print(f"## Python cost per cycle, {geometry.size} sensors (best of {args.repeat} × "
           f"{args.cycles} cycles)\n")
     print("| stage | µs per cycle |\n|---|---|")
-    total = 0.0
-    for label, stage, items, passes in rows:
-        cost = best_per_cycle(stage, items, passes)
-        total += cost
+    for label, cost in costs:
         print(f"| {label} | {cost:.1f} |")
-    print(f"| **sum: frames to sun_vector, both processes** | **{total:.1f}** |")
-    # The timed stages handled real data: every cycle complete, nearly every estimate OK.
-    assert len(cycles) == args.cycles and all(isinstance(o[1], SunEstimate) for o in outputs)
-    assert sum(o[2] is not None and isinstance(o[2], Vector3Stamped) for o in outputs) > 0.9 * len(outputs)
+    print(f"| **sum: frames to sun_vector, both processes** | **{sum(c for _, c in costs):.1f}** |")
     return 0
 
 
