@@ -6,7 +6,8 @@ import filecmp
 import numpy as np
 import pytest
 
-from polsun_common.bags import BagReader, BagWriter
+from polsun_common import mcap_block
+from polsun_common.bags import BagError, BagReader, BagWriter
 
 TOPICS = ("/a", "/b", "/c")
 TYPES = ("std_msgs/msg/String", "std_msgs/msg/UInt8", "geometry_msgs/msg/Vector3Stamped")
@@ -50,3 +51,46 @@ def test_block_writes_equal_single_writes_byte_for_byte(tmp_path, storage, block
         got = list(reader.messages(TOPICS))
     assert [(t, d) for _, _, t, d in got] == list(zip(times.tolist(), data))
     assert [TOPICS.index(name) for name, _, _, _ in got] == topic.tolist()
+
+
+def flat(blocks, topics) -> list[tuple[str, int, bytes]]:
+    return [(topics[k], t, d) for index, times, data in blocks
+            for k, t, d in zip(index.tolist(), times.tolist(), data)]
+
+
+@pytest.mark.parametrize(("storage", "ordered", "fast"), [
+    ("mcap", True, True), ("mcap", False, False), ("sqlite3", True, False)])
+def test_blocks_read_what_rosbags_reads_message_by_message(tmp_path, storage, ordered, fast):
+    """Same messages, same order; chunk by chunk where the chunks do not overlap in time
+    (ties at chunk boundaries included), else through rosbags' own reader."""
+    topic, times, data = messages(20_000, seed=3)
+    times = times // 4000 * 4000  # many equal log times, some across chunk boundaries
+    if not ordered:
+        times = np.random.default_rng(0).permutation(times)
+    path = tmp_path / "bag"
+    with BagWriter(path, storage) as writer:
+        for name, type_name in zip(TOPICS, TYPES):
+            writer.add_topic(name, type_name)
+        writer.write_block(TOPICS, topic, times, data)
+    for wanted in (TOPICS, TOPICS[1:], ("/c", "/a")):
+        with BagReader(path) as reader:
+            expected = [(name, t, d) for name, _, t, d in reader.messages(wanted)]
+            assert (mcap_block.read_blocks(reader._reader, wanted) is not None) == fast
+            assert flat(reader.message_blocks(wanted), wanted) == expected
+        assert len(expected) == sum(TOPICS[k] in wanted for k in topic.tolist())
+
+
+def test_a_record_that_disagrees_with_the_index_is_refused(tmp_path):
+    topic, times, data = messages(3000, seed=4)
+    path = tmp_path / "bag"
+    with BagWriter(path) as writer:
+        for name, type_name in zip(TOPICS, TYPES):
+            writer.add_topic(name, type_name)
+        writer.write_block(TOPICS, topic, times, data)
+    file = path / "bag.mcap"
+    raw = bytearray(file.read_bytes())
+    first = raw.index(bytes([0x05]) + (len(data[0]) + 22).to_bytes(8, "little"))
+    raw[first + 11 + 6] ^= 0xFF  # the first message's log time
+    file.write_bytes(bytes(raw))
+    with BagReader(path) as reader, pytest.raises(BagError, match="disagrees with the message"):
+        list(reader.message_blocks(TOPICS))

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import functools
 import importlib
+import itertools
 from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
@@ -143,6 +144,28 @@ class BagReader:
                 yield connection.topic, connection.msgtype, timestamp, bytes(data)
         except Exception as error:  # noqa: BLE001 - corrupt chunks, pages or records surface as many types
             raise BagError(f"{self.path}: corrupt or truncated bag: {error}") from None
+
+    def message_blocks(self, topics: Sequence[str], size: int = 4096
+                       ) -> Iterator[mcap_block.Block]:
+        """The messages of `messages(topics)` as blocks (a chunk at a time from mcap bags):
+        (index into topics, log time ns, CDR bytes) per message, in log-time order."""
+        names = [topic_name(t) for t in topics]
+        try:
+            blocks = mcap_block.read_blocks(self._reader, names)
+            if blocks is not None:
+                yield from blocks
+                return
+        except Exception as error:  # noqa: BLE001 - as in messages(): every kind of damage
+            raise BagError(f"{self.path}: corrupt or truncated bag: {error}") from None
+        pending: list[tuple[str, str, int, bytes]] = []
+        for message in itertools.chain(self.messages(names), [None]):
+            if message is not None:
+                pending.append(message)
+            if pending and (message is None or len(pending) == size):
+                yield (np.array([names.index(m[0]) for m in pending], dtype=np.int64),
+                       np.array([m[2] for m in pending], dtype=np.int64),
+                       [m[3] for m in pending])
+                pending = []
 
     def close(self) -> None:
         self._reader.close()

@@ -1,4 +1,4 @@
-"""Many messages into a rosbags mcap bag at once: the records of rosbags' own writer, in numpy.
+"""Many messages into and out of rosbags' mcap bags at once: rosbags' own records, in numpy.
 
 rosbags' `Writer.write` costs about 15 µs a message in Python (a BytesIO and six small writes
 per record), three quarters of process_bag's time. `write_block` appends the same Message
@@ -7,21 +7,37 @@ chunk boundaries (a chunk closes after the record that takes it past 1 MiB), so 
 byte for byte the one the per-message writes give (a test checks this), rosbag2's metadata
 included; only the record headers and the chunks' message indexes are packed by numpy.
 
-It reaches into rosbags' writer state (its pending chunk and counters), which is why rosbags
-is pinned; the byte-identity test fails on a version that writes otherwise.
+`read_blocks` reads a chunk at a time where rosbags' reader makes a BytesIO and a tuple per
+message and merges chunks through a heap (a third of process_bag's time): it finds the wanted
+messages through the chunk's message indexes, checks each record header against them, and
+gives the messages in rosbags' order (log time, then file order). It serves only bags whose
+chunks do not overlap in time, where that order is simply chunk after chunk; for others it
+returns None and the caller reads message by message.
+
+Both reach into rosbags' reader and writer state (chunk lists, pending chunk, counters), which
+is why rosbags is pinned; the tests that compare them with rosbags' own per-message paths, byte
+for byte and message for message, fail on a version that works otherwise.
 """
 from __future__ import annotations
 
 import itertools
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from io import BytesIO
 
 import numpy as np
 from rosbags.interfaces import Connection
-from rosbags.rosbag2 import Writer
+from rosbags.rosbag2 import Reader, Writer
 from rosbags.rosbag2.enums import CompressionMode
-from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk
+from rosbags.rosbag2.errors import ReaderError
+from rosbags.rosbag2.storage_mcap import (
+    ChunkInfo,
+    McapReader,
+    McapWriter,
+    PendingChunk,
+    decompress,
+    read_exact,
+)
 
 MESSAGE_OPCODE = 0x05
 CHUNK_LIMIT = 2**20
@@ -126,3 +142,74 @@ def _close_chunk(storage: McapWriter) -> None:
                 + len(compressed).to_bytes(8, "little") + len(uncompressed).to_bytes(8, "little"))
     storage.chunks.append(index)
     storage.chunk = PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
+
+
+Block = tuple[np.ndarray, np.ndarray, list[bytes]]
+"""(index into the topics asked for, log time in ns, CDR bytes) of each message, in order."""
+
+
+def read_blocks(reader: Reader, topics: Sequence[str]) -> Iterator[Block] | None:
+    """The messages of these topics, one block per chunk, in the order of `Reader.messages`;
+    None when the bag is not one this can read (then read message by message). Raises
+    ReaderError (rosbags') for a chunk whose records disagree with its index."""
+    storage = reader.storage
+    storages = getattr(storage, "storages", [storage])
+    if not all(isinstance(s, McapReader) and s.chunks for s in storages) or \
+            reader.compression_mode == "message":
+        return None
+    for part in storages:
+        starts = np.array([c.message_start_time for c in part.chunks])
+        ends = np.array([c.message_end_time for c in part.chunks])
+        offsets = np.array([c.chunk_start_offset for c in part.chunks])
+        if (np.diff(offsets) <= 0).any() or (starts[1:] < ends[:-1]).any():
+            return None
+    return _blocks(storages, list(topics))
+
+
+def _blocks(storages: list[McapReader], topics: list[str]) -> Iterator[Block]:
+    for part in storages:
+        wanted = {c.id: topics.index(c.topic) for c in part.connections if c.topic in topics}
+        if not wanted:
+            continue
+        for chunk in part.chunks:
+            block = _chunk_block(part, chunk, wanted)
+            if block is not None:
+                yield block
+
+
+def _chunk_block(part: McapReader, chunk: ChunkInfo, wanted: dict[int, int]) -> Block | None:
+    channels = [cid for cid in chunk.message_index_offsets if cid in wanted]
+    if not channels:
+        return None
+    bio = part.bio
+    assert bio is not None
+    bio.seek(chunk.chunk_start_offset + 9 + 24)
+    crc = int.from_bytes(read_exact(bio, 4), "little")
+    bio.seek(chunk.chunk_start_offset + 9 + 40 + len(chunk.compression))
+    raw = decompress(read_exact(bio, chunk.compressed_size), chunk.compression,
+                     chunk.uncompressed_size, crc)
+    times, offsets, which = [], [], []
+    for cid in channels:
+        bio.seek(chunk.message_index_offsets[cid] + 9 + 2)
+        size = int.from_bytes(read_exact(bio, 4), "little")
+        entries = np.frombuffer(read_exact(bio, size), dtype="<u8").reshape(-1, 2)
+        times.append(entries[:, 0].astype(np.int64))
+        offsets.append(entries[:, 1].astype(np.int64))
+        which.append(np.full(len(entries), cid))
+    time, offset, channel = (np.concatenate(x) for x in (times, offsets, which))
+    order = np.lexsort((offset, time))  # rosbags: log time, then file order
+    time, offset, channel = time[order], offset[order], channel[order]
+    if (offset < 0).any() or (offset + _RECORD_HEADER.itemsize > len(raw)).any():
+        raise ReaderError(f"chunk at {chunk.chunk_start_offset}: message index points outside it")
+    view = np.frombuffer(raw, np.uint8)
+    headers = view[offset[:, None] + np.arange(_RECORD_HEADER.itemsize)].copy().view(
+        _RECORD_HEADER)[:, 0]
+    ends = offset + 9 + headers["length"].astype(np.int64)
+    if ((headers["op"] != MESSAGE_OPCODE) | (headers["channel"] != channel)
+            | (headers["log_time"].astype(np.int64) != time) | (ends > len(raw))).any():
+        raise ReaderError(f"chunk at {chunk.chunk_start_offset}: a record disagrees with the "
+                          "message index")
+    lookup = np.vectorize(wanted.__getitem__, otypes=[np.int64])
+    starts = (offset + _RECORD_HEADER.itemsize).tolist()
+    return (lookup(channel), time,
+            [raw[a:b] for a, b in zip(starts, ends.tolist())])

@@ -57,8 +57,6 @@ OUTPUT_TOPICS = (POLARIZATION[0], SUN_ESTIMATE[0], SUN_VECTOR[0])
 OUTPUT_QOS = QoSProfile(depth=10)
 ORIENTATION_BUFFER = 256
 BLOCK_CYCLES = 4096
-PROGRESS_EVERY = 256
-"""Cycles between calls of the progress callback (it reads the clock)."""
 """Cycles per estimate_batch call: large enough for numpy to pay off, small enough for progress."""
 
 Progress = Callable[[int, int], None]
@@ -138,13 +136,26 @@ class BagProcessor:
             q = msg.quaternion
             self._orientations.add(nanoseconds(msg.header.stamp), (q.x, q.y, q.z, q.w))
 
-    def voltages(self, log_time: int, data: bytes) -> None:
-        """One recorded voltages message (CDR bytes)."""
+    def block(self, topic: np.ndarray, log_times: np.ndarray, data: list[bytes]) -> None:
+        """Recorded messages in log-time order: topic 0 voltages, 1 head_orientation."""
         if not self._per_cycle:
-            self._pending.append((log_time, data))
-            if len(self._pending) >= BLOCK_CYCLES:
+            # The batch path has no use for the orientation.
+            chosen = np.flatnonzero(topic == 0).tolist()
+            self._pending += zip(log_times[chosen].tolist(), [data[i] for i in chosen])
+            while len(self._pending) >= BLOCK_CYCLES:
+                rest = self._pending[BLOCK_CYCLES:]
+                self._pending = self._pending[:BLOCK_CYCLES]
                 self.flush()
+                self._pending = rest
             return
+        for which, log_time, payload in zip(topic.tolist(), log_times.tolist(), data):
+            if which == 0:
+                self.voltages(log_time, payload)
+            else:
+                self.orientation(payload)
+
+    def voltages(self, log_time: int, data: bytes) -> None:
+        """One recorded voltages message (CDR bytes), on the per-cycle path."""
         msg = _deserialize(data, SensorVoltages, self.summary.cycles)
         sensors = msg.sensors
         # As the live node: the window gets the orientation only when it fuses several cycles.
@@ -250,13 +261,10 @@ def process_bag(source: str | Path, target: str | Path, head: dict, values: dict
             processor.start(writer, per_cycle or (with_orientation and processor.needs_orientation))
             read = 0
             try:
-                for topic, _, log_time, data in reader.messages(wanted):
-                    if topic == ORIENTATION[0]:
-                        processor.orientation(data)
-                        continue
-                    processor.voltages(log_time, data)
-                    read += 1
-                    if progress is not None and read % PROGRESS_EVERY == 0:
+                for topic, log_times, data in reader.message_blocks(wanted):
+                    processor.block(topic, log_times, data)
+                    read += int(np.count_nonzero(topic == 0))
+                    if progress is not None:
                         progress(read, summary.total)
                 processor.flush()
             except cdr.CdrError as error:
