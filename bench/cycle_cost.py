@@ -20,7 +20,7 @@ from geometry_msgs.msg import Vector3Stamped
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Header
 
-from polsun_common.messages import estimate_messages
+from polsun_common.messages import estimate_cdr, estimate_messages
 from polsun_core.head import HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
@@ -57,8 +57,10 @@ def assembling(ids):
 
 
 def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = "ml",
-                window_cycles: int = 1) -> list[tuple[str, float]]:
-    """(stage, µs per cycle) of each stage for a head of this geometry (ids within the DBC's)."""
+                window_cycles: int = 1, with_reference: bool = False) -> list[tuple[str, float]]:
+    """(stage, µs per cycle) of each stage of the live path for a head of this geometry (ids
+    within the DBC's); with_reference adds, in parentheses, the message building and
+    serializing that estimate_cdr replaced (not a stage any more)."""
     ids = list(geometry.sensor_ids)
     simulator = HeadSimulator(
         HeadSimConfig(rate_hz=1000.0, voltage_noise_stddev=0.005, sim_start_time="2015-07-07T04:00:00Z"),
@@ -118,11 +120,21 @@ def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = 
          lambda w: deserialize_message(w, SensorVoltages), wire, repeat),
         (f"estimate ({solver})", estimate_fresh if window_cycles > 1 else estimate, inputs,
          1 if window_cycles > 1 else repeat),
+        # What the estimator node publishes: CDR packed straight from the estimate.
+        ("pack SunEstimate and Vector3Stamped as CDR (estimate_cdr, publish)",
+         lambda e: estimate_cdr(e, 0, 0, ""), estimates, repeat),
+    ]
+    # Building rclpy messages and serializing them, as the node did before estimate_cdr (and
+    # still does for polarization): for comparison, not part of the sum.
+    reference = [
         ("build SunEstimate and Vector3Stamped", lambda e: estimate_messages(e, Header(), False),
          estimates, repeat),
-        ("serialize SunEstimate and Vector3Stamped (publish)", serialize_outputs, outputs, repeat),
+        ("serialize SunEstimate and Vector3Stamped", serialize_outputs, outputs, repeat),
     ]
     costs = [(label, best_per_cycle(stage, items, passes)) for label, stage, items, passes in rows]
+    if with_reference:
+        costs += [(f"({label})", best_per_cycle(stage, items, passes))
+                  for label, stage, items, passes in reference]
     # The timed stages handled real data: every cycle complete, nearly every estimate OK.
     assert len(assembled) == cycles and all(isinstance(o[1], SunEstimate) for o in outputs)
     assert sum(isinstance(o[2], Vector3Stamped) for o in outputs) > 0.9 * len(outputs)
@@ -137,13 +149,15 @@ def main() -> int:
     head = yaml.safe_load((ROOT / "config" / "polsun.yaml").read_text())["/**"]["ros__parameters"]
     geometry = HeadGeometry.from_degrees(head["sensor_ids"], head["mount_azimuth_deg"],
                                          head["mount_elevation_deg"], head["unit_angle_deg"])
-    costs = stage_costs(geometry, args.cycles, args.repeat, head.get("solver", "ml"))
+    costs = stage_costs(geometry, args.cycles, args.repeat, head.get("solver", "ml"),
+                        with_reference=True)
     print(f"## Python cost per cycle, {geometry.size} sensors (best of {args.repeat} × "
           f"{args.cycles} cycles)\n")
     print("| stage | µs per cycle |\n|---|---|")
     for label, cost in costs:
         print(f"| {label} | {cost:.1f} |")
-    print(f"| **sum: frames to sun_vector, both processes** | **{sum(c for _, c in costs):.1f}** |")
+    total = sum(c for label, c in costs if not label.startswith("("))
+    print(f"| **sum: frames to sun_vector, both processes** | **{total:.1f}** |")
     return 0
 
 

@@ -238,3 +238,58 @@ def test_a_selection_of_headers_encodes_only_those():
     got = [deserialize_message(b, Vector3Stamped) for b in out]
     assert [(m.header.stamp.sec, m.header.frame_id) for m in got] == [(2, "bb"), (3, "a")]
     assert cdr.encode_vectors(headers.headers(np.zeros(3, bool)), np.ones((0, 3))) == []
+
+
+@SETTINGS
+@given(estimates())
+def test_one_message_packers_give_the_encoders_bytes(e):
+    """The live node's one-at-a-time packers against the vectorised encoders (tested above
+    against rclpy and rosbags)."""
+    h = e["headers"]
+    estimates_out = cdr.encode_sun_estimates(
+        h, direction=e["direction"], covariance=e["covariance"], azimuth=e["azimuth"],
+        elevation=e["elevation"], azimuth_stddev=e["azimuth_stddev"],
+        elevation_stddev=e["elevation_stddev"], used=e["used"], sensor_ids=e["ids"],
+        solver=e["solver"], status=e["status"], chi2=e["chi2"])
+    vectors_out = cdr.encode_vectors(h, e["direction"])
+    for k, (estimate, vector) in enumerate(zip(estimates_out, vectors_out)):
+        stamp = (int(h.sec[k]), int(h.nanosec[k]), h.frame_ids[h.frame[k]])
+        assert cdr.pack_sun_estimate(
+            *stamp, e["direction"][k].tolist(), e["covariance"][k].reshape(9).tolist(),
+            float(e["azimuth"][k]), float(e["elevation"][k]), float(e["azimuth_stddev"][k]),
+            float(e["elevation_stddev"][k]),
+            [i for i, u in zip(e["ids"], e["used"][k]) if u], e["solver"], int(e["status"][k]),
+            float(e["chi2"][k])) == estimate
+        assert cdr.pack_vector3_stamped(*stamp, e["direction"][k].tolist()) == vector
+
+
+def test_the_live_nodes_packed_outputs_are_its_messages():
+    """estimate_cdr against estimate_messages serialized, for estimates of every kind the
+    estimator makes (OK, too few sensors, NaN and saturated channels, a window of cycles)."""
+    from polsun_common.messages import estimate_cdr, estimate_messages
+    from polsun_core.head import EstimateStatus, HeadGeometry
+    from polsun_core.pipeline import EstimatorConfig, SunEstimator
+
+    geometry = HeadGeometry.from_degrees(range(6), [0, 0, 72, 144, 216, 288],
+                                         [90, 45, 45, 45, 45, 45], 45.0)
+    rng = np.random.default_rng(2)
+    seen = set()
+    for window in (1, 3):
+        estimator = SunEstimator(geometry, EstimatorConfig(window_cycles=window))
+        for k in range(300):
+            u1, u2 = rng.normal(0, 0.2, 6), rng.normal(0, 0.2, 6)
+            status = rng.choice([0, 0, 0, 0, 1, 2, 3], 6) if k % 3 else np.zeros(6, int)
+            u1[rng.random(6) < 0.05] = np.nan
+            estimate = estimator.estimate(list(range(6)), u1.tolist(), u2.tolist(),
+                                          status.tolist(), (0.0, 0.0, 0.0, 1.0))
+            seen.add(EstimateStatus(estimate.status))
+            header = Header(frame_id="polsun_head")
+            header.stamp.sec, header.stamp.nanosec = k, 1000 * k
+            _, sun_estimate, sun_vector = estimate_messages(estimate, header, False)
+            packed_estimate, packed_vector = estimate_cdr(estimate, k, 1000 * k, "polsun_head")
+            assert plain(deserialize_message(packed_estimate, SunEstimate)) == plain(sun_estimate)
+            assert (packed_vector is None) == (sun_vector is None)
+            if sun_vector is not None:
+                assert_rclpy_bytes(packed_vector, sun_vector)
+            assert_rclpy_bytes(packed_estimate, sun_estimate)
+    assert {EstimateStatus.OK, EstimateStatus.INSUFFICIENT} <= seen

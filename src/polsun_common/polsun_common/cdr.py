@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import functools
 import itertools
+import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
@@ -26,6 +27,7 @@ ENCAPSULATION = b"\x00\x01\x00\x00"
 """CDR_LE, options 0: the only representation ROS 2 Jazzy's rmw write."""
 _HEADER = len(ENCAPSULATION)
 _U32 = np.dtype("<u4")
+_STRUCT_CODES = {"<i4": "i", "<u4": "I", "<u2": "H", "|u1": "B", "<f8": "d"}
 
 
 class CdrError(ValueError):
@@ -43,6 +45,8 @@ class Layout:
     def __init__(self) -> None:
         self.size = _HEADER
         self.fields: dict[str, tuple[np.dtype, list[int]]] = {}
+        self.strings: dict[str, int] = {}
+        """Byte length (NUL included) of each string field."""
 
     def put(self, name: str, dtype: str) -> None:
         """One primitive, aligned to its size; a name put again is the next element of a sequence."""
@@ -56,6 +60,7 @@ class Layout:
         """A string of `length` bytes including its NUL: its length field, then the bytes."""
         self.put(f"{name}.length", "<u4")
         self.fields[name] = (np.dtype("u1"), [self.size])
+        self.strings[name] = length
         self.size += length
 
     def header(self, frame_id_length: int) -> None:
@@ -63,6 +68,23 @@ class Layout:
         self.put("stamp.sec", "<i4")
         self.put("stamp.nanosec", "<u4")
         self.string("frame_id", frame_id_length)
+
+    @functools.cached_property
+    def packer(self) -> struct.Struct:
+        """One message as one struct: the fields in wire order (the .msg's), zero padding, the
+        encapsulation header first; strings as raw bytes, NUL included."""
+        entries = sorted((offsets[k], name, kind) for name, (kind, offsets) in self.fields.items()
+                         for k in range(len(offsets)))
+        codes, position = ["4s"], _HEADER
+        for offset, name, kind in entries:
+            codes.append("x" * (offset - position))
+            if name in self.strings:
+                codes.append(f"{self.strings[name]}s")
+                position = offset + self.strings[name]
+                continue
+            codes.append(_STRUCT_CODES[kind.str])
+            position = offset + kind.itemsize
+        return struct.Struct("<" + "".join(codes))
 
     def indices(self, name: str) -> np.ndarray:
         """Byte indices of the field, shape (elements, itemsize)."""
@@ -451,3 +473,24 @@ def encode_voltages(headers: Stamped, *, cycle: np.ndarray, sensor_ids: Sequence
                 layout.write(rows, name, values[members])
 
     return _encode(headers, [], lambda frame: voltages_layout(frame, n), fill)
+
+
+# -- one message at a time, for the live node ---------------------------------------------
+
+def pack_sun_estimate(sec: int, nanosec: int, frame_id: str, direction: Sequence[float],
+                      covariance: Sequence[float], azimuth: float, elevation: float,
+                      azimuth_stddev: float, elevation_stddev: float,
+                      sensors_used: Sequence[int], solver: str, status: int, chi2: float) -> bytes:
+    """One polsun_msgs/SunEstimate: the bytes `encode_sun_estimates` gives, without numpy."""
+    frame, name = frame_id.encode() + b"\x00", solver.encode() + b"\x00"
+    layout = sun_estimate_layout(len(frame), len(sensors_used), len(name))
+    return layout.packer.pack(ENCAPSULATION, sec, nanosec, len(frame), frame, *direction,
+                              *covariance, azimuth, elevation, azimuth_stddev, elevation_stddev,
+                              len(sensors_used), *sensors_used, len(name), name, status, chi2)
+
+
+def pack_vector3_stamped(sec: int, nanosec: int, frame_id: str, vector: Sequence[float]) -> bytes:
+    """One geometry_msgs/Vector3Stamped: the bytes `encode_vectors` gives, without numpy."""
+    frame = frame_id.encode() + b"\x00"
+    return vector3_layout(len(frame)).packer.pack(ENCAPSULATION, sec, nanosec, len(frame), frame,
+                                                  *vector)

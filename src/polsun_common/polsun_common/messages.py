@@ -5,6 +5,7 @@ from __future__ import annotations
 from geometry_msgs.msg import Vector3, Vector3Stamped
 from std_msgs.msg import Header
 
+from polsun_common import cdr
 from polsun_core.head import EstimateStatus
 from polsun_core.pipeline import Estimate
 from polsun_msgs.msg import PolarizationArray, PolarizationMeasurement, SunEstimate
@@ -32,3 +33,19 @@ def estimate_messages(estimate: Estimate, header: Header, with_polarization: boo
     sun_vector = (Vector3Stamped(header=header, vector=direction)
                   if estimate.status == EstimateStatus.OK else None)
     return polarization, sun_estimate, sun_vector
+
+
+def estimate_cdr(estimate: Estimate, sec: int, nanosec: int, frame_id: str
+                 ) -> tuple[bytes, bytes | None]:
+    """sun_estimate and sun_vector (None unless OK) of `estimate_messages`, as the CDR bytes
+    rclpy would serialize them to, packed directly (cdr.pack_*): what the live node publishes,
+    at a tenth of the cost of building and serializing the messages."""
+    direction = estimate.direction.tolist()
+    sun_estimate = cdr.pack_sun_estimate(
+        sec, nanosec, frame_id, direction, estimate.covariance.ravel().tolist(), estimate.azimuth,
+        estimate.elevation, estimate.azimuth_stddev, estimate.elevation_stddev,
+        [m.sensor_id for m in estimate.measurements if m.used], estimate.solver, estimate.status,
+        estimate.chi2)
+    sun_vector = (cdr.pack_vector3_stamped(sec, nanosec, frame_id, direction)
+                  if estimate.status == EstimateStatus.OK else None)
+    return sun_estimate, sun_vector

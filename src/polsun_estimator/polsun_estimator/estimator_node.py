@@ -21,7 +21,7 @@ from rclpy.subscription import Subscription
 from std_msgs.msg import Header
 
 from polsun_common import diagnostics
-from polsun_common.messages import estimate_messages
+from polsun_common.messages import estimate_cdr, estimate_messages
 from polsun_common.parameters import HEAD_PARAMETERS, declare
 from polsun_common.runner import main_of
 from polsun_common.stamps import StampBuffer, nanoseconds
@@ -162,15 +162,15 @@ class EstimatorNode(Node):
         estimate = self._estimator.estimate(
             [c.sensor_id for c in sensors], [c.u1 for c in sensors], [c.u2 for c in sensors],
             [c.status for c in sensors], self._orientation_at(nanoseconds(msg.header.stamp)))
-        header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id or self._frame_id)
+        stamp, frame_id = msg.header.stamp, msg.header.frame_id or self._frame_id
         self._count(estimate)
-        polarization, sun_estimate, sun_vector = estimate_messages(
-            estimate, header, self._polarization_pub.get_subscription_count() > 0)
+        sun_estimate, sun_vector = estimate_cdr(estimate, stamp.sec, stamp.nanosec, frame_id)
         # The plain vector first: it is what a navigation stack waits for.
         if sun_vector is not None:
             self._sun_vector_pub.publish(sun_vector)
         self._sun_estimate_pub.publish(sun_estimate)
-        if polarization is not None:
+        if self._polarization_pub.get_subscription_count() > 0:
+            polarization, _, _ = estimate_messages(estimate, Header(stamp=stamp, frame_id=frame_id))
             self._polarization_pub.publish(polarization)
 
     def _count(self, estimate: Estimate) -> None:
