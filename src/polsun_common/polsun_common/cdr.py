@@ -138,24 +138,25 @@ def voltages_layout(frame_id_length: int, sensors: int) -> Layout:
     return layout
 
 
+def _stamped_axes(frame_id_length: int, axes: str) -> Layout:
+    """A Header and float64 fields: the stamped geometry types."""
+    layout = Layout()
+    layout.header(frame_id_length)
+    for axis in axes:
+        layout.put(axis, "<f8")
+    return layout
+
+
 @functools.cache
 def quaternion_layout(frame_id_length: int) -> Layout:
     """geometry_msgs/QuaternionStamped."""
-    layout = Layout()
-    layout.header(frame_id_length)
-    for axis in "xyzw":
-        layout.put(axis, "<f8")
-    return layout
+    return _stamped_axes(frame_id_length, "xyzw")
 
 
 @functools.cache
 def vector3_layout(frame_id_length: int) -> Layout:
     """geometry_msgs/Vector3Stamped."""
-    layout = Layout()
-    layout.header(frame_id_length)
-    for axis in "xyz":
-        layout.put(axis, "<f8")
-    return layout
+    return _stamped_axes(frame_id_length, "xyz")
 
 
 @functools.cache
@@ -302,8 +303,9 @@ class _Messages:
             result.append((members, layout, rows))
         return result
 
-    def stamped(self, groups: list[tuple[np.ndarray, Layout, np.ndarray]]) -> dict[str, object]:
-        """Stamps and frame_ids of all messages, from their groups."""
+    def stamped(self, groups: list[tuple[np.ndarray, Layout, np.ndarray]]
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, tuple[str, ...]]:
+        """`Stamped`'s fields (sec, nanosec, frame, frame_ids) of all messages, from their groups."""
         count = len(self.lengths)
         sec, nanosec = np.empty(count, np.int32), np.empty(count, np.uint32)
         frame = np.empty(count, np.int64)
@@ -324,7 +326,7 @@ class _Messages:
                 frame_ids.append(raw[:-1].decode())
             except UnicodeDecodeError:
                 self.fail(int(np.flatnonzero(frame == names[raw])[0]), "frame_id is not UTF-8")
-        return {"sec": sec, "nanosec": nanosec, "frame": frame, "frame_ids": tuple(frame_ids)}
+        return sec, nanosec, frame, tuple(frame_ids)
 
 
 def decode_voltages(messages: Sequence[bytes], first: int = 0) -> VoltagesBatch:
@@ -349,7 +351,7 @@ def decode_voltages(messages: Sequence[bytes], first: int = 0) -> VoltagesBatch:
             for name, out in (("sensor_id", sensor_id), ("u1", u1), ("u2", u2),
                               ("status", status)):
                 out[members, :n] = layout.read(rows, name)
-    return VoltagesBatch(**batch.stamped(groups), cycle=cycles, count=count, sensor_id=sensor_id,
+    return VoltagesBatch(*batch.stamped(groups), cycle=cycles, count=count, sensor_id=sensor_id,
                          u1=u1, u2=u2, status=status)
 
 
@@ -361,7 +363,7 @@ def decode_quaternions(messages: Sequence[bytes], first: int = 0) -> QuaternionB
     quaternion = np.empty((len(messages), 4))
     for members, layout, rows in groups:
         quaternion[members] = np.concatenate([layout.read(rows, a) for a in "xyzw"], axis=1)
-    return QuaternionBatch(**batch.stamped(groups), quaternion=quaternion)
+    return QuaternionBatch(*batch.stamped(groups), quaternion=quaternion)
 
 
 # -- encoding -----------------------------------------------------------------------------

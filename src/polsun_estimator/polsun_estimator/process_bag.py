@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import concurrent.futures
 import dataclasses
+import functools
 import math
 import multiprocessing
 import sys
@@ -209,6 +210,7 @@ class BagProcessor:
             used=batch.used, sensor_ids=ids, solver=self._estimator.config.solver,
             status=batch.status, chi2=batch.chi2)
         ok = batch.status == EstimateStatus.OK
+        assert self._writer is not None
         sun_vector = cdr.encode_vectors(headers.headers(ok), batch.direction[ok])
         # Per cycle, as the node publishes: polarization, sun_estimate, sun_vector if OK.
         count = len(pending)
@@ -226,6 +228,7 @@ class BagProcessor:
             self.summary.statuses[status_label(code)] += count
 
     def _write(self, log_time: int, msg: SensorVoltages, estimate: Estimate) -> None:
+        assert self._writer is not None
         header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id or self._frame_id)
         polarization, sun_estimate, sun_vector = estimate_messages(estimate, header)
         self._writer.write(POLARIZATION[0], log_time, serialize_message(polarization))
@@ -368,7 +371,7 @@ def run_all(inputs: list[str], targets: list[Path], head: dict, values: dict, st
         for index, (source, target) in enumerate(zip(inputs, targets)):
             try:
                 done(index, process_bag(source, target, head, values, storage, per_cycle,
-                                        lambda c, t, i=index: update(i, c, t)))
+                                        functools.partial(update, index)))
             except BagError as error:
                 done(index, str(error))
         return
