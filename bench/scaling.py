@@ -1,12 +1,12 @@
 """How the cost grows: per-cycle cost against n sensors and window_cycles, process_bag against
 bag size. Prints one Markdown table and writes docs/figures/scaling.png (log-log).
 
-Each sweep is fitted with cost = a + b·x (least squares); a row is called linear when that fit
-is within 15 % of it and the fixed part a is under a fifth of it, and otherwise says which of
-the two it fails and by how much, so the verdicts are the data's, not the author's.
+Each sweep is fitted with cost = a + b·x (least squares on relative errors); a row is called
+linear when that fit is within 15 % of it and the fixed part a is under a fifth of it, and
+otherwise says which of the two it fails and by how much, so the verdicts are the data's.
 Run in the sourced workspace (make build && source scripts/env.sh):
 
-    python bench/scaling.py [--cycles 1000] [--repeat 3] [--max-bag 1000000]
+    python bench/scaling.py [--cycles 1000] [--repeat 5] [--max-bag 1000000]
 """
 from __future__ import annotations
 
@@ -36,7 +36,8 @@ LINEAR_FIT, FIXED_SHARE = 0.15, 0.2
 
 def verdicts(x: np.ndarray, y: np.ndarray, unit: str) -> list[str]:
     """Per point: is y = a + b·x linear there, and if not, why (from the fit)."""
-    b, a = np.polyfit(x, y, 1)
+    # Weighted by 1/y: relative errors, so the small end of a sweep counts as much as the large.
+    b, a = np.polyfit(x, y, 1, w=1 / y)
     out = []
     for xi, yi in zip(x, y):
         fit = a + b * xi
@@ -53,7 +54,7 @@ def verdicts(x: np.ndarray, y: np.ndarray, unit: str) -> list[str]:
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, default=1000)
-    parser.add_argument("--repeat", type=int, default=3)
+    parser.add_argument("--repeat", type=int, default=5)
     parser.add_argument("--max-bag", type=int, default=1_000_000,
                         help="largest bag of the process_bag sweep (10000000 for the full one)")
     args = parser.parse_args()
@@ -95,6 +96,8 @@ def main() -> int:
         # A line of slope 1 through the last point: where the data bend away, it is not linear.
         xs_arr = np.asarray(xs, float)
         axis.loglog(xs_arr, ys[-1] * xs_arr / xs_arr[-1], "--", color="grey", label="∝ x")
+        axis.set_xticks(xs, [f"{x:,}" if x < 10**5 else f"{x:.0e}" for x in xs])
+        axis.minorticks_off()
         axis.set_xlabel(xlabel)
         axis.set_ylabel(ylabel)
         axis.grid(True, which="both", alpha=0.3)
