@@ -1,12 +1,16 @@
-"""`ros2 run polsun_estimator process_bag IN OUT [--params-file F] [--storage mcap|sqlite3]`.
+"""`ros2 run polsun_estimator process_bag IN [IN ...] OUT [--params-file F] [--jobs N]
+[--storage mcap|sqlite3] [--per-cycle]`.
 
-Runs a recording's `voltages` (and `head_orientation`) through the estimator offline: the same
+Runs recordings' `voltages` (and `head_orientation`) through the estimator offline: the same
 core, the same parameters (read from the same YAML by a node named like the live one) and the
-same message conversion as the live node, so OUT holds what the live estimator would have
-published. Every output keeps its input's log time; header stamps are the voltages' stamps.
+same messages as the live node, so OUT holds what the live estimator would have published.
+Every output keeps its input's log time; header stamps are the voltages' stamps.
 
-Cycles go through `SunEstimator.estimate_batch` in blocks; only when the head orientation is
-recorded and the window fuses several cycles does the window need the per-cycle path.
+Bag in → core → bag out, a block of 4096 cycles at a time: the raw CDR of a chunk of the input
+(`BagReader.message_blocks`) → arrays (`cdr.decode_voltages`) → `SunEstimator.estimate_batch`
+→ CDR (`cdr.encode_*`) → the output (`BagWriter.write_block`), with no message object on the
+way. Only when the head orientation is recorded and the window fuses several cycles does the
+window need the per-cycle path (rclpy messages, `estimate_messages`, as the node).
 """
 from __future__ import annotations
 
@@ -222,10 +226,10 @@ class BagProcessor:
         log_times = np.repeat(np.fromiter((t for t, _ in pending), np.int64, count), 3)
         self._writer.write_block(OUTPUT_TOPICS, np.tile(np.arange(3), count)[keep],
                                  log_times[keep], data[keep].tolist())
-        self.summary.cycles += len(pending)
-        codes, counts = np.unique(batch.status, return_counts=True)
-        for code, count in zip(codes.tolist(), counts.tolist()):
-            self.summary.statuses[status_label(code)] += count
+        self.summary.cycles += count
+        codes, tallies = np.unique(batch.status, return_counts=True)
+        for code, tally in zip(codes.tolist(), tallies.tolist()):
+            self.summary.statuses[status_label(code)] += tally
 
     def _write(self, log_time: int, msg: SensorVoltages, estimate: Estimate) -> None:
         assert self._writer is not None
