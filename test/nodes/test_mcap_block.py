@@ -5,9 +5,10 @@ import filecmp
 
 import numpy as np
 import pytest
+from rosbags.rosbag2 import StoragePlugin, Writer
 
 from polsun_common import mcap_block
-from polsun_common.bags import BagError, BagReader, BagWriter
+from polsun_common.bags import BagError, BagReader, BagWriter, typestore
 
 TOPICS = ("/a", "/b", "/c")
 TYPES = ("std_msgs/msg/String", "std_msgs/msg/UInt8", "geometry_msgs/msg/Vector3Stamped")
@@ -94,3 +95,27 @@ def test_a_record_that_disagrees_with_the_index_is_refused(tmp_path):
     file.write_bytes(bytes(raw))
     with BagReader(path) as reader, pytest.raises(BagError, match="disagrees with the message"):
         list(reader.message_blocks(TOPICS))
+
+
+def test_bag_writer_chunks_equal_rosbags_own_byte_for_byte(tmp_path):
+    """BagWriter closes its chunks with mcap_block.close_chunk: the file is the one rosbags'
+    own Writer gives for the same messages."""
+    topic, times, data = messages(8000, seed=9)
+    ours, theirs = tmp_path / "ours" / "bag", tmp_path / "theirs" / "bag"
+    ours.parent.mkdir()
+    theirs.parent.mkdir()
+    with BagWriter(ours) as writer:
+        for name, type_name in zip(TOPICS, TYPES):
+            writer.add_topic(name, type_name)
+        writer.write_block(TOPICS, topic, times, data)
+    reference = Writer(theirs, version=9, storage_plugin=StoragePlugin.MCAP)
+    reference.open()
+    connections = [reference.add_connection(name, type_name, typestore=typestore(),
+                                            offered_qos_profiles=[])
+                   for name, type_name in zip(TOPICS, TYPES)]
+    for k, t, d in zip(topic.tolist(), times.tolist(), data):
+        reference.write(connections[k], t, d)
+    reference.close()
+    files = sorted(p.name for p in theirs.iterdir())
+    match, mismatch, errors = filecmp.cmpfiles(ours, theirs, files, shallow=False)
+    assert match == files and mismatch == errors == []

@@ -101,7 +101,7 @@ def write_block(writer: Writer, connections: Sequence[Connection], channel: np.n
         writer.min_timestamp = min(low, writer.min_timestamp)
         writer.max_timestamp = max(high, writer.max_timestamp)
         if chunk.bio.tell() > CHUNK_LIMIT:
-            _close_chunk(storage)
+            storage.close_chunk()
         start = stop
 
 
@@ -114,9 +114,10 @@ def _string(text: str) -> bytes:
     return len(data).to_bytes(4, "little") + data
 
 
-def _close_chunk(storage: McapWriter) -> None:
-    """rosbags' `McapWriter.close_chunk`, the same records, with each channel's message index
-    packed by numpy rather than written entry by entry (a fifth of process_bag's time)."""
+def close_chunk(storage: McapWriter) -> None:
+    """rosbags' `McapWriter.close_chunk`: the same records, with each channel's message index
+    packed by numpy rather than written entry by entry (a fifth of process_bag's time).
+    `bag_storage.DurableMcapWriter` closes its chunks with it."""
     chunk, out = storage.chunk, storage.bio
     uncompressed = chunk.bio.getvalue()
     compressed = storage.compressor(uncompressed)

@@ -45,8 +45,9 @@ from polsun_common.messages import estimate_messages
 from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, declare
 from polsun_common.runner import EXIT_BAD_CONFIG
 from polsun_common.stamps import StampBuffer, nanoseconds
-from polsun_core.head import ChannelStatus, EstimateStatus, HeadGeometry, status_label
-from polsun_core.pipeline import Estimate, SunEstimator
+from polsun_core.estimate import Estimate, SensorOrder
+from polsun_core.head import EstimateStatus, HeadGeometry, status_label
+from polsun_core.pipeline import SunEstimator
 from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, NODE_NAME, estimator_config
 from polsun_msgs.msg import SensorVoltages
 
@@ -114,9 +115,7 @@ class BagProcessor:
         self._estimator = SunEstimator(self._geometry, estimator_config(values))
         self._window = values["window_cycles"] > 1
         self._per_cycle = False
-        # Column of each possible sensor id (uint16) in the geometry, -1 for unknown ones.
-        self._column = np.full(2**16, -1, dtype=np.int64)
-        self._column[list(self._geometry.sensor_ids)] = np.arange(self._geometry.size)
+        self._order = SensorOrder(self._geometry.sensor_ids)
         self._orientations: StampBuffer[tuple[float, float, float, float]] = \
             StampBuffer(ORIENTATION_BUFFER)
         self._pending: list[tuple[int, bytes]] = []
@@ -187,17 +186,10 @@ class BagProcessor:
             self._pending = pending[:error.index - first]
             self.flush()
             raise
-        # The same mapping as SunEstimator.estimate: geometry order, absent sensors MISSING,
-        # sensors the geometry does not know left out.
-        column = self._column[voltages.sensor_id]
-        column[np.arange(column.shape[1]) >= voltages.count[:, None]] = -1
-        cycle, sensor = np.nonzero(column >= 0)
-        shape = (len(pending), self._geometry.size)
-        u1, u2 = np.full(shape, np.nan), np.full(shape, np.nan)
-        status = np.full(shape, ChannelStatus.MISSING, dtype=np.int64)
-        into = (cycle, column[cycle, sensor])
-        u1[into], u2[into] = voltages.u1[cycle, sensor], voltages.u2[cycle, sensor]
-        status[into] = voltages.status[cycle, sensor]
+        # SensorOrder: the mapping of SunEstimator.estimate (geometry order, absent sensors
+        # MISSING, unknown ones left out), for the whole block at once.
+        u1, u2, status, _ = self._order.padded(voltages.sensor_id, voltages.u1, voltages.u2,
+                                               voltages.status, voltages.count)
         batch = self._estimator.estimate_batch(u1, u2, status)
 
         # An empty frame_id takes the configured one, as the live node's headers do.
