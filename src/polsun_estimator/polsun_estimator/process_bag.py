@@ -1,23 +1,34 @@
-"""`ros2 run polsun_estimator process_bag IN OUT [--params-file F] [--storage mcap|sqlite3]`.
+"""`ros2 run polsun_estimator process_bag IN [IN ...] OUT [--params-file F] [--jobs N]
+[--storage mcap|sqlite3] [--per-cycle]`.
 
-Runs a recording's `voltages` (and `head_orientation`) through the estimator offline: the same
+Runs recordings' `voltages` (and `head_orientation`) through the estimator offline: the same
 core, the same parameters (read from the same YAML by a node named like the live one) and the
-same message conversion as the live node, so OUT holds what the live estimator would have
-published. Every output keeps its input's log time; header stamps are the voltages' stamps.
+same messages as the live node, so OUT holds what the live estimator would have published.
+Every output keeps its input's log time; header stamps are the voltages' stamps.
 
-Cycles go through `SunEstimator.estimate_batch` in blocks; only when the head orientation is
-recorded and the window fuses several cycles does the window need the per-cycle path.
+Bag in → core → bag out, a block of 4096 cycles at a time: the raw CDR of a chunk of the input
+(`BagReader.message_blocks`) → arrays (`cdr.decode_voltages`) → `SunEstimator.estimate_batch`
+→ CDR (`cdr.encode_*`) → the output (`BagWriter.write_block`), with no message object on the
+way. Only when the head orientation is recorded and the window fuses several cycles does the
+window need the per-cycle path (rclpy messages, `estimate_messages`, as the node).
 """
 from __future__ import annotations
 
 import argparse
+import concurrent.futures
+import dataclasses
+import functools
+import math
+import multiprocessing
 import sys
 import time
 from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
+import numpy as np
 import rclpy
 from geometry_msgs.msg import QuaternionStamped
 from rclpy.context import Context
@@ -28,6 +39,7 @@ from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Header
 
+from polsun_common import cdr
 from polsun_common.bags import EXIT_BAG_ERROR, STORAGES, BagError, BagReader, BagWriter
 from polsun_common.messages import estimate_messages
 from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, declare
@@ -35,7 +47,7 @@ from polsun_common.runner import EXIT_BAD_CONFIG
 from polsun_common.shutdown import stop_request
 from polsun_common.stamps import StampBuffer, nanoseconds
 from polsun_core.estimate import Estimate, SensorOrder
-from polsun_core.head import HeadGeometry, status_label
+from polsun_core.head import EstimateStatus, HeadGeometry, status_label
 from polsun_core.pipeline import SunEstimator
 from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, NODE_NAME, estimator_config
 from polsun_msgs.msg import SensorVoltages
@@ -46,6 +58,7 @@ ORIENTATION = ("/head_orientation", "geometry_msgs/msg/QuaternionStamped")
 POLARIZATION = ("/polarization", "polsun_msgs/msg/PolarizationArray")
 SUN_ESTIMATE = ("/sun_estimate", "polsun_msgs/msg/SunEstimate")
 SUN_VECTOR = ("/sun_vector", "geometry_msgs/msg/Vector3Stamped")
+OUTPUT_TOPICS = (POLARIZATION[0], SUN_ESTIMATE[0], SUN_VECTOR[0])
 # The live estimator's publishers: reliable, volatile, keep last 10.
 OUTPUT_QOS = QoSProfile(depth=10)
 ORIENTATION_BUFFER = 256
@@ -106,7 +119,7 @@ class BagProcessor:
         self._order = SensorOrder(self._geometry.sensor_ids)
         self._orientations: StampBuffer[tuple[float, float, float, float]] = \
             StampBuffer(ORIENTATION_BUFFER)
-        self._pending: list[tuple[int, SensorVoltages]] = []
+        self._pending: list[tuple[int, bytes]] = []
         self._writer: BagWriter | None = None
         self.summary = Summary()
 
@@ -121,17 +134,34 @@ class BagProcessor:
         for topic, type_name in (POLARIZATION, SUN_ESTIMATE, SUN_VECTOR):
             writer.add_topic(topic, type_name, [OUTPUT_QOS])
 
-    def orientation(self, msg: QuaternionStamped) -> None:
+    def orientation(self, data: bytes) -> None:
+        """One recorded head_orientation message (CDR bytes); only the window uses them."""
         if self._per_cycle:
+            msg = _deserialize(data, QuaternionStamped)
             q = msg.quaternion
             self._orientations.add(nanoseconds(msg.header.stamp), (q.x, q.y, q.z, q.w))
 
-    def voltages(self, log_time: int, msg: SensorVoltages) -> None:
+    def block(self, topic: np.ndarray, log_times: np.ndarray, data: list[bytes]) -> None:
+        """Recorded messages in log-time order: topic 0 voltages, 1 head_orientation."""
         if not self._per_cycle:
-            self._pending.append((log_time, msg))
-            if len(self._pending) >= BLOCK_CYCLES:
+            # The batch path has no use for the orientation.
+            chosen = np.flatnonzero(topic == 0).tolist()
+            self._pending += zip(log_times[chosen].tolist(), [data[i] for i in chosen])
+            while len(self._pending) >= BLOCK_CYCLES:
+                rest = self._pending[BLOCK_CYCLES:]
+                self._pending = self._pending[:BLOCK_CYCLES]
                 self.flush()
+                self._pending = rest
             return
+        for which, log_time, payload in zip(topic.tolist(), log_times.tolist(), data):
+            if which == 0:
+                self.voltages(log_time, payload)
+            else:
+                self.orientation(payload)
+
+    def voltages(self, log_time: int, data: bytes) -> None:
+        """One recorded voltages message (CDR bytes), on the per-cycle path."""
+        msg = _deserialize(data, SensorVoltages, self.summary.cycles)
         sensors = msg.sensors
         # As the live node: the window gets the orientation only when it fuses several cycles.
         orientation = (self._orientations.at(nanoseconds(msg.header.stamp))
@@ -142,19 +172,60 @@ class BagProcessor:
         self._write(log_time, msg, estimate)
 
     def flush(self) -> None:
-        """Estimate and write the cycles waiting for a batch."""
+        """Estimate and write the block of cycles waiting: CDR in, arrays through the core's
+        batch path, CDR out, with no message object on the way.
+
+        Raises cdr.CdrError naming the message (counted from the start of the bag)."""
         if not self._pending:
             return
         pending, self._pending = self._pending, []
+        first = self.summary.cycles
+        try:
+            voltages = cdr.decode_voltages([data for _, data in pending], first)
+        except cdr.CdrError as error:
+            # What came before the bad message is processed before the error goes on.
+            self._pending = pending[:error.index - first]
+            self.flush()
+            raise
         # SensorOrder: the mapping of SunEstimator.estimate (geometry order, absent sensors
-        # MISSING, unknown ones counted as ignored), for the whole block.
-        batch = self._estimator.estimate_batch(*self._order.batch(
-            ([c.sensor_id for c in s], [c.u1 for c in s], [c.u2 for c in s], [c.status for c in s])
-            for s in (msg.sensors for _, msg in pending)))
-        for k, (log_time, msg) in enumerate(pending):
-            self._write(log_time, msg, batch.cycle(k))
+        # MISSING, unknown ones left out), for the whole block at once.
+        u1, u2, status, _ = self._order.padded(voltages.sensor_id, voltages.u1, voltages.u2,
+                                               voltages.status, voltages.count)
+        batch = self._estimator.estimate_batch(u1, u2, status)
+
+        # An empty frame_id takes the configured one, as the live node's headers do.
+        headers = dataclasses.replace(voltages, frame_ids=tuple(
+            f or self._frame_id for f in voltages.frame_ids)).headers()
+        ids = self._geometry.sensor_ids
+        polarization = cdr.encode_polarization(
+            headers, sensor_ids=ids, angle=batch.phi, angle_stddev=batch.phi_stddev,
+            degree=batch.degree, e_vector=batch.e_vector, used=batch.used)
+        sun_estimate = cdr.encode_sun_estimates(
+            headers, direction=batch.direction, covariance=batch.covariance,
+            azimuth=batch.azimuth, elevation=batch.elevation,
+            azimuth_stddev=batch.azimuth_stddev, elevation_stddev=batch.elevation_stddev,
+            used=batch.used, sensor_ids=ids, solver=self._estimator.config.solver,
+            status=batch.status, chi2=batch.chi2)
+        ok = batch.status == EstimateStatus.OK
+        assert self._writer is not None
+        sun_vector = cdr.encode_vectors(headers.headers(ok), batch.direction[ok])
+        # Per cycle, as the node publishes: polarization, sun_estimate, sun_vector if OK.
+        count = len(pending)
+        data = np.empty(3 * count, dtype=object)
+        data[0::3], data[1::3] = polarization, sun_estimate
+        data[3 * np.flatnonzero(ok) + 2] = sun_vector
+        keep = np.ones(3 * count, dtype=bool)
+        keep[2::3] = ok
+        log_times = np.repeat(np.fromiter((t for t, _ in pending), np.int64, count), 3)
+        self._writer.write_block(OUTPUT_TOPICS, np.tile(np.arange(3), count)[keep],
+                                 log_times[keep], data[keep].tolist())
+        self.summary.cycles += count
+        codes, tallies = np.unique(batch.status, return_counts=True)
+        for code, tally in zip(codes.tolist(), tallies.tolist()):
+            self.summary.statuses[status_label(code)] += tally
 
     def _write(self, log_time: int, msg: SensorVoltages, estimate: Estimate) -> None:
+        assert self._writer is not None
         header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id or self._frame_id)
         polarization, sun_estimate, sun_vector = estimate_messages(estimate, header)
         self._writer.write(POLARIZATION[0], log_time, serialize_message(polarization))
@@ -171,8 +242,8 @@ def process_bag(source: str | Path, target: str | Path, head: dict, values: dict
                 stop: Callable[[], bool] | None = None) -> Summary:
     """Process the bag at source into a new bag at target; return what was done.
 
-    `stop`, asked between messages, ends the run early (summary.stopped) with the cycles read
-    so far processed and target closed.
+    `stop`, asked between blocks of messages, ends the run early (summary.stopped) with the
+    cycles read so far processed and target closed.
 
     Raises ValueError on bad settings (before any file is touched), BagError naming the file
     on an unreadable or corrupt input; then the cycles read before the failure are processed
@@ -194,84 +265,200 @@ def process_bag(source: str | Path, target: str | Path, head: dict, values: dict
             processor.start(writer, per_cycle or (with_orientation and processor.needs_orientation))
             read = 0
             try:
-                for topic, _, log_time, data in reader.messages(wanted):
+                for topic, log_times, data in reader.message_blocks(wanted):
                     if stop is not None and stop():
                         summary.stopped = True
                         break
-                    if topic == ORIENTATION[0]:
-                        processor.orientation(_deserialize(reader, data, QuaternionStamped, topic))
-                        continue
-                    processor.voltages(log_time,
-                                       _deserialize(reader, data, SensorVoltages, topic, read))
-                    read += 1
+                    processor.block(topic, log_times, data)
+                    read += int(np.count_nonzero(topic == 0))
                     if progress is not None:
                         progress(read, summary.total)
+                processor.flush()
+            except cdr.CdrError as error:
+                raise BagError(f"{reader.path}: {error}; processed {summary}, written to "
+                               f"{writer.path}") from None
             except BagError as error:
                 processor.flush()
                 raise BagError(f"{error}; processed {summary}, written to {writer.path}") from None
             except KeyboardInterrupt:
                 processor.flush()  # the cycles read so far go into the output before it closes
                 raise
-            processor.flush()
+            if progress is not None:
+                progress(read, summary.total)
     return summary
 
 
-def _deserialize(reader: BagReader, data: bytes, msg_type: type, topic: str, index: int = -1):
+def _deserialize(data: bytes, msg_type: type, index: int = -1) -> Any:
+    """rclpy's deserialization, its failure (an RMWError) as a CdrError naming the message."""
     try:
         return deserialize_message(data, msg_type)
-    except RuntimeError as error:  # rmw's deserialisation failure (RMWError)
-        which = f"message {index + 1} on {topic}" if index >= 0 else f"a message on {topic}"
-        raise BagError(f"{reader.path}: {which} cannot be deserialized: {error}") from None
+    except RuntimeError as error:
+        which = f"{msg_type.__name__} message {index + 1}" if index >= 0 else msg_type.__name__
+        raise cdr.CdrError(f"{which} cannot be deserialized: {error}", index) from None
 
 
-def terminal_progress(stream=sys.stdout) -> Progress | None:
-    """A carriage-return progress line when stream is a terminal, else None."""
+def terminal_progress(stream: Any = sys.stdout, clock: Callable[[], float] = time.monotonic
+                      ) -> Progress | None:
+    """A carriage-return progress line (cycles, rate, time left) when stream is a terminal,
+    else None."""
     if not stream.isatty():
         return None
-    last = [0.0]
+    start, last = clock(), [-math.inf]
 
     def show(done: int, total: int) -> None:
-        now = time.monotonic()
+        now = clock()
         if done < total and now - last[0] < 0.1:
             return
         last[0] = now
-        percent = f" ({100.0 * done / total:5.1f} %)" if total else ""
-        stream.write(f"\r{NAME}: {done}/{total} cycles{percent}")
+        rate = done / (now - start) if now > start else 0.0
+        line = f"\r{NAME}: {done}/{total} cycles"
+        if total:
+            line += f" ({100.0 * done / total:5.1f} %)"
+        if rate > 0:
+            left = round(max(total - done, 0) / rate)
+            line += f", {rate:,.0f} cycles/s, ETA {left // 3600}:{left // 60 % 60:02}:{left % 60:02}"
+        stream.write(line)
         stream.flush()
     return show
+
+
+def output_paths(inputs: list[str], output: str) -> list[Path]:
+    """Where each input goes: OUT itself for one input; for several, OUT/<input's name>, the name
+    without a .mcap or .db3 suffix. Raises ValueError when two inputs would share an output."""
+    if len(inputs) == 1:
+        return [Path(output)]
+    names = [Path(i).stem if Path(i).suffix in (".mcap", ".db3") else Path(i).name
+             for i in inputs]
+    repeated = sorted({n for n in names if names.count(n) > 1})
+    if repeated:
+        raise ValueError(f"several inputs are named {', '.join(repeated)}; their outputs in "
+                         f"{output} would collide")
+    return [Path(output) / name for name in names]
+
+
+_queue: Any = None
+"""A worker's channel for progress reports (set by _init_worker), in parallel runs."""
+_stopping: Any = None
+"""The parent's stop request as a multiprocessing Event (set by _init_worker)."""
+
+
+def _init_worker(queue: Any, stopping: Any) -> None:
+    global _queue, _stopping
+    _queue, _stopping = queue, stopping
+    # A terminal's Ctrl-C reaches the workers too: it is a stop request here as in the parent,
+    # which also passes on a signal sent to it alone (the Event).
+    stop_request().install()
+
+
+def _worker(index: int, source: str, target: Path, head: dict, values: dict, storage: str,
+            per_cycle: bool) -> tuple[int, Summary | str]:
+    """One bag in a worker process: its summary, or the one-line error."""
+    def report(done: int, total: int) -> None:
+        _queue.put((index, done, total))
+
+    def stop() -> bool:
+        return stop_request().requested or _stopping.is_set()
+    try:
+        return index, process_bag(source, target, head, values, storage, per_cycle, report,
+                                  stop)
+    except BagError as error:
+        return index, str(error)
+
+
+def run_all(inputs: list[str], targets: list[Path], head: dict, values: dict, storage: str,
+            per_cycle: bool, jobs: int, progress: Progress | None,
+            done: Callable[[int, Summary | str], None],
+            stop: Callable[[], bool] = lambda: False) -> None:
+    """Process each input into its target, `jobs` bags at a time in worker processes (in this
+    process for one job); done(index, summary or error text) as each bag finishes. Once
+    `stop()`, the bags being processed end early with what they hold and no other starts."""
+    totals = [0] * len(inputs)
+    finished = [0] * len(inputs)
+
+    def update(index: int, cycles: int, total: int) -> None:
+        finished[index], totals[index] = cycles, total
+        if progress is not None:
+            progress(sum(finished), sum(totals))
+
+    if jobs == 1:
+        for index, (source, target) in enumerate(zip(inputs, targets)):
+            if stop():
+                break
+            try:
+                done(index, process_bag(source, target, head, values, storage, per_cycle,
+                                        functools.partial(update, index), stop))
+            except BagError as error:
+                done(index, str(error))
+        return
+    context = multiprocessing.get_context("spawn")
+    queue = context.Queue()
+    stopping = context.Event()
+    with concurrent.futures.ProcessPoolExecutor(jobs, context, _init_worker,
+                                                (queue, stopping)) as pool:
+        pending = {pool.submit(_worker, i, s, t, head, values, storage, per_cycle)
+                   for i, (s, t) in enumerate(zip(inputs, targets))}
+        while pending:
+            if stop() and not stopping.is_set():
+                # Bags not started are not started; the running ones close what they wrote.
+                stopping.set()
+                for future in pending:
+                    future.cancel()
+            ready, pending = concurrent.futures.wait(pending, timeout=0.1)
+            while not queue.empty():
+                update(*queue.get())
+            for future in ready:
+                if not future.cancelled():
+                    done(*future.result())
 
 
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv if argv is None else argv
     parser = argparse.ArgumentParser(
-        prog=NAME, description="Run a recorded bag's voltages through the sun estimator.")
-    parser.add_argument("input", help="bag to read: a rosbag2 directory, .mcap or .db3")
-    parser.add_argument("output", help="bag to write (must not exist)")
+        prog=NAME, description="Run recorded bags' voltages through the sun estimator.")
+    parser.add_argument("input", nargs="+",
+                        help="bags to read: rosbag2 directories, .mcap or .db3 files")
+    parser.add_argument("output", help="bag to write (must not exist); with several inputs a "
+                        "directory that gets one bag per input, named after it")
     parser.add_argument("--params-file", action="append", default=[],
                         help="parameter YAML, as for the estimator node (repeatable)")
     parser.add_argument("--storage", choices=sorted(STORAGES), default="mcap",
                         help="storage of the output bag (default mcap)")
     parser.add_argument("--per-cycle", action="store_true",
                         help="estimate cycle by cycle instead of in batches (same results, slower)")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="bags processed at once, each in a process of its own (default 1)")
     args = parser.parse_args(remove_ros_args(argv)[1:])
     progress = terminal_progress()
-    # After a progress line, the closing message starts on a line of its own.
+    # After a progress line, the closing messages start on a line of their own.
     newline = "\n" if progress is not None else ""
+    failed = []
+
+    def done(index: int, result: Summary | str) -> None:
+        if isinstance(result, str):
+            failed.append(index)
+            print(f"{newline}{NAME}: {result}", file=sys.stderr, flush=True)
+        elif result.stopped:
+            print(f"{newline}{NAME}: stopped by a signal; {targets[index]} holds {result}",
+                  flush=True)
+        else:
+            print(f"{newline}{NAME}: {args.input[index]} -> {targets[index]}: {result}",
+                  flush=True)
+
     try:
+        if args.jobs < 1:
+            raise ValueError(f"--jobs {args.jobs}: must be at least 1")
+        targets = output_paths(args.input, args.output)
         with stop_request() as stop:
             head, values = load_parameters(args.params_file, argv)
-            summary = process_bag(args.input, args.output, head, values, args.storage,
-                                  args.per_cycle, progress, lambda: stop.requested)
+            # Settings are checked here, before any file is touched (a worker would fail per bag).
+            BagProcessor(head, values)
+            if len(targets) > 1:
+                Path(args.output).mkdir(parents=True, exist_ok=True)
+            run_all(args.input, targets, head, values, args.storage, args.per_cycle, args.jobs,
+                    progress, done, lambda: stop.requested)
     except (ConfigError, ValueError) as error:
         # ValueError: polsun_core's validation of the head and estimator settings.
         print(f"{NAME}: {error}", file=sys.stderr, flush=True)
         return EXIT_BAD_CONFIG
-    except BagError as error:
-        print(f"{newline}{NAME}: {error}", file=sys.stderr, flush=True)
-        return EXIT_BAG_ERROR
-    if summary.stopped:
-        # Asked to stop (SIGINT, SIGTERM): a normal end, with a readable, shorter output.
-        print(f"{newline}{NAME}: stopped by a signal; {args.output} holds {summary}", flush=True)
-        return 0
-    print(f"{newline}{NAME}: {args.input} -> {args.output}: {summary}", flush=True)
-    return 0
+    # Asked to stop (SIGINT, SIGTERM) is a normal end: each output says what it holds.
+    return EXIT_BAG_ERROR if failed else 0
