@@ -199,10 +199,11 @@ def test_signals_end_the_bag_tools_cleanly_and_leave_a_readable_bag(tmp_path, bu
                          ids=["SIGINTx3", "SIGTERM"])
 def test_signals_stop_process_bag_with_a_readable_shorter_output(tmp_path, burst):
     from polsun_common.bags import BagReader
-    bag = small_bag(tmp_path / "in", cycles=40000)  # some 10 s of processing here
+    # Cycle by cycle, some 10 s of processing here (the batch path would be done in one).
+    bag = small_bag(tmp_path / "in", cycles=40000)
     out = tmp_path / "out"
     process = subprocess.Popen([executable("polsun_estimator", "process_bag"), str(bag), str(out),
-                                "--params-file", str(CONFIG)],
+                                "--params-file", str(CONFIG), "--per-cycle"],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     output = Output(process)
     try:
