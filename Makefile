@@ -31,7 +31,9 @@ $(VENV)/.polsun-ros2-tools: $(VENV)/.polsun-bootstrap $(wildcard $(ROS2_TOOLS)/i
 
 # ruff over everything; mypy strict on polsun_core, normal on the rest (pyproject.toml).
 lint: build
-	$(ENV) && ruff check src test bench scripts
+	$(ENV) && ruff check src test bench scripts \
+	  && mypy src/polsun_core/polsun_core \
+	  && mypy src/polsun_common/polsun_common src/polsun_driver/polsun_driver src/polsun_estimator/polsun_estimator
 
 test: build tools lint
 	$(ENV) && python -m pytest $(PYTEST_ARGS)

@@ -158,7 +158,7 @@ class _FrameDecoder(NamedTuple):
     status: SignalDecoder
 
 
-def frame_checksum(frame_id: int, data: bytes, checksum_byte: int) -> int:
+def frame_checksum(frame_id: int, data: bytes | bytearray, checksum_byte: int) -> int:
     """Checksum over every payload byte except `checksum_byte` plus both ID bytes."""
     total = sum(data) - data[checksum_byte] + (frame_id & 0xFF) + ((frame_id >> 8) & 0xFF)
     return 0xFF ^ (total & 0xFF)
@@ -197,15 +197,20 @@ class HeadProtocol:
             raise ValueError("DBC defines no SensorChannels_<k> messages or mixes checksum positions")
         self._checksum_byte = checksum_bytes.pop()
         first = next(iter(self._by_sensor.values()))
-        self._u_range = {
-            name: (first.get_signal_by_name(name).minimum, first.get_signal_by_name(name).maximum)
-            for name in ("U1", "U2")
-        }
+        self._u_range: dict[str, tuple[float, float]] = {}
+        for name in ("U1", "U2"):
+            low, high = first.get_signal_by_name(name).minimum, first.get_signal_by_name(name).maximum
+            if low is None or high is None:
+                raise ValueError(f"{first.name}: signal {name} needs a minimum and a maximum")
+            self._u_range[name] = (float(low), float(high))
 
     @classmethod
     def from_dbc(cls, path: str | PathLike[str], rail_voltage: float = RAIL_VOLTAGE) -> HeadProtocol:
         """Load the protocol from a DBC file (normally `config/polsun.dbc`)."""
-        return cls(cantools.database.load_file(str(path), strict=True), rail_voltage)
+        db = cantools.database.load_file(str(path), strict=True)
+        if not isinstance(db, Database):
+            raise ValueError(f"{path}: not a CAN database")
+        return cls(db, rail_voltage)
 
     @property
     def sensor_ids(self) -> tuple[int, ...]:
@@ -241,7 +246,7 @@ class HeadProtocol:
             raise ValueError("voltages must be finite; flag a faulty channel with StatusBit.ADC_FAULT")
         if not 0 <= status_bits <= 0xF:
             raise ValueError(f"status_bits {status_bits} outside 0..15")
-        values = {
+        values: dict[str, float] = {
             "U1": min(max(u1, self._u_range["U1"][0]), self._u_range["U1"][1]),
             "U2": min(max(u2, self._u_range["U2"][0]), self._u_range["U2"][1]),
             "Counter": counter % 256,
@@ -291,7 +296,7 @@ class HeadProtocol:
             return Rejection(
                 RejectReason.DECODE_ERROR,
                 _attr_or(msg, "timestamp", float, math.nan),
-                _attr_or(msg, "arbitration_id", int, -1),
+                int(_attr_or(msg, "arbitration_id", int, -1)),
             )
 
     def _status(self, u1: float, u2: float, bits: int) -> ChannelStatus:

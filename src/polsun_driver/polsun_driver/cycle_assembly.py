@@ -35,6 +35,7 @@ from __future__ import annotations
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import Any
 
 from polsun_core.head import ChannelStatus
 from polsun_driver.can_protocol import DecodedFrame, Rejection, RejectReason
@@ -202,7 +203,7 @@ class CycleAssembler:
             self._release_through(self._open[-1].number, released)
         return released
 
-    def stats(self) -> dict[str, object]:
+    def stats(self) -> dict[str, Any]:
         """Snapshot of the counters for diagnostics."""
         rejected = {reason.value: count for reason, count in self._rejected.items()}
         return {

@@ -20,7 +20,7 @@ from collections import deque
 from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
-from typing import Protocol, Self
+from typing import Any, Protocol, Self
 
 import can
 import numpy as np
@@ -145,7 +145,7 @@ class CanSource(_Closing):
         interface: str = "socketcan",
         channel: str = "can0",
         bitrate: int | None = None,
-        **bus_kwargs: object,
+        **bus_kwargs: Any,
     ) -> None:
         if bitrate is not None:
             bus_kwargs["bitrate"] = bitrate
@@ -237,7 +237,8 @@ class LogSource(_Closing):
         options = _READER_OPTIONS.get(self.path.suffix.lower(), {})
         try:
             file = _CompleteLines(self.path) if issubclass(reader_type, TextIOMessageReader) else self.path
-            self._reader = reader_type(file, **options)
+            # python-can's readers iterate whatever they are given; its hints say "a path".
+            self._reader = reader_type(file, **options)  # type: ignore[arg-type]
         except Exception as exc:
             raise LogCorrupted(self.path, 0, f"unreadable header ({exc})") from exc
         self._frames = iter(self._reader)
