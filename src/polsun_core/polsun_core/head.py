@@ -18,7 +18,15 @@ from polsun_core.geometry import mount_matrix
 from polsun_core.validation import invalid
 
 
-class ChannelStatus(enum.IntEnum):
+class Status(enum.IntEnum):
+    """A status code with the lower-case label that diagnostics and summaries print."""
+
+    @property
+    def label(self) -> str:
+        return self.name.lower()
+
+
+class ChannelStatus(Status):
     """Per-sensor status of one cycle (polsun_msgs/SensorChannels STATUS_*)."""
 
     OK = 0
@@ -29,7 +37,7 @@ class ChannelStatus(enum.IntEnum):
     """Checksum failure, ADC fault or a value the sensor cannot produce."""
 
 
-class EstimateStatus(enum.IntEnum):
+class EstimateStatus(Status):
     """What the estimator says of one sun estimate (polsun_msgs/SunEstimate STATUS_*)."""
 
     OK = 0
@@ -39,11 +47,6 @@ class EstimateStatus(enum.IntEnum):
     """Fewer than two usable sensors."""
     AMBIGUOUS = 3
     """The sign of the sun vector cannot be resolved."""
-
-    @property
-    def label(self) -> str:
-        """Lower-case name, as diagnostics and summaries print it."""
-        return self.name.lower()
 
 
 def status_label(code: int) -> str:

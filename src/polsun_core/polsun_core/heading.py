@@ -12,7 +12,6 @@ hence the zenith limit. All functions broadcast over leading batch axes.
 """
 from __future__ import annotations
 
-import enum
 import math
 from dataclasses import dataclass
 from functools import lru_cache
@@ -20,11 +19,12 @@ from functools import lru_cache
 import numpy as np
 from numpy.typing import ArrayLike
 
+from polsun_core.head import Status
 from polsun_core.information import chi2_quantile
 from polsun_core.validation import invalid
 
 
-class HeadingStatus(enum.IntEnum):
+class HeadingStatus(Status):
     """Why a sun estimate does or does not give a heading."""
 
     OK = 0
@@ -34,10 +34,6 @@ class HeadingStatus(enum.IntEnum):
     """The ephemeris sun is below min_sun_elevation (near or below the horizon)."""
     INCONSISTENT = 3
     """The levelled measured sun's elevation disagrees with the ephemeris beyond the χ² gate."""
-
-    @property
-    def label(self) -> str:
-        return self.name.lower()
 
 
 _TINY = 1e-300
