@@ -24,12 +24,15 @@ from io import BytesIO
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Literal, Protocol
 
+import numpy as np
 from rosbags.rosbag2 import StoragePlugin, Writer
 from rosbags.rosbag2.storage_mcap import McapWriter, PendingChunk
 from rosbags.rosbag2.storage_sqlite3 import Sqlite3Writer
 
+from polsun_common import mcap_block
+
 if TYPE_CHECKING:
-    from collections.abc import Mapping
+    from collections.abc import Mapping, Sequence
 
     from rosbags.interfaces import Connection
     from rosbags.rosbag2.enums import CompressionMode
@@ -154,7 +157,7 @@ class DurableMcapWriter(McapWriter):
         self._on_disk_chunks = 0
 
     def close_chunk(self) -> None:
-        super().close_chunk()
+        mcap_block.close_chunk(self)  # rosbags' records, written faster
         # A chunk and its message index are in the file: that much survives a SIGKILL.
         self._on_disk = OnDisk(dict(self.channel_stats), self.message_start_time,
                                self.message_end_time)
@@ -235,6 +238,24 @@ class DurableWriter(Writer):
         if self._pending_since is None:
             self._pending_since = timestamp
         self.flush_due(timestamp)
+
+    def write_block(self, connections: Sequence[Connection], channel: np.ndarray,
+                    log_times: np.ndarray, data: Sequence[bytes]) -> None:
+        """data[i] on connections[channel[i]] at log_times[i]: what as many `write` calls
+        would do, in one go for mcap (`mcap_block.write_block`)."""
+        if not len(data):
+            return
+        if not mcap_block.supports_blocks(self):
+            for index, timestamp, payload in zip(channel.tolist(), log_times.tolist(), data):
+                self.write(connections[index], timestamp, payload)
+            return
+        try:
+            mcap_block.write_block(self, connections, channel, log_times, data)
+        except WRITE_ERRORS as error:
+            raise self._salvage(error) from error
+        if self._pending_since is None:
+            self._pending_since = int(log_times[0])
+        self.flush_due(int(log_times[-1]))
 
     def flush_due(self, now_ns: int) -> None:
         """Flush if the oldest message not on disk is `flush_after_ns` old at `now_ns`."""

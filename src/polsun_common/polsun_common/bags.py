@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import functools
 import importlib
-from collections.abc import Iterable, Iterator
+import itertools
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from types import TracebackType
 from typing import Literal, Self
 
+import numpy as np
 from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
 from rclpy.qos import QoSProfile
 from rosbags.interfaces import (
@@ -30,6 +32,7 @@ from rosbags.rosbag2 import Reader, StoragePlugin, WriterError
 from rosbags.typesys import Stores, get_types_from_msg, get_typestore
 from rosbags.typesys.store import Typestore
 
+from polsun_common import mcap_block
 from polsun_common.bag_storage import DurableWriter, WriteFailed
 from polsun_common.stamps import NS_PER_S
 
@@ -177,6 +180,28 @@ class BagReader:
         except Exception as error:  # noqa: BLE001 - corrupt chunks, pages or records surface as many types
             raise BagError(f"{self.path}: corrupt or truncated bag: {error}") from None
 
+    def message_blocks(self, topics: Sequence[str], size: int = 4096
+                       ) -> Iterator[mcap_block.Block]:
+        """The messages of `messages(topics)` as blocks (a chunk at a time from mcap bags):
+        (index into topics, log time ns, CDR bytes) per message, in log-time order."""
+        names = [topic_name(t) for t in topics]
+        try:
+            blocks = mcap_block.read_blocks(self._reader, names)
+            if blocks is not None:
+                yield from blocks
+                return
+        except Exception as error:  # noqa: BLE001 - as in messages(): every kind of damage
+            raise BagError(f"{self.path}: corrupt or truncated bag: {error}") from None
+        pending: list[tuple[str, str, int, bytes]] = []
+        for message in itertools.chain(self.messages(names), [None]):
+            if message is not None:
+                pending.append(message)
+            if pending and (message is None or len(pending) == size):
+                yield (np.array([names.index(m[0]) for m in pending], dtype=np.int64),
+                       np.array([m[2] for m in pending], dtype=np.int64),
+                       [m[3] for m in pending])
+                pending = []
+
     def close(self) -> None:
         self._reader.close()
 
@@ -247,6 +272,16 @@ class BagWriter:
         """Flush if the oldest message not on disk is half of `max_loss_s` old at `now_ns`."""
         try:
             self._writer.flush_due(now_ns)
+        except WriteFailed as failure:
+            raise BagWriteError(failure) from None
+
+    def write_block(self, topics: Sequence[str], topic: np.ndarray, log_times: np.ndarray,
+                    data: Sequence[bytes]) -> None:
+        """Write data[i] on topics[topic[i]] at log_times[i], in order: the same bag as that
+        many `write` calls, and for mcap several times faster (`mcap_block`)."""
+        try:
+            self._writer.write_block([self._connections[topic_name(t)] for t in topics], topic,
+                                     log_times, data)
         except WriteFailed as failure:
             raise BagWriteError(failure) from None
 

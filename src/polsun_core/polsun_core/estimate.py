@@ -54,6 +54,32 @@ class SensorOrder:
             v1[i], v2[i], codes[i] = float(x1), float(x2), int(st)
         return v1, v2, codes, ignored
 
+    def padded(self, sensor_id: np.ndarray, u1: np.ndarray, u2: np.ndarray, status: np.ndarray,
+               count: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """`cycle` over many cycles given as arrays (N, w) whose row k holds count[k] sensors
+        (the rest padding), e.g. decoded from CDR: u1, u2 (N, n), status (N, n) int64, ignored
+        (N,) int64. A sensor listed twice in a cycle keeps its last entry, as in `cycle`."""
+        cycles, width = np.shape(sensor_id)
+        column = np.full(cycles * width, -1, dtype=np.int64)
+        listed = (np.arange(width) < np.asarray(count)[:, None]).reshape(-1)
+        ids = np.asarray(sensor_id, dtype=np.int64).reshape(-1)
+        known = np.zeros(listed.shape, dtype=bool)
+        for sid, i in self._index.items():
+            match = listed & (ids == sid)
+            column[match] = i
+            known |= match
+        rows = np.repeat(np.arange(cycles), width)
+        # Entries in order, so that a repeated sensor's last entry is the one that stays.
+        take = np.flatnonzero(known)
+        into = (rows[take], column[take])
+        v1, v2 = np.full((cycles, self.size), math.nan), np.full((cycles, self.size), math.nan)
+        codes = np.full((cycles, self.size), _MISSING, dtype=np.int64)
+        v1[into] = np.asarray(u1, dtype=float).reshape(-1)[take]
+        v2[into] = np.asarray(u2, dtype=float).reshape(-1)[take]
+        codes[into] = np.asarray(status).reshape(-1)[take]
+        ignored = (listed & ~known).reshape(cycles, width).sum(axis=1).astype(np.int64)
+        return v1, v2, codes, ignored
+
     def batch(self, cycles: Iterable[tuple[Sequence[int], Sequence[float], Sequence[float], Sequence[int]]]
               ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """`cycle` over many cycles: u1, u2 (N, n), status (N, n) int64, ignored (N,) int64."""

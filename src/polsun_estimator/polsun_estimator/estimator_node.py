@@ -14,6 +14,7 @@ import threading
 import time
 from collections import Counter, deque
 
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import QuaternionStamped, Vector3Stamped
 from rcl_interfaces.msg import SetParametersResult
@@ -22,9 +23,11 @@ from rclpy.parameter import Parameter
 from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 from rclpy.subscription import Subscription
 from std_msgs.msg import Header
+from visualization_msgs.msg import MarkerArray
 
 from polsun_common import diagnostics
-from polsun_common.messages import estimate_messages
+from polsun_common.markers import MARKER_PARAMETERS, MarkerThrottle, sun_markers
+from polsun_common.messages import estimate_cdr, estimate_messages
 from polsun_common.parameters import HEAD_PARAMETERS, SITE_PARAMETERS, declare
 from polsun_common.runner import main_of
 from polsun_common.stamps import NS_PER_S, StampBuffer, nanoseconds
@@ -52,7 +55,8 @@ class EstimatorNode(Node):
         # timers and parameter callbacks run on the executor: one lock over the estimate path.
         self._lock = threading.Lock()
         head = declare(self, HEAD_PARAMETERS)
-        self._values = {**head, **declare(self, ESTIMATOR_PARAMETERS)}
+        self._values = {**head, **declare(self, ESTIMATOR_PARAMETERS),
+                        **declare(self, MARKER_PARAMETERS)}
         # The site is needed (and declared) only for the ephemeris sign.
         self._site: tuple[float, float, float] | None = None
         if self._values["ephemeris_sign"]:
@@ -72,6 +76,8 @@ class EstimatorNode(Node):
         self._polarization_pub = self.create_publisher(PolarizationArray, "polarization", 10)
         self._sun_vector_pub = self.create_publisher(Vector3Stamped, "sun_vector", 10)
         self._sun_estimate_pub = self.create_publisher(SunEstimate, "sun_estimate", 10)
+        self._markers_pub = self.create_publisher(MarkerArray, "sun_markers", 10)
+        self._markers_throttle = MarkerThrottle(self._values["markers_period_s"])
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         if subscribe_voltages:
             self.create_subscription(SensorVoltages, "voltages", self.on_voltages, VOLTAGES_QOS)
@@ -178,21 +184,29 @@ class EstimatorNode(Node):
 
     def _estimate(self, msg: SensorVoltages) -> None:
         sensors = msg.sensors
-        stamp = nanoseconds(msg.header.stamp)
-        orientation = self._orientation_at(stamp)
+        stamp_ns = nanoseconds(msg.header.stamp)
+        orientation = self._orientation_at(stamp_ns)
         estimate = self._estimator.estimate(
             [c.sensor_id for c in sensors], [c.u1 for c in sensors], [c.u2 for c in sensors],
-            [c.status for c in sensors], orientation, self._sun_elevation(stamp, orientation))
-        header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id or self._frame_id)
+            [c.status for c in sensors], orientation, self._sun_elevation(stamp_ns, orientation))
+        stamp, frame_id = msg.header.stamp, msg.header.frame_id or self._frame_id
         self._count(estimate)
-        polarization, sun_estimate, sun_vector = estimate_messages(
-            estimate, header, self._polarization_pub.get_subscription_count() > 0)
+        sun_estimate, sun_vector = estimate_cdr(estimate, stamp.sec, stamp.nanosec, frame_id)
         # The plain vector first: it is what a navigation stack waits for.
         if sun_vector is not None:
             self._sun_vector_pub.publish(sun_vector)
         self._sun_estimate_pub.publish(sun_estimate)
-        if polarization is not None:
+        if self._polarization_pub.get_subscription_count() > 0:
+            polarization, _, _ = estimate_messages(estimate, Header(stamp=stamp, frame_id=frame_id))
             self._polarization_pub.publish(polarization)
+        self._publish_markers(estimate, stamp, frame_id)
+
+    def _publish_markers(self, estimate: Estimate, stamp: Time, frame_id: str) -> None:
+        """Built only while someone looks, and at most once per markers_period_s of stamps."""
+        if self._markers_pub.get_subscription_count() and \
+                self._markers_throttle.due(nanoseconds(stamp)):
+            self._markers_pub.publish(sun_markers(estimate, self._geometry,
+                                                  Header(stamp=stamp, frame_id=frame_id)))
 
     def _sun_elevation(self, stamp: int, orientation: tuple[float, ...] | None) -> float | None:
         """The ephemeris sun's elevation for the sign, when `ephemeris_sign` is on and the cycle
