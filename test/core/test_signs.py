@@ -83,3 +83,32 @@ def test_a_wrong_chain_is_dropped_once_the_evidence_turns_and_never_flips_straig
     assert all(right[first_right:])  # once dropped, the wrong sign does not come back
     assert not history[first_right][1]  # the turn itself is not a good estimate
     assert all(good for _, good in history[first_right + 3:])
+
+
+def test_a_full_chain_continued_on_its_side_is_what_decide_gives_whatever_the_evidence():
+    # `continues_full` lets the estimator's fast path skip the evidence: where it says True,
+    # `decide` (the oracle) gives the same sign, good, the same last direction and a full chain
+    # for any evidence of that side, however weak or strong; elsewhere it changes nothing.
+    rng = np.random.default_rng(21)
+    cos_continuity = math.cos(math.radians(30.0))
+    held = 0
+    for _ in range(2000):
+        last = rng.normal(size=3)
+        last /= np.linalg.norm(last)
+        s = last + rng.normal(0.0, 0.4, 3)
+        s = (s / np.linalg.norm(s)) * rng.choice([-1.0, 1.0])
+        odds = MAX_LOG_ODDS if rng.random() < 0.8 else float(rng.uniform(0.0, MAX_LOG_ODDS))
+        evidence = float(rng.choice([-1.0, 1.0]) * 10.0 ** rng.uniform(-3.0, 3.0))
+        side = math.copysign(1.0, evidence)
+        fast, oracle = SignChain(1e-3, cos_continuity), SignChain(1e-3, cos_continuity)
+        for chain in (fast, oracle):
+            chain.last, chain.log_odds = tuple(last.tolist()), odds
+        sign, _, good = oracle.decide(s, evidence, evidence_weight=float(rng.uniform(0.2, 1.0)))
+        if fast.continues_full(s, side):
+            held += 1
+            assert sign == side and good
+            np.testing.assert_allclose(fast.last, oracle.last, rtol=0, atol=0)
+            assert oracle.log_odds == MAX_LOG_ODDS
+        else:
+            assert fast.last == tuple(last.tolist()) and fast.log_odds == odds
+    assert 300 < held < 1700

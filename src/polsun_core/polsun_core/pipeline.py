@@ -322,14 +322,17 @@ class SunEstimator:
             # Into the current head frame: u_now = R_now^T R_then u_then
             chain.last = fc.rotate_transposed(rotation, fc.rotate(self._last_rotation, last))
         self._last_rotation = rotation
-        if sun_elevation is not None and rotation is not None:
-            # R^T e_z, the ENU vertical in the head frame, is the third row of R.
-            elevation, stddev = tangent_elevation_and_stddev(s, basis, fisher, rotation[2])
-            evidence = ephemeris_log_odds(elevation, stddev, sun_elevation,
-                                          self.config.sun_elevation_stddev)
-        else:
-            elevation, stddev = tangent_elevation_and_stddev(s, basis, fisher, self._axis_floats)
-            evidence = prior_log_odds(elevation, stddev)
+        reference = None if rotation is None else sun_elevation
+        # The evidence's vertical: R^T e_z (the ENU vertical in the head frame, R's third row)
+        # against the ephemeris, else the prior's axis.
+        up = self._axis_floats if rotation is None or reference is None else rotation[2]
+        side = s[0] * up[0] + s[1] * up[1] + s[2] * up[2]
+        side = -1.0 if (side if reference is None else side * reference) < 0.0 else 1.0
+        if chain.continues_full(s, side):
+            return side, False
+        elevation, stddev = tangent_elevation_and_stddev(s, basis, fisher, up)
+        evidence = (prior_log_odds(elevation, stddev) if reference is None else
+                    ephemeris_log_odds(elevation, stddev, reference, self.config.sun_elevation_stddev))
         sign, _, good = chain.decide(s, evidence, evidence_weight=1.0 / epochs)
         return sign, not good
 

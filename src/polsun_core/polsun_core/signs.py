@@ -46,10 +46,10 @@ def tangent_elevation_and_stddev(s: Sequence[float], basis: tuple[Sequence[float
     """`elevation_and_stddev` with the covariance E F⁻¹ Eᵀ given by its tangent basis E = (e0, e1)
     and the 2×2 Fisher information F = (f00, f01, f11), in plain floats (the estimator's fast
     path): var(s·z) = gᵀ F⁻¹ g with g = Eᵀ z."""
-    z0, z1, z2 = zenith[0], zenith[1], zenith[2]
-    e0, e1 = basis
-    g0 = e0[0] * z0 + e0[1] * z1 + e0[2] * z2
-    g1 = e1[0] * z0 + e1[1] * z1 + e1[2] * z2
+    z0, z1, z2 = zenith
+    (a0, a1, a2), (b0, b1, b2) = basis
+    g0 = a0 * z0 + a1 * z1 + a2 * z2
+    g1 = b0 * z0 + b1 * z1 + b2 * z2
     f00, f01, f11 = fisher
     det = f00 * f11 - f01 * f01
     var = (f11 * g0 * g0 - 2.0 * f01 * g0 * g1 + f00 * g1 * g1) / det if det > 0.0 else math.inf
@@ -58,9 +58,15 @@ def tangent_elevation_and_stddev(s: Sequence[float], basis: tuple[Sequence[float
 
 def _elevation(dot: float, var: float) -> tuple[float, float]:
     """asin(dot) and the 1σ of the elevation from var(dot) (first order: d asin = d dot / cos)."""
-    dot = min(max(dot, -1.0), 1.0)
-    cos_e = math.sqrt(max(1.0 - dot * dot, 1e-300))
-    return math.asin(dot), math.sqrt(max(var, 0.0)) / cos_e
+    if dot > 1.0:
+        dot = 1.0
+    elif dot < -1.0:
+        dot = -1.0
+    if var > 0.0:
+        cos2 = 1.0 - dot * dot
+        return math.asin(dot), math.sqrt(var / cos2) if cos2 > 0.0 else math.inf
+    # 0 (or rounding below it): an exact elevation, whatever cos is; NaN: no evidence.
+    return math.asin(dot), 0.0 if var <= 0.0 else math.nan
 
 
 def prior_log_odds(elevation: float, stddev: float) -> float:
@@ -127,6 +133,19 @@ class SignChain:
     def reset(self) -> None:
         self.last = None
         self.log_odds = 0.0
+
+    def continues_full(self, s: Sequence[float], side: float) -> bool:
+        """True, and the chain moved on to side·s, when the chain is at MAX_LOG_ODDS and continues
+        to s on `side` (±1, the sign of this cycle's evidence for +s): `decide` would then give
+        that sign, good, and keep the chain full whatever the evidence's size, so the caller
+        may skip computing it (the estimator's fast path does)."""
+        last = self.last
+        if last is None or self.log_odds < MAX_LOG_ODDS:
+            return False
+        if side * (s[0] * last[0] + s[1] * last[1] + s[2] * last[2]) >= self.cos_continuity:
+            self.last = (side * s[0], side * s[1], side * s[2])
+            return True
+        return False
 
     def decide(self, s: Sequence[float], evidence: float, reference: Sequence[float] | None = None,
                evidence_weight: float = 1.0) -> tuple[float, float, bool]:
