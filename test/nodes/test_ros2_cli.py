@@ -33,12 +33,17 @@ GRAPH_VERBS = {"node", "param", "lifecycle", "topic"}
 
 def ros2(*args: str, timeout_s: float = 20.0) -> subprocess.CompletedProcess:
     try:
-        return subprocess.run(["ros2", *args], capture_output=True, text=True, timeout=timeout_s)
+        result = subprocess.run(["ros2", *args], capture_output=True, text=True,
+                                timeout=timeout_s)
+        # The daemon can list a node before it has discovered the node's services.
+        if args[0] not in GRAPH_VERBS or "Node not found" not in result.stderr:
+            return result
     except subprocess.TimeoutExpired:
         if args[0] not in GRAPH_VERBS:
             raise
     # On a loaded machine the ros2 daemon was seen to stall for over 30 s (twice in a full
-    # run of the suite here): once more without it, which is slower (about 7 s) but direct.
+    # run of the suite here), and to lag behind the graph: once more without it, which is
+    # slower (about 7 s) but direct.
     return subprocess.run(["ros2", *args, "--no-daemon", "--spin-time", "3"],
                           capture_output=True, text=True, timeout=2 * timeout_s)
 
@@ -196,10 +201,21 @@ def lifecycle_set(node: str, transition: str) -> None:
     assert "Transitioning successful" in result.stdout, result.stdout + result.stderr
 
 
+def lifecycle_nodes(expected: set[str], timeout_s: float = 20.0) -> set[str]:
+    """`ros2 lifecycle nodes` until it shows the expected nodes: the daemon can list a node
+    before it has discovered the node's lifecycle services ("Node not found" meanwhile)."""
+    deadline = time.monotonic() + timeout_s
+    nodes = set(ros2("lifecycle", "nodes").stdout.split())
+    while not expected <= nodes and time.monotonic() < deadline:
+        time.sleep(0.2)
+        nodes = set(ros2("lifecycle", "nodes").stdout.split())
+    return nodes
+
+
 def test_managed_driver_through_ros2_lifecycle(launch):
     launched = launch("head.launch.py", "autostart:=false")
     assert launched.wait_for(r"estimating the sun"), launched.output
-    node_list({"/polsun_driver"})
+    assert "/polsun_driver" in lifecycle_nodes({"/polsun_driver"})
     assert ros2("lifecycle", "get", "/polsun_driver").stdout.startswith("unconfigured")
     lifecycle_set("/polsun_driver", "configure")
     assert launched.wait_for(UP), launched.output  # configure opened the simulated head
