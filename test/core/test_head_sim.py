@@ -159,12 +159,14 @@ def test_calibration_errors_explicit_and_drawn():
     gain = np.array([0.1, 0.0, -0.05, 0.0, 0.0, 0.02])
     config = dataclasses.replace(BASE, polarizer_offset_deg=offset_deg.tolist(), gain_error=gain.tolist())
     batch = _sim(config).simulate_batch(5)
-    u1, u2 = _eq2(batch.phi + np.radians(offset_deg), batch.degree, ALPHA)
+    # the polarizer offset turns the first pair only (the second pair's angle is its own error)
+    u1, _ = _eq2(batch.phi + np.radians(offset_deg), batch.degree, ALPHA)
+    _, u2 = _eq2(batch.phi, batch.degree, ALPHA)
     np.testing.assert_allclose(batch.u1, (1 + gain) * u1, atol=1e-12)
     np.testing.assert_allclose(batch.u2, (1 + gain) * u2, atol=1e-12)
     drawn = _sim(dataclasses.replace(BASE, polarizer_offset_stddev_deg=1.0, seed=11))
-    assert drawn.polarizer_offset.shape == (6,) and np.all(drawn.polarizer_offset != 0.0)
-    assert drawn.gain_error.shape == (6, 2)
+    assert drawn.errors.polarizer_offset.shape == (6,) and np.all(drawn.errors.polarizer_offset != 0.0)
+    assert drawn.errors.gain.shape == (6, 2) and not np.any(drawn.errors.unit_angle)
     with pytest.raises(ValueError, match="gain_error"):
         _sim(dataclasses.replace(BASE, gain_error=[0.1, 0.2]))
 

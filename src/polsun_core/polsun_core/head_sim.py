@@ -4,9 +4,9 @@ Pure numpy and deterministic for a given seed. Per cycle k at t = start + k / ra
 sun ENU from the ephemeris (evaluated once a second and interpolated, see `EPHEMERIS_KNOT_S`);
 head attitude R (head → ENU, the turntable decreasing yaw);
 each sensor's view R z_A in ENU; the sky model's d and E-vector there (ENU, zenith +z);
-the E-vector in the sensor frame A_i gives φ = atan2(−e_Ax, e_Ay) (u_A = (−sin φ, cos φ, 0));
-then polarizer offset, forward sensor model (seed eq. 2), gain/offset errors, Gaussian noise
-and the log-amplifier rails.
+the E-vector in the sensor frame A_i as built gives φ; then the calibrated sensor model
+(polsun_core.calibration: mount, roll and polarizer errors, seed eq. 2, gains and offsets),
+Gaussian noise and the log-amplifier rails.
 
 Random numbers come from independent streams (calibration, noise, cloud) with a fixed
 number of draws per cycle, so `simulate_batch(n)` gives the same numbers as n `step()`s.
@@ -20,13 +20,13 @@ from datetime import UTC, datetime
 
 import numpy as np
 
+from polsun_core import calibration as cal
 from polsun_core import sensor_model as sm
 from polsun_core.ephemeris import sun_direction_enu
-from polsun_core.geometry import quaternion_from_matrix, rotation_from_ypr, view_direction, wrap_half_turn
+from polsun_core.geometry import quaternion_from_matrix, rotation_from_ypr, wrap_half_turn
 from polsun_core.pipeline import CHANNEL_MISSING, CHANNEL_OK, CHANNEL_SATURATED, HeadGeometry
 from polsun_core.sky import SKY_MODELS, make_sky_model
 
-_ENU_ZENITH = np.array([0.0, 0.0, 1.0])
 # The SPA costs ~0.3 ms per time, too much for a 1 kHz head; the sun moves ~7e-5 rad/s, so
 # linear interpolation between knots 1 s apart is off by a few 1e-9 rad (tested < 1e-8).
 EPHEMERIS_KNOT_S = 1.0
@@ -52,9 +52,11 @@ def parse_utc_iso8601(text: str) -> float:
 class HeadSimConfig:
     """Simulator settings (degrees where suffixed ``_deg``); validated on construction.
 
-    Per-sensor explicit calibration arrays (``polarizer_offset_deg``, ``gain_error``,
-    ``offset_error_v``) replace the random draws of the matching ``*_stddev``; gain and offset
-    are per channel: one value per sensor (both channels) or pairs (n, 2). ``dropout`` entries
+    The head's errors are drawn in the parametrisation of :mod:`polsun_core.calibration` from
+    the ``*_stddev`` fields (``polarizer_offset``: the first polarizer pair's; ``unit_angle``:
+    the second pair's angle). Per-sensor explicit arrays (``polarizer_offset_deg``,
+    ``gain_error``, ``offset_error_v``) replace the matching draws; gain and offset are per
+    channel: one value per sensor (both channels) or pairs (n, 2). ``dropout`` entries
     are (sensor_id, start_s, end_s), seconds since the start, half-open [start_s, end_s).
     """
 
@@ -80,6 +82,11 @@ class HeadSimConfig:
     polarizer_offset_stddev_deg: float = 0.0
     gain_error_stddev: float = 0.0
     offset_error_stddev_v: float = 0.0
+    mount_error_stddev_deg: float = 0.0
+    """Each of a sensor's mount azimuth and elevation."""
+    roll_error_stddev_deg: float = 0.0
+    """A sensor's roll about its view axis."""
+    unit_angle_error_stddev_deg: float = 0.0
     polarizer_offset_deg: Sequence[float] | None = None
     gain_error: Sequence[float] | Sequence[Sequence[float]] | None = None
     offset_error_v: Sequence[float] | Sequence[Sequence[float]] | None = None
@@ -120,7 +127,8 @@ class HeadSimConfig:
             _fail("neutral_point_distance_deg",
                   f"must be in [0, 90), got {self.neutral_point_distance_deg}")
         for name in ("voltage_noise_stddev", "polarizer_offset_stddev_deg", "gain_error_stddev",
-                     "offset_error_stddev_v"):
+                     "offset_error_stddev_v", "mount_error_stddev_deg", "roll_error_stddev_deg",
+                     "unit_angle_error_stddev_deg"):
             value = getattr(self, name)
             if not (np.isfinite(value) and value >= 0.0):
                 _fail(name, f"must be >= 0, got {value}")
@@ -209,7 +217,6 @@ class HeadSimulator:
         # live simulated head's stamps track the time its frames go out.
         self.start_time: float | None = (parse_utc_iso8601(config.sim_start_time)
                                          if config.sim_start_time else None)
-        self._views_head = view_direction(self.geometry.mount_azimuth, self.geometry.mount_elevation)
         self._sky = make_sky_model(config.sky_model, **self._sky_params(config))
         for sid in config.clouded_sensors:
             if sid not in ids:
@@ -222,13 +229,21 @@ class HeadSimulator:
         seeds = np.random.SeedSequence(config.seed).spawn(3)
         calibration = np.random.default_rng(seeds[0])
         # always draw, so explicit values of one error keep the others' draws unchanged
-        drawn_offset = calibration.standard_normal(n) * np.radians(config.polarizer_offset_stddev_deg)
-        drawn_gain = calibration.standard_normal((n, 2)) * config.gain_error_stddev
-        drawn_bias = calibration.standard_normal((n, 2)) * config.offset_error_stddev_v
-        self.polarizer_offset = self._explicit(
-            "polarizer_offset_deg", config.polarizer_offset_deg, (n,), drawn_offset, np.radians)
-        self.gain_error = self._explicit("gain_error", config.gain_error, (n, 2), drawn_gain)
-        self.offset_error = self._explicit("offset_error_v", config.offset_error_v, (n, 2), drawn_bias)
+        drawn = cal.draw_errors(
+            calibration, n, mount_stddev=np.radians(config.mount_error_stddev_deg),
+            roll_stddev=np.radians(config.roll_error_stddev_deg),
+            polarizer_offset_stddev=np.radians(config.polarizer_offset_stddev_deg),
+            unit_angle_stddev=np.radians(config.unit_angle_error_stddev_deg),
+            gain_stddev=config.gain_error_stddev, offset_stddev=config.offset_error_stddev_v)
+        self.errors = cal.SensorErrors(
+            drawn.mount_azimuth, drawn.mount_elevation, drawn.roll,
+            self._explicit("polarizer_offset_deg", config.polarizer_offset_deg, (n,),
+                           drawn.polarizer_offset, np.radians),
+            drawn.unit_angle,
+            self._explicit("gain_error", config.gain_error, (n, 2), drawn.gain),
+            self._explicit("offset_error_v", config.offset_error_v, (n, 2), drawn.offset))
+        """The head's true errors (polsun_core.calibration)."""
+        self._frames = cal.sensor_frames(self.geometry, self.errors)
         self._noise_rng = np.random.default_rng(seeds[1])
         self._cloud_rng = np.random.default_rng(seeds[2])
         self._next_index = 0
@@ -322,11 +337,7 @@ class HeadSimulator:
         rotation, attitude = rotations[which], quaternions[which]
         sun_head = np.einsum("kji,kj->ki", rotation, sun_enu)  # Rᵀ s
 
-        views_enu = np.einsum("kij,nj->kni", rotation, self._views_head)
-        degree, e_enu = self._sky.polarization(sun_enu[:, None, :], views_enu, _ENU_ZENITH)
-        e_head = np.einsum("kji,knj->kni", rotation, e_enu)
-        e_sensor = np.einsum("nij,knj->kni", geo.rows, e_head)
-        phi = wrap_half_turn(np.arctan2(-e_sensor[..., 0], e_sensor[..., 1]))
+        phi, degree = cal.sensor_polarization(self._sky, sun_enu, rotation, self._frames)
 
         clouded = self._always_clouded[None, :] | (cloud[..., 0] < cfg.cloud_probability)
         low, high = cfg.cloud_degree_range
@@ -334,9 +345,8 @@ class HeadSimulator:
         phi = np.where(clouded, wrap_half_turn(np.pi * cloud[..., 2]), phi)
 
         with np.errstate(divide="ignore"):  # d cos 2φ = ±1 gives ±inf, clipped at the rail
-            u1, u2 = sm.forward(phi + self.polarizer_offset, degree, geo.unit_angle)
-        volts = np.stack([u1, u2], axis=-1)
-        volts = (1.0 + self.gain_error) * volts + self.offset_error + cfg.voltage_noise_stddev * noise
+            u1, u2 = cal.forward(phi, degree, geo, self.errors)
+        volts = np.stack([u1, u2], axis=-1) + cfg.voltage_noise_stddev * noise
         saturated = np.any(np.abs(volts) >= sm.RAIL_VOLTAGE, axis=-1)
         volts = np.clip(volts, -sm.RAIL_VOLTAGE, sm.RAIL_VOLTAGE)
 

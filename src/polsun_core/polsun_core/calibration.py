@@ -1,0 +1,171 @@
+"""Calibrated sensor model: the forward model of a real head, written once, and its inverse.
+
+Per sensor i, as errors relative to the nominal :class:`HeadGeometry` (radians, relative gain, V):
+
+* mount: azimuth δλ_i and elevation δθ_i, so the sensor frame is M(λ_i + δλ_i, θ_i + δθ_i) (seed
+  eq. 10) and φ_i is the E-vector angle in that frame;
+* roll ρ_i of the sensor about its own view axis: it sees φ' = φ − ρ;
+* the first polarizer pair's offset δ_i and the second pair's actual angle α_i + δα_i;
+* per channel c a gain g_c and an offset b_c on the log-amplifier output.
+
+    U1 = (1 + g_1) · 0.5 log10((1 − d cos 2(φ' + δ)) / (1 + d cos 2(φ' + δ))) + b_1
+    U2 = (1 + g_2) · 0.5 log10((1 − d cos 2(φ' + α + δα)) / (1 + d cos 2(φ' + α + δα))) + b_2
+
+(seed eq. 2: a pair at angle β enters as cos 2(φ + β)). With all errors zero this is eq. 2
+exactly, and the inverse is :func:`polsun_core.sensor_model.inverse` bit for bit.
+
+What voltages can and cannot tell apart (tests in test/core/test_calibration.py):
+
+* ρ_i, δ_i and δα_i enter only as δ − ρ and δα − ρ: a roll about the view axis shifts φ exactly
+  like a common offset of both polarizer pairs. No data separate them; the field fit holds ρ_i
+  at its prior unless the polarizer angles are fixed (from the lab).
+* At θ_i = ±90° (a zenith sensor) M(λ, θ) is a rotation about the view axis: δλ_i is a roll.
+  A tilt of such a sensor across its azimuth is not in this parametrisation (use θ = 89.x to
+  have it).
+* A per-channel polarizer efficiency (extinction) e_c would enter as (1 + g_c) F(e_c d cos 2·):
+  to first order in d it is the gain again, separated only by the curvature of artanh. It is
+  left out: at the skylight's d ≲ 0.6 the two are correlated beyond 0.99 (measured in the
+  tests), so a fit would return the prior for one of them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+from numpy.typing import NDArray
+
+from polsun_core import sensor_model as sm
+from polsun_core.geometry import mount_matrix, wrap_half_turn
+from polsun_core.pipeline import HeadGeometry
+from polsun_core.sky import SkyModel
+
+FloatArray = NDArray[np.float64]
+
+PER_SENSOR = ("mount_azimuth", "mount_elevation", "roll", "polarizer_offset", "unit_angle")
+"""Per-sensor angle errors (rad), in the order of :meth:`SensorErrors.as_matrix`."""
+PER_CHANNEL = ("gain", "offset")
+"""Per-channel errors, (n, 2): relative gain and offset (V) of U1 and U2."""
+KINDS = (*PER_SENSOR, "gain_u1", "gain_u2", "offset_u1", "offset_u2")
+"""The columns of :meth:`SensorErrors.as_matrix`."""
+
+
+@dataclass(frozen=True)
+class SensorErrors:
+    """A head's calibration as errors from its nominal geometry; arrays of n sensors (n, 2 per
+    channel). Zero everywhere (:meth:`zeros`) is the ideal head."""
+
+    mount_azimuth: FloatArray
+    mount_elevation: FloatArray
+    roll: FloatArray
+    polarizer_offset: FloatArray
+    unit_angle: FloatArray
+    """δα_i: the second pair's actual angle minus the nominal α_i."""
+    gain: FloatArray
+    offset: FloatArray
+
+    def __post_init__(self) -> None:
+        n = np.size(self.mount_azimuth)
+        for f in fields(self):
+            value = np.array(getattr(self, f.name), dtype=float)
+            shape = (n, 2) if f.name in PER_CHANNEL else (n,)
+            if value.shape != shape or not np.all(np.isfinite(value)):
+                raise ValueError(f"{f.name}: expected finite values of shape {shape}, got {value.shape}")
+            value.setflags(write=False)
+            object.__setattr__(self, f.name, value)
+
+    @classmethod
+    def zeros(cls, n: int) -> SensorErrors:
+        return cls.from_matrix(np.zeros((n, len(KINDS))))
+
+    @classmethod
+    def from_matrix(cls, matrix: FloatArray) -> SensorErrors:
+        """From an (n, 9) array with the columns of :data:`KINDS`."""
+        m = np.asarray(matrix, dtype=float)
+        return cls(m[:, 0], m[:, 1], m[:, 2], m[:, 3], m[:, 4], m[:, 5:7], m[:, 7:9])
+
+    def as_matrix(self) -> FloatArray:
+        """(n, 9) array with the columns of :data:`KINDS`."""
+        return np.column_stack([*(getattr(self, name) for name in PER_SENSOR), self.gain, self.offset])
+
+    @property
+    def size(self) -> int:
+        return int(np.size(self.mount_azimuth))
+
+    def is_ideal(self) -> bool:
+        return not np.any(self.as_matrix())
+
+
+def sensor_frames(geometry: HeadGeometry, errors: SensorErrors) -> FloatArray:
+    """Head → sensor matrices (n, 3, 3) of the mounts as built: M(λ + δλ, θ + δθ)."""
+    if errors.is_ideal():
+        return np.asarray(geometry.rows)
+    return mount_matrix(geometry.mount_azimuth + errors.mount_azimuth,
+                        geometry.mount_elevation + errors.mount_elevation)
+
+
+def sensor_polarization(sky: SkyModel, sun_enu: FloatArray, rotation: FloatArray,
+                        frames: FloatArray) -> tuple[FloatArray, FloatArray]:
+    """Sky → (φ (K, n) in each sensor frame, d (K, n)) for K cycles.
+
+    sun_enu (K, 3); rotation (K, 3, 3) head → ENU; frames (n, 3, 3) head → sensor (their third
+    rows are the views). The sky is evaluated in ENU, where its zenith is +z.
+    """
+    views_enu = np.einsum("kij,nj->kni", rotation, frames[:, 2, :])
+    degree, e_enu = sky.polarization(sun_enu[:, None, :], views_enu, (0.0, 0.0, 1.0))
+    e_head = np.einsum("kji,knj->kni", rotation, e_enu)
+    e_sensor = np.einsum("nij,knj->kni", frames, e_head)
+    # u_A = (−sin φ, cos φ, 0)
+    phi = wrap_half_turn(np.arctan2(-e_sensor[..., 0], e_sensor[..., 1]))
+    return phi, np.asarray(degree, dtype=float)
+
+
+def forward(phi: FloatArray, degree: FloatArray, geometry: HeadGeometry,
+            errors: SensorErrors) -> tuple[FloatArray, FloatArray]:
+    """Noise-free voltages (U1, U2) (..., n) for φ (in the frames of :func:`sensor_frames`) and d."""
+    phi = np.asarray(phi, dtype=float)
+    # pair 1 sees φ' + δ; pair 2 is at (α + δα − δ) from pair 1, which is eq. 2's unit angle
+    u1, u2 = sm.forward(phi - errors.roll + errors.polarizer_offset, degree,
+                        geometry.unit_angle + errors.unit_angle - errors.polarizer_offset)
+    return ((1.0 + errors.gain[:, 0]) * u1 + errors.offset[:, 0],
+            (1.0 + errors.gain[:, 1]) * u2 + errors.offset[:, 1])
+
+
+def inverse(u1: FloatArray, u2: FloatArray, geometry: HeadGeometry,
+            errors: SensorErrors) -> sm.Inversion:
+    """Measured voltages (..., n) → (φ in the sensor frames, d, reason), the inverse of :func:`forward`.
+
+    The rails apply to the measured voltages; the rest of the gating is the ideal inversion's.
+    """
+    u1 = np.asarray(u1, dtype=float)
+    u2 = np.asarray(u2, dtype=float)
+    if errors.is_ideal():
+        return sm.inverse(u1, u2, geometry.unit_angle)
+    ideal = sm.inverse((u1 - errors.offset[:, 0]) / (1.0 + errors.gain[:, 0]),
+                       (u2 - errors.offset[:, 1]) / (1.0 + errors.gain[:, 1]),
+                       geometry.unit_angle + errors.unit_angle - errors.polarizer_offset)
+    with np.errstate(invalid="ignore"):
+        railed = (np.abs(u1) >= sm.RAIL_VOLTAGE) | (np.abs(u2) >= sm.RAIL_VOLTAGE)
+    # a channel below the rail that the correction lifts past it is beyond the model: invalid
+    reason = np.where(railed & np.isfinite(u1) & np.isfinite(u2), sm.REASON_SATURATED,
+                      np.where(ideal.reason == sm.REASON_SATURATED, sm.REASON_INVALID_VOLTAGE,
+                               ideal.reason))
+    phi = wrap_half_turn(ideal.phi - errors.polarizer_offset + errors.roll)
+    bad = reason != sm.REASON_NONE
+    return sm.Inversion(np.where(bad, np.nan, phi), np.where(bad, np.nan, ideal.degree),
+                        reason.astype(np.int64))
+
+
+def draw_errors(rng: np.random.Generator, n: int, *, mount_stddev: float = 0.0,
+                roll_stddev: float = 0.0, polarizer_offset_stddev: float = 0.0,
+                unit_angle_stddev: float = 0.0, gain_stddev: float = 0.0,
+                offset_stddev: float = 0.0) -> SensorErrors:
+    """Gaussian errors (rad, relative, V) in this parametrisation; a fixed number of draws per
+    kind, in the order polarizer offset, gain, offset, mounts, roll, unit angle."""
+    polarizer = rng.standard_normal(n) * polarizer_offset_stddev
+    gain = rng.standard_normal((n, 2)) * gain_stddev
+    offset = rng.standard_normal((n, 2)) * offset_stddev
+    mounts = rng.standard_normal((n, 2)) * mount_stddev
+    roll = rng.standard_normal(n) * roll_stddev
+    alpha = rng.standard_normal(n) * unit_angle_stddev
+    return SensorErrors(mounts[:, 0], mounts[:, 1], roll, polarizer, alpha, gain, offset)
