@@ -26,7 +26,8 @@ _ZENITH = (0.0, 0.0, 1.0)
 class SkyModel(Protocol):
     """What the head simulator needs from a sky model."""
 
-    max_degree_of_polarization: float
+    @property
+    def max_degree_of_polarization(self) -> float: ...  # read-only: the models are frozen
 
     def polarization(self, sun, views, zenith=_ZENITH) -> tuple[np.ndarray, np.ndarray]:
         """(degree (...,), unit E-vector (..., 3) perpendicular to each view)."""

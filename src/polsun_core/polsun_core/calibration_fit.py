@@ -1,0 +1,416 @@
+"""Field calibration: one joint nonlinear least-squares fit of a head's errors from the sky.
+
+Input: voltages and the head's orientation (head → ENU) at a known site; the sun comes from
+:mod:`polsun_core.ephemeris` at each stamp, the sky is single scattering (seed eq. 1) with its
+degree-of-polarization scale as a nuisance. The unknowns are the errors of
+:mod:`polsun_core.calibration` for every sensor.
+
+Steps (:func:`fit_field`):
+
+1. Identifiability, at the prior: the Jacobian scaled by the prior's stddevs; while its
+   smallest singular value is below :data:`IDENTIFIABLE_SINGULAR_VALUE` (the data know that
+   direction less well than the prior does), the parameter of that direction first in
+   :data:`HOLD_ORDER` is held at its prior, and the reason is recorded.
+2. A robust fit (``soft_l1``) of the rest: scipy's ``least_squares`` with the Jacobian's
+   sparsity (each sensor's parameters touch only that sensor's channels).
+3. Samples (one sensor in one cycle) whose residual is an outlier (clouds, occlusion) are
+   rejected; a plain least-squares fit of the inliers follows, and identifiability is checked
+   again at its solution.
+4. Covariance: the inverse information of the fitted parameters scaled by the residual
+   χ²/dof, plus what the held parameters' prior uncertainty does to them (a consider
+   covariance), so the joint covariance of fitted and held parameters is honest.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.optimize import least_squares
+from scipy.sparse import coo_matrix
+from scipy.stats import chi2
+
+from polsun_core import calibration as cal
+from polsun_core import sensor_model as sm
+from polsun_core.ephemeris import sun_direction_enu
+from polsun_core.pipeline import HeadGeometry
+from polsun_core.sky import RayleighSky, SkyModel
+
+FloatArray = NDArray[np.float64]
+BoolArray = NDArray[np.bool_]
+
+DOP_SCALE = "dop_scale"
+IDENTIFIABLE_SINGULAR_VALUE = 1.0
+"""Scaled singular value below which a direction is left to the prior (data σ > prior σ)."""
+EXACTLY_DEGENERATE = 1e-6
+"""Scaled singular values below this are structural degeneracies (the model itself)."""
+HOLD_ORDER = ("roll", "mount_azimuth", "mount_elevation", "unit_angle", "polarizer_offset",
+              "gain_u1", "gain_u2", "offset_u1", "offset_u2", DOP_SCALE)
+"""Which parameter of an undetermined direction is held first."""
+OUTLIER_PROBABILITY = 1e-4
+"""A sample whose two standardized residuals exceed χ²₂ at 1 − this is rejected."""
+_DIRECTION_SHARE = 0.3  # parameters with at least this share of a weak direction are involved
+_KNOT_S = 1.0  # ephemeris knots; the sun moves 7e-5 rad/s, interpolation error ~1e-9 rad
+_UNITS = {"gain_u1": (100.0, "%"), "gain_u2": (100.0, "%"), "offset_u1": (1e3, " mV"),
+          "offset_u2": (1e3, " mV"), DOP_SCALE: (1.0, "")}
+
+DEFAULT_PRIOR_STDDEV = {"mount_azimuth": math.radians(1.0), "mount_elevation": math.radians(1.0),
+                        "roll": math.radians(1.0), "polarizer_offset": math.radians(2.0),
+                        "unit_angle": math.radians(1.0), "gain_u1": 0.05, "gain_u2": 0.05,
+                        "offset_u1": 0.02, "offset_u2": 0.02}
+"""Prior 1σ per kind (rad, relative, V): what a head's drawings and parts promise."""
+_DOP_PRIOR_STDDEV = 1.0  # a nuisance: no prior worth the name
+
+
+@dataclass(frozen=True)
+class Site:
+    latitude_deg: float
+    longitude_deg: float
+    altitude_m: float
+
+
+@dataclass(frozen=True)
+class FieldData:
+    """K cycles: POSIX stamps (K,), head → ENU rotations (K, 3, 3), voltages (K, n) in the
+    geometry's sensor order, and which samples are usable (channel OK, both voltages finite)."""
+
+    time: FloatArray
+    rotation: FloatArray
+    u1: FloatArray
+    u2: FloatArray
+    usable: BoolArray
+
+    def __post_init__(self) -> None:
+        k = np.shape(self.time)[0] if np.ndim(self.time) == 1 else -1
+        shapes = {"rotation": (k, 3, 3), "u1": np.shape(self.u2), "usable": np.shape(self.u1)}
+        for name, shape in shapes.items():
+            if np.shape(getattr(self, name)) != shape or k < 1:
+                raise ValueError(f"{name}: expected shape {shape}, got {np.shape(getattr(self, name))}")
+        if np.shape(self.u1)[0] != k:
+            raise ValueError(f"u1: expected {k} cycles, got {np.shape(self.u1)[0]}")
+
+
+@dataclass(frozen=True)
+class Prior:
+    """Prior mean (errors) and 1σ (n, 9) in the columns of :data:`calibration.KINDS`; a zero
+    σ fixes that parameter (e.g. polarizer angles from the lab)."""
+
+    errors: cal.SensorErrors
+    stddev: FloatArray
+
+    @classmethod
+    def default(cls, n: int, **stddev: float) -> Prior:
+        """Zero errors with :data:`DEFAULT_PRIOR_STDDEV`, overridden per kind by ``stddev``."""
+        per_kind = {**DEFAULT_PRIOR_STDDEV, **stddev}
+        unknown = set(per_kind) - set(cal.KINDS)
+        if unknown:
+            raise ValueError(f"prior: unknown kinds {sorted(unknown)}, expected some of {cal.KINDS}")
+        return cls(cal.SensorErrors.zeros(n), np.tile([per_kind[k] for k in cal.KINDS], (n, 1)))
+
+
+@dataclass(frozen=True)
+class HeldParameter:
+    name: str
+    reason: str
+
+
+@dataclass(frozen=True)
+class FitResult:
+    """The fitted head: errors, the sky's d scale, the joint covariance over :attr:`names`
+    (9 per sensor in :data:`calibration.KINDS` order, then ``dop_scale``), what was held and why."""
+
+    errors: cal.SensorErrors
+    dop_scale: float
+    names: tuple[str, ...]
+    covariance: FloatArray
+    held: tuple[HeldParameter, ...]
+    fixed: tuple[str, ...]
+    """Parameters the prior fixed (σ = 0)."""
+    cycles: int
+    cycles_used: int
+    samples_used: int
+    samples_rejected: int
+    samples_unusable: int
+    rms_before_v: float
+    rms_after_v: float
+    chi2_per_dof: float
+    condition: float
+    """Condition number of the fitted parameters' information, scaled by the prior."""
+
+    @property
+    def vector(self) -> FloatArray:
+        return np.append(self.errors.as_matrix().ravel(), self.dop_scale)
+
+    @property
+    def stddev(self) -> FloatArray:
+        return np.sqrt(np.diag(self.covariance))
+
+    def correlations(self, threshold: float = 0.9) -> list[tuple[str, str, float]]:
+        """Pairs of parameters whose correlation magnitude is at least `threshold`."""
+        sd = self.stddev
+        with np.errstate(invalid="ignore", divide="ignore"):
+            corr = self.covariance / np.outer(sd, sd)
+        i, j = np.nonzero(np.triu(np.abs(np.nan_to_num(corr)) >= threshold, k=1))
+        return [(self.names[a], self.names[b], float(corr[a, b])) for a, b in zip(i, j)]
+
+
+def parameter_names(geometry: HeadGeometry) -> tuple[str, ...]:
+    return (*(f"{kind}[{sid}]" for sid in geometry.sensor_ids for kind in cal.KINDS), DOP_SCALE)
+
+
+def format_value(name: str, value: float) -> str:
+    """A parameter's value in its unit (degrees for angles)."""
+    scale, unit = _UNITS.get(name.split("[")[0], (math.degrees(1.0), "°"))
+    return f"{value * scale:.4g}{unit}"
+
+
+def sun_at(time: FloatArray, site: Site) -> FloatArray:
+    """Sun direction (K, 3) in ENU at POSIX stamps, from ephemeris knots 1 s apart."""
+    position = np.asarray(time, dtype=float) / _KNOT_S
+    left = np.floor(position)
+    knots, where = np.unique(np.concatenate([left, left + 1.0]), return_inverse=True)
+    table = sun_direction_enu(knots * _KNOT_S, site.latitude_deg, site.longitude_deg, site.altitude_m)
+    k = len(left)
+    fraction = (position - left)[:, None]
+    sun = (1.0 - fraction) * table[where[:k]] + fraction * table[where[k:]]
+    return np.asarray(sun / np.linalg.norm(sun, axis=-1, keepdims=True))
+
+
+class _Model:
+    """Predicted voltages of the usable samples for a full parameter vector."""
+
+    def __init__(self, geometry: HeadGeometry, data: FieldData, sun: FloatArray,
+                 voltage_stddev: FloatArray) -> None:
+        self.geometry = geometry
+        self.rotation = np.asarray(data.rotation, dtype=float)
+        self.sun = sun
+        self.mask = np.asarray(data.usable, dtype=bool)
+        self.sky: SkyModel = RayleighSky(1.0)
+        self.measured = np.concatenate([np.asarray(data.u1)[self.mask], np.asarray(data.u2)[self.mask]])
+        sigma = np.broadcast_to(voltage_stddev, (geometry.size,))
+        column = np.nonzero(self.mask)[1]
+        self.sensor_of_row = np.concatenate([column, column])
+        self.sigma = sigma[self.sensor_of_row]
+        self._cache: dict[tuple[int, float, float], tuple[FloatArray, FloatArray]] = {}
+
+    def _polarization(self, errors: cal.SensorErrors) -> tuple[FloatArray, FloatArray]:
+        """φ and the d shape (K, n), sensor by sensor: a step in one sensor's mount (most of
+        the Jacobian's evaluations) recomputes that sensor's sky only."""
+        frames = cal.sensor_frames(self.geometry, errors)
+        columns = []
+        for i in range(self.geometry.size):
+            key = (i, float(errors.mount_azimuth[i]), float(errors.mount_elevation[i]))
+            if key not in self._cache:
+                if len(self._cache) > 8 * self.geometry.size:
+                    self._cache.clear()
+                self._cache[key] = cal.sensor_polarization(self.sky, self.sun, self.rotation,
+                                                           frames[i:i + 1])
+            columns.append(self._cache[key])
+        return (np.concatenate([c[0] for c in columns], axis=1),
+                np.concatenate([c[1] for c in columns], axis=1))
+
+    def voltages(self, x: FloatArray) -> FloatArray:
+        """U1 then U2 of the usable samples."""
+        n = self.geometry.size
+        errors = cal.SensorErrors.from_matrix(x[:-1].reshape(n, len(cal.KINDS)))
+        phi, shape = self._polarization(errors)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u1, u2 = cal.forward(phi, x[-1] * shape, self.geometry, errors)
+        return np.concatenate([u1[self.mask], u2[self.mask]])
+
+    def residuals(self, x: FloatArray) -> FloatArray:
+        """Standardized residuals (measured − model) / σ_U of every usable sample."""
+        return np.asarray((self.measured - self.voltages(x)) / self.sigma)
+
+
+def _sparsity(geometry: HeadGeometry, model: _Model, rows: BoolArray) -> coo_matrix:
+    """Which residual rows each parameter touches: its sensor's channels; dop_scale all."""
+    channel_kinds = {0: {"gain_u1", "offset_u1", "polarizer_offset"},
+                     1: {"gain_u2", "offset_u2", "unit_angle"}}
+    both = {"mount_azimuth", "mount_elevation", "roll"}
+    sensor = model.sensor_of_row[rows]
+    half = len(model.sensor_of_row) // 2
+    channel = (np.nonzero(rows)[0] >= half).astype(int)
+    r, c = [], []
+    for i in range(geometry.size):
+        for j, kind in enumerate(cal.KINDS):
+            hit = (sensor == i) & np.isin(channel, [ch for ch, ks in channel_kinds.items()
+                                                    if kind in both or kind in ks])
+            idx = np.nonzero(hit)[0]
+            r.append(idx)
+            c.append(np.full(idx.size, i * len(cal.KINDS) + j))
+    r.append(np.arange(sensor.size))
+    c.append(np.full(sensor.size, geometry.size * len(cal.KINDS)))
+    rr, cc = np.concatenate(r), np.concatenate(c)
+    p = geometry.size * len(cal.KINDS) + 1
+    return coo_matrix((np.ones(rr.size), (rr, cc)), shape=(sensor.size, p))
+
+
+def _jacobian(fun: Callable[[FloatArray], FloatArray], x: FloatArray, step: FloatArray) -> FloatArray:
+    """Central differences, column by column (for identifiability and covariance, not the
+    iterations): error ~step², far below what the decisions need."""
+    columns = []
+    for j in range(x.size):
+        h = np.zeros_like(x)
+        h[j] = step[j]
+        columns.append((fun(x + h) - fun(x - h)) / (2.0 * step[j]))
+    return np.column_stack(columns)
+
+
+def _hold_undetermined(jac: FloatArray, scale: FloatArray, free: BoolArray, names: tuple[str, ...],
+                       x: FloatArray) -> tuple[BoolArray, list[HeldParameter], float]:
+    """Greedily hold the parameters of directions the data determine less well than the prior.
+
+    In the prior-scaled information A = (J S)ᵀ(J S), the directions with singular value below
+    :data:`IDENTIFIABLE_SINGULAR_VALUE` are weak. Of the parameters with a share of them, the
+    first in :data:`HOLD_ORDER` whose own information given all the others (the Schur
+    complement) is weak too is held; its reason names the parameters that reproduce its effect.
+    Returns the new free mask, the parameters held here and the condition number of the
+    information of what stays free.
+    """
+    free = free.copy()
+    held: list[HeldParameter] = []
+    priority = {kind: rank for rank, kind in enumerate(HOLD_ORDER)}
+    while True:
+        idx = np.nonzero(free)[0]
+        js = jac[:, idx] * scale[idx]
+        info = js.T @ js
+        eigval, eigvec = np.linalg.eigh(info)
+        s = np.sqrt(np.clip(eigval, 0.0, None))
+        weak = s < IDENTIFIABLE_SINGULAR_VALUE
+        if not weak.any():
+            return free, held, float(s[-1] / s[0])
+        share = np.linalg.norm(eigvec[:, weak], axis=1)
+        candidates = []
+        for c in np.nonzero(share >= _DIRECTION_SHARE * share.max())[0]:
+            rest = np.delete(np.arange(idx.size), c)
+            fit = np.linalg.lstsq(info[np.ix_(rest, rest)], info[rest, c], rcond=None)[0]
+            own = float(np.sqrt(max(info[c, c] - info[rest, c] @ fit, 0.0)))
+            candidates.append((own >= IDENTIFIABLE_SINGULAR_VALUE, priority[names[idx[c]].split("[")[0]],
+                               -share[c], int(c), own, rest, fit))
+        # prefer a parameter that is weak on its own; among them the first in HOLD_ORDER
+        _, _, _, k, alone, others, coef = min(candidates, key=lambda c: (c[0], c[1], c[2]))
+        j = int(idx[k])
+        contribution = np.abs(coef) * np.sqrt(np.diag(info)[others])
+        order = np.argsort(-contribution)
+        alike = [names[idx[others[m]]] for m in order[:4] if contribution[m] >= 0.2 * contribution.max()]
+        if alone < EXACTLY_DEGENERATE * np.sqrt(info[k, k]):
+            how = "exactly"
+        else:
+            data_sd = scale[j] / max(alone, 1e-300)
+            how = (f"too nearly (these data would know it to ±{format_value(names[j], data_sd)},"
+                   f" the prior does to ±{format_value(names[j], scale[j])})")
+        like = ", ".join(alike) if alike else "nothing: these data do not reach it"
+        held.append(HeldParameter(names[j], f"moves the voltages {how} like {like}; held at its "
+                                            f"prior {format_value(names[j], x[j])}"))
+        free[j] = False
+
+
+def fit_field(geometry: HeadGeometry, data: FieldData, site: Site, voltage_stddev: float | FloatArray,
+              prior: Prior | None = None, progress: Callable[[str], None] | None = None) -> FitResult:
+    """Fit the head's errors to a field recording (see the module docstring)."""
+    n = geometry.size
+    if np.shape(data.u1)[1] != n:
+        raise ValueError(f"voltages: {np.shape(data.u1)[1]} sensors, the head has {n}")
+    prior = prior or Prior.default(n)
+    if np.shape(prior.stddev) != (n, len(cal.KINDS)) or np.any(np.asarray(prior.stddev) < 0.0):
+        raise ValueError(f"prior: stddev must be >= 0 of shape {(n, len(cal.KINDS))}")
+    say = progress or (lambda _text: None)
+    names = parameter_names(geometry)
+    usable = np.asarray(data.usable, dtype=bool) & np.isfinite(data.u1) & np.isfinite(data.u2)
+    data = FieldData(data.time, data.rotation, data.u1, data.u2, usable)
+    if usable.sum() < len(names):
+        raise ValueError(f"voltages: {int(usable.sum())} usable samples for {len(names)} parameters")
+    say(f"sun from the ephemeris at {len(data.time)} stamps")
+    model = _Model(geometry, data, sun_at(data.time, site), np.asarray(voltage_stddev, dtype=float))
+
+    # the sky's d scale from the ideal inversion: d measured / single-scattering shape
+    ideal = cal.inverse(data.u1, data.u2, geometry, cal.SensorErrors.zeros(n))
+    _, shape = cal.sensor_polarization(model.sky, model.sun, model.rotation, np.asarray(geometry.rows))
+    ratio = (ideal.degree / shape)[usable & (ideal.reason == sm.REASON_NONE) & (shape > 0.2)]
+    dop0 = float(np.clip(np.median(ratio), 0.05, 0.95)) if ratio.size else 0.5
+    prior_x = np.append(prior.errors.as_matrix().ravel(), dop0)
+    x = prior_x.copy()
+    scale = np.append(np.asarray(prior.stddev, dtype=float).ravel(), _DOP_PRIOR_STDDEV)
+    fixed = scale == 0.0
+    step = np.where(fixed, 1e-6, scale * 1e-4)
+    rows = np.ones(model.measured.size, dtype=bool)
+
+    def res(x_full: FloatArray) -> FloatArray:
+        return model.residuals(x_full)[rows]
+
+    say("identifiability at the prior")
+    jac = _jacobian(res, x, step)
+    free, held, condition = _hold_undetermined(jac, scale, ~fixed, names, x)
+    loss = "soft_l1"
+    for stage in range(4):
+        idx = np.nonzero(free)[0]
+        sparsity = _sparsity(geometry, model, rows).tocsc()[:, idx]
+        lower = np.full(idx.size, -np.inf)
+        upper = np.full(idx.size, np.inf)
+        lower[idx == x.size - 1], upper[idx == x.size - 1] = 0.01, 0.99
+
+        def res_free(x_free: FloatArray, idx: NDArray[np.intp] = idx) -> FloatArray:
+            full = x.copy()
+            full[idx] = x_free
+            return res(full)
+
+        say(f"fit {stage + 1} ({loss}): {idx.size} parameters, {int(rows.sum())} residuals")
+        # the robust pass only has to find the outliers; the plain one converges fully
+        tol = 1e-5 if loss == "soft_l1" else 1e-8
+        solution = least_squares(res_free, x[idx], jac_sparsity=sparsity, loss=loss, f_scale=3.0,
+                                 x_scale=scale[idx], bounds=(lower, upper), method="trf",
+                                 xtol=tol, ftol=tol, max_nfev=100)
+        say(f"  {solution.nfev} evaluations, {solution.message}")
+        x[idx] = solution.x
+        if loss == "soft_l1":
+            r = model.residuals(x).reshape(2, -1)
+            spread = 1.4826 * np.median(np.abs(r))
+            limit = float(np.sqrt(chi2.ppf(1.0 - OUTLIER_PROBABILITY, 2)))
+            keep = np.hypot(r[0], r[1]) <= limit * max(spread, 1e-12)
+            rows = np.concatenate([keep, keep])
+            loss = "linear"
+            continue
+        jac = _jacobian(res, x, step)
+        free_next, more, condition = _hold_undetermined(jac, scale, free, names, x)
+        if not more:
+            break
+        # a parameter the fit moved into an undetermined direction goes back to its prior
+        for h in more:
+            j = names.index(h.name)
+            x[j] = prior_x[j]
+        held += more
+        free = free_next
+
+    idx = np.nonzero(free)[0]
+    jf = jac[:, idx]
+    dof = max(int(rows.sum()) - idx.size, 1)
+    chi2_dof = float(np.sum(res(x) ** 2) / dof)
+    info_inv = np.linalg.inv(jf.T @ jf)
+    covariance = np.zeros((x.size, x.size))
+    covariance[np.ix_(idx, idx)] = chi2_dof * info_inv
+    hidx = np.array([names.index(h.name) for h in held], dtype=int)
+    if hidx.size:
+        # consider covariance: the fit compensates a held parameter's error through G
+        gain = info_inv @ jf.T @ jac[:, hidx]
+        sigma_h = np.diag(scale[hidx] ** 2)
+        covariance[np.ix_(idx, idx)] += gain @ sigma_h @ gain.T
+        covariance[np.ix_(idx, hidx)] = -gain @ sigma_h
+        covariance[np.ix_(hidx, idx)] = covariance[np.ix_(idx, hidx)].T
+        covariance[np.ix_(hidx, hidx)] = sigma_h
+    keep = rows[: rows.size // 2]
+    cycles_used = int(np.count_nonzero(np.bincount(np.nonzero(usable)[0][keep], minlength=len(data.time))))
+    after = (model.residuals(x) * model.sigma)[rows]
+    before = (model.residuals(prior_x) * model.sigma)[rows]
+    say("done")
+    return FitResult(
+        errors=cal.SensorErrors.from_matrix(x[:-1].reshape(n, len(cal.KINDS))), dop_scale=float(x[-1]),
+        names=names, covariance=covariance, held=tuple(held),
+        fixed=tuple(names[j] for j in np.nonzero(fixed)[0]), cycles=len(data.time),
+        cycles_used=cycles_used, samples_used=int(keep.sum()), samples_rejected=int((~keep).sum()),
+        samples_unusable=int((~usable).sum()),
+        rms_before_v=float(np.sqrt(np.mean(before**2))),
+        rms_after_v=float(np.sqrt(np.mean(after**2))), chi2_per_dof=chi2_dof, condition=condition)

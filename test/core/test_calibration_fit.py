@@ -1,0 +1,148 @@
+"""Field calibration fit: drawn errors recovered within their σ, undetermined parameters held."""
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+from scipy.stats import chi2
+
+from polsun_core import calibration as cal
+from polsun_core import calibration_fit as cf
+from polsun_core.head_sim import HeadSimConfig, HeadSimulator
+from polsun_core.pipeline import CHANNEL_OK, HeadGeometry
+
+HEAD = HeadGeometry.from_degrees(range(6), [0, 0, 72, 144, 216, 288], [90, 60, 60, 60, 60, 60], 45.0)
+SITE = cf.Site(34.144722, 108.546667, 400.0)
+SIGMA_U = 0.002
+# the issue's head: polarizer 1°, α 0.5°, gains 2 %, offsets 5 mV, mounts 0.5° (and roll 0.5°)
+DRAWN = HeadSimConfig(
+    sim_start_time="2015-07-07T01:00:00Z", rate_hz=5.0, turntable_step_deg=30.0,
+    turntable_dwell_s=5.0, turntable_max_deg=330.0, voltage_noise_stddev=SIGMA_U,
+    mount_error_stddev_deg=0.5, roll_error_stddev_deg=0.5, polarizer_offset_stddev_deg=1.0,
+    unit_angle_error_stddev_deg=0.5, gain_error_stddev=0.02, offset_error_stddev_v=0.005,
+    cloud_probability=0.1, latitude_deg=SITE.latitude_deg, longitude_deg=SITE.longitude_deg,
+    altitude_m=SITE.altitude_m, seed=2)
+# the prior is what the drawings promise, i.e. the stddevs the errors were drawn with
+PRIOR = cf.Prior.default(6, mount_azimuth=math.radians(0.5), mount_elevation=math.radians(0.5),
+                         roll=math.radians(0.5), polarizer_offset=math.radians(1.0),
+                         unit_angle=math.radians(0.5), gain_u1=0.02, gain_u2=0.02, offset_u1=0.005,
+                         offset_u2=0.005)
+
+
+def _record(config: HeadSimConfig, seconds: float) -> tuple[HeadSimulator, cf.FieldData, np.ndarray]:
+    sim = HeadSimulator(config, HEAD.sensor_ids, HEAD.mount_azimuth, HEAD.mount_elevation, HEAD.unit_angle)
+    b = sim.simulate_batch(int(seconds * config.rate_hz))
+    return sim, cf.FieldData(b.time, b.rotation, b.u1, b.u2, b.status == CHANNEL_OK), b.clouded
+
+
+@pytest.fixture(scope="module")
+def turntable_fit():
+    sim, data, clouded = _record(DRAWN, 120.0)
+    return sim, cf.fit_field(HEAD, data, SITE, SIGMA_U, PRIOR), clouded
+
+
+def test_turntable_recovers_drawn_errors_within_their_sigma(turntable_fit):
+    sim, result, _ = turntable_fit
+    truth = np.append(sim.errors.as_matrix().ravel(), 0.6)
+    error = result.vector - truth
+    z = error / result.stddev
+    assert np.sum(np.abs(z) > 3.0) <= 1, [(n, round(v, 2)) for n, v in zip(result.names, z) if abs(v) > 3]
+    nees = error @ np.linalg.solve(result.covariance, error)
+    p = error.size
+    assert chi2.ppf(0.001, p) < nees < chi2.ppf(0.999, p), nees
+    # the data, not the prior, determine the mounts, gains and offsets: far below the prior's σ
+    sd = result.stddev[:-1].reshape(6, len(cal.KINDS))
+    prior_sd = PRIOR.stddev
+    for kind in ("mount_elevation", "gain_u1", "gain_u2", "offset_u1", "offset_u2"):
+        j = cal.KINDS.index(kind)
+        assert np.all(sd[:, j] < 0.2 * prior_sd[:, j]), kind
+    assert abs(result.rms_after_v - SIGMA_U) < 0.1 * SIGMA_U
+    assert result.rms_before_v > 2 * result.rms_after_v
+    assert 0.9 < result.chi2_per_dof < 1.1
+
+
+def test_roll_and_zenith_azimuth_are_reported_and_held(turntable_fit):
+    _, result, _ = turntable_fit
+    held = {h.name: h.reason for h in result.held}
+    assert set(held) == {*(f"roll[{i}]" for i in range(6)), "mount_azimuth[0]"}
+    assert "exactly like" in held["roll[3]"] and "polarizer_offset[3]" in held["roll[3]"]
+    assert "unit_angle[0]" in held["mount_azimuth[0]"]
+    for name in held:
+        assert result.vector[result.names.index(name)] == 0.0  # the prior, untouched
+    # a held parameter keeps its prior's σ, and the fit's correlations carry it
+    j = result.names.index("roll[3]")
+    assert result.stddev[j] == pytest.approx(math.radians(0.5))
+    pairs = {(a, b) for a, b, _ in result.correlations(0.9)}
+    assert ("polarizer_offset[3]", "unit_angle[3]") in pairs
+
+
+def test_clouded_samples_are_rejected_not_fitted(turntable_fit):
+    _, result, clouded = turntable_fit
+    assert result.samples_rejected >= 0.9 * clouded.sum()
+    assert result.samples_rejected <= clouded.sum() + 0.01 * clouded.size
+    assert result.samples_used + result.samples_rejected == clouded.size
+
+
+def test_static_head_holds_what_it_cannot_see():
+    static = dataclasses.replace(DRAWN, turntable_step_deg=0.0, cloud_probability=0.0, seed=4)
+    _, data, _ = _record(static, 60.0)
+    result = cf.fit_field(HEAD, data, SITE, SIGMA_U, PRIOR)
+    held = {h.name for h in result.held}
+    for i in range(6):
+        for kind in ("mount_azimuth", "mount_elevation", "polarizer_offset", "unit_angle", "roll"):
+            assert f"{kind}[{i}]" in held, (kind, i)
+    for h in result.held:
+        assert "held at its prior" in h.reason
+        assert result.vector[result.names.index(h.name)] == 0.0
+    # what stays free still explains this one orientation
+    assert abs(result.rms_after_v - SIGMA_U) < 0.15 * SIGMA_U
+
+
+def test_fixed_polarizer_angles_make_the_roll_measurable():
+    sim, data, _ = _record(dataclasses.replace(DRAWN, seed=5), 120.0)
+    truth = sim.errors
+    # the lab measured both pairs' angles: fixed at the truth
+    mean = dataclasses.replace(cal.SensorErrors.zeros(6), polarizer_offset=truth.polarizer_offset,
+                               unit_angle=truth.unit_angle)
+    stddev = PRIOR.stddev.copy()
+    for kind in ("polarizer_offset", "unit_angle"):
+        stddev[:, cal.KINDS.index(kind)] = 0.0
+    result = cf.fit_field(HEAD, data, SITE, SIGMA_U, cf.Prior(mean, stddev))
+    assert {h.name for h in result.held} == {"roll[0]"}  # the zenith sensor: its azimuth is its roll
+    assert len(result.fixed) == 12
+    roll = result.errors.roll[1:]
+    sd = result.stddev[[result.names.index(f"roll[{i}]") for i in range(1, 6)]]
+    assert np.all(np.abs(roll - truth.roll[1:]) < 3.5 * sd)
+    assert np.all(sd < math.radians(0.1))
+
+
+def test_jacobian_sparsity_covers_the_numeric_jacobian():
+    _, data, _ = _record(dataclasses.replace(DRAWN, cloud_probability=0.0), 12.0)
+    model = cf._Model(HEAD, data, cf.sun_at(data.time, SITE), np.asarray(SIGMA_U))
+    x = np.append(np.random.default_rng(0).normal(0, 0.01, 6 * len(cal.KINDS)), 0.6)
+    jac = cf._jacobian(model.residuals, x, np.full(x.size, 1e-6))
+    pattern = cf._sparsity(HEAD, model, np.ones(model.measured.size, dtype=bool)).toarray() > 0
+    # rounding in the differences is ~1e-10 of a column's scale; a real dependence is not
+    nonzero = np.abs(jac) > 1e-6 * np.max(np.abs(jac), axis=0)
+    assert not np.any(nonzero & ~pattern)
+    assert np.mean(nonzero[pattern]) > 0.95  # and is not just everything
+
+
+def test_sun_interpolation_matches_the_ephemeris():
+    from polsun_core.ephemeris import sun_direction_enu
+
+    t = 1436230800.0 + np.sort(np.random.default_rng(1).uniform(0, 600, 50))
+    exact = sun_direction_enu(t, SITE.latitude_deg, SITE.longitude_deg, SITE.altitude_m)
+    assert np.max(np.linalg.norm(exact - cf.sun_at(t, SITE), axis=1)) < 1e-8
+
+
+def test_bad_input_is_refused_with_its_name():
+    _, data, _ = _record(DRAWN, 4.0)
+    with pytest.raises(ValueError, match="voltages: 6 sensors, the head has 3"):
+        cf.fit_field(HeadGeometry.from_degrees([0, 1, 2], [0, 0, 90], [90, 60, 60]), data, SITE, SIGMA_U)
+    with pytest.raises(ValueError, match="rotation"):
+        cf.FieldData(data.time, data.rotation[:-1], data.u1, data.u2, data.usable)
+    with pytest.raises(ValueError, match="prior: unknown kinds"):
+        cf.Prior.default(6, tilt=0.1)
