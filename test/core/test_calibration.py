@@ -8,8 +8,8 @@ import numpy as np
 from polsun_core import calibration as cal
 from polsun_core import sensor_model as sm
 from polsun_core.geometry import phi_from_sun, wrap_half_turn
+from polsun_core.head import HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
-from polsun_core.pipeline import HeadGeometry
 
 HEAD = HeadGeometry.from_degrees(range(6), [0, 0, 72, 144, 216, 288], [90, 60, 60, 60, 60, 60], 45.0)
 N = HEAD.size
@@ -129,8 +129,7 @@ def test_simulator_draws_in_this_parametrisation():
                            turntable_dwell_s=0.5, mount_error_stddev_deg=0.5, roll_error_stddev_deg=0.5,
                            polarizer_offset_stddev_deg=1.0, unit_angle_error_stddev_deg=0.5,
                            gain_error_stddev=0.02, offset_error_stddev_v=0.005, seed=3)
-    sim = HeadSimulator(config, HEAD.sensor_ids, HEAD.mount_azimuth, HEAD.mount_elevation,
-                        HEAD.unit_angle)
+    sim = HeadSimulator(config, HEAD)
     e = sim.errors
     expected = _random_errors(0)  # same stddevs; the draw itself comes from the sim's stream
     for f in dataclasses.fields(e):

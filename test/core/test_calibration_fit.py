@@ -10,8 +10,8 @@ from scipy.stats import chi2
 
 from polsun_core import calibration as cal
 from polsun_core import calibration_fit as cf
+from polsun_core.head import ChannelStatus, HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
-from polsun_core.pipeline import CHANNEL_OK, HeadGeometry
 
 HEAD = HeadGeometry.from_degrees(range(6), [0, 0, 72, 144, 216, 288], [90, 60, 60, 60, 60, 60], 45.0)
 SITE = cf.Site(34.144722, 108.546667, 400.0)
@@ -32,9 +32,9 @@ PRIOR = cf.Prior.default(6, mount_azimuth=math.radians(0.5), mount_elevation=mat
 
 
 def _record(config: HeadSimConfig, seconds: float) -> tuple[HeadSimulator, cf.FieldData, np.ndarray]:
-    sim = HeadSimulator(config, HEAD.sensor_ids, HEAD.mount_azimuth, HEAD.mount_elevation, HEAD.unit_angle)
+    sim = HeadSimulator(config, HEAD)
     b = sim.simulate_batch(int(seconds * config.rate_hz))
-    return sim, cf.FieldData(b.time, b.rotation, b.u1, b.u2, b.status == CHANNEL_OK), b.clouded
+    return sim, cf.FieldData(b.time, b.rotation, b.u1, b.u2, b.status == ChannelStatus.OK), b.clouded
 
 
 @pytest.fixture(scope="module")

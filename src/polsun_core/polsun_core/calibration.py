@@ -37,7 +37,7 @@ from numpy.typing import NDArray
 
 from polsun_core import sensor_model as sm
 from polsun_core.geometry import mount_matrix, wrap_half_turn
-from polsun_core.pipeline import HeadGeometry
+from polsun_core.head import HeadGeometry
 from polsun_core.sky import SkyModel
 
 FloatArray = NDArray[np.float64]

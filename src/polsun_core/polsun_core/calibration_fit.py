@@ -36,7 +36,7 @@ from scipy.stats import chi2
 from polsun_core import calibration as cal
 from polsun_core import sensor_model as sm
 from polsun_core.ephemeris import sun_direction_enu
-from polsun_core.pipeline import HeadGeometry
+from polsun_core.head import HeadGeometry
 from polsun_core.sky import RayleighSky, SkyModel
 
 FloatArray = NDArray[np.float64]
