@@ -27,6 +27,7 @@ setup(
             "monitor = polsun_estimator.monitor_node:main",
             "heading = polsun_estimator.heading_node:main",
             "process_bag = polsun_estimator.process_bag:main",
+            "calibrate = polsun_estimator.calibrate:main",
         ],
     },
 )

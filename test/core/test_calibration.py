@@ -2,8 +2,10 @@
 from __future__ import annotations
 
 import dataclasses
+import re
 
 import numpy as np
+import pytest
 
 from polsun_core import calibration as cal
 from polsun_core import sensor_model as sm
@@ -146,3 +148,40 @@ def test_simulator_draws_in_this_parametrisation():
     np.testing.assert_allclose(batch.u2, u2, atol=1e-15)
     back = cal.inverse(batch.u1, batch.u2, HEAD, e)
     np.testing.assert_allclose(wrap_half_turn(back.phi - batch.phi), 0.0, atol=1e-9)
+
+
+def test_parameters_round_trip_gives_the_same_voltages():
+    from polsun_core import calibration_parameters as cp
+    from polsun_core.sky import RayleighSky
+
+    errors = _random_errors(8)
+    # the zenith sensor tilted past its zenith: written as (λ + 180°, 180° − θ)
+    errors = dataclasses.replace(errors, mount_elevation=np.abs(errors.mount_elevation))
+    cov = np.diag(np.arange(1.0, 6 * len(cal.KINDS) + 1)) * 1e-8
+    values = cp.to_parameters(HEAD, errors, cov)
+    assert max(values["mount_elevation_deg"]) <= 90.0
+    back = cp.from_parameters(values, HEAD.sensor_ids)
+    rng = np.random.default_rng(9)
+    sun = rng.normal(size=(200, 3))
+    sun /= np.linalg.norm(sun, axis=1, keepdims=True)
+    rotation = np.broadcast_to(np.eye(3), (200, 3, 3))
+    sky = RayleighSky(0.7)
+    phi_a, d_a = cal.sensor_polarization(sky, sun, rotation, cal.sensor_frames(HEAD, errors))
+    phi_b, d_b = cal.sensor_polarization(sky, sun, rotation, cal.sensor_frames(back.geometry, back.errors))
+    written = cal.forward(phi_b, d_b, back.geometry, back.errors)
+    for a, b in zip(cal.forward(phi_a, d_a, HEAD, errors), written):
+        np.testing.assert_allclose(a, b, atol=1e-12)
+    np.testing.assert_allclose(np.diag(back.covariance), np.diag(cov))
+    assert values["mount_elevation_deg_stddev"][1] == np.degrees(np.sqrt(cov[10, 10]))
+
+
+def test_parameters_of_another_head_are_refused_naming_the_mismatch():
+    from polsun_core import calibration_parameters as cp
+
+    values = cp.to_parameters(HEAD, cal.SensorErrors.zeros(N), np.eye(6 * len(cal.KINDS)))
+    expected = ("calibration_sensor_ids: the calibration is of sensors [0, 1, 2, 3, 4, 5], "
+                "this head has sensors [0, 1, 2, 3, 4, 7]")
+    with pytest.raises(ValueError, match=re.escape(expected) + "$"):
+        cp.from_parameters(values, [0, 1, 2, 3, 4, 7])
+    with pytest.raises(ValueError, match=r"^channel_gain_u2: expected 6 finite values"):
+        cp.from_parameters({**values, "channel_gain_u2": values["channel_gain_u2"][:5]}, HEAD.sensor_ids)

@@ -43,13 +43,27 @@ def turntable_fit():
     return sim, cf.fit_field(HEAD, data, SITE, SIGMA_U, PRIOR), clouded
 
 
+def effective(errors: cal.SensorErrors) -> cal.SensorErrors:
+    """The truth as the fit can know it: a roll, and a zenith sensor's azimuth (which is a roll),
+    absorbed into both polarizer angles (test_calibration proves the equivalences)."""
+    turn = errors.roll + np.where(np.isclose(HEAD.mount_elevation, np.pi / 2), errors.mount_azimuth, 0.0)
+    zenith = np.isclose(HEAD.mount_elevation, np.pi / 2)
+    return dataclasses.replace(errors, roll=np.zeros(6), polarizer_offset=errors.polarizer_offset - turn,
+                               unit_angle=errors.unit_angle - turn,
+                               mount_azimuth=np.where(zenith, 0.0, errors.mount_azimuth))
+
+
 def test_turntable_recovers_drawn_errors_within_their_sigma(turntable_fit):
     sim, result, _ = turntable_fit
-    truth = np.append(sim.errors.as_matrix().ravel(), 0.6)
-    error = result.vector - truth
-    z = error / result.stddev
-    assert np.sum(np.abs(z) > 3.0) <= 1, [(n, round(v, 2)) for n, v in zip(result.names, z) if abs(v) > 3]
-    nees = error @ np.linalg.solve(result.covariance, error)
+    truth = np.append(effective(sim.errors).as_matrix().ravel(), 0.6)
+    absorbed = [result.names.index(h.name) for h in result.held if h.absorbed]
+    assert len(absorbed) == 7
+    keep = np.setdiff1d(np.arange(truth.size), absorbed)
+    error = (result.vector - truth)[keep]
+    names = [result.names[k] for k in keep]
+    z = error / result.stddev[keep]
+    assert np.sum(np.abs(z) > 3.0) <= 1, [(n, round(v, 2)) for n, v in zip(names, z) if abs(v) > 3]
+    nees = error @ np.linalg.solve(result.covariance[np.ix_(keep, keep)], error)
     p = error.size
     assert chi2.ppf(0.001, p) < nees < chi2.ppf(0.999, p), nees
     # the data, not the prior, determine the mounts, gains and offsets: far below the prior's σ
@@ -71,11 +85,10 @@ def test_roll_and_zenith_azimuth_are_reported_and_held(turntable_fit):
     assert "unit_angle[0]" in held["mount_azimuth[0]"]
     for name in held:
         assert result.vector[result.names.index(name)] == 0.0  # the prior, untouched
-    # a held parameter keeps its prior's σ, and the fit's correlations carry it
-    j = result.names.index("roll[3]")
-    assert result.stddev[j] == pytest.approx(math.radians(0.5))
-    pairs = {(a, b) for a, b, _ in result.correlations(0.9)}
-    assert ("polarizer_offset[3]", "unit_angle[3]") in pairs
+        assert result.stddev[result.names.index(name)] == 0.0  # absorbed: no σ of its own
+    # the polarizer angles are then the effective ones, known to far better than their prior
+    j = result.names.index("polarizer_offset[3]")
+    assert result.stddev[j] < 0.1 * math.radians(1.0)
 
 
 def test_clouded_samples_are_rejected_not_fitted(turntable_fit):
@@ -94,7 +107,7 @@ def test_static_head_holds_what_it_cannot_see():
         for kind in ("mount_azimuth", "mount_elevation", "polarizer_offset", "unit_angle", "roll"):
             assert f"{kind}[{i}]" in held, (kind, i)
     for h in result.held:
-        assert "held at its prior" in h.reason
+        assert ("held at its prior" in h.reason) != h.absorbed and "moves the voltages" in h.reason
         assert result.vector[result.names.index(h.name)] == 0.0
     # what stays free still explains this one orientation
     assert abs(result.rms_after_v - SIGMA_U) < 0.15 * SIGMA_U

@@ -1,13 +1,17 @@
 """Parameters declared from one table per node, with descriptors and ranges."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
+import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.context import Context
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
 
 
 class ConfigError(ValueError):
@@ -96,3 +100,25 @@ def declare(node: Node, specs: tuple[ParameterSpec, ...]) -> dict[str, Any]:
         except Exception as error:  # noqa: BLE001 - rclpy's type and range errors name no parameter
             raise ConfigError(f"parameter '{spec.name}': {error}") from None
     return values
+
+
+def read_files(node_name: str, params_files: Sequence[str],
+               tables: Sequence[tuple[ParameterSpec, ...]], args: list[str] | None) -> list[dict[str, Any]]:
+    """Parameter values exactly as a node named `node_name` gets them from the same files.
+
+    For offline tools: a throw-away node reads the files (the `/**` and the node's sections,
+    any --ros-args -p overrides in `args`) and declares the tables, so types, ranges and
+    defaults are rclpy's own. One dict per table; raises ConfigError naming a bad parameter.
+    """
+    context = Context()
+    rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        cli_args = ["--ros-args"] + [a for f in params_files for a in ("--params-file", f)]
+        node = Node(node_name, context=context, cli_args=cli_args, enable_rosout=False,
+                    start_parameter_services=False)
+        try:
+            return [declare(node, table) for table in tables]
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)

@@ -115,6 +115,9 @@ class Prior:
 class HeldParameter:
     name: str
     reason: str
+    absorbed: bool
+    """Exactly degenerate: the fitted parameters reproduce its effect, so it stays at its prior
+    by convention with no uncertainty of its own (the others are then effective values)."""
 
 
 @dataclass(frozen=True)
@@ -297,15 +300,18 @@ def _hold_undetermined(jac: FloatArray, scale: FloatArray, free: BoolArray, name
         contribution = np.abs(coef) * np.sqrt(np.diag(info)[others])
         order = np.argsort(-contribution)
         alike = [names[idx[others[m]]] for m in order[:4] if contribution[m] >= 0.2 * contribution.max()]
-        if alone < EXACTLY_DEGENERATE * np.sqrt(info[k, k]):
-            how = "exactly"
+        like = ", ".join(alike) if alike else "nothing: these data do not reach it"
+        exact = alone < EXACTLY_DEGENERATE * np.sqrt(info[k, k])
+        if exact:
+            reason = (f"moves the voltages exactly like {like}, which absorb it; it stays at "
+                      f"{format_value(names[j], x[j])} by convention")
         else:
             data_sd = scale[j] / max(alone, 1e-300)
-            how = (f"too nearly (these data would know it to ±{format_value(names[j], data_sd)},"
-                   f" the prior does to ±{format_value(names[j], scale[j])})")
-        like = ", ".join(alike) if alike else "nothing: these data do not reach it"
-        held.append(HeldParameter(names[j], f"moves the voltages {how} like {like}; held at its "
-                                            f"prior {format_value(names[j], x[j])}"))
+            reason = (f"moves the voltages too nearly like {like} (these data would know it to "
+                      f"±{format_value(names[j], data_sd)}, the prior does to "
+                      f"±{format_value(names[j], scale[j])}); held at its prior "
+                      f"{format_value(names[j], x[j])}")
+        held.append(HeldParameter(names[j], reason, bool(exact)))
         free[j] = False
 
 
@@ -392,7 +398,9 @@ def fit_field(geometry: HeadGeometry, data: FieldData, site: Site, voltage_stdde
     info_inv = np.linalg.inv(jf.T @ jf)
     covariance = np.zeros((x.size, x.size))
     covariance[np.ix_(idx, idx)] = chi2_dof * info_inv
-    hidx = np.array([names.index(h.name) for h in held], dtype=int)
+    # what the data cannot see at all is absorbed; the prior's uncertainty of what they see
+    # too faintly is carried into the fitted parameters (a consider covariance)
+    hidx = np.array([names.index(h.name) for h in held if not h.absorbed], dtype=int)
     if hidx.size:
         # consider covariance: the fit compensates a held parameter's error through G
         gain = info_inv @ jf.T @ jac[:, hidx]
@@ -414,3 +422,40 @@ def fit_field(geometry: HeadGeometry, data: FieldData, site: Site, voltage_stdde
         samples_unusable=int((~usable).sum()),
         rms_before_v=float(np.sqrt(np.mean(before**2))),
         rms_after_v=float(np.sqrt(np.mean(after**2))), chi2_per_dof=chi2_dof, condition=condition)
+
+
+def summary(result: FitResult, correlation_threshold: float = 0.95) -> list[str]:
+    """A short before/after report: residuals, samples, what was held and why, the parameters
+    with their 1σ, and the strongest correlations."""
+    lines = [
+        f"residual RMS: {result.rms_before_v * 1e3:.3f} mV before (ideal head), "
+        f"{result.rms_after_v * 1e3:.3f} mV after; χ²/dof {result.chi2_per_dof:.3f}",
+        f"cycles: {result.cycles} ({result.cycles_used} used); sensor samples: "
+        f"{result.samples_used} used, {result.samples_rejected} rejected as outliers, "
+        f"{result.samples_unusable} unusable (status, NaN)",
+        f"condition of the fit (prior-scaled): {result.condition:.3g}; sky d scale "
+        f"{result.dop_scale:.4f} ± {result.stddev[-1]:.4f}",
+    ]
+    if result.fixed:
+        lines.append(f"fixed by the prior: {', '.join(result.fixed)}")
+    lines += [f"held: {h.name}: {h.reason}" for h in result.held]
+    held = {h.name for h in result.held} | set(result.fixed)
+    per_sensor = len(cal.KINDS)
+    lines.append("sensor  " + "  ".join(f"{kind:>22}" for kind in cal.KINDS))
+    vector, sd = result.vector, result.stddev
+    for start in range(0, len(result.names) - 1, per_sensor):
+        name = result.names[start]
+        cells = []
+        for j in range(per_sensor):
+            k = start + j
+            mark = "*" if result.names[k] in held else " "
+            cells.append(f"{format_value(result.names[k], vector[k])} ± "
+                         f"{format_value(result.names[k], sd[k])}{mark}".rjust(22))
+        lines.append(f"{name[name.index('[') + 1:-1]:>6}  " + "  ".join(cells))
+    lines.append("(* held or fixed; absorbed parameters are 0 ± 0 by convention)")
+    strong = sorted(result.correlations(correlation_threshold), key=lambda c: -abs(c[2]))
+    if strong:
+        shown = ", ".join(f"{a}~{b} {r:+.3f}" for a, b, r in strong[:8])
+        more = f" (and {len(strong) - 8} more)" if len(strong) > 8 else ""
+        lines.append(f"correlations beyond ±{correlation_threshold}: {shown}{more}")
+    return lines

@@ -19,19 +19,15 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import QuaternionStamped
-from rclpy.context import Context
-from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
-from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Header
 
 from polsun_common.bags import EXIT_BAG_ERROR, STORAGES, BagError, BagReader, BagWriter
 from polsun_common.messages import estimate_messages
-from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, declare
+from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, read_files
 from polsun_common.runner import EXIT_BAD_CONFIG
 from polsun_common.stamps import StampBuffer, nanoseconds
 from polsun_core import sensor_model as sm
@@ -59,23 +55,10 @@ Progress = Callable[[int, int], None]
 def load_parameters(params_files: list[str], args: list[str] | None) -> tuple[dict, dict]:
     """Head and estimator parameters exactly as the live node gets them from the same files.
 
-    A throw-away node named like the estimator reads the files (the `/**` and `/polsun_estimator`
-    sections, any --ros-args -p overrides) and declares the same parameter tables, so types,
-    ranges and defaults are rclpy's own. Raises ConfigError naming a bad parameter.
+    Raises ConfigError naming a bad parameter.
     """
-    context = Context()
-    rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO)
-    try:
-        cli_args = ["--ros-args"] + [a for f in params_files for a in ("--params-file", f)]
-        node = Node(NODE_NAME, context=context, cli_args=cli_args, enable_rosout=False,
-                    start_parameter_services=False)
-        try:
-            head = declare(node, HEAD_PARAMETERS)
-            return head, {**head, **declare(node, ESTIMATOR_PARAMETERS)}
-        finally:
-            node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=context)
+    head, estimator = read_files(NODE_NAME, params_files, (HEAD_PARAMETERS, ESTIMATOR_PARAMETERS), args)
+    return head, {**head, **estimator}
 
 
 @dataclass

@@ -1,0 +1,91 @@
+"""`calibrate`: bags in, a parameters file out that matches the core's fit; bad bags refused."""
+from __future__ import annotations
+
+import importlib.util
+import math
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+from ament_index_python.packages import get_package_prefix
+
+from polsun_core import calibration_fit as cf
+from polsun_core.head import ChannelStatus, HeadGeometry
+
+ROOT = Path(__file__).resolve().parents[2]
+CONFIG = ROOT / "config" / "polsun.yaml"
+SPEC = importlib.util.spec_from_file_location("process_bag_throughput",
+                                              ROOT / "bench" / "process_bag_throughput.py")
+bench = importlib.util.module_from_spec(SPEC)
+SPEC.loader.exec_module(bench)
+HEAD = bench.HEAD
+ERRORS = {"sim_start_time": "2015-07-07T01:00:00Z", "turntable_step_deg": 30.0,
+          "turntable_dwell_s": 5.0, "turntable_max_deg": 330.0, "mount_error_stddev_deg": 0.5,
+          "roll_error_stddev_deg": 0.5, "polarizer_offset_stddev_deg": 1.0,
+          "unit_angle_error_stddev_deg": 0.5, "gain_error_stddev": 0.02,
+          "offset_error_stddev_v": 0.005, "cloud_probability": 0.1, "seed": 3,
+          "latitude_deg": HEAD["latitude_deg"], "longitude_deg": HEAD["longitude_deg"],
+          "altitude_m": HEAD["altitude_m"]}
+
+
+def calibrate(*args: str) -> subprocess.CompletedProcess:
+    exe = Path(get_package_prefix("polsun_estimator")) / "lib" / "polsun_estimator" / "calibrate"
+    return subprocess.run([str(exe), *args], capture_output=True, text=True, timeout=120)
+
+
+@pytest.fixture(scope="module")
+def recording(tmp_path_factory):
+    batch = bench.simulate(1200, **ERRORS)
+    path = tmp_path_factory.mktemp("field") / "turntable"
+    bench.write_simulated_bag(path, batch, storage="sqlite3", orientation=True)
+    return path, batch
+
+
+def test_calibration_file_holds_the_cores_fit(tmp_path, recording):
+    path, batch = recording
+    out = tmp_path / "calibration.yaml"
+    result = calibrate(str(path), "-o", str(out), "--params-file", str(CONFIG))
+    assert result.returncode == 0, result.stderr
+    assert "residual RMS" in result.stdout and "held: roll[0]" in result.stdout
+    assert "read 1200/1200 cycles (100 %)" in result.stderr
+    values = yaml.safe_load(out.read_text())["/**"]["ros__parameters"]
+    # the oracle: the core's fit on the simulator's own arrays
+    geometry = HeadGeometry.from_degrees(HEAD["sensor_ids"], HEAD["mount_azimuth_deg"],
+                                         HEAD["mount_elevation_deg"], HEAD["unit_angle_deg"])
+    site = cf.Site(HEAD["latitude_deg"], HEAD["longitude_deg"], HEAD["altitude_m"])
+    fit = cf.fit_field(geometry, cf.FieldData(batch.time, batch.rotation, batch.u1, batch.u2,
+                                              batch.status == ChannelStatus.OK),
+                       site, HEAD["voltage_noise_stddev"])
+    np.testing.assert_allclose(values["channel_gain_u1"], 1.0 + fit.errors.gain[:, 0], atol=1e-7)
+    np.testing.assert_allclose(values["channel_offset_u2_v"], fit.errors.offset[:, 1], atol=1e-8)
+    np.testing.assert_allclose(values["polarizer_offset_deg"], np.degrees(fit.errors.polarizer_offset),
+                               atol=1e-5)
+    assert values["calibration_sensor_ids"] == HEAD["sensor_ids"]
+    assert len(values["calibration_covariance"]) == (9 * 6) ** 2
+    provenance = values["calibration_provenance"]
+    assert provenance["bags"] == [str(path.resolve())]
+    assert provenance["cycles"] == 1200 and provenance["samples_rejected"] == fit.samples_rejected
+    assert provenance["residual_rms_after_v"] == pytest.approx(fit.rms_after_v, rel=1e-6)
+    assert provenance["start"].startswith("2015-07-07T01:00:00")
+    assert any(h.startswith("roll[3]: ") for h in provenance["held"])
+    assert math.isclose(provenance["latitude_deg"], HEAD["latitude_deg"])
+
+
+def test_a_bag_without_orientation_is_refused_in_one_line(tmp_path):
+    path = tmp_path / "still"
+    bench.write_simulated_bag(path, bench.simulate(20), orientation=False)
+    result = calibrate(str(path), "-o", str(tmp_path / "c.yaml"), "--params-file", str(CONFIG))
+    assert result.returncode == 1
+    lines = result.stderr.strip().splitlines()
+    assert len(lines) == 1 and str(path) in lines[0] and "/head_orientation" in lines[0]
+    assert not (tmp_path / "c.yaml").exists()
+
+
+def test_bad_prior_and_missing_head_stop_with_exit_2(tmp_path, recording):
+    result = calibrate(str(recording[0]), "-o", str(tmp_path / "c.yaml"), "--params-file", str(CONFIG),
+                       "--prior", "tilt=1")
+    assert result.returncode == 2 and "unknown kind 'tilt'" in result.stderr
+    result = calibrate(str(recording[0]), "-o", str(tmp_path / "c.yaml"))
+    assert result.returncode == 2 and "sensor_ids" in result.stderr
