@@ -14,9 +14,11 @@ EXECUTABLES = [("polsun_estimator", "estimator"), ("polsun_driver", "driver")]
 BREAKAGES = {
     "unequal_arrays": ("mount_azimuth_deg", [0.0, 10.0]),
     "elevation_out_of_range": ("mount_elevation_deg", [90.0, 60.0, 60.0, 60.0, 60.0, 95.0]),
-    "alpha_zero": ("unit_angle_deg", 0.0),
-    "alpha_ninety": ("unit_angle_deg", 90.0),
-    "alpha_beyond_range": ("unit_angle_deg", 120.0),
+    "alpha_zero": ("unit_angle_deg", [0.0]),
+    "alpha_ninety": ("unit_angle_deg", [90.0]),
+    "alpha_beyond_range": ("unit_angle_deg", [120.0]),
+    "alpha_per_sensor_short": ("unit_angle_deg", [45.0, 45.0]),
+    "alpha_not_an_array": ("unit_angle_deg", 45.0),
     "wrong_type": ("sensor_ids", "zero one"),
 }
 

@@ -30,7 +30,7 @@ def voltages_for(sun: np.ndarray, degree: float = 0.6) -> SensorVoltages:
     el = np.radians(HEAD["mount_elevation_deg"])
     phi = geometry.phi_from_sun(sun, az, el)
     u1, u2 = sensor_model.forward(phi, np.full(phi.shape, degree),
-                                  np.full(phi.shape, math.radians(HEAD["unit_angle_deg"])))
+                                  np.radians(np.broadcast_to(HEAD["unit_angle_deg"], phi.shape)))
     return SensorVoltages(
         header=Header(stamp=STAMP, frame_id="polsun_head"), cycle=7,
         sensors=[SensorChannels(sensor_id=i, u1=float(a), u2=float(b),

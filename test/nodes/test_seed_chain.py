@@ -47,7 +47,7 @@ def _load_script():
 rs = _load_script()
 RUN = rs.RUNS[0]
 HEAD = {"sensor_ids": list(rs.SENSOR_IDS), "mount_azimuth_deg": list(rs.MOUNT_AZIMUTH_DEG),
-        "mount_elevation_deg": list(rs.MOUNT_ELEVATION_DEG), "unit_angle_deg": rs.UNIT_ANGLE_DEG}
+        "mount_elevation_deg": list(rs.MOUNT_ELEVATION_DEG), "unit_angle_deg": [rs.UNIT_ANGLE_DEG]}
 
 
 def _utc(iso: str) -> str:

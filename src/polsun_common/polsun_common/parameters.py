@@ -57,9 +57,10 @@ HEAD_PARAMETERS = (
     ParameterSpec("mount_elevation_deg", Parameter.Type.DOUBLE_ARRAY,
                   "θ_i, deg, in [-90, 90]: sensor view elevation, 90 = head zenith (seed eq. 10).",
                   read_only=True),
-    ParameterSpec("unit_angle_deg", Parameter.Type.DOUBLE,
-                  "α, deg, in (0, 90): polarizer angle of the second unit (seed eq. 2).",
-                  default=45.0, read_only=True, floating_range=(0.0, 90.0)),
+    ParameterSpec("unit_angle_deg", Parameter.Type.DOUBLE_ARRAY,
+                  "α, deg, in (0, 90): polarizer angle of the second unit (seed eq. 2), one value "
+                  "for all sensors or one per sensor (a calibration's).",
+                  default=[45.0], read_only=True),
     ParameterSpec("voltage_noise_stddev", Parameter.Type.DOUBLE_ARRAY,
                   "V, 1σ of each log-amplifier channel, one value for all sensors or one per "
                   "sensor: the simulated head's noise and the estimator's noise model "
