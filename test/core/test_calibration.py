@@ -185,3 +185,72 @@ def test_parameters_of_another_head_are_refused_naming_the_mismatch():
         cp.from_parameters(values, [0, 1, 2, 3, 4, 7])
     with pytest.raises(ValueError, match=r"^channel_gain_u2: expected 6 finite values"):
         cp.from_parameters({**values, "channel_gain_u2": values["channel_gain_u2"][:5]}, HEAD.sensor_ids)
+
+
+def test_angle_sensitivity_matches_finite_differences():
+    """Oracle: the residual φ(voltages; calibration) − φ(sun; mounts), differenced numerically."""
+    errors = _random_errors(12)
+    sun = np.array([0.4, -0.3, 0.85])
+    sun /= np.linalg.norm(sun)
+    phi, d = _polarization(40, seed=13)
+    u1, u2 = cal.forward(phi, d, HEAD, errors)
+
+    def residual(matrix):
+        e = cal.SensorErrors.from_matrix(matrix)
+        measured = cal.inverse(u1, u2, HEAD, e).phi
+        predicted = phi_from_sun(sun, HEAD.mount_azimuth + e.mount_azimuth,
+                                 HEAD.mount_elevation + e.mount_elevation)
+        return wrap_half_turn(measured - predicted)
+
+    base = errors.as_matrix()
+    analytic = cal.angle_sensitivity(u1, u2, sun, HEAD, errors)
+    for j in range(len(cal.KINDS)):
+        h = np.zeros_like(base)
+        h[:, j] = 1e-6
+        numeric = (residual(base + h) - residual(base - h)) / 2e-6
+        np.testing.assert_allclose(analytic[..., j], numeric, atol=1e-6, err_msg=cal.KINDS[j])
+    # and the variance from noise through the gains
+    sigma = np.full(N, 0.002)
+    var = cal.phi_variance(u1, u2, HEAD, errors, sigma)
+    j1 = (cal.inverse(u1 + 1e-7, u2, HEAD, errors).phi - cal.inverse(u1 - 1e-7, u2, HEAD, errors).phi) / 2e-7
+    j2 = (cal.inverse(u1, u2 + 1e-7, HEAD, errors).phi - cal.inverse(u1, u2 - 1e-7, HEAD, errors).phi) / 2e-7
+    np.testing.assert_allclose(var, sigma**2 * (j1**2 + j2**2), rtol=1e-5)
+
+
+def test_angle_covariance_is_the_monte_carlo_spread():
+    rng = np.random.default_rng(14)
+    errors = _random_errors(15)
+    sun = np.array([0.1, 0.5, 0.86])
+    sun /= np.linalg.norm(sun)
+    phi, d = _polarization(1, seed=16)
+    u1, u2 = cal.forward(phi, d, HEAD, errors)
+    p = 6 * len(cal.KINDS)
+    root = rng.normal(size=(p, p)) * 1e-4
+    cov = root @ root.T  # correlated across sensors
+    sens = cal.angle_sensitivity(u1, u2, sun, HEAD, errors)[0]
+    predicted = cal.angle_covariance(sens, cov)
+    draws = rng.multivariate_normal(np.zeros(p), cov, size=20000).reshape(-1, 6, len(cal.KINDS))
+    spread = np.einsum("ia,kia->ki", sens, draws)
+    np.testing.assert_allclose(np.cov(spread.T), predicted, atol=0.05 * np.max(np.abs(predicted)))
+
+
+def test_sun_covariance_is_the_spread_of_perturbed_solutions():
+    """Oracle: the ML solver itself on angles perturbed by errors drawn from C."""
+    from polsun_core import information as info
+    from polsun_core.solvers import solve
+
+    rng = np.random.default_rng(17)
+    sun = np.array([0.3, 0.2, 0.93])
+    sun /= np.linalg.norm(sun)
+    a, b = HEAD.rows[:, 0, :], HEAD.rows[:, 1, :]
+    phi = phi_from_sun(sun, HEAD.mount_azimuth, HEAD.mount_elevation)
+    _, jac, basis = info.residuals(phi, a, b, sun)
+    weight = rng.uniform(5e3, 5e4, N)
+    root = rng.normal(size=(N, N)) * 2e-3
+    angle_cov = root @ root.T
+    predicted = cal.sun_covariance(jac, weight, basis, angle_cov)
+    errors = rng.multivariate_normal(np.zeros(N), angle_cov, size=4000)
+    solved = solve("ml", a, b, wrap_half_turn(phi + errors), np.broadcast_to(weight, errors.shape))
+    solved *= np.sign(solved @ sun)[:, None]
+    spread = np.cov((solved - sun).T)
+    np.testing.assert_allclose(spread, predicted, atol=0.06 * np.max(np.abs(predicted)))

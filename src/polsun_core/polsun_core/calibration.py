@@ -35,6 +35,7 @@ from dataclasses import dataclass, fields
 import numpy as np
 from numpy.typing import NDArray
 
+from polsun_core import information as info
 from polsun_core import sensor_model as sm
 from polsun_core.geometry import mount_matrix, wrap_half_turn
 from polsun_core.head import HeadGeometry
@@ -169,3 +170,70 @@ def draw_errors(rng: np.random.Generator, n: int, *, mount_stddev: float = 0.0,
     roll = rng.standard_normal(n) * roll_stddev
     alpha = rng.standard_normal(n) * unit_angle_stddev
     return SensorErrors(mounts[:, 0], mounts[:, 1], roll, polarizer, alpha, gain, offset)
+
+
+def phi_variance(u1: FloatArray, u2: FloatArray, geometry: HeadGeometry, errors: SensorErrors,
+                 voltage_stddev: FloatArray) -> FloatArray:
+    """Variance of the calibrated φ from channel noise σ_U on the measured voltages (..., n)."""
+    g1, g2 = 1.0 + errors.gain[:, 0], 1.0 + errors.gain[:, 1]
+    j1, j2 = sm.phi_jacobian((np.asarray(u1) - errors.offset[:, 0]) / g1,
+                             (np.asarray(u2) - errors.offset[:, 1]) / g2,
+                             geometry.unit_angle + errors.unit_angle - errors.polarizer_offset)
+    return np.asarray(voltage_stddev) ** 2 * ((j1 / g1) ** 2 + (j2 / g2) ** 2)
+
+
+def angle_sensitivity(u1: FloatArray, u2: FloatArray, sun_head: FloatArray, geometry: HeadGeometry,
+                      errors: SensorErrors) -> FloatArray:
+    """d(φ residual)/d(calibration parameter) (..., n, 9) in :data:`KINDS` order.
+
+    The residual is the calibrated φ of the voltages minus the φ a sun `sun_head` (..., 3) gives
+    in the mounts: an error e in the calibration moves it by this times e.
+    """
+    cu1 = (np.asarray(u1, dtype=float) - errors.offset[:, 0]) / (1.0 + errors.gain[:, 0])
+    cu2 = (np.asarray(u2, dtype=float) - errors.offset[:, 1]) / (1.0 + errors.gain[:, 1])
+    alpha = geometry.unit_angle + errors.unit_angle - errors.polarizer_offset
+    j1, j2 = sm.phi_jacobian(cu1, cu2, alpha)
+    # the ideal inversion's ψ = atan2(Y, X)/2, X = c1, Y = (c1 cos 2α − c2)/sin 2α, against α
+    c1, c2 = -np.tanh(cu1 * sm.LN10), -np.tanh(cu2 * sm.LN10)
+    s2a, c2a = np.sin(2.0 * alpha), np.cos(2.0 * alpha)
+    y = (c1 * c2a - c2) / s2a
+    dpsi_dalpha = -c1 * (c1 - c2 * c2a) / (s2a**2 * (c1**2 + y**2))
+    # the prediction atan2(b·s, a·s) with a, b the first two rows of M(λ, θ)
+    lam = geometry.mount_azimuth + errors.mount_azimuth
+    th = geometry.mount_elevation + errors.mount_elevation
+    frames = mount_matrix(lam, th)
+    s = np.asarray(sun_head, dtype=float)[..., None, :]
+    p = np.sum(frames[:, 0, :] * s, axis=-1)
+    q = np.sum(frames[:, 1, :] * s, axis=-1)
+    sl, cl, st, ct = np.sin(lam), np.cos(lam), np.sin(th), np.cos(th)
+    zero = np.zeros_like(lam)
+    da_dlam = np.stack([-st * sl, st * cl, zero], axis=-1)
+    db_dlam = np.stack([-cl, -sl, zero], axis=-1)
+    da_dth = np.stack([ct * cl, ct * sl, st], axis=-1)
+    rho2 = np.maximum(p * p + q * q, 1e-300)
+    dpred_dlam = (p * np.sum(db_dlam * s, axis=-1) - q * np.sum(da_dlam * s, axis=-1)) / rho2
+    dpred_dth = -q * np.sum(da_dth * s, axis=-1) / rho2
+    g1, g2 = 1.0 + errors.gain[:, 0], 1.0 + errors.gain[:, 1]
+    columns = np.broadcast_arrays(-dpred_dlam, -dpred_dth, np.ones_like(lam), -1.0 - dpsi_dalpha,
+                                  dpsi_dalpha, -j1 * cu1 / g1, -j2 * cu2 / g2, -j1 / g1, -j2 / g2)
+    return np.stack(columns, axis=-1)
+
+
+def angle_covariance(sensitivity: FloatArray, covariance: FloatArray) -> FloatArray:
+    """Covariance (..., n, n) of the φ residuals from the calibration's own (9n × 9n)
+    covariance: per-sensor variances and the correlations of shared parameters."""
+    sens = np.asarray(sensitivity, dtype=float)
+    n, k = sens.shape[-2:]
+    blocks = np.asarray(covariance, dtype=float).reshape(n, k, n, k)
+    return np.asarray(np.einsum("...ia,iajb,...jb->...ij", sens, blocks, sens))
+
+
+def sun_covariance(jac: FloatArray, weight: FloatArray, basis: FloatArray,
+                   angle_cov: FloatArray) -> FloatArray:
+    """What φ residual errors of covariance `angle_cov` (..., n, n) do to a weighted least-squares
+    sun: B F⁻¹ Jᵀ W C W J F⁻¹ Bᵀ (..., 3, 3), with J (..., n, 2), W = diag(weight) and basis B
+    (..., 3, 2) of :func:`polsun_core.information.residuals` at the solution."""
+    gain = info.inverse_2x2(info.fisher_information(jac, weight)) @ (
+        np.swapaxes(jac, -1, -2) * np.asarray(weight)[..., None, :])
+    tangent = gain @ angle_cov @ np.swapaxes(gain, -1, -2)
+    return np.asarray(basis @ tangent @ np.swapaxes(basis, -1, -2))
