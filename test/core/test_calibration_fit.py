@@ -133,7 +133,8 @@ def test_fixed_polarizer_angles_make_the_roll_measurable():
 
 def test_jacobian_sparsity_covers_the_numeric_jacobian():
     _, data, _ = _record(dataclasses.replace(DRAWN, cloud_probability=0.0), 12.0)
-    model = cf._Model(HEAD, data, cf.sun_at(data.time, SITE), np.asarray(SIGMA_U))
+    light = cf.SkyLight(HEAD, cf.sun_at(data.time, SITE), data.rotation)
+    model = cf._Model(HEAD, light, data.u1, data.u2, data.usable, np.asarray(SIGMA_U))
     x = np.append(np.random.default_rng(0).normal(0, 0.01, 6 * len(cal.KINDS)), 0.6)
     jac = cf._jacobian(model.residuals, x, np.full(x.size, 1e-6))
     pattern = cf._sparsity(HEAD, model, np.ones(model.measured.size, dtype=bool)).toarray() > 0
@@ -159,3 +160,37 @@ def test_bad_input_is_refused_with_its_name():
         cf.FieldData(data.time, data.rotation[:-1], data.u1, data.u2, data.usable)
     with pytest.raises(ValueError, match="prior: unknown kinds"):
         cf.Prior.default(6, tilt=0.1)
+
+
+def test_lab_sweep_gives_polarizer_angles_to_five_hundredths_of_a_degree():
+    """One 360° turn of a reference polarizer (d 0.98) over every sensor, 720 samples."""
+    rng = np.random.default_rng(21)
+    truth = cal.draw_errors(rng, 6, polarizer_offset_stddev=math.radians(1.0), roll_stddev=math.radians(0.5),
+                            unit_angle_stddev=math.radians(0.5), gain_stddev=0.02, offset_stddev=0.005)
+    stage = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
+    phi = np.repeat(stage[:, None], 6, axis=1)
+    u1, u2 = cal.forward(phi, np.full(phi.shape, 0.98), HEAD, truth)
+    u1 = u1 + rng.normal(0, SIGMA_U, u1.shape)
+    u2 = u2 + rng.normal(0, SIGMA_U, u2.shape)
+    result = cf.fit_lab(HEAD, stage, u1, u2, np.ones(u1.shape, dtype=bool), SIGMA_U, PRIOR)
+    held = {h.name: h for h in result.held}
+    for i in range(6):
+        assert held[f"roll[{i}]"].absorbed
+        for kind in ("mount_azimuth", "mount_elevation"):
+            assert "out of these data's reach" in held[f"{kind}[{i}]"].reason
+    effective = effective_lab(truth)
+    for kind in ("polarizer_offset", "unit_angle"):
+        got = getattr(result.errors, kind)
+        want = getattr(effective, kind)
+        sd = result.stddev[[result.names.index(f"{kind}[{i}]") for i in range(6)]]
+        assert np.all(np.abs(np.degrees(got - want)) <= 0.05), kind
+        assert np.all(np.abs(got - want) < 3.5 * sd) and np.all(np.degrees(sd) < 0.05), kind
+    np.testing.assert_allclose(result.errors.gain, truth.gain, atol=5e-3)
+    np.testing.assert_allclose(result.errors.offset, truth.offset, atol=5e-4)
+    assert result.dop_scale == pytest.approx(0.98, abs=5e-3)
+
+
+def effective_lab(errors: cal.SensorErrors) -> cal.SensorErrors:
+    """Under the stage the roll is absorbed into both polarizer angles (mounts unseen)."""
+    return dataclasses.replace(errors, roll=np.zeros(6), polarizer_offset=errors.polarizer_offset - errors.roll,
+                               unit_angle=errors.unit_angle - errors.roll)

@@ -45,7 +45,7 @@ BoolArray = NDArray[np.bool_]
 DOP_SCALE = "dop_scale"
 IDENTIFIABLE_SINGULAR_VALUE = 1.0
 """Scaled singular value below which a direction is left to the prior (data σ > prior σ)."""
-EXACTLY_DEGENERATE = 1e-6
+EXACTLY_DEGENERATE = 1e-5
 """Scaled singular values below this are structural degeneracies (the model itself)."""
 HOLD_ORDER = ("roll", "mount_azimuth", "mount_elevation", "unit_angle", "polarizer_offset",
               "gain_u1", "gain_u2", "offset_u1", "offset_u2", DOP_SCALE)
@@ -182,26 +182,23 @@ def sun_at(time: FloatArray, site: Site) -> FloatArray:
     return np.asarray(sun / np.linalg.norm(sun, axis=-1, keepdims=True))
 
 
-class _Model:
-    """Predicted voltages of the usable samples for a full parameter vector."""
+Light = Callable[[cal.SensorErrors], tuple[FloatArray, FloatArray]]
+"""What a sensor sees: φ in its frame and the shape of d (K, n), for the head's errors."""
 
-    def __init__(self, geometry: HeadGeometry, data: FieldData, sun: FloatArray,
-                 voltage_stddev: FloatArray) -> None:
+
+class SkyLight:
+    """The sky at a site: single scattering from the ephemeris' sun, through the mounts."""
+
+    def __init__(self, geometry: HeadGeometry, sun: FloatArray, rotation: FloatArray) -> None:
         self.geometry = geometry
-        self.rotation = np.asarray(data.rotation, dtype=float)
         self.sun = sun
-        self.mask = np.asarray(data.usable, dtype=bool)
+        self.rotation = np.asarray(rotation, dtype=float)
         self.sky: SkyModel = RayleighSky(1.0)
-        self.measured = np.concatenate([np.asarray(data.u1)[self.mask], np.asarray(data.u2)[self.mask]])
-        sigma = np.broadcast_to(voltage_stddev, (geometry.size,))
-        column = np.nonzero(self.mask)[1]
-        self.sensor_of_row = np.concatenate([column, column])
-        self.sigma = sigma[self.sensor_of_row]
         self._cache: dict[tuple[int, float, float], tuple[FloatArray, FloatArray]] = {}
 
-    def _polarization(self, errors: cal.SensorErrors) -> tuple[FloatArray, FloatArray]:
-        """φ and the d shape (K, n), sensor by sensor: a step in one sensor's mount (most of
-        the Jacobian's evaluations) recomputes that sensor's sky only."""
+    def __call__(self, errors: cal.SensorErrors) -> tuple[FloatArray, FloatArray]:
+        """Sensor by sensor: a step in one sensor's mount (most of the Jacobian's evaluations)
+        recomputes that sensor's sky only."""
         frames = cal.sensor_frames(self.geometry, errors)
         columns = []
         for i in range(self.geometry.size):
@@ -215,11 +212,38 @@ class _Model:
         return (np.concatenate([c[0] for c in columns], axis=1),
                 np.concatenate([c[1] for c in columns], axis=1))
 
+
+class StageLight:
+    """A reference polarizer on a rotary stage over each sensor: φ is the stage angle (the
+    fixture aligns the stage's zero with the sensor's x axis), d the polarizer's own."""
+
+    def __init__(self, angle: FloatArray, n: int) -> None:
+        self.phi = np.repeat(np.asarray(angle, dtype=float)[:, None], n, axis=1)
+        self.shape = np.ones_like(self.phi)
+
+    def __call__(self, errors: cal.SensorErrors) -> tuple[FloatArray, FloatArray]:
+        return self.phi, self.shape
+
+
+class _Model:
+    """Predicted voltages of the usable samples for a full parameter vector."""
+
+    def __init__(self, geometry: HeadGeometry, light: Light, u1: FloatArray, u2: FloatArray,
+                 usable: BoolArray, voltage_stddev: FloatArray) -> None:
+        self.geometry = geometry
+        self.light = light
+        self.mask = np.asarray(usable, dtype=bool)
+        self.measured = np.concatenate([np.asarray(u1)[self.mask], np.asarray(u2)[self.mask]])
+        sigma = np.broadcast_to(voltage_stddev, (geometry.size,))
+        column = np.nonzero(self.mask)[1]
+        self.sensor_of_row = np.concatenate([column, column])
+        self.sigma = sigma[self.sensor_of_row]
+
     def voltages(self, x: FloatArray) -> FloatArray:
         """U1 then U2 of the usable samples."""
         n = self.geometry.size
         errors = cal.SensorErrors.from_matrix(x[:-1].reshape(n, len(cal.KINDS)))
-        phi, shape = self._polarization(errors)
+        phi, shape = self.light(errors)
         with np.errstate(divide="ignore", invalid="ignore"):
             u1, u2 = cal.forward(phi, x[-1] * shape, self.geometry, errors)
         return np.concatenate([u1[self.mask], u2[self.mask]])
@@ -276,6 +300,11 @@ def _hold_undetermined(jac: FloatArray, scale: FloatArray, free: BoolArray, name
     """
     free = free.copy()
     held: list[HeldParameter] = []
+    for j in np.nonzero(free & ~np.any(jac != 0.0, axis=0))[0]:
+        held.append(HeldParameter(names[j], f"is out of these data's reach; held at its prior "
+                                            f"{format_value(names[j], x[j])} ± "
+                                            f"{format_value(names[j], scale[j])}", False))
+        free[j] = False
     priority = {kind: rank for rank, kind in enumerate(HOLD_ORDER)}
     while True:
         idx = np.nonzero(free)[0]
@@ -300,7 +329,7 @@ def _hold_undetermined(jac: FloatArray, scale: FloatArray, free: BoolArray, name
         contribution = np.abs(coef) * np.sqrt(np.diag(info)[others])
         order = np.argsort(-contribution)
         alike = [names[idx[others[m]]] for m in order[:4] if contribution[m] >= 0.2 * contribution.max()]
-        like = ", ".join(alike) if alike else "nothing: these data do not reach it"
+        like = ", ".join(alike)
         exact = alone < EXACTLY_DEGENERATE * np.sqrt(info[k, k])
         if exact:
             reason = (f"moves the voltages exactly like {like}, which absorb it; it stays at "
@@ -318,26 +347,49 @@ def _hold_undetermined(jac: FloatArray, scale: FloatArray, free: BoolArray, name
 def fit_field(geometry: HeadGeometry, data: FieldData, site: Site, voltage_stddev: float | FloatArray,
               prior: Prior | None = None, progress: Callable[[str], None] | None = None) -> FitResult:
     """Fit the head's errors to a field recording (see the module docstring)."""
+    say = progress or (lambda _text: None)
+    say(f"sun from the ephemeris at {len(data.time)} stamps")
+    light = SkyLight(geometry, sun_at(data.time, site), data.rotation)
+    return _fit(geometry, light, data.u1, data.u2, data.usable, voltage_stddev, prior, say)
+
+
+def fit_lab(geometry: HeadGeometry, stage_angle: FloatArray, u1: FloatArray, u2: FloatArray,
+            usable: BoolArray, voltage_stddev: float | FloatArray, prior: Prior | None = None,
+            progress: Callable[[str], None] | None = None) -> FitResult:
+    """Fit gains, offsets and polarizer angles to a sweep of a reference polarizer (stage angle
+    (K,) rad over each sensor); the mounts are out of its reach and stay at their prior, the
+    rolls are absorbed into the polarizer angles, and ``dop_scale`` is the polarizer's d."""
+    if np.shape(stage_angle) != (np.shape(u1)[0],):
+        raise ValueError(f"stage_angle: expected {np.shape(u1)[0]} values, got {np.shape(stage_angle)}")
+    light = StageLight(stage_angle, geometry.size)
+    return _fit(geometry, light, u1, u2, usable, voltage_stddev, prior, progress or (lambda _text: None),
+                dop_upper=0.9999)
+
+
+def _fit(geometry: HeadGeometry, light: Light, u1: FloatArray, u2: FloatArray, usable: BoolArray,
+         voltage_stddev: float | FloatArray, prior: Prior | None, say: Callable[[str], None],
+         dop_upper: float = 0.99) -> FitResult:
+    """Identifiability, robust fit, outliers, plain fit and covariance for any light source."""
     n = geometry.size
-    if np.shape(data.u1)[1] != n:
-        raise ValueError(f"voltages: {np.shape(data.u1)[1]} sensors, the head has {n}")
+    if np.ndim(u1) != 2 or np.shape(u1)[1] != n:
+        raise ValueError(f"voltages: {np.shape(u1)[-1]} sensors, the head has {n}")
+    if np.shape(u2) != np.shape(u1) or np.shape(usable) != np.shape(u1):
+        raise ValueError(f"voltages: U1 {np.shape(u1)}, U2 {np.shape(u2)} and usable "
+                         f"{np.shape(usable)} differ")
     prior = prior or Prior.default(n)
     if np.shape(prior.stddev) != (n, len(cal.KINDS)) or np.any(np.asarray(prior.stddev) < 0.0):
         raise ValueError(f"prior: stddev must be >= 0 of shape {(n, len(cal.KINDS))}")
-    say = progress or (lambda _text: None)
     names = parameter_names(geometry)
-    usable = np.asarray(data.usable, dtype=bool) & np.isfinite(data.u1) & np.isfinite(data.u2)
-    data = FieldData(data.time, data.rotation, data.u1, data.u2, usable)
+    usable = np.asarray(usable, dtype=bool) & np.isfinite(u1) & np.isfinite(u2)
     if usable.sum() < len(names):
         raise ValueError(f"voltages: {int(usable.sum())} usable samples for {len(names)} parameters")
-    say(f"sun from the ephemeris at {len(data.time)} stamps")
-    model = _Model(geometry, data, sun_at(data.time, site), np.asarray(voltage_stddev, dtype=float))
+    model = _Model(geometry, light, u1, u2, usable, np.asarray(voltage_stddev, dtype=float))
 
-    # the sky's d scale from the ideal inversion: d measured / single-scattering shape
-    ideal = cal.inverse(data.u1, data.u2, geometry, cal.SensorErrors.zeros(n))
-    _, shape = cal.sensor_polarization(model.sky, model.sun, model.rotation, np.asarray(geometry.rows))
+    # d's scale from the ideal inversion: d measured / the light's shape of d
+    ideal = cal.inverse(u1, u2, geometry, cal.SensorErrors.zeros(n))
+    _, shape = light(prior.errors)
     ratio = (ideal.degree / shape)[usable & (ideal.reason == sm.REASON_NONE) & (shape > 0.2)]
-    dop0 = float(np.clip(np.median(ratio), 0.05, 0.95)) if ratio.size else 0.5
+    dop0 = float(np.clip(np.median(ratio), 0.05, dop_upper)) if ratio.size else 0.5
     prior_x = np.append(prior.errors.as_matrix().ravel(), dop0)
     x = prior_x.copy()
     scale = np.append(np.asarray(prior.stddev, dtype=float).ravel(), _DOP_PRIOR_STDDEV)
@@ -357,7 +409,7 @@ def fit_field(geometry: HeadGeometry, data: FieldData, site: Site, voltage_stdde
         sparsity = _sparsity(geometry, model, rows).tocsc()[:, idx]
         lower = np.full(idx.size, -np.inf)
         upper = np.full(idx.size, np.inf)
-        lower[idx == x.size - 1], upper[idx == x.size - 1] = 0.01, 0.99
+        lower[idx == x.size - 1], upper[idx == x.size - 1] = 0.01, dop_upper
 
         def res_free(x_free: FloatArray, idx: NDArray[np.intp] = idx) -> FloatArray:
             full = x.copy()
@@ -410,14 +462,14 @@ def fit_field(geometry: HeadGeometry, data: FieldData, site: Site, voltage_stdde
         covariance[np.ix_(hidx, idx)] = covariance[np.ix_(idx, hidx)].T
         covariance[np.ix_(hidx, hidx)] = sigma_h
     keep = rows[: rows.size // 2]
-    cycles_used = int(np.count_nonzero(np.bincount(np.nonzero(usable)[0][keep], minlength=len(data.time))))
+    cycles_used = int(np.count_nonzero(np.bincount(np.nonzero(usable)[0][keep], minlength=len(u1))))
     after = (model.residuals(x) * model.sigma)[rows]
     before = (model.residuals(prior_x) * model.sigma)[rows]
     say("done")
     return FitResult(
         errors=cal.SensorErrors.from_matrix(x[:-1].reshape(n, len(cal.KINDS))), dop_scale=float(x[-1]),
         names=names, covariance=covariance, held=tuple(held),
-        fixed=tuple(names[j] for j in np.nonzero(fixed)[0]), cycles=len(data.time),
+        fixed=tuple(names[j] for j in np.nonzero(fixed)[0]), cycles=len(u1),
         cycles_used=cycles_used, samples_used=int(keep.sum()), samples_rejected=int((~keep).sum()),
         samples_unusable=int((~usable).sum()),
         rms_before_v=float(np.sqrt(np.mean(before**2))),
