@@ -192,5 +192,6 @@ def test_lab_sweep_gives_polarizer_angles_to_five_hundredths_of_a_degree():
 
 def effective_lab(errors: cal.SensorErrors) -> cal.SensorErrors:
     """Under the stage the roll is absorbed into both polarizer angles (mounts unseen)."""
-    return dataclasses.replace(errors, roll=np.zeros(6), polarizer_offset=errors.polarizer_offset - errors.roll,
+    return dataclasses.replace(errors, roll=np.zeros(6),
+                               polarizer_offset=errors.polarizer_offset - errors.roll,
                                unit_angle=errors.unit_angle - errors.roll)
