@@ -168,20 +168,19 @@ def test_lab_sweep_gives_polarizer_angles_to_five_hundredths_of_a_degree():
     truth = cal.draw_errors(rng, 6, polarizer_offset_stddev=math.radians(1.0), roll_stddev=math.radians(0.5),
                             unit_angle_stddev=math.radians(0.5), gain_stddev=0.02, offset_stddev=0.005)
     stage = np.linspace(0.0, 2 * np.pi, 720, endpoint=False)
-    phi = np.repeat(stage[:, None], 6, axis=1)
+    phi = np.repeat(stage[:, None], 6, axis=1) + truth.roll  # the stage turns in the housing
     u1, u2 = cal.forward(phi, np.full(phi.shape, 0.98), HEAD, truth)
     u1 = u1 + rng.normal(0, SIGMA_U, u1.shape)
     u2 = u2 + rng.normal(0, SIGMA_U, u2.shape)
     result = cf.fit_lab(HEAD, stage, u1, u2, np.ones(u1.shape, dtype=bool), SIGMA_U, PRIOR)
     held = {h.name: h for h in result.held}
     for i in range(6):
-        assert held[f"roll[{i}]"].absorbed
-        for kind in ("mount_azimuth", "mount_elevation"):
+        for kind in ("mount_azimuth", "mount_elevation", "roll"):
             assert "out of these data's reach" in held[f"{kind}[{i}]"].reason
-    effective = effective_lab(truth)
+    assert len(held) == 18
     for kind in ("polarizer_offset", "unit_angle"):
         got = getattr(result.errors, kind)
-        want = getattr(effective, kind)
+        want = getattr(truth, kind)
         sd = result.stddev[[result.names.index(f"{kind}[{i}]") for i in range(6)]]
         assert np.all(np.abs(np.degrees(got - want)) <= 0.05), kind
         assert np.all(np.abs(got - want) < 3.5 * sd) and np.all(np.degrees(sd) < 0.05), kind
@@ -189,9 +188,3 @@ def test_lab_sweep_gives_polarizer_angles_to_five_hundredths_of_a_degree():
     np.testing.assert_allclose(result.errors.offset, truth.offset, atol=5e-4)
     assert result.dop_scale == pytest.approx(0.98, abs=5e-3)
 
-
-def effective_lab(errors: cal.SensorErrors) -> cal.SensorErrors:
-    """Under the stage the roll is absorbed into both polarizer angles (mounts unseen)."""
-    return dataclasses.replace(errors, roll=np.zeros(6),
-                               polarizer_offset=errors.polarizer_offset - errors.roll,
-                               unit_angle=errors.unit_angle - errors.roll)

@@ -89,3 +89,73 @@ def test_bad_prior_and_missing_head_stop_with_exit_2(tmp_path, recording):
     assert result.returncode == 2 and "unknown kind 'tilt'" in result.stderr
     result = calibrate(str(recording[0]), "-o", str(tmp_path / "c.yaml"))
     assert result.returncode == 2 and "sensor_ids" in result.stderr
+
+
+def _lab_bag(path: Path, truth, geometry: HeadGeometry, seed: int = 0) -> None:
+    """One 360° sweep of a reference polarizer (d 0.98) over every sensor, 2 mV noise; the stage
+    driver publishes JointState at 50 Hz, the head its voltages at 10 Hz."""
+    from rclpy.serialization import serialize_message
+    from sensor_msgs.msg import JointState
+    from std_msgs.msg import Header
+
+    from polsun_common.bags import BagWriter
+    from polsun_common.stamps import time_msg
+    from polsun_core import calibration as cal
+    from polsun_msgs.msg import SensorChannels, SensorVoltages
+
+    rng = np.random.default_rng(seed)
+    t0, seconds, rate = 1_700_000_000.0, 72.0, 10.0
+    speed = 2 * np.pi / seconds
+    with BagWriter(path) as writer:
+        writer.add_topic("/voltages", "polsun_msgs/msg/SensorVoltages")
+        writer.add_topic("/joint_states", "sensor_msgs/msg/JointState")
+        for k in range(int(seconds * 50) + 1):
+            t = t0 + k / 50.0
+            angle = np.angle(np.exp(1j * speed * (t - t0)))  # the driver reports (−π, π]
+            stamp = round(t * 1e9)
+            writer.write("/joint_states", stamp, serialize_message(JointState(
+                header=Header(stamp=time_msg(stamp)), name=["stage"], position=[float(angle)])))
+        for k in range(int(seconds * rate)):
+            t = t0 + 0.01 + k / rate
+            phi, _ = cf.StageLight(np.array([speed * (t - t0)]), geometry.size)(truth)
+            u1, u2 = cal.forward(phi, np.full(phi.shape, 0.98), geometry, truth)
+            u1 = u1[0] + rng.normal(0, 0.002, geometry.size)
+            u2 = u2[0] + rng.normal(0, 0.002, geometry.size)
+            stamp = round(t * 1e9)
+            writer.write("/voltages", stamp, serialize_message(SensorVoltages(
+                header=Header(stamp=time_msg(stamp)), cycle=k,
+                sensors=[SensorChannels(sensor_id=sid, u1=float(a), u2=float(b), status=0)
+                         for sid, a, b in zip(geometry.sensor_ids, u1, u2)])))
+
+
+def test_lab_sweep_then_field_with_the_lab_kept(tmp_path, recording):
+    from polsun_core.head_sim import HeadSimConfig, HeadSimulator
+
+    geometry = HeadGeometry.from_degrees(HEAD["sensor_ids"], HEAD["mount_azimuth_deg"],
+                                         HEAD["mount_elevation_deg"], HEAD["unit_angle_deg"])
+    # the head of the field recording: the same seed draws the same errors
+    truth = HeadSimulator(HeadSimConfig(**ERRORS), geometry).errors
+    _lab_bag(tmp_path / "lab", truth, geometry)
+    lab = tmp_path / "lab.yaml"
+    result = calibrate(str(tmp_path / "lab"), "-o", str(lab), "--params-file", str(CONFIG), "--mode", "lab")
+    assert result.returncode == 0, result.stderr
+    values = yaml.safe_load(lab.read_text())["/**"]["ros__parameters"]
+    assert values["calibration_provenance"]["mode"] == "lab"
+    # the fixture holds the housing: the polarizer angles in it, whatever its roll on the head
+    want_offset = np.degrees(truth.polarizer_offset)
+    want_alpha = np.degrees(geometry.unit_angle + truth.unit_angle)
+    assert np.max(np.abs(np.asarray(values["polarizer_offset_deg"]) - want_offset)) <= 0.05
+    assert np.max(np.abs(np.asarray(values["unit_angle_deg"]) - want_alpha)) <= 0.05
+    np.testing.assert_allclose(values["channel_gain_u1"], 1 + truth.gain[:, 0], atol=3e-3)
+    # the field fit with the lab's angles kept: now each roll is measurable, but the zenith
+    # sensor's, which is its azimuth
+    field = tmp_path / "field.yaml"
+    result = calibrate(str(recording[0]), "-o", str(field), "--params-file", str(CONFIG),
+                       "--prior-file", str(lab), "--keep-prior-file")
+    assert result.returncode == 0, result.stderr
+    fitted = yaml.safe_load(field.read_text())["/**"]["ros__parameters"]
+    held = fitted["calibration_provenance"]["held"]
+    assert [h.split(":")[0] for h in held] == ["roll[0]"]
+    roll, sd = np.asarray(fitted["sensor_roll_deg"]), np.asarray(fitted["sensor_roll_deg_stddev"])
+    assert np.all(np.abs(roll[1:] - np.degrees(truth.roll[1:])) < 3 * sd[1:] + 0.05)
+    assert fitted["polarizer_offset_deg"] == values["polarizer_offset_deg"]  # kept

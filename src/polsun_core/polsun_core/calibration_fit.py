@@ -214,15 +214,19 @@ class SkyLight:
 
 
 class StageLight:
-    """A reference polarizer on a rotary stage over each sensor: φ is the stage angle (the
-    fixture aligns the stage's zero with the sensor's x axis), d the polarizer's own."""
+    """A reference polarizer on a rotary stage over each sensor, d the polarizer's own.
+
+    The fixture holds the sensor's housing with the stage's zero on its x axis, so the stage
+    angle is φ in the housing: the housing's roll on the head (:func:`calibration.forward`
+    subtracts it) does not enter, and the polarizer angles come out absolute.
+    """
 
     def __init__(self, angle: FloatArray, n: int) -> None:
         self.phi = np.repeat(np.asarray(angle, dtype=float)[:, None], n, axis=1)
         self.shape = np.ones_like(self.phi)
 
     def __call__(self, errors: cal.SensorErrors) -> tuple[FloatArray, FloatArray]:
-        return self.phi, self.shape
+        return self.phi + errors.roll, self.shape
 
 
 class _Model:
@@ -357,8 +361,8 @@ def fit_lab(geometry: HeadGeometry, stage_angle: FloatArray, u1: FloatArray, u2:
             usable: BoolArray, voltage_stddev: float | FloatArray, prior: Prior | None = None,
             progress: Callable[[str], None] | None = None) -> FitResult:
     """Fit gains, offsets and polarizer angles to a sweep of a reference polarizer (stage angle
-    (K,) rad over each sensor); the mounts are out of its reach and stay at their prior, the
-    rolls are absorbed into the polarizer angles, and ``dop_scale`` is the polarizer's d."""
+    (K,) rad over each sensor); the mounts and rolls are out of its reach and stay at their
+    prior, and ``dop_scale`` is the polarizer's d."""
     if np.shape(stage_angle) != (np.shape(u1)[0],):
         raise ValueError(f"stage_angle: expected {np.shape(u1)[0]} values, got {np.shape(stage_angle)}")
     light = StageLight(stage_angle, geometry.size)

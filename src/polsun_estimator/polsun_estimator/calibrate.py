@@ -1,10 +1,13 @@
-"""`ros2 run polsun_estimator calibrate BAG... -o calibration.yaml --params-file config/polsun.yaml`.
+"""`ros2 run polsun_estimator calibrate BAG... -o calibration.yaml --params-file config/polsun.yaml
+[--mode field|lab]`.
 
-Field calibration of a head from recordings of `voltages` and `head_orientation` (head → ENU:
-a turntable's encoder or an attitude source) at the site of the parameters: the fit is
-polsun_core.calibration_fit; this reads the bags and writes the result as a ROS 2 parameters
-file (`/**: ros__parameters:`) to pass after the head's own file, e.g.
-`--params-file config/polsun.yaml --params-file calibration.yaml`.
+field: recordings of `voltages` and `head_orientation` (head → ENU: a turntable's encoder or an
+attitude source) at the site of the parameters. lab: `voltages` and the stage angle of a
+reference polarizer over the sensors (`sensor_msgs/JointState`, what a rotary-stage driver
+publishes). The fits are polsun_core.calibration_fit; this reads the bags and writes the result
+as a ROS 2 parameters file (`/**: ros__parameters:`) to pass after the head's own file, e.g.
+`--params-file config/polsun.yaml --params-file calibration.yaml`. A lab file can be the field
+fit's prior (`--prior-file`), as a start or kept fixed (`--keep-prior-file`).
 """
 from __future__ import annotations
 
@@ -20,6 +23,7 @@ import yaml
 from geometry_msgs.msg import QuaternionStamped
 from rclpy.serialization import deserialize_message
 from rclpy.utilities import remove_ros_args
+from sensor_msgs.msg import JointState
 
 from polsun_common.bags import EXIT_BAG_ERROR, BagError, BagReader
 from polsun_common.parameters import HEAD_PARAMETERS, SITE_PARAMETERS, ConfigError, read_files
@@ -28,6 +32,7 @@ from polsun_common.stamps import NS_PER_S, nanoseconds
 from polsun_core import calibration as cal
 from polsun_core import calibration_fit as cf
 from polsun_core import calibration_parameters as cp
+from polsun_core.calibration_fit import BoolArray, FloatArray
 from polsun_core.geometry import matrix_from_quaternion
 from polsun_core.head import ChannelStatus, HeadGeometry
 from polsun_estimator.estimator_parameters import NODE_NAME
@@ -42,13 +47,19 @@ MAX_CYCLES = 20000
 ORIENTATION_MAX_AGE_S = 0.5
 """A cycle whose nearest orientation is further away in time than this is not used."""
 PROVENANCE = "calibration_provenance"
+STAGE = ("/joint_states", "sensor_msgs/msg/JointState")
+LAB_KINDS = ("polarizer_offset", "unit_angle", "gain_u1", "gain_u2", "offset_u1", "offset_u2")
+"""What a lab sweep determines, and what --keep-prior-file fixes in the field."""
 
 
 class Recording:
     """What the bags hold, decimated: voltages in geometry order and the nearest orientation."""
 
-    def __init__(self, geometry: HeadGeometry) -> None:
+    def __init__(self, geometry: HeadGeometry, stage_joint: str = "") -> None:
         self.geometry = geometry
+        self.stage_joint = stage_joint
+        self.stage_stamps: list[int] = []
+        self.stage_positions: list[float] = []
         self.index = {sid: i for i, sid in enumerate(geometry.sensor_ids)}
         self.stamps: list[int] = []
         self.u1: list[list[float]] = []
@@ -78,6 +89,39 @@ class Recording:
         self.orientation_stamps.append(nanoseconds(msg.header.stamp))
         self.quaternions.append((q.x, q.y, q.z, q.w))
 
+    def add_stage(self, msg: JointState) -> None:
+        names = list(msg.name)
+        if self.stage_joint:
+            if self.stage_joint not in names:
+                return
+            k = names.index(self.stage_joint)
+        else:
+            k = 0
+        if k < len(msg.position):
+            self.stage_stamps.append(nanoseconds(msg.header.stamp))
+            self.stage_positions.append(float(msg.position[k]))
+
+    def lab_data(self) -> tuple[FloatArray, FloatArray, FloatArray, BoolArray, FloatArray]:
+        """(stamps s, stage angle, U1, U2, usable) of the cycles within the stage's record, the
+        angle interpolated at each stamp (unwrapped, so a stage reporting (−π, π] is fine)."""
+        joint = f"joint '{self.stage_joint}'" if self.stage_joint else "the first joint"
+        if len(self.stage_stamps) < 2:
+            raise ValueError(f"{STAGE[0]}: {len(self.stage_stamps)} positions of {joint}; "
+                             "the lab fit needs the stage's sweep")
+        order = np.argsort(self.stage_stamps, kind="stable")
+        t = np.asarray(self.stage_stamps, dtype=np.int64)[order]
+        angle = np.unwrap(np.asarray(self.stage_positions)[order])
+        stamps = np.asarray(self.stamps, dtype=np.int64)
+        inside = (stamps >= t[0]) & (stamps <= t[-1])
+        self.without_orientation = int((~inside).sum())
+        if not inside.any():
+            raise ValueError(f"{STAGE[0]}: no voltages stamp within the stage's record")
+        keep = np.nonzero(inside)[0]
+        keep = keep[np.argsort(stamps[keep], kind="stable")]
+        at = np.interp(stamps[keep].astype(float), t.astype(float), angle)
+        return (stamps[keep] / NS_PER_S, at, np.asarray(self.u1)[keep], np.asarray(self.u2)[keep],
+                np.asarray(self.ok)[keep])
+
     def field_data(self) -> cf.FieldData:
         """The cycles with an orientation within ORIENTATION_MAX_AGE_S, in stamp order."""
         if not self.stamps or not self.quaternions:
@@ -103,16 +147,19 @@ class Recording:
 
 
 def read_bags(paths: list[str], geometry: HeadGeometry, max_cycles: int = MAX_CYCLES,
-              stream: TextIO = sys.stderr) -> Recording:
-    """Every bag's voltages (every k-th, at most `max_cycles` in all) and orientations."""
-    recording = Recording(geometry)
+              stream: TextIO = sys.stderr, second: tuple[str, str] = ORIENTATION,
+              stage_joint: str = "") -> Recording:
+    """Every bag's voltages (every k-th, at most `max_cycles` in all) and the `second` topic's
+    messages (head orientations, or the stage's joint states)."""
+    recording = Recording(geometry, stage_joint)
+    types = {VOLTAGES[0]: SensorVoltages, ORIENTATION[0]: QuaternionStamped, STAGE[0]: JointState}
     readers = []
     try:
         for path in paths:
             reader = BagReader(path)
             readers.append(reader)
             topics = reader.topics()
-            for topic, type_name in (VOLTAGES, ORIENTATION):
+            for topic, type_name in (VOLTAGES, second):
                 if topics.get(topic, ("", 0))[0] != type_name:
                     found = ", ".join(f"{t} ({ty})" for t, (ty, _) in sorted(topics.items())) or "none"
                     raise BagError(f"{reader.path}: no {topic} topic of type {type_name} (topics: {found})")
@@ -120,15 +167,17 @@ def read_bags(paths: list[str], geometry: HeadGeometry, max_cycles: int = MAX_CY
         every = max(1, math.ceil(total / max_cycles))
         seen, shown = 0, -1
         for reader in readers:
-            for topic, _, _, data in reader.messages([VOLTAGES[0], ORIENTATION[0]]):
+            for topic, _, _, data in reader.messages([VOLTAGES[0], second[0]]):
                 try:
-                    msg = deserialize_message(data, SensorVoltages if topic == VOLTAGES[0]
-                                              else QuaternionStamped)
+                    msg = deserialize_message(data, types[topic])
                 except RuntimeError as error:  # rmw's deserialisation failure
                     raise BagError(f"{reader.path}: a message on {topic} cannot be deserialized: "
                                    f"{error}") from None
                 if topic == ORIENTATION[0]:
                     recording.add_orientation(msg)
+                    continue
+                if topic == STAGE[0]:
+                    recording.add_stage(msg)
                     continue
                 if seen % every == 0:
                     recording.add_voltages(msg)
@@ -147,29 +196,55 @@ def _iso(seconds: float) -> str:
     return datetime.fromtimestamp(seconds, UTC).isoformat(timespec="milliseconds")
 
 
-def parameters_document(geometry: HeadGeometry, result: cf.FitResult, data: cf.FieldData,
-                        site: cf.Site, bags: list[str], recording: Recording) -> dict[str, Any]:
+def parameters_document(geometry: HeadGeometry, result: cf.FitResult, time: FloatArray, mode: str,
+                        site: cf.Site | None, bags: list[str], recording: Recording) -> dict[str, Any]:
     """The calibration as a ROS 2 parameters file's content."""
     values = cp.to_parameters(geometry, result.errors, result.covariance[:-1, :-1])
+    where = {} if site is None else {"latitude_deg": site.latitude_deg,
+                                     "longitude_deg": site.longitude_deg, "altitude_m": site.altitude_m}
     values[PROVENANCE] = {
-        "mode": "field",
+        "mode": mode,
         "written": _iso(datetime.now(UTC).timestamp()),
         "bags": [str(Path(b).resolve()) for b in bags],
-        "start": _iso(float(data.time[0])), "end": _iso(float(data.time[-1])),
-        "duration_s": float(data.time[-1] - data.time[0]),
-        "latitude_deg": site.latitude_deg, "longitude_deg": site.longitude_deg,
-        "altitude_m": site.altitude_m,
+        "start": _iso(float(time[0])), "end": _iso(float(time[-1])),
+        "duration_s": float(time[-1] - time[0]),
+        **where,
         "cycles": result.cycles, "cycles_used": result.cycles_used,
-        "cycles_without_orientation": recording.without_orientation,
+        "cycles_unmatched": recording.without_orientation,
         "samples_used": result.samples_used, "samples_rejected": result.samples_rejected,
         "samples_unusable": result.samples_unusable,
         "residual_rms_before_v": result.rms_before_v, "residual_rms_after_v": result.rms_after_v,
         "chi2_per_dof": result.chi2_per_dof, "condition": result.condition,
-        "sky_degree_scale": result.dop_scale, "sky_degree_scale_stddev": float(result.stddev[-1]),
+        "degree_scale": result.dop_scale, "degree_scale_stddev": float(result.stddev[-1]),
         "held": [f"{h.name}: {h.reason}" for h in result.held] or [""],
         "fixed": list(result.fixed) or [""],
     }
     return {"/**": {"ros__parameters": values}}
+
+
+def prior_from_file(path: str, geometry: HeadGeometry, keep: bool) -> cf.Prior:
+    """A calibration file (e.g. from the lab) as the prior of a fit: its values as the mean and
+    its σ, or with `keep` the lab's kinds (LAB_KINDS) fixed at its values."""
+    try:
+        document = yaml.safe_load(Path(path).read_text(encoding="utf-8"))
+        values = document["/**"]["ros__parameters"]
+    except (OSError, yaml.YAMLError, KeyError, TypeError) as error:
+        raise ConfigError(f"--prior-file {path}: not a parameters file with a '/**' section "
+                          f"({type(error).__name__})") from None
+    known = cp.from_parameters(values, geometry.sensor_ids)
+    mean = cal.SensorErrors(
+        np.angle(np.exp(1j * (known.geometry.mount_azimuth - geometry.mount_azimuth))),
+        known.geometry.mount_elevation - geometry.mount_elevation, known.errors.roll,
+        known.errors.polarizer_offset, known.geometry.unit_angle - geometry.unit_angle,
+        known.errors.gain, known.errors.offset)
+    stddev = np.sqrt(np.diag(known.covariance)).reshape(geometry.size, len(cal.KINDS)).copy()
+    default = cf.Prior.default(geometry.size).stddev
+    for j, kind in enumerate(cal.KINDS):
+        if kind not in LAB_KINDS:
+            stddev[:, j] = default[:, j]
+        elif keep:
+            stddev[:, j] = 0.0
+    return cf.Prior(mean, stddev)
 
 
 def write_document(path: Path, document: dict[str, Any], header: list[str]) -> None:
@@ -181,6 +256,11 @@ def write_document(path: Path, document: dict[str, Any], header: list[str]) -> N
     tmp.replace(path)
 
 
+def say(text: str) -> None:
+    """Progress of the fit, on stderr like the reading's."""
+    print(f"{NAME}: {text}", file=sys.stderr, flush=True)
+
+
 def main(argv: list[str] | None = None) -> int:
     argv = sys.argv if argv is None else argv
     parser = argparse.ArgumentParser(
@@ -189,34 +269,52 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("-o", "--output", required=True, help="parameters file to write (YAML)")
     parser.add_argument("--params-file", action="append", default=[],
                         help="the head's parameter YAML, as for the nodes (repeatable)")
-    parser.add_argument("--mode", choices=["field"], default="field",
-                        help="field: the sky at a known site, the head turning (default)")
+    parser.add_argument("--mode", choices=["field", "lab"], default="field",
+                        help="field: the sky at a known site, the head turning (default); lab: a "
+                             f"reference polarizer on a rotary stage ({STAGE[0]})")
+    parser.add_argument("--stage-joint", default="",
+                        help="lab: the stage's joint in the JointState messages (default: the first)")
     parser.add_argument("--max-cycles", type=int, default=MAX_CYCLES,
                         help=f"cycles the fit takes at most, spread evenly (default {MAX_CYCLES})")
     parser.add_argument("--prior", action="append", default=[], metavar="KIND=STDDEV",
                         help="prior 1σ of a kind of parameter (deg for angles, relative for gains, "
                              f"V for offsets; 0 fixes it); kinds: {', '.join(cal.KINDS)}")
+    parser.add_argument("--prior-file", default="",
+                        help="a calibration file (a lab one) to start from: its values and σ")
+    parser.add_argument("--keep-prior-file", action="store_true",
+                        help="keep the prior file's polarizer angles, gains and offsets fixed")
     args = parser.parse_args(remove_ros_args(argv)[1:])
     try:
-        head, site_values = read_files(NODE_NAME, args.params_file, (HEAD_PARAMETERS, SITE_PARAMETERS),
-                                       argv)
+        tables = (HEAD_PARAMETERS, SITE_PARAMETERS) if args.mode == "field" else (HEAD_PARAMETERS,)
+        head, *rest = read_files(NODE_NAME, args.params_file, tables, argv)
         geometry = HeadGeometry.from_degrees(head["sensor_ids"], head["mount_azimuth_deg"],
                                              head["mount_elevation_deg"], head["unit_angle_deg"])
         noise = np.asarray(head["voltage_noise_stddev"], dtype=float)
         if noise.size not in (1, geometry.size):
             raise ConfigError(f"parameter 'voltage_noise_stddev': expected 1 or {geometry.size} values")
-        site = cf.Site(site_values["latitude_deg"], site_values["longitude_deg"], site_values["altitude_m"])
-        prior = cf.Prior.default(geometry.size, **_prior_overrides(args.prior))
+        site = cf.Site(rest[0]["latitude_deg"], rest[0]["longitude_deg"], rest[0]["altitude_m"]) \
+            if rest else None
+        prior = (prior_from_file(args.prior_file, geometry, args.keep_prior_file) if args.prior_file
+                 else cf.Prior.default(geometry.size))
+        overrides = _prior_overrides(args.prior)
+        for kind, value in overrides.items():
+            prior.stddev[:, cal.KINDS.index(kind)] = value
         if args.max_cycles < 1:
             raise ConfigError(f"--max-cycles: must be >= 1, got {args.max_cycles}")
     except (ConfigError, ValueError) as error:
         print(f"{NAME}: {error}", file=sys.stderr, flush=True)
         return EXIT_BAD_CONFIG
     try:
-        recording = read_bags(args.bags, geometry, args.max_cycles)
-        data = recording.field_data()
-        result = cf.fit_field(geometry, data, site, noise, prior,
-                              progress=lambda text: print(f"{NAME}: {text}", file=sys.stderr, flush=True))
+        if site is not None:
+            recording = read_bags(args.bags, geometry, args.max_cycles)
+            data = recording.field_data()
+            time = data.time
+            result = cf.fit_field(geometry, data, site, noise, prior, progress=say)
+        else:
+            recording = read_bags(args.bags, geometry, args.max_cycles, second=STAGE,
+                                  stage_joint=args.stage_joint)
+            time, angle, u1, u2, usable = recording.lab_data()
+            result = cf.fit_lab(geometry, angle, u1, u2, usable, noise, prior, progress=say)
     except BagError as error:
         print(f"{NAME}: {error}", file=sys.stderr, flush=True)
         return EXIT_BAG_ERROR
@@ -228,11 +326,11 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     lines = cf.summary(result)
     print("\n".join(lines), flush=True)
-    document = parameters_document(geometry, result, data, site, args.bags, recording)
+    document = parameters_document(geometry, result, time, args.mode, site, args.bags, recording)
     try:
         write_document(Path(args.output), document, [
-            f"polsun head calibration ({NAME}, field mode): pass after the head's own parameters file",
-            *lines[:3]])
+            f"polsun head calibration ({NAME}, {args.mode} mode): pass after the head's own "
+            "parameters file", *lines[:3]])
     except OSError as error:
         print(f"{NAME}: {args.output}: cannot write: {error.strerror}", file=sys.stderr, flush=True)
         return EXIT_FIT_FAILED
