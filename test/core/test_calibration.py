@@ -254,3 +254,33 @@ def test_sun_covariance_is_the_spread_of_perturbed_solutions():
     solved *= np.sign(solved @ sun)[:, None]
     spread = np.cov((solved - sun).T)
     np.testing.assert_allclose(spread, predicted, atol=0.06 * np.max(np.abs(predicted)))
+
+
+def test_calibrated_head_is_the_ideal_inversion_in_turned_frames():
+    """The kernels' inputs of a calibration reproduce calibration.inverse's E-vectors."""
+    from polsun_core.calibrated_head import CalibratedHead
+    from polsun_core.calibration_parameters import from_parameters, to_parameters
+    from polsun_core.solvers import e_vectors
+
+    errors = _random_errors(21, scale=2.0)
+    calibration = from_parameters(to_parameters(HEAD, errors, np.eye(6 * len(cal.KINDS)) * 1e-8),
+                                  HEAD.sensor_ids)
+    head = CalibratedHead(calibration)
+    phi, d = _polarization(300, seed=22)
+    u1, u2 = cal.forward(phi, d, HEAD, errors)
+    truth = cal.inverse(u1, u2, calibration.geometry, calibration.errors)
+    frames = cal.sensor_frames(calibration.geometry, calibration.errors)
+    want = e_vectors(frames[:, 0], frames[:, 1], truth.phi)
+    c1, c2 = head.correct(u1, u2)
+    psi = sm.inverse(c1, c2, head.unit_angle())
+    rows = head.rows()
+    got = e_vectors(rows[:, 0], rows[:, 1], psi.phi)
+    # E-vectors are axial: the two wrap their angles at different places
+    got *= np.sign(np.sum(got * want, axis=-1, keepdims=True))
+    np.testing.assert_allclose(got, want, atol=1e-12)
+    np.testing.assert_allclose(np.cross(rows[:, 0], rows[:, 1]), frames[:, 2], atol=1e-15)
+    # and the true E-vector: the light's, in the mounts as built
+    np.testing.assert_allclose(np.abs(np.sum(want * e_vectors(frames[:, 0], frames[:, 1], phi), axis=-1)),
+                               1.0, atol=1e-9)
+    f1, f2 = head.correct_floats(u1[0].tolist(), u2[0].tolist())
+    assert f1 == c1[0].tolist() and f2 == c2[0].tolist()
