@@ -29,6 +29,8 @@ class ParameterSpec:
     read_only: bool = False
     floating_range: tuple[float, float] | None = None
     integer_range: tuple[int, int] | None = None
+    required: bool = True
+    """Without a default: False lets it be absent (then it is not in `declare`'s values)."""
 
     def descriptor(self) -> ParameterDescriptor:
         descriptor = ParameterDescriptor(
@@ -97,6 +99,8 @@ def declare(node: Node, specs: tuple[ParameterSpec, ...]) -> dict[str, Any]:
             node.declare_parameter(spec.name, default, spec.descriptor())
             values[spec.name] = node.get_parameter(spec.name).value
         except ParameterUninitializedException:
+            if not spec.required:
+                continue
             raise ConfigError(f"parameter '{spec.name}' is not set ({spec.description})") from None
         except Exception as error:  # noqa: BLE001 - rclpy's type and range errors name no parameter
             raise ConfigError(f"parameter '{spec.name}': {error}") from None

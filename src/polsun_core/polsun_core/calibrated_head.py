@@ -12,8 +12,9 @@ in the mounts. So the kernels run unchanged on `rows` (the frames turned by c), 
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -21,6 +22,10 @@ from numpy.typing import NDArray
 from polsun_core import calibration as cal
 from polsun_core import information as info
 from polsun_core.calibration_parameters import Calibration
+from polsun_core.geometry import wrap_half_turn
+from polsun_core.head import EstimateStatus, HeadGeometry
+from polsun_core.pipeline import BatchEstimate, Estimate, EstimatorConfig, SunEstimator
+from polsun_core.validation import invalid
 
 FloatArray = NDArray[np.float64]
 
@@ -83,3 +88,108 @@ class CalibratedHead:
         _, jac, basis = info.residuals(np.zeros(np.shape(weight)), rows[:, 0], rows[:, 1], sun)
         return cal.sun_covariance(jac, np.asarray(weight, dtype=float), basis, angle_cov)
 
+
+
+@dataclass(frozen=True)
+class TurnedGeometry(HeadGeometry):
+    """A head geometry whose sensor frames are turned about their view axes by `turn` (rad)."""
+
+    turn: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+    def __post_init__(self) -> None:
+        super().__post_init__()
+        rows = np.array(self.rows)
+        c = np.broadcast_to(np.asarray(self.turn, dtype=float), (self.size,))[:, None]
+        a, b = rows[:, 0].copy(), rows[:, 1].copy()
+        rows[:, 0] = np.cos(c) * a + np.sin(c) * b
+        rows[:, 1] = -np.sin(c) * a + np.cos(c) * b
+        rows.setflags(write=False)
+        object.__setattr__(self, "rows", rows)
+
+
+class CalibratedEstimator:
+    """`SunEstimator` of a calibrated head: the calibration applied before the inversion (the
+    kernels see corrected voltages, turned frames and α − δ, in the fast and the array path
+    alike) and its own uncertainty added to each estimate's covariance.
+
+    The published φ of each sensor is in its mounts (ψ + c); its σ is the noise's alone, the
+    calibration's share is in the sun's covariance, with the correlations of what the sensors
+    share. One cycle at a time: with window_cycles > 1 the older epochs would share the same
+    calibration errors, which this does not propagate, so it is refused.
+    """
+
+    def __init__(self, calibration: Calibration, config: EstimatorConfig | None = None) -> None:
+        config = config or EstimatorConfig()
+        if config.window_cycles != 1:
+            invalid("window_cycles", "must be 1 with a calibration (its errors are common to "
+                                     f"every epoch of a window), got {config.window_cycles}")
+        self.head = CalibratedHead(calibration)
+        self.geometry = calibration.geometry
+        self.config = config
+        g = self.geometry
+        noise = np.broadcast_to(np.atleast_1d(np.asarray(config.voltage_noise_stddev, dtype=float)),
+                                (g.size,))
+        self._turn = self.head.turn
+        self._inner = SunEstimator(
+            TurnedGeometry(g.sensor_ids, g.mount_azimuth, g.mount_elevation, self.head.unit_angle(),
+                           turn=self._turn),
+            dataclasses.replace(config, voltage_noise_stddev=tuple(self.head.noise(noise).tolist())))
+        e = calibration.errors
+        self._channels = {sid: (float(e.offset[i, 0]), 1.0 + float(e.gain[i, 0]),
+                                float(e.offset[i, 1]), 1.0 + float(e.gain[i, 1]))
+                          for i, sid in enumerate(g.sensor_ids)}
+        self._index = {sid: i for i, sid in enumerate(g.sensor_ids)}
+
+    def reset(self) -> None:
+        self._inner.reset()
+
+    def estimate(self, sensor_ids: Sequence[int], u1: Sequence[float], u2: Sequence[float],
+                 channel_status: Sequence[int], orientation: Sequence[float] | None = None) -> Estimate:
+        """`SunEstimator.estimate` of the calibrated head (orientation only for its sign's
+        continuity: no window)."""
+        channels = self._channels
+        c1, c2 = [], []
+        for sid, x1, x2 in zip(sensor_ids, u1, u2):
+            b1, g1, b2, g2 = channels.get(sid, (0.0, 1.0, 0.0, 1.0))  # unknown ids are ignored
+            c1.append((x1 - b1) / g1)
+            c2.append((x2 - b2) / g2)
+        out = self._inner.estimate(sensor_ids, c1, c2, channel_status, orientation)
+        n = self.geometry.size
+        raw1, raw2 = np.full(n, np.nan), np.full(n, np.nan)
+        for sid, x1, x2 in zip(sensor_ids, u1, u2):
+            i = self._index.get(sid)
+            if i is not None:
+                raw1[i], raw2[i] = x1, x2
+        weight = np.array([1.0 / (m.phi_stddev * m.phi_stddev) if m.used else 0.0 for m in out.measurements])
+        measurements = tuple(dataclasses.replace(m, phi=float(wrap_half_turn(m.phi + c)))
+                             for m, c in zip(out.measurements, self._turn.tolist()))
+        if out.status == EstimateStatus.INSUFFICIENT:
+            return dataclasses.replace(out, measurements=measurements)
+        cov = out.covariance.reshape(3, 3) + self.head.sun_covariance(raw1, raw2, out.direction, weight)
+        az_sd, el_sd = info.azimuth_elevation_stddev(out.direction, cov)
+        return dataclasses.replace(out, measurements=measurements, covariance=cov.reshape(9),
+                                   azimuth_stddev=float(az_sd), elevation_stddev=float(el_sd))
+
+    def estimate_batch(self, u1: FloatArray, u2: FloatArray, channel_status: NDArray[np.int64],
+                       **kwargs: NDArray[np.int64]) -> BatchEstimate:
+        """`SunEstimator.estimate_batch` of the calibrated head (columns in geometry order)."""
+        c1, c2 = self.head.correct(u1, u2)
+        out = self._inner.estimate_batch(c1, c2, channel_status, **kwargs)
+        weight = np.where(out.used, 1.0 / out.phi_stddev**2, 0.0)
+        # cycles without a sun (NaN) get NaN anyway; a placeholder keeps the algebra finite
+        direction = np.where(np.isfinite(out.direction), out.direction, (0.0, 0.0, 1.0))
+        extra = self.head.sun_covariance(np.asarray(u1, dtype=float), np.asarray(u2, dtype=float),
+                                         direction, weight)
+        cov = out.covariance.reshape(-1, 3, 3) + extra
+        az_sd, el_sd = info.azimuth_elevation_stddev(out.direction, cov)
+        return dataclasses.replace(out, phi=wrap_half_turn(out.phi + self._turn),
+                                   covariance=cov.reshape(-1, 9), azimuth_stddev=az_sd,
+                                   elevation_stddev=el_sd)
+
+
+def estimator_for(geometry: HeadGeometry, config: EstimatorConfig,
+                  calibration: Calibration | None) -> SunEstimator | CalibratedEstimator:
+    """The estimator of a head, calibrated when a calibration is given (for the nodes)."""
+    if calibration is None:
+        return SunEstimator(geometry, config)
+    return CalibratedEstimator(calibration, config)
