@@ -14,7 +14,6 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import math
 import subprocess
 import tempfile
 from pathlib import Path
@@ -23,20 +22,21 @@ import matplotlib
 import numpy as np
 import yaml
 from ament_index_python.packages import get_package_prefix
+from process_bag_throughput import write_simulated_bag
 
+from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS, calibration
 from polsun_common.parameters import HEAD_PARAMETERS, read_files
 from polsun_core import calibration as cal
 from polsun_core import calibration_fit as cf
 from polsun_core import calibration_parameters as cp
-from polsun_core.calibrated_head import CalibratedHead
-from polsun_core.head import ChannelStatus, EstimateStatus, HeadGeometry
+from polsun_core.calibrated_head import CalibratedEstimator, estimator_for
+from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimBatch
 from polsun_core.pipeline import SunEstimator
 from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, NODE_NAME, estimator_config
-from process_bag_throughput import write_simulated_bag
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
+import matplotlib.pyplot as plt
 
 ROOT = Path(__file__).resolve().parents[1]
 CONFIG = ROOT / "config" / "polsun.yaml"
@@ -60,7 +60,8 @@ def geometry() -> HeadGeometry:
                                      HEAD["mount_elevation_deg"], HEAD["unit_angle_deg"])
 
 
-def simulate(seed: int, cycles: int, errors: bool = True, **settings: object) -> tuple[HeadSimulator, SimBatch]:
+def simulate(seed: int, cycles: int, errors: bool = True,
+             **settings: object) -> tuple[HeadSimulator, SimBatch]:
     config = HeadSimConfig(voltage_noise_stddev=SIGMA_U, seed=seed, **SITE,
                            **(DRAWN if errors else {}), **settings)  # type: ignore[arg-type]
     simulator = HeadSimulator(config, geometry())
@@ -115,18 +116,16 @@ def file_errors(values: dict, g: HeadGeometry) -> tuple[np.ndarray, np.ndarray, 
     return e.as_matrix().ravel(), known.covariance * np.outer(flips, flips), held
 
 
-def estimator(params_files: list[str]) -> SunEstimator:
+def estimator(params_files: list[str]) -> SunEstimator | CalibratedEstimator:
     """The estimator exactly as the node builds it from these parameter files."""
-    head, values, calibration = read_files(NODE_NAME, params_files,
-                                           (HEAD_PARAMETERS, ESTIMATOR_PARAMETERS, cp.PARAMETERS), [])
+    head, values, calibrated = read_files(
+        NODE_NAME, params_files, (HEAD_PARAMETERS, ESTIMATOR_PARAMETERS, CALIBRATION_PARAMETERS), [])
     g = HeadGeometry.from_degrees(head["sensor_ids"], head["mount_azimuth_deg"],
                                   head["mount_elevation_deg"], head["unit_angle_deg"])
-    known = cp.from_node_parameters(calibration, g)
-    return SunEstimator(g, estimator_config({**head, **values}),
-                        calibration=None if known is None else CalibratedHead(known))
+    return estimator_for(g, estimator_config({**head, **values}), calibration(head, calibrated))
 
 
-def score(est: SunEstimator, batch: SimBatch) -> dict[str, np.ndarray]:
+def score(est: SunEstimator | CalibratedEstimator, batch: SimBatch) -> dict[str, np.ndarray]:
     """Angular error (deg) and NEES (2 DOF, the published covariance) of the OK estimates."""
     out = est.estimate_batch(batch.u1, batch.u2, batch.status)
     ok = out.status == EstimateStatus.OK

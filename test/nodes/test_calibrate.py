@@ -159,3 +159,75 @@ def test_lab_sweep_then_field_with_the_lab_kept(tmp_path, recording):
     roll, sd = np.asarray(fitted["sensor_roll_deg"]), np.asarray(fitted["sensor_roll_deg_stddev"])
     assert np.all(np.abs(roll[1:] - np.degrees(truth.roll[1:])) < 3 * sd[1:] + 0.05)
     assert fitted["polarizer_offset_deg"] == values["polarizer_offset_deg"]  # kept
+
+
+@pytest.fixture(scope="module")
+def calibration_file(tmp_path_factory, recording):
+    out = tmp_path_factory.mktemp("cal") / "calibration.yaml"
+    result = calibrate(str(recording[0]), "-o", str(out), "--params-file", str(CONFIG))
+    assert result.returncode == 0, result.stderr
+    return out
+
+
+def test_calibration_file_round_trips_through_the_estimators_parameters(ros_context, calibration_file):
+    from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS
+    from polsun_estimator.estimator_node import EstimatorNode
+
+    written = yaml.safe_load(calibration_file.read_text())["/**"]["ros__parameters"]
+    node = EstimatorNode(context=ros_context, cli_args=[
+        "--ros-args", "--params-file", str(CONFIG), "--params-file", str(calibration_file)])
+    try:
+        names = [spec.name for spec in CALIBRATION_PARAMETERS] + [
+            "mount_azimuth_deg", "mount_elevation_deg", "unit_angle_deg"]
+        for name in names:
+            assert list(node.get_parameter(name).value) == written[name], name
+        assert list(node.get_parameter("sensor_ids").value) == written["calibration_sensor_ids"]
+        # and the estimator it runs is the calibrated one
+        assert type(node._estimator).__name__ == "CalibratedEstimator"
+    finally:
+        node.destroy_node()
+
+
+def test_a_calibration_of_another_head_is_refused_in_one_line(tmp_path, calibration_file):
+    document = yaml.safe_load(calibration_file.read_text())
+    document["/**"]["ros__parameters"]["calibration_sensor_ids"] = [0, 1, 2, 3, 4, 9]
+    other = tmp_path / "other.yaml"
+    other.write_text(yaml.safe_dump(document))
+    exe = Path(get_package_prefix("polsun_estimator")) / "lib" / "polsun_estimator" / "estimator"
+    command = [str(exe), "--ros-args", "--params-file", str(CONFIG), "--params-file", str(other)]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2, result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "Traceback" not in result.stderr
+    assert "calibration_sensor_ids" in lines[0] and "[0, 1, 2, 3, 4, 9]" in lines[0]
+    # a file of another size (5 sensors) likewise
+    document["/**"]["ros__parameters"]["calibration_sensor_ids"] = [0, 1, 2, 3, 4]
+    other.write_text(yaml.safe_dump(document))
+    command = [str(exe), "--ros-args", "--params-file", str(CONFIG), "--params-file", str(other)]
+    result = subprocess.run(command, capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "calibration_sensor_ids" in result.stderr.strip().splitlines()[-1]
+
+
+def test_process_bag_applies_the_calibration(tmp_path, recording, calibration_file):
+    from polsun_estimator.process_bag import load_parameters, process_bag
+
+    path, batch = recording
+    plain = process_bag(path, tmp_path / "plain", *load_parameters([str(CONFIG)], []))
+    calibrated = process_bag(path, tmp_path / "calibrated",
+                             *load_parameters([str(CONFIG), str(calibration_file)], []))
+    assert plain.cycles == calibrated.cycles == 1200
+
+    def errors(out: Path) -> np.ndarray:
+        from rclpy.serialization import deserialize_message
+
+        from polsun_common.bags import BagReader
+        from polsun_msgs.msg import SunEstimate
+
+        with BagReader(out) as reader:
+            msgs = [deserialize_message(d, SunEstimate) for *_, d in reader.messages(["/sun_estimate"])]
+        s = np.array([[m.direction.x, m.direction.y, m.direction.z] for m in msgs])
+        ok = np.array([m.status == 0 for m in msgs])
+        return np.degrees(np.arccos(np.clip(np.sum(s[ok] * batch.sun_head[ok], axis=1), -1, 1)))
+
+    before, after = errors(tmp_path / "plain"), errors(tmp_path / "calibrated")
+    assert np.sqrt(np.mean(after**2)) < 0.6 * np.sqrt(np.mean(before**2))

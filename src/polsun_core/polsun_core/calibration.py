@@ -233,7 +233,8 @@ def sun_covariance(jac: FloatArray, weight: FloatArray, basis: FloatArray,
     """What φ residual errors of covariance `angle_cov` (..., n, n) do to a weighted least-squares
     sun: B F⁻¹ Jᵀ W C W J F⁻¹ Bᵀ (..., 3, 3), with J (..., n, 2), W = diag(weight) and basis B
     (..., 3, 2) of :func:`polsun_core.information.residuals` at the solution."""
-    gain = info.inverse_2x2(info.fisher_information(jac, weight)) @ (
-        np.swapaxes(jac, -1, -2) * np.asarray(weight)[..., None, :])
-    tangent = gain @ angle_cov @ np.swapaxes(gain, -1, -2)
+    with np.errstate(invalid="ignore"):  # a singular F (no solution) gives NaN, as its estimate
+        gain = info.inverse_2x2(info.fisher_information(jac, weight)) @ (
+            np.swapaxes(jac, -1, -2) * np.asarray(weight)[..., None, :])
+        tangent = gain @ angle_cov @ np.swapaxes(gain, -1, -2)
     return np.asarray(basis @ tangent @ np.swapaxes(basis, -1, -2))

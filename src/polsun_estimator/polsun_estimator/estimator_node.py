@@ -21,10 +21,12 @@ from rclpy.subscription import Subscription
 from std_msgs.msg import Header
 
 from polsun_common import diagnostics
+from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS, calibration
 from polsun_common.messages import estimate_messages
 from polsun_common.parameters import HEAD_PARAMETERS, declare
 from polsun_common.runner import main_of
 from polsun_common.stamps import StampBuffer, nanoseconds
+from polsun_core.calibrated_head import CalibratedEstimator, estimator_for
 from polsun_core.head import EstimateStatus, HeadGeometry, status_label
 from polsun_core.pipeline import Estimate, SunEstimator
 from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, NODE_NAME, TUNABLE, estimator_config
@@ -50,8 +52,11 @@ class EstimatorNode(Node):
         self._geometry = HeadGeometry.from_degrees(
             head["sensor_ids"], head["mount_azimuth_deg"], head["mount_elevation_deg"],
             head["unit_angle_deg"])
-        self._estimator = SunEstimator(self._geometry, estimator_config(self._values))
-        self._pending: SunEstimator | None = None
+        # a calibration file passed after the head's: applied before the inversion, and its
+        # uncertainty in every estimate's covariance
+        self._calibration = calibration(head, declare(self, CALIBRATION_PARAMETERS))
+        self._estimator = estimator_for(self._geometry, estimator_config(self._values), self._calibration)
+        self._pending: SunEstimator | CalibratedEstimator | None = None
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
 
@@ -80,7 +85,7 @@ class EstimatorNode(Node):
         self.create_timer(self._values["diagnostics_period_s"], self._publish_diagnostics)
         self.get_logger().info(
             f"estimating the sun from {self._geometry.size} sensors with solver "
-            f"'{self._values['solver']}'")
+            f"'{self._values['solver']}'{', calibrated' if self._calibration else ''}")
 
     # -- parameters: validate in the on-set callback, apply in the post-set one --------------
     def _validate_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
@@ -88,8 +93,8 @@ class EstimatorNode(Node):
         if not changed:
             return SetParametersResult(successful=True)
         try:
-            self._pending = SunEstimator(self._geometry,
-                                         estimator_config({**self._values, **changed}))
+            self._pending = estimator_for(self._geometry, estimator_config({**self._values, **changed}),
+                                          self._calibration)
         except ValueError as error:
             self._pending = None
             return SetParametersResult(successful=False, reason=str(error))

@@ -26,13 +26,15 @@ from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Header
 
 from polsun_common.bags import EXIT_BAG_ERROR, STORAGES, BagError, BagReader, BagWriter
+from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS, calibration
 from polsun_common.messages import estimate_messages
 from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, read_files
 from polsun_common.runner import EXIT_BAD_CONFIG
 from polsun_common.stamps import StampBuffer, nanoseconds
 from polsun_core import sensor_model as sm
+from polsun_core.calibrated_head import estimator_for
 from polsun_core.head import ChannelStatus, HeadGeometry, status_label
-from polsun_core.pipeline import BatchEstimate, Estimate, SensorMeasurement, SunEstimator
+from polsun_core.pipeline import BatchEstimate, Estimate, SensorMeasurement
 from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, NODE_NAME, estimator_config
 from polsun_msgs.msg import SensorVoltages
 
@@ -53,12 +55,14 @@ Progress = Callable[[int, int], None]
 
 
 def load_parameters(params_files: list[str], args: list[str] | None) -> tuple[dict, dict]:
-    """Head and estimator parameters exactly as the live node gets them from the same files.
+    """Head and estimator parameters (with a calibration's, when a file gives them) exactly as
+    the live node gets them from the same files.
 
     Raises ConfigError naming a bad parameter.
     """
-    head, estimator = read_files(NODE_NAME, params_files, (HEAD_PARAMETERS, ESTIMATOR_PARAMETERS), args)
-    return head, {**head, **estimator}
+    head, estimator, calibrated = read_files(
+        NODE_NAME, params_files, (HEAD_PARAMETERS, ESTIMATOR_PARAMETERS, CALIBRATION_PARAMETERS), args)
+    return head, {**head, **estimator, **calibrated}
 
 
 @dataclass
@@ -103,7 +107,9 @@ class BagProcessor:
         self._geometry = HeadGeometry.from_degrees(
             head["sensor_ids"], head["mount_azimuth_deg"], head["mount_elevation_deg"],
             head["unit_angle_deg"])
-        self._estimator = SunEstimator(self._geometry, estimator_config(values))
+        known = calibration(head, {spec.name: values[spec.name] for spec in CALIBRATION_PARAMETERS
+                                   if spec.name in values})
+        self._estimator = estimator_for(self._geometry, estimator_config(values), known)
         self._window = values["window_cycles"] > 1
         self._per_cycle = False
         self._index = {sid: i for i, sid in enumerate(self._geometry.sensor_ids)}
