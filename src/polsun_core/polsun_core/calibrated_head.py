@@ -118,7 +118,9 @@ class CalibratedEstimator:
     calibration errors, which this does not propagate, so it is refused.
     """
 
-    def __init__(self, calibration: Calibration, config: EstimatorConfig | None = None) -> None:
+    def __init__(self, calibration: Calibration, config: EstimatorConfig | None = None,
+                 kernel: str = "auto") -> None:
+        """kernel: as for SunEstimator (`fast` / `arrays` for every cycle, the tests compare them)."""
         config = config or EstimatorConfig()
         if config.window_cycles != 1:
             invalid("window_cycles", "must be 1 with a calibration (its errors are common to "
@@ -133,7 +135,8 @@ class CalibratedEstimator:
         self._inner = SunEstimator(
             TurnedGeometry(g.sensor_ids, g.mount_azimuth, g.mount_elevation, self.head.unit_angle(),
                            turn=self._turn),
-            dataclasses.replace(config, voltage_noise_stddev=tuple(self.head.noise(noise).tolist())))
+            dataclasses.replace(config, voltage_noise_stddev=tuple(self.head.noise(noise).tolist())),
+            kernel)
         e = calibration.errors
         self._channels = {sid: (float(e.offset[i, 0]), 1.0 + float(e.gain[i, 0]),
                                 float(e.offset[i, 1]), 1.0 + float(e.gain[i, 1]))
@@ -171,10 +174,10 @@ class CalibratedEstimator:
                                    azimuth_stddev=float(az_sd), elevation_stddev=float(el_sd))
 
     def estimate_batch(self, u1: FloatArray, u2: FloatArray, channel_status: NDArray[np.int64],
-                       **kwargs: NDArray[np.int64]) -> BatchEstimate:
+                       sensors_ignored: NDArray[np.int64] | None = None) -> BatchEstimate:
         """`SunEstimator.estimate_batch` of the calibrated head (columns in geometry order)."""
         c1, c2 = self.head.correct(u1, u2)
-        out = self._inner.estimate_batch(c1, c2, channel_status, **kwargs)
+        out = self._inner.estimate_batch(c1, c2, channel_status, sensors_ignored)
         weight = np.where(out.used, 1.0 / out.phi_stddev**2, 0.0)
         # cycles without a sun (NaN) get NaN anyway; a placeholder keeps the algebra finite
         direction = np.where(np.isfinite(out.direction), out.direction, (0.0, 0.0, 1.0))
