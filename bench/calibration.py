@@ -9,6 +9,7 @@ data: another day, time and heading, the head tilted, no turntable, no clouds. T
 docs/figures/calibration_*.png.
 
 Usage (workspace sourced): python bench/calibration.py [--minutes 6] [--seeds 5] [--fresh 3000]
+       python bench/calibration.py --cost   (what the calibration costs the estimator per cycle)
 """
 from __future__ import annotations
 
@@ -16,6 +17,7 @@ import argparse
 import dataclasses
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 
 import matplotlib
@@ -156,12 +158,43 @@ def residuals_per_sensor(sim: HeadSimulator, values: dict, g: HeadGeometry, minu
     return rms[0], rms[1]
 
 
+def cost() -> None:
+    """µs per cycle of estimate() and estimate_batch(), ideal vs calibrated (best of 5)."""
+    g = geometry()
+    _, batch = simulate(0, 2000, sim_start_time=CALIBRATION_START, turntable_step_deg=30.0,
+                        turntable_dwell_s=10.0, turntable_max_deg=330.0)
+    k = len(cal.KINDS) * g.size
+    root = np.random.default_rng(0).normal(size=(k, k)) * 1e-4
+    known = cp.from_parameters(cp.to_parameters(g, cal.SensorErrors.zeros(g.size), root @ root.T),
+                               g.sensor_ids)
+    config = estimator_config({**HEAD, **{s.name: s.default for s in ESTIMATOR_PARAMETERS}})
+    ids = list(g.sensor_ids)
+    cycles = [(batch.u1[i].tolist(), batch.u2[i].tolist(), batch.status[i].tolist()) for i in range(2000)]
+    print("| estimator | estimate() µs/cycle | estimate_batch() µs/cycle |\n|---|---|---|")
+    for label, est in (("SunEstimator (no calibration)", SunEstimator(g, config)),
+                       ("CalibratedEstimator", estimator_for(g, config, known))):
+        single, many = [], []
+        for _ in range(5):
+            t = time.perf_counter()
+            for u1, u2, st in cycles:
+                est.estimate(ids, u1, u2, st)
+            single.append((time.perf_counter() - t) / len(cycles))
+            t = time.perf_counter()
+            est.estimate_batch(batch.u1, batch.u2, batch.status)
+            many.append((time.perf_counter() - t) / len(cycles))
+        print(f"| {label} | {1e6 * min(single):.1f} | {1e6 * min(many):.2f} |")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--cost", action="store_true", help="only time the estimator, per cycle")
     parser.add_argument("--minutes", type=float, default=6.0, help="calibration recording (min)")
     parser.add_argument("--seeds", type=int, default=5, help="drawn heads")
     parser.add_argument("--fresh", type=int, default=3000, help="fresh cycles per head")
     args = parser.parse_args()
+    if args.cost:
+        cost()
+        return
     g = geometry()
     rows, parameter_nees, within, count, first = [], [], 0, 0, None
     with tempfile.TemporaryDirectory() as tmp:

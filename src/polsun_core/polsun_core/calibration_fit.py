@@ -304,11 +304,12 @@ def _hold_undetermined(jac: FloatArray, scale: FloatArray, free: BoolArray, name
     """
     free = free.copy()
     held: list[HeldParameter] = []
-    for j in np.nonzero(free & ~np.any(jac != 0.0, axis=0))[0]:
-        held.append(HeldParameter(names[j], f"is out of these data's reach; held at its prior "
-                                            f"{format_value(names[j], x[j])} ± "
-                                            f"{format_value(names[j], scale[j])}", False))
-        free[j] = False
+    for unseen in np.nonzero(free & ~np.any(jac != 0.0, axis=0))[0]:
+        name = names[unseen]
+        held.append(HeldParameter(name, f"is out of these data's reach; held at its prior "
+                                        f"{format_value(name, x[unseen])} ± "
+                                        f"{format_value(name, scale[unseen])}", False))
+        free[unseen] = False
     priority = {kind: rank for rank, kind in enumerate(HOLD_ORDER)}
     while True:
         idx = np.nonzero(free)[0]
@@ -321,12 +322,12 @@ def _hold_undetermined(jac: FloatArray, scale: FloatArray, free: BoolArray, name
             return free, held, float(s[-1] / s[0])
         share = np.linalg.norm(eigvec[:, weak], axis=1)
         candidates = []
-        for c in np.nonzero(share >= _DIRECTION_SHARE * share.max())[0]:
+        for c in (int(i) for i in np.nonzero(share >= _DIRECTION_SHARE * share.max())[0]):
             rest = np.delete(np.arange(idx.size), c)
             fit = np.linalg.lstsq(info[np.ix_(rest, rest)], info[rest, c], rcond=None)[0]
             own = float(np.sqrt(max(info[c, c] - info[rest, c] @ fit, 0.0)))
             candidates.append((own >= IDENTIFIABLE_SINGULAR_VALUE, priority[names[idx[c]].split("[")[0]],
-                               -share[c], int(c), own, rest, fit))
+                               -share[c], c, own, rest, fit))
         # prefer a parameter that is weak on its own; among them the first in HOLD_ORDER
         _, _, _, k, alone, others, coef = min(candidates, key=lambda c: (c[0], c[1], c[2]))
         j = int(idx[k])
