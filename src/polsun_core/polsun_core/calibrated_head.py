@@ -13,6 +13,7 @@ in the mounts. So the kernels run unchanged on `rows` (the frames turned by c), 
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 
@@ -22,7 +23,7 @@ from numpy.typing import NDArray
 from polsun_core import calibration as cal
 from polsun_core import information as info
 from polsun_core.calibration_parameters import Calibration
-from polsun_core.geometry import wrap_half_turn
+from polsun_core.geometry import HALF_PI, wrap_half_turn
 from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.pipeline import BatchEstimate, Estimate, EstimatorConfig, SunEstimator
 from polsun_core.validation import invalid
@@ -35,11 +36,16 @@ class CalibratedHead:
     """The estimator's view of a calibration (see the module docstring)."""
 
     calibration: Calibration
+    _mount: FloatArray = field(init=False, repr=False, compare=False)
+    _rows: FloatArray = field(init=False, repr=False, compare=False)
 
     def __post_init__(self) -> None:
         e = self.calibration.errors
         if np.any(e.mount_azimuth) or np.any(e.mount_elevation) or np.any(e.unit_angle):
             raise ValueError("calibration: mounts and unit angles belong in its geometry")
+        # constant for a calibration: computed once, not per cycle
+        object.__setattr__(self, "_mount", cal.mount_rows(self.calibration.geometry, e))
+        object.__setattr__(self, "_rows", self._turned_rows())
 
     @property
     def turn(self) -> FloatArray:
@@ -49,6 +55,9 @@ class CalibratedHead:
 
     def rows(self) -> FloatArray:
         """Frames (n, 3, 3) turned by c: a' = cos c a + sin c b, b' = −sin c a + cos c b, z."""
+        return np.array(self._rows)
+
+    def _turned_rows(self) -> FloatArray:
         rows = np.array(self.calibration.geometry.rows, dtype=float)
         c = self.turn[:, None]
         a, b = rows[:, 0].copy(), rows[:, 1].copy()
@@ -82,12 +91,17 @@ class CalibratedHead:
         from measured voltages (..., n) with `weight` (..., n) (0 = not used): its parameters'
         joint covariance through each φ residual's sensitivity and the solution's (ds/dφ)."""
         geometry, errors = self.calibration.geometry, self.calibration.errors
-        sens = cal.angle_sensitivity(u1, u2, sun, geometry, errors)
+        sens = cal.angle_sensitivity(u1, u2, sun, geometry, errors, self._mount)
         angle_cov = cal.angle_covariance(np.nan_to_num(sens), self.calibration.covariance)
-        rows = self.rows()
+        rows = self._rows
         _, jac, basis = info.residuals(np.zeros(np.shape(weight)), rows[:, 0], rows[:, 1], sun)
         return cal.sun_covariance(jac, np.asarray(weight, dtype=float), basis, angle_cov)
 
+
+
+def _wrap(angle: float) -> float:
+    """geometry.wrap_half_turn on a float, the same arithmetic (NaN stays NaN)."""
+    return HALF_PI - (HALF_PI - angle) % math.pi
 
 
 @dataclass(frozen=True)
@@ -132,6 +146,7 @@ class CalibratedEstimator:
         noise = np.broadcast_to(np.atleast_1d(np.asarray(config.voltage_noise_stddev, dtype=float)),
                                 (g.size,))
         self._turn = self.head.turn
+        self._turn_floats = self._turn.tolist()
         self._inner = SunEstimator(
             TurnedGeometry(g.sensor_ids, g.mount_azimuth, g.mount_elevation, self.head.unit_angle(),
                            turn=self._turn),
@@ -164,8 +179,8 @@ class CalibratedEstimator:
             if i is not None:
                 raw1[i], raw2[i] = x1, x2
         weight = np.array([1.0 / (m.phi_stddev * m.phi_stddev) if m.used else 0.0 for m in out.measurements])
-        measurements = tuple(dataclasses.replace(m, phi=float(wrap_half_turn(m.phi + c)))
-                             for m, c in zip(out.measurements, self._turn.tolist()))
+        measurements = tuple(dataclasses.replace(m, phi=_wrap(m.phi + c))
+                             for m, c in zip(out.measurements, self._turn_floats))
         if out.status == EstimateStatus.INSUFFICIENT:
             return dataclasses.replace(out, measurements=measurements)
         cov = out.covariance.reshape(3, 3) + self.head.sun_covariance(raw1, raw2, out.direction, weight)

@@ -182,12 +182,25 @@ def phi_variance(u1: FloatArray, u2: FloatArray, geometry: HeadGeometry, errors:
     return np.asarray(voltage_stddev) ** 2 * ((j1 / g1) ** 2 + (j2 / g2) ** 2)
 
 
+def mount_rows(geometry: HeadGeometry, errors: SensorErrors) -> FloatArray:
+    """(5, n, 3): rows a, b of M(λ, θ) as built and da/dλ, db/dλ, da/dθ, for
+    :func:`angle_sensitivity` (constant for a calibration: compute once)."""
+    lam = geometry.mount_azimuth + errors.mount_azimuth
+    th = geometry.mount_elevation + errors.mount_elevation
+    frames = mount_matrix(lam, th)
+    sl, cl, st, ct = np.sin(lam), np.cos(lam), np.sin(th), np.cos(th)
+    zero = np.zeros_like(lam)
+    return np.stack([frames[:, 0, :], frames[:, 1, :], np.stack([-st * sl, st * cl, zero], axis=-1),
+                     np.stack([-cl, -sl, zero], axis=-1), np.stack([ct * cl, ct * sl, st], axis=-1)])
+
+
 def angle_sensitivity(u1: FloatArray, u2: FloatArray, sun_head: FloatArray, geometry: HeadGeometry,
-                      errors: SensorErrors) -> FloatArray:
+                      errors: SensorErrors, mount: FloatArray | None = None) -> FloatArray:
     """d(φ residual)/d(calibration parameter) (..., n, 9) in :data:`KINDS` order.
 
     The residual is the calibrated φ of the voltages minus the φ a sun `sun_head` (..., 3) gives
-    in the mounts: an error e in the calibration moves it by this times e.
+    in the mounts: an error e in the calibration moves it by this times e. `mount`: the
+    calibration's :func:`mount_rows`, if at hand.
     """
     cu1 = (np.asarray(u1, dtype=float) - errors.offset[:, 0]) / (1.0 + errors.gain[:, 0])
     cu2 = (np.asarray(u2, dtype=float) - errors.offset[:, 1]) / (1.0 + errors.gain[:, 1])
@@ -198,23 +211,14 @@ def angle_sensitivity(u1: FloatArray, u2: FloatArray, sun_head: FloatArray, geom
     s2a, c2a = np.sin(2.0 * alpha), np.cos(2.0 * alpha)
     y = (c1 * c2a - c2) / s2a
     dpsi_dalpha = -c1 * (c1 - c2 * c2a) / (s2a**2 * (c1**2 + y**2))
-    # the prediction atan2(b·s, a·s) with a, b the first two rows of M(λ, θ)
-    lam = geometry.mount_azimuth + errors.mount_azimuth
-    th = geometry.mount_elevation + errors.mount_elevation
-    frames = mount_matrix(lam, th)
-    s = np.asarray(sun_head, dtype=float)[..., None, :]
-    p = np.sum(frames[:, 0, :] * s, axis=-1)
-    q = np.sum(frames[:, 1, :] * s, axis=-1)
-    sl, cl, st, ct = np.sin(lam), np.cos(lam), np.sin(th), np.cos(th)
-    zero = np.zeros_like(lam)
-    da_dlam = np.stack([-st * sl, st * cl, zero], axis=-1)
-    db_dlam = np.stack([-cl, -sl, zero], axis=-1)
-    da_dth = np.stack([ct * cl, ct * sl, st], axis=-1)
+    # the prediction atan2(b·s, a·s), and its derivatives through a and b
+    rows = mount_rows(geometry, errors) if mount is None else mount
+    p, q, a_lam, b_lam, a_th = np.moveaxis(np.einsum("rnj,...j->...rn", rows, sun_head), -2, 0)
     rho2 = np.maximum(p * p + q * q, 1e-300)
-    dpred_dlam = (p * np.sum(db_dlam * s, axis=-1) - q * np.sum(da_dlam * s, axis=-1)) / rho2
-    dpred_dth = -q * np.sum(da_dth * s, axis=-1) / rho2
+    dpred_dlam = (p * b_lam - q * a_lam) / rho2
+    dpred_dth = -q * a_th / rho2
     g1, g2 = 1.0 + errors.gain[:, 0], 1.0 + errors.gain[:, 1]
-    columns = np.broadcast_arrays(-dpred_dlam, -dpred_dth, np.ones_like(lam), -1.0 - dpsi_dalpha,
+    columns = np.broadcast_arrays(-dpred_dlam, -dpred_dth, np.ones_like(alpha), -1.0 - dpsi_dalpha,
                                   dpsi_dalpha, -j1 * cu1 / g1, -j2 * cu2 / g2, -j1 / g1, -j2 / g2)
     return np.stack(columns, axis=-1)
 
