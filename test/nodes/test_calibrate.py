@@ -182,8 +182,9 @@ def test_calibration_file_round_trips_through_the_estimators_parameters(ros_cont
         for name in names:
             assert list(node.get_parameter(name).value) == written[name], name
         assert list(node.get_parameter("sensor_ids").value) == written["calibration_sensor_ids"]
-        # and the estimator it runs is the calibrated one
+        # and the estimator it runs is the calibrated one, whose diagnostics go out as usual
         assert type(node._estimator).__name__ == "CalibratedEstimator"
+        node._publish_diagnostics()
     finally:
         node.destroy_node()
 

@@ -26,6 +26,7 @@ from polsun_core.calibration_parameters import Calibration
 from polsun_core.geometry import HALF_PI, wrap_half_turn
 from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.pipeline import BatchEstimate, Estimate, EstimatorConfig, SunEstimator
+from polsun_core.sky_fit import SkyFitState
 from polsun_core.validation import invalid
 
 FloatArray = NDArray[np.float64]
@@ -128,8 +129,10 @@ class CalibratedEstimator:
 
     The published φ of each sensor is in its mounts (ψ + c); its σ is the noise's alone, the
     calibration's share is in the sun's covariance, with the correlations of what the sensors
-    share. One cycle at a time: with window_cycles > 1 the older epochs would share the same
-    calibration errors, which this does not propagate, so it is refused.
+    share. That share is linearised through the single-scattering weighted solution; with the
+    sky fit (`fit_sky_model`) it is the same first-order term, not the sky fit's own
+    sensitivity. One cycle at a time: with window_cycles > 1 the older epochs would share the
+    same calibration errors, which this does not propagate, so it is refused.
     """
 
     def __init__(self, calibration: Calibration, config: EstimatorConfig | None = None,
@@ -160,6 +163,10 @@ class CalibratedEstimator:
 
     def reset(self) -> None:
         self._inner.reset()
+
+    def sky_state(self) -> SkyFitState | None:
+        """The inner estimator's sky fit state (see SunEstimator.sky_state)."""
+        return self._inner.sky_state()
 
     def estimate(self, sensor_ids: Sequence[int], u1: Sequence[float], u2: Sequence[float],
                  channel_status: Sequence[int], orientation: Sequence[float] | None = None) -> Estimate:
