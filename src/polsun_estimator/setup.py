@@ -12,7 +12,9 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         # config/ links to the workspace's top-level config/, the one head description.
-        (f"share/{PACKAGE}/config", glob("config/*.yaml")),
+        (f"share/{PACKAGE}/config", glob("config/*.yaml") + glob("config/*.rviz")
+         + glob("config/*.foxglove.json")),
+        (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
     ],
     install_requires=["setuptools"],
     zip_safe=True,
@@ -22,11 +24,12 @@ setup(
     license="Apache-2.0",
     entry_points={
         "console_scripts": [
-            "estimator = polsun_estimator.estimator_node:main",
-            "head = polsun_estimator.head_node:main",
-            "monitor = polsun_estimator.monitor_node:main",
-            "heading = polsun_estimator.heading_node:main",
-            "process_bag = polsun_estimator.process_bag:main",
+            "estimator = polsun_estimator.entry_points:estimator",
+            "head = polsun_estimator.entry_points:head",
+            "monitor = polsun_estimator.entry_points:monitor",
+            "heading = polsun_estimator.entry_points:heading",
+            "process_bag = polsun_estimator.entry_points:process_bag",
+            # not a node: Python's own Ctrl-C (KeyboardInterrupt) is what stops its fit
             "calibrate = polsun_estimator.calibrate:main",
         ],
     },
