@@ -101,7 +101,7 @@ class Recording:
             self.stage_stamps.append(nanoseconds(msg.header.stamp))
             self.stage_positions.append(float(msg.position[k]))
 
-    def lab_data(self) -> tuple[FloatArray, FloatArray, FloatArray, BoolArray, FloatArray]:
+    def lab_data(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray, BoolArray]:
         """(stamps s, stage angle, U1, U2, usable) of the cycles within the stage's record, the
         angle interpolated at each stamp (unwrapped, so a stage reporting (−π, π] is fine)."""
         joint = f"joint '{self.stage_joint}'" if self.stage_joint else "the first joint"
