@@ -29,6 +29,8 @@ setup(
             "monitor = polsun_estimator.entry_points:monitor",
             "heading = polsun_estimator.entry_points:heading",
             "process_bag = polsun_estimator.entry_points:process_bag",
+            # not a node: Python's own Ctrl-C (KeyboardInterrupt) is what stops its fit
+            "calibrate = polsun_estimator.calibrate:main",
         ],
     },
 )

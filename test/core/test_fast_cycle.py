@@ -8,6 +8,7 @@ path equals one pass.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -295,3 +296,29 @@ def test_vectorised_batch_signs_equal_the_rule_applied_in_order(decisive):
         flagged += bool(np.any(flags))
     assert checked == 3000
     assert flagged == 0 if decisive else flagged > 10
+
+
+def test_fast_path_equals_array_path_with_a_calibration():
+    """A calibrated head (polsun_core.calibrated_head) through both kernels: the same numbers."""
+    from polsun_core import calibration as cal
+    from polsun_core.calibrated_head import CalibratedEstimator
+    from polsun_core.calibration_parameters import from_parameters, to_parameters
+
+    rng = np.random.default_rng(4)
+    cycles = 0
+    for trial in range(40):
+        head = _random_head(rng)
+        config = dataclasses.replace(_random_config(rng, "ml", head.size), window_cycles=1)
+        errors = cal.draw_errors(rng, head.size, mount_stddev=0.01, roll_stddev=0.01,
+                                 polarizer_offset_stddev=0.02, unit_angle_stddev=0.01,
+                                 gain_stddev=0.02, offset_stddev=0.005)
+        p = head.size * len(cal.KINDS)
+        root = rng.normal(size=(p, p)) * 1e-3
+        calibration = from_parameters(to_parameters(head, errors, root @ root.T), head.sensor_ids)
+        fast = CalibratedEstimator(calibration, config, "fast")
+        ref = CalibratedEstimator(calibration, config, "arrays")
+        for k, (ids, u1, u2, status, q) in enumerate(_cycles(rng, head, config, 6)):
+            _assert_same(fast.estimate(ids, u1, u2, status, q), ref.estimate(ids, u1, u2, status, q),
+                         f"trial {trial} cycle {k}")
+            cycles += 1
+    assert cycles >= 200

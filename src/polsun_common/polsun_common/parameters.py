@@ -1,13 +1,17 @@
 """Parameters declared from one table per node, with descriptors and ranges."""
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, replace
 from typing import Any
 
+import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.context import Context
 from rclpy.exceptions import ParameterUninitializedException
 from rclpy.node import Node
 from rclpy.parameter import Parameter
+from rclpy.signals import SignalHandlerOptions
 
 
 class ConfigError(ValueError):
@@ -25,6 +29,8 @@ class ParameterSpec:
     read_only: bool = False
     floating_range: tuple[float, float] | None = None
     integer_range: tuple[int, int] | None = None
+    required: bool = True
+    """Without a default: False lets it be absent (then it is not in `declare`'s values)."""
 
     def descriptor(self) -> ParameterDescriptor:
         descriptor = ParameterDescriptor(
@@ -53,9 +59,10 @@ HEAD_PARAMETERS = (
     ParameterSpec("mount_elevation_deg", Parameter.Type.DOUBLE_ARRAY,
                   "θ_i, deg, in [-90, 90]: sensor view elevation, 90 = head zenith (seed eq. 10).",
                   read_only=True),
-    ParameterSpec("unit_angle_deg", Parameter.Type.DOUBLE,
-                  "α, deg, in (0, 90): polarizer angle of the second unit (seed eq. 2).",
-                  default=45.0, read_only=True, floating_range=(0.0, 90.0)),
+    ParameterSpec("unit_angle_deg", Parameter.Type.DOUBLE_ARRAY,
+                  "α, deg, in (0, 90): polarizer angle of the second unit (seed eq. 2), one value "
+                  "for all sensors or one per sensor (a calibration's).",
+                  default=[45.0], read_only=True),
     ParameterSpec("voltage_noise_stddev", Parameter.Type.DOUBLE_ARRAY,
                   "V, 1σ of each log-amplifier channel, one value for all sensors or one per "
                   "sensor: the simulated head's noise and the estimator's noise model "
@@ -92,7 +99,31 @@ def declare(node: Node, specs: tuple[ParameterSpec, ...]) -> dict[str, Any]:
             node.declare_parameter(spec.name, default, spec.descriptor())
             values[spec.name] = node.get_parameter(spec.name).value
         except ParameterUninitializedException:
+            if not spec.required:
+                continue
             raise ConfigError(f"parameter '{spec.name}' is not set ({spec.description})") from None
         except Exception as error:  # noqa: BLE001 - rclpy's type and range errors name no parameter
             raise ConfigError(f"parameter '{spec.name}': {error}") from None
     return values
+
+
+def read_files(node_name: str, params_files: Sequence[str],
+               tables: Sequence[tuple[ParameterSpec, ...]], args: list[str] | None) -> list[dict[str, Any]]:
+    """Parameter values exactly as a node named `node_name` gets them from the same files.
+
+    For offline tools: a throw-away node reads the files (the `/**` and the node's sections,
+    any --ros-args -p overrides in `args`) and declares the tables, so types, ranges and
+    defaults are rclpy's own. One dict per table; raises ConfigError naming a bad parameter.
+    """
+    context = Context()
+    rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO)
+    try:
+        cli_args = ["--ros-args"] + [a for f in params_files for a in ("--params-file", f)]
+        node = Node(node_name, context=context, cli_args=cli_args, enable_rosout=False,
+                    start_parameter_services=False)
+        try:
+            return [declare(node, table) for table in tables]
+        finally:
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown(context=context)

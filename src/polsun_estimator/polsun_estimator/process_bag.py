@@ -29,26 +29,23 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
-import rclpy
 from geometry_msgs.msg import QuaternionStamped
-from rclpy.context import Context
-from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
-from rclpy.signals import SignalHandlerOptions
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Header
 
 from polsun_common import cdr
 from polsun_common.bags import EXIT_BAG_ERROR, STORAGES, BagError, BagReader, BagWriter
+from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS, calibration
 from polsun_common.messages import estimate_messages
-from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, declare
+from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, read_files
 from polsun_common.runner import EXIT_BAD_CONFIG
 from polsun_common.shutdown import stop_request
 from polsun_common.stamps import StampBuffer, nanoseconds
+from polsun_core.calibrated_head import estimator_for
 from polsun_core.estimate import Estimate, SensorOrder
 from polsun_core.head import EstimateStatus, HeadGeometry, status_label
-from polsun_core.pipeline import SunEstimator
 from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, NODE_NAME, estimator_config
 from polsun_msgs.msg import SensorVoltages
 
@@ -69,25 +66,14 @@ Progress = Callable[[int, int], None]
 
 
 def load_parameters(params_files: list[str], args: list[str] | None) -> tuple[dict, dict]:
-    """Head and estimator parameters exactly as the live node gets them from the same files.
+    """Head and estimator parameters (with a calibration's, when a file gives them) exactly as
+    the live node gets them from the same files.
 
-    A throw-away node named like the estimator reads the files (the `/**` and `/polsun_estimator`
-    sections, any --ros-args -p overrides) and declares the same parameter tables, so types,
-    ranges and defaults are rclpy's own. Raises ConfigError naming a bad parameter.
+    Raises ConfigError naming a bad parameter.
     """
-    context = Context()
-    rclpy.init(args=args, context=context, signal_handler_options=SignalHandlerOptions.NO)
-    try:
-        cli_args = ["--ros-args"] + [a for f in params_files for a in ("--params-file", f)]
-        node = Node(NODE_NAME, context=context, cli_args=cli_args, enable_rosout=False,
-                    start_parameter_services=False)
-        try:
-            head = declare(node, HEAD_PARAMETERS)
-            return head, {**head, **declare(node, ESTIMATOR_PARAMETERS)}
-        finally:
-            node.destroy_node()
-    finally:
-        rclpy.try_shutdown(context=context)
+    head, estimator, calibrated = read_files(
+        NODE_NAME, params_files, (HEAD_PARAMETERS, ESTIMATOR_PARAMETERS, CALIBRATION_PARAMETERS), args)
+    return head, {**head, **estimator, **calibrated}
 
 
 @dataclass
@@ -113,7 +99,9 @@ class BagProcessor:
         self._geometry = HeadGeometry.from_degrees(
             head["sensor_ids"], head["mount_azimuth_deg"], head["mount_elevation_deg"],
             head["unit_angle_deg"])
-        self._estimator = SunEstimator(self._geometry, estimator_config(values))
+        known = calibration(head, {spec.name: values[spec.name] for spec in CALIBRATION_PARAMETERS
+                                   if spec.name in values})
+        self._estimator = estimator_for(self._geometry, estimator_config(values), known)
         self._window = values["window_cycles"] > 1
         self._per_cycle = False
         self._order = SensorOrder(self._geometry.sensor_ids)
