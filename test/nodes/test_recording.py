@@ -108,7 +108,8 @@ def _mount_tmpfs(path: Path, size: str) -> bool:
 def test_recorder_on_a_full_disk_exits_1_with_one_error_line_and_error_diagnostics(
         tmp_path, ros_context, executor, storage):
     disk = tmp_path / "disk"
-    if not _mount_tmpfs(disk, "400k"):
+    # Large enough that the disk fills some seconds in, after discovery has matched the probe.
+    if not _mount_tmpfs(disk, "1m"):
         pytest.skip("cannot mount a tmpfs here (needs root)")
     bench = load_bench("record_flush")
     params = bench.crash_params(tmp_path, RATE_HZ, 30.0)
@@ -129,7 +130,7 @@ def test_recorder_on_a_full_disk_exits_1_with_one_error_line_and_error_diagnosti
                               stderr=subprocess.DEVNULL)
     try:
         assert spin_until(executor, lambda: recorder.poll() is not None, 60.0)
-        spin_until(executor, lambda: bool(errors), 2.0)
+        spin_until(executor, lambda: bool(errors), 3.0)
         stdout, stderr = recorder.communicate(timeout=10)
     finally:
         bench.stop(recorder, driver)

@@ -11,11 +11,15 @@ import numpy as np
 import pytest
 import yaml
 from conftest import spin_until
-from rosidl_runtime_py.utilities import get_message
 from std_msgs.msg import Header
 from test_markers import GEOMETRY, estimate_of
 
 from polsun_common.markers import heading_markers, sun_markers
+
+# rosidl_runtime_py comes with the ros2 command line (apt ROS, or ../shared/ros2-tools).
+get_message = pytest.importorskip(
+    "rosidl_runtime_py.utilities",
+    reason="rosidl_runtime_py comes with the ros2 tools (../shared/ros2-tools/install.sh)").get_message
 
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "config"
 RVIZ = yaml.safe_load((CONFIG_DIR / "polsun.rviz").read_text())

@@ -18,6 +18,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import time
 from functools import partial
 from pathlib import Path
 
@@ -42,6 +43,7 @@ DEFAULT_MAX_LOSS_S = 1.0
 DIAGNOSTICS_PERIOD_S = 1.0
 # How long the last /diagnostics status gets to reach its subscribers before the node goes.
 DIAGNOSTICS_ACK = Duration(seconds=1)
+DIAGNOSTICS_REPEATS = 5
 
 
 def subscription_qos(offered: list[QoSProfile]) -> QoSProfile:
@@ -126,8 +128,11 @@ class Recorder(Node):
         self._failure = str(error)
         self.exit_code = EXIT_BAG_ERROR
         self.get_logger().error(self._failure)
-        self._publish_diagnostics()
-        self._diagnostics.wait_for_all_acked(DIAGNOSTICS_ACK)
+        # Said a few times over a second, so a monitor still being matched by discovery hears it.
+        for _ in range(DIAGNOSTICS_REPEATS):
+            self._publish_diagnostics()
+            self._diagnostics.wait_for_all_acked(DIAGNOSTICS_ACK)
+            time.sleep(DIAGNOSTICS_ACK.nanoseconds * 1e-9 / DIAGNOSTICS_REPEATS)
         self.context.try_shutdown()
 
     def _publish_diagnostics(self) -> None:
