@@ -1,9 +1,13 @@
 """In-process rclpy fixtures: a context per test, an executor, and spinning until a condition."""
 from __future__ import annotations
 
+import importlib.util
 import os
+import sys
 import time
 from collections.abc import Callable, Iterator
+from pathlib import Path
+from types import ModuleType
 
 import pytest
 import rclpy
@@ -13,6 +17,23 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 # A DDS domain of this test run's own (inherited by the executables the tests start), so a
 # demo or another test run on the same machine cannot talk into these tests' topics.
 os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 100)
+
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def load_script(relative: str) -> ModuleType:
+    """A script of the repository (bench/…, scripts/…) as a module, loaded once and registered,
+    so its dataclasses resolve their types."""
+    name = Path(relative).stem
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = importlib.util.spec_from_file_location(name, ROOT / relative)
+    assert spec is not None and spec.loader is not None, relative
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
 
 
 @pytest.fixture

@@ -2,7 +2,6 @@
 from __future__ import annotations
 
 import array
-import importlib.util
 import io
 import json
 import math
@@ -17,7 +16,7 @@ import numpy as np
 import pytest
 import yaml
 from ament_index_python.packages import get_package_prefix, get_package_share_directory
-from conftest import spin_until
+from conftest import load_script, spin_until
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
@@ -36,10 +35,7 @@ from polsun_msgs.msg import PolarizationArray, SensorChannels, SensorVoltages, S
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "config" / "polsun.yaml"
-SPEC = importlib.util.spec_from_file_location("process_bag_throughput",
-                                              ROOT / "bench" / "process_bag_throughput.py")
-bench = importlib.util.module_from_spec(SPEC)
-SPEC.loader.exec_module(bench)
+bench = load_script("bench/process_bag_throughput.py")
 
 CYCLES = 120
 # Sensors 1-5 drop out for two seconds: only the zenith sensor is left (INSUFFICIENT).

@@ -1,7 +1,6 @@
 """`calibrate`: bags in, a parameters file out that matches the core's fit; bad bags refused."""
 from __future__ import annotations
 
-import importlib.util
 import math
 import subprocess
 from pathlib import Path
@@ -10,16 +9,14 @@ import numpy as np
 import pytest
 import yaml
 from ament_index_python.packages import get_package_prefix
+from conftest import load_script
 
 from polsun_core import calibration_fit as cf
 from polsun_core.head import ChannelStatus, HeadGeometry
 
 ROOT = Path(__file__).resolve().parents[2]
 CONFIG = ROOT / "config" / "polsun.yaml"
-SPEC = importlib.util.spec_from_file_location("process_bag_throughput",
-                                              ROOT / "bench" / "process_bag_throughput.py")
-bench = importlib.util.module_from_spec(SPEC)
-SPEC.loader.exec_module(bench)
+bench = load_script("bench/process_bag_throughput.py")
 HEAD = bench.HEAD
 ERRORS = {"sim_start_time": "2015-07-07T01:00:00Z", "turntable_step_deg": 30.0,
           "turntable_dwell_s": 5.0, "turntable_max_deg": 330.0, "mount_error_stddev_deg": 0.5,

@@ -12,6 +12,7 @@ from pathlib import Path
 
 import pytest
 from ament_index_python.packages import get_package_prefix
+from conftest import load_script
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "polsun.yaml"
 NODES = [("polsun_driver", "driver"), ("polsun_estimator", "estimator"),
@@ -154,11 +155,7 @@ def test_missing_log_file_is_named(tmp_path):
 
 def small_bag(path: Path, cycles: int = 20) -> Path:
     """A bag of simulated voltages, written with the same helper the bag tests use."""
-    import importlib.util
-    spec = importlib.util.spec_from_file_location(
-        "process_bag_throughput", CONFIG.parents[1] / "bench" / "process_bag_throughput.py")
-    bench = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(bench)
+    bench = load_script("bench/process_bag_throughput.py")
     bench.write_simulated_bag(path, bench.repeated(bench.simulate(min(cycles, 1000)), cycles))
     return path
 

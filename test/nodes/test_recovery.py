@@ -6,15 +6,16 @@ import random
 import shutil
 import subprocess
 from pathlib import Path
+from types import ModuleType
 
 import pytest
 from ament_index_python.packages import get_package_prefix
+from conftest import load_script
 
 from polsun_common.bags import BagError, BagReader, BagWriter
 from polsun_common.recovery import recover
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "polsun.yaml"
-BENCH = CONFIG.parents[1] / "bench"
 VOLTAGES = "polsun_msgs/msg/SensorVoltages"
 COUNT = 3000
 
@@ -23,15 +24,9 @@ def executable(package: str, name: str) -> str:
     return str(Path(get_package_prefix(package)) / "lib" / package / name)
 
 
-def load_bench(name: str):
-    """A bench/ script as a module (registered, so its dataclasses resolve their types)."""
-    import importlib.util
-    import sys
-    spec = importlib.util.spec_from_file_location(name, BENCH / f"{name}.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
+def load_bench(name: str) -> ModuleType:
+    """A bench/ script as a module."""
+    return load_script(f"bench/{name}.py")
 
 
 def sample_messages(count: int) -> list[bytes]:

@@ -8,15 +8,13 @@ on the same voltages and orientations, and agree with the core's own run of the 
 """
 from __future__ import annotations
 
-import importlib.util
 import math
-import sys
 from datetime import UTC, datetime
 from pathlib import Path
 
 import numpy as np
 import pytest
-from conftest import spin_until
+from conftest import load_script, spin_until
 from geometry_msgs.msg import QuaternionStamped, Vector3Stamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
@@ -36,16 +34,7 @@ SIM_SEED = 7
 WINDOW = 3
 
 
-def _load_script():
-    spec = importlib.util.spec_from_file_location("reproduce_seed",
-                                                  ROOT / "scripts" / "reproduce_seed.py")
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-rs = _load_script()
+rs = load_script("scripts/reproduce_seed.py")
 RUN = rs.RUNS[0]
 HEAD = {"sensor_ids": list(rs.SENSOR_IDS), "mount_azimuth_deg": list(rs.MOUNT_AZIMUTH_DEG),
         "mount_elevation_deg": list(rs.MOUNT_ELEVATION_DEG), "unit_angle_deg": [rs.UNIT_ANGLE_DEG]}
