@@ -16,11 +16,7 @@ def estimate_messages(estimate: Estimate, header: Header, with_polarization: boo
     """The outputs of one cycle: polarization (None unless asked for, it is the costliest to
     build), sun_estimate, and sun_vector (None unless the status is OK: only a vector the
     estimator stands behind goes to consumers of the plain vector)."""
-    polarization = PolarizationArray(header=header, measurements=[
-        PolarizationMeasurement(
-            sensor_id=m.sensor_id, angle=m.phi, angle_stddev=m.phi_stddev, degree=m.degree,
-            e_vector=Vector3(x=m.e_vector[0], y=m.e_vector[1], z=m.e_vector[2]), used=m.used)
-        for m in estimate.measurements]) if with_polarization else None
+    polarization = polarization_message(estimate, header) if with_polarization else None
     direction = Vector3(x=float(estimate.direction[0]), y=float(estimate.direction[1]),
                         z=float(estimate.direction[2]))
     sun_estimate = SunEstimate(
@@ -33,6 +29,15 @@ def estimate_messages(estimate: Estimate, header: Header, with_polarization: boo
     sun_vector = (Vector3Stamped(header=header, vector=direction)
                   if estimate.status == EstimateStatus.OK else None)
     return polarization, sun_estimate, sun_vector
+
+
+def polarization_message(estimate: Estimate, header: Header) -> PolarizationArray:
+    """What each sensor saw of the sky in this cycle."""
+    return PolarizationArray(header=header, measurements=[
+        PolarizationMeasurement(
+            sensor_id=m.sensor_id, angle=m.phi, angle_stddev=m.phi_stddev, degree=m.degree,
+            e_vector=Vector3(x=m.e_vector[0], y=m.e_vector[1], z=m.e_vector[2]), used=m.used)
+        for m in estimate.measurements])
 
 
 def estimate_cdr(estimate: Estimate, sec: int, nanosec: int, frame_id: str

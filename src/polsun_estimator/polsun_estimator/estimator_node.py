@@ -28,7 +28,7 @@ from visualization_msgs.msg import MarkerArray
 from polsun_common import diagnostics
 from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS, calibration
 from polsun_common.markers import MARKER_PARAMETERS, MarkerThrottle, sun_markers
-from polsun_common.messages import estimate_cdr, estimate_messages
+from polsun_common.messages import estimate_cdr, polarization_message
 from polsun_common.parameters import HEAD_PARAMETERS, SITE_PARAMETERS, declare
 from polsun_common.runner import main_of
 from polsun_common.stamps import NS_PER_S, StampBuffer, nanoseconds
@@ -202,8 +202,8 @@ class EstimatorNode(Node):
             self._sun_vector_pub.publish(sun_vector)
         self._sun_estimate_pub.publish(sun_estimate)
         if self._polarization_pub.get_subscription_count() > 0:
-            polarization, _, _ = estimate_messages(estimate, Header(stamp=stamp, frame_id=frame_id))
-            self._polarization_pub.publish(polarization)
+            self._polarization_pub.publish(
+                polarization_message(estimate, Header(stamp=stamp, frame_id=frame_id)))
         self._publish_markers(estimate, stamp, frame_id)
 
     def _publish_markers(self, estimate: Estimate, stamp: Time, frame_id: str) -> None:
