@@ -29,7 +29,8 @@ def test_composed_head_estimates_every_cycle_once_and_matches_the_truth(ros_cont
     probe.create_subscription(Vector3Stamped, "sun_vector", got["vectors"].append, 1000)
     probe.create_subscription(Vector3Stamped, "sun_vector_truth", got["truth"].append, 1000)
     executor.add_node(probe)
-    assert spin_until(executor, lambda: probe.count_publishers("sun_estimate") == 0, 1.0)
+    # Nodes of earlier tests of this run (same DDS domain) can linger in discovery a while.
+    assert spin_until(executor, lambda: probe.count_publishers("sun_estimate") == 0, 10.0)
     driver, estimator = make_nodes(context=ros_context, **node_args(
         **SIM, sim_duration_s=CYCLES / SIM["rate_hz"]))
     executor.add_node(driver)

@@ -167,6 +167,9 @@ def test_a_topic_gone_quiet_is_flushed_by_the_timer_and_survives_a_sigkill(tmp_p
     try:
         publisher = node.create_publisher(SensorVoltages, "voltages", QoSProfile(depth=100))
         assert spin_until(executor, lambda: publisher.get_subscription_count() > 0, 20.0)
+        # The publisher sees the recorder before the recorder's reader has matched it back;
+        # volatile samples sent in between are lost. Let discovery settle on both sides.
+        time.sleep(1.0)
         for cycle in range(50):  # all within a few ms: no write comes late enough to flush
             publisher.publish(SensorVoltages(cycle=cycle))
         assert publisher.wait_for_all_acked()
