@@ -4,10 +4,13 @@ The head of config/polsun.yaml, a Berry, Dennis & Lee (2004) sky (polsun_core.sk
 simulator's) with d_max = 0.6 and neutral points 20° from the sun, Gaussian channel noise.
 Per sun elevation (5–80°) several runs, each a static sun at a random azimuth for --cycles
 cycles (the window trackers start fresh each run and see the cycles in batches of --batch).
-Estimators: today's `SunEstimator` (Rayleigh, hard gates), and the sky fit
+Estimators: the single-scattering `SunEstimator` (hard gates) with model_error never (as before
+issue #13), auto (the default) and always (polsun_core.model_error), and the sky fit
 (polsun_core.sky_fit) with sky_model rayleigh and berry (δ fitted from 20° + --delta-offset).
 The CRLB is the Berry model's (information.crlb_model) at the true sun, every sensor, δ known.
 Usage: python bench/sky_accuracy.py [--runs 6] [--cycles 200] [--sigma-mv 2] [--seed 1]
+       python bench/sky_accuracy.py --single-scattering      (the default estimator's rows only)
+       python bench/sky_accuracy.py --model-error-tests
        python bench/sky_accuracy.py --model-error-profile
        python bench/sky_accuracy.py --random-layouts 20000 --sigma-mv 3
        python bench/sky_accuracy.py --throughput
@@ -63,20 +66,27 @@ def simulate(head: HeadGeometry, sun: np.ndarray, cycles: int, sigma: float, rng
     return phi, degree, u1 + noise[0], u2 + noise[1]
 
 
-def run(head: HeadGeometry, sun: np.ndarray, u1: np.ndarray, u2: np.ndarray, sigma: float,
-        delta_offset: float, batch: int) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
-    """{estimator: (ok mask, direction, covariance)} for the cycles of one run."""
+SINGLE_SCATTERING = {
+    "single scattering, model_error never (before #13)": {"model_error": "never"},
+    "single scattering, model_error auto (default)": {"model_error": "auto"},
+    "single scattering, model_error always": {"model_error": "always"}}
+SKY_FITS = {
+    "sky fit, sky_model rayleigh": {"fit_sky_model": "rayleigh"},
+    "sky fit, sky_model berry (δ fitted)": {"fit_sky_model": "berry"},
+    "sky fit, sky_model berry (δ known)": {"fit_sky_model": "berry", "fit_neutral_point_distance": False}}
+
+
+def run(head: HeadGeometry, u1: np.ndarray, u2: np.ndarray, sigma: float, delta_offset: float,
+        batch: int, estimators: dict[str, dict]) -> dict[str, tuple[np.ndarray, np.ndarray, np.ndarray]]:
+    """{estimator: (ok mask, direction, covariance)} for the cycles of one run, each estimator
+    fresh and fed in batches of `batch` cycles."""
     status = np.zeros(u1.shape, dtype=int)
-    today = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma)).estimate_batch(u1, u2, status)
-    out = {"today (rayleigh, hard gates)": (today.status == EstimateStatus.OK, today.direction,
-                                            today.covariance.reshape(-1, 3, 3))}
-    fits = {"sky fit, sky_model rayleigh": {"fit_sky_model": "rayleigh"},
-            "sky fit, sky_model berry (δ fitted)": {
-                "fit_sky_model": "berry", "neutral_point_distance_deg": DELTA_DEG + delta_offset},
-            "sky fit, sky_model berry (δ known)": {
-                "fit_sky_model": "berry", "neutral_point_distance_deg": DELTA_DEG,
-                "fit_neutral_point_distance": False}}
-    for name, settings in fits.items():
+    out = {}
+    for name, given in estimators.items():
+        settings = dict(given)
+        if settings.get("fit_sky_model") == "berry":
+            fitted = settings.get("fit_neutral_point_distance", True)
+            settings["neutral_point_distance_deg"] = DELTA_DEG + (delta_offset if fitted else 0.0)
         estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma, **settings))
         parts = [estimator.estimate_batch(u1[k:k + batch], u2[k:k + batch], status[k:k + batch])
                  for k in range(0, u1.shape[0], batch)]
@@ -107,6 +117,55 @@ def model_error_profile() -> None:
         m = (gamma >= lo) & (gamma < lo + 20)
         print(f"| {lo}–{lo + 20}° | {math.sqrt(np.mean(diff[m] ** 2)):.2f} | "
               f"{math.sqrt(np.mean((diff[m] * d_r[m]) ** 2)):.2f} |")
+
+
+def model_error_tests(runs: int, cycles: int, rng: np.random.Generator) -> None:
+    """The single-scattering estimator's two model-error tests (polsun_core.model_error) per sky,
+    noise and head: the window ratios at the end of each run (a fresh estimator, a static sun at
+    a random azimuth and elevation 5–80°, one cycle at a time), the share of runs whose model
+    error is on at the end, and the mean NEES with model_error never and auto."""
+    heads = {"config/polsun.yaml (6)": config_head(),
+             "seed dusk head (2)": HeadGeometry.from_degrees([1, 2], [0, 0], [90, 60], [45, 45])}
+    print(f"{runs} runs × {cycles} cycles per row; ratios: min / median / max over the runs\n")
+    print("| sky | head | σ_U (mV) | angle test ratio | degree test ratio | model error on | "
+          "mean NEES never / auto |")
+    print("|---|---|---|---|---|---|---|")
+    for sky_name, sky in (("rayleigh", RayleighSky(D_MAX)), ("berry", BerrySky(D_MAX, DELTA_DEG))):
+        for head_name, head in heads.items():
+            for sigma_mv in (0.5, 2.0, 10.0):
+                sigma = sigma_mv * 1e-3
+                angle, degree, on, nees = [], [], [], {"never": [], "auto": []}
+                for _ in range(runs):
+                    sun = g.from_azimuth_elevation(rng.uniform(-math.pi, math.pi),
+                                                   math.radians(rng.uniform(5.0, 80.0)))
+                    phi, d = predicted_angles(sky, sun, head.rows[:, 0], head.rows[:, 1])
+                    u1, u2 = sm.forward(phi, d, head.unit_angle)
+                    noise = rng.normal(0.0, sigma, (2, cycles, head.size))
+                    u1, u2 = u1 + noise[0], u2 + noise[1]
+                    for mode in ("never", "auto"):
+                        estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma,
+                                                                       model_error=mode))
+                        out = [estimator.estimate(head.sensor_ids, a.tolist(), b.tolist(), [0] * head.size)
+                               for a, b in zip(u1, u2)]
+                        ok = [e for e in out if e.status == EstimateStatus.OK]
+                        if ok:
+                            _, n = tangent_errors(np.array([e.direction for e in ok]),
+                                                  np.broadcast_to(sun, (len(ok), 3)),
+                                                  np.array([e.covariance for e in ok]))
+                            nees[mode].append(n)
+                    state = estimator.model_error_state()
+                    angle.append(state.chi2_per_dof)
+                    degree.append(state.degree_chi2_per_dof)
+                    on.append(state.active)
+
+                def spread(values: list[float]) -> str:
+                    v = np.array(values)
+                    if np.all(np.isnan(v)):
+                        return "—"
+                    return f"{np.nanmin(v):.2f} / {np.nanmedian(v):.2f} / {np.nanmax(v):.2f}"
+                print(f"| {sky_name} | {head_name} | {sigma_mv:g} | {spread(angle)} | {spread(degree)} | "
+                      f"{100 * np.mean(on):.0f} % | {np.concatenate(nees['never']).mean():.2f} / "
+                      f"{np.concatenate(nees['auto']).mean():.2f} |")
 
 
 def random_layouts(trials: int, sigma: float, rng: np.random.Generator) -> None:
@@ -196,7 +255,11 @@ def main() -> None:
     parser.add_argument("--delta-offset", type=float, default=0.0,
                         help="deg added to the true δ as the fit's start")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--single-scattering", action="store_true",
+                        help="only the single-scattering estimator's rows (fast)")
     parser.add_argument("--model-error-profile", action="store_true")
+    parser.add_argument("--model-error-tests", action="store_true",
+                        help="the single-scattering estimator's model-error tests per sky, head and noise")
     parser.add_argument("--random-layouts", type=int, default=0, metavar="TRIALS",
                         help="clear Rayleigh sky on random heads instead (σ_U 3 mV unless --sigma-mv)")
     parser.add_argument("--throughput", action="store_true",
@@ -205,6 +268,9 @@ def main() -> None:
     if args.throughput:
         throughput(3)
         return
+    if args.model_error_tests:
+        model_error_tests(args.runs * 4, args.cycles, np.random.default_rng(args.seed))
+        return
     if args.model_error_profile:
         model_error_profile()
         return
@@ -212,6 +278,7 @@ def main() -> None:
         random_layouts(args.random_layouts, args.sigma_mv * 1e-3, np.random.default_rng(args.seed))
         return
     head = config_head()
+    estimators = SINGLE_SCATTERING if args.single_scattering else {**SINGLE_SCATTERING, **SKY_FITS}
     sigma = args.sigma_mv * 1e-3
     rng = np.random.default_rng(args.seed)
     print(f"head of config/polsun.yaml ({head.size} sensors), Berry sky d_max = {D_MAX}, δ = {DELTA_DEG}°, "
@@ -230,8 +297,8 @@ def main() -> None:
             sd = np.sqrt(sm.phi_variance_eq5(phi, degree, head.unit_angle, sigma))
             bounds.append(float(info.crlb_model(BerrySky(D_MAX, DELTA_DEG), sun, head.rows[:, 0],
                                                 head.rows[:, 1], sd)))
-            for name, (ok, s, cov) in run(head, sun, u1, u2, sigma, args.delta_offset,
-                                                   args.batch).items():
+            for name, (ok, s, cov) in run(head, u1, u2, sigma, args.delta_offset, args.batch,
+                                          estimators).items():
                 err2, nees = tangent_errors(s[ok], np.broadcast_to(sun, s[ok].shape), cov[ok])
                 per.setdefault(name, []).append((err2, nees, ok, np.full(err2.shape, bounds[-1])))
         for name, parts in per.items():

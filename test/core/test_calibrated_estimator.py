@@ -108,14 +108,17 @@ def test_the_calibrations_uncertainty_makes_the_covariance_honest():
     sd = np.tile([math.radians(0.3), math.radians(0.3), 0.0, math.radians(0.4), math.radians(0.4),
                   0.01, 0.01, 0.002, 0.002], 6)
     cov = np.diag(sd**2)
+    # The model-error check would see the calibration's errors and cover them itself
+    # (test_an_uncalibrated_head_turns_the_model_error_on): off here, to see the share alone.
+    config = dataclasses.replace(CONFIG, model_error="never")
     with_term, without = [], []
     for head in range(12):
         off = rng.normal(size=P) * sd
         believed = cal.SensorErrors.from_matrix(truth.as_matrix() + off.reshape(6, k))
         batch = simulate(truth, 120, seed=100 + head)
-        a = CalibratedEstimator(calibration_of(believed, cov), CONFIG).estimate_batch(
+        a = CalibratedEstimator(calibration_of(believed, cov), config).estimate_batch(
             batch.u1, batch.u2, batch.status)
-        b = CalibratedEstimator(calibration_of(believed, np.zeros((P, P))), CONFIG).estimate_batch(
+        b = CalibratedEstimator(calibration_of(believed, np.zeros((P, P))), config).estimate_batch(
             batch.u1, batch.u2, batch.status)
         ok = a.status == EstimateStatus.OK
         with_term.append(nees(a.direction[ok], a.covariance[ok], batch.sun_head[ok]))
@@ -123,6 +126,20 @@ def test_the_calibrations_uncertainty_makes_the_covariance_honest():
     honest, claimed = np.mean(np.concatenate(with_term)), np.mean(np.concatenate(without))
     assert 1.5 < honest < 2.6, honest
     assert claimed > 1.5 * honest, (claimed, honest)
+
+
+def test_an_uncalibrated_head_turns_the_model_error_on_and_its_calibration_off():
+    truth = drawn_errors(5)
+    batch = simulate(truth, 200, seed=9)
+    raw = SunEstimator(HEAD, CONFIG)
+    plain = raw.estimate_batch(batch.u1, batch.u2, batch.status)
+    calibrated = CalibratedEstimator(calibration_of(truth, np.zeros((P, P))), CONFIG)
+    fixed = calibrated.estimate_batch(batch.u1, batch.u2, batch.status)
+    assert raw.model_error_state().active and not calibrated.model_error_state().active
+    ok = plain.status == EstimateStatus.OK
+    assert 0.5 < np.mean(nees(plain.direction[ok], plain.covariance[ok], batch.sun_head[ok])) < 4.0
+    ok = fixed.status == EstimateStatus.OK
+    assert 1.5 < np.mean(nees(fixed.direction[ok], fixed.covariance[ok], batch.sun_head[ok])) < 2.6
 
 
 def test_window_with_a_calibration_is_refused():

@@ -11,12 +11,17 @@ from polsun_core import geometry as g
 from polsun_core import sensor_model as sm
 from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
+from polsun_core.sky import RayleighSky
 
 SIX = HeadGeometry.from_degrees([10, 11, 12, 13, 14, 15], [0, 0, 72, 144, 216, 288], [90, 45, 45, 45, 45, 45])
 
 
 def _voltages(geometry, sun, degree=0.5, rng=None, sigma=0.0):
+    """degree: a value or one per sensor; None: a single-scattering sky's (d_max 0.6), which the
+    default estimator's model-error check takes for one (constant degrees it does not)."""
     phi = g.phi_from_sun(sun, geometry.mount_azimuth, geometry.mount_elevation)
+    if degree is None:
+        degree = RayleighSky(0.6).polarization(sun, geometry.rows[:, 2])[0]
     u1, u2 = sm.forward(phi, degree, geometry.unit_angle)
     if rng is not None:
         u1 = u1 + rng.normal(0, sigma, u1.shape)
@@ -152,7 +157,7 @@ def test_sun_near_the_priors_horizon_is_ok_with_a_small_sigma_and_ambiguous_with
     # σ_el from the cycle's own covariance, which scales with the configured noise.
     estimator = SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=noise))
     sun = g.from_azimuth_elevation(0.5, math.radians(1.0))
-    est = _run(estimator, SIX, *_voltages(SIX, sun))
+    est = _run(estimator, SIX, *_voltages(SIX, sun, None))
     p_wrong = 0.5 * math.erfc(math.radians(1.0) / est.elevation_stddev / math.sqrt(2.0))
     assert est.status == status
     assert (p_wrong <= 1e-3) == (status == EstimateStatus.OK)
@@ -183,7 +188,7 @@ def test_a_wrong_sign_carried_by_continuity_is_dropped_once_the_evidence_turns()
     estimator._signs.last, estimator._signs.log_odds = tuple((-sun).tolist()), 30.0
     history = []
     for _ in range(60):
-        est = _run(estimator, head, *_voltages(head, sun, rng=rng, sigma=0.002))
+        est = _run(estimator, head, *_voltages(head, sun, None, rng=rng, sigma=0.002))
         if est.status in (EstimateStatus.OK, EstimateStatus.AMBIGUOUS):
             history.append((float(np.dot(est.direction, sun)) > 0.0, est.status == EstimateStatus.OK))
     assert len(history) >= 50

@@ -80,12 +80,15 @@ def test_batch_path_runs_the_sky_fit_too():
     batch = HeadSimulator(config, HEAD).simulate_batch(300)
     fitted = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA, fit_sky_model="berry"))
     plain = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA))
+    blind = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="never"))
     errors = {}
-    for name, estimator in (("fitted", fitted), ("plain", plain)):
+    for name, estimator in (("fitted", fitted), ("plain", plain), ("blind", blind)):
         out = estimator.estimate_batch(batch.u1, batch.u2, batch.status)
         ok = out.status == EstimateStatus.OK
         cos = np.abs(np.sum(out.direction[ok] * batch.sun_head[ok], -1))
         errors[name] = (np.sqrt(np.mean(np.arccos(np.clip(cos, -1, 1)) ** 2)),
                         _nees(out.direction[ok], batch.sun_head[ok], out.covariance[ok]).mean())
     assert errors["fitted"][0] < 0.3 * errors["plain"][0]
-    assert 1.4 < errors["fitted"][1] < 2.6 and errors["plain"][1] > 5.0
+    assert 1.4 < errors["fitted"][1] < 2.6 and errors["blind"][1] > 5.0
+    # The single-scattering default sees the sky it does not explain and says so.
+    assert plain.model_error_state().active and errors["plain"][1] < 3.0

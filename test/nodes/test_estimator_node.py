@@ -189,6 +189,34 @@ def test_the_sky_fit_is_a_parameter_and_its_state_is_on_diagnostics(estimator, p
     assert estimates and estimates[-1].status in (SunEstimate.STATUS_OK, SunEstimate.STATUS_AMBIGUOUS)
 
 
+def test_the_model_error_check_is_a_parameter_and_its_state_is_on_diagnostics(estimator, probe, executor):
+    result = estimator.set_parameters([Parameter("model_error", value="sometimes")])[0]
+    assert not result.successful and "model_error" in result.reason
+    reports = []
+    probe.create_subscription(DiagnosticArray, "/diagnostics", reports.append, 10)
+    publisher = probe.create_publisher(SensorVoltages, "voltages", 10)
+    # The same degree at every sensor: not the pattern of single scattering, which the check
+    # sees on the first cycle (its degree test).
+    msg = voltages_for(geometry.from_azimuth_elevation(math.radians(40.0), math.radians(30.0)))
+
+    def latest() -> dict[str, str]:
+        return {v.key: v.value for s in reports[-1].status for v in s.values} if reports else {}
+
+    def reported() -> bool:
+        publisher.publish(msg)
+        return "model_error.active" in latest() and int(latest()["cycles"]) >= 5
+
+    assert spin_until(executor, reported, timeout_s=10.0)
+    values = latest()
+    assert values["model_error.active"] == "true"
+    assert float(values["model_error.degree_chi2_per_dof"]) > 10.0
+    assert float(values["model_error.covariance_inflation"]) >= 1.0
+    assert estimator.set_parameters([Parameter("model_error", value="never")])[0].successful
+    reports.clear()
+    assert spin_until(executor, lambda: reported() and latest()["model_error.active"] == "false",
+                      timeout_s=10.0)
+
+
 def test_the_sign_from_the_ephemeris_given_the_head_orientation(ros_context, executor, probe):
     # The seed's site at STAMP (sun ~21° up), the head tilted 40° away from the sun: in the head
     # frame the sun is below the head's horizon, where the hemisphere prior (head +z) would

@@ -25,6 +25,7 @@ from polsun_core import information as info
 from polsun_core.calibration_parameters import Calibration
 from polsun_core.geometry import HALF_PI, wrap_half_turn
 from polsun_core.head import EstimateStatus, HeadGeometry
+from polsun_core.model_error import ModelErrorState
 from polsun_core.pipeline import BatchEstimate, Estimate, EstimatorConfig, SunEstimator
 from polsun_core.sky_fit import SkyFitState
 from polsun_core.validation import invalid
@@ -167,6 +168,10 @@ class CalibratedEstimator:
     def sky_state(self) -> SkyFitState | None:
         """The inner estimator's sky fit state (see SunEstimator.sky_state)."""
         return self._inner.sky_state()
+
+    def model_error_state(self) -> ModelErrorState | None:
+        """The inner estimator's model-error check (see SunEstimator.model_error_state)."""
+        return self._inner.model_error_state()
 
     def estimate(self, sensor_ids: Sequence[int], u1: Sequence[float], u2: Sequence[float],
                  channel_status: Sequence[int], orientation: Sequence[float] | None = None,

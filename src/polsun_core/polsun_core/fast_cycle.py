@@ -184,6 +184,64 @@ def _jacobian_residual(m: Measurement, s: Vec, e1: Vec, e2: Vec) -> tuple[float,
             _HALF_PI - (_HALF_PI - (phi - atan2(q, p))) % _PI)
 
 
+def model_error_weights(meas: Sequence[Measurement], sun: Vec, variance: float) -> list[Measurement]:
+    """kernels.model_error_weights: w -> 1 / (1/w + variance / d²), d = (1 - c²)/(1 + c²) the
+    single-scattering degree (sky.rayleigh_degree) at c = sun . view; 0 stays 0."""
+    sx, sy, sz = sun
+    out = []
+    for m in meas:
+        w = m[10]
+        if w > 0.0:
+            c = m[6] * sx + m[7] * sy + m[8] * sz
+            c = c * c if c * c <= 1.0 else 1.0
+            d = (1.0 - c) / (1.0 + c)
+            if d < 1e-12:
+                d = 1e-12
+            w = 1.0 / (1.0 / w + variance / (d * d))
+        out.append((*m[:10], w))
+    return out
+
+
+def degree_chi2(sensors: Sequence[tuple[float, float, float, tuple[float, float, float], Vec]], s: Vec,
+                basis: tuple[Vec, Vec], f: tuple[float, float, float]) -> tuple[float, int]:
+    """kernels.degree_chi2_arrays of one cycle; sensors: the used ones' (u1, u2, d, (cos 2alpha,
+    sin 2alpha, noise), view)."""
+    (e1x, e1y, e1z), (e2x, e2y, e2z) = basis
+    sx, sy, sz = s
+    sdd = sdr = srr = gd0 = gd1 = gr0 = gr1 = h00 = h01 = h11 = 0.0
+    for u1, u2, d, (cos2a, sin2a, noise), (zx, zy, zz) in sensors:
+        x = -tanh(u1 * _LN10)
+        c2 = -tanh(u2 * _LN10)
+        y = (x * cos2a - c2) / sin2a
+        j1 = (x + y * cos2a / sin2a) * (1.0 - x * x) / d
+        j2 = y * (1.0 - c2 * c2) / (sin2a * d)
+        w = 1.0 / (noise * noise * _LN10 * _LN10 * (j1 * j1 + j2 * j2))
+        c = zx * sx + zy * sy + zz * sz
+        c = min(max(c, -1.0), 1.0)
+        cc = 1.0 + c * c
+        r = (1.0 - c * c) / cc
+        slope = -4.0 * c / (cc * cc)
+        g0 = slope * (zx * e1x + zy * e1y + zz * e1z)
+        g1 = slope * (zx * e2x + zy * e2y + zz * e2z)
+        wd, wr = w * d, w * r
+        sdd += wd * d
+        sdr += wd * r
+        srr += wr * r
+        gd0 += wd * g0
+        gd1 += wd * g1
+        gr0 += wr * g0
+        gr1 += wr * g1
+        h00 += w * g0 * g0
+        h01 += w * g0 * g1
+        h11 += w * g1 * g1
+    k2 = (sdr / srr) ** 2 if srr > 0.0 else _NAN
+    i00, i01, i11 = _inverse_2x2(f[0] + k2 * h00, f[1] + k2 * h01, f[2] + k2 * h11)
+    dd = sdd - k2 * (gd0 * (i00 * gd0 + i01 * gd1) + gd1 * (i01 * gd0 + i11 * gd1))
+    dr = sdr - k2 * (gd0 * (i00 * gr0 + i01 * gr1) + gd1 * (i01 * gr0 + i11 * gr1))
+    rr = srr - k2 * (gr0 * (i00 * gr0 + i01 * gr1) + gr1 * (i01 * gr0 + i11 * gr1))
+    return dd - dr * dr / rr, len(sensors) - 1
+
+
 # ----------------------------------------------------------------- solvers
 def seed_lsq(u: Sequence[Vec]) -> Vec:
     """solvers.seed_lsq over the used E-vectors u."""

@@ -28,6 +28,7 @@ from polsun_core import information as info
 from polsun_core import sensor_model as sm
 from polsun_core.geometry import azimuth_elevation
 from polsun_core.head import CHANNEL_REASON
+from polsun_core.sky import rayleigh_degree
 from polsun_core.solvers import e_vectors, solve
 
 Vec = fc.Vec
@@ -81,15 +82,27 @@ class Epoch:
     weight: list[float]
 
 
+class Reweighting(NamedTuple):
+    """Model-error weights for `solve` (polsun_core.model_error): each measurement's weight
+    becomes 1 / (1/w + variance / d²), d the single-scattering degree of its view for `sun`."""
+
+    sun: Vec
+    variance: float
+    """(ε)² rad², the model error's variance at degree 1."""
+
+
 class CycleKernel(Protocol):
     """One cycle's numerics; see the module docstring."""
 
     def measure(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int]) -> Measured: ...
 
-    def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None
-              ) -> Solution: ...
+    def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None,
+              reweighting: Reweighting | None = None) -> Solution: ...
 
     def spread(self, s: Vec, solution: Solution) -> tuple[list[float], Angles]: ...
+
+    def degree_test(self, v1: Sequence[float], v2: Sequence[float], measured: Measured,
+                    solution: Solution) -> tuple[float, int]: ...
 
 
 class Chi2Limits:
@@ -147,6 +160,45 @@ def measure_arrays(u1: np.ndarray, u2: np.ndarray, status: np.ndarray, unit_angl
     bad = reason != sm.REASON_NONE
     sigma = np.where(bad, np.nan, sigma)
     return inv.phi, sigma, inv.degree, reason, np.where(bad, 0.0, 1.0 / sigma**2)
+
+
+def model_error_weights(weight: np.ndarray, views: np.ndarray, sun: np.ndarray, variance: float
+                        ) -> np.ndarray:
+    """`Reweighting` of (N, m) weights: views (N, m, 3) or (m, 3), sun (N, 3); 0 stays 0."""
+    cos = np.einsum("...mi,...i->...m", views, sun) if views.ndim == 3 else sun @ views.T
+    extra = info.model_error_variance(rayleigh_degree(cos), 1.0) * variance
+    with np.errstate(divide="ignore"):
+        return np.where(weight > 0.0, 1.0 / (1.0 / weight + extra), 0.0)
+
+
+def degree_chi2_arrays(degree: np.ndarray, degree_var: np.ndarray, used: np.ndarray, views: np.ndarray,
+                       s: np.ndarray, basis: np.ndarray, fisher: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The degree test of polsun_core.model_error over (N, n) current sensors: chi2 and dof (N,).
+
+    The measured degrees d against k times the single-scattering pattern r(s) at the solution s,
+    k fitted by generalised least squares (the sky's maximum degree). The residuals' covariance
+    is the degrees' (sensor_model.degree_variance), D, plus the pattern's through the sun's
+    covariance F^-1, shared by all sensors: C = D + k² G F^-1 G^T, G the rows dr_i/ds on the
+    tangent plane, k from the D-weighted fit. C^-1 by Woodbury: W - k² W G (F + k² G^T W G)^-1
+    G^T W, W = D^-1; chi2 = d^T C^-1 d - (r^T C^-1 d)² / r^T C^-1 r.
+    """
+    c = np.clip(s @ views.T, -1.0, 1.0)
+    pattern = rayleigh_degree(c)
+    g = (-4.0 * c / (1.0 + c * c) ** 2)[..., None] * np.einsum("mi,kia->kma", views, basis)
+    d = np.where(used, degree, 0.0)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = np.where(used, 1.0 / degree_var, 0.0)
+        sdr = np.sum(w * d * pattern, axis=-1)
+        srr = np.sum(w * pattern**2, axis=-1)
+        k2 = (sdr / srr) ** 2
+        gd = np.einsum("km,kma->ka", w * d, g)
+        gr = np.einsum("km,kma->ka", w * pattern, g)
+        inv = info.inverse_2x2(fisher + k2[:, None, None] * np.einsum("km,kma,kmb->kab", w, g, g))
+        dd = np.sum(w * d * d, axis=-1) - k2 * np.einsum("ka,kab,kb->k", gd, inv, gd)
+        dr = sdr - k2 * np.einsum("ka,kab,kb->k", gd, inv, gr)
+        rr = srr - k2 * np.einsum("ka,kab,kb->k", gr, inv, gr)
+        chi2 = dd - dr * dr / rr
+    return chi2, np.count_nonzero(used, axis=-1) - 1
 
 
 class ArraySolution(NamedTuple):
@@ -225,16 +277,22 @@ class ArrayKernel:
         return Measured(phi[0].tolist(), sigma[0].tolist(), degree[0].tolist(), reason[0].tolist(),
                         weight[0].tolist(), [(u[0], u[1], u[2]) for u in e_vec.tolist()])
 
-    def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None) -> Solution:
+    def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None,
+              reweighting: Reweighting | None = None) -> Solution:
         a, b = self._s.rows[:, 0], self._s.rows[:, 1]
+        z = self._s.rows[:, 2]
         phi, weight = np.array(measured.phi), np.array(measured.weight)
         if rotation is not None and window:
             # Older E-vector constraints rotated into the current head frame: u_now = R_now^T R_k u_k.
             r = np.array(rotation)
             a = np.concatenate([a] + [np.reshape(e.a, (-1, 3)) @ r for e in window])
             b = np.concatenate([b] + [np.reshape(e.b, (-1, 3)) @ r for e in window])
+            z = np.concatenate([z] + [np.reshape(e.z, (-1, 3)) @ r for e in window])
             phi = np.concatenate([phi] + [np.asarray(e.phi) for e in window])
             weight = np.concatenate([weight] + [np.asarray(e.weight) for e in window])
+        if reweighting is not None:
+            weight = model_error_weights(weight[None], z, np.array([reweighting.sun]),
+                                         reweighting.variance)[0]
         out = solve_arrays(self._s.solver, a[None], b[None], phi[None], weight[None], self._s.chi2)
         s, f, e = out.direction[0].tolist(), out.fisher[0].tolist(), out.basis[0].T.tolist()
         return Solution((s[0], s[1], s[2]), int(out.used[0]), (f[0][0], f[0][1], f[1][1]),
@@ -246,6 +304,20 @@ class ArrayKernel:
         cov = info.covariance(np.array(solution.basis).T, np.array([[f00, f01], [f01, f11]]))
         az, el, az_sd, el_sd = angles_arrays(np.array(s), cov)
         return cov.reshape(9).tolist(), (float(az), float(el), float(az_sd), float(el_sd))
+
+    def degree_test(self, v1: Sequence[float], v2: Sequence[float], measured: Measured,
+                    solution: Solution) -> tuple[float, int]:
+        st = self._s
+        n = len(measured.weight)
+        used = np.array(measured.weight) > 0.0
+        used[[k for k in solution.rejected if k < n]] = False
+        f00, f01, f11 = solution.fisher
+        chi2, dof = degree_chi2_arrays(
+            np.array([measured.degree]), sm.degree_variance(np.array([v1]), np.array([v2]), st.unit_angle,
+                                                            st.noise), used[None], st.rows[:, 2],
+            np.array([solution.direction]), np.array(solution.basis).T[None],
+            np.array([[[f00, f01], [f01, f11]]]))
+        return float(chi2[0]), int(dof[0])
 
 
 # ----------------------------------------------------------------- the fast path
@@ -278,7 +350,8 @@ class FastKernel:
         e_vec = [fc.e_vector(ai, bi, p) for ai, bi, p in zip(self._a, self._b, phi)]
         return Measured(phi, sigma, degree, reason, weight, e_vec)
 
-    def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None) -> Solution:
+    def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None,
+              reweighting: Reweighting | None = None) -> Solution:
         meas: list[fc.Measurement] = [(*g, p, wi) for g, p, wi in
                                       zip(self._geometry, measured.phi, measured.weight)]
         u = measured.e_vector
@@ -291,6 +364,8 @@ class FastKernel:
                 ez = [fc.rotate_transposed(rotation, v) for v in e.z]
                 meas += fc.pack(ea, eb, ez, e.phi, e.weight)
                 u += [fc.e_vector(ai, bi, p) for ai, bi, p in zip(ea, eb, e.phi)]
+        if reweighting is not None:
+            meas = fc.model_error_weights(meas, reweighting.sun, reweighting.variance)
         s, used, f, chi2, basis, rejected = fc.solve_outliers(self._solver, meas, u,
                                                               self._chi2.floats(len(meas) + 1))
         return Solution(s, len(used), f, chi2, basis, rejected, fc.reciprocal_condition(*f))
@@ -298,3 +373,10 @@ class FastKernel:
     def spread(self, s: Vec, solution: Solution) -> tuple[list[float], Angles]:
         cov = fc.covariance(solution.basis, solution.fisher)
         return cov, fc.azimuth_elevation(s, cov)
+
+    def degree_test(self, v1: Sequence[float], v2: Sequence[float], measured: Measured,
+                    solution: Solution) -> tuple[float, int]:
+        rejected = solution.rejected
+        used = [k for k, wk in enumerate(measured.weight) if wk > 0.0 and k not in rejected]
+        return fc.degree_chi2([(v1[k], v2[k], measured.degree[k], self._sensors[k], self._geometry[k][6:9])
+                               for k in used], solution.direction, solution.basis, solution.fisher)

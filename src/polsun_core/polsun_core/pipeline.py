@@ -29,6 +29,7 @@ from polsun_core.estimate import SensorOrder, build_estimate
 from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.kernels import (
     ArrayKernel,
+    ArraySolution,
     Chi2Limits,
     CycleKernel,
     Epoch,
@@ -36,11 +37,16 @@ from polsun_core.kernels import (
     KernelSettings,
     Matrix,
     Measured,
+    Reweighting,
+    Solution,
     Vec,
     angles_arrays,
+    degree_chi2_arrays,
     measure_arrays,
+    model_error_weights,
     solve_arrays,
 )
+from polsun_core.model_error import MODEL_ERROR_MODES, ModelErrorCheck, ModelErrorState
 from polsun_core.signs import (
     MAX_LOG_ODDS,
     SignChain,
@@ -49,7 +55,7 @@ from polsun_core.signs import (
     prior_log_odds,
     tangent_elevation_and_stddev,
 )
-from polsun_core.sky_fit import SkyFitConfig, SkyFitState
+from polsun_core.sky_fit import MODEL_ERROR_DEFAULT_DEG, MODEL_ERROR_MAX_DEG, SkyFitConfig, SkyFitState
 from polsun_core.sky_kernel import SkyKernel
 from polsun_core.solvers import SOLVERS, e_vectors
 from polsun_core.validation import invalid
@@ -93,9 +99,13 @@ class EstimatorConfig:
     """Berry: the neutral points' distance from the sun (the fit's start, or its value)."""
     fit_neutral_point_distance: bool = True
     model_error_deg: float = -1.0
-    """1σ model-error angle at degree 1; < 0: the sky model's default (sky_fit)."""
+    """1σ model-error angle at degree 1; < 0: the sky model's default (sky_fit; single
+    scattering: rayleigh's)."""
+    model_error: str = "auto"
+    """Single-scattering path: when its model error applies (polsun_core.model_error): auto
+    while the window's χ²/dof shows the sky is not single-scattering, always, never."""
     nuisance_window_cycles: int = 200
-    """Effective window of the sky fit's χ²/dof and neutral-point trackers."""
+    """Effective window of the χ²/dof trackers (both paths) and the neutral-point fit."""
 
     def __post_init__(self) -> None:
         if self.solver not in SOLVERS:
@@ -123,8 +133,22 @@ class EstimatorConfig:
             invalid("sun_elevation_stddev", f"must be positive rad, got {self.sun_elevation_stddev}")
         if not 0.0 < self.continuity_max_angle < 0.5 * math.pi:
             invalid("continuity_max_angle", f"must be in (0, pi/2) rad, got {self.continuity_max_angle}")
+        if self.model_error not in MODEL_ERROR_MODES:
+            invalid("model_error", f"must be one of {list(MODEL_ERROR_MODES)}, got {self.model_error!r}")
+        if not (math.isfinite(self.model_error_deg) and self.model_error_deg <= MODEL_ERROR_MAX_DEG):
+            invalid("model_error_deg", f"must be finite and <= {MODEL_ERROR_MAX_DEG:g} (< 0: the model's "
+                    f"default), got {self.model_error_deg}")
+        if isinstance(self.nuisance_window_cycles, bool) or not isinstance(self.nuisance_window_cycles, int) \
+                or self.nuisance_window_cycles < 1:
+            invalid("nuisance_window_cycles", f"must be an integer >= 1, got {self.nuisance_window_cycles!r}")
         if self.fit_sky_model:
             self.sky_fit_config()  # validates the sky fit's fields
+
+    @property
+    def single_scattering_model_error(self) -> float:
+        """ε (rad) of the single-scattering path's model-error mode."""
+        deg = MODEL_ERROR_DEFAULT_DEG["rayleigh"] if self.model_error_deg < 0.0 else self.model_error_deg
+        return math.radians(deg)
 
     def sky_fit_config(self) -> SkyFitConfig:
         """The sky fit's settings (fit_sky_model must be set)."""
@@ -202,18 +226,26 @@ class SunEstimator:
         self._sky = (SkyKernel(self._settings, self.config.sky_fit_config(), self._axis,
                                self.config.degeneracy_threshold)
                      if self.config.fit_sky_model else None)
+        self._check = ModelErrorCheck(self.config.model_error, self.config.nuisance_window_cycles,
+                                      self.config.chi2_significance)
+        self._model_error_variance = self.config.single_scattering_model_error ** 2
 
     def reset(self) -> None:
         """Forget the last good estimate and the window (and the sky fit's trackers)."""
         self._signs.reset()
         self._last_rotation = None
         self._window.clear()
+        self._check.reset()
         if self._sky is not None:
             self._sky.reset()
 
     def sky_state(self) -> SkyFitState | None:
         """The sky fit's covariance inflation, neutral-point distance and its 1σ (None without)."""
         return None if self._sky is None else self._sky.state()
+
+    def model_error_state(self) -> ModelErrorState | None:
+        """The single-scattering path's model-error check (None with the sky fit)."""
+        return None if self._sky is not None else self._check.state()
 
     # ----------------------------------------------------------------- one cycle
     def estimate(self, sensor_ids: Sequence[int], u1: Sequence[float], u2: Sequence[float],
@@ -233,7 +265,8 @@ class SunEstimator:
             return self._estimate_sky(v1, v2, status, rotation, ignored)
         kernel = self._kernel()
         measured = kernel.measure(v1, v2, status)
-        solution = kernel.solve(measured, self._window, rotation)
+        solution = self._with_model_error(kernel, v1, v2, measured, rotation,
+                                          kernel.solve(measured, self._window, rotation))
         n = self.geometry.size
         reason = measured.reason
         if solution.rejected:
@@ -279,6 +312,25 @@ class SunEstimator:
         return build_estimate(self.geometry.sensor_ids, m.phi, m.sigma, m.degree, m.e_vector, c.reason,
                               np.array(c.direction), np.array(c.covariance), c.angles, self.config.solver,
                               c.status, c.chi2, c.rcond, c.used, epochs, ignored)
+
+    def _with_model_error(self, kernel: CycleKernel, v1: Sequence[float], v2: Sequence[float],
+                          measured: Measured, rotation: Matrix | None, solution: Solution) -> Solution:
+        """The cycle's solution under the model-error check: the ordinary one, or while the
+        model error is on, the cycle re-solved with model-error weights at it and its Fisher
+        information divided by the inflation.  A degenerate cycle stays as it is: its geometry,
+        not the sky, is what is wrong with it."""
+        if solution.used < 2:
+            return solution
+        degree_chi2, degree_dof = (kernel.degree_test(v1, v2, measured, solution)
+                                   if self._check.degree_test_due else (math.nan, 0))
+        if not self._check.observe(solution.chi2, solution.used - 2, degree_chi2, degree_dof) \
+                or solution.rcond < self.config.degeneracy_threshold:
+            return solution
+        again = kernel.solve(measured, self._window, rotation,
+                             Reweighting(solution.direction, self._model_error_variance))
+        inflation = self._check.inflation(again.chi2, again.used - 2)
+        f00, f01, f11 = again.fisher
+        return again._replace(fisher=(f00 / inflation, f01 / inflation, f11 / inflation))
 
     def _kernel(self) -> CycleKernel:
         """The chosen kernel; `auto`: the fast one unless the cycle and its window hold more
@@ -380,7 +432,9 @@ class SunEstimator:
         rows = st.rows
         # The rows are shared by all cycles: (n, 3) rather than broadcast to (N, n, 3), so the
         # projections are matrix products.
-        out = solve_arrays(st.solver, rows[:, 0], rows[:, 1], phi, weight, st.chi2)
+        out = self._batch_model_error(
+            solve_arrays(st.solver, rows[:, 0], rows[:, 1], phi, weight, st.chi2), u1, u2, phi, degree,
+            weight)
         reason = np.where(out.outlier, sm.REASON_OUTLIER, reason)
         code = np.where(out.used < 2, _INSUFFICIENT,
                         np.where(out.rcond < self.config.degeneracy_threshold, _DEGENERATE,
@@ -398,6 +452,36 @@ class SunEstimator:
                 "elevation": el, "azimuth_stddev": az_sd, "elevation_stddev": el_sd,
                 "sensors_used": np.count_nonzero(used, axis=-1), "status": code,
                 "chi2": np.where(insufficient, np.nan, out.chi2), "reciprocal_condition": out.rcond}
+
+    def _batch_model_error(self, out: ArraySolution, u1: np.ndarray, u2: np.ndarray, phi: np.ndarray,
+                           degree: np.ndarray, weight: np.ndarray) -> ArraySolution:
+        """`_with_model_error` over consecutive cycles (the check's tests do not depend on the
+        inflation, so all cycles are observed first, then the re-solved ones inflated in order)."""
+        st = self._settings
+        rows = st.rows
+        solved = np.flatnonzero(out.used >= 2)
+        due = solved[self._check.degree_tests_due(solved.size)]
+        degree_chi2, degree_dof = np.full(solved.size, math.nan), np.zeros(solved.size, dtype=np.int64)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            tested = degree_chi2_arrays(
+                degree[due], sm.degree_variance(u1[due], u2[due], st.unit_angle, st.noise),
+                (weight[due] > 0.0) & ~out.outlier[due], rows[:, 2], out.direction[due],
+                out.basis[due], out.fisher[due])
+        degree_chi2[np.isin(solved, due)], degree_dof[np.isin(solved, due)] = tested
+        active = self._check.observe_many(out.chi2[solved], out.used[solved] - 2, degree_chi2, degree_dof)
+        idx = solved[active & (out.rcond[solved] >= self.config.degeneracy_threshold)]
+        if idx.size == 0:
+            return out
+        again = solve_arrays(self._settings.solver, rows[:, 0], rows[:, 1], phi[idx],
+                             model_error_weights(weight[idx], rows[:, 2], out.direction[idx],
+                                                 self._model_error_variance), self._settings.chi2)
+        inflation = self._check.inflation_many(again.chi2, again.used - 2)
+        merged = []
+        for name, before, part in zip(ArraySolution._fields, out, again):
+            whole = before.copy()
+            whole[idx] = part / inflation[:, None, None] if name == "fisher" else part
+            merged.append(whole)
+        return ArraySolution(*merged)
 
     def _batch_signs(self, s: np.ndarray, basis: np.ndarray, fisher: np.ndarray, candidate: np.ndarray
                      ) -> tuple[np.ndarray, np.ndarray]:

@@ -109,3 +109,19 @@ def phi_variance(u1: np.ndarray, u2: np.ndarray, unit_angle: np.ndarray,
     """Variance of phi from the exact Jacobian, for independent channels of stddev sigma_U (V)."""
     j1, j2 = phi_jacobian(u1, u2, unit_angle)
     return np.asarray(voltage_stddev) ** 2 * (j1**2 + j2**2)
+
+
+def degree_variance(u1: np.ndarray, u2: np.ndarray, unit_angle: np.ndarray,
+                    voltage_stddev: np.ndarray) -> np.ndarray:
+    """Variance of d from the exact Jacobian of d = hypot(X, Y) (as `phi_variance` for phi)."""
+    c1, c2 = _cosines(u1, u2)
+    alpha = np.asarray(unit_angle)
+    s2a = np.sin(2.0 * alpha)
+    y = (c1 * np.cos(2.0 * alpha) - c2) / s2a
+    d = np.hypot(c1, y)
+    # dd = (X dX + Y dY) / d with dX = dc1, dY = (dc1 cos 2alpha - dc2) / sin 2alpha.
+    dc1 = -LN10 * (1.0 - c1**2)
+    dc2 = -LN10 * (1.0 - c2**2)
+    j1 = (c1 + y * np.cos(2.0 * alpha) / s2a) * dc1 / d
+    j2 = -y * dc2 / (s2a * d)
+    return np.asarray(voltage_stddev) ** 2 * (j1**2 + j2**2)

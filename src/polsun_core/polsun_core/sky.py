@@ -59,6 +59,12 @@ def _perpendicular(views: np.ndarray, candidate: np.ndarray) -> np.ndarray:
     return np.where(norm > 1e-12, e / np.where(norm > 0.0, norm, 1.0), fallback)
 
 
+def rayleigh_degree(cos_angle: ArrayLike) -> np.ndarray:
+    """Seed eq. (1) with d_max = 1: (1 − cos²γ)/(1 + cos²γ), γ the angle sun–view."""
+    cos_sq = np.clip(np.asarray(cos_angle, dtype=float), -1.0, 1.0) ** 2
+    return (1.0 - cos_sq) / (1.0 + cos_sq)
+
+
 @dataclass(frozen=True)
 class RayleighSky:
     """Single scattering, seed eq. (1): d = d_max (1 − cos²γ)/(1 + cos²γ), γ = ∠(sun, view);
@@ -74,8 +80,7 @@ class RayleighSky:
         """``zenith`` is unused: single scattering depends on the sun only."""
         sun = _unit(np.asarray(sun, dtype=float))
         views = _unit(np.asarray(views, dtype=float))
-        cos_sq = np.clip(np.sum(views * sun, axis=-1), -1.0, 1.0) ** 2
-        degree = self.max_degree_of_polarization * (1.0 - cos_sq) / (1.0 + cos_sq)
+        degree = self.max_degree_of_polarization * rayleigh_degree(np.sum(views * sun, axis=-1))
         return degree, _perpendicular(views, np.cross(np.broadcast_to(sun, views.shape), views))
 
 

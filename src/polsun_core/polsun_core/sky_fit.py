@@ -67,6 +67,9 @@ a Berry sky ≤ 3 at every sun elevation of the config head (1° did on the mean
 at 45°). Berry: 0, it is the simulator's sky and no measured residual of it is at hand; on a
 real sky set it from data, the covariance inflation covers what residuals show."""
 
+MODEL_ERROR_MAX_DEG = 30.0
+"""Largest model-error angle accepted (at degree 1)."""
+
 NEUTRAL_POINT_PRIOR_STDDEV_DEG = 5.0
 """1σ of the configured δ as a prior of the fit (observed skies: 15–25°): it keeps the first
 cycles' steps, when the data say little, from throwing δ (and with it the sun) about."""
@@ -97,9 +100,9 @@ class SkyFitConfig:
         if not low <= self.neutral_point_distance_deg <= high:
             raise ValueError(f"neutral_point_distance_deg: must be in [{low:g}, {high:g}], got "
                              f"{self.neutral_point_distance_deg}")
-        if not (math.isfinite(self.model_error_deg) and self.model_error_deg <= 30.0):
-            raise ValueError(f"model_error_deg: must be finite and <= 30 (< 0: the model's "
-                             f"default), got {self.model_error_deg}")
+        if not (math.isfinite(self.model_error_deg) and self.model_error_deg <= MODEL_ERROR_MAX_DEG):
+            raise ValueError(f"model_error_deg: must be finite and <= {MODEL_ERROR_MAX_DEG:g} (< 0: "
+                             f"the model's default), got {self.model_error_deg}")
         if isinstance(self.window_cycles, bool) or not isinstance(self.window_cycles, int) \
                 or self.window_cycles < 1:
             raise ValueError(f"window_cycles: must be an integer >= 1, got {self.window_cycles!r}")

@@ -266,6 +266,12 @@ class EstimatorNode(Node):
         if self._site is not None:
             values.update({f"sign_evidence.{key}": self._sign_evidence[key]
                            for key in ("ephemeris", "prior")})
+        check = self._estimator.model_error_state()
+        if check is not None:
+            values.update({"model_error.active": str(check.active).lower(),
+                           "model_error.chi2_per_dof": f"{check.chi2_per_dof:.3f}",
+                           "model_error.degree_chi2_per_dof": f"{check.degree_chi2_per_dof:.3f}",
+                           "model_error.covariance_inflation": f"{check.covariance_inflation:.3f}"})
         sky = self._estimator.sky_state()
         if sky is not None:
             values.update({"sky.covariance_inflation": f"{sky.covariance_inflation:.3f}",

@@ -51,13 +51,17 @@ ESTIMATOR_PARAMETERS = (
                   default=20.0, floating_range=(0.0, 45.0)),
     ParameterSpec("fit_neutral_point_distance", Parameter.Type.BOOL,
                   "berry: fit the neutral-point distance over the window (else keep it).", default=True),
+    ParameterSpec("model_error", Parameter.Type.STRING,
+                  "Single-scattering estimator (fit_sky_model ''): auto = model-error weights and "
+                  "covariance inflation while the window's angle or degree residuals show a sky "
+                  "it does not explain; always; never (docs/sky.md).", default="auto"),
     ParameterSpec("model_error_deg", Parameter.Type.DOUBLE,
                   "deg, 1σ of the sky model's angle at degree 1, growing as 1/d towards the sun, "
-                  "antisun and neutral points; -1 = the model's default (rayleigh 1.5, berry 0).",
-                  default=-1.0, floating_range=(-1.0, 30.0)),
+                  "antisun and neutral points; -1 = the model's default (rayleigh and single "
+                  "scattering 1.5, berry 0).", default=-1.0, floating_range=(-1.0, 30.0)),
     ParameterSpec("nuisance_window_cycles", Parameter.Type.INTEGER,
-                  "Sky fit: effective window (cycles) of the chi2/dof inflation and the "
-                  "neutral-point fit.", default=200, integer_range=(1, 1000000)),
+                  "Effective window (cycles) of the model-error tests, the chi2/dof inflation and "
+                  "the neutral-point fit.", default=200, integer_range=(1, 1000000)),
     ParameterSpec("orientation_wait_s", Parameter.Type.DOUBLE,
                   "s that voltages wait for the head orientation of their stamp when fusing "
                   "epochs (the two topics arrive in no fixed order).", default=0.2,
@@ -88,6 +92,7 @@ def estimator_config(values: dict) -> EstimatorConfig:
         fit_sky_model=values["fit_sky_model"],
         neutral_point_distance_deg=values["neutral_point_distance_deg"],
         fit_neutral_point_distance=values["fit_neutral_point_distance"],
+        model_error=values["model_error"],
         model_error_deg=values["model_error_deg"],
         nuisance_window_cycles=values["nuisance_window_cycles"],
     )

@@ -1,0 +1,162 @@
+"""The single-scattering estimator's check of its own sky model, and its model-error mode.
+
+Why: the default estimator (pipeline.SunEstimator without fit_sky_model) assumes every E-vector
+perpendicular to the sun. Under a sky with neutral points (the simulator's Berry sky) or on an
+uncalibrated head, its covariance understated the squared error 10- to 170-fold (docs/sky.md).
+A single cycle's few residual dof cannot tell; a window of cycles can, by two tests of the
+estimator's ordinary (noise-weighted) solutions, each a Birge ratio (χ² per dof) over an
+exponentially forgetting window:
+
+- angles: the solution's own χ²; 1 on a single-scattering sky. It misses a model error that
+  looks like a shifted sun, which then goes into the estimate, not the residuals (the Berry
+  sky with the sun above 50°: ratios of 0.6–1.2 with a mean NEES of 50);
+- degrees: the measured degrees of polarization against k times the single-scattering pattern
+  at the solution (kernels.degree_chi2_arrays); the neutral points, multiple scattering and
+  channel gain errors all break that pattern. Its ratio is 1 on a single-scattering sky (the
+  window's spread: 0.6–1.5) and 14–95 on the Berry sky at 2 mV, 1.4–3.7 at 10 mV, at sun
+  elevations 5–80° (bench/sky_accuracy.py --model-error-tests). Its variances are
+  first-order (1.16 with the two sensors of the seed's dusk head), so it is held to
+  DEGREE_TEST_TOLERANCE.
+  It costs a third of a cycle's estimate, and a sky changes slowly: it runs on every
+  DEGREE_TEST_EVERY-th cycle (of those with a solution), in `auto` only.
+
+`auto` turns the model error on when either ratio is significantly above its level (the
+window's χ² above its 1 − chi2_significance quantile, times the tolerance) and off once
+neither is above it at SWITCH_OFF_Z (hysteresis: the mode does not flap near a threshold). It
+starts off, and the first cycle takes the degree test: a sky far from single scattering is
+caught at once (the Berry sky at 2 mV on the first cycle), one closer to it the later the
+smaller its effect on the estimate is against the noise.
+`always` and `never` fix the mode. While it is on, the estimator re-solves each cycle with the
+sky fit's model-error weights 1 / (σ_φ² + (ε/d)²), d the single-scattering degree at the
+ordinary solution (information.model_error_variance), and multiplies the covariance by the
+Birge ratio of the re-solved cycles, λ = max(1, Σχ² / Σdof), as the sky fit does.
+
+The tests always take the ordinary solutions, whatever the mode: the mode does not feed back
+into its own tests, so `estimate` and `estimate_batch` take the same decisions.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from statistics import NormalDist
+
+import numpy as np
+
+MODEL_ERROR_MODES = ("auto", "always", "never")
+
+DEGREE_TEST_TOLERANCE = 1.25
+"""The degree test's level: its residual variances are first-order, and its ratio on a
+single-scattering sky is up to 1.16 on average (two sensors at dusk, test_model_error.py)."""
+
+
+DEGREE_TEST_EVERY = 8
+
+SWITCH_OFF_Z = 1.0
+"""The model error goes off once neither ratio is above its level at this standard-normal
+quantile (84 %): a sky that fits gets there within a few cycles, while the switch-on quantile
+(1 − chi2_significance) keeps a fluctuation from turning it on."""
+
+
+def chi2_upper_quantile(dof: float, z: float) -> float:
+    """Wilson–Hilferty: the χ² quantile at the standard-normal quantile z for (fractional) dof;
+    within 1 % of the exact quantile from 10 dof (tested), and the window holds hundreds."""
+    c = 2.0 / (9.0 * dof)
+    return dof * (1.0 - c + z * math.sqrt(c)) ** 3
+
+
+class _BirgeRatio:
+    """Σχ² / Σdof over an exponentially forgetting window."""
+
+    def __init__(self, forget: float) -> None:
+        self._forget = forget
+        self.chi2 = self.dof = 0.0
+
+    def add(self, chi2: float, dof: int) -> None:
+        if dof >= 1 and math.isfinite(chi2):
+            self.chi2 = self._forget * self.chi2 + chi2
+            self.dof = self._forget * self.dof + dof
+
+    @property
+    def ratio(self) -> float:
+        return self.chi2 / self.dof if self.dof > 0.0 else math.nan
+
+    def above(self, level: float, z: float) -> bool:
+        """Significantly above `level` (at the standard-normal quantile z)."""
+        return self.dof > 0.0 and self.chi2 > level * chi2_upper_quantile(self.dof, z)
+
+
+@dataclass(frozen=True)
+class ModelErrorState:
+    """The check's state, for /diagnostics."""
+
+    active: bool
+    chi2_per_dof: float
+    """The angle test's ratio (NaN before any cycle with residual dof)."""
+    degree_chi2_per_dof: float
+    """The degree test's ratio."""
+    covariance_inflation: float
+    """λ of the model-error solutions (1 while off)."""
+
+
+class ModelErrorCheck:
+    """See the module docstring; one per estimator, cycles in time order."""
+
+    def __init__(self, mode: str, window_cycles: int, significance: float) -> None:
+        if mode not in MODEL_ERROR_MODES:
+            raise ValueError(f"model_error: must be one of {list(MODEL_ERROR_MODES)}, got {mode!r}")
+        self.mode = mode
+        self._forget = 1.0 - 1.0 / window_cycles
+        self._z = NormalDist().inv_cdf(1.0 - significance)
+        self.reset()
+
+    def reset(self) -> None:
+        self._angles = _BirgeRatio(self._forget)
+        self._degrees = _BirgeRatio(self._forget ** DEGREE_TEST_EVERY)
+        self._inflation = _BirgeRatio(self._forget)
+        self._active = self.mode == "always"
+        self._cycles = 0
+
+    @property
+    def degree_test_due(self) -> bool:
+        """Whether the next cycle `observe` takes should carry the degree test."""
+        return self.mode == "auto" and self._cycles % DEGREE_TEST_EVERY == 0
+
+    def degree_tests_due(self, count: int) -> np.ndarray:
+        """`degree_test_due` of the next `count` cycles: (count,) bool."""
+        if self.mode != "auto":
+            return np.zeros(count, dtype=bool)
+        return (self._cycles + np.arange(count)) % DEGREE_TEST_EVERY == 0
+
+    def observe(self, chi2: float, dof: int, degree_chi2: float, degree_dof: int) -> bool:
+        """Take a cycle's ordinary χ² and degree χ² (NaN where not due); whether the model error
+        applies to this cycle, decided on the window including it."""
+        self._cycles += 1
+        self._angles.add(chi2, dof)
+        self._degrees.add(degree_chi2, degree_dof)
+        if self.mode == "auto":
+            z = SWITCH_OFF_Z if self._active else self._z
+            self._active = self._angles.above(1.0, z) or self._degrees.above(DEGREE_TEST_TOLERANCE, z)
+        return self._active
+
+    def inflation(self, chi2: float, dof: int) -> float:
+        """Take a model-error solution's χ²; λ = max(1, the window's χ²/dof of those)."""
+        self._inflation.add(chi2, dof)
+        ratio = self._inflation.ratio
+        return ratio if ratio > 1.0 else 1.0  # NaN: none yet
+
+    def observe_many(self, chi2: np.ndarray, dof: np.ndarray, degree_chi2: np.ndarray,
+                     degree_dof: np.ndarray) -> np.ndarray:
+        """`observe` over consecutive cycles: (N,) bool."""
+        observe = self.observe
+        return np.array([observe(*cycle) for cycle in zip(chi2.tolist(), dof.tolist(), degree_chi2.tolist(),
+                                                          degree_dof.tolist())], dtype=bool)
+
+    def inflation_many(self, chi2: np.ndarray, dof: np.ndarray) -> np.ndarray:
+        """`inflation` over consecutive model-error cycles: (N,)."""
+        inflation = self.inflation
+        return np.array([inflation(c, k) for c, k in zip(chi2.tolist(), dof.tolist())], dtype=float)
+
+    def state(self) -> ModelErrorState:
+        ratio = self._inflation.ratio
+        return ModelErrorState(self._active, self._angles.ratio, self._degrees.ratio,
+                               ratio if self._active and ratio > 1.0 else 1.0)
