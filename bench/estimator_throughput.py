@@ -20,6 +20,7 @@ from polsun_core import geometry as g
 from polsun_core import sensor_model as sm
 from polsun_core.head import HeadGeometry
 from polsun_core.pipeline import SunEstimator
+from polsun_core.sky import RayleighSky, predicted_angles
 
 SIZES = (3, 6, 12, 24, 64)
 BATCH = 20000
@@ -31,9 +32,10 @@ def head(n: int) -> HeadGeometry:
 
 
 def cycles(geometry: HeadGeometry, count: int, rng: np.random.Generator):
+    # A clear single-scattering sky: what the default estimator's model-error check takes for one.
     sun = g.from_azimuth_elevation(0.7, 0.6)
-    phi = g.phi_from_sun(sun, geometry.mount_azimuth, geometry.mount_elevation)
-    u1, u2 = sm.forward(phi, 0.5, geometry.unit_angle)
+    phi, degree = predicted_angles(RayleighSky(0.6), sun, geometry.rows[:, 0], geometry.rows[:, 1])
+    u1, u2 = sm.forward(phi, degree, geometry.unit_angle)
     shape = (count, geometry.size)
     return u1 + rng.normal(0, 0.003, shape), u2 + rng.normal(0, 0.003, shape), np.zeros(shape, dtype=int)
 

@@ -34,7 +34,7 @@ from polsun_core import information as info  # noqa: E402
 from polsun_core import sensor_model as sm  # noqa: E402
 from polsun_core.head import EstimateStatus, HeadGeometry  # noqa: E402
 from polsun_core.pipeline import EstimatorConfig, SunEstimator  # noqa: E402
-from polsun_core.sky import BerrySky, RayleighSky, predicted_angles  # noqa: E402
+from polsun_core.sky import BerrySky, RayleighSky, SkyModel, predicted_angles  # noqa: E402
 
 D_MAX = 0.6
 DELTA_DEG = 20.0
@@ -58,9 +58,11 @@ def tangent_errors(estimate: np.ndarray, truth: np.ndarray, cov: np.ndarray) -> 
     return err2, np.einsum("na,nab,nb->n", e, np.linalg.inv(c2), e)
 
 
-def simulate(head: HeadGeometry, sun: np.ndarray, cycles: int, sigma: float, rng: np.random.Generator):
+def simulate(head: HeadGeometry, sun: np.ndarray, cycles: int, sigma: float, rng: np.random.Generator,
+             sky: SkyModel | None = None):
+    """Noisy voltages of a static sun under `sky` (default: the Berry sky of this benchmark)."""
     a, b = head.rows[:, 0], head.rows[:, 1]
-    phi, degree = predicted_angles(BerrySky(D_MAX, DELTA_DEG), sun, a, b)
+    phi, degree = predicted_angles(sky or BerrySky(D_MAX, DELTA_DEG), sun, a, b)
     u1, u2 = sm.forward(phi, degree, head.unit_angle)
     noise = rng.normal(0.0, sigma, (2, cycles, head.size))
     return phi, degree, u1 + noise[0], u2 + noise[1]
@@ -214,18 +216,26 @@ def random_layouts(trials: int, sigma: float, rng: np.random.Generator) -> None:
 
 def throughput(repeat: int) -> None:
     """SunEstimator.estimate calls per second on single cycles and estimate_batch cycles per
-    second on 1000 (head of config/polsun.yaml, Berry sky at 2 mV, best of `repeat` 1-s runs)."""
+    second on 1000 (head of config/polsun.yaml at 2 mV, best of `repeat` 1-s runs): the
+    single-scattering estimator's model_error modes on a Rayleigh and the Berry sky (where
+    `auto` is on), and the sky fits."""
     import time
 
     head = config_head()
     sun = g.from_azimuth_elevation(0.3, math.radians(30.0))
-    _, _, u1, u2 = simulate(head, sun, 1000, 0.002, np.random.default_rng(0))
-    status = np.zeros(u1.shape, dtype=int)
+    rng = np.random.default_rng(0)
+    skies = {"rayleigh": simulate(head, sun, 1000, 0.002, rng, RayleighSky(D_MAX))[2:],
+             "berry": simulate(head, sun, 1000, 0.002, rng)[2:]}
+    status = np.zeros((1000, head.size), dtype=int)
     ids = list(head.sensor_ids)
-    print("| fit_sky_model | estimate, one cycle (calls/s) | estimate_batch of 1000 (cycles/s) |")
-    print("|---|---|---|")
-    for model in ("", "rayleigh", "berry"):
-        estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=0.002, fit_sky_model=model))
+    rows = [("rayleigh", {"model_error": mode}) for mode in ("never", "auto", "always")]
+    rows += [("berry", {"model_error": "auto"}), ("berry", {"fit_sky_model": "rayleigh"}),
+             ("berry", {"fit_sky_model": "berry"})]
+    print("| sky | estimator | estimate, one cycle (calls/s) | estimate_batch of 1000 (cycles/s) |")
+    print("|---|---|---|---|")
+    for sky, settings in rows:
+        u1, u2 = skies[sky]
+        estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=0.002, **settings))
         u1_rows, u2_rows, status_rows = u1.tolist(), u2.tolist(), status.tolist()
         rates = []
         for single in (True, False):
@@ -242,8 +252,9 @@ def throughput(repeat: int) -> None:
                         cycles += 1000
                 best = max(best, cycles / (time.perf_counter() - start))
             rates.append(best)
-        label = model or "'' (single scattering)"
-        print(f"| {label} | {rates[0]:,.0f} | {rates[1]:,.0f} |")
+        label = (f"fit_sky_model {settings['fit_sky_model']}" if "fit_sky_model" in settings
+                 else f"single scattering, model_error {settings['model_error']}")
+        print(f"| {sky} | {label} | {rates[0]:,.0f} | {rates[1]:,.0f} |")
 
 
 def main() -> None:

@@ -17,8 +17,9 @@ exponentially forgetting window:
   elevations 5–80° (bench/sky_accuracy.py --model-error-tests). Its variances are
   first-order (1.16 with the two sensors of the seed's dusk head), so it is held to
   DEGREE_TEST_TOLERANCE.
-  It costs a third of a cycle's estimate, and a sky changes slowly: it runs on every
-  DEGREE_TEST_EVERY-th cycle (of those with a solution), in `auto` only.
+  It costs a fifth of a cycle's estimate, and a sky changes slowly: it runs, and the switch
+  below is decided, on every DEGREE_TEST_EVERY-th cycle (of those with a solution), in `auto`
+  only; the first cycle is one of them.
 
 `auto` turns the model error on when either ratio is significantly above its level (the
 window's χ² above its 1 − chi2_significance quantile, times the tolerance) and off once
@@ -26,7 +27,8 @@ neither is above it at SWITCH_OFF_Z (hysteresis: the mode does not flap near a t
 starts off, and the first cycle takes the degree test: a sky far from single scattering is
 caught at once (the Berry sky at 2 mV on the first cycle), one closer to it the later the
 smaller its effect on the estimate is against the noise.
-`always` and `never` fix the mode. While it is on, the estimator re-solves each cycle with the
+`always` and `never` fix the mode. With the seed's own solver (seed_lsq) `auto` is `never`:
+both tests assume the χ² minimum and its covariance; the angle test runs with `ml` only. While it is on, the estimator re-solves each cycle with the
 sky fit's model-error weights 1 / (σ_φ² + (ε/d)²), d the single-scattering degree at the
 ordinary solution (information.model_error_variance), and multiplies the covariance by the
 Birge ratio of the re-solved cycles, λ = max(1, Σχ² / Σdof), as the sky fit does.
@@ -41,6 +43,7 @@ from dataclasses import dataclass
 from statistics import NormalDist
 
 import numpy as np
+from scipy.signal import lfilter
 
 MODEL_ERROR_MODES = ("auto", "always", "never")
 
@@ -129,13 +132,14 @@ class ModelErrorCheck:
 
     def observe(self, chi2: float, dof: int, degree_chi2: float, degree_dof: int) -> bool:
         """Take a cycle's ordinary χ² and degree χ² (NaN where not due); whether the model error
-        applies to this cycle, decided on the window including it."""
-        self._cycles += 1
+        applies to this cycle, decided on the window including it (on the degree test's cycles:
+        a sky changes slowly, and the decision costs as much as the rest of this)."""
         self._angles.add(chi2, dof)
-        self._degrees.add(degree_chi2, degree_dof)
-        if self.mode == "auto":
+        if self.mode == "auto" and self._cycles % DEGREE_TEST_EVERY == 0:
+            self._degrees.add(degree_chi2, degree_dof)
             z = SWITCH_OFF_Z if self._active else self._z
             self._active = self._angles.above(1.0, z) or self._degrees.above(DEGREE_TEST_TOLERANCE, z)
+        self._cycles += 1
         return self._active
 
     def inflation(self, chi2: float, dof: int) -> float:
@@ -146,10 +150,26 @@ class ModelErrorCheck:
 
     def observe_many(self, chi2: np.ndarray, dof: np.ndarray, degree_chi2: np.ndarray,
                      degree_dof: np.ndarray) -> np.ndarray:
-        """`observe` over consecutive cycles: (N,) bool."""
-        observe = self.observe
-        return np.array([observe(*cycle) for cycle in zip(chi2.tolist(), dof.tolist(), degree_chi2.tolist(),
-                                                          degree_dof.tolist())], dtype=bool)
+        """`observe` over consecutive cycles: (N,) bool. The angle sums by a linear filter, the
+        decisions in order on the degree test's cycles only."""
+        valid = (dof >= 1) & np.isfinite(chi2)
+        f = self._forget
+        angles = self._angles
+        sums = lfilter([1.0], [1.0, -f], np.where(valid, chi2, 0.0), zi=[f * angles.chi2])[0]
+        dofs = lfilter([1.0], [1.0, -f], np.where(valid, dof, 0).astype(float), zi=[f * angles.dof])[0]
+        active = np.full(chi2.shape, self._active)
+        if self.mode == "auto":
+            due = np.flatnonzero((self._cycles + np.arange(chi2.size)) % DEGREE_TEST_EVERY == 0)
+            for j in due.tolist():
+                angles.chi2, angles.dof = float(sums[j]), float(dofs[j])
+                self._degrees.add(float(degree_chi2[j]), int(degree_dof[j]))
+                z = SWITCH_OFF_Z if self._active else self._z
+                self._active = angles.above(1.0, z) or self._degrees.above(DEGREE_TEST_TOLERANCE, z)
+                active[j:] = self._active
+        if chi2.size:
+            angles.chi2, angles.dof = float(sums[-1]), float(dofs[-1])
+        self._cycles += chi2.size
+        return active
 
     def inflation_many(self, chi2: np.ndarray, dof: np.ndarray) -> np.ndarray:
         """`inflation` over consecutive model-error cycles: (N,)."""

@@ -226,9 +226,16 @@ class SunEstimator:
         self._sky = (SkyKernel(self._settings, self.config.sky_fit_config(), self._axis,
                                self.config.degeneracy_threshold)
                      if self.config.fit_sky_model else None)
-        self._check = ModelErrorCheck(self.config.model_error, self.config.nuisance_window_cycles,
-                                      self.config.chi2_significance)
+        # seed_lsq (the seed's own method, unweighted) is far from the χ² minimum and its
+        # covariance from the ML one, which both tests assume: `auto` leaves it as it is.
+        mode = self.config.model_error
+        if mode == "auto" and self.config.solver == "seed_lsq":
+            mode = "never"
+        self._check = ModelErrorCheck(mode, self.config.nuisance_window_cycles, self.config.chi2_significance)
         self._model_error_variance = self.config.single_scattering_model_error ** 2
+        self._angle_test = self.config.solver == "ml"
+        """The angle test needs the χ² minimum; eigen's residuals exceed the noise by its own
+        inefficiency, so only the degree test watches its sky."""
 
     def reset(self) -> None:
         """Forget the last good estimate and the window (and the sky fit's trackers)."""
@@ -323,7 +330,8 @@ class SunEstimator:
             return solution
         degree_chi2, degree_dof = (kernel.degree_test(v1, v2, measured, solution)
                                    if self._check.degree_test_due else (math.nan, 0))
-        if not self._check.observe(solution.chi2, solution.used - 2, degree_chi2, degree_dof) \
+        angle_dof = solution.used - 2 if self._angle_test else 0
+        if not self._check.observe(solution.chi2, angle_dof, degree_chi2, degree_dof) \
                 or solution.rcond < self.config.degeneracy_threshold:
             return solution
         again = kernel.solve(measured, self._window, rotation,
@@ -460,15 +468,16 @@ class SunEstimator:
         st = self._settings
         rows = st.rows
         solved = np.flatnonzero(out.used >= 2)
-        due = solved[self._check.degree_tests_due(solved.size)]
+        is_due = self._check.degree_tests_due(solved.size)
+        due = solved[is_due]
         degree_chi2, degree_dof = np.full(solved.size, math.nan), np.zeros(solved.size, dtype=np.int64)
         with np.errstate(invalid="ignore", divide="ignore"):
-            tested = degree_chi2_arrays(
+            degree_chi2[is_due], degree_dof[is_due] = degree_chi2_arrays(
                 degree[due], sm.degree_variance(u1[due], u2[due], st.unit_angle, st.noise),
                 (weight[due] > 0.0) & ~out.outlier[due], rows[:, 2], out.direction[due],
                 out.basis[due], out.fisher[due])
-        degree_chi2[np.isin(solved, due)], degree_dof[np.isin(solved, due)] = tested
-        active = self._check.observe_many(out.chi2[solved], out.used[solved] - 2, degree_chi2, degree_dof)
+        angle_dof = out.used[solved] - 2 if self._angle_test else np.zeros(solved.size, dtype=np.int64)
+        active = self._check.observe_many(out.chi2[solved], angle_dof, degree_chi2, degree_dof)
         idx = solved[active & (out.rcond[solved] >= self.config.degeneracy_threshold)]
         if idx.size == 0:
             return out
