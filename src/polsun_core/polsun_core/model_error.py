@@ -28,10 +28,13 @@ starts off, and the first cycle takes the degree test: a sky far from single sca
 caught at once (the Berry sky at 2 mV on the first cycle), one closer to it the later the
 smaller its effect on the estimate is against the noise.
 `always` and `never` fix the mode. With the seed's own solver (seed_lsq) `auto` is `never`:
-both tests assume the χ² minimum and its covariance; the angle test runs with `ml` only. While it is on, the estimator re-solves each cycle with the
-sky fit's model-error weights 1 / (σ_φ² + (ε/d)²), d the single-scattering degree at the
-ordinary solution (information.model_error_variance), and multiplies the covariance by the
-Birge ratio of the re-solved cycles, λ = max(1, Σχ² / Σdof), as the sky fit does.
+both tests assume the χ² minimum and its covariance; the angle test runs with `ml` only.
+
+While it is on, the estimator re-solves each cycle with the sky fit's model-error weights
+1 / (σ_φ² + (ε/d)²), d the single-scattering degree at the ordinary solution
+(information.model_error_variance), and multiplies the covariance by the Birge ratio of the
+re-solved cycles, λ = max(1, Σχ² / Σdof), as the sky fit does. A DEGENERATE cycle is not
+re-solved: its geometry, not the sky, is what is wrong with it.
 
 The tests always take the ordinary solutions, whatever the mode: the mode does not feed back
 into its own tests, so `estimate` and `estimate_batch` take the same decisions.
