@@ -118,10 +118,11 @@ def file_errors(values: dict, g: HeadGeometry) -> tuple[np.ndarray, np.ndarray, 
     return e.as_matrix().ravel(), known.covariance * np.outer(flips, flips), held
 
 
-def estimator(params_files: list[str]) -> SunEstimator | CalibratedEstimator:
-    """The estimator exactly as the node builds it from these parameter files."""
+def estimator(params_files: list[str], **overrides: object) -> SunEstimator | CalibratedEstimator:
+    """The estimator exactly as the node builds it from these parameter files (and overrides)."""
     head, values, calibrated = read_files(
         NODE_NAME, params_files, (HEAD_PARAMETERS, ESTIMATOR_PARAMETERS, CALIBRATION_PARAMETERS), [])
+    values.update(overrides)
     g = HeadGeometry.from_degrees(head["sensor_ids"], head["mount_azimuth_deg"],
                                   head["mount_elevation_deg"], head["unit_angle_deg"])
     return estimator_for(g, estimator_config({**head, **values}), calibration(head, calibrated))
@@ -214,8 +215,9 @@ def main() -> None:
             calibrated = estimator([str(CONFIG), str(path)])
             _, fresh_ideal = simulate(1000 + seed, args.fresh, errors=False, **FRESH)
             _, fresh = simulate(seed, args.fresh, **FRESH)  # the same drawn head (same seed)
-            result = {"ideal": score(ideal, fresh_ideal), "before": score(estimator([str(CONFIG)]), fresh),
-                      "after": score(calibrated, fresh)}
+            result = {"ideal": score(ideal, fresh_ideal),
+                      "blind": score(estimator([str(CONFIG)], model_error="never"), fresh),
+                      "before": score(estimator([str(CONFIG)]), fresh), "after": score(calibrated, fresh)}
             rows.append(result)
             if first is None:
                 first = (result, residuals_per_sensor(sim, values, g, args.minutes, seed), summary)
@@ -227,7 +229,8 @@ def main() -> None:
           f"roll {FRESH['head_roll_deg']:g}°\n")
     print("| estimator on fresh data | RMS angular error (°) | mean NEES (2 expected) |\n|---|---|---|")
     for key, label in (("ideal", "ideal head (no errors), same noise"),
-                       ("before", "real head, ideal model (no calibration)"),
+                       ("blind", "real head, ideal model, model_error never (before issue #13)"),
+                       ("before", "real head, ideal model (no calibration; model_error auto)"),
                        ("after", "real head, calibration file")):
         print(f"| {label} | {rms[key]:.3f} | {nees[key]:.2f} |")
     print(f"\nRMS after ÷ ideal RMS: {rms['after'] / rms['ideal']:.3f} (target ≤ 1.15); mean NEES after "

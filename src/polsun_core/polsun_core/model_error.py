@@ -44,9 +44,12 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from statistics import NormalDist
+from typing import TypeVar
 
 import numpy as np
 from scipy.signal import lfilter
+
+FloatOrArray = TypeVar("FloatOrArray", float, np.ndarray)
 
 MODEL_ERROR_MODES = ("auto", "always", "never")
 
@@ -63,24 +66,24 @@ quantile (84 %): a sky that fits gets there within a few cycles, while the switc
 (1 − chi2_significance) keeps a fluctuation from turning it on."""
 
 
-def chi2_upper_quantile(dof: float, z: float) -> float:
+def chi2_upper_quantile(dof: FloatOrArray, z: float) -> FloatOrArray:
     """Wilson–Hilferty: the χ² quantile at the standard-normal quantile z for (fractional) dof;
     within 1 % of the exact quantile from 10 dof (tested), and the window holds hundreds."""
     c = 2.0 / (9.0 * dof)
-    return dof * (1.0 - c + z * math.sqrt(c)) ** 3
+    return dof * (1.0 - c + z * c**0.5) ** 3
 
 
 class _BirgeRatio:
     """Σχ² / Σdof over an exponentially forgetting window."""
 
     def __init__(self, forget: float) -> None:
-        self._forget = forget
+        self.forget = forget
         self.chi2 = self.dof = 0.0
 
     def add(self, chi2: float, dof: int) -> None:
         if dof >= 1 and math.isfinite(chi2):
-            self.chi2 = self._forget * self.chi2 + chi2
-            self.dof = self._forget * self.dof + dof
+            self.chi2 = self.forget * self.chi2 + chi2
+            self.dof = self.forget * self.dof + dof
 
     @property
     def ratio(self) -> float:
@@ -89,6 +92,20 @@ class _BirgeRatio:
     def above(self, level: float, z: float) -> bool:
         """Significantly above `level` (at the standard-normal quantile z)."""
         return self.dof > 0.0 and self.chi2 > level * chi2_upper_quantile(self.dof, z)
+
+
+def _forgetting_sums(ratio: _BirgeRatio, chi2: np.ndarray, dof: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """`ratio.add` over a sequence, from its current sums: the sums after each element."""
+    valid = (dof >= 1) & np.isfinite(chi2)
+    f = ratio.forget
+    return (lfilter([1.0], [1.0, -f], np.where(valid, chi2, 0.0), zi=[f * ratio.chi2])[0],
+            lfilter([1.0], [1.0, -f], np.where(valid, dof, 0).astype(float), zi=[f * ratio.dof])[0])
+
+
+def _above(chi2: np.ndarray, dof: np.ndarray, level: float, z: float) -> np.ndarray:
+    """`_BirgeRatio.above` over arrays of sums."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        return (dof > 0.0) & (chi2 > level * chi2_upper_quantile(dof, z))
 
 
 @dataclass(frozen=True)
@@ -153,24 +170,29 @@ class ModelErrorCheck:
 
     def observe_many(self, chi2: np.ndarray, dof: np.ndarray, degree_chi2: np.ndarray,
                      degree_dof: np.ndarray) -> np.ndarray:
-        """`observe` over consecutive cycles: (N,) bool. The angle sums by a linear filter, the
-        decisions in order on the degree test's cycles only."""
-        valid = (dof >= 1) & np.isfinite(chi2)
-        f = self._forget
-        angles = self._angles
-        sums = lfilter([1.0], [1.0, -f], np.where(valid, chi2, 0.0), zi=[f * angles.chi2])[0]
-        dofs = lfilter([1.0], [1.0, -f], np.where(valid, dof, 0).astype(float), zi=[f * angles.dof])[0]
+        """`observe` over consecutive cycles: (N,) bool. The window sums by linear filters and
+        the tests at every decision vectorised; only the switch's hysteresis goes in order."""
+        angles, degrees = self._angles, self._degrees
+        chi2_sums, dof_sums = _forgetting_sums(angles, chi2, dof)
         active = np.full(chi2.shape, self._active)
         if self.mode == "auto":
             due = np.flatnonzero((self._cycles + np.arange(chi2.size)) % DEGREE_TEST_EVERY == 0)
-            for j in due.tolist():
-                angles.chi2, angles.dof = float(sums[j]), float(dofs[j])
-                self._degrees.add(float(degree_chi2[j]), int(degree_dof[j]))
-                z = SWITCH_OFF_Z if self._active else self._z
-                self._active = angles.above(1.0, z) or self._degrees.above(DEGREE_TEST_TOLERANCE, z)
-                active[j:] = self._active
+            a_chi2, a_dof = chi2_sums[due], dof_sums[due]
+            d_chi2, d_dof = _forgetting_sums(degrees, degree_chi2[due], degree_dof[due])
+            switch_on = (_above(a_chi2, a_dof, 1.0, self._z)
+                         | _above(d_chi2, d_dof, DEGREE_TEST_TOLERANCE, self._z))
+            stay_on = (_above(a_chi2, a_dof, 1.0, SWITCH_OFF_Z)
+                       | _above(d_chi2, d_dof, DEGREE_TEST_TOLERANCE, SWITCH_OFF_Z))
+            state = self._active
+            for j, on, stay in zip(due.tolist(), switch_on.tolist(), stay_on.tolist()):
+                if (stay if state else on) != state:
+                    state = not state
+                    active[j:] = state
+            self._active = state
+            if due.size:
+                degrees.chi2, degrees.dof = float(d_chi2[-1]), float(d_dof[-1])
         if chi2.size:
-            angles.chi2, angles.dof = float(sums[-1]), float(dofs[-1])
+            angles.chi2, angles.dof = float(chi2_sums[-1]), float(dof_sums[-1])
         self._cycles += chi2.size
         return active
 
