@@ -184,12 +184,17 @@ def _jacobian_residual(m: Measurement, s: Vec, e1: Vec, e2: Vec) -> tuple[float,
             _HALF_PI - (_HALF_PI - (phi - atan2(q, p))) % _PI)
 
 
-def model_error_weights(meas: Sequence[Measurement], sun: Vec, variance: float) -> list[Measurement]:
+def model_error_weights(meas: Sequence[Measurement], sun: Vec, variance: float, rejected: Sequence[int],
+                        basis: tuple[Vec, Vec], f: tuple[float, float, float], limit: float
+                        ) -> list[Measurement]:
     """kernels.model_error_weights: w -> 1 / (1/w + variance / d²), d = (1 - c²)/(1 + c²) the
-    single-scattering degree (sky.rayleigh_degree) at c = sun . view; 0 stays 0."""
+    single-scattering degree (sky.rayleigh_degree) at c = sun . view; 0 stays 0, and so does a
+    rejected measurement whose residual r at sun has r² > limit (1/w + variance/d² + J F^-1 J^T)."""
     sx, sy, sz = sun
+    i00, i01, i11 = _inverse_2x2(*f)
+    e1, e2 = basis
     out = []
-    for m in meas:
+    for k, m in enumerate(meas):
         w = m[10]
         if w > 0.0:
             c = m[6] * sx + m[7] * sy + m[8] * sz
@@ -197,7 +202,12 @@ def model_error_weights(meas: Sequence[Measurement], sun: Vec, variance: float) 
             d = (1.0 - c) / (1.0 + c)
             if d < 1e-12:
                 d = 1e-12
-            w = 1.0 / (1.0 / w + variance / (d * d))
+            noise, extra = 1.0 / w, variance / (d * d)
+            w = 1.0 / (noise + extra)
+            if k in rejected:
+                j0, j1, r = _jacobian_residual(m, sun, e1, e2)
+                if r * r > limit * (noise + extra + j0 * (i00 * j0 + i01 * j1) + j1 * (i01 * j0 + i11 * j1)):
+                    w = 0.0
         out.append((*m[:10], w))
     return out
 

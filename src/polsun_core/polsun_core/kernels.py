@@ -84,11 +84,20 @@ class Epoch:
 
 class Reweighting(NamedTuple):
     """Model-error weights for `solve` (polsun_core.model_error): each measurement's weight
-    becomes 1 / (1/w + variance / d²), d the single-scattering degree of its view for `sun`."""
+    becomes 1 / (1/w + variance / d²), d the single-scattering degree of its view for `sun`,
+    the ordinary solution.  What that solution rejected stays out while its residual there
+    exceeds `limit` times its variance as a prediction of the others (noise, model error and
+    the sun's F^-1): a fault (a stuck channel, a cloud) is no model error, and the model-error
+    weights alone would let a fit with few strong sensors bend to it."""
 
     sun: Vec
     variance: float
     """(ε)² rad², the model error's variance at degree 1."""
+    rejected: Sequence[int]
+    basis: tuple[Vec, Vec]
+    fisher: Fisher
+    """The ordinary solution's rejected measurements, tangent basis and F."""
+    limit: float
 
 
 class CycleKernel(Protocol):
@@ -162,13 +171,20 @@ def measure_arrays(u1: np.ndarray, u2: np.ndarray, status: np.ndarray, unit_angl
     return inv.phi, sigma, inv.degree, reason, np.where(bad, 0.0, 1.0 / sigma**2)
 
 
-def model_error_weights(weight: np.ndarray, views: np.ndarray, sun: np.ndarray, variance: float
-                        ) -> np.ndarray:
-    """`Reweighting` of (N, m) weights: views (N, m, 3) or (m, 3), sun (N, 3); 0 stays 0."""
+def model_error_weights(weight: np.ndarray, phi: np.ndarray, a: np.ndarray, b: np.ndarray,
+                        sun: np.ndarray, variance: float, rejected: np.ndarray, fisher: np.ndarray,
+                        limit: float) -> np.ndarray:
+    """`Reweighting` of (N, m) weights: rows a, b (N, m, 3) or (m, 3), the ordinary solutions'
+    sun (N, 3), rejected (N, m) and F (N, 2, 2); 0 stays 0."""
+    views = np.cross(a, b)
     cos = np.einsum("...mi,...i->...m", views, sun) if views.ndim == 3 else sun @ views.T
     extra = info.model_error_variance(rayleigh_degree(cos), 1.0) * variance
-    with np.errstate(divide="ignore"):
-        return np.where(weight > 0.0, 1.0 / (1.0 / weight + extra), 0.0)
+    r, jac, _ = info.residuals(np.where(weight > 0.0, phi, 0.0), a, b, sun)
+    spread = np.einsum("...mi,...ij,...mj->...m", jac, info.inverse_2x2(fisher), jac)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        noise = 1.0 / weight
+        out = rejected & (r * r > limit * (noise + extra + spread))
+        return np.where((weight > 0.0) & ~out, 1.0 / (noise + extra), 0.0)
 
 
 def degree_chi2_arrays(degree: np.ndarray, degree_var: np.ndarray, used: np.ndarray, views: np.ndarray,
@@ -280,20 +296,25 @@ class ArrayKernel:
     def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None,
               reweighting: Reweighting | None = None) -> Solution:
         a, b = self._s.rows[:, 0], self._s.rows[:, 1]
-        z = self._s.rows[:, 2]
         phi, weight = np.array(measured.phi), np.array(measured.weight)
         if rotation is not None and window:
             # Older E-vector constraints rotated into the current head frame: u_now = R_now^T R_k u_k.
             r = np.array(rotation)
             a = np.concatenate([a] + [np.reshape(e.a, (-1, 3)) @ r for e in window])
             b = np.concatenate([b] + [np.reshape(e.b, (-1, 3)) @ r for e in window])
-            z = np.concatenate([z] + [np.reshape(e.z, (-1, 3)) @ r for e in window])
             phi = np.concatenate([phi] + [np.asarray(e.phi) for e in window])
             weight = np.concatenate([weight] + [np.asarray(e.weight) for e in window])
         if reweighting is not None:
-            weight = model_error_weights(weight[None], z, np.array([reweighting.sun]),
-                                         reweighting.variance)[0]
+            rejected = np.zeros(weight.shape, dtype=bool)
+            rejected[list(reweighting.rejected)] = True
+            f00, f01, f11 = reweighting.fisher
+            before = weight
+            weight = model_error_weights(weight[None], phi[None], a, b, np.array([reweighting.sun]),
+                                         reweighting.variance, rejected[None],
+                                         np.array([[[f00, f01], [f01, f11]]]), reweighting.limit)[0]
         out = solve_arrays(self._s.solver, a[None], b[None], phi[None], weight[None], self._s.chi2)
+        if reweighting is not None:
+            out.outlier[0] |= (before > 0.0) & (weight == 0.0)  # kept out: reported as outliers
         s, f, e = out.direction[0].tolist(), out.fisher[0].tolist(), out.basis[0].T.tolist()
         return Solution((s[0], s[1], s[2]), int(out.used[0]), (f[0][0], f[0][1], f[1][1]),
                         float(out.chi2[0]), ((e[0][0], e[0][1], e[0][2]), (e[1][0], e[1][1], e[1][2])),
@@ -364,10 +385,13 @@ class FastKernel:
                 ez = [fc.rotate_transposed(rotation, v) for v in e.z]
                 meas += fc.pack(ea, eb, ez, e.phi, e.weight)
                 u += [fc.e_vector(ai, bi, p) for ai, bi, p in zip(ea, eb, e.phi)]
+        kept_out: list[int] = []
         if reweighting is not None:
-            meas = fc.model_error_weights(meas, reweighting.sun, reweighting.variance)
+            meas = fc.model_error_weights(meas, *reweighting)
+            kept_out = [k for k in reweighting.rejected if meas[k][10] == 0.0]
         s, used, f, chi2, basis, rejected = fc.solve_outliers(self._solver, meas, u,
                                                               self._chi2.floats(len(meas) + 1))
+        rejected = kept_out + rejected
         return Solution(s, len(used), f, chi2, basis, rejected, fc.reciprocal_condition(*f))
 
     def spread(self, s: Vec, solution: Solution) -> tuple[list[float], Angles]:

@@ -59,6 +59,7 @@ single-scattering sky is up to 1.16 on average (two sensors at dusk, test_model_
 
 
 DEGREE_TEST_EVERY = 8
+"""Cycles (of those with a solution) from one degree test, and switch decision, to the next."""
 
 SWITCH_OFF_Z = 1.0
 """The model error goes off once neither ratio is above its level at this standard-normal

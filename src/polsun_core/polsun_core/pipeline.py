@@ -233,6 +233,8 @@ class SunEstimator:
             mode = "never"
         self._check = ModelErrorCheck(mode, self.config.nuisance_window_cycles, self.config.chi2_significance)
         self._model_error_variance = self.config.single_scattering_model_error ** 2
+        self._readmit_limit = info.chi2_quantile(1.0 - self.config.chi2_significance, 1)
+        """r²/var above which a measurement the ordinary solution rejected stays out (Reweighting)."""
         self._angle_test = self.config.solver == "ml"
         """The angle test needs the χ² minimum; eigen's residuals exceed the noise by its own
         inefficiency, so only the degree test watches its sky."""
@@ -334,8 +336,9 @@ class SunEstimator:
         if not self._check.observe(solution.chi2, angle_dof, degree_chi2, degree_dof) \
                 or solution.rcond < self.config.degeneracy_threshold:
             return solution
-        again = kernel.solve(measured, self._window, rotation,
-                             Reweighting(solution.direction, self._model_error_variance))
+        again = kernel.solve(measured, self._window, rotation, Reweighting(
+            solution.direction, self._model_error_variance, solution.rejected, solution.basis,
+            solution.fisher, self._readmit_limit))
         inflation = self._check.inflation(again.chi2, again.used - 2)
         f00, f01, f11 = again.fisher
         return again._replace(fisher=(f00 / inflation, f01 / inflation, f11 / inflation))
@@ -481,9 +484,12 @@ class SunEstimator:
         idx = solved[active & (out.rcond[solved] >= self.config.degeneracy_threshold)]
         if idx.size == 0:
             return out
-        again = solve_arrays(self._settings.solver, rows[:, 0], rows[:, 1], phi[idx],
-                             model_error_weights(weight[idx], rows[:, 2], out.direction[idx],
-                                                 self._model_error_variance), self._settings.chi2)
+        a, b = rows[:, 0], rows[:, 1]
+        reweighted = model_error_weights(weight[idx], phi[idx], a, b, out.direction[idx],
+                                         self._model_error_variance, out.outlier[idx], out.fisher[idx],
+                                         self._readmit_limit)
+        again = solve_arrays(st.solver, a, b, phi[idx], reweighted, st.chi2)
+        again.outlier[...] |= (weight[idx] > 0.0) & (reweighted == 0.0)  # kept out: outliers
         inflation = self._check.inflation_many(again.chi2, again.used - 2)
         merged = []
         for name, before, part in zip(ArraySolution._fields, out, again):
