@@ -1,6 +1,7 @@
 """The vectorised CDR codec against rclpy's serialization (and rosbags', which zero-pads)."""
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -293,3 +294,161 @@ def test_the_live_nodes_packed_outputs_are_its_messages():
                 assert_rclpy_bytes(packed_vector, sun_vector)
             assert_rclpy_bytes(packed_estimate, sun_estimate)
     assert {EstimateStatus.OK, EstimateStatus.INSUFFICIENT} <= seen
+
+
+# -- one SensorVoltages at a time: the driver's packer, the estimator's unpacker ----------------
+
+def plain_voltages(msg: SensorVoltages) -> cdr.Voltages:
+    """The message's values as `cdr.Voltages`, read from the rclpy message (the oracle)."""
+    s = msg.sensors
+    return cdr.Voltages(msg.header.stamp.sec, msg.header.stamp.nanosec, msg.header.frame_id,
+                        msg.cycle, [c.sensor_id for c in s], [c.u1 for c in s],
+                        [c.u2 for c in s], [c.status for c in s])
+
+
+EDGE_VOLTAGES = [
+    SensorVoltages(),  # 0 sensors, empty frame_id, zero stamp
+    SensorVoltages(header=header((-2**31, 2**32 - 1), "x" * 300), cycle=2**32 - 1, sensors=[
+        SensorChannels(sensor_id=2**16 - 1 - k, u1=math.nan, u2=-math.inf, status=k % 256)
+        for k in range(300)]),  # many sensors, long frame_id, NaN and infinite voltages
+    SensorVoltages(header=header((1436225718, 250_000_000), "polsun_head"), cycle=7, sensors=[
+        SensorChannels(sensor_id=i, u1=0.1 * i, u2=-0.2 * i, status=status)
+        for i, status in enumerate((SensorChannels.STATUS_OK, SensorChannels.STATUS_MISSING,
+                                    SensorChannels.STATUS_SATURATED,
+                                    SensorChannels.STATUS_INVALID, 255))]),  # every status
+    SensorVoltages(header=header((0, 1), "kopf_ü_北"), sensors=[SensorChannels(sensor_id=3)]),
+]
+
+
+def check_packs_as_rclpy(msg: SensorVoltages) -> None:
+    packed = cdr.pack_voltages(plain_voltages(msg))
+    assert_rclpy_bytes(packed, msg)
+    assert packed == rosbags_bytes(msg, "polsun_msgs/msg/SensorVoltages")  # padding zeroed
+
+
+@pytest.mark.parametrize("msg", EDGE_VOLTAGES, ids=["empty", "many", "statuses", "utf8"])
+def test_one_voltages_packs_as_rclpy_and_rosbags_edge_cases(msg):
+    check_packs_as_rclpy(msg)
+
+
+@SETTINGS
+@given(voltages)
+def test_one_voltages_packs_as_rclpy_and_rosbags(msg):
+    check_packs_as_rclpy(msg)
+
+
+def test_the_drivers_cycles_pack_to_the_messages_it_built_before():
+    """The driver's plain values of an assembled cycle (statuses as ChannelStatus, a stamp in
+    float seconds) against the SensorVoltages the driver built from it before it packed."""
+    from polsun_common.stamps import NS_PER_S, time_msg_from_seconds
+    from polsun_core.head import ChannelStatus
+    from polsun_driver.cycle_assembly import Cycle
+
+    statuses = tuple(ChannelStatus)
+    for k, stamp in enumerate((0.0, 1436225718.2501, 1e9 + 0.999999999, 12.000000000499)):
+        cycle = Cycle(2**32 + k, stamp, True, (1, 2, 3, 4), (0.5, math.nan, -1.25, 3.0),
+                      (math.nan, 0.25, 2.5, -3.0), statuses[k:] + statuses[:k])
+        sec, nanosec = divmod(round(cycle.stamp * NS_PER_S), NS_PER_S)
+        packed = cdr.pack_voltages(cdr.Voltages(sec, nanosec, "polsun_head", cycle.number % 2**32,
+                                                cycle.sensor_ids, cycle.u1, cycle.u2, cycle.status))
+        before = SensorVoltages(
+            header=Header(stamp=time_msg_from_seconds(cycle.stamp), frame_id="polsun_head"),
+            cycle=cycle.number % 2**32,
+            sensors=[SensorChannels(sensor_id=i, u1=u1, u2=u2, status=int(s)) for i, u1, u2, s
+                     in zip(cycle.sensor_ids, cycle.u1, cycle.u2, cycle.status)])
+        assert_rclpy_bytes(packed, before)
+
+
+def test_one_voltages_unpacks_what_rclpy_serialized_and_what_dds_delivers():
+    for msg in EDGE_VOLTAGES:
+        data = serialize_message(msg)
+        assert plain(cdr.unpack_voltages(data)) == plain(plain_voltages(msg))
+        # From another process Fast DDS delivers the bytes padded to a multiple of 4.
+        padded = data + b"\xaa" * (-len(data) % 4)
+        assert plain(cdr.unpack_voltages(padded)) == plain(plain_voltages(msg))
+
+
+@SETTINGS
+@given(voltages)
+def test_one_voltages_round_trips(msg):
+    values = plain_voltages(msg)
+    assert plain(cdr.unpack_voltages(cdr.pack_voltages(values))) == plain(values)
+    assert plain(cdr.unpack_voltages(serialize_message(msg))) == plain(values)
+
+
+REASONS = {"size", "encapsulation", "frame_id"}
+
+
+@pytest.mark.parametrize(("damage", "reason", "why"), [
+    (lambda b: b[:10], "size", "10 bytes is too short"),
+    (lambda b: b[:-1], "size", "do not hold a frame_id of 12 bytes and 3 sensors"),
+    (lambda b: b + bytes(4), "size", "do not hold"),
+    (lambda b: b[:24], "size", "cycle and sensor count do not fit"),
+    (lambda b: b"\x00\x00" + b[2:], "encapsulation", "not little-endian CDR"),
+    (lambda b: b[:12] + (10**6).to_bytes(4, "little") + b[16:], "size", "do not fit"),
+    (lambda b: b[:32] + (10**9).to_bytes(4, "little") + b[36:], "size", "1000000000 sensors"),
+    (lambda b: b[:27] + b"x" + b[28:], "frame_id", "no NUL"),
+    (lambda b: b[:16] + b"\xff" + b[17:], "frame_id", "not UTF-8"),
+])
+def test_malformed_voltages_are_rejected_with_a_reason(damage, reason, why):
+    good = serialize_message(SensorVoltages(header=Header(frame_id="polsun_head"), sensors=[
+        SensorChannels(sensor_id=1)] * 3))
+    cdr.unpack_voltages(good)
+    with pytest.raises(cdr.CdrError, match=f"SensorVoltages: .*{why}") as error:
+        cdr.unpack_voltages(damage(good))
+    assert error.value.reason == reason
+
+
+@SETTINGS
+@given(voltages, st.data())
+def test_damaged_voltages_are_rejected_or_read_as_rclpy_reads_them(msg, data):
+    """Truncated, extended and overwritten bytes: a CdrError with a known reason, or, when
+    accepted, exactly what rclpy's deserializer reads from the same bytes."""
+    good = bytearray(serialize_message(msg))
+    cut = data.draw(st.integers(0, len(good)))
+    damaged = data.draw(st.sampled_from([
+        bytes(good[:cut]),
+        bytes(good) + data.draw(st.binary(min_size=1, max_size=9)),
+        bytes(good[:cut]) + data.draw(st.binary(max_size=8)) + bytes(good[cut + 8:]),
+    ]))
+    try:
+        got = cdr.unpack_voltages(damaged)
+    except cdr.CdrError as error:
+        assert error.reason in REASONS
+        return
+    assert plain(got) == plain(plain_voltages(deserialize_message(damaged, SensorVoltages)))
+
+
+@SETTINGS
+@given(st.binary(max_size=200))
+def test_garbage_is_rejected_with_a_reason_never_another_error(garbage):
+    for data in (garbage, cdr.ENCAPSULATION + garbage):
+        try:
+            got = cdr.unpack_voltages(data)
+        except cdr.CdrError as error:
+            assert error.reason in REASONS
+        else:
+            assert plain(got) == plain(plain_voltages(deserialize_message(data, SensorVoltages)))
+
+
+@SETTINGS
+@given(voltages)
+def test_the_estimator_takes_unpacked_voltages_as_it_took_the_message(msg):
+    """The estimate from the unpacked values equals the one from the rclpy message's fields,
+    the node's input before it subscribed raw (sensor ids drawn from the head's and others)."""
+    from polsun_core.head import HeadGeometry
+    from polsun_core.pipeline import SunEstimator
+
+    geometry = HeadGeometry.from_degrees(range(6), [0, 0, 72, 144, 216, 288],
+                                         [90, 45, 45, 45, 45, 45], 45.0)
+    for c in msg.sensors:
+        c.sensor_id %= 8
+        c.status %= 4
+        if math.isfinite(c.u1) and math.isfinite(c.u2):
+            c.u1, c.u2 = math.tanh(c.u1), math.tanh(c.u2)  # voltages within the rails
+    s = msg.sensors
+    before = SunEstimator(geometry).estimate([c.sensor_id for c in s], [c.u1 for c in s],
+                                             [c.u2 for c in s], [c.status for c in s])
+    v = cdr.unpack_voltages(serialize_message(msg))
+    after = SunEstimator(geometry).estimate(v.sensor_ids, v.u1, v.u2, v.status)
+    assert plain(dataclasses.astuple(after)) == plain(dataclasses.astuple(before))

@@ -9,11 +9,12 @@ import pytest
 import yaml
 from builtin_interfaces.msg import Time
 from conftest import spin_until
-from diagnostic_msgs.msg import DiagnosticArray
+from diagnostic_msgs.msg import DiagnosticArray, DiagnosticStatus
 from geometry_msgs.msg import QuaternionStamped, Vector3Stamped
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import QoSProfile, qos_profile_sensor_data
+from rclpy.serialization import serialize_message
 from std_msgs.msg import Header
 
 from polsun_core import geometry, sensor_model
@@ -145,6 +146,45 @@ def test_missing_sensors_give_insufficient_and_no_sun_vector(estimator, probe, e
     spin_until(executor, lambda: False, timeout_s=0.3)
     assert estimates[0].status == SunEstimate.STATUS_INSUFFICIENT
     assert vectors == []
+
+
+def test_malformed_voltages_are_counted_on_diagnostics_and_the_next_is_estimated(
+        estimator, probe, executor):
+    estimates, reports = [], []
+    probe.create_subscription(SunEstimate, "sun_estimate", estimates.append, 10)
+    probe.create_subscription(DiagnosticArray, "/diagnostics", reports.append, 10)
+    publisher = probe.create_publisher(SensorVoltages, "voltages", 10)
+    good = serialize_message(voltages_for(geometry.from_azimuth_elevation(0.3, 0.8)))
+    bad = {"size": good[:-9], "encapsulation": b"\x00\x00" + good[2:], "frame_id": good[:16]
+           + b"\xff" + good[17:]}
+
+    def latest() -> DiagnosticStatus | None:
+        found = [s for r in reports for s in r.status if s.name.endswith("sun estimate")]
+        return found[-1] if found else None
+
+    def values() -> dict[str, str]:
+        status = latest()
+        return {} if status is None else {v.key: v.value for v in status.values}
+
+    def rejected_reported() -> bool:
+        for data in bad.values():
+            publisher.publish(data)
+        return all(int(values().get(f"voltages_rejected.{reason}", 0)) > 0 for reason in bad)
+
+    assert spin_until(executor, rejected_reported, timeout_s=10.0), values()
+    assert int(values()["cycles"]) == 0 and estimates == []
+    status = latest()
+    assert status is not None and status.level == DiagnosticStatus.ERROR, status
+
+    def estimated() -> bool:
+        if not estimates:
+            publisher.publish(good)  # the bytes rclpy serialized, published as such
+        return bool(estimates)
+
+    assert spin_until(executor, estimated)
+    assert estimates[0].status == SunEstimate.STATUS_OK and estimates[0].header.stamp == STAMP
+    total = sum(estimator._rejected.values())
+    assert total >= len(bad) and set(estimator._rejected) == set(bad)
 
 
 def test_rejected_runtime_parameter_keeps_the_old_value(estimator):

@@ -12,9 +12,11 @@ import pytest
 import yaml
 from conftest import spin_until
 from rclpy.node import Node
+from rclpy.serialization import serialize_message
 from std_msgs.msg import Header
 from visualization_msgs.msg import Marker, MarkerArray
 
+from polsun_common import cdr
 from polsun_common.markers import E_VECTOR_HALF_LENGTH, VIEW_LENGTH, sun_markers
 from polsun_core import geometry, sensor_model
 from polsun_core.head import ChannelStatus, EstimateStatus, HeadGeometry
@@ -131,7 +133,7 @@ def test_estimator_publishes_markers_only_to_a_subscriber_at_their_period(ros_co
         for k in range(10):  # 10 cycles 0.1 s apart: markers at 0.0 and 0.5 s
             msg = voltages_for(sun)
             msg.header.stamp.nanosec = k * 100_000_000
-            estimator.on_voltages(msg)
+            estimator.on_voltages(cdr.unpack_voltages(serialize_message(msg)))
         assert spin_until(executor, lambda: len(received) >= 2, 5.0)
         spin_until(executor, lambda: len(received) > 2, 0.5)
         assert len(received) == 2

@@ -20,6 +20,7 @@ import itertools
 import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -33,10 +34,12 @@ _STRUCT_CODES = {"<i4": "i", "<u4": "I", "<u2": "H", "|u1": "B", "<f8": "d"}
 class CdrError(ValueError):
     """Bytes that are not a message of the expected type; the text says which and why."""
 
-    def __init__(self, text: str, index: int = -1) -> None:
+    def __init__(self, text: str, index: int = -1, reason: str = "malformed") -> None:
         super().__init__(text)
         self.index = index
         """The message's position in the caller's numbering (see `first`), -1 if unknown."""
+        self.reason = reason
+        """A short key for counting rejections by kind (`unpack_voltages` sets it)."""
 
 
 class Layout:
@@ -123,9 +126,9 @@ class Layout:
 
 # -- layouts of the five topics' types, from src/polsun_msgs/msg and the ROS 2 interfaces ----
 
-@functools.cache
+@functools.lru_cache(maxsize=256)
 def voltages_layout(frame_id_length: int, sensors: int) -> Layout:
-    """polsun_msgs/SensorVoltages."""
+    """polsun_msgs/SensorVoltages (bounded: the live node's garbage input must not grow it)."""
     layout = Layout()
     layout.header(frame_id_length)
     layout.put("cycle", "<u4")
@@ -496,3 +499,77 @@ def pack_vector3_stamped(sec: int, nanosec: int, frame_id: str, vector: Sequence
     frame = frame_id.encode() + b"\x00"
     return vector3_layout(len(frame)).packer.pack(ENCAPSULATION, sec, nanosec, len(frame), frame,
                                                   *vector)
+
+
+class Voltages(NamedTuple):
+    """One SensorVoltages as plain values: what the driver hands the composed head's estimator,
+    packs with `pack_voltages`, and what `unpack_voltages` reads back (per-sensor sequences in
+    message order)."""
+
+    sec: int
+    nanosec: int
+    frame_id: str
+    cycle: int
+    sensor_ids: Sequence[int]
+    u1: Sequence[float]
+    u2: Sequence[float]
+    status: Sequence[int]
+
+
+def pack_voltages(voltages: Voltages) -> bytes:
+    """One polsun_msgs/SensorVoltages: the bytes `encode_voltages` gives, without numpy."""
+    frame = voltages.frame_id.encode() + b"\x00"
+    ids = voltages.sensor_ids
+    return voltages_layout(len(frame), len(ids)).packer.pack(
+        ENCAPSULATION, voltages.sec, voltages.nanosec, len(frame), frame, voltages.cycle, len(ids),
+        *itertools.chain.from_iterable(zip(ids, voltages.u1, voltages.u2, voltages.status)))
+
+
+_STAMP_AND_LENGTH = struct.Struct("<iII")
+_SENSOR_COUNT = struct.Struct("<I")
+_SENSOR_FIELDS = 7
+"""Fields of `Layout.packer` before the first sensor: encapsulation, stamp (2), frame_id
+length and bytes, cycle, sensor count."""
+
+
+def unpack_voltages(data: bytes) -> Voltages:
+    """One SensorVoltages from its CDR bytes, as `pack_voltages` or rclpy wrote them (and a
+    raw subscription receives them: up to 3 bytes of padding at the end).
+
+    Raises CdrError saying what is wrong (its `reason` a key for counting) for bytes that are
+    not one such message: too short, another encapsulation, a frame_id past the end or without
+    its NUL or not UTF-8 (rclpy's take would replace what is not), or a size that does not
+    match the frame_id and sensor count.
+    """
+    size = len(data)
+    if size < _HEADER + _STAMP_AND_LENGTH.size:
+        raise CdrError(f"SensorVoltages: {size} bytes is too short", reason="size")
+    if data[:_HEADER] != ENCAPSULATION:
+        raise CdrError(f"SensorVoltages: encapsulation {data[:_HEADER].hex()} is not "
+                       f"little-endian CDR ({ENCAPSULATION.hex()})", reason="encapsulation")
+    frame_length = _STAMP_AND_LENGTH.unpack_from(data, _HEADER)[2]
+    after = _HEADER + _STAMP_AND_LENGTH.size + frame_length
+    count_at = after + (-(after - _HEADER) % 4) + 4
+    if count_at + 4 > size:
+        raise CdrError(f"SensorVoltages: a frame_id of {frame_length} bytes, cycle and sensor "
+                       f"count do not fit in {size} bytes", reason="size")
+    count = _SENSOR_COUNT.unpack_from(data, count_at)[0]
+    # Every sensor takes at least 19 bytes: no layout is made for a count that cannot fit.
+    layout = voltages_layout(frame_length, count) if count * 19 <= size else None
+    # Fast DDS pads what it delivers from another process to a multiple of 4 bytes.
+    if layout is None or size not in (layout.size, layout.size + (-layout.size % 4)):
+        expected = "" if layout is None else f" ({layout.size})"
+        raise CdrError(f"SensorVoltages: {size} bytes do not hold a frame_id of {frame_length} "
+                       f"bytes and {count} sensors{expected}", reason="size")
+    fields = layout.packer.unpack_from(data)
+    frame = fields[4]
+    if frame[-1:] != b"\x00":
+        raise CdrError("SensorVoltages: frame_id has no NUL", reason="frame_id")
+    try:
+        # Up to the first NUL, as rclpy reads it (a C string).
+        frame_id = frame[:frame.index(b"\x00")].decode()
+    except UnicodeDecodeError:
+        raise CdrError("SensorVoltages: frame_id is not UTF-8", reason="frame_id") from None
+    first = _SENSOR_FIELDS
+    return Voltages(fields[1], fields[2], frame_id, fields[5], fields[first::4],
+                    fields[first + 1::4], fields[first + 2::4], fields[first + 3::4])

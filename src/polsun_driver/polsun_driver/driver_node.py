@@ -3,7 +3,9 @@ acquisition cycle, from SocketCAN (python-can), a recorded CAN log, or the simul
 
 A thin shell: parameters → a frame source, the DBC protocol and the cycle assembler (all pure
 Python, in this package) → messages. Frames are read on a thread of their own, so a blocking
-bus read never stalls the executor; the executor only runs the diagnostics timer.
+bus read never stalls the executor; the executor only runs the diagnostics timer. `voltages`
+goes out as the CDR bytes rclpy would serialize, packed straight from the cycle
+(`cdr.pack_voltages`), and only while someone subscribes.
 """
 from __future__ import annotations
 
@@ -15,6 +17,7 @@ from pathlib import Path
 from typing import Any
 
 from ament_index_python.packages import PackageNotFoundError, get_package_share_directory
+from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
 from geometry_msgs.msg import Quaternion, QuaternionStamped, Vector3, Vector3Stamped
 from rclpy.lifecycle import LifecycleNode, LifecycleState, TransitionCallbackReturn
@@ -23,7 +26,7 @@ from rclpy.parameter import Parameter
 from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Header
 
-from polsun_common import diagnostics
+from polsun_common import cdr, diagnostics
 from polsun_common.parameters import (
     HEAD_PARAMETERS,
     SITE_PARAMETERS,
@@ -33,7 +36,7 @@ from polsun_common.parameters import (
     read_only,
 )
 from polsun_common.runner import EXIT_BAD_CONFIG, main_of
-from polsun_common.stamps import time_msg_from_seconds
+from polsun_common.stamps import NS_PER_S, time_msg_from_seconds
 from polsun_core.head import HeadGeometry
 from polsun_core.head_sim import HeadSimulator
 from polsun_core.sensor_model import RAIL_VOLTAGE
@@ -42,7 +45,7 @@ from polsun_driver.cycle_assembly import Cycle, CycleAssembler
 from polsun_driver.errors import LogCorrupted, SourceError, SourceMisconfigured
 from polsun_driver.simulated_head import SIM_PARAMETERS, SimulatedHead, sim_config
 from polsun_driver.sources import SOURCES, FrameSource, open_source
-from polsun_msgs.msg import SensorChannels, SensorVoltages
+from polsun_msgs.msg import SensorVoltages
 
 NODE_NAME = "polsun_driver"
 UINT32 = 2**32
@@ -106,11 +109,11 @@ class DriverNode(LifecycleNode):
     activates itself at start-up, as `ros2 run` users expect, and a bad parameter ends the
     process with exit 2."""
 
-    def __init__(self, voltages_listener: Callable[[SensorVoltages], None] | None = None,
+    def __init__(self, voltages_listener: Callable[[cdr.Voltages], None] | None = None,
                  **kwargs: Any) -> None:
-        """`voltages_listener`, when given, gets each cycle's message on the frame thread before
-        it is published (while active): the composed head's estimator, spared a trip through
-        DDS."""
+        """`voltages_listener`, when given, gets each cycle's voltages on the frame thread before
+        they are published (while active), as plain values: the composed head's estimator,
+        spared a trip through DDS and any message building or parsing."""
         super().__init__(NODE_NAME, **kwargs)
         self._voltages_listener = voltages_listener
         # The simulator reads the head's noise once: read-only here, tunable in the estimator.
@@ -340,11 +343,9 @@ class DriverNode(LifecycleNode):
             # Inactive: the source is read and drained, its cycles counted and dropped.
             self._cycles_inactive += 1
             return
-        if self._values["use_bus_time"]:
-            stamp = time_msg_from_seconds(cycle.stamp)
-        else:
-            stamp = self.get_clock().now().to_msg()
-        header = Header(stamp=stamp, frame_id=self._frame_id)
+        # Split as time_msg_from_seconds and Time.to_msg split them.
+        sec, nanosec = divmod(round(cycle.stamp * NS_PER_S) if self._values["use_bus_time"]
+                              else self.get_clock().now().nanoseconds, NS_PER_S)
         if self._publish_clock:
             self._clock_pub.publish(Clock(clock=time_msg_from_seconds(cycle.stamp)))
         # The head's attitude before its voltages, so an estimator fusing epochs has it in hand;
@@ -353,22 +354,25 @@ class DriverNode(LifecycleNode):
         if truth is not None and self._orientation_pub.get_subscription_count():
             q = truth.attitude
             self._orientation_pub.publish(QuaternionStamped(
-                header=Header(stamp=stamp, frame_id=self._values["world_frame_id"]),
+                header=Header(stamp=Time(sec=sec, nanosec=nanosec),
+                              frame_id=self._values["world_frame_id"]),
                 quaternion=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]),
                                       w=float(q[3]))))
-        voltages = SensorVoltages(
-            header=header, cycle=cycle.number % UINT32,
-            sensors=[SensorChannels(sensor_id=i, u1=u1, u2=u2, status=int(s)) for i, u1, u2, s
-                     in zip(cycle.sensor_ids, cycle.u1, cycle.u2, cycle.status)])
+        voltages = cdr.Voltages(sec, nanosec, self._frame_id, cycle.number % UINT32,
+                                cycle.sensor_ids, cycle.u1, cycle.u2, cycle.status)
         if self._voltages_listener is not None:
             self._voltages_listener(voltages)
-        self._voltages_pub.publish(voltages)
+        # Packed only for a matched subscriber (the separate estimator, a recorder, a monitor):
+        # DDS would deliver the bytes to nobody else.
+        if self._voltages_pub.get_subscription_count():
+            self._voltages_pub.publish(cdr.pack_voltages(voltages))
         self._cycles_published += 1
         # The truth is for tests and demos.
         if truth is not None and self._truth_pub.get_subscription_count():
             s = truth.sun_head
             self._truth_pub.publish(Vector3Stamped(
-                header=header, vector=Vector3(x=float(s[0]), y=float(s[1]), z=float(s[2]))))
+                header=Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=self._frame_id),
+                vector=Vector3(x=float(s[0]), y=float(s[1]), z=float(s[2]))))
 
     def _publish_diagnostics(self) -> None:
         state = ("unconfigured" if not self._configured

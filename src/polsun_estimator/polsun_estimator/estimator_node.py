@@ -2,8 +2,11 @@
 
 A thin shell over polsun_core.pipeline: parameters → SunEstimator → messages. Every output is
 stamped with the voltages' stamp (the time of observation), so live, replayed and simulated
-runs behave the same whatever the node clock is. In the composed head (`head_node`) the
-driver hands its voltages to `on_voltages` directly instead of through the `voltages` topic.
+runs behave the same whatever the node clock is. `voltages` is taken as its CDR bytes and
+unpacked straight into the values the estimator takes (`cdr.unpack_voltages`: no rclpy
+message is built); malformed bytes are counted by reason and reported on /diagnostics. In the
+composed head (`head_node`) the driver hands the same values to `on_voltages` directly instead
+of through the `voltages` topic.
 With `ephemeris_sign` the sign's evidence is the ephemeris sun's elevation at the stamp and
 site, given the head orientation of the stamp (else the hemisphere prior decides).
 """
@@ -25,7 +28,7 @@ from rclpy.subscription import Subscription
 from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
-from polsun_common import diagnostics
+from polsun_common import cdr, diagnostics
 from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS, calibration
 from polsun_common.markers import MARKER_PARAMETERS, MarkerThrottle, sun_markers
 from polsun_common.messages import estimate_cdr, polarization_message
@@ -85,13 +88,14 @@ class EstimatorNode(Node):
         self._markers_throttle = MarkerThrottle(self._values["markers_period_s"])
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         if subscribe_voltages:
-            self.create_subscription(SensorVoltages, "voltages", self.on_voltages, VOLTAGES_QOS)
+            self.create_subscription(SensorVoltages, "voltages", self._on_voltages_cdr,
+                                     VOLTAGES_QOS, raw=True)
         self._orientation_sub: Subscription | None = None
         self._orientations: StampBuffer[tuple[float, float, float, float]] = \
             StampBuffer(ORIENTATION_BUFFER)
         self._sync_orientation_subscription()
         # Voltages waiting for their head orientation, oldest first, with their arrival time.
-        self._waiting: deque[tuple[SensorVoltages, float]] = deque()
+        self._waiting: deque[tuple[cdr.Voltages, float]] = deque()
         # Releases voltages whose orientation never came (orientation_wait_s).
         self.create_timer(0.05, self._release_waiting)
 
@@ -100,6 +104,8 @@ class EstimatorNode(Node):
         self._status_counts: Counter[str] = Counter()
         self._dropped: Counter[str] = Counter()
         self._ignored_sensors = 0
+        self._rejected: Counter[str] = Counter()
+        """`voltages` messages whose bytes were not a SensorVoltages, by CdrError.reason."""
         self._sign_evidence: Counter[str] = Counter()
         self._last_report = self.get_clock().now()
         self._last_input = self._last_report
@@ -161,12 +167,23 @@ class EstimatorNode(Node):
             return None
         return self._orientations.at(stamp)
 
-    def on_voltages(self, msg: SensorVoltages) -> None:
+    def _on_voltages_cdr(self, data: bytes) -> None:
+        """`voltages` as received: unpacked, or counted and dropped when malformed."""
+        try:
+            voltages = cdr.unpack_voltages(data)
+        except cdr.CdrError as error:
+            with self._lock:
+                self._rejected[error.reason] += 1
+            self.get_logger().warning(f"voltages rejected: {error}", throttle_duration_sec=1.0)
+            return
+        self.on_voltages(voltages)
+
+    def on_voltages(self, voltages: cdr.Voltages) -> None:
         """One cycle's voltages: estimated now, or once the head orientation of its stamp
         is in (when fusing epochs)."""
         with self._lock:
             self._last_input = self.get_clock().now()
-            self._waiting.append((msg, time.monotonic()))
+            self._waiting.append((voltages, time.monotonic()))
             self._release_ready()
 
     def _release_waiting(self) -> None:
@@ -180,38 +197,43 @@ class EstimatorNode(Node):
         fusing = self._uses_orientation() and (
             bool(self._orientations) or self.count_publishers("head_orientation") > 0)
         while self._waiting:
-            msg, arrived = self._waiting[0]
-            if fusing and not self._orientations.reached(nanoseconds(msg.header.stamp)) \
+            voltages, arrived = self._waiting[0]
+            stamp_ns = voltages.sec * NS_PER_S + voltages.nanosec
+            if fusing and not self._orientations.reached(stamp_ns) \
                     and time.monotonic() - arrived < self._values["orientation_wait_s"]:
                 return
             self._waiting.popleft()
-            self._estimate(msg)
+            self._estimate(voltages)
 
-    def _estimate(self, msg: SensorVoltages) -> None:
-        sensors = msg.sensors
-        stamp_ns = nanoseconds(msg.header.stamp)
+    def _estimate(self, voltages: cdr.Voltages) -> None:
+        sec, nanosec = voltages.sec, voltages.nanosec
+        stamp_ns = sec * NS_PER_S + nanosec
         orientation = self._orientation_at(stamp_ns)
         estimate = self._estimator.estimate(
-            [c.sensor_id for c in sensors], [c.u1 for c in sensors], [c.u2 for c in sensors],
-            [c.status for c in sensors], orientation, self._sun_elevation(stamp_ns, orientation))
-        stamp, frame_id = msg.header.stamp, msg.header.frame_id or self._frame_id
+            voltages.sensor_ids, voltages.u1, voltages.u2, voltages.status, orientation,
+            self._sun_elevation(stamp_ns, orientation))
+        frame_id = voltages.frame_id or self._frame_id
         self._count(estimate)
-        sun_estimate, sun_vector = estimate_cdr(estimate, stamp.sec, stamp.nanosec, frame_id)
+        sun_estimate, sun_vector = estimate_cdr(estimate, sec, nanosec, frame_id)
         # The plain vector first: it is what a navigation stack waits for.
         if sun_vector is not None:
             self._sun_vector_pub.publish(sun_vector)
         self._sun_estimate_pub.publish(sun_estimate)
         if self._polarization_pub.get_subscription_count() > 0:
             self._polarization_pub.publish(
-                polarization_message(estimate, Header(stamp=stamp, frame_id=frame_id)))
-        self._publish_markers(estimate, stamp, frame_id)
+                polarization_message(estimate, self._header(sec, nanosec, frame_id)))
+        self._publish_markers(estimate, stamp_ns, frame_id)
 
-    def _publish_markers(self, estimate: Estimate, stamp: Time, frame_id: str) -> None:
+    @staticmethod
+    def _header(sec: int, nanosec: int, frame_id: str) -> Header:
+        return Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=frame_id)
+
+    def _publish_markers(self, estimate: Estimate, stamp_ns: int, frame_id: str) -> None:
         """Built only while someone looks, and at most once per markers_period_s of stamps."""
-        if self._markers_pub.get_subscription_count() and \
-                self._markers_throttle.due(nanoseconds(stamp)):
+        if self._markers_pub.get_subscription_count() and self._markers_throttle.due(stamp_ns):
+            sec, nanosec = divmod(stamp_ns, NS_PER_S)
             self._markers_pub.publish(sun_markers(estimate, self._geometry,
-                                                  Header(stamp=stamp, frame_id=frame_id)))
+                                                  self._header(sec, nanosec, frame_id)))
 
     def _sun_elevation(self, stamp: int, orientation: tuple[float, ...] | None) -> float | None:
         """The ephemeris sun's elevation for the sign, when `ephemeris_sign` is on and the cycle
@@ -247,7 +269,9 @@ class EstimatorNode(Node):
         self._last_report, self._cycles_at_last_report = now, self._cycles
         bad = self._cycles - self._status_counts["ok"]
         silent_s = (now - self._last_input).nanoseconds * 1e-9
-        if self._cycles == 0:
+        if self._cycles == 0 and self._rejected:
+            level, message = diagnostics.ERROR, "every voltages message was malformed"
+        elif self._cycles == 0:
             level, message = diagnostics.STALE, "no voltages received yet"
         elif silent_s > self._values["input_timeout_s"]:
             level, message = diagnostics.ERROR, f"no voltages for {silent_s:.1f} s"
@@ -255,11 +279,16 @@ class EstimatorNode(Node):
             level, message = diagnostics.ERROR, "no usable sun estimate"
         elif self._dropped or bad:
             level, message = diagnostics.WARN, "sensors dropped or estimates flagged"
+        elif self._rejected:
+            level, message = diagnostics.WARN, "malformed voltages rejected"
         else:
             level, message = diagnostics.OK, "ok"
         values = {"rate_hz": f"{rate:.2f}", "cycles": self._cycles,
                   "solver": self._values["solver"],
-                  "sensors_not_in_geometry": self._ignored_sensors}
+                  "sensors_not_in_geometry": self._ignored_sensors,
+                  "voltages_rejected": sum(self._rejected.values())}
+        values.update({f"voltages_rejected.{reason}": count
+                       for reason, count in sorted(self._rejected.items())})
         values.update({f"status.{name}": self._status_counts[name]
                        for name in (status.label for status in EstimateStatus)})
         values.update({f"dropped.{key}": count for key, count in sorted(self._dropped.items())})

@@ -2,11 +2,12 @@
 
 The same two nodes, names, parameters and topics as `polsun_driver driver` plus
 `polsun_estimator estimator`, but each cycle's voltages reach the estimator by a function call
-on the driver's frame thread instead of a DDS round trip (serialize, transport, wake-up,
-deserialize): the Python counterpart of a C++ component container with intra-process
-communication. `voltages` is still published, for recorders and monitors. Use it where the
-sun vector's latency or the CPU budget matters; run the two executables apart to restart or
-place them separately.
+on the driver's frame thread instead of a DDS round trip (pack, transport, wake-up, unpack):
+the Python counterpart of a C++ component container with intra-process communication. What is
+handed over are the cycle's plain values (`cdr.Voltages`), so no message is built or parsed on
+the way. `voltages` is still published, packed, whenever a recorder or monitor subscribes. Use
+it where the sun vector's latency or the CPU budget matters; run the two executables apart to
+restart or place them separately.
 """
 from __future__ import annotations
 
