@@ -2,9 +2,11 @@
 
 The end-to-end latency of `chain_load.py` is these stages plus the DDS hops and the wake-ups;
 this prints what each stage costs on its own, in one process, for the 6-sensor head of
-config/polsun.yaml (best of --repeat runs, µs per cycle). The serialize/deserialize rows are
-the Python ends of a DDS hop (rclpy's message conversion), the part of a publish and a take
-that runs under the GIL. Run in the sourced workspace (make build && source scripts/env.sh):
+config/polsun.yaml (best of --repeat runs, µs per cycle). The pack/unpack rows are the Python
+ends of a DDS hop (the nodes write and read the CDR bytes themselves), the part of a publish and
+a take that runs under the GIL; the composed head skips both when nobody else subscribes to
+`voltages`. Rows in parentheses are what the nodes did before (rclpy messages), for
+comparison. Run in the sourced workspace (make build && source scripts/env.sh):
 
     python bench/cycle_cost.py [--cycles 5000] [--repeat 5]
 """
@@ -20,7 +22,9 @@ from geometry_msgs.msg import Vector3Stamped
 from rclpy.serialization import deserialize_message, serialize_message
 from std_msgs.msg import Header
 
+from polsun_common import cdr
 from polsun_common.messages import estimate_cdr, estimate_messages
+from polsun_common.stamps import NS_PER_S, time_msg_from_seconds
 from polsun_core.head import HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
@@ -29,6 +33,7 @@ from polsun_driver.cycle_assembly import CycleAssembler
 from polsun_msgs.msg import SensorChannels, SensorVoltages, SunEstimate
 
 ROOT = Path(__file__).resolve().parent.parent
+FRAME_ID = "polsun_head"
 
 
 def best_per_cycle(stage, items, repeat: int) -> float:
@@ -59,8 +64,9 @@ def assembling(ids):
 def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = "ml",
                 window_cycles: int = 1, with_reference: bool = False) -> list[tuple[str, float]]:
     """(stage, µs per cycle) of each stage of the live path for a head of this geometry (ids
-    within the DBC's); with_reference adds, in parentheses, the message building and
-    serializing that estimate_cdr replaced (not a stage any more)."""
+    within the DBC's); with_reference adds, in parentheses, the rclpy message building and
+    (de)serializing that cdr.pack_voltages, cdr.unpack_voltages and estimate_cdr replaced (not
+    stages any more)."""
     ids = list(geometry.sensor_ids)
     simulator = HeadSimulator(
         HeadSimConfig(rate_hz=1000.0, voltage_noise_stddev=0.005, sim_start_time="2015-07-07T04:00:00Z"),
@@ -76,23 +82,47 @@ def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = 
     assembled = []
     for cycle_frames in decoded:
         assembled += assemble(cycle_frames)
-    voltages = [SensorVoltages(header=Header(), cycle=c.number, sensors=[
-        SensorChannels(sensor_id=i, u1=u1, u2=u2, status=int(s))
-        for i, u1, u2, s in zip(c.sensor_ids, c.u1, c.u2, c.status)]) for c in assembled]
-    wire = [serialize_message(m) for m in voltages]
+
+    def values_of(c):
+        """The driver's plain values of a cycle, stamp split (DriverNode._publish_cycle)."""
+        sec, nanosec = divmod(round(c.stamp * NS_PER_S), NS_PER_S)
+        return cdr.Voltages(sec, nanosec, FRAME_ID, c.number % 2**32, c.sensor_ids, c.u1, c.u2,
+                            c.status)
+
+    plain = [values_of(c) for c in assembled]
+    wire = [cdr.pack_voltages(v) for v in plain]
+
+    def message_of(c):
+        """The SensorVoltages the driver built before it packed the bytes itself."""
+        return SensorVoltages(
+            header=Header(stamp=time_msg_from_seconds(c.stamp), frame_id=FRAME_ID),
+            cycle=c.number % 2**32,
+            sensors=[SensorChannels(sensor_id=i, u1=u1, u2=u2, status=int(s))
+                     for i, u1, u2, s in zip(c.sensor_ids, c.u1, c.u2, c.status)])
+
+    voltages = [message_of(c) for c in assembled]
     estimator = SunEstimator(geometry, EstimatorConfig(solver=solver, voltage_noise_stddev=0.005,
                                                        window_cycles=window_cycles))
     # A window fuses cycles rotated by the head's attitude, as the node passes it.
     attitude = [tuple(q) for q in batch.attitude.tolist()] if window_cycles > 1 else [None] * cycles
+    # The estimator keeps a window: time it on a fresh one, as the assembler.
+    fresh = SunEstimator(geometry, estimator.config)
+    timed = fresh if window_cycles > 1 else estimator
 
     def estimate(item):
+        """EstimatorNode._estimate's call: the unpacked (or handed-over) values as they are."""
+        v, orientation = item
+        return timed.estimate(v.sensor_ids, v.u1, v.u2, v.status, orientation)
+
+    def estimate_message(item):
+        """The same from an rclpy message's fields, as the node took it before."""
         msg, orientation = item
         s = msg.sensors
-        return estimator.estimate([c.sensor_id for c in s], [c.u1 for c in s], [c.u2 for c in s],
-                                  [c.status for c in s], orientation)
+        return timed.estimate([c.sensor_id for c in s], [c.u1 for c in s], [c.u2 for c in s],
+                              [c.status for c in s], orientation)
 
-    inputs = list(zip(voltages, attitude))
-    estimates = [estimate(item) for item in inputs]
+    estimates = [estimator.estimate(v.sensor_ids, v.u1, v.u2, v.status, q)
+                 for v, q in zip(plain, attitude)]
     outputs = [estimate_messages(e, Header(), False) for e in estimates]
 
     def serialize_outputs(out):
@@ -101,32 +131,30 @@ def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = 
         if sun_vector is not None:
             serialize_message(sun_vector)
 
-    # The estimator keeps a window: time it on a fresh one, as the assembler.
-    fresh = SunEstimator(geometry, estimator.config)
-
-    def estimate_fresh(item):
-        msg, orientation = item
-        s = msg.sensors
-        return fresh.estimate([c.sensor_id for c in s], [c.u1 for c in s], [c.u2 for c in s],
-                              [c.status for c in s], orientation)
-
+    estimate_passes = 1 if window_cycles > 1 else repeat
     rows = [  # label, stage, items, passes
         (f"decode {len(ids)} frames (HeadProtocol.decode)",
          lambda c: [protocol.decode(f) for f in c], frames, repeat),
         # An assembler keeps state: one pass, over a fresh one.
         ("assemble the cycle (CycleAssembler)", assembling(ids), decoded, 1),
-        ("serialize SensorVoltages (publish, driver)", serialize_message, voltages, repeat),
-        ("deserialize SensorVoltages (take, estimator)",
-         lambda w: deserialize_message(w, SensorVoltages), wire, repeat),
-        (f"estimate ({solver})", estimate_fresh if window_cycles > 1 else estimate, inputs,
-         1 if window_cycles > 1 else repeat),
+        ("the cycle's values, packed as SensorVoltages CDR (cdr.Voltages, cdr.pack_voltages; "
+         "driver publish)", lambda c: cdr.pack_voltages(values_of(c)), assembled, repeat),
+        ("unpack SensorVoltages CDR (cdr.unpack_voltages; estimator take, raw)",
+         cdr.unpack_voltages, wire, repeat),
+        (f"estimate ({solver})", estimate, list(zip(plain, attitude)), estimate_passes),
         # What the estimator node publishes: CDR packed straight from the estimate.
         ("pack SunEstimate and Vector3Stamped as CDR (estimate_cdr, publish)",
          lambda e: estimate_cdr(e, 0, 0, ""), estimates, repeat),
     ]
-    # Building rclpy messages and serializing them, as the node did before estimate_cdr (and
-    # still does for polarization): for comparison, not part of the sum.
+    # What the nodes did before they packed and unpacked the bytes themselves (rclpy messages
+    # built, serialized, deserialized): for comparison, not part of the sum.
     reference = [
+        ("build SensorVoltages (driver)", message_of, assembled, repeat),
+        ("serialize SensorVoltages (publish, driver)", serialize_message, voltages, repeat),
+        ("deserialize SensorVoltages (take, estimator)",
+         lambda w: deserialize_message(w, SensorVoltages), wire, repeat),
+        (f"estimate ({solver}) from the message's fields", estimate_message,
+         list(zip(voltages, attitude)), estimate_passes),
         ("build SunEstimate and Vector3Stamped", lambda e: estimate_messages(e, Header(), False),
          estimates, repeat),
         ("serialize SunEstimate and Vector3Stamped", serialize_outputs, outputs, repeat),
@@ -135,10 +163,16 @@ def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = 
     if with_reference:
         costs += [(f"({label})", best_per_cycle(stage, items, passes))
                   for label, stage, items, passes in reference]
-    # The timed stages handled real data: every cycle complete, nearly every estimate OK.
+    # The timed stages handled real data: every cycle complete, nearly every estimate OK, and
+    # the packed voltages are the messages the driver built before.
     assert len(assembled) == cycles and all(isinstance(o[1], SunEstimate) for o in outputs)
     assert sum(isinstance(o[2], Vector3Stamped) for o in outputs) > 0.9 * len(outputs)
+    assert all(deserialize_message(w, SensorVoltages) == m for w, m in zip(wire, voltages))
     return costs
+
+
+COMPOSED_SKIPS = ("cdr.pack_voltages", "cdr.unpack_voltages")
+"""The rows the composed head does without when nobody else subscribes to `voltages`."""
 
 
 def main() -> int:
@@ -156,8 +190,11 @@ def main() -> int:
     print("| stage | µs per cycle |\n|---|---|")
     for label, cost in costs:
         print(f"| {label} | {cost:.1f} |")
-    total = sum(c for label, c in costs if not label.startswith("("))
-    print(f"| **sum: frames to sun_vector, both processes** | **{total:.1f}** |")
+    stages = [(label, c) for label, c in costs if not label.startswith("(")]
+    total = sum(c for _, c in stages)
+    composed = sum(c for label, c in stages if not any(k in label for k in COMPOSED_SKIPS))
+    print(f"| **sum: frames to sun_vector, separate processes** | **{total:.1f}** |")
+    print(f"| **sum: the composed head, nobody else on voltages** | **{composed:.1f}** |")
     return 0
 
 

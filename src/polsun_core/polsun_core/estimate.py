@@ -12,7 +12,7 @@ import math
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from functools import cached_property
-from typing import Any, TypeVar
+from typing import Any
 
 import numpy as np
 
@@ -21,7 +21,6 @@ from polsun_core.head import ChannelStatus
 from polsun_core.validation import invalid
 
 Vec = tuple[float, float, float]
-_T = TypeVar("_T")
 _MISSING = int(ChannelStatus.MISSING)  # read once: an enum attribute costs 0.16 us a read
 
 
@@ -31,6 +30,9 @@ class SensorOrder:
     def __init__(self, sensor_ids: Sequence[int]) -> None:
         self.size = len(sensor_ids)
         self._index = {sid: i for i, sid in enumerate(sensor_ids)}
+        self._ids = tuple(sensor_ids)
+        """The geometry's ids: a cycle listing exactly these, in this order (the driver's
+        configured order), needs no mapping."""
 
     def cycle(self, sensor_ids: Sequence[int], u1: Sequence[float], u2: Sequence[float],
               status: Sequence[int]) -> tuple[list[float], list[float], list[int], int]:
@@ -41,6 +43,8 @@ class SensorOrder:
         n = self.size
         if not len(sensor_ids) == len(u1) == len(u2) == len(status):
             invalid("sensor_ids", "sensor_ids, u1, u2 and channel_status must have equal lengths")
+        if tuple(sensor_ids) == self._ids:
+            return list(map(float, u1)), list(map(float, u2)), list(map(int, status)), 0
         v1 = [math.nan] * n
         v2 = [math.nan] * n
         codes = [_MISSING] * n
@@ -129,36 +133,37 @@ class Estimate:
     """Input sensors that are not in the geometry."""
 
 
-def _new(cls: type[_T], **fields: object) -> _T:
-    """Instance of a frozen dataclass without running its __init__, which sets each field through
-    object.__setattr__ and is a tenth of the fast path's time for the 7 objects of a cycle.
-    Only for classes whose __init__ does nothing else (no __post_init__, no defaults needed)."""
-    obj = object.__new__(cls)
-    obj.__dict__.update(fields)
-    return obj
-
-
 def build_estimate(sensor_ids: Sequence[int], phi: Sequence[float], sigma: Sequence[float],
                    degree: Sequence[float], e_vector: Sequence[Vec], reason: Sequence[int],
                    direction: np.ndarray, covariance: np.ndarray, angles: Sequence[float],
                    solver: str, status: int, chi2: float, rcond: float, measurements_used: int,
                    epochs_used: int, sensors_ignored: int) -> Estimate:
     """The one place an `Estimate` is assembled (per-sensor lists in geometry order, reason
-    codes sensor_model.REASON_*; angles = azimuth, elevation and their stddevs)."""
+    codes sensor_model.REASON_*; angles = azimuth, elevation and their stddevs).
+
+    The instances are made without running the dataclasses' __init__, which sets each field
+    through object.__setattr__ and took a tenth of the fast path's time for the 7 objects of a
+    cycle; they have no __post_init__ and no defaults to fill in.
+    """
     names, new, none = sm.REASON_NAMES, object.__new__, sm.REASON_NONE
     measurements = []
     for sid, p, sd, d, u, why in zip(sensor_ids, phi, sigma, degree, e_vector, reason):
-        m = new(SensorMeasurement)  # `_new` written out: one call less per sensor
-        m.__dict__.update({"sensor_id": sid, "phi": p, "phi_stddev": sd, "degree": d, "e_vector": u,
-                           "used": why == none, "reason": names[why]})
+        # `_new` written out, its fields set one by one into the instance's fresh dict: a
+        # fifth faster than building a dict and copying it in.
+        m = new(SensorMeasurement)
+        f = m.__dict__
+        f["sensor_id"], f["phi"], f["phi_stddev"], f["degree"] = sid, p, sd, d
+        f["e_vector"], f["used"], f["reason"] = u, why == none, names[why]
         measurements.append(m)
     az, el, az_sd, el_sd = angles
-    return _new(
-        Estimate, measurements=tuple(measurements), direction=direction, covariance=covariance,
-        azimuth=az, elevation=el, azimuth_stddev=az_sd, elevation_stddev=el_sd,
-        sensors_used=reason.count(sm.REASON_NONE), solver=solver,
-        status=status, chi2=chi2, reciprocal_condition=rcond, measurements_used=measurements_used,
-        epochs_used=epochs_used, sensors_ignored=sensors_ignored)
+    estimate = new(Estimate)
+    estimate.__dict__.update({
+        "measurements": tuple(measurements), "direction": direction, "covariance": covariance,
+        "azimuth": az, "elevation": el, "azimuth_stddev": az_sd, "elevation_stddev": el_sd,
+        "sensors_used": reason.count(none), "solver": solver, "status": status, "chi2": chi2,
+        "reciprocal_condition": rcond, "measurements_used": measurements_used,
+        "epochs_used": epochs_used, "sensors_ignored": sensors_ignored})
+    return estimate
 
 
 @dataclass(frozen=True)

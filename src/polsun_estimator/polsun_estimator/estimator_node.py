@@ -101,14 +101,17 @@ class EstimatorNode(Node):
 
         self._cycles = 0
         self._cycles_at_last_report = 0
-        self._status_counts: Counter[str] = Counter()
+        self._status_counts: Counter[int] = Counter()
+        """Estimates by status code (labelled only for diagnostics: a label costs per cycle)."""
         self._dropped: Counter[str] = Counter()
         self._ignored_sensors = 0
         self._rejected: Counter[str] = Counter()
         """`voltages` messages whose bytes were not a SensorVoltages, by CdrError.reason."""
         self._sign_evidence: Counter[str] = Counter()
         self._last_report = self.get_clock().now()
-        self._last_input = self._last_report
+        # On the monotonic clock, as the queue's arrival times: a stall of the input, whatever
+        # the (simulated) node clock does, and no rclpy Time made per cycle.
+        self._last_input = time.monotonic()
         self.create_timer(self._values["diagnostics_period_s"], self._publish_diagnostics)
         self.get_logger().info(
             f"estimating the sun from {self._geometry.size} sensors with solver "
@@ -182,8 +185,8 @@ class EstimatorNode(Node):
         """One cycle's voltages: estimated now, or once the head orientation of its stamp
         is in (when fusing epochs)."""
         with self._lock:
-            self._last_input = self.get_clock().now()
-            self._waiting.append((voltages, time.monotonic()))
+            self._last_input = time.monotonic()
+            self._waiting.append((voltages, self._last_input))
             self._release_ready()
 
     def _release_waiting(self) -> None:
@@ -251,7 +254,7 @@ class EstimatorNode(Node):
 
     def _count(self, estimate: Estimate) -> None:
         self._cycles += 1
-        self._status_counts[status_label(estimate.status)] += 1
+        self._status_counts[estimate.status] += 1
         self._ignored_sensors += estimate.sensors_ignored
         for m in estimate.measurements:
             if not m.used:
@@ -267,15 +270,18 @@ class EstimatorNode(Node):
         elapsed = (now - self._last_report).nanoseconds * 1e-9
         rate = (self._cycles - self._cycles_at_last_report) / elapsed if elapsed > 0 else 0.0
         self._last_report, self._cycles_at_last_report = now, self._cycles
-        bad = self._cycles - self._status_counts["ok"]
-        silent_s = (now - self._last_input).nanoseconds * 1e-9
+        statuses: Counter[str] = Counter()
+        for code, count in self._status_counts.items():
+            statuses[status_label(code)] += count
+        bad = self._cycles - statuses["ok"]
+        silent_s = time.monotonic() - self._last_input
         if self._cycles == 0 and self._rejected:
             level, message = diagnostics.ERROR, "every voltages message was malformed"
         elif self._cycles == 0:
             level, message = diagnostics.STALE, "no voltages received yet"
         elif silent_s > self._values["input_timeout_s"]:
             level, message = diagnostics.ERROR, f"no voltages for {silent_s:.1f} s"
-        elif bad and self._status_counts["ok"] == 0:
+        elif bad and statuses["ok"] == 0:
             level, message = diagnostics.ERROR, "no usable sun estimate"
         elif self._dropped or bad:
             level, message = diagnostics.WARN, "sensors dropped or estimates flagged"
@@ -289,7 +295,7 @@ class EstimatorNode(Node):
                   "voltages_rejected": sum(self._rejected.values())}
         values.update({f"voltages_rejected.{reason}": count
                        for reason, count in sorted(self._rejected.items())})
-        values.update({f"status.{name}": self._status_counts[name]
+        values.update({f"status.{name}": statuses[name]
                        for name in (status.label for status in EstimateStatus)})
         values.update({f"dropped.{key}": count for key, count in sorted(self._dropped.items())})
         if self._site is not None:
