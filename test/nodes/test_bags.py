@@ -24,6 +24,7 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rosbags.rosbag2 import Reader
 from std_msgs.msg import Header
 
+from polsun_common import cdr
 from polsun_common.bags import BagReader, BagWriter, typestore
 from polsun_common.stamps import nanoseconds
 from polsun_core.head import HeadGeometry
@@ -362,8 +363,11 @@ def test_recording_stopped_by_sigint_holds_every_message(tmp_path, ros_context, 
     try:
         publisher = node.create_publisher(SensorVoltages, "voltages", QoSProfile(depth=count))
         assert spin_until(executor, lambda: publisher.get_subscription_count() > 0, 20.0)
+        # 6 sensors and the head's frame_id: 181 bytes, which Fast DDS pads to 184 on the way.
         for cycle in range(count):
-            publisher.publish(SensorVoltages(cycle=cycle))
+            publisher.publish(SensorVoltages(
+                header=Header(frame_id="polsun_head"), cycle=cycle,
+                sensors=[SensorChannels(sensor_id=i, u1=0.1 * i, u2=-0.1 * i) for i in range(6)]))
         # Reliable on localhost: delivered within milliseconds; leave the recorder a margin.
         assert publisher.wait_for_all_acked()
         time.sleep(0.5)
@@ -375,6 +379,10 @@ def test_recording_stopped_by_sigint_holds_every_message(tmp_path, ros_context, 
     assert recorder.returncode == 0 and "Traceback" not in stderr, stderr
     assert f"{count} messages" in stdout
     with BagReader(out) as reader:
-        cycles = [deserialize_message(data, SensorVoltages).cycle
-                  for _, _, _, data in reader.messages(["/voltages"])]
+        recorded = [data for _, _, _, data in reader.messages(["/voltages"])]
+    cycles = [deserialize_message(data, SensorVoltages).cycle for data in recorded]
     assert cycles == list(range(count))
+    # What process_bag reads: the recorded bytes, padding and all.
+    batch = cdr.decode_voltages(recorded)
+    assert batch.cycle.tolist() == cycles and batch.frame_ids == ("polsun_head",)
+    assert batch.u1[:, 1:].tolist() == [[0.1 * i for i in range(1, 6)]] * count

@@ -452,3 +452,17 @@ def test_the_estimator_takes_unpacked_voltages_as_it_took_the_message(msg):
     v = cdr.unpack_voltages(serialize_message(msg))
     after = SunEstimator(geometry).estimate(v.sensor_ids, v.u1, v.u2, v.status)
     assert plain(dataclasses.astuple(after)) == plain(dataclasses.astuple(before))
+
+
+@SETTINGS
+@given(st.lists(voltages, min_size=1, max_size=12), st.data())
+def test_voltages_padded_as_fast_dds_delivers_them_decode_as_unpadded(messages, data):
+    """Recorded from another process, messages come padded to a multiple of 4 bytes (the
+    padding's bytes unspecified): all, some or none of them."""
+    exact = [serialize_message(m) for m in messages]
+    choice = data.draw(st.sampled_from(("all", "some", "none")))
+    padded = [b + b"\xab" * (-len(b) % 4) if choice == "all" or (choice == "some" and k % 2)
+              else b for k, b in enumerate(exact)]
+    got, expected = cdr.decode_voltages(padded), cdr.decode_voltages(exact)
+    for field in dataclasses.fields(expected):
+        assert plain(getattr(got, field.name)) == plain(getattr(expected, field.name)), field.name

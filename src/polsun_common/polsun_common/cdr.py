@@ -4,7 +4,9 @@ The wire format is what rmw writes and rosbag2 stores: a 4-byte encapsulation he
 (``00 01 00 00``, plain CDR little-endian), then the fields in .msg order, each primitive
 aligned to its own size (at most 8) counted from the end of that header; a string is a uint32
 length including its NUL, the UTF-8 bytes and the NUL; a sequence a uint32 count and its
-elements; fixed arrays have no count; there is no padding after the last field.
+elements; fixed arrays have no count; there is no padding after the last field, but Fast DDS
+pads what it delivers to another process (a raw subscription's bytes, so a recording's) to a
+multiple of 4 bytes, and the decoders accept that.
 
 Apart from `frame_id` and the sequences every layout is fixed, so messages are grouped by
 their variable lengths (usually one group), the byte offset of every field is worked out once
@@ -29,6 +31,12 @@ ENCAPSULATION = b"\x00\x01\x00\x00"
 _HEADER = len(ENCAPSULATION)
 _U32 = np.dtype("<u4")
 _STRUCT_CODES = {"<i4": "i", "<u4": "I", "<u2": "H", "|u1": "B", "<f8": "d"}
+
+
+def padded_size(size: int) -> int:
+    """A message of `size` bytes as Fast DDS delivers it to another process: padded to a
+    multiple of 4 (the padding's value unspecified)."""
+    return size + (-size % 4)
 
 
 class CdrError(ValueError):
@@ -294,13 +302,19 @@ class _Messages:
         for g, key in enumerate(distinct):
             members = np.flatnonzero(inverse == g)
             layout = layout_of(*(int(k) for k in key))
-            wrong = members[self.lengths[members] != layout.size]
+            lengths = self.lengths[members]
+            # A raw subscription from another process (record_bag's) gets what Fast DDS sent:
+            # the message padded to a multiple of 4 bytes.
+            wrong = members[(lengths != layout.size) & (lengths != padded_size(layout.size))]
             if wrong.size:
                 self.fail(int(wrong[0]), f"{self.lengths[wrong[0]]} bytes, expected "
                           f"{layout.size} for its frame_id and sequence lengths")
-            if len(members) == len(self.lengths):
-                # One layout for all: the joined messages are already the rows.
-                rows = self.buffer[:len(members) * layout.size].reshape(len(members), layout.size)
+            if len(members) == len(self.lengths) and (lengths == lengths[0]).all():
+                # One layout and one length for all: the joined messages are already the rows.
+                stride = int(lengths[0])
+                rows = self.buffer[:len(members) * stride].reshape(len(members), stride)
+                if stride != layout.size:
+                    rows = np.ascontiguousarray(rows[:, :layout.size])
             else:
                 rows = self.buffer[self.starts[members][:, None] + np.arange(layout.size)]
             result.append((members, layout, rows))
@@ -556,8 +570,7 @@ def unpack_voltages(data: bytes) -> Voltages:
     count = _SENSOR_COUNT.unpack_from(data, count_at)[0]
     # Every sensor takes at least 19 bytes: no layout is made for a count that cannot fit.
     layout = voltages_layout(frame_length, count) if count * 19 <= size else None
-    # Fast DDS pads what it delivers from another process to a multiple of 4 bytes.
-    if layout is None or size not in (layout.size, layout.size + (-layout.size % 4)):
+    if layout is None or size not in (layout.size, padded_size(layout.size)):
         expected = "" if layout is None else f" ({layout.size})"
         raise CdrError(f"SensorVoltages: {size} bytes do not hold a frame_id of {frame_length} "
                        f"bytes and {count} sensors{expected}", reason="size")
