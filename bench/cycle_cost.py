@@ -61,12 +61,9 @@ def assembling(ids):
     return assemble
 
 
-def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = "ml",
-                window_cycles: int = 1, with_reference: bool = False) -> list[tuple[str, float]]:
-    """(stage, µs per cycle) of each stage of the live path for a head of this geometry (ids
-    within the DBC's); with_reference adds, in parentheses, the rclpy message building and
-    (de)serializing that cdr.pack_voltages, cdr.unpack_voltages and estimate_cdr replaced (not
-    stages any more)."""
+def simulated(geometry: HeadGeometry, cycles: int):
+    """The simulated head's cycles (batch), the DBC protocol, each cycle's frames, decoded,
+    and assembled (`Cycle`s)."""
     ids = list(geometry.sensor_ids)
     simulator = HeadSimulator(
         HeadSimConfig(rate_hz=1000.0, voltage_noise_stddev=0.005, sim_start_time="2015-07-07T04:00:00Z"),
@@ -76,12 +73,94 @@ def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = 
     frames = [[protocol.encode(s, float(batch.u1[k, i]), float(batch.u2[k, i]), k % 256, 0,
                                float(batch.time[k])) for i, s in enumerate(ids)]
               for k in range(cycles)]
-
     decoded = [[protocol.decode(f) for f in cycle] for cycle in frames]
     assemble = assembling(ids)
     assembled = []
     for cycle_frames in decoded:
         assembled += assemble(cycle_frames)
+    return batch, protocol, frames, decoded, assembled
+
+
+def node_costs(geometry: HeadGeometry, cycles: int, repeat: int) -> list[tuple[str, float]]:
+    """(what, µs per cycle) of the nodes' own per-cycle code after assembly, with a matched
+    subscriber on every topic they publish (as in chain_load.py) and rclpy's publish included:
+    the driver's cycle out, the estimator's take to its outputs (the estimate included), and
+    the composed head's handing over (the two in one). In this process, rclpy initialised here;
+    the nodes of config/polsun.yaml, the driver configured and its publishers enabled by hand
+    (no frame thread: its cycles are the simulated ones given to it)."""
+    import rclpy
+    from rclpy.lifecycle import LifecycleNode
+
+    from polsun_driver.driver_node import DriverNode
+    from polsun_estimator.estimator_node import EstimatorNode
+
+    _, _, _, _, assembled = simulated(geometry, cycles)
+    wire = [cdr.pack_voltages(cdr.Voltages(*divmod(round(c.stamp * NS_PER_S), NS_PER_S), FRAME_ID,
+                                           c.number % 2**32, c.sensor_ids, c.u1, c.u2, c.status))
+            for c in assembled]
+    args = ["--ros-args", "--params-file", str(ROOT / "config" / "polsun.yaml"),
+            "-p", "autostart:=false", "-p", "source:=sim", "--log-level", "warn"]
+
+    def started(driver: DriverNode) -> DriverNode:
+        driver.trigger_configure()
+        LifecycleNode.on_activate(driver, None)  # enables its publishers, starts no thread
+        driver._active.set()
+        return driver
+
+    def matched(ready, what: str) -> None:
+        deadline = time.monotonic() + 10.0
+        while not ready():
+            assert time.monotonic() < deadline, f"{what} never matched"
+            time.sleep(0.05)
+
+    rclpy.init()
+    try:
+        consumer = rclpy.create_node("cycle_cost_consumer")
+        for topic, kind in (("sun_vector", Vector3Stamped), ("sun_estimate", SunEstimate)):
+            consumer.create_subscription(kind, topic, lambda _: None, 10, raw=True)
+        # Separate processes' code: the driver packs for the estimator (its raw subscription,
+        # never spun here) and a recorder; the estimator takes the bytes.
+        estimator = EstimatorNode(cli_args=args)
+        driver = started(DriverNode(cli_args=args))
+        recorder = consumer.create_subscription(SensorVoltages, "voltages", lambda _: None, 10,
+                                                raw=True)
+        matched(lambda: driver._voltages_pub.get_subscription_count() == 2
+                and estimator._sun_vector_pub.get_subscription_count() == 1, "separate")
+        costs = [
+            ("driver: the cycle out to `voltages`' subscribers (DriverNode._publish_cycle)",
+             best_per_cycle(driver._publish_cycle, assembled, repeat)),
+            ("estimator: `voltages` taken to its outputs published, estimate included "
+             "(EstimatorNode._on_voltages_cdr)",
+             best_per_cycle(estimator._on_voltages_cdr, wire, repeat))]
+        driver.close()
+        for node in (driver, estimator):
+            node.destroy_node()
+        consumer.destroy_subscription(recorder)
+        # The composed head, nobody else on `voltages`.
+        estimator = EstimatorNode(subscribe_voltages=False, cli_args=args)
+        driver = started(DriverNode(voltages_listener=estimator.on_voltages, cli_args=args))
+        matched(lambda: driver._voltages_pub.get_subscription_count() == 0
+                and estimator._sun_vector_pub.get_subscription_count() == 1, "composed")
+        costs.append(("composed head: the cycle handed over to the outputs published, estimate "
+                      "included (DriverNode._publish_cycle → EstimatorNode.on_voltages)",
+                      best_per_cycle(driver._publish_cycle, assembled, repeat)))
+        assert estimator._cycles == repeat * len(assembled)  # every cycle estimated
+        driver.close()
+        for node in (driver, estimator, consumer):
+            node.destroy_node()
+    finally:
+        rclpy.try_shutdown()
+    return costs
+
+
+def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = "ml",
+                window_cycles: int = 1, with_reference: bool = False) -> list[tuple[str, float]]:
+    """(stage, µs per cycle) of each stage of the live path for a head of this geometry (ids
+    within the DBC's); with_reference adds, in parentheses, the rclpy message building and
+    (de)serializing that cdr.pack_voltages, cdr.unpack_voltages and estimate_cdr replaced (not
+    stages any more)."""
+    ids = list(geometry.sensor_ids)
+    batch, protocol, frames, decoded, assembled = simulated(geometry, cycles)
 
     def values_of(c):
         """The driver's plain values of a cycle, stamp split (DriverNode._publish_cycle)."""
@@ -179,6 +258,8 @@ def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, default=5000)
     parser.add_argument("--repeat", type=int, default=5)
+    parser.add_argument("--no-nodes", dest="nodes", action="store_false",
+                        help="skip the second table (the nodes' own code, rclpy initialised)")
     args = parser.parse_args()
     head = yaml.safe_load((ROOT / "config" / "polsun.yaml").read_text())["/**"]["ros__parameters"]
     geometry = HeadGeometry.from_degrees(head["sensor_ids"], head["mount_azimuth_deg"],
@@ -195,6 +276,18 @@ def main() -> int:
     composed = sum(c for label, c in stages if not any(k in label for k in COMPOSED_SKIPS))
     print(f"| **sum: frames to sun_vector, separate processes** | **{total:.1f}** |")
     print(f"| **sum: the composed head, nobody else on voltages** | **{composed:.1f}** |")
+    if args.nodes:
+        upstream = sum(c for label, c in stages[:2])  # decode and assemble: no node code
+        nodes = node_costs(geometry, args.cycles, args.repeat)
+        print(f"\n## In the nodes, rclpy's publish included (best of {args.repeat} × "
+              f"{args.cycles} cycles)\n")
+        print("| what | µs per cycle |\n|---|---|")
+        for label, cost in nodes:
+            print(f"| {label} | {cost:.1f} |")
+        print(f"| **all in, separate processes (decode, assemble, driver, estimator)** | "
+              f"**{upstream + nodes[0][1] + nodes[1][1]:.1f}** |")
+        print(f"| **all in, the composed head (decode, assemble, composed head)** | "
+              f"**{upstream + nodes[2][1]:.1f}** |")
     return 0
 
 
