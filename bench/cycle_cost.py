@@ -34,6 +34,8 @@ from polsun_msgs.msg import SensorChannels, SensorVoltages, SunEstimate
 
 ROOT = Path(__file__).resolve().parent.parent
 FRAME_ID = "polsun_head"
+SIM_NOISE = 0.005
+"""V, 1σ of the simulated voltages, and the estimators' model of it."""
 
 
 def best_per_cycle(stage, items, repeat: int) -> float:
@@ -66,7 +68,7 @@ def simulated(geometry: HeadGeometry, cycles: int):
     and assembled (`Cycle`s)."""
     ids = list(geometry.sensor_ids)
     simulator = HeadSimulator(
-        HeadSimConfig(rate_hz=1000.0, voltage_noise_stddev=0.005, sim_start_time="2015-07-07T04:00:00Z"),
+        HeadSimConfig(rate_hz=1000.0, voltage_noise_stddev=SIM_NOISE, sim_start_time="2015-07-07T04:00:00Z"),
         geometry)
     batch = simulator.simulate_batch(cycles)
     protocol = HeadProtocol.from_dbc(ROOT / "config" / "polsun.dbc")
@@ -99,7 +101,10 @@ def node_costs(geometry: HeadGeometry, cycles: int, repeat: int) -> list[tuple[s
                                            c.number % 2**32, c.sensor_ids, c.u1, c.u2, c.status))
             for c in assembled]
     args = ["--ros-args", "--params-file", str(ROOT / "config" / "polsun.yaml"),
-            "-p", "autostart:=false", "-p", "source:=sim", "--log-level", "warn"]
+            "-p", "autostart:=false", "-p", "source:=sim", "--log-level", "warn",
+            # the simulated cycles' noise, as stage_costs' estimator has it (a model quieter
+            # than the data would switch the model-error re-solve on: not this head's case)
+            "-p", f"voltage_noise_stddev:=[{SIM_NOISE}]"]
 
     def started(driver: DriverNode) -> DriverNode:
         driver.trigger_configure()
@@ -180,7 +185,7 @@ def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = 
                      for i, u1, u2, s in zip(c.sensor_ids, c.u1, c.u2, c.status)])
 
     voltages = [message_of(c) for c in assembled]
-    estimator = SunEstimator(geometry, EstimatorConfig(solver=solver, voltage_noise_stddev=0.005,
+    estimator = SunEstimator(geometry, EstimatorConfig(solver=solver, voltage_noise_stddev=SIM_NOISE,
                                                        window_cycles=window_cycles))
     # A window fuses cycles rotated by the head's attitude, as the node passes it.
     attitude = [tuple(q) for q in batch.attitude.tolist()] if window_cycles > 1 else [None] * cycles
