@@ -132,8 +132,8 @@ def simulated_messages(params: Path, cycles: int) -> dict[int, bytes]:
     """
     import rclpy
     from rclpy.context import Context
-    from rclpy.serialization import serialize_message
 
+    from polsun_common import cdr
     from polsun_driver.driver_node import DriverNode
 
     sent: list[bytes] = []
@@ -143,7 +143,8 @@ def simulated_messages(params: Path, cycles: int) -> dict[int, bytes]:
     driver = DriverNode(context=context, cli_args=[
         "--ros-args", "--params-file", str(params), "-p", "playback_rate:=0.0",
         "-p", f"sim_duration_s:={(cycles + 10) / rate}"],
-        voltages_listener=lambda msg: sent.append(serialize_message(msg)))
+        # The listener gets each cycle's values; packed, they are the bytes the driver publishes.
+        voltages_listener=lambda voltages: sent.append(cdr.pack_voltages(voltages)))
     try:
         deadline = time.monotonic() + 600.0
         while len(sent) < cycles + 10 and context.ok() and time.monotonic() < deadline:
