@@ -4,7 +4,9 @@ The wire format is what rmw writes and rosbag2 stores: a 4-byte encapsulation he
 (``00 01 00 00``, plain CDR little-endian), then the fields in .msg order, each primitive
 aligned to its own size (at most 8) counted from the end of that header; a string is a uint32
 length including its NUL, the UTF-8 bytes and the NUL; a sequence a uint32 count and its
-elements; fixed arrays have no count; there is no padding after the last field.
+elements; fixed arrays have no count; there is no padding after the last field, but Fast DDS
+pads what it delivers to another process (a raw subscription's bytes, so a recording's) to a
+multiple of 4 bytes, and the decoders accept that.
 
 Apart from `frame_id` and the sequences every layout is fixed, so messages are grouped by
 their variable lengths (usually one group), the byte offset of every field is worked out once
@@ -20,6 +22,7 @@ import itertools
 import struct
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -30,13 +33,21 @@ _U32 = np.dtype("<u4")
 _STRUCT_CODES = {"<i4": "i", "<u4": "I", "<u2": "H", "|u1": "B", "<f8": "d"}
 
 
+def padded_size(size: int) -> int:
+    """A message of `size` bytes as Fast DDS delivers it to another process: padded to a
+    multiple of 4 (the padding's value unspecified)."""
+    return size + (-size % 4)
+
+
 class CdrError(ValueError):
     """Bytes that are not a message of the expected type; the text says which and why."""
 
-    def __init__(self, text: str, index: int = -1) -> None:
+    def __init__(self, text: str, index: int = -1, reason: str = "malformed") -> None:
         super().__init__(text)
         self.index = index
         """The message's position in the caller's numbering (see `first`), -1 if unknown."""
+        self.reason = reason
+        """A short key for counting rejections by kind (`unpack_voltages` sets it)."""
 
 
 class Layout:
@@ -123,9 +134,9 @@ class Layout:
 
 # -- layouts of the five topics' types, from src/polsun_msgs/msg and the ROS 2 interfaces ----
 
-@functools.cache
+@functools.lru_cache(maxsize=256)
 def voltages_layout(frame_id_length: int, sensors: int) -> Layout:
-    """polsun_msgs/SensorVoltages."""
+    """polsun_msgs/SensorVoltages (bounded: the live node's garbage input must not grow it)."""
     layout = Layout()
     layout.header(frame_id_length)
     layout.put("cycle", "<u4")
@@ -291,13 +302,19 @@ class _Messages:
         for g, key in enumerate(distinct):
             members = np.flatnonzero(inverse == g)
             layout = layout_of(*(int(k) for k in key))
-            wrong = members[self.lengths[members] != layout.size]
+            lengths = self.lengths[members]
+            # A raw subscription from another process (record_bag's) gets what Fast DDS sent:
+            # the message padded to a multiple of 4 bytes.
+            wrong = members[(lengths != layout.size) & (lengths != padded_size(layout.size))]
             if wrong.size:
                 self.fail(int(wrong[0]), f"{self.lengths[wrong[0]]} bytes, expected "
                           f"{layout.size} for its frame_id and sequence lengths")
-            if len(members) == len(self.lengths):
-                # One layout for all: the joined messages are already the rows.
-                rows = self.buffer[:len(members) * layout.size].reshape(len(members), layout.size)
+            if len(members) == len(self.lengths) and (lengths == lengths[0]).all():
+                # One layout and one length for all: the joined messages are already the rows.
+                stride = int(lengths[0])
+                rows = self.buffer[:len(members) * stride].reshape(len(members), stride)
+                if stride != layout.size:
+                    rows = np.ascontiguousarray(rows[:, :layout.size])
             else:
                 rows = self.buffer[self.starts[members][:, None] + np.arange(layout.size)]
             result.append((members, layout, rows))
@@ -496,3 +513,76 @@ def pack_vector3_stamped(sec: int, nanosec: int, frame_id: str, vector: Sequence
     frame = frame_id.encode() + b"\x00"
     return vector3_layout(len(frame)).packer.pack(ENCAPSULATION, sec, nanosec, len(frame), frame,
                                                   *vector)
+
+
+class Voltages(NamedTuple):
+    """One SensorVoltages as plain values: what the driver hands the composed head's estimator,
+    packs with `pack_voltages`, and what `unpack_voltages` reads back (per-sensor sequences in
+    message order)."""
+
+    sec: int
+    nanosec: int
+    frame_id: str
+    cycle: int
+    sensor_ids: Sequence[int]
+    u1: Sequence[float]
+    u2: Sequence[float]
+    status: Sequence[int]
+
+
+def pack_voltages(voltages: Voltages) -> bytes:
+    """One polsun_msgs/SensorVoltages: the bytes `encode_voltages` gives, without numpy."""
+    frame = voltages.frame_id.encode() + b"\x00"
+    ids = voltages.sensor_ids
+    return voltages_layout(len(frame), len(ids)).packer.pack(
+        ENCAPSULATION, voltages.sec, voltages.nanosec, len(frame), frame, voltages.cycle, len(ids),
+        *itertools.chain.from_iterable(zip(ids, voltages.u1, voltages.u2, voltages.status)))
+
+
+_STAMP_AND_LENGTH = struct.Struct("<iII")
+_SENSOR_COUNT = struct.Struct("<I")
+_SENSOR_FIELDS = 7
+"""Fields of `Layout.packer` before the first sensor: encapsulation, stamp (2), frame_id
+length and bytes, cycle, sensor count."""
+
+
+def unpack_voltages(data: bytes) -> Voltages:
+    """One SensorVoltages from its CDR bytes, as `pack_voltages` or rclpy wrote them (and a
+    raw subscription receives them: up to 3 bytes of padding at the end).
+
+    Raises CdrError saying what is wrong (its `reason` a key for counting) for bytes that are
+    not one such message: too short, another encapsulation, a frame_id past the end or without
+    its NUL or not UTF-8 (rclpy's take would replace what is not), or a size that does not
+    match the frame_id and sensor count.
+    """
+    size = len(data)
+    if size < _HEADER + _STAMP_AND_LENGTH.size:
+        raise CdrError(f"SensorVoltages: {size} bytes is too short", reason="size")
+    if data[:_HEADER] != ENCAPSULATION:
+        raise CdrError(f"SensorVoltages: encapsulation {data[:_HEADER].hex()} is not "
+                       f"little-endian CDR ({ENCAPSULATION.hex()})", reason="encapsulation")
+    frame_length = _STAMP_AND_LENGTH.unpack_from(data, _HEADER)[2]
+    after = _HEADER + _STAMP_AND_LENGTH.size + frame_length
+    count_at = after + (-(after - _HEADER) % 4) + 4
+    if count_at + 4 > size:
+        raise CdrError(f"SensorVoltages: a frame_id of {frame_length} bytes, cycle and sensor "
+                       f"count do not fit in {size} bytes", reason="size")
+    count = _SENSOR_COUNT.unpack_from(data, count_at)[0]
+    # Every sensor takes at least 19 bytes: no layout is made for a count that cannot fit.
+    layout = voltages_layout(frame_length, count) if count * 19 <= size else None
+    if layout is None or size not in (layout.size, padded_size(layout.size)):
+        expected = "" if layout is None else f" ({layout.size})"
+        raise CdrError(f"SensorVoltages: {size} bytes do not hold a frame_id of {frame_length} "
+                       f"bytes and {count} sensors{expected}", reason="size")
+    fields = layout.packer.unpack_from(data)
+    frame = fields[4]
+    if frame[-1:] != b"\x00":
+        raise CdrError("SensorVoltages: frame_id has no NUL", reason="frame_id")
+    try:
+        # Up to the first NUL, as rclpy reads it (a C string).
+        frame_id = frame[:frame.index(b"\x00")].decode()
+    except UnicodeDecodeError:
+        raise CdrError("SensorVoltages: frame_id is not UTF-8", reason="frame_id") from None
+    first = _SENSOR_FIELDS
+    return Voltages(fields[1], fields[2], frame_id, fields[5], fields[first::4],
+                    fields[first + 1::4], fields[first + 2::4], fields[first + 3::4])
