@@ -67,7 +67,7 @@ ESTIMATOR_PARAMETERS = (
                   "epochs (the two topics arrive in no fixed order).", default=0.2,
                   read_only=True, floating_range=(0.0, 10.0)),
     ParameterSpec("input_timeout_s", Parameter.Type.DOUBLE,
-                  "s without voltages before diagnostics report the input lost.",
+                  "s of wall-clock time without voltages before diagnostics report the input lost.",
                   default=1.0, read_only=True, floating_range=(0.01, 3600.0)),
     ParameterSpec("diagnostics_period_s", Parameter.Type.DOUBLE,
                   "s, period of the /diagnostics status.", default=1.0, read_only=True,
