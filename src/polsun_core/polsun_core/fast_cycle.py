@@ -77,7 +77,7 @@ def measure_sensor(u1: float, u2: float, status: int, cos2a: float, sin2a: float
     if den != 0.0:
         h1 = c2 * (1.0 - x * x)
         h2 = x * (1.0 - c2 * c2)
-        sigma = _sqrt(h1 * h1 + h2 * h2) * abs(noise * 0.5 * _LN10 / den)
+        sigma = sqrt(h1 * h1 + h2 * h2) * abs(noise * 0.5 * _LN10 / den)  # NaN stays NaN
     else:
         sigma = _NAN  # 0/0 in the array code: not a usable weight
     if reason == _NONE and (not degree >= min_degree or not (isfinite(sigma) and sigma > 0.0)):

@@ -360,14 +360,11 @@ class FastKernel:
 
     def measure(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int]) -> Measured:
         min_degree, measure = self._min_degree, fc.measure_sensor
-        phi, sigma, degree, reason, weight = [], [], [], [], []
-        for x1, x2, st, (cos2a, sin2a, noise) in zip(v1, v2, status, self._sensors):
-            p, sd, d, why, w = measure(x1, x2, st, cos2a, sin2a, noise, min_degree)
-            phi.append(p)
-            sigma.append(sd)
-            degree.append(d)
-            reason.append(why)
-            weight.append(w)
+        sensors = [measure(x1, x2, st, cos2a, sin2a, noise, min_degree)
+                   for x1, x2, st, (cos2a, sin2a, noise) in zip(v1, v2, status, self._sensors)]
+        if not sensors:
+            return Measured([], [], [], [], [], [])
+        phi, sigma, degree, reason, weight = zip(*sensors)
         e_vec = [fc.e_vector(ai, bi, p) for ai, bi, p in zip(self._a, self._b, phi)]
         return Measured(phi, sigma, degree, reason, weight, e_vec)
 
