@@ -92,13 +92,15 @@ def flatten(value, path: str = "") -> list[tuple[str, object]]:
 
 
 def assert_same_message(got, expected) -> None:
-    """Equal but for the last bits of floats: numpy's vectorised loops over a batch and over
-    one cycle may round differently; every discrete field (status, used, stamps) is exact."""
+    """Equal but for the last bits of floats: the per-cycle (plain-float) and the batch (numpy)
+    kernels round differently, and Gauss-Newton stops 1e-5 rad short of the minimum, where the
+    χ² still moves with the iterate at first order (seen: 1.2e-12 relative); every discrete
+    field (status, used, stamps) is exact."""
     pairs = list(zip(flatten(got), flatten(expected), strict=True))
     for (path, a), (other, b) in pairs:
         assert path == other
         if isinstance(a, float) and not (math.isnan(a) and math.isnan(b)):
-            assert math.isclose(a, b, rel_tol=1e-12, abs_tol=1e-14), (path, a, b)
+            assert math.isclose(a, b, rel_tol=1e-10, abs_tol=1e-14), (path, a, b)
         elif not isinstance(a, float):
             assert a == b, (path, a, b)
 

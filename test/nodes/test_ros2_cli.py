@@ -48,6 +48,17 @@ def ros2(*args: str, timeout_s: float = 20.0) -> subprocess.CompletedProcess:
                           capture_output=True, text=True, timeout=2 * timeout_s)
 
 
+def lifecycle_state(node: str) -> str:
+    """`ros2 lifecycle get`'s output; its service call hung once in a full run of the suite
+    (through the daemon and without it, 60 s), so a call that times out is made again."""
+    for _ in range(2):
+        try:
+            return ros2("lifecycle", "get", node).stdout
+        except subprocess.TimeoutExpired:
+            pass
+    return ros2("lifecycle", "get", node).stdout
+
+
 @pytest.fixture(scope="module", autouse=True)
 def ros2_daemon():
     """The graph verbs start a ros2 daemon (of this run's DDS domain); it goes with the tests."""
@@ -178,7 +189,7 @@ def test_head_launch_runs_two_nodes_takes_a_calibration_file_and_parameter_chang
     assert "Setting parameter failed: solver: unknown solver" in rejected.stderr, rejected
     assert "eigen" in ros2("param", "get", "/polsun_estimator", "solver").stdout
     # autostart (the default): the managed driver is active, as `ros2 run` users expect.
-    assert ros2("lifecycle", "get", "/polsun_driver").stdout.startswith("active")
+    assert lifecycle_state("/polsun_driver").startswith("active")
     assert_clean_end(launched, processes=2)
 
 
@@ -192,7 +203,7 @@ def test_composed_head_launch_in_a_namespace(launch):
     # The composed head's driver is managed too.
     assert "Transitioning successful" in ros2("lifecycle", "set", "/roof/polsun_driver",
                                               "deactivate").stdout
-    assert ros2("lifecycle", "get", "/roof/polsun_driver").stdout.startswith("inactive")
+    assert lifecycle_state("/roof/polsun_driver").startswith("inactive")
     assert_clean_end(launched, processes=1)
 
 
@@ -216,10 +227,10 @@ def test_managed_driver_through_ros2_lifecycle(launch):
     launched = launch("head.launch.py", "autostart:=false")
     assert launched.wait_for(r"estimating the sun"), launched.output
     assert "/polsun_driver" in lifecycle_nodes({"/polsun_driver"})
-    assert ros2("lifecycle", "get", "/polsun_driver").stdout.startswith("unconfigured")
+    assert lifecycle_state("/polsun_driver").startswith("unconfigured")
     lifecycle_set("/polsun_driver", "configure")
     assert launched.wait_for(UP), launched.output  # configure opened the simulated head
-    assert ros2("lifecycle", "get", "/polsun_driver").stdout.startswith("inactive")
+    assert lifecycle_state("/polsun_driver").startswith("inactive")
     lifecycle_set("/polsun_driver", "activate")
     assert_rate("/sun_vector", RATE_HZ, 1.0)
     lifecycle_set("/polsun_driver", "deactivate")
@@ -229,7 +240,7 @@ def test_managed_driver_through_ros2_lifecycle(launch):
     refused = ros2("lifecycle", "set", "/polsun_driver", "configure")  # not from active
     assert refused.returncode != 0 and "Unknown transition" in refused.stderr + refused.stdout
     lifecycle_set("/polsun_driver", "shutdown")
-    assert ros2("lifecycle", "get", "/polsun_driver").stdout.startswith("finalized")
+    assert lifecycle_state("/polsun_driver").startswith("finalized")
     assert_clean_end(launched, processes=2)
 
 
