@@ -13,6 +13,7 @@ comparison. Run in the sourced workspace (make build && source scripts/env.sh):
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 import time
 from pathlib import Path
@@ -193,10 +194,13 @@ def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = 
     fresh = SunEstimator(geometry, estimator.config)
     timed = fresh if window_cycles > 1 else estimator
 
-    def estimate(item):
+    # What the model-error check (polsun_core.model_error) costs: the same without it.
+    blind = SunEstimator(geometry, dataclasses.replace(estimator.config, model_error="never"))
+
+    def estimate(item, by=timed):
         """EstimatorNode._estimate's call: the unpacked (or handed-over) values as they are."""
         v, orientation = item
-        return timed.estimate(v.sensor_ids, v.u1, v.u2, v.status, orientation)
+        return by.estimate(v.sensor_ids, v.u1, v.u2, v.status, orientation)
 
     def estimate_message(item):
         """The same from an rclpy message's fields, as the node took it before."""
@@ -239,6 +243,8 @@ def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = 
          lambda w: deserialize_message(w, SensorVoltages), wire, repeat),
         (f"estimate ({solver}) from the message's fields", estimate_message,
          list(zip(voltages, attitude)), estimate_passes),
+        (f"estimate ({solver}) with model_error never", lambda item: estimate(item, blind),
+         list(zip(plain, attitude)), estimate_passes),
         ("build SunEstimate and Vector3Stamped", lambda e: estimate_messages(e, Header(), False),
          estimates, repeat),
         ("serialize SunEstimate and Vector3Stamped", serialize_outputs, outputs, repeat),

@@ -16,9 +16,12 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src" / "polsun_core"))
 
+from estimator_throughput import set_step_tolerance
+
 from polsun_core import geometry as g
 from polsun_core import information as info
 from polsun_core import sensor_model as sm
+from polsun_core import solvers
 from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
 from polsun_core.sky import RayleighSky
@@ -73,7 +76,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--trials", type=int, default=10000, help="trials per layout")
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--step-tolerance", type=float, default=solvers.ML_STEP_TOLERANCE,
+                        help="Gauss-Newton's stop (rad), to compare the table at other values")
     args = parser.parse_args()
+    set_step_tolerance(args.step_tolerance)
     rng = np.random.default_rng(args.seed)
     print(f"{args.trials} trials per layout, sigma_U = {SIGMA_U * 1e3:g} mV, Rayleigh sky d_max = 0.7, "
           f"suns uniform over elevation >= 5 deg\n")

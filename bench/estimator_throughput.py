@@ -1,6 +1,6 @@
 """Throughput of the sun estimator: scalar `estimate` calls/s and batch cycles/s versus n.
 
-Usage: python bench/estimator_throughput.py [--seconds 1.0] [--repeat 1]
+Usage: python bench/estimator_throughput.py [--seconds 1.0] [--repeat 1] [--step-tolerance 1e-5]
 With --repeat R every rate is measured R times: the table shows the best and the spread
 (best - worst) / best, which tells how much other load on the machine disturbed the run.
 """
@@ -16,8 +16,10 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src" / "polsun_core"))
 
+from polsun_core import fast_cycle as fc
 from polsun_core import geometry as g
 from polsun_core import sensor_model as sm
+from polsun_core import solvers
 from polsun_core.head import HeadGeometry
 from polsun_core.pipeline import SunEstimator
 from polsun_core.sky import RayleighSky, predicted_angles
@@ -61,6 +63,31 @@ def batch_rate(geometry, u1, u2, status, seconds):
     return done / (time.perf_counter() - start)
 
 
+def set_step_tolerance(tolerance: float) -> None:
+    """Gauss-Newton's stop (solvers.ML_STEP_TOLERANCE) for both kernels, to compare values."""
+    solvers.ML_STEP_TOLERANCE = fc.ML_STEP_TOLERANCE = tolerance
+
+
+def linearisations_per_cycle(geometry, u1, u2, status) -> float:
+    """Calls of fast_cycle.linearize per SunEstimator.estimate over these cycles."""
+    calls = [0]
+    linearize = fc.linearize
+
+    def counted(*args):
+        calls[0] += 1
+        return linearize(*args)
+
+    fc.linearize = counted
+    try:
+        estimator = SunEstimator(geometry)
+        ids = list(geometry.sensor_ids)
+        for a, b, s in zip(u1.tolist(), u2.tolist(), status.tolist()):
+            estimator.estimate(ids, a, b, s)
+    finally:
+        fc.linearize = linearize
+    return calls[0] / u1.shape[0]
+
+
 def best_and_spread(measure, repeat: int) -> str:
     rates = [measure() for _ in range(repeat)]
     best = max(rates)
@@ -72,7 +99,10 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=1.0, help="time per measurement")
     parser.add_argument("--repeat", type=int, default=1, help="measurements per rate (best is shown)")
+    parser.add_argument("--step-tolerance", type=float, default=solvers.ML_STEP_TOLERANCE,
+                        help="Gauss-Newton's stop (rad)")
     args = parser.parse_args()
+    set_step_tolerance(args.step_tolerance)
     rng = np.random.default_rng(0)
     print("solver ml, one core; scalar = SunEstimator.estimate per cycle, "
           f"batch = estimate_batch on {BATCH} cycles\n")
@@ -84,6 +114,10 @@ def main() -> None:
         scalar = best_and_spread(lambda: scalar_rate(geometry, *data, args.seconds), args.repeat)
         batch = best_and_spread(lambda: batch_rate(geometry, *data, args.seconds), args.repeat)
         print(f"| {n} | {scalar} | {batch} |")
+    geometry = head(6)
+    print(f"\nGauss-Newton step tolerance {args.step_tolerance:g} rad: "
+          f"{linearisations_per_cycle(geometry, *cycles(geometry, 2000, rng)):.2f} linearisations "
+          "per single-cycle estimate at n = 6")
 
 
 if __name__ == "__main__":

@@ -148,8 +148,8 @@ def build_estimate(sensor_ids: Sequence[int], phi: Sequence[float], sigma: Seque
     names, new, none = sm.REASON_NAMES, object.__new__, sm.REASON_NONE
     measurements = []
     for sid, p, sd, d, u, why in zip(sensor_ids, phi, sigma, degree, e_vector, reason):
-        # `_new` written out, its fields set one by one into the instance's fresh dict: a
-        # fifth faster than building a dict and copying it in.
+        # The fields set one by one into the instance's fresh dict, faster than building a
+        # dict and copying it in.
         m = new(SensorMeasurement)
         f = m.__dict__
         f["sensor_id"], f["phi"], f["phi_stddev"], f["degree"] = sid, p, sd, d

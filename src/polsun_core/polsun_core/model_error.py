@@ -8,18 +8,18 @@ estimator's ordinary (noise-weighted) solutions, each a Birge ratio (χ² per do
 exponentially forgetting window:
 
 - angles: the solution's own χ²; 1 on a single-scattering sky. It misses a model error that
-  looks like a shifted sun, which then goes into the estimate, not the residuals (the Berry
-  sky with the sun above 50°: ratios of 0.6–1.2 with a mean NEES of 50);
+  looks like a shifted sun, which then goes into the estimate, not the residuals: on the Berry
+  sky at 2 mV its window ratio went down to 1.09, below its switch-on level;
 - degrees: the measured degrees of polarization against k times the single-scattering pattern
   at the solution (kernels.degree_chi2_arrays); the neutral points, multiple scattering and
-  channel gain errors all break that pattern. Its ratio is 1 on a single-scattering sky (the
-  window's spread: 0.6–1.5) and 14–95 on the Berry sky at 2 mV, 1.4–3.7 at 10 mV, at sun
-  elevations 5–80° (bench/sky_accuracy.py --model-error-tests). Its variances are
-  first-order (1.16 with the two sensors of the seed's dusk head), so it is held to
+  channel gain errors all break that pattern. Its window ratio is 0.6–1.5 on a
+  single-scattering sky and 15–62 on the Berry sky at 2 mV, 1.1–4.3 at 10 mV, suns at 5–80°
+  (bench/sky_accuracy.py --model-error-tests, the 6-sensor head). Its variances are
+  first-order (with two sensors its ratio strays to 1.75 at 0.5 mV), so it is held to
   DEGREE_TEST_TOLERANCE.
-  It costs a fifth of a cycle's estimate, and a sky changes slowly: it runs, and the switch
-  below is decided, on every DEGREE_TEST_EVERY-th cycle (of those with a solution), in `auto`
-  only; the first cycle is one of them.
+  A sky changes slowly: it runs, and the switch below is decided, on every
+  DEGREE_TEST_EVERY-th cycle (of those with a solution), in `auto` only; the first cycle is
+  one of them.
 
 `auto` turns the model error on when either ratio is significantly above its level (the
 window's χ² above its 1 − chi2_significance quantile, times the tolerance) and off once
@@ -54,8 +54,8 @@ FloatOrArray = TypeVar("FloatOrArray", float, np.ndarray)
 MODEL_ERROR_MODES = ("auto", "always", "never")
 
 DEGREE_TEST_TOLERANCE = 1.25
-"""The degree test's level: its residual variances are first-order, and its ratio on a
-single-scattering sky is up to 1.16 on average (two sensors at dusk, test_model_error.py)."""
+"""The degree test's level: its residual variances are first-order, and its mean on a
+single-scattering sky stays below this for six sensors and for two (test_model_error.py)."""
 
 
 DEGREE_TEST_EVERY = 8
@@ -156,7 +156,7 @@ class ModelErrorCheck:
         applies to this cycle, decided on the window including it (on the degree test's cycles:
         a sky changes slowly, and the decision costs as much as the rest of this)."""
         self._angles.add(chi2, dof)
-        if self.mode == "auto" and self._cycles % DEGREE_TEST_EVERY == 0:
+        if self.degree_test_due:
             self._degrees.add(degree_chi2, degree_dof)
             z = SWITCH_OFF_Z if self._active else self._z
             self._active = self._angles.above(1.0, z) or self._degrees.above(DEGREE_TEST_TOLERANCE, z)
@@ -166,6 +166,10 @@ class ModelErrorCheck:
     def inflation(self, chi2: float, dof: int) -> float:
         """Take a model-error solution's χ²; λ = max(1, the window's χ²/dof of those)."""
         self._inflation.add(chi2, dof)
+        return self._lambda
+
+    @property
+    def _lambda(self) -> float:
         ratio = self._inflation.ratio
         return ratio if ratio > 1.0 else 1.0  # NaN: none yet
 
@@ -177,7 +181,7 @@ class ModelErrorCheck:
         chi2_sums, dof_sums = _forgetting_sums(angles, chi2, dof)
         active = np.full(chi2.shape, self._active)
         if self.mode == "auto":
-            due = np.flatnonzero((self._cycles + np.arange(chi2.size)) % DEGREE_TEST_EVERY == 0)
+            due = np.flatnonzero(self.degree_tests_due(chi2.size))
             a_chi2, a_dof = chi2_sums[due], dof_sums[due]
             d_chi2, d_dof = _forgetting_sums(degrees, degree_chi2[due], degree_dof[due])
             switch_on = (_above(a_chi2, a_dof, 1.0, self._z)
@@ -203,6 +207,5 @@ class ModelErrorCheck:
         return np.array([inflation(c, k) for c, k in zip(chi2.tolist(), dof.tolist())], dtype=float)
 
     def state(self) -> ModelErrorState:
-        ratio = self._inflation.ratio
         return ModelErrorState(self._active, self._angles.ratio, self._degrees.ratio,
-                               ratio if self._active and ratio > 1.0 else 1.0)
+                               self._lambda if self._active else 1.0)

@@ -25,8 +25,9 @@ ML_MAX_ITERATIONS = 30
 ML_STEP_TOLERANCE = 1e-5
 """Gauss-Newton stops when the tangent step is below this (rad). What is left is smaller than
 that step (6e-4°), a five-hundredth of a good sensor's 1σ; the accuracy table of
-bench/estimator_accuracy.py is the same to the last digit with 1e-7 and with 1e-10, which
-cost 1.1 and 2.8 more linearisations per cycle (3.9 → 5.0 and 6.7 at 6 sensors) for nothing.
+bench/estimator_accuracy.py is the same to the last digit with 1e-7 and with 1e-10 (its
+--step-tolerance), which cost 0.9 and 2.1 more linearisations per cycle (3.1 → 4.1 and 5.3 at
+6 sensors, bench/estimator_throughput.py --step-tolerance) for nothing.
 Noise-free data converge exactly either way (the eigen start is already the solution)."""
 
 
