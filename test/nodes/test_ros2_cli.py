@@ -207,8 +207,23 @@ def test_composed_head_launch_in_a_namespace(launch):
     assert_clean_end(launched, processes=1)
 
 
+LIFECYCLE_TARGET = {"configure": "inactive", "activate": "active", "deactivate": "inactive",
+                    "cleanup": "unconfigured", "shutdown": "finalized"}
+
+
 def lifecycle_set(node: str, transition: str) -> None:
-    result = ros2("lifecycle", "set", node, transition)
+    """`ros2 lifecycle set`; a call that hangs (seen twice in full runs of the suite, through
+    the daemon and without it) is checked by the node's state, and made again if it did not
+    get there."""
+    for _ in range(2):
+        try:
+            result = ros2("lifecycle", "set", node, transition)
+            break
+        except subprocess.TimeoutExpired:
+            if lifecycle_state(node).startswith(LIFECYCLE_TARGET[transition]):
+                return
+    else:
+        result = ros2("lifecycle", "set", node, transition)
     assert "Transitioning successful" in result.stdout, result.stdout + result.stderr
 
 
