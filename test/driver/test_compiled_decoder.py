@@ -1,6 +1,8 @@
 """The compiled DBC decoder gives cantools' values, for every signal of every message."""
 from __future__ import annotations
 
+import math
+
 import can
 import cantools
 import pytest
@@ -8,7 +10,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from test_fuzz_frames import DBC, PROTOCOL, expected_reason
 
-from polsun_driver.can_protocol import DecodedFrame, MessageDecoder, Rejection, StatusBit
+from polsun_driver.can_protocol import DecodedFrame, MessageDecoder, Rejection, StatusBit, compile_signals
 
 DATABASE = cantools.database.load_file(str(DBC), strict=True)
 DECODERS = {m.frame_id: (m, MessageDecoder(m)) for m in DATABASE.messages}
@@ -94,3 +96,10 @@ def test_head_frames_decode_as_cantools_and_are_rejected_as_before(frame_id, dat
     assert (result.u1, result.u2, result.counter) == (values["U1"], values["U2"], values["Counter"])
     assert result.status_bits == StatusBit(values["Status"])
     assert result.timestamp == timestamp
+
+
+def test_a_non_finite_scale_is_refused_before_it_is_compiled():
+    signal = MessageDecoder(DATABASE.messages[0]).signals["U1"]
+    for bad in ({"scale": math.inf}, {"offset": math.nan}):
+        with pytest.raises(ValueError, match="U1"):
+            compile_signals([signal._replace(**bad)])

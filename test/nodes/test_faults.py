@@ -251,7 +251,8 @@ def test_bus_error_is_reported_once_and_the_driver_reconnects(ros_context, execu
     assert len(errors) == 1 and "Network is down" in errors[0]
     assert any("Network is down" in s.message for s in probe.diagnostics
                if s.level == DiagnosticStatus.ERROR)
-    assert probe.diagnostics[-1].level == DiagnosticStatus.OK  # resumed
+    # Resumed: the report after the cycle may still be in flight when the cycle arrives.
+    assert spin_until(executor, lambda: probe.diagnostics[-1].level == DiagnosticStatus.OK)
     driver.close()
 
 

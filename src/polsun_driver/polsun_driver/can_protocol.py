@@ -5,8 +5,9 @@ named ``SensorChannels_<k>`` (k = sensor id), DLC 8, signals ``U1``, ``U2`` (sig
 0.0001 V/bit), ``Counter`` (8-bit cycle counter), ``Status`` (4 flag bits, see `StatusBit`)
 and ``Checksum``. Encoding goes through cantools; decoding, at up to 64 kframes/s on the live
 path, through `MessageDecoder`: each signal's bit position, width, sign, scale and offset are
-read from cantools once at start-up and applied to the frame read as one integer, which gives
-the values cantools gives (a property test checks every message of the DBC).
+read from cantools once at start-up and compiled into one Python function per message, which
+applies them, as constants, to the frame read as one integer and gives the values cantools
+gives (a property test checks every message of the DBC).
 
 Checksum (the byte holding the ``Checksum`` signal, byte 7 in the shipped DBC)::
 
@@ -19,6 +20,7 @@ from __future__ import annotations
 import enum
 import math
 import re
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from os import PathLike
 from typing import NamedTuple
@@ -128,10 +130,38 @@ class SignalDecoder(NamedTuple):
                    signal.conversion.scale, signal.conversion.offset,
                    isinstance(signal.conversion, IdentityConversion))
 
-    def value(self, little: int, big: int) -> int | float:
-        """The scaled value, from the payload read little-endian and big-endian."""
-        raw = ((((big if self.big_endian else little) >> self.shift) & self.mask) ^ self.sign) - self.sign
-        return raw if self.identity else raw * self.scale + self.offset
+    def expression(self) -> str:
+        """The scaled value as a Python expression of `little` and `big`, the payload read
+        little-endian and big-endian, with this signal's constants written in."""
+        raw = f"(({'big' if self.big_endian else 'little'} >> {self.shift}) & {self.mask})"
+        if self.sign:
+            raw = f"(({raw} ^ {self.sign}) - {self.sign})"
+        # repr gives back the very float, so the arithmetic is cantools' to the last bit.
+        return raw if self.identity else f"({raw} * {self.scale!r} + {self.offset!r})"
+
+
+ValuesOf = Callable[[bytes], tuple[int | float, ...]]
+"""A compiled decoder: a payload to its signals' values, in the order they were compiled."""
+
+
+def compile_signals(signals: Sequence[SignalDecoder]) -> ValuesOf:
+    """One function computing `signals` from a payload, their constants inlined: a frame is
+    read as an integer once, and no per-signal call or attribute lookup is left (a third of
+    the decode's time before)."""
+    for signal in signals:
+        if not all(math.isfinite(c) for c in (signal.scale, signal.offset)):
+            raise ValueError(f"signal {signal.name}: scale and offset must be finite")
+    lines = ["def values(data):"]
+    if any(not s.big_endian for s in signals):
+        lines.append("    little = int.from_bytes(data, 'little')")
+    if any(s.big_endian for s in signals):
+        lines.append("    big = int.from_bytes(data, 'big')")
+    lines.append(f"    return ({''.join(s.expression() + ', ' for s in signals)})")
+    namespace: dict[str, ValuesOf] = {}
+    # The way namedtuple and dataclasses make their methods: source built from data known
+    # only at start-up, compiled once; here it holds nothing but the DBC's numbers.
+    exec("\n".join(lines), namespace)
+    return namespace["values"]
 
 
 class MessageDecoder:
@@ -141,21 +171,24 @@ class MessageDecoder:
         """Raises ValueError for a message with signals the decoder does not handle."""
         self.length = message.length
         self.signals = {s.name: SignalDecoder.of(s, message.length) for s in message.signals}
+        self._values = compile_signals(tuple(self.signals.values()))
 
     def decode(self, data: bytes) -> dict[str, int | float]:
         """All signals of a payload of the message's length (the caller checks the length)."""
-        little, big = int.from_bytes(data, "little"), int.from_bytes(data, "big")
-        return {name: signal.value(little, big) for name, signal in self.signals.items()}
+        return dict(zip(self.signals, self._values(data)))
+
+    def values(self, names: Sequence[str]) -> ValuesOf:
+        """A decoder of just the signals `names`, giving their values in that order."""
+        return compile_signals(tuple(self.signals[name] for name in names))
 
 
 class _FrameDecoder(NamedTuple):
-    """What decoding one head frame ID needs: its sensor and its signals."""
+    """What decoding one head frame ID needs: its sensor, the ID's share of the checksum and
+    the compiled decoder of (U1, U2, Status, Counter)."""
 
     sensor_id: int
-    u1: SignalDecoder
-    u2: SignalDecoder
-    counter: SignalDecoder
-    status: SignalDecoder
+    id_checksum: int
+    values: ValuesOf
 
 
 def frame_checksum(frame_id: int, data: bytes | bytearray, checksum_byte: int) -> int:
@@ -190,9 +223,10 @@ class HeadProtocol:
                                  f"most {_STATUS_WIDTH} bits")
             checksum_bytes.add(checksum.start // 8)
             self._by_sensor[sensor_id] = message
-            signals = MessageDecoder(message).signals
-            self._decoders[message.frame_id] = _FrameDecoder(
-                sensor_id, signals["U1"], signals["U2"], signals["Counter"], signals["Status"])
+            frame_id = message.frame_id
+            self._decoders[frame_id] = _FrameDecoder(
+                sensor_id, (frame_id & 0xFF) + ((frame_id >> 8) & 0xFF),
+                MessageDecoder(message).values(("U1", "U2", "Status", "Counter")))
         if not self._by_sensor or len(checksum_bytes) != 1:
             raise ValueError("DBC defines no SensorChannels_<k> messages or mixes checksum positions")
         self._checksum_byte = checksum_bytes.pop()
@@ -284,14 +318,15 @@ class HeadProtocol:
             data = bytes(msg.data)
             if len(data) != FRAME_LENGTH or msg.dlc != FRAME_LENGTH:
                 return Rejection(RejectReason.BAD_DLC, timestamp, arbitration_id, known.sensor_id)
-            if data[self._checksum_byte] != frame_checksum(arbitration_id, data, self._checksum_byte):
+            checksum = data[self._checksum_byte]
+            # frame_checksum, with the ID's share computed once per ID.
+            if checksum != 0xFF ^ ((sum(data) - checksum + known.id_checksum) & 0xFF):
                 return Rejection(RejectReason.BAD_CHECKSUM, timestamp, arbitration_id,
                                  known.sensor_id)
-            little, big = int.from_bytes(data, "little"), int.from_bytes(data, "big")
-            u1, u2 = float(known.u1.value(little, big)), float(known.u2.value(little, big))
-            bits = int(known.status.value(little, big))
-            return DecodedFrame(known.sensor_id, u1, u2, int(known.counter.value(little, big)),
-                                _STATUS_FLAGS[bits], timestamp, self._status(u1, u2, bits))
+            u1, u2, bits, counter = known.values(data)
+            u1, u2, bits = float(u1), float(u2), int(bits)
+            return DecodedFrame(known.sensor_id, u1, u2, int(counter), _STATUS_FLAGS[bits],
+                                timestamp, self._status(u1, u2, bits))
         except Exception:  # noqa: BLE001 - bus garbage must be counted, never crash the driver
             return Rejection(
                 RejectReason.DECODE_ERROR,

@@ -185,14 +185,15 @@ class CycleAssembler:
         if self._pending_invalid:
             self._pending_invalid = {i: t for i, t in self._pending_invalid.items()
                                      if now - t < timeout}
-        released: list[Cycle] = []
         expired = None
         for cycle in self._open:
             if now - cycle.stamp >= timeout:
                 expired = cycle.number
-        if expired is not None:
-            # Older cycles go first so numbers stay monotonic, even if they have not expired yet.
-            self._release_through(expired, released)
+        if expired is None:
+            return []  # whatever completed a cycle released it already
+        released: list[Cycle] = []
+        # Older cycles go first so numbers stay monotonic, even if they have not expired yet.
+        self._release_through(expired, released)
         return self._release_ready(released)
 
     def flush(self) -> list[Cycle]:
