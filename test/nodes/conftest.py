@@ -1,6 +1,7 @@
 """In-process rclpy fixtures: a context per test, an executor, and spinning until a condition."""
 from __future__ import annotations
 
+import gc
 import importlib.util
 import os
 import sys
@@ -42,12 +43,25 @@ def ros_context() -> Iterator[Context]:
     rclpy.init(context=context)
     yield context
     rclpy.try_shutdown(context=context)
+    # A node that is never destroyed keeps its DDS participant, and with it its services,
+    # alive after the shutdown: a ghost `/polsun_driver` whose lifecycle services answer
+    # discovery but no request. A later `ros2 lifecycle get` then found a server, sent its
+    # request before the real driver had matched it, and waited for the ghost forever. The
+    # executor below destroys the nodes it was given; this collects the unreachable rest.
+    gc.collect()
 
 
 @pytest.fixture
 def executor(ros_context: Context) -> Iterator[SingleThreadedExecutor]:
     executor = SingleThreadedExecutor(context=ros_context)
     yield executor
+    # Every node the test added goes now, while its context is up, and not whenever the
+    # garbage collector reaches it (see ros_context); a driver's frame thread stops first.
+    for node in executor.get_nodes():
+        close = getattr(node, "close", None)
+        if close is not None:
+            close()
+        node.destroy_node()
     executor.shutdown()
 
 

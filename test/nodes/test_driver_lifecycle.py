@@ -94,6 +94,18 @@ def test_shutdown_from_any_state_closes_the_source(managed, executor, steps):
     assert count_during(executor, got, 0.5) == 0
 
 
+def test_a_destroyed_driver_leaves_the_graph_with_its_lifecycle_services(ros_context):
+    probe = Node("graph_probe", context=ros_context)
+    driver = DriverNode(context=ros_context, **node_args(**SIM, autostart=False))
+    assert "/polsun_driver/get_state" in dict(probe.get_service_names_and_types())
+    driver.destroy_node()
+    # Gone at once, while the Python object lives on, not when it is garbage collected.
+    assert probe.get_node_names() == ["graph_probe"]
+    assert not [name for name, _ in probe.get_service_names_and_types()
+                if name.startswith("/polsun_driver/") and not name.endswith("/get_type_description")]
+    probe.destroy_node()
+
+
 def test_failed_configure_leaves_the_node_unconfigured_and_alive(ros_context, executor):
     # A missing DBC file: configure fails, naming the parameter.
     driver = DriverNode(context=ros_context, **node_args(

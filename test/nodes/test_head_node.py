@@ -62,6 +62,20 @@ def test_composed_head_estimates_every_cycle_once_and_matches_the_truth(ros_cont
     probe.destroy_node()
 
 
-def test_a_bad_estimator_parameter_stops_the_composed_head_before_it_starts(ros_context):
-    with pytest.raises(ValueError, match="solver"):
-        make_nodes(context=ros_context, **node_args(**SIM, solver="newton"))
+@pytest.mark.parametrize(("bad", "reason"), [({"solver": "newton"}, "solver"),
+                                             ({"source": "nonsense"}, "source")],
+                         ids=["estimator", "driver"])
+def test_a_bad_parameter_stops_the_composed_head_before_it_starts_and_leaves_no_node(
+        ros_context, bad, reason):
+    probe = Node("ghost_probe", context=ros_context)
+    with pytest.raises(ValueError, match=reason):
+        make_nodes(context=ros_context, **node_args(**{**SIM, **bad}))
+    # The node that failed destroyed itself, and the estimator made before a failing driver
+    # went too: no ghost keeps a name (and a lifecycle service) another process may call.
+    # The graph is the context's own participant's, so it holds no stale remote entries.
+    # (rclpy's destroy_node leaves ~/get_type_description behind, for any node.)
+    assert probe.get_node_names() == ["ghost_probe"]
+    assert not [name for name, _ in probe.get_service_names_and_types()
+                if name.startswith(("/polsun_driver/", "/polsun_estimator/"))
+                and not name.endswith("/get_type_description")]
+    probe.destroy_node()

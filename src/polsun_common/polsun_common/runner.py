@@ -4,8 +4,11 @@ that stops itself may set `exit_code`. Several nodes composed in one process sha
 executor; they are closed in the order given."""
 from __future__ import annotations
 
+import contextlib
+import functools
 import sys
 from collections.abc import Callable, Sequence
+from typing import Concatenate, ParamSpec, TypeVar
 
 import rclpy
 from rclpy._rclpy_pybind11 import RCLError
@@ -24,6 +27,32 @@ except ImportError:  # pragma: no cover - depends on the installed rclpy
     from rclpy.executors import SingleThreadedExecutor as _Executor
 
 EXIT_BAD_CONFIG = 2
+
+P = ParamSpec("P")
+N = TypeVar("N", bound=Node)
+
+
+def destroyed_on_failure(init: Callable[Concatenate[N, P], None]) -> Callable[Concatenate[N, P], None]:
+    """A node class's __init__ that closes and destroys the node when it raises (a bad
+    parameter, a source that cannot open). The rcl node Node.__init__ made would otherwise
+    live on in whoever asked for it, a composed head or a test, until the process ends:
+    services and all, a ghost of that name that a `ros2 lifecycle get` may send its request
+    to and wait for forever."""
+    @functools.wraps(init)
+    def init_or_destroy(self: N, *args: P.args, **kwargs: P.kwargs) -> None:
+        try:
+            init(self, *args, **kwargs)
+        except BaseException:
+            # AttributeError: Node.__init__ itself failed, or failed before close had anything
+            # to close.
+            with contextlib.suppress(AttributeError):
+                close = getattr(self, "close", None)
+                if close is not None:
+                    close()
+            with contextlib.suppress(AttributeError):
+                self.destroy_node()
+            raise
+    return init_or_destroy
 
 
 def run(name: str, make_node: Callable[[], Node | Sequence[Node]],

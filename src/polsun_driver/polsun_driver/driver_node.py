@@ -35,7 +35,7 @@ from polsun_common.parameters import (
     declare,
     read_only,
 )
-from polsun_common.runner import EXIT_BAD_CONFIG, main_of
+from polsun_common.runner import EXIT_BAD_CONFIG, destroyed_on_failure, main_of
 from polsun_common.stamps import NS_PER_S, time_msg_from_seconds
 from polsun_core.head import HeadGeometry
 from polsun_core.head_sim import HeadSimulator
@@ -109,6 +109,7 @@ class DriverNode(LifecycleNode):
     activates itself at start-up, as `ros2 run` users expect, and a bad parameter ends the
     process with exit 2."""
 
+    @destroyed_on_failure
     def __init__(self, voltages_listener: Callable[[cdr.Voltages], None] | None = None,
                  **kwargs: Any) -> None:
         """`voltages_listener`, when given, gets each cycle's voltages on the frame thread before
@@ -410,6 +411,14 @@ class DriverNode(LifecycleNode):
             Header(stamp=self.get_clock().now().to_msg()),
             [diagnostics.status(f"{self.get_name()}: sensor head", self._frame_id, level,
                                 message, values)]))
+
+    def destroy_node(self) -> None:
+        super().destroy_node()
+        # rclpy's LifecycleNode leaves its state machine, which holds the node and owns the
+        # lifecycle services, to the garbage collector: until then the node stays in the graph,
+        # a ghost `/polsun_driver` whose get_state answers discovery but no request. A
+        # `ros2 lifecycle get` that picks it waits forever (seen in the CLI tests).
+        self._state_machine.destroy_when_not_in_use()
 
     def close(self) -> None:
         """Stop reading, close the source and drop the publishers (cleanup, shutdown, and the

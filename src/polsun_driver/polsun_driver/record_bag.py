@@ -31,7 +31,7 @@ from std_msgs.msg import Header
 
 from polsun_common import diagnostics
 from polsun_common.bags import EXIT_BAG_ERROR, STORAGES, BagError, BagWriteError, BagWriter, message_class
-from polsun_common.runner import run
+from polsun_common.runner import destroyed_on_failure, run
 
 NAME = "record_bag"
 NODE_NAME = "polsun_record_bag"
@@ -57,6 +57,7 @@ def subscription_qos(offered: list[QoSProfile]) -> QoSProfile:
 
 
 class Recorder(Node):
+    @destroyed_on_failure
     def __init__(self, writer: BagWriter, topics: list[str], max_loss_s: float = 0.0,
                  **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)

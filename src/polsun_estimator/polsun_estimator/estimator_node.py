@@ -33,7 +33,7 @@ from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS, calibra
 from polsun_common.markers import MARKER_PARAMETERS, MarkerThrottle, sun_markers
 from polsun_common.messages import estimate_cdr, polarization_message
 from polsun_common.parameters import HEAD_PARAMETERS, SITE_PARAMETERS, declare
-from polsun_common.runner import main_of
+from polsun_common.runner import destroyed_on_failure, main_of
 from polsun_common.stamps import NS_PER_S, StampBuffer, nanoseconds
 from polsun_core.calibrated_head import CalibratedEstimator, estimator_for
 from polsun_core.ephemeris import sun_direction_enu
@@ -54,6 +54,7 @@ VOLTAGES_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
                           history=HistoryPolicy.KEEP_LAST, depth=1000)
 
 class EstimatorNode(Node):
+    @destroyed_on_failure
     def __init__(self, subscribe_voltages: bool = True, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
         # Voltages may come from another thread (the composed head's frame reader) while the

@@ -30,7 +30,7 @@ from visualization_msgs.msg import MarkerArray
 from polsun_common import diagnostics
 from polsun_common.markers import MARKER_PARAMETERS, MarkerThrottle, heading_markers
 from polsun_common.parameters import SITE_PARAMETERS, ConfigError, ParameterSpec, declare
-from polsun_common.runner import main_of
+from polsun_common.runner import destroyed_on_failure, main_of
 from polsun_common.stamps import NS_PER_S, StampBuffer, nanoseconds
 from polsun_core.ephemeris import sun_direction_enu
 from polsun_core.geometry import matrix_from_quaternion, quaternion_from_matrix, rotation_from_ypr
@@ -95,6 +95,7 @@ def heading_config(values: dict) -> HeadingConfig:
 
 
 class HeadingNode(Node):
+    @destroyed_on_failure
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
         self._values = {**declare(self, SITE_PARAMETERS), **declare(self, HEADING_PARAMETERS),

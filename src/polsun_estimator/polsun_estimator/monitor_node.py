@@ -15,7 +15,7 @@ from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 
 from polsun_common.parameters import ParameterSpec, declare
-from polsun_common.runner import main_of
+from polsun_common.runner import destroyed_on_failure, main_of
 from polsun_common.stamps import nanoseconds
 from polsun_core import information
 from polsun_core.geometry import azimuth_elevation
@@ -32,6 +32,7 @@ MONITOR_PARAMETERS = (
 
 
 class MonitorNode(Node):
+    @destroyed_on_failure
     def __init__(self, **kwargs) -> None:
         super().__init__(NODE_NAME, **kwargs)
         values = declare(self, MONITOR_PARAMETERS)
