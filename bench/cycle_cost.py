@@ -39,6 +39,18 @@ SIM_NOISE = 0.005
 """V, 1σ of the simulated voltages, and the estimators' model of it."""
 
 
+def head_parameters() -> dict:
+    """The head of config/polsun.yaml, as its parameters."""
+    return yaml.safe_load((ROOT / "config" / "polsun.yaml").read_text())["/**"]["ros__parameters"]
+
+
+def head_geometry(head: dict | None = None) -> HeadGeometry:
+    """The geometry of that head (or of `head`, its parameters)."""
+    head = head or head_parameters()
+    return HeadGeometry.from_degrees(head["sensor_ids"], head["mount_azimuth_deg"],
+                                     head["mount_elevation_deg"], head["unit_angle_deg"])
+
+
 def best_per_cycle(stage, items, repeat: int) -> float:
     """Smallest mean µs per item over `repeat` passes of stage(item) over items."""
     best = float("inf")
@@ -272,9 +284,8 @@ def main() -> int:
     parser.add_argument("--no-nodes", dest="nodes", action="store_false",
                         help="skip the second table (the nodes' own code, rclpy initialised)")
     args = parser.parse_args()
-    head = yaml.safe_load((ROOT / "config" / "polsun.yaml").read_text())["/**"]["ros__parameters"]
-    geometry = HeadGeometry.from_degrees(head["sensor_ids"], head["mount_azimuth_deg"],
-                                         head["mount_elevation_deg"], head["unit_angle_deg"])
+    head = head_parameters()
+    geometry = head_geometry(head)
     costs = stage_costs(geometry, args.cycles, args.repeat, head.get("solver", "ml"),
                         with_reference=True)
     print(f"## Python cost per cycle, {geometry.size} sensors (best of {args.repeat} × "
