@@ -146,8 +146,8 @@ ValuesOf = Callable[[bytes], tuple[int | float, ...]]
 
 def compile_signals(signals: Sequence[SignalDecoder]) -> ValuesOf:
     """One function computing `signals` from a payload, their constants inlined: a frame is
-    read as an integer once, and no per-signal call or attribute lookup is left (a third of
-    the decode's time before)."""
+    read as an integer once, and no per-signal call or attribute lookup is left (they were a
+    third of the decode's instructions)."""
     for signal in signals:
         if not all(math.isfinite(c) for c in (signal.scale, signal.offset)):
             raise ValueError(f"signal {signal.name}: scale and offset must be finite")
@@ -193,8 +193,17 @@ class _FrameDecoder(NamedTuple):
 
 def frame_checksum(frame_id: int, data: bytes | bytearray, checksum_byte: int) -> int:
     """Checksum over every payload byte except `checksum_byte` plus both ID bytes."""
-    total = sum(data) - data[checksum_byte] + (frame_id & 0xFF) + ((frame_id >> 8) & 0xFF)
-    return 0xFF ^ (total & 0xFF)
+    return payload_checksum(data, checksum_byte, id_checksum_share(frame_id))
+
+
+def id_checksum_share(frame_id: int) -> int:
+    """The frame ID's part of `frame_checksum`: the sum of its two bytes."""
+    return (frame_id & 0xFF) + ((frame_id >> 8) & 0xFF)
+
+
+def payload_checksum(data: bytes | bytearray, checksum_byte: int, id_share: int) -> int:
+    """`frame_checksum` with the ID's share given (the decoder computes it once per ID)."""
+    return 0xFF ^ ((sum(data) - data[checksum_byte] + id_share) & 0xFF)
 
 
 class HeadProtocol:
@@ -225,7 +234,7 @@ class HeadProtocol:
             self._by_sensor[sensor_id] = message
             frame_id = message.frame_id
             self._decoders[frame_id] = _FrameDecoder(
-                sensor_id, (frame_id & 0xFF) + ((frame_id >> 8) & 0xFF),
+                sensor_id, id_checksum_share(frame_id),
                 MessageDecoder(message).values(("U1", "U2", "Status", "Counter")))
         if not self._by_sensor or len(checksum_bytes) != 1:
             raise ValueError("DBC defines no SensorChannels_<k> messages or mixes checksum positions")
@@ -318,9 +327,8 @@ class HeadProtocol:
             data = bytes(msg.data)
             if len(data) != FRAME_LENGTH or msg.dlc != FRAME_LENGTH:
                 return Rejection(RejectReason.BAD_DLC, timestamp, arbitration_id, known.sensor_id)
-            checksum = data[self._checksum_byte]
-            # frame_checksum, with the ID's share computed once per ID.
-            if checksum != 0xFF ^ ((sum(data) - checksum + known.id_checksum) & 0xFF):
+            checksum_byte = self._checksum_byte
+            if data[checksum_byte] != payload_checksum(data, checksum_byte, known.id_checksum):
                 return Rejection(RejectReason.BAD_CHECKSUM, timestamp, arbitration_id,
                                  known.sensor_id)
             u1, u2, bits, counter = known.values(data)
