@@ -15,6 +15,8 @@ import rclpy
 from rclpy.context import Context
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
+from polsun_common.runner import close_nodes
+
 # A DDS domain of this test run's own (inherited by the executables the tests start), so a
 # demo or another test run on the same machine cannot talk into these tests' topics.
 os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 100)
@@ -56,11 +58,10 @@ def executor(ros_context: Context) -> Iterator[SingleThreadedExecutor]:
     executor = SingleThreadedExecutor(context=ros_context)
     yield executor
     # Every node the test added goes now, while its context is up, and not whenever the
-    # garbage collector reaches it (see ros_context); a driver's frame thread stops first.
-    for node in executor.get_nodes():
-        close = getattr(node, "close", None)
-        if close is not None:
-            close()
+    # garbage collector reaches it (see ros_context); as the runner does it.
+    nodes = executor.get_nodes()
+    close_nodes(nodes)
+    for node in nodes:
         node.destroy_node()
     executor.shutdown()
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import sys
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from typing import Concatenate, ParamSpec, TypeVar
 
 import rclpy
@@ -32,6 +32,15 @@ P = ParamSpec("P")
 N = TypeVar("N", bound=Node)
 
 
+def close_nodes(nodes: Iterable[Node]) -> None:
+    """`close()` each node that has one (the driver: stop its frame thread, close its source),
+    in order; before any is destroyed, so that no frame thread feeds a destroyed estimator."""
+    for node in nodes:
+        close = getattr(node, "close", None)
+        if close is not None:
+            close()
+
+
 def destroyed_on_failure(init: Callable[Concatenate[N, P], None]) -> Callable[Concatenate[N, P], None]:
     """A node class's __init__ that closes and destroys the node when it raises (a bad
     parameter, a source that cannot open). The rcl node Node.__init__ made would otherwise
@@ -46,9 +55,7 @@ def destroyed_on_failure(init: Callable[Concatenate[N, P], None]) -> Callable[Co
             # AttributeError: Node.__init__ itself failed, or failed before close had anything
             # to close.
             with contextlib.suppress(AttributeError):
-                close = getattr(self, "close", None)
-                if close is not None:
-                    close()
+                close_nodes([self])
             with contextlib.suppress(AttributeError):
                 self.destroy_node()
             raise
@@ -86,10 +93,7 @@ def run(name: str, make_node: Callable[[], Node | Sequence[Node]],
         except ExternalShutdownException:
             pass
         finally:
-            for node in nodes:
-                close = getattr(node, "close", None)
-                if close is not None:
-                    close()
+            close_nodes(nodes)
             executor.shutdown()
             for node in nodes:
                 node.destroy_node()
