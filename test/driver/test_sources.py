@@ -1,8 +1,11 @@
 """Frame sources: virtual bus, log replay equal to the live run, damaged logs, the simulator."""
 from __future__ import annotations
 
+import ctypes
 import errno
 import math
+import sys
+import threading
 import time
 import uuid
 from pathlib import Path
@@ -271,6 +274,30 @@ def test_sim_source_on_the_wall_clock_delivers_each_frame_at_its_stamp():
     lateness = [arrived - stamp for arrived, stamp in delivered]
     assert min(lateness) >= 0.0  # never before the head sent it
     assert sorted(lateness)[len(lateness) // 2] < 0.005  # and on time, not batched
+
+
+@pytest.mark.skipif(sys.platform != "linux", reason="Linux timer slack")
+def test_the_wall_clock_sim_source_sleeps_with_the_least_timer_slack_in_its_reading_thread():
+    """Its sleeps wake within the scheduler's latency, so the spin before each cycle is short;
+    other threads keep theirs."""
+    libc = ctypes.CDLL(None)
+    get_slack, set_slack = 30, 29  # PR_GET_TIMERSLACK, PR_SET_TIMERSLACK: of the calling thread
+    seen = {}
+    main_slack = libc.prctl(get_slack, 0, 0, 0, 0)
+
+    def reader():
+        libc.prctl(set_slack, 50_000, 0, 0, 0)  # the kernel's default, whatever this thread inherited
+        steps = sim_steps(3, t0=time.time() + 0.02)
+        with open_source("sim", PROTOCOL, step=steps, wall_clock=True) as source:
+            while not source.finished:
+                source.recv(0.01)
+        seen["after"] = libc.prctl(get_slack, 0, 0, 0, 0)
+
+    thread = threading.Thread(target=reader)
+    thread.start()
+    thread.join(10)
+    assert seen["after"] == 1
+    assert libc.prctl(get_slack, 0, 0, 0, 0) == main_slack
 
 
 def _caused(error: Exception, cause: BaseException) -> Exception:

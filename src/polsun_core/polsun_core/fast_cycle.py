@@ -50,41 +50,56 @@ def _sqrt(x: float) -> float:
 
 
 # ----------------------------------------------------------------- sensor model
-def measure_sensor(u1: float, u2: float, status: int, cos2a: float, sin2a: float, noise: float,
-                   min_degree: float) -> tuple[float, float, float, int, float]:
-    """kernels.measure_arrays for one sensor: phi, sigma, d, reason, weight 1/sigma^2 (0 unused)."""
-    x = -tanh(u1 * _LN10)
-    c2 = -tanh(u2 * _LN10)
-    y = (x * cos2a - c2) / sin2a
-    degree = hypot(x, y)
-    phi = 0.5 * atan2(y, x)
-    if phi <= -_HALF_PI:
-        phi += _PI
-    if not (isfinite(u1) and isfinite(u2)):
-        inv_reason = _INVALID
-    elif abs(u1) >= _RAIL or abs(u2) >= _RAIL:
-        inv_reason = sm.REASON_SATURATED
-    else:
-        inv_reason = _NONE if degree < 1.0 else _INVALID
-    if inv_reason != _NONE:
-        phi = degree = _NAN
-    reason = _CHANNEL_REASON[status] if 0 <= status <= 3 else _INVALID
-    if reason == _NONE:
-        reason = inv_reason
-    # Exact Jacobian of the atan2 inverse, as sensor_model.phi_jacobian.
-    # (dphi/dU1, dphi/dU2) = (c2 (1 - c1^2), -c1 (1 - c2^2)) * -ln10 / (2 sin2a d^2), c1 = x.
-    den = sin2a * (x * x + y * y)
-    if den != 0.0:
-        h1 = c2 * (1.0 - x * x)
-        h2 = x * (1.0 - c2 * c2)
-        sigma = sqrt(h1 * h1 + h2 * h2) * abs(noise * 0.5 * _LN10 / den)  # NaN stays NaN
-    else:
-        sigma = _NAN  # 0/0 in the array code: not a usable weight
-    if reason == _NONE and (not degree >= min_degree or not (isfinite(sigma) and sigma > 0.0)):
-        reason = _LOW
-    if reason != _NONE:
-        return phi, _NAN, degree, reason, 0.0
-    return phi, sigma, degree, reason, 1.0 / (sigma * sigma)
+def measure_cycle(v1: Sequence[float], v2: Sequence[float], status: Sequence[int],
+                  sensors: Sequence[tuple[float, float, float]], a: Sequence[Vec], b: Sequence[Vec],
+                  min_degree: float) -> tuple[Sequence[float], Sequence[float], Sequence[float],
+                                              Sequence[int], Sequence[float], Sequence[Vec]]:
+    """kernels.measure_arrays for one cycle: phi, sigma, d, reason, weight 1/sigma^2 (0 unused)
+    and the E-vector (eq. 12) of each sensor; sensors: its (cos 2alpha, sin 2alpha, noise), a, b:
+    its rows.  One loop, no call per sensor: this is a sixth of the fast path's work."""
+    rows = []
+    sin, cos = math.sin, math.cos
+    for u1, u2, code, (cos2a, sin2a, noise), (ax, ay, az), (bx, by, bz) in zip(v1, v2, status, sensors, a, b):
+        x = -tanh(u1 * _LN10)
+        c2 = -tanh(u2 * _LN10)
+        y = (x * cos2a - c2) / sin2a
+        degree = hypot(x, y)
+        phi = 0.5 * atan2(y, x)
+        if phi <= -_HALF_PI:
+            phi += _PI
+        if not (isfinite(u1) and isfinite(u2)):
+            inv_reason = _INVALID
+        elif abs(u1) >= _RAIL or abs(u2) >= _RAIL:
+            inv_reason = sm.REASON_SATURATED
+        else:
+            inv_reason = _NONE if degree < 1.0 else _INVALID
+        if inv_reason != _NONE:
+            phi = degree = _NAN
+        reason = _CHANNEL_REASON[code] if 0 <= code <= 3 else _INVALID
+        if reason == _NONE:
+            reason = inv_reason
+        # Exact Jacobian of the atan2 inverse, as sensor_model.phi_jacobian.
+        # (dphi/dU1, dphi/dU2) = (c2 (1 - c1^2), -c1 (1 - c2^2)) * -ln10 / (2 sin2a d^2), c1 = x.
+        den = sin2a * (x * x + y * y)
+        if den != 0.0:
+            h1 = c2 * (1.0 - x * x)
+            h2 = x * (1.0 - c2 * c2)
+            sigma = sqrt(h1 * h1 + h2 * h2) * abs(noise * 0.5 * _LN10 / den)  # NaN stays NaN
+        else:
+            sigma = _NAN  # 0/0 in the array code: not a usable weight
+        if reason == _NONE and (not degree >= min_degree or not (isfinite(sigma) and sigma > 0.0)):
+            reason = _LOW
+        if reason != _NONE:
+            sigma, weight = _NAN, 0.0
+        else:
+            weight = 1.0 / (sigma * sigma)
+        sp, cp = sin(phi), cos(phi)  # e_vector's
+        rows.append((phi, sigma, degree, reason, weight,
+                     (-sp * ax + cp * bx, -sp * ay + cp * by, -sp * az + cp * bz)))
+    if not rows:
+        return (), (), (), (), (), ()
+    phis, sigmas, degrees, reasons, weights, e_vectors = zip(*rows)
+    return phis, sigmas, degrees, reasons, weights, e_vectors
 
 
 def e_vector(a: Vec, b: Vec, phi: float) -> Vec:

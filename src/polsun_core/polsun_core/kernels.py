@@ -359,14 +359,7 @@ class FastKernel:
         self._chi2 = settings.chi2
 
     def measure(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int]) -> Measured:
-        min_degree, measure = self._min_degree, fc.measure_sensor
-        sensors = [measure(x1, x2, st, cos2a, sin2a, noise, min_degree)
-                   for x1, x2, st, (cos2a, sin2a, noise) in zip(v1, v2, status, self._sensors)]
-        if not sensors:
-            return Measured([], [], [], [], [], [])
-        phi, sigma, degree, reason, weight = zip(*sensors)
-        e_vec = [fc.e_vector(ai, bi, p) for ai, bi, p in zip(self._a, self._b, phi)]
-        return Measured(phi, sigma, degree, reason, weight, e_vec)
+        return Measured(*fc.measure_cycle(v1, v2, status, self._sensors, self._a, self._b, self._min_degree))
 
     def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None,
               reweighting: Reweighting | None = None) -> Solution:

@@ -3,11 +3,12 @@
 `config/polsun.dbc` is the source of truth for the frame layout: one message per sensor,
 named ``SensorChannels_<k>`` (k = sensor id), DLC 8, signals ``U1``, ``U2`` (signed 16 bit,
 0.0001 V/bit), ``Counter`` (8-bit cycle counter), ``Status`` (4 flag bits, see `StatusBit`)
-and ``Checksum``. Encoding goes through cantools; decoding, at up to 64 kframes/s on the live
-path, through `MessageDecoder`: each signal's bit position, width, sign, scale and offset are
-read from cantools once at start-up and compiled into one Python function per message, which
-applies them, as constants, to the frame read as one integer and gives the values cantools
-gives (a property test checks every message of the DBC).
+and ``Checksum``. Decoding, at up to 64 kframes/s on the live path, and encoding, the
+simulated head's, go through `MessageCodec`: each signal's bit position, width, sign, scale and
+offset are read from cantools once at start-up and compiled into one Python function per
+message and direction, which applies them, as constants, to the frame read or written as one
+integer, and gives the values and bytes cantools gives (property tests check every message of
+the DBC).
 
 Checksum (the byte holding the ``Checksum`` signal, byte 7 in the shipped DBC)::
 
@@ -23,12 +24,12 @@ import re
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from os import PathLike
-from typing import NamedTuple
+from typing import NamedTuple, cast
 
 import can
 import cantools
 from cantools.database.can import Database, Message, Signal
-from cantools.database.conversion import IdentityConversion
+from cantools.database.conversion import IdentityConversion, LinearIntegerConversion
 
 from polsun_core.head import ChannelStatus
 from polsun_core.sensor_model import RAIL_VOLTAGE
@@ -95,13 +96,15 @@ class Rejection:
     sensor_id: int | None = None
 
 
-class SignalDecoder(NamedTuple):
+class SignalLayout(NamedTuple):
     """Where one signal sits in a frame read as one integer, and how its raw value scales.
 
     `big_endian` selects the integer: the payload read little-endian (Intel signals) or
     big-endian (Motorola). The raw value is ``(word >> shift) & mask``; a signed signal's sign
     bit `sign` is extended by ``(raw ^ sign) - sign``; then ``raw * scale + offset``, which is
-    cantools' own linear conversion (skipped where cantools' is the identity).
+    cantools' own linear conversion (skipped where cantools' is the identity). Encoding runs
+    the other way with cantools' own inverse: the quotient rounded, by exact division where
+    the conversion is an integer one (`integer`).
     """
 
     name: str
@@ -112,12 +115,13 @@ class SignalDecoder(NamedTuple):
     scale: int | float
     offset: int | float
     identity: bool
+    integer: bool
 
     @classmethod
-    def of(cls, signal: Signal, frame_length: int) -> SignalDecoder:
-        """Raises ValueError for what the decoder does not handle: float or multiplexed signals."""
+    def of(cls, signal: Signal, frame_length: int) -> SignalLayout:
+        """Raises ValueError for what the codec does not handle: float or multiplexed signals."""
         if signal.conversion.is_float or signal.is_multiplexer or signal.multiplexer_ids:
-            raise ValueError(f"signal {signal.name}: only plain integer signals can be decoded")
+            raise ValueError(f"signal {signal.name}: only plain integer signals can be compiled")
         if signal.byte_order == "little_endian":
             shift = signal.start
         else:
@@ -128,7 +132,8 @@ class SignalDecoder(NamedTuple):
         return cls(signal.name, signal.byte_order == "big_endian", shift,
                    (1 << signal.length) - 1, 1 << (signal.length - 1) if signal.is_signed else 0,
                    signal.conversion.scale, signal.conversion.offset,
-                   isinstance(signal.conversion, IdentityConversion))
+                   isinstance(signal.conversion, IdentityConversion),
+                   isinstance(signal.conversion, LinearIntegerConversion))
 
     def expression(self) -> str:
         """The scaled value as a Python expression of `little` and `big`, the payload read
@@ -139,38 +144,85 @@ class SignalDecoder(NamedTuple):
         # repr gives back the very float, so the arithmetic is cantools' to the last bit.
         return raw if self.identity else f"({raw} * {self.scale!r} + {self.offset!r})"
 
+    def statements(self, value: str) -> list[str]:
+        """Lines that OR the raw value of the scaled `value` (a name) into `little` or `big`,
+        raising ValueError for a raw value the signal's bits cannot hold, as cantools does."""
+        if self.identity:
+            lines = [f"raw = round({value})"]
+        elif self.integer:  # cantools' LinearIntegerConversion: exact where it divides
+            lines = [f"raw = {value} - {self.offset!r}",
+                     f"quotient, remainder = divmod(raw, {self.scale!r})",
+                     f"raw = round(quotient if remainder == 0 else raw / {self.scale!r})"]
+        else:
+            lines = [f"raw = round(({value} - {self.offset!r}) / {self.scale!r})"]
+        low, high = (-self.sign, self.sign - 1) if self.sign else (0, self.mask)
+        return [*lines,
+                f"if not {low} <= raw <= {high}:",
+                f"    raise ValueError(f'signal {self.name}: raw value {{raw}} outside {low}..{high}')",
+                f"{'big' if self.big_endian else 'little'} |= (raw & {self.mask}) << {self.shift}"]
+
 
 ValuesOf = Callable[[bytes], tuple[int | float, ...]]
 """A compiled decoder: a payload to its signals' values, in the order they were compiled."""
 
+PayloadOf = Callable[..., bytes]
+"""A compiled encoder: the signals' scaled values, in the order they were compiled, to a payload."""
 
-def compile_signals(signals: Sequence[SignalDecoder]) -> ValuesOf:
-    """One function computing `signals` from a payload, their constants inlined: a frame is
-    read as an integer once, and no per-signal call or attribute lookup is left (they were a
-    third of the decode's instructions)."""
+
+def _compiled(lines: list[str], name: str) -> Callable[..., object]:
+    """The function `name` that `lines` define.  The way namedtuple and dataclasses make their
+    methods: source built from data known only at start-up, compiled once; here it holds
+    nothing but the DBC's numbers."""
+    namespace: dict[str, Callable[..., object]] = {}
+    exec("\n".join(lines), namespace)
+    return namespace[name]
+
+
+def _check_finite(signals: Sequence[SignalLayout]) -> None:
     for signal in signals:
         if not all(math.isfinite(c) for c in (signal.scale, signal.offset)):
             raise ValueError(f"signal {signal.name}: scale and offset must be finite")
+
+
+def compile_signals(signals: Sequence[SignalLayout]) -> ValuesOf:
+    """One function computing `signals` from a payload, their constants inlined: a frame is
+    read as an integer once, and no per-signal call or attribute lookup is left (they were a
+    third of the decode's instructions)."""
+    _check_finite(signals)
     lines = ["def values(data):"]
     if any(not s.big_endian for s in signals):
         lines.append("    little = int.from_bytes(data, 'little')")
     if any(s.big_endian for s in signals):
         lines.append("    big = int.from_bytes(data, 'big')")
     lines.append(f"    return ({''.join(s.expression() + ', ' for s in signals)})")
-    namespace: dict[str, ValuesOf] = {}
-    # The way namedtuple and dataclasses make their methods: source built from data known
-    # only at start-up, compiled once; here it holds nothing but the DBC's numbers.
-    exec("\n".join(lines), namespace)
-    return namespace["values"]
+    return cast(ValuesOf, _compiled(lines, "values"))
 
 
-class MessageDecoder:
-    """Every signal of one DBC message, decoded without cantools (same values as cantools')."""
+def compile_encoder(signals: Sequence[SignalLayout], length: int) -> PayloadOf:
+    """One function packing `signals`' values (positional, in this order) into a payload of
+    `length` bytes as cantools' encode does (other bits zero), constants inlined: cantools'
+    own encode took 12 µs a frame, which the simulated head spent six times a cycle."""
+    _check_finite(signals)
+    values = [f"v{k}" for k in range(len(signals))]
+    lines = [f"def payload({', '.join(values)}):", "    little = big = 0"]
+    for signal, value in zip(signals, values):
+        lines += ["    " + line for line in signal.statements(value)]
+    if not any(s.big_endian for s in signals):
+        lines.append(f"    return little.to_bytes({length}, 'little')")
+    else:
+        # Motorola bits count from the first byte's MSB: the big-endian word is the payload read so.
+        lines.append(f"    return (int.from_bytes(little.to_bytes({length}, 'little'), 'big') | big)"
+                     f".to_bytes({length}, 'big')")
+    return cast(PayloadOf, _compiled(lines, "payload"))
+
+
+class MessageCodec:
+    """Every signal of one DBC message, decoded and encoded without cantools, as cantools does."""
 
     def __init__(self, message: Message) -> None:
-        """Raises ValueError for a message with signals the decoder does not handle."""
+        """Raises ValueError for a message with signals the codec does not handle."""
         self.length = message.length
-        self.signals = {s.name: SignalDecoder.of(s, message.length) for s in message.signals}
+        self.signals = {s.name: SignalLayout.of(s, message.length) for s in message.signals}
         self._values = compile_signals(tuple(self.signals.values()))
 
     def decode(self, data: bytes) -> dict[str, int | float]:
@@ -181,6 +233,11 @@ class MessageDecoder:
         """A decoder of just the signals `names`, giving their values in that order."""
         return compile_signals(tuple(self.signals[name] for name in names))
 
+    def payload(self, names: Sequence[str]) -> PayloadOf:
+        """An encoder of just the signals `names`, taking their values in that order (the
+        message's other bits zero)."""
+        return compile_encoder(tuple(self.signals[name] for name in names), self.length)
+
 
 class _FrameDecoder(NamedTuple):
     """What decoding one head frame ID needs: its sensor, the ID's share of the checksum and
@@ -189,6 +246,15 @@ class _FrameDecoder(NamedTuple):
     sensor_id: int
     id_checksum: int
     values: ValuesOf
+
+
+class _FrameEncoder(NamedTuple):
+    """What encoding one sensor's frame needs: its frame ID, the ID's share of the checksum
+    and the compiled encoder of (U1, U2, Counter, Status), the Checksum byte left zero."""
+
+    frame_id: int
+    id_checksum: int
+    payload: PayloadOf
 
 
 def frame_checksum(frame_id: int, data: bytes | bytearray, checksum_byte: int) -> int:
@@ -211,9 +277,10 @@ class HeadProtocol:
 
     def __init__(self, db: Database, rail_voltage: float = RAIL_VOLTAGE) -> None:
         self.rail_voltage = rail_voltage
-        self._by_sensor: dict[int, Message] = {}
+        self._encoders: dict[int, _FrameEncoder] = {}
         self._decoders: dict[int, _FrameDecoder] = {}
         checksum_bytes = set()
+        messages = []
         for message in db.messages:
             match = _NAME.match(message.name)
             if match is None:
@@ -231,21 +298,24 @@ class HeadProtocol:
                 raise ValueError(f"{message.name}: Status must be an unscaled unsigned field of at "
                                  f"most {_STATUS_WIDTH} bits")
             checksum_bytes.add(checksum.start // 8)
-            self._by_sensor[sensor_id] = message
             frame_id = message.frame_id
+            codec = MessageCodec(message)
+            self._encoders[sensor_id] = _FrameEncoder(
+                frame_id, id_checksum_share(frame_id), codec.payload(("U1", "U2", "Counter", "Status")))
             self._decoders[frame_id] = _FrameDecoder(
-                sensor_id, id_checksum_share(frame_id),
-                MessageDecoder(message).values(("U1", "U2", "Status", "Counter")))
-        if not self._by_sensor or len(checksum_bytes) != 1:
+                sensor_id, id_checksum_share(frame_id), codec.values(("U1", "U2", "Status", "Counter")))
+            messages.append(message)
+        if not messages or len(checksum_bytes) != 1:
             raise ValueError("DBC defines no SensorChannels_<k> messages or mixes checksum positions")
         self._checksum_byte = checksum_bytes.pop()
-        first = next(iter(self._by_sensor.values()))
-        self._u_range: dict[str, tuple[float, float]] = {}
+        first = messages[0]
+        ranges = []
         for name in ("U1", "U2"):
             low, high = first.get_signal_by_name(name).minimum, first.get_signal_by_name(name).maximum
             if low is None or high is None:
                 raise ValueError(f"{first.name}: signal {name} needs a minimum and a maximum")
-            self._u_range[name] = (float(low), float(high))
+            ranges.append((float(low), float(high)))
+        (self._u1_low, self._u1_high), (self._u2_low, self._u2_high) = ranges
 
     @classmethod
     def from_dbc(cls, path: str | PathLike[str], rail_voltage: float = RAIL_VOLTAGE) -> HeadProtocol:
@@ -258,7 +328,7 @@ class HeadProtocol:
     @property
     def sensor_ids(self) -> tuple[int, ...]:
         """Sensor ids the DBC defines, ascending."""
-        return tuple(sorted(self._by_sensor))
+        return tuple(sorted(self._encoders))
 
     @property
     def frame_ids(self) -> tuple[int, ...]:
@@ -267,7 +337,7 @@ class HeadProtocol:
 
     def frame_id(self, sensor_id: int) -> int:
         """The frame ID carrying `sensor_id`."""
-        return self._by_sensor[sensor_id].frame_id
+        return self._encoders[sensor_id].frame_id
 
     def encode(
         self,
@@ -284,29 +354,19 @@ class HeadProtocol:
         way); `counter` is taken modulo 256. Raises ValueError for non-finite voltages or
         status bits outside 0..15, KeyError for a sensor the DBC does not define.
         """
-        message = self._by_sensor[sensor_id]
+        frame_id, id_checksum, payload = self._encoders[sensor_id]
         if not (math.isfinite(u1) and math.isfinite(u2)):
             raise ValueError("voltages must be finite; flag a faulty channel with StatusBit.ADC_FAULT")
         if not 0 <= status_bits <= 0xF:
             raise ValueError(f"status_bits {status_bits} outside 0..15")
-        values: dict[str, float] = {
-            "U1": min(max(u1, self._u_range["U1"][0]), self._u_range["U1"][1]),
-            "U2": min(max(u2, self._u_range["U2"][0]), self._u_range["U2"][1]),
-            "Counter": counter % 256,
-            "Status": int(status_bits),
-            "Checksum": 0,
-        }
-        # Values are clipped to their ranges above, so cantools' range check is redundant; and
-        # the Checksum signal is one whole byte (checked in __init__), so it is filled in place
-        # rather than by encoding the frame a second time.
-        data = bytearray(message.encode(values, strict=False))
-        data[self._checksum_byte] = frame_checksum(message.frame_id, data, self._checksum_byte)
-        return can.Message(
-            timestamp=timestamp,
-            arbitration_id=message.frame_id,
-            is_extended_id=False,
-            data=data,
-        )
+        # The Checksum signal is one whole byte (checked in __init__): encoded as zero, then
+        # filled in place.
+        data = bytearray(payload(min(max(u1, self._u1_low), self._u1_high),
+                                 min(max(u2, self._u2_low), self._u2_high),
+                                 counter % 256, int(status_bits)))
+        checksum_byte = self._checksum_byte
+        data[checksum_byte] = payload_checksum(data, checksum_byte, id_checksum)
+        return can.Message(timestamp=timestamp, arbitration_id=frame_id, is_extended_id=False, data=data)
 
     def decode(self, msg: can.Message) -> DecodedFrame | Rejection:
         """Decode one frame; never raises, anything unusable comes back as a `Rejection`."""

@@ -350,9 +350,13 @@ class DriverNode(LifecycleNode):
         if self._publish_clock:
             self._clock_pub.publish(Clock(clock=time_msg_from_seconds(cycle.stamp)))
         # The head's attitude before its voltages, so an estimator fusing epochs has it in hand;
-        # like the truth, not built when nobody listens (at 1 kHz it costs).
-        truth = None if self._simulated is None else self._simulated.truth(cycle.stamp)
-        if truth is not None and self._orientation_pub.get_subscription_count():
+        # like the truth, not looked up when nobody listens (at 1 kHz it costs).
+        simulated = self._simulated
+        orientation_wanted = simulated is not None and self._orientation_pub.get_subscription_count() > 0
+        truth_wanted = simulated is not None and self._truth_pub.get_subscription_count() > 0
+        truth = (simulated.truth(cycle.stamp)
+                 if simulated is not None and (orientation_wanted or truth_wanted) else None)
+        if truth is not None and orientation_wanted:
             q = truth.attitude
             self._orientation_pub.publish(QuaternionStamped(
                 header=Header(stamp=Time(sec=sec, nanosec=nanosec),
@@ -369,7 +373,7 @@ class DriverNode(LifecycleNode):
             self._voltages_pub.publish(cdr.pack_voltages(voltages))
         self._cycles_published += 1
         # The truth is for tests and demos.
-        if truth is not None and self._truth_pub.get_subscription_count():
+        if truth is not None and truth_wanted:
             s = truth.sun_head
             self._truth_pub.publish(Vector3Stamped(
                 header=Header(stamp=Time(sec=sec, nanosec=nanosec), frame_id=self._frame_id),

@@ -17,7 +17,7 @@ from typing import Any
 from rclpy.parameter import Parameter
 
 from polsun_common.parameters import ConfigError, ParameterSpec
-from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimCycle
+from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimBatch, SimCycle
 from polsun_driver.sources import FrameCycle
 
 TRUTH_BUFFER = 4096
@@ -107,26 +107,31 @@ class SimulatedHead:
         self._duration_s = duration_s if duration_s > 0 else math.inf
         batch_s = LIVE_BATCH_S if live else FAST_BATCH_S
         self._chunk = max(1, min(MAX_BATCH, round(simulator.config.rate_hz * batch_s)))
-        self._pending: deque[SimCycle] = deque()
-        self._truths: OrderedDict[float, SimCycle] = OrderedDict()
+        self._pending: deque[tuple[SimBatch, int, float, list[float], list[float], list[bool]]] = deque()
+        self._truths: OrderedDict[float, tuple[SimBatch, int]] = OrderedDict()
+        """Cycle k of its batch by stamp: its `SimCycle` is made only when its truth is asked for
+        (10 µs a cycle at 1 kHz)."""
         self._lock = threading.Lock()
 
     def __call__(self) -> FrameCycle | None:
         if not self._pending:
             batch = self._simulator.simulate_batch(self._chunk)
-            self._pending.extend(batch[k] for k in range(len(batch)))
-        cycle = self._pending.popleft()
+            # Python floats once a batch: the encoder takes them faster than numpy scalars.
+            rows = zip(batch.time.tolist(), batch.u1.tolist(), batch.u2.tolist(), batch.present.tolist())
+            self._pending.extend((batch, k, *row) for k, row in enumerate(rows))
+        batch, k, time, u1, u2, present = self._pending.popleft()
         start = self._simulator.start_time
         assert start is not None  # simulate_batch has set it
-        if cycle.time >= start + self._duration_s:
+        if time >= start + self._duration_s:
             return None
         with self._lock:
-            self._truths[cycle.time] = cycle
+            self._truths[time] = (batch, k)
             while len(self._truths) > TRUTH_BUFFER:
                 self._truths.popitem(last=False)
-        return cycle.time, cycle.sensor_ids, cycle.u1, cycle.u2, cycle.present
+        return time, batch.sensor_ids, u1, u2, present
 
     def truth(self, stamp: float) -> SimCycle | None:
         """The truth of the cycle observed at `stamp` (the frames carry the simulated time)."""
         with self._lock:
-            return self._truths.pop(stamp, None)
+            entry = self._truths.pop(stamp, None)
+        return None if entry is None else entry[0][entry[1]]

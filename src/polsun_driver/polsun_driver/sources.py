@@ -11,6 +11,8 @@ subclasses; a source that raised is not reused: the node logs once, closes it an
 """
 from __future__ import annotations
 
+import contextlib
+import ctypes
 import errno
 import logging
 import math
@@ -31,7 +33,8 @@ from polsun_driver.can_protocol import HeadProtocol, StatusBit
 from polsun_driver.errors import LogCorrupted, SourceFailed, SourceMisconfigured, SourceUnavailable
 
 STANDARD_ID_MASK = 0x7FF
-WAKE_EARLY_S = 0.0002
+WAKE_EARLY_S = 0.0001
+_PR_SET_TIMERSLACK = 29
 # python-can logs some failures itself (to stderr, unformatted, when nothing is configured);
 # the node reports each in one line of its own.
 logging.getLogger("can").addHandler(logging.NullHandler())
@@ -297,6 +300,15 @@ class LogSource(_Closing):
                                    f"truncated ({size} of {self._reader.file_size} bytes)")
 
 
+def _least_timer_slack() -> bool:
+    """Linux: 1 ns of timer slack for the calling thread instead of 50 µs, so that its sleeps
+    wake within the scheduler's latency and the spin after them is short; True once asked
+    (elsewhere the default stays, and the spin covers less of the lateness)."""
+    with contextlib.suppress(OSError, AttributeError):  # no libc prctl: not Linux
+        ctypes.CDLL(None).prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)
+    return True
+
+
 class SimSource(_Closing):
     """Simulated head: `step()` cycles, encoded by `HeadProtocol` into the frames a head sends.
 
@@ -328,6 +340,7 @@ class SimSource(_Closing):
         self._staged: tuple[float, list[can.Message]] | None = None
         self._last_time = -math.inf
         self._origin: tuple[float, float] | None = None
+        self._slack_set = False
 
     def recv(self, timeout: float | None) -> can.Message | None:
         if self._due or self.finished:
@@ -345,9 +358,11 @@ class SimSource(_Closing):
             time.sleep(timeout)
             return None
         if wait > 0 and self.wall_clock:
-            # time.sleep wakes ~0.1 ms late (timer slack, scheduling): sleep short of the
+            # time.sleep wakes late (the timer slack, then scheduling): sleep short of the
             # stamp and spin the rest, so the frames arrive when they are stamped, as a bus's.
             # The spin ends on the monotonic clock, so a step of the wall clock cannot prolong it.
+            if not self._slack_set:
+                self._slack_set = _least_timer_slack()
             due = time.monotonic() + wait
             time.sleep(max(0.0, wait - WAKE_EARLY_S))
             while time.monotonic() < due:
