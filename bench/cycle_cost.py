@@ -104,6 +104,7 @@ def node_costs(geometry: HeadGeometry, cycles: int, repeat: int) -> list[tuple[s
     the nodes of config/polsun.yaml, the driver configured and its publishers enabled by hand
     (no frame thread: its cycles are the simulated ones given to it)."""
     import rclpy
+    import rclpy.executors
     from rclpy.lifecycle import LifecycleNode
 
     from polsun_driver.driver_node import DriverNode
@@ -125,11 +126,17 @@ def node_costs(geometry: HeadGeometry, cycles: int, repeat: int) -> list[tuple[s
         driver._active.set()
         return driver
 
-    def matched(ready, what: str) -> None:
+    def matched(ready, what: str, *nodes) -> None:
+        """Spun until `ready()`: the nodes learn of their subscribers by matched events."""
+        executor = rclpy.executors.SingleThreadedExecutor()
+        for node in nodes:
+            executor.add_node(node)
         deadline = time.monotonic() + 10.0
         while not ready():
             assert time.monotonic() < deadline, f"{what} never matched"
-            time.sleep(0.05)
+            executor.spin_once(timeout_sec=0.05)
+        for node in nodes:
+            executor.remove_node(node)
 
     rclpy.init()
     try:
@@ -143,7 +150,7 @@ def node_costs(geometry: HeadGeometry, cycles: int, repeat: int) -> list[tuple[s
         recorder = consumer.create_subscription(SensorVoltages, "voltages", lambda _: None, 10,
                                                 raw=True)
         matched(lambda: driver._voltages_pub.get_subscription_count() == 2
-                and estimator._sun_vector_pub.get_subscription_count() == 1, "separate")
+                and estimator._sun_vector_pub.get_subscription_count() == 1, "separate", driver, estimator)
         costs = [
             ("driver: the cycle out to `voltages`' subscribers (DriverNode._publish_cycle)",
              best_per_cycle(driver._publish_cycle, assembled, repeat)),
@@ -158,7 +165,7 @@ def node_costs(geometry: HeadGeometry, cycles: int, repeat: int) -> list[tuple[s
         estimator = EstimatorNode(subscribe_voltages=False, cli_args=args)
         driver = started(DriverNode(voltages_listener=estimator.on_voltages, cli_args=args))
         matched(lambda: driver._voltages_pub.get_subscription_count() == 0
-                and estimator._sun_vector_pub.get_subscription_count() == 1, "composed")
+                and estimator._sun_vector_pub.get_subscription_count() == 1, "composed", driver, estimator)
         costs.append(("composed head: the cycle handed over to the outputs published, estimate "
                       "included (DriverNode._publish_cycle → EstimatorNode.on_voltages)",
                       best_per_cycle(driver._publish_cycle, assembled, repeat)))

@@ -128,7 +128,7 @@ def test_estimator_publishes_markers_only_to_a_subscriber_at_their_period(ros_co
     try:
         received: list[MarkerArray] = []
         probe.create_subscription(MarkerArray, "sun_markers", received.append, 10)
-        assert spin_until(executor, lambda: estimator.count_subscribers("sun_markers") > 0)
+        assert spin_until(executor, lambda: bool(estimator._markers_listeners))  # its matched event
         sun = np.array([0.5, 0.3, 0.81]) / np.linalg.norm([0.5, 0.3, 0.81])
         for k in range(10):  # 10 cycles 0.1 s apart: markers at 0.0 and 0.5 s
             msg = voltages_for(sun)

@@ -30,6 +30,7 @@ from visualization_msgs.msg import MarkerArray
 
 from polsun_common import cdr, diagnostics
 from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS, calibration
+from polsun_common.listening import listened
 from polsun_common.markers import MARKER_PARAMETERS, MarkerThrottle, sun_markers
 from polsun_common.messages import estimate_cdr, polarization_message
 from polsun_common.parameters import HEAD_PARAMETERS, SITE_PARAMETERS, declare
@@ -82,10 +83,12 @@ class EstimatorNode(Node):
         self.add_on_set_parameters_callback(self._validate_parameters)
         self.add_post_set_parameters_callback(self._apply_parameters)
 
-        self._polarization_pub = self.create_publisher(PolarizationArray, "polarization", 10)
+        self._polarization_pub, self._polarization_listeners = listened(
+            self.create_publisher, PolarizationArray, "polarization", 10)
         self._sun_vector_pub = self.create_publisher(Vector3Stamped, "sun_vector", 10)
         self._sun_estimate_pub = self.create_publisher(SunEstimate, "sun_estimate", 10)
-        self._markers_pub = self.create_publisher(MarkerArray, "sun_markers", 10)
+        self._markers_pub, self._markers_listeners = listened(self.create_publisher, MarkerArray,
+                                                              "sun_markers", 10)
         self._markers_throttle = MarkerThrottle(self._values["markers_period_s"])
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         if subscribe_voltages:
@@ -223,7 +226,7 @@ class EstimatorNode(Node):
         if sun_vector is not None:
             self._sun_vector_pub.publish(sun_vector)
         self._sun_estimate_pub.publish(sun_estimate)
-        if self._polarization_pub.get_subscription_count() > 0:
+        if self._polarization_listeners:
             self._polarization_pub.publish(
                 polarization_message(estimate, self._header(sec, nanosec, frame_id)))
         self._publish_markers(estimate, stamp_ns, frame_id)
@@ -234,7 +237,7 @@ class EstimatorNode(Node):
 
     def _publish_markers(self, estimate: Estimate, stamp_ns: int, frame_id: str) -> None:
         """Built only while someone looks, and at most once per markers_period_s of stamps."""
-        if self._markers_pub.get_subscription_count() and self._markers_throttle.due(stamp_ns):
+        if self._markers_listeners and self._markers_throttle.due(stamp_ns):
             sec, nanosec = divmod(stamp_ns, NS_PER_S)
             self._markers_pub.publish(sun_markers(estimate, self._geometry,
                                                   self._header(sec, nanosec, frame_id)))

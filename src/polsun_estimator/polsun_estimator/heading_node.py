@@ -28,6 +28,7 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
 from polsun_common import diagnostics
+from polsun_common.listening import listened
 from polsun_common.markers import MARKER_PARAMETERS, MarkerThrottle, heading_markers
 from polsun_common.parameters import SITE_PARAMETERS, ConfigError, ParameterSpec, declare
 from polsun_common.runner import destroyed_on_failure, main_of
@@ -112,7 +113,8 @@ class HeadingNode(Node):
                                     self._default_tilt_covariance)
 
         self._heading_pub = self.create_publisher(Imu, "heading", 10)
-        self._markers_pub = self.create_publisher(MarkerArray, "heading_markers", 10)
+        self._markers_pub, self._markers_listeners = listened(self.create_publisher, MarkerArray,
+                                                              "heading_markers", 10)
         self._markers_throttle = MarkerThrottle(self._values["markers_period_s"])
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
         self.create_subscription(SunEstimate, "sun_estimate", self._on_sun_estimate,
@@ -212,7 +214,7 @@ class HeadingNode(Node):
             linear_acceleration_covariance=NOT_REPORTED))
         self._published += 1
         self._last = (yaw, math.sqrt(float(heading.yaw_variance)), float(heading.sun_elevation))
-        if self._markers_pub.get_subscription_count() and self._markers_throttle.due(stamp):
+        if self._markers_listeners and self._markers_throttle.due(stamp):
             self._markers_pub.publish(heading_markers(rotation, yaw, self._last[1], header))
 
     # -- diagnostics --------------------------------------------------------------------------
