@@ -6,7 +6,9 @@ config/polsun.yaml (best of --repeat runs, µs per cycle). The pack/unpack rows 
 ends of a DDS hop (the nodes write and read the CDR bytes themselves), the part of a publish and
 a take that runs under the GIL; the composed head skips both when nobody else subscribes to
 `voltages`. Rows in parentheses are what the nodes did before (rclpy messages), for
-comparison. Run in the sourced workspace (make build && source scripts/env.sh):
+comparison, and what the simulated head spends encoding its frames (its work, not the host's,
+but done in the driver's process). Run in the sourced workspace (make build && source
+scripts/env.sh):
 
     python bench/cycle_cost.py [--cycles 5000] [--repeat 5]
 """
@@ -18,6 +20,8 @@ import sys
 import time
 from pathlib import Path
 
+import can
+import cantools
 import yaml
 from geometry_msgs.msg import Vector3Stamped
 from rclpy.serialization import deserialize_message, serialize_message
@@ -29,7 +33,7 @@ from polsun_common.stamps import NS_PER_S, time_msg_from_seconds
 from polsun_core.head import HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
-from polsun_driver.can_protocol import HeadProtocol
+from polsun_driver.can_protocol import HeadProtocol, frame_checksum
 from polsun_driver.cycle_assembly import CycleAssembler
 from polsun_msgs.msg import SensorChannels, SensorVoltages, SunEstimate
 
@@ -255,7 +259,26 @@ def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = 
     ]
     # What the nodes did before they packed and unpacked the bytes themselves (rclpy messages
     # built, serialized, deserialized): for comparison, not part of the sum.
+    database = cantools.database.load_file(str(ROOT / "config" / "polsun.dbc"))
+    messages = {sid: database.get_message_by_frame_id(protocol.frame_id(sid)) for sid in ids}
+
+    def encode_by_cantools(cycle):
+        """The frames of a cycle as HeadProtocol.encode made them before it was compiled."""
+        out = []
+        for sid, (u1, u2) in cycle:
+            data = bytearray(messages[sid].encode(
+                {"U1": u1, "U2": u2, "Counter": 1, "Status": 0, "Checksum": 0}, strict=False))
+            data[7] = frame_checksum(messages[sid].frame_id, data, 7)
+            out.append(can.Message(timestamp=0.0, arbitration_id=messages[sid].frame_id,
+                                   is_extended_id=False, data=data))
+        return out
+
+    sim_voltages = [list(zip(ids, zip(batch.u1[k].tolist(), batch.u2[k].tolist()))) for k in range(cycles)]
     reference = [
+        (f"encode {len(ids)} frames (HeadProtocol.encode: the simulated head)",
+         lambda c: [protocol.encode(sid, u1, u2, 1, 0, 0.0) for sid, (u1, u2) in c], sim_voltages, repeat),
+        (f"encode {len(ids)} frames through cantools (the simulated head before)", encode_by_cantools,
+         sim_voltages, repeat),
         ("build SensorVoltages (driver)", message_of, assembled, repeat),
         ("serialize SensorVoltages (publish, driver)", serialize_message, voltages, repeat),
         ("deserialize SensorVoltages (take, estimator)",
@@ -277,6 +300,9 @@ def stage_costs(geometry: HeadGeometry, cycles: int, repeat: int, solver: str = 
     assert len(assembled) == cycles and all(isinstance(o[1], SunEstimate) for o in outputs)
     assert sum(isinstance(o[2], Vector3Stamped) for o in outputs) > 0.9 * len(outputs)
     assert all(deserialize_message(w, SensorVoltages) == m for w, m in zip(wire, voltages))
+    assert all([bytes(m.data) for m in encode_by_cantools(c)]
+               == [bytes(protocol.encode(sid, u1, u2, 1, 0, 0.0).data) for sid, (u1, u2) in c]
+               for c in sim_voltages[:200])
     return costs
 
 
