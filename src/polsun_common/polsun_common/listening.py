@@ -1,11 +1,13 @@
 """Whether anybody subscribes to a topic, kept up to date by the publisher's matched event.
 
-The nodes build and publish some outputs only while a subscriber is matched (the truth, the
-attitude, the polarization, the markers). Asking rmw (`get_subscription_count`) every cycle
-took four graph queries a cycle at 1 kHz, 2 µs each warm and more after each cycle's wake-up.
-The matched event says it once, when the count changes; the node's executor takes it, as it
-takes the node's other events, so a new subscriber gets these outputs from the executor's next
-turn on, a few ms after DDS matched it. An rmw without the event is asked every time.
+The estimators build and publish some outputs only while a subscriber is matched (the
+polarization, the markers). Asking rmw (`get_subscription_count`) every cycle took two graph
+queries a cycle at 1 kHz, 2 µs each warm and more after each cycle's wake-up. The matched event
+says it once, when the count changes; the node's executor takes it, as it takes the node's
+other events, so a new subscriber gets these outputs from the executor's next turn on, a few
+ms after DDS matched it. That suits outputs for people looking on, not data another node waits
+for from its first cycle: the driver asks rmw for `voltages`, the attitude and the truth. An
+rmw without the event is asked every time.
 """
 from __future__ import annotations
 

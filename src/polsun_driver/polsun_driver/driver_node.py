@@ -27,7 +27,6 @@ from rosgraph_msgs.msg import Clock
 from std_msgs.msg import Header
 
 from polsun_common import cdr, diagnostics
-from polsun_common.listening import Listeners, listened
 from polsun_common.parameters import (
     HEAD_PARAMETERS,
     SITE_PARAMETERS,
@@ -237,9 +236,8 @@ class DriverNode(LifecycleNode):
         # Lifecycle publishers publish only while the node is active.
         self._voltages_pub = self._publisher(SensorVoltages, "voltages")
         if self._simulated is not None:
-            self._truth_pub, self._truth_listeners = self._listened(Vector3Stamped, "sun_vector_truth")
-            self._orientation_pub, self._orientation_listeners = self._listened(
-                QuaternionStamped, "head_orientation")
+            self._truth_pub = self._publisher(Vector3Stamped, "sun_vector_truth")
+            self._orientation_pub = self._publisher(QuaternionStamped, "head_orientation")
         if self._publish_clock:
             self._clock_pub = self._publisher(Clock, "/clock")
         self._cycles_published = 0
@@ -253,12 +251,6 @@ class DriverNode(LifecycleNode):
         publisher = self.create_lifecycle_publisher(msg_type, topic, 10)
         self._lifecycle_publishers.append(publisher)
         return publisher
-
-    def _listened(self, msg_type: Any, topic: str) -> tuple[LifecyclePublisher, Listeners]:
-        """A lifecycle publisher of an output made only while somebody listens."""
-        publisher, listeners = listened(self.create_lifecycle_publisher, msg_type, topic, 10)
-        self._lifecycle_publishers.append(publisher)
-        return publisher, listeners
 
     # -- the frame thread ---------------------------------------------------------------------
     def _open_source(self) -> FrameSource | None:
@@ -358,10 +350,13 @@ class DriverNode(LifecycleNode):
         if self._publish_clock:
             self._clock_pub.publish(Clock(clock=time_msg_from_seconds(cycle.stamp)))
         # The head's attitude before its voltages, so an estimator fusing epochs has it in hand;
-        # like the truth, not looked up when nobody listens (at 1 kHz it costs).
+        # like the truth, not looked up when nobody listens (at 1 kHz it costs). Both are asked
+        # of rmw each cycle, as `voltages` below: an estimator waits for the attitude, and a
+        # test or a demo for the truth of every cycle, from the moment DDS has matched them
+        # (polsun_common.listening would wait for the executor to take the matched event).
         simulated = self._simulated
-        orientation_wanted = simulated is not None and bool(self._orientation_listeners)
-        truth_wanted = simulated is not None and bool(self._truth_listeners)
+        orientation_wanted = simulated is not None and self._orientation_pub.get_subscription_count() > 0
+        truth_wanted = simulated is not None and self._truth_pub.get_subscription_count() > 0
         truth = (simulated.truth(cycle.stamp)
                  if simulated is not None and (orientation_wanted or truth_wanted) else None)
         if truth is not None and orientation_wanted:
@@ -376,9 +371,7 @@ class DriverNode(LifecycleNode):
         if self._voltages_listener is not None:
             self._voltages_listener(voltages)
         # Packed only for a matched subscriber (the separate estimator, a recorder, a monitor):
-        # DDS would deliver the bytes to nobody else. Asked of rmw every cycle, not by the
-        # matched event (polsun_common.listening): the data path must not wait for the executor
-        # to take the event once DDS has matched.
+        # DDS would deliver the bytes to nobody else.
         if self._voltages_pub.get_subscription_count():
             self._voltages_pub.publish(cdr.pack_voltages(voltages))
         self._cycles_published += 1
