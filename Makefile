@@ -45,11 +45,12 @@ demo: build
 reproduce: build
 	$(ENV) && python scripts/reproduce_seed.py
 
-# Every figure the README quotes (about 30 minutes on 2 cores, half of it valgrind's count of
+# Every figure the README quotes (about 35 minutes on 2 cores, half of it valgrind's count of
 # stage_instructions; run on an otherwise idle machine).
 bench: build
 	$(ENV) && python bench/estimator_accuracy.py && python bench/estimator_throughput.py --repeat 3 \
 	  && python bench/can_load.py && python bench/cycle_cost.py && python bench/stage_instructions.py \
+	  && python bench/cycle_cost_against.py 6a8a646 && python bench/cold_cycle.py \
 	  && python bench/chain_load.py \
 	  && python bench/chain_load.py --composed && python bench/soak_memory.py \
 	  && python bench/process_bag_throughput.py && python bench/heading_accuracy.py
