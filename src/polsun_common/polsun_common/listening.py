@@ -2,7 +2,7 @@
 
 The estimators build and publish some outputs only while a subscriber is matched (the
 polarization, the markers). Asking rmw (`get_subscription_count`) every cycle took two graph
-queries a cycle at 1 kHz, 2 µs each warm and more after each cycle's wake-up. The matched event
+queries a cycle, a thousand times a second at 1 kHz. The matched event
 says it once, when the count changes; the node's executor takes it, as it takes the node's
 other events, so a new subscriber gets these outputs from the executor's next turn on, a few
 ms after DDS matched it. That suits outputs for people looking on, not data another node waits

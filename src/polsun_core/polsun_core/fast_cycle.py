@@ -56,7 +56,7 @@ def measure_cycle(v1: Sequence[float], v2: Sequence[float], status: Sequence[int
                                               Sequence[int], Sequence[float], Sequence[Vec]]:
     """kernels.measure_arrays for one cycle: phi, sigma, d, reason, weight 1/sigma^2 (0 unused)
     and the E-vector (eq. 12) of each sensor; sensors: its (cos 2alpha, sin 2alpha, noise), a, b:
-    its rows.  One loop, no call per sensor: this is a sixth of the fast path's work."""
+    its rows.  One loop, no call per sensor (the E-vector is `e_vector` written in)."""
     rows = []
     sin, cos = math.sin, math.cos
     for u1, u2, code, (cos2a, sin2a, noise), (ax, ay, az), (bx, by, bz) in zip(v1, v2, status, sensors, a, b):
@@ -93,7 +93,7 @@ def measure_cycle(v1: Sequence[float], v2: Sequence[float], status: Sequence[int
             sigma, weight = _NAN, 0.0
         else:
             weight = 1.0 / (sigma * sigma)
-        sp, cp = sin(phi), cos(phi)  # e_vector's
+        sp, cp = sin(phi), cos(phi)
         rows.append((phi, sigma, degree, reason, weight,
                      (-sp * ax + cp * bx, -sp * ay + cp * by, -sp * az + cp * bz)))
     if not rows:

@@ -200,8 +200,8 @@ def compile_signals(signals: Sequence[SignalLayout]) -> ValuesOf:
 
 def compile_encoder(signals: Sequence[SignalLayout], length: int) -> PayloadOf:
     """One function packing `signals`' values (positional, in this order) into a payload of
-    `length` bytes as cantools' encode does (other bits zero), constants inlined: cantools'
-    own encode took 12 µs a frame, which the simulated head spent six times a cycle."""
+    `length` bytes as cantools' encode does (other bits zero), constants inlined: the
+    simulated head encodes every frame it sends (bench/cycle_cost.py times both ways)."""
     _check_finite(signals)
     values = [f"v{k}" for k in range(len(signals))]
     lines = [f"def payload({', '.join(values)}):", "    little = big = 0"]
@@ -299,11 +299,12 @@ class HeadProtocol:
                                  f"most {_STATUS_WIDTH} bits")
             checksum_bytes.add(checksum.start // 8)
             frame_id = message.frame_id
+            share = id_checksum_share(frame_id)
             codec = MessageCodec(message)
             self._encoders[sensor_id] = _FrameEncoder(
-                frame_id, id_checksum_share(frame_id), codec.payload(("U1", "U2", "Counter", "Status")))
+                frame_id, share, codec.payload(("U1", "U2", "Counter", "Status")))
             self._decoders[frame_id] = _FrameDecoder(
-                sensor_id, id_checksum_share(frame_id), codec.values(("U1", "U2", "Status", "Counter")))
+                sensor_id, share, codec.values(("U1", "U2", "Status", "Counter")))
             messages.append(message)
         if not messages or len(checksum_bytes) != 1:
             raise ValueError("DBC defines no SensorChannels_<k> messages or mixes checksum positions")

@@ -109,8 +109,7 @@ class SimulatedHead:
         self._chunk = max(1, min(MAX_BATCH, round(simulator.config.rate_hz * batch_s)))
         self._pending: deque[tuple[SimBatch, int, float, list[float], list[float], list[bool]]] = deque()
         self._truths: OrderedDict[float, tuple[SimBatch, int]] = OrderedDict()
-        """Cycle k of its batch by stamp: its `SimCycle` is made only when its truth is asked for
-        (10 µs a cycle at 1 kHz)."""
+        """Cycle k of its batch by stamp: its `SimCycle` is made only when its truth is asked for."""
         self._lock = threading.Lock()
 
     def __call__(self) -> FrameCycle | None:

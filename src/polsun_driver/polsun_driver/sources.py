@@ -300,13 +300,12 @@ class LogSource(_Closing):
                                    f"truncated ({size} of {self._reader.file_size} bytes)")
 
 
-def _least_timer_slack() -> bool:
+def _least_timer_slack() -> None:
     """Linux: 1 ns of timer slack for the calling thread instead of 50 µs, so that its sleeps
-    wake within the scheduler's latency and the spin after them is short; True once asked
-    (elsewhere the default stays, and the spin covers less of the lateness)."""
+    wake within the scheduler's latency and the spin after them is short (elsewhere the
+    default stays, and the spin covers less of the lateness)."""
     with contextlib.suppress(OSError, AttributeError):  # no libc prctl: not Linux
         ctypes.CDLL(None).prctl(_PR_SET_TIMERSLACK, 1, 0, 0, 0)
-    return True
 
 
 class SimSource(_Closing):
@@ -361,8 +360,9 @@ class SimSource(_Closing):
             # time.sleep wakes late (the timer slack, then scheduling): sleep short of the
             # stamp and spin the rest, so the frames arrive when they are stamped, as a bus's.
             # The spin ends on the monotonic clock, so a step of the wall clock cannot prolong it.
-            if not self._slack_set:
-                self._slack_set = _least_timer_slack()
+            if not self._slack_set:  # in the thread that reads, once
+                _least_timer_slack()
+                self._slack_set = True
             due = time.monotonic() + wait
             time.sleep(max(0.0, wait - WAKE_EARLY_S))
             while time.monotonic() < due:
