@@ -35,8 +35,12 @@ lint: build
 	  && mypy src/polsun_core/polsun_core \
 	  && mypy src/polsun_common/polsun_common src/polsun_driver/polsun_driver src/polsun_estimator/polsun_estimator
 
+# pytest in parallel worker processes (pytest-xdist), each on a DDS domain of its own
+# (test/nodes/conftest.py); PYTEST_WORKERS=0 runs it in one process.
+PYTEST_WORKERS ?= 3
+
 test: build tools lint
-	$(ENV) && python -m pytest $(PYTEST_ARGS)
+	$(ENV) && python -m pytest -n $(PYTEST_WORKERS) $(PYTEST_ARGS)
 
 demo: build
 	$(ENV) && python scripts/demo.py --seconds $(DEMO_SECONDS)
@@ -45,15 +49,11 @@ demo: build
 reproduce: build
 	$(ENV) && python scripts/reproduce_seed.py
 
-# Every figure the README quotes (about 35 minutes on 2 cores, half of it valgrind's count of
-# stage_instructions; run on an otherwise idle machine).
+# Every table in the docs, rewritten from the benchmarks' own output (bench/update_docs.py; about
+# an hour on 2 cores, a third of it valgrind's instruction counts), and the compass's page with
+# its figure. Run on an otherwise idle machine.
 bench: build
-	$(ENV) && python bench/estimator_accuracy.py && python bench/estimator_throughput.py --repeat 3 \
-	  && python bench/can_load.py && python bench/cycle_cost.py && python bench/stage_instructions.py \
-	  && python bench/cycle_cost_against.py 6a8a646 && python bench/cold_cycle.py \
-	  && python bench/chain_load.py \
-	  && python bench/chain_load.py --composed && python bench/soak_memory.py \
-	  && python bench/process_bag_throughput.py && python bench/heading_accuracy.py
+	$(ENV) && python bench/update_docs.py && python bench/heading_accuracy.py
 
 clean:
 	rm -rf build install log

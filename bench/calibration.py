@@ -1,4 +1,4 @@
-"""The calibration chain of issue 12, section 4: a simulated head with drawn errors, recorded,
+"""The calibration chain: a simulated head with drawn errors, recorded,
 calibrated by the `calibrate` tool, and evaluated on fresh data from another day, time and
 heading by the estimator with and without the calibration file.
 
@@ -229,7 +229,7 @@ def main() -> None:
           f"roll {FRESH['head_roll_deg']:g}°\n")
     print("| estimator on fresh data | RMS angular error (°) | mean NEES (2 expected) |\n|---|---|---|")
     for key, label in (("ideal", "ideal head (no errors), same noise"),
-                       ("blind", "real head, ideal model, model_error never (before issue #13)"),
+                       ("blind", "real head, ideal model, model_error never"),
                        ("before", "real head, ideal model (no calibration; model_error auto)"),
                        ("after", "real head, calibration file")):
         print(f"| {label} | {rms[key]:.3f} | {nees[key]:.2f} |")

@@ -1,7 +1,7 @@
 """How much turntable rotation and sun-elevation spread the field calibration needs.
 
-The issue's simulated head (errors drawn: polarizer 1°, α 0.5°, gains 2 %, offsets 5 mV, mounts
-and rolls 0.5°; σ_U 2 mV; 10 % clouded samples) at the seed's site, 10 Hz, fitted with
+The calibration benchmark's simulated head (errors drawn: polarizer 1°, α 0.5°, gains 2 %,
+offsets 5 mV, mounts and rolls 0.5°; σ_U 2 mV; 10 % clouded samples) at the seed's site, 10 Hz, fitted with
 polsun_core.calibration_fit.fit_field for recordings of different turntable spans and times of
 day. Per run: the parameters held beyond the seven the model itself cannot see (the six rolls
 and the zenith sensor's azimuth), the median 1σ of the mount elevations, polarizer offsets and

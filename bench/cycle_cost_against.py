@@ -1,11 +1,10 @@
 """The live path's per-cycle Python cost against an earlier revision's, on this machine.
 
-A target like "from 163 µs to ≤ 80 µs" was set on one machine; another machine, or the same
-one under load, gives other microseconds for the same code. This runs `cycle_cost.py` as it
-was at REV, on REV's own sources, and as it is here, alternately, `--runs` times each, and
-prints each run's totals and the ratio of the best ones: the fraction of REV's per-cycle cost
-that is left, which is what such a target asks for (80 / 163 = 0.49; 6a8a646 is the code
-issue #14 measured). `--nodes` adds the nodes' table (rclpy's publish included) on both sides.
+Microseconds measured on one machine, or on the same one under another load, do not compare
+with another's for the same code. This runs `cycle_cost.py` as it was at REV, on REV's own
+sources, and as it is here, alternately, `--runs` times each, and prints each run's totals and
+the ratio of the best ones: the fraction of REV's per-cycle cost that is left. `--nodes` adds
+the nodes' table (rclpy's publish included) on both sides.
 REV's bench, src and config come from `git archive`; the messages (polsun_msgs) are the sourced
 workspace's, and REV must have the same .msg files. Run in the sourced workspace (make build &&
 source scripts/env.sh):
@@ -63,7 +62,7 @@ def totals(checkout: Path, repeat: int, own_sources: bool, nodes: bool) -> dict[
 
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("rev", help="the earlier revision (6a8a646: before issue #14)")
+    parser.add_argument("rev", help="the revision to compare with (a commit, tag or branch)")
     parser.add_argument("--runs", type=int, default=3)
     parser.add_argument("--repeat", type=int, default=7)
     parser.add_argument("--nodes", action="store_true",

@@ -4,8 +4,8 @@ The head of config/polsun.yaml, a Berry, Dennis & Lee (2004) sky (polsun_core.sk
 simulator's) with d_max = 0.6 and neutral points 20° from the sun, Gaussian channel noise.
 Per sun elevation (5–80°) several runs, each a static sun at a random azimuth for --cycles
 cycles (the window trackers start fresh each run and see the cycles in batches of --batch).
-Estimators: the single-scattering `SunEstimator` (hard gates) with model_error never (as before
-issue #13), auto (the default) and always (polsun_core.model_error), and the sky fit
+Estimators: the single-scattering `SunEstimator` (hard gates) with model_error never (no check
+of its own model), auto (the default) and always (polsun_core.model_error), and the sky fit
 (polsun_core.sky_fit) with sky_model rayleigh and berry (δ fitted from 20° + --delta-offset).
 The CRLB is the Berry model's (information.crlb_model) at the true sun, every sensor, δ known.
 Usage: python bench/sky_accuracy.py [--runs 6] [--cycles 200] [--sigma-mv 2] [--seed 1]
@@ -69,7 +69,7 @@ def simulate(head: HeadGeometry, sun: np.ndarray, cycles: int, sigma: float, rng
 
 
 SINGLE_SCATTERING = {
-    "single scattering, model_error never (before #13)": {"model_error": "never"},
+    "single scattering, model_error never": {"model_error": "never"},
     "single scattering, model_error auto (default)": {"model_error": "auto"},
     "single scattering, model_error always": {"model_error": "always"}}
 SKY_FITS = {

@@ -12,9 +12,9 @@
     sensor_ids: [0, 1, 2, 3, 4, 5]
     mount_azimuth_deg: [0.0, 0.0, 72.0, 144.0, 216.0, 288.0]
     mount_elevation_deg: [90.0, 60.0, 60.0, 60.0, 60.0, 60.0]
-    unit_angle_deg: [45.0]      # one for all sensors, or one per sensor
+    unit_angle_deg: 45.0        # one for all sensors, or a list of one per sensor
     # 1σ of each log-amplifier voltage (V): the simulator's noise and the estimator's model.
-    voltage_noise_stddev: [0.002]
+    voltage_noise_stddev: 0.002 # or a list of one per sensor
 
     # -- driver --
     source: sim                 # can | log | sim

@@ -16,7 +16,7 @@ from polsun_core.head_sim import HeadSimConfig, HeadSimulator
 HEAD = HeadGeometry.from_degrees(range(6), [0, 0, 72, 144, 216, 288], [90, 60, 60, 60, 60, 60], 45.0)
 SITE = cf.Site(34.144722, 108.546667, 400.0)
 SIGMA_U = 0.002
-# the head: polarizer 1°, α 0.5°, gains 2 %, offsets 5 mV, mounts 0.5° (and roll 0.5°)
+# the calibration benchmark's head: polarizer 1°, α 0.5°, gains 2 %, offsets 5 mV, mounts 0.5° (and roll 0.5°)
 DRAWN = HeadSimConfig(
     sim_start_time="2015-07-07T01:00:00Z", rate_hz=5.0, turntable_step_deg=30.0,
     turntable_dwell_s=5.0, turntable_max_deg=330.0, voltage_noise_stddev=SIGMA_U,

@@ -6,6 +6,7 @@ import importlib.util
 import os
 import sys
 import time
+import zlib
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from types import ModuleType
@@ -17,9 +18,20 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 
 from polsun_common.runner import close_nodes
 
-# A DDS domain of this test run's own (inherited by the executables the tests start), so a
-# demo or another test run on the same machine cannot talk into these tests' topics.
-os.environ["ROS_DOMAIN_ID"] = str(1 + os.getpid() % 100)
+
+def _domain_id() -> int:
+    """A DDS domain of this test process's own (inherited by the executables the tests start),
+    so a demo, another test run or another worker of this run (pytest-xdist) cannot talk into
+    its topics: runs spread over 25 blocks of 8, a run's workers take one domain each in its
+    block (Fast DDS takes domains up to 232)."""
+    run = os.environ.get("PYTEST_XDIST_TESTRUNUID")
+    block = (zlib.crc32(run.encode()) if run else os.getpid()) % 25
+    worker = os.environ.get("PYTEST_XDIST_WORKER", "gw0")
+    return 1 + 8 * block + int(worker.removeprefix("gw")) % 8
+
+
+DOMAIN_ID = _domain_id()
+os.environ["ROS_DOMAIN_ID"] = str(DOMAIN_ID)
 
 
 ROOT = Path(__file__).resolve().parents[2]

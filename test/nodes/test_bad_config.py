@@ -18,7 +18,7 @@ BREAKAGES = {
     "alpha_ninety": ("unit_angle_deg", [90.0]),
     "alpha_beyond_range": ("unit_angle_deg", [120.0]),
     "alpha_per_sensor_short": ("unit_angle_deg", [45.0, 45.0]),
-    "alpha_not_an_array": ("unit_angle_deg", 45.0),
+    "alpha_not_a_number": ("unit_angle_deg", "forty-five"),
     "wrong_type": ("sensor_ids", "zero one"),
 }
 

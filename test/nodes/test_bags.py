@@ -5,7 +5,6 @@ import array
 import io
 import json
 import math
-import os
 import re
 import signal
 import subprocess
@@ -47,12 +46,6 @@ OUTPUT_TYPES = {"/polarization": PolarizationArray, "/sun_estimate": SunEstimate
 
 def executable(package: str, name: str) -> str:
     return str(Path(get_package_prefix(package)) / "lib" / package / name)
-
-
-@pytest.fixture(autouse=True)
-def own_domain(monkeypatch):
-    """A DDS domain of our own: other test runs on this machine publish `voltages` too."""
-    monkeypatch.setenv("ROS_DOMAIN_ID", str(1 + os.getpid() % 100))
 
 
 @pytest.fixture(scope="module")

@@ -25,13 +25,19 @@ RATE_HZ = 1000.0
 MAX_LOSS_S = 1.0
 
 
+# Ten flush intervals and more than a full 1 MiB mcap chunk of recording (5 s at 1 kHz): what
+# an unflushed writer would lose is there to be lost. bench/record_flush.py --crash runs 30 s.
+CRASH_AFTER_S = 10.0
+
+
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
-def test_sigkill_after_30_s_at_1_khz_loses_at_most_max_loss(storage):
-    result = load_bench("record_flush").crash_run(storage, 30.0, MAX_LOSS_S, RATE_HZ)
+def test_sigkill_at_1_khz_loses_at_most_max_loss(storage):
+    result = load_bench("record_flush").crash_run(storage, CRASH_AFTER_S, MAX_LOSS_S, RATE_HZ)
     assert result.recover_exit == 0, result.report
-    assert result.sent > 25 * RATE_HZ, result  # the head ran and was heard
+    heard = (CRASH_AFTER_S - 2.0) * RATE_HZ  # the head ran and was heard, DDS matching aside
+    assert result.sent > heard, result
     assert result.identical, "a recovered message differs from the subscriber's copy"
-    assert result.compared > 25 * RATE_HZ  # all but what it missed while DDS matched it
+    assert result.compared > heard  # all but what it missed while DDS matched it
     assert not result.mismatched, f"not the simulation's: cycles {result.mismatched[:10]}"
     assert result.contiguous, "a gap in the recovered cycles"
     assert result.recovered >= result.sent - MAX_LOSS_S * RATE_HZ, result

@@ -16,7 +16,7 @@ from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerOptions
 
-from polsun_common.parameters import ConfigError
+from polsun_common.parameters import ConfigError, listed_arguments
 from polsun_common.shutdown import stop_request
 
 try:
@@ -68,7 +68,7 @@ def run(name: str, make_node: Callable[[], Node | Sequence[Node]],
     exit code."""
     with stop_request() as stop:
         try:
-            rclpy.init(args=args, signal_handler_options=SignalHandlerOptions.NO)
+            rclpy.init(args=listed_arguments(args), signal_handler_options=SignalHandlerOptions.NO)
         except RCLError as error:  # malformed --ros-args: rcl has already said what it could
             print(f"{name}: bad ROS arguments: {str(error).split(', at ')[0]}", file=sys.stderr,
                   flush=True)

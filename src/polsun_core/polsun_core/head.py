@@ -15,7 +15,7 @@ import numpy as np
 
 from polsun_core import sensor_model as sm
 from polsun_core.geometry import mount_matrix
-from polsun_core.validation import invalid
+from polsun_core.validation import invalid, per_sensor
 
 
 class Status(enum.IntEnum):
@@ -97,9 +97,7 @@ class HeadGeometry:
         ids = tuple(sensor_ids)
         az, el = (np.atleast_1d(np.asarray(v, dtype=float))
                   for v in (mount_azimuth_deg, mount_elevation_deg))
-        alpha = np.atleast_1d(np.asarray(unit_angle_deg, dtype=float))
-        if alpha.size == 1 and len(ids) > 1:
-            alpha = np.full(len(ids), alpha[0])
+        alpha = per_sensor("unit_angle_deg", unit_angle_deg, len(ids))
         _check_head(ids, az, el, alpha,
                     ("mount_azimuth_deg", "mount_elevation_deg", "unit_angle_deg"), 90.0)
         return cls(ids, np.radians(az), np.radians(el), np.radians(alpha))

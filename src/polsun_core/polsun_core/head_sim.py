@@ -28,7 +28,7 @@ from polsun_core.ephemeris import sun_direction_enu
 from polsun_core.geometry import quaternion_from_matrix, rotation_from_ypr, wrap_half_turn
 from polsun_core.head import ChannelStatus, HeadGeometry
 from polsun_core.sky import SKY_MODELS, make_sky_model
-from polsun_core.validation import invalid
+from polsun_core.validation import invalid, per_sensor
 
 # The SPA costs ~0.3 ms per time, too much for a 1 kHz head; the sun moves ~7e-5 rad/s, so
 # linear interpolation between knots 1 s apart is off by a few 1e-9 rad (tested < 1e-8).
@@ -264,10 +264,7 @@ class HeadSimulator:
             self._explicit("offset_error_v", config.offset_error_v, (n, 2), drawn.offset))
         """The head's true errors (polsun_core.calibration)."""
         self._frames = cal.sensor_frames(self.geometry, self.errors)
-        noise_stddev = np.atleast_1d(np.asarray(config.voltage_noise_stddev, dtype=float))
-        if noise_stddev.size not in (1, n):
-            invalid("voltage_noise_stddev", f"expected 1 or {n} values, got {noise_stddev.size}")
-        self._noise_stddev = np.broadcast_to(noise_stddev, (n,))[:, None]
+        self._noise_stddev = per_sensor("voltage_noise_stddev", config.voltage_noise_stddev, n)[:, None]
         self._noise_rng = np.random.default_rng(seeds[1])
         self._cloud_rng = np.random.default_rng(seeds[2])
         self._next_index = 0

@@ -58,7 +58,7 @@ from polsun_core.signs import (
 from polsun_core.sky_fit import MODEL_ERROR_DEFAULT_DEG, MODEL_ERROR_MAX_DEG, SkyFitConfig, SkyFitState
 from polsun_core.sky_kernel import SkyKernel
 from polsun_core.solvers import SOLVERS, e_vectors
-from polsun_core.validation import invalid
+from polsun_core.validation import invalid, per_sensor
 
 # The statuses as module constants for `estimate`: an attribute of an enum class costs
 # 0.16 us a read on Python 3.11, ten times a global's.
@@ -197,11 +197,9 @@ class SunEstimator:
         self.geometry = geometry
         self.config = config or EstimatorConfig()
         self._choice = kernel
-        noise = np.atleast_1d(np.asarray(self.config.voltage_noise_stddev, dtype=float))
-        if noise.size not in (1, geometry.size):
-            invalid("voltage_noise_stddev", f"expected 1 or {geometry.size} values, got {noise.size}")
+        noise = per_sensor("voltage_noise_stddev", self.config.voltage_noise_stddev, geometry.size)
         self._settings = KernelSettings(
-            geometry.rows, geometry.unit_angle, np.broadcast_to(noise, (geometry.size,)).copy(),
+            geometry.rows, geometry.unit_angle, noise,
             self.config.solver, self.config.min_degree_of_polarization,
             Chi2Limits(self.config.chi2_significance))
         self._fast: CycleKernel = FastKernel(self._settings)

@@ -7,7 +7,23 @@ from __future__ import annotations
 
 from typing import NoReturn
 
+import numpy as np
+from numpy.typing import ArrayLike
+
 
 def invalid(name: str, message: str) -> NoReturn:
     """Raise the ValueError that names the setting `name`."""
     raise ValueError(f"{name}: {message}")
+
+
+def per_sensor(name: str, value: ArrayLike, sensors: int) -> np.ndarray:
+    """A setting given as one value for every sensor or one per sensor, as `sensors` floats.
+
+    A list of another length is refused in one line that names the setting, the length it has
+    and the lengths it may have.
+    """
+    values = np.atleast_1d(np.asarray(value, dtype=float))
+    if values.ndim != 1 or values.size not in (1, sensors):
+        invalid(name, f"got {values.size} values for {sensors} sensors: give one value for all "
+                      f"sensors or {sensors}, one per sensor")
+    return np.broadcast_to(values, (sensors,)).copy()

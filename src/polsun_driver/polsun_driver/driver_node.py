@@ -33,6 +33,7 @@ from polsun_common.parameters import (
     ConfigError,
     ParameterSpec,
     declare,
+    listed_options,
     read_only,
 )
 from polsun_common.runner import EXIT_BAD_CONFIG, destroyed_on_failure, main_of
@@ -115,7 +116,7 @@ class DriverNode(LifecycleNode):
         """`voltages_listener`, when given, gets each cycle's voltages on the frame thread before
         they are published (while active), as plain values: the composed head's estimator,
         spared a trip through DDS and any message building or parsing."""
-        super().__init__(NODE_NAME, **kwargs)
+        super().__init__(NODE_NAME, **listed_options(kwargs))
         self._voltages_listener = voltages_listener
         # The simulator reads the head's noise once: read-only here, tunable in the estimator.
         self._head = declare(self, read_only(HEAD_PARAMETERS))

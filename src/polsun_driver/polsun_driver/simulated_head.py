@@ -52,6 +52,7 @@ def _spec(f: dataclasses.Field[Any]) -> ParameterSpec:
     is_int = kind == Parameter.Type.INTEGER
     return ParameterSpec(
         name, kind, f.metadata["description"], default=value, read_only=True,
+        scalar_or_list=f.name == "clouded_sensors",
         floating_range=None if low_high is None or is_int else low_high,
         integer_range=(int(low_high[0]), int(low_high[1])) if low_high is not None and is_int
         else None)

@@ -35,6 +35,7 @@ from polsun_core import calibration_parameters as cp
 from polsun_core.calibration_fit import BoolArray, FloatArray
 from polsun_core.geometry import matrix_from_quaternion
 from polsun_core.head import ChannelStatus, HeadGeometry
+from polsun_core.validation import per_sensor
 from polsun_estimator.estimator_parameters import NODE_NAME
 from polsun_estimator.process_bag import ORIENTATION, VOLTAGES
 from polsun_msgs.msg import SensorVoltages
@@ -289,9 +290,7 @@ def main(argv: list[str] | None = None) -> int:
         head, *rest = read_files(NODE_NAME, args.params_file, tables, argv)
         geometry = HeadGeometry.from_degrees(head["sensor_ids"], head["mount_azimuth_deg"],
                                              head["mount_elevation_deg"], head["unit_angle_deg"])
-        noise = np.asarray(head["voltage_noise_stddev"], dtype=float)
-        if noise.size not in (1, geometry.size):
-            raise ConfigError(f"parameter 'voltage_noise_stddev': expected 1 or {geometry.size} values")
+        noise = per_sensor("voltage_noise_stddev", head["voltage_noise_stddev"], geometry.size)
         site = cf.Site(rest[0]["latitude_deg"], rest[0]["longitude_deg"], rest[0]["altitude_m"]) \
             if rest else None
         prior = (prior_from_file(args.prior_file, geometry, args.keep_prior_file) if args.prior_file

@@ -33,7 +33,7 @@ from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS, calibra
 from polsun_common.listening import listened
 from polsun_common.markers import MARKER_PARAMETERS, MarkerThrottle, sun_markers
 from polsun_common.messages import estimate_cdr, polarization_message
-from polsun_common.parameters import HEAD_PARAMETERS, SITE_PARAMETERS, declare
+from polsun_common.parameters import HEAD_PARAMETERS, SITE_PARAMETERS, ConfigError, declare, listed_options
 from polsun_common.runner import destroyed_on_failure, main_of
 from polsun_common.stamps import NS_PER_S, StampBuffer, nanoseconds
 from polsun_core.calibrated_head import CalibratedEstimator, estimator_for
@@ -57,7 +57,7 @@ VOLTAGES_QOS = QoSProfile(reliability=ReliabilityPolicy.BEST_EFFORT,
 class EstimatorNode(Node):
     @destroyed_on_failure
     def __init__(self, subscribe_voltages: bool = True, **kwargs) -> None:
-        super().__init__(NODE_NAME, **kwargs)
+        super().__init__(NODE_NAME, **listed_options(kwargs))
         # Voltages may come from another thread (the composed head's frame reader) while the
         # timers and parameter callbacks run on the executor: one lock over the estimate path.
         self._lock = threading.Lock()
@@ -123,7 +123,10 @@ class EstimatorNode(Node):
 
     # -- parameters: validate in the on-set callback, apply in the post-set one --------------
     def _validate_parameters(self, parameters: list[Parameter]) -> SetParametersResult:
-        changed = {p.name: p.value for p in parameters if p.name in TUNABLE}
+        try:
+            changed = {p.name: TUNABLE[p.name].value(p.value) for p in parameters if p.name in TUNABLE}
+        except ConfigError as error:
+            return SetParametersResult(successful=False, reason=str(error))
         if not changed:
             return SetParametersResult(successful=True)
         try:

@@ -73,7 +73,8 @@ ESTIMATOR_PARAMETERS = (
                   "s, period of the /diagnostics status.", default=1.0, read_only=True,
                   floating_range=(0.05, 60.0)),
 )
-TUNABLE = {spec.name for spec in HEAD_PARAMETERS + ESTIMATOR_PARAMETERS if not spec.read_only}
+TUNABLE = {spec.name: spec for spec in HEAD_PARAMETERS + ESTIMATOR_PARAMETERS if not spec.read_only}
+"""The parameters `ros2 param set` may change, by name."""
 
 
 def estimator_config(values: dict) -> EstimatorConfig:

@@ -30,7 +30,7 @@ from visualization_msgs.msg import MarkerArray
 from polsun_common import diagnostics
 from polsun_common.listening import listened
 from polsun_common.markers import MARKER_PARAMETERS, MarkerThrottle, heading_markers
-from polsun_common.parameters import SITE_PARAMETERS, ConfigError, ParameterSpec, declare
+from polsun_common.parameters import SITE_PARAMETERS, ConfigError, ParameterSpec, declare, listed_options
 from polsun_common.runner import destroyed_on_failure, main_of
 from polsun_common.stamps import NS_PER_S, StampBuffer, nanoseconds
 from polsun_core.ephemeris import sun_direction_enu
@@ -98,7 +98,7 @@ def heading_config(values: dict) -> HeadingConfig:
 class HeadingNode(Node):
     @destroyed_on_failure
     def __init__(self, **kwargs) -> None:
-        super().__init__(NODE_NAME, **kwargs)
+        super().__init__(NODE_NAME, **listed_options(kwargs))
         self._values = {**declare(self, SITE_PARAMETERS), **declare(self, HEADING_PARAMETERS),
                         **declare(self, MARKER_PARAMETERS)}
         self._config = heading_config(self._values)

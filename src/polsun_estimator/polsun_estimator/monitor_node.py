@@ -14,7 +14,7 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 
-from polsun_common.parameters import ParameterSpec, declare
+from polsun_common.parameters import ParameterSpec, declare, listed_options
 from polsun_common.runner import destroyed_on_failure, main_of
 from polsun_common.stamps import nanoseconds
 from polsun_core import information
@@ -34,7 +34,7 @@ MONITOR_PARAMETERS = (
 class MonitorNode(Node):
     @destroyed_on_failure
     def __init__(self, **kwargs) -> None:
-        super().__init__(NODE_NAME, **kwargs)
+        super().__init__(NODE_NAME, **listed_options(kwargs))
         values = declare(self, MONITOR_PARAMETERS)
         self._estimates: OrderedDict[int, SunEstimate] = OrderedDict()
         self._truths: OrderedDict[int, np.ndarray] = OrderedDict()
