@@ -85,3 +85,52 @@ def test_quaternion_of_yaw_is_about_z():
 def test_matrix_from_zero_quaternion_is_rejected():
     with pytest.raises(ValueError, match="orientation"):
         g.matrix_from_quaternion([0, 0, 0, 0])
+
+
+def _skew(v):
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])
+
+
+def _rotation_vectors(rng, n):
+    """Random axes with angles from 1e-12 rad to just under π (the log's branch cut)."""
+    axis = rng.normal(size=(n, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    angle = np.concatenate([[0.0, 1e-12, 1e-7], rng.uniform(0.0, math.pi - 1e-6, n - 4), [math.pi - 1e-6]])
+    return axis * angle[:, None]
+
+
+def test_quaternion_of_a_rotation_vector_is_the_matrix_exponential():
+    from scipy.linalg import expm
+    v = _rotation_vectors(np.random.default_rng(4), 40)
+    r = g.matrix_from_quaternion(g.quaternion_from_rotation_vector(v))
+    for vk, rk in zip(v, r):
+        np.testing.assert_allclose(rk, expm(_skew(vk)), atol=2e-15)
+
+
+def test_rotation_vector_inverts_the_exponential_for_either_sign():
+    v = _rotation_vectors(np.random.default_rng(5), 40)
+    q = g.quaternion_from_rotation_vector(v)
+    np.testing.assert_allclose(g.rotation_vector_from_quaternion(q), v, atol=1e-9, rtol=1e-12)
+    np.testing.assert_allclose(g.rotation_vector_from_quaternion(-q), v, atol=1e-9, rtol=1e-12)
+    np.testing.assert_allclose(g.rotation_vector_from_quaternion(q[:3]), v[:3], atol=1e-22, rtol=1e-15)
+
+
+def test_quaternion_product_is_the_matrix_product_and_conjugate_the_inverse():
+    rng = np.random.default_rng(6)
+    a, b = (x / np.linalg.norm(x, axis=1, keepdims=True) for x in rng.normal(size=(2, 20, 4)))
+    np.testing.assert_allclose(g.matrix_from_quaternion(g.quaternion_multiply(a, b)),
+                               g.matrix_from_quaternion(a) @ g.matrix_from_quaternion(b), atol=1e-15)
+    np.testing.assert_allclose(g.matrix_from_quaternion(g.quaternion_conjugate(a)),
+                               np.swapaxes(g.matrix_from_quaternion(a), 1, 2), atol=1e-15)
+
+
+def test_quaternion_from_ypr_is_rotation_from_ypr_and_broadcasts():
+    rng = np.random.default_rng(7)
+    yaw, pitch, roll = rng.uniform(-4.0, 4.0, (3, 25))
+    q = g.quaternion_from_ypr(yaw, pitch, roll)
+    assert q.shape == (25, 4)
+    np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-15)
+    for k in range(25):
+        np.testing.assert_allclose(g.matrix_from_quaternion(q[k]),
+                                   g.rotation_from_ypr(yaw[k], pitch[k], roll[k]), atol=1e-15)
+    assert g.quaternion_from_ypr(0.3, 0.0, [0.1, 0.2]).shape == (2, 4)

@@ -1,7 +1,8 @@
 """Mount geometry (seed eqs. 10-12), azimuth/elevation, rotations and quaternions.
 
 Head frame P: z up through the head's zenith, azimuth = atan2(y, x), elevation = asin(z).
-Sensor frame A_i: x_A = M_i x_P, z_A is the view direction.  Quaternions are (x, y, z, w).
+Sensor frame A_i: x_A = M_i x_P, z_A is the view direction.  Quaternions are (x, y, z, w)
+(Hamilton: q1 ⊗ q2 is the rotation R1 R2); a rotation vector is axis × angle (rad).
 """
 
 from __future__ import annotations
@@ -114,3 +115,54 @@ def matrix_from_quaternion(q: ArrayLike) -> np.ndarray:
         (2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)),
     )
     return np.stack([np.stack(r, axis=-1) for r in rows], axis=-2)
+
+
+def quaternion_from_ypr(yaw: ArrayLike, pitch: ArrayLike, roll: ArrayLike) -> np.ndarray:
+    """Quaternion(s) (..., 4) of R = Rz(yaw) Ry(pitch) Rx(roll), i.e. qz ⊗ qy ⊗ qx; broadcasts.
+
+    The sign is the product's (w may be negative): a yaw running past ±π stays continuous.
+    """
+    y, p, r = np.broadcast_arrays(*(0.5 * np.asarray(a, dtype=float) for a in (yaw, pitch, roll)))
+    cy, sy, cp, sp, cr, sr = np.cos(y), np.sin(y), np.cos(p), np.sin(p), np.cos(r), np.sin(r)
+    return np.stack((cy * cp * sr - sy * sp * cr, cy * sp * cr + sy * cp * sr,
+                     sy * cp * cr - cy * sp * sr, cy * cp * cr + sy * sp * sr), axis=-1)
+
+
+def quaternion_multiply(a: ArrayLike, b: ArrayLike) -> np.ndarray:
+    """Hamilton product a ⊗ b of quaternions (..., 4) (x, y, z, w): the rotation R_a R_b."""
+    ax, ay, az, aw = np.moveaxis(np.asarray(a, dtype=float), -1, 0)
+    bx, by, bz, bw = np.moveaxis(np.asarray(b, dtype=float), -1, 0)
+    return np.stack((aw * bx + ax * bw + ay * bz - az * by,
+                     aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw,
+                     aw * bw - ax * bx - ay * by - az * bz), axis=-1)
+
+
+def quaternion_conjugate(q: ArrayLike) -> np.ndarray:
+    """The inverse rotation of unit quaternion(s) (..., 4)."""
+    return np.asarray(q, dtype=float) * np.array([-1.0, -1.0, -1.0, 1.0])
+
+
+def quaternion_from_rotation_vector(v: ArrayLike) -> np.ndarray:
+    """Unit quaternion(s) (..., 4) of rotation vector(s) (..., 3): exp of axis × angle."""
+    v = np.asarray(v, dtype=float)
+    angle = np.linalg.norm(v, axis=-1)
+    positive = angle > 0.0
+    # sin(θ/2)/θ, and its limit 1/2 at θ = 0
+    scale = np.where(positive, np.sin(0.5 * angle) / np.where(positive, angle, 1.0), 0.5)
+    return np.concatenate((v * scale[..., None], np.cos(0.5 * angle)[..., None]), axis=-1)
+
+
+def rotation_vector_from_quaternion(q: ArrayLike) -> np.ndarray:
+    """Rotation vector(s) (..., 3), angle in [0, π], of unit quaternion(s) (..., 4): its log.
+
+    q and −q are the same rotation; the shorter way round is taken.
+    """
+    q = np.asarray(q, dtype=float)
+    q = np.where(q[..., 3:] < 0.0, -q, q)
+    v, w = q[..., :3], q[..., 3]
+    sine = np.linalg.norm(v, axis=-1)
+    positive = sine > 0.0
+    # θ / sin(θ/2) = 2 atan2(|v|, w) / |v|, and its limit 2 / w at |v| = 0
+    scale = np.where(positive, 2.0 * np.arctan2(sine, w) / np.where(positive, sine, 1.0), 2.0 / w)
+    return v * scale[..., None]
