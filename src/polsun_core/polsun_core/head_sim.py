@@ -2,7 +2,8 @@
 
 Pure numpy and deterministic for a given seed. Per cycle k at t = start + k / rate:
 sun ENU from the ephemeris (evaluated once a second and interpolated, see `EPHEMERIS_KNOT_S`);
-head attitude R (head → ENU, the turntable decreasing yaw);
+head attitude R (head → ENU: the configured one, the turntable decreasing yaw; or an attitude
+function of the elapsed seconds, e.g. a `vehicle_sim.Drive`, evaluated at each cycle's time);
 each sensor's view R z_A in ENU; the sky model's d and E-vector there (ENU, zenith +z);
 the E-vector in the sensor frame A_i as built gives φ; then the calibrated sensor model
 (polsun_core.calibration: mount, roll and polarizer errors, seed eq. 2, gains and offsets),
@@ -25,7 +26,12 @@ from numpy.typing import ArrayLike
 from polsun_core import calibration as cal
 from polsun_core import sensor_model as sm
 from polsun_core.ephemeris import sun_direction_enu
-from polsun_core.geometry import quaternion_from_matrix, rotation_from_ypr, wrap_half_turn
+from polsun_core.geometry import (
+    matrix_from_quaternion,
+    quaternion_from_matrix,
+    rotation_from_ypr,
+    wrap_half_turn,
+)
 from polsun_core.head import ChannelStatus, HeadGeometry
 from polsun_core.sky import SKY_MODELS, make_sky_model
 from polsun_core.validation import invalid
@@ -225,12 +231,28 @@ class SimBatch:
             degree=self.degree[k], clouded=self.clouded[k])
 
 
-class HeadSimulator:
-    """Simulated head of a sensor layout (the forward model the estimator inverts)."""
+AttitudeFunction = Callable[[np.ndarray], np.ndarray]
+"""Head → ENU quaternions (n, 4) (x, y, z, w) at elapsed seconds (n,) since the start."""
 
-    def __init__(self, config: HeadSimConfig, geometry: HeadGeometry) -> None:
+
+class HeadSimulator:
+    """Simulated head of a sensor layout (the forward model the estimator inverts).
+
+    attitude: the head's attitude as a function of the elapsed seconds (`AttitudeFunction`,
+    e.g. `vehicle_sim.Drive.quaternion`) in place of the configured yaw, pitch, roll and
+    turntable, which must then stay at their defaults.
+    """
+
+    def __init__(self, config: HeadSimConfig, geometry: HeadGeometry,
+                 attitude: AttitudeFunction | None = None) -> None:
+        if attitude is not None:
+            for name in ("head_yaw_deg", "head_pitch_deg", "head_roll_deg", "turntable_step_deg"):
+                if getattr(config, name) != 0.0:
+                    invalid(name, f"must be 0 with an attitude function, which replaces it; got "
+                                  f"{getattr(config, name)}")
         self.config = config
         self.geometry = geometry
+        self._attitude = attitude
         ids = self.geometry.sensor_ids
         n = len(ids)
         # Empty sim_start_time: the wall clock at the first cycle (not at construction), so a
@@ -355,11 +377,17 @@ class HeadSimulator:
         times = self._start() + elapsed
         sun_enu = self.sun_enu(elapsed)
         angle = self.turntable_angle(elapsed)
-        # the attitude only changes at turntable steps: one rotation per distinct angle
-        unique_angle, which = np.unique(angle, return_inverse=True)
-        rotations = np.stack([self.rotation(a) for a in unique_angle])
-        quaternions = np.stack([quaternion_from_matrix(r) for r in rotations])
-        rotation, attitude = rotations[which], quaternions[which]
+        if self._attitude is None:
+            # the attitude only changes at turntable steps: one rotation per distinct angle
+            unique_angle, which = np.unique(angle, return_inverse=True)
+            rotations = np.stack([self.rotation(a) for a in unique_angle])
+            quaternions = np.stack([quaternion_from_matrix(r) for r in rotations])
+            rotation, attitude = rotations[which], quaternions[which]
+        else:
+            q = np.asarray(self._attitude(elapsed), dtype=float).reshape(n_cycles, 4)
+            # unit, w >= 0: the form quaternion_from_matrix gives the configured attitude in
+            attitude = q * (np.where(q[:, 3:] < 0.0, -1.0, 1.0) / np.linalg.norm(q, axis=-1, keepdims=True))
+            rotation = matrix_from_quaternion(attitude)
         sun_head = np.einsum("kji,kj->ki", rotation, sun_enu)  # Rᵀ s
 
         phi, degree = cal.sensor_polarization(self._sky, sun_enu, rotation, self._frames)
