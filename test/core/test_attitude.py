@@ -401,6 +401,25 @@ def test_array_path_gives_the_buffers_numbers():
                 AttitudeStatus.STALE} <= seen
 
 
+def test_covers_is_every_lookup_in_the_interval_interpolated():
+    rng = np.random.default_rng(9)
+    stamps = np.cumsum(rng.choice([10, 10, 10, 10, 250], 60)) * MS  # some gaps over max_gap
+    n = len(stamps)
+    samples = ImuSamples(stamps, np.tile([0.0, 0.0, 0.0, 1.0], (n, 1)), np.tile(SMALL_COV, (n, 1)))
+    track = AttitudeTrack(samples, AttitudeConfig(time_offset=0.003))
+    low = rng.integers(int(stamps[0]) - 50 * MS, int(stamps[-1]), 300)
+    high = low + rng.integers(0, 80 * MS, 300)
+    covered = track.covers(low, high)
+    for lo, hi, answer in zip(low, high, covered):
+        grid = np.linspace(lo, hi, 400).astype(np.int64)
+        found = track.at(np.concatenate([grid, stamps + 3 * MS]))  # and every sample's own stamp
+        inside = (grid <= hi) & (grid >= lo)
+        within = (stamps + 3 * MS >= lo) & (stamps + 3 * MS <= hi)
+        ok = found.ok & (found.extrapolation == 0.0)
+        assert answer == bool(np.all(ok[:400][inside]) and np.all(ok[400:][within]))
+    assert 0 < np.count_nonzero(covered) < covered.size
+
+
 def test_array_path_of_an_empty_recording():
     empty = ImuSamples(np.zeros(0, dtype=np.int64), np.zeros((0, 4)), np.zeros((0, 9)))
     assert np.all(AttitudeTrack(empty).at([0, 5]).status == AttitudeStatus.EMPTY)

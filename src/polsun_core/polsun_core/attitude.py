@@ -361,7 +361,8 @@ def _rotate_transposed(r: Matrix, v: Sequence[float]) -> Vec:
 
 
 def _finite(values: Sequence[float]) -> bool:
-    return all(isfinite(v) for v in values)
+    """No NaN or inf among them (a sum carries both; only magnitudes near 1e308 could overflow)."""
+    return isfinite(sum(values))
 
 
 def _diagonal_ok(c: Sequence[float]) -> bool:
@@ -492,12 +493,12 @@ class AttitudeBuffer:
     def _add(self, stamp: int, orientation: Sequence[float], orientation_covariance: Sequence[float],
              angular_velocity: Sequence[float] | None,
              angular_velocity_covariance: Sequence[float] | None) -> SampleStatus:
-        oc = tuple(float(c) for c in orientation_covariance)
+        oc = tuple(map(float, orientation_covariance))
         if len(oc) != 9:
             invalid("orientation_covariance", f"expected 9 values, got {len(oc)}")
         if oc[0] == -1.0:
             return SampleStatus.NO_ORIENTATION
-        x, y, z, w = (float(c) for c in orientation)
+        x, y, z, w = map(float, orientation)
         norm = sqrt(x * x + y * y + z * z + w * w)
         if not (isfinite(norm) and norm > 0.0 and _finite(oc) and _diagonal_ok(oc)):
             return SampleStatus.INVALID
@@ -506,9 +507,9 @@ class AttitudeBuffer:
         rate_cov: Cov | None = None
         if angular_velocity is not None and not (
                 angular_velocity_covariance is not None and angular_velocity_covariance[0] == -1.0):
-            rx, ry, rz = (float(c) for c in angular_velocity)
+            rx, ry, rz = map(float, angular_velocity)
             rc = (self._unknown_rate_covariance if angular_velocity_covariance is None
-                  else tuple(float(c) for c in angular_velocity_covariance))
+                  else tuple(map(float, angular_velocity_covariance)))
             if len(rc) != 9:
                 invalid("angular_velocity_covariance", f"expected 9 values, got {len(rc)}")
             if not (_finite((rx, ry, rz)) and _finite(rc) and _diagonal_ok(rc)):
@@ -557,7 +558,7 @@ class AttitudeBuffer:
             accel = ((r1[0] - r0[0]) / h, (r1[1] - r0[1]) / h, (r1[2] - r0[2]) / h)
             correction = (-0.5 * accel[0], -0.5 * accel[1], -0.5 * accel[2])
             inv_h2 = 1.0 / (h * h)
-            noise = tuple((c0 + c1) * inv_h2 for c0, c1 in zip(n0, n1))
+            noise = tuple([(c0 + c1) * inv_h2 for c0, c1 in zip(n0, n1)])
             if previous is not None and previous.rated and previous.accel is not None:
                 span = 0.5 * (h + previous.h)
                 p = previous.accel

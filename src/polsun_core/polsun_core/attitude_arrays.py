@@ -126,6 +126,16 @@ class AttitudeTrack:
         """The samples' stamps (IMU clock, ns)."""
         return self._held.stamp
 
+    def covers(self, low: ArrayLike, high: ArrayLike) -> np.ndarray:
+        """Whether every head stamp in [low, high] (ns, arrays) falls between two samples no more
+        than max_gap apart: interpolated, neither extrapolated nor refused."""
+        held = self._held
+        lo = np.searchsorted(held.stamp, np.asarray(low, dtype=np.int64) - self._offset_ns, side="right")
+        hi = np.searchsorted(held.stamp, np.asarray(high, dtype=np.int64) - self._offset_ns, side="right")
+        gaps = np.concatenate(([0], np.cumsum(held.gap & held.has_bracket)))  # gaps[j]: brackets < j
+        inside = (lo > 0) & (hi < len(held.stamp))
+        return inside & (gaps[np.minimum(hi + 1, len(held.stamp))] == gaps[np.maximum(lo, 1)])
+
     def at(self, stamps: ArrayLike) -> AttitudeBatch:
         """The attitude at head stamps (N,) ns: `AttitudeBuffer.at(stamp, extrapolate=True)` of each."""
         s = np.asarray(stamps, dtype=np.int64).reshape(-1)
