@@ -53,7 +53,8 @@ bench: build
 	  && python bench/cycle_cost_against.py 6a8a646 && python bench/cold_cycle.py \
 	  && python bench/chain_load.py \
 	  && python bench/chain_load.py --composed && python bench/soak_memory.py \
-	  && python bench/process_bag_throughput.py && python bench/heading_accuracy.py
+	  && python bench/process_bag_throughput.py && python bench/heading_accuracy.py \
+	  && python bench/attitude_accuracy.py
 
 clean:
 	rm -rf build install log

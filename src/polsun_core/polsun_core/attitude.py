@@ -309,14 +309,6 @@ def _matrix(q: Quat) -> Matrix:
             (2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)))
 
 
-def euler(q: Quat) -> Vec:
-    """(roll, pitch, yaw) of R = Rz(yaw) Ry(pitch) Rx(roll) of a unit quaternion (x, y, z, w)."""
-    x, y, z, w = q
-    r20, r21, r22 = 2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)
-    r00, r10 = 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + z * w)
-    return atan2(r21, r22), atan2(-r20, hypot(r21, r22)), atan2(r10, r00)
-
-
 def _sandwich(r: Matrix, c: Sequence[float]) -> Cov:
     """R C Rᵀ of a row-major 3×3 C."""
     (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r
@@ -672,7 +664,7 @@ class AttitudeBuffer:
         x, y, z, w = now.quaternion
         q = _qmul((-x, -y, -z, w), then.quaternion)
         dt = abs(now.stamp - then.stamp) * NS
-        motion = tuple(m0 + m1 for m0, m1 in zip(now.motion_covariance, then.motion_covariance))
+        motion = _plus(now.motion_covariance, then.motion_covariance)
         cov = _isotropic(_sandwich(_transposed(now.rotation()), motion),
                          self.walk_var * dt + self.drift_var * dt * dt)
         return Relative(q, cov)
