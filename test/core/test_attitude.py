@@ -11,13 +11,8 @@ import numpy as np
 import pytest
 from scipy.linalg import expm, logm
 
-from polsun_core.attitude import (
-    AttitudeBuffer,
-    AttitudeConfig,
-    AttitudeStatus,
-    SampleStatus,
-    euler_axes,
-)
+from polsun_core import float_rotations as fr
+from polsun_core.attitude import AttitudeBuffer, AttitudeConfig, AttitudeStatus, SampleStatus
 from polsun_core.attitude_arrays import AttitudeTrack, ImuSamples, feed
 from polsun_core.geometry import (
     matrix_from_quaternion,
@@ -270,7 +265,7 @@ def test_euler_axes_are_the_derivative_of_the_rotation():
         for d in np.eye(3) * eps:
             moved = rotation_from_ypr(yaw + d[2], pitch + d[1], roll + d[0])
             columns.append(rotation_vector_from_quaternion(quaternion_from_matrix(moved @ r.T)) / eps)
-        np.testing.assert_allclose(np.array(euler_axes(q)), np.array(columns).T, atol=1e-6)
+        np.testing.assert_allclose(np.array(fr.euler_axes(q)), np.array(columns).T, atol=1e-6)
 
 
 def test_roll_and_pitch_covariance_comes_back_through_the_world_frame():

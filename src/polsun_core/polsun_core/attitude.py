@@ -52,20 +52,32 @@ from bisect import bisect_right
 from collections import Counter
 from collections.abc import Sequence
 from dataclasses import dataclass
-from math import atan2, cos, hypot, isfinite, sin, sqrt
+from math import atan2, hypot, isfinite, sqrt
 from typing import NamedTuple
 
 import numpy as np
 
+from polsun_core.fast_cycle import matrix_from_quaternion, rotate_transposed
+from polsun_core.float_rotations import (
+    Cov,
+    Matrix,
+    Quat,
+    Vec,
+    blend,
+    diagonal,
+    euler_axes,
+    isotropic,
+    plus,
+    quaternion_from_rotation_vector,
+    quaternion_multiply,
+    rotation_vector_from_quaternion,
+    sandwich,
+    scaled,
+    transposed,
+)
 from polsun_core.head import Status
 from polsun_core.heading import Tilt
 from polsun_core.validation import invalid
-
-Vec = tuple[float, float, float]
-Quat = tuple[float, float, float, float]
-Matrix = tuple[Vec, Vec, Vec]
-Cov = tuple[float, ...]
-"""A 3×3 covariance, row-major, 9 floats (REP-103)."""
 
 NS = 1e-9
 _ZERO3: Vec = (0.0, 0.0, 0.0)
@@ -179,7 +191,7 @@ class Attitude(NamedTuple):
 
     def rotation(self) -> Matrix:
         """Head → world matrix, rows."""
-        return _matrix(self.quaternion)
+        return matrix_from_quaternion(self.quaternion)
 
     def tilt(self) -> Tilt:
         """Roll and pitch of R = Rz Ry Rx with their 2×2 covariance, for the sun compass.
@@ -212,7 +224,7 @@ class Relative(NamedTuple):
     """Its error in the head frame at t_now: the truth is exp([ε]×) R, ε ~ N(0, covariance)."""
 
     def rotation(self) -> Matrix:
-        return _matrix(self.quaternion)
+        return matrix_from_quaternion(self.quaternion)
 
 
 class _Sample(NamedTuple):
@@ -272,86 +284,6 @@ class Held(NamedTuple):
     trimmed: bool
 
 
-# ------------------------------------------------------------------ small rotations in floats
-def _qmul(a: Quat, b: Quat) -> Quat:
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b
-    return (aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-            aw * bw - ax * bx - ay * by - az * bz)
-
-
-def _qexp(x: float, y: float, z: float) -> Quat:
-    """geometry.quaternion_from_rotation_vector of one vector."""
-    angle = sqrt(x * x + y * y + z * z)
-    if angle > 0.0:
-        s = sin(0.5 * angle) / angle
-        return (x * s, y * s, z * s, cos(0.5 * angle))
-    return (0.5 * x, 0.5 * y, 0.5 * z, 1.0)
-
-
-def _qlog(q: Quat) -> Vec:
-    """geometry.rotation_vector_from_quaternion of one unit quaternion."""
-    x, y, z, w = q
-    if w < 0.0:
-        x, y, z, w = -x, -y, -z, -w
-    sine = sqrt(x * x + y * y + z * z)
-    scale = 2.0 * atan2(sine, w) / sine if sine > 0.0 else 2.0 / w
-    return (x * scale, y * scale, z * scale)
-
-
-def _matrix(q: Quat) -> Matrix:
-    """Rotation matrix (rows) of a unit quaternion."""
-    x, y, z, w = q
-    return ((1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - z * w), 2.0 * (x * z + y * w)),
-            (2.0 * (x * y + z * w), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - x * w)),
-            (2.0 * (x * z - y * w), 2.0 * (y * z + x * w), 1.0 - 2.0 * (x * x + y * y)))
-
-
-def _sandwich(r: Matrix, c: Sequence[float]) -> Cov:
-    """R C Rᵀ of a row-major 3×3 C."""
-    (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r
-    c00, c01, c02, c10, c11, c12, c20, c21, c22 = c
-    t00 = r00 * c00 + r01 * c10 + r02 * c20
-    t01 = r00 * c01 + r01 * c11 + r02 * c21
-    t02 = r00 * c02 + r01 * c12 + r02 * c22
-    t10 = r10 * c00 + r11 * c10 + r12 * c20
-    t11 = r10 * c01 + r11 * c11 + r12 * c21
-    t12 = r10 * c02 + r11 * c12 + r12 * c22
-    t20 = r20 * c00 + r21 * c10 + r22 * c20
-    t21 = r20 * c01 + r21 * c11 + r22 * c21
-    t22 = r20 * c02 + r21 * c12 + r22 * c22
-    return (t00 * r00 + t01 * r01 + t02 * r02, t00 * r10 + t01 * r11 + t02 * r12,
-            t00 * r20 + t01 * r21 + t02 * r22,
-            t10 * r00 + t11 * r01 + t12 * r02, t10 * r10 + t11 * r11 + t12 * r12,
-            t10 * r20 + t11 * r21 + t12 * r22,
-            t20 * r00 + t21 * r01 + t22 * r02, t20 * r10 + t21 * r11 + t22 * r12,
-            t20 * r20 + t21 * r21 + t22 * r22)
-
-
-def _transposed(r: Matrix) -> Matrix:
-    return ((r[0][0], r[1][0], r[2][0]), (r[0][1], r[1][1], r[2][1]), (r[0][2], r[1][2], r[2][2]))
-
-
-def euler_axes(q: Quat) -> Matrix:
-    """E (rows) of a unit quaternion: δ_world = E (droll, dpitch, dyaw) for R = Rz Ry Rx.
-
-    Its columns are the axes of the three angles in the world: R e_x, Rz(yaw) e_y, e_z.
-    """
-    x, y, z, w = q
-    r00, r10, r20 = 1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y + z * w), 2.0 * (x * z - y * w)
-    horizontal = hypot(r00, r10)
-    cy, sy = (r00 / horizontal, r10 / horizontal) if horizontal > 0.0 else (1.0, 0.0)
-    return ((r00, -sy, 0.0), (r10, cy, 0.0), (r20, 0.0, 1.0))
-
-
-def _rotate_transposed(r: Matrix, v: Sequence[float]) -> Vec:
-    return (r[0][0] * v[0] + r[1][0] * v[1] + r[2][0] * v[2],
-            r[0][1] * v[0] + r[1][1] * v[1] + r[2][1] * v[2],
-            r[0][2] * v[0] + r[1][2] * v[1] + r[2][2] * v[2])
-
-
 def _finite(values: Sequence[float]) -> bool:
     """No NaN or inf among them (a sum carries both; only magnitudes near 1e308 could overflow)."""
     return isfinite(sum(values))
@@ -359,34 +291,6 @@ def _finite(values: Sequence[float]) -> bool:
 
 def _diagonal_ok(c: Sequence[float]) -> bool:
     return c[0] >= 0.0 and c[4] >= 0.0 and c[8] >= 0.0
-
-
-def _isotropic(c: Cov, variance: float) -> Cov:
-    return (c[0] + variance, c[1], c[2], c[3], c[4] + variance, c[5], c[6], c[7], c[8] + variance)
-
-
-def _scaled(f: float, c: Cov, variance: float) -> Cov:
-    """f C + variance I (written out: a comprehension costs a µs)."""
-    return (f * c[0] + variance, f * c[1], f * c[2], f * c[3], f * c[4] + variance, f * c[5],
-            f * c[6], f * c[7], f * c[8] + variance)
-
-
-def _diagonal(variance: float) -> Cov:
-    return (variance, 0.0, 0.0, 0.0, variance, 0.0, 0.0, 0.0, variance)
-
-
-def _blend(beta: float, c0: Cov, alpha: float, c1: Cov, m: Cov) -> Cov:
-    """beta C0 + alpha C1 + M."""
-    return (beta * c0[0] + alpha * c1[0] + m[0], beta * c0[1] + alpha * c1[1] + m[1],
-            beta * c0[2] + alpha * c1[2] + m[2], beta * c0[3] + alpha * c1[3] + m[3],
-            beta * c0[4] + alpha * c1[4] + m[4], beta * c0[5] + alpha * c1[5] + m[5],
-            beta * c0[6] + alpha * c1[6] + m[6], beta * c0[7] + alpha * c1[7] + m[7],
-            beta * c0[8] + alpha * c1[8] + m[8])
-
-
-def _plus(c: Cov, m: Cov) -> Cov:
-    return (c[0] + m[0], c[1] + m[1], c[2] + m[2], c[3] + m[3], c[4] + m[4], c[5] + m[5],
-            c[6] + m[6], c[7] + m[7], c[8] + m[8])
 
 
 # ------------------------------------------------------------------ the live buffer
@@ -410,7 +314,7 @@ class AttitudeBuffer:
         mx, my, mz, mw = (float(c) for c in config.mounting)
         norm = sqrt(mx * mx + my * my + mz * mz + mw * mw)
         self._mounting: Quat = (mx / norm, my / norm, mz / norm, mw / norm)
-        self._mounting_matrix = _matrix(self._mounting)
+        self._mounting_matrix = matrix_from_quaternion(self._mounting)
         sr, sp, sy = config.unknown_orientation_stddev
         self._unknown_covariance: Cov = (sr * sr, 0.0, 0.0, 0.0, sp * sp, 0.0, 0.0, 0.0, sy * sy)
         v = config.unknown_rate_stddev ** 2
@@ -508,8 +412,8 @@ class AttitudeBuffer:
                 return SampleStatus.INVALID
             if not any(rc):
                 rc = self._unknown_rate_covariance
-            rate = _rotate_transposed(self._mounting_matrix, (rx, ry, rz))
-            rate_cov = _sandwich(_matrix(q_imu), rc)
+            rate = rotate_transposed(self._mounting_matrix, (rx, ry, rz))
+            rate_cov = sandwich(matrix_from_quaternion(q_imu), rc)
         if not any(oc):
             oc = self._unknown_covariance
 
@@ -521,7 +425,8 @@ class AttitudeBuffer:
             self.restarts += 1
             self.clear()
             status = SampleStatus.RESTARTED
-        sample = _Sample(_qmul(q_imu, self._mounting), rate, _sandwich(euler_axes(q_imu), oc), rate_cov)
+        sample = _Sample(quaternion_multiply(q_imu, self._mounting), rate, sandwich(euler_axes(q_imu), oc),
+                         rate_cov)
         self._brackets.append(self._bracket(stamp, sample) if stamps else None)
         stamps.append(int(stamp))
         self._samples.append(sample)
@@ -539,7 +444,7 @@ class AttitudeBuffer:
         h_ns = stamp - self._stamps[-1]
         h = h_ns * NS
         x0, y0, z0, w0 = last.q
-        theta = _qlog(_qmul((-x0, -y0, -z0, w0), new.q))
+        theta = rotation_vector_from_quaternion(quaternion_multiply((-x0, -y0, -z0, w0), new.q))
         mean = (theta[0] / h, theta[1] / h, theta[2] / h)
         accel: Vec | None = None
         jerk: Vec | None = None
@@ -598,7 +503,9 @@ class AttitudeBuffer:
         alpha = (t - t0) / (t1 - t0)
         a, b = (t - t0) * NS, (t1 - t) * NS
         ab = a * b
-        q = _qmul(q0, _qexp(alpha * th[0] + ab * c[0], alpha * th[1] + ab * c[1], alpha * th[2] + ab * c[2]))
+        step = quaternion_from_rotation_vector(alpha * th[0] + ab * c[0], alpha * th[1] + ab * c[1],
+                                               alpha * th[2] + ab * c[2])
+        q = quaternion_multiply(q0, step)
         beta = 1.0 - alpha
         half = 0.5 * ab
         if rated:
@@ -607,12 +514,12 @@ class AttitudeBuffer:
             cubic = ab * (b - a) / 12.0
             quartic = ab * (ab + (b - a) * h) / 24.0
             left = (cubic * cubic * jerk_sq + quartic * quartic * snap_sq) / 3.0
-            motion = _scaled(half * half, rate_noise, left)
+            motion = scaled(half * half, rate_noise, left)
         else:
             rate = mean_rate
             accel_sq = 0.0 if d is None else d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
-            motion = _diagonal(half * half * accel_sq / 3.0)
-        return Attitude(stamp, q, rate, _blend(beta, c0, alpha, c1, motion), motion, 0.0)
+            motion = diagonal(half * half * accel_sq / 3.0)
+        return Attitude(stamp, q, rate, blend(beta, c0, alpha, c1, motion), motion, 0.0)
 
     def _extrapolate(self, stamp: int, ahead_ns: int) -> Attitude | AttitudeStatus:
         """Past the newest sample by ahead_ns >= 0."""
@@ -629,16 +536,17 @@ class AttitudeBuffer:
             rate = sample.rate
             tau2 = tau * tau
             curvature = 0.5 * tau2
-            motion = _scaled(tau2, sample.rate_covariance,
+            motion = scaled(tau2, sample.rate_covariance,
                              tau2 * self.drift_var + curvature * curvature * accel_sq / 3.0)
         elif bracket is not None:
             rate = bracket.mean_rate
             curvature = 0.5 * tau * (tau + bracket.h)
-            motion = _diagonal(tau * tau * self.drift_var + curvature * curvature * accel_sq / 3.0)
+            motion = diagonal(tau * tau * self.drift_var + curvature * curvature * accel_sq / 3.0)
         else:
             return AttitudeStatus.NO_RATE
-        q = _qmul(sample.q, _qexp(rate[0] * tau, rate[1] * tau, rate[2] * tau))
-        return Attitude(stamp, q, rate, _plus(sample.covariance, motion), motion, tau)
+        q = quaternion_multiply(sample.q,
+                                quaternion_from_rotation_vector(rate[0] * tau, rate[1] * tau, rate[2] * tau))
+        return Attitude(stamp, q, rate, plus(sample.covariance, motion), motion, tau)
 
     def tilt_at(self, stamp: int, extrapolate: bool = False) -> Tilt | AttitudeStatus:
         """Roll, pitch and their covariance at the stamp (`Attitude.tilt`), or why there is none."""
@@ -662,9 +570,9 @@ class AttitudeBuffer:
         and the drift between them, random_walk² |Δt| + drift_rate² Δt² per axis.
         """
         x, y, z, w = now.quaternion
-        q = _qmul((-x, -y, -z, w), then.quaternion)
+        q = quaternion_multiply((-x, -y, -z, w), then.quaternion)
         dt = abs(now.stamp - then.stamp) * NS
-        motion = _plus(now.motion_covariance, then.motion_covariance)
-        cov = _isotropic(_sandwich(_transposed(now.rotation()), motion),
+        motion = plus(now.motion_covariance, then.motion_covariance)
+        cov = isotropic(sandwich(transposed(now.rotation()), motion),
                          self.walk_var * dt + self.drift_var * dt * dt)
         return Relative(q, cov)
