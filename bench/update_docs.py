@@ -6,6 +6,8 @@ A figure in the docs lives in a generated block, which names the command that pr
     ...that command's standard output, as it printed it...
     <!-- end bench -->
 
+(`<!-- bench text: ... -->` puts a command's plain-text output in a code fence.)
+
 This script runs each block's command from the repository root (in the sourced workspace) and
 replaces the block's body with what the command printed, followed by a line naming the machine
 it ran on (CPU model, cores, the load average before and after) and the date. A command that
@@ -29,7 +31,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-BLOCK = re.compile(r"(<!-- bench: (?P<command>.+?) -->\n)(?P<body>.*?)(<!-- end bench -->)", re.DOTALL)
+BLOCK = re.compile(r"(<!-- bench(?P<text> text)?: (?P<command>.+?) -->\n)(?P<body>.*?)(<!-- end bench -->)",
+                   re.DOTALL)
 
 
 @dataclass(frozen=True)
@@ -61,7 +64,7 @@ def load() -> str:
     return f"{one:.2f} (5 min {five:.2f})"
 
 
-def run(command: str) -> str:
+def run(command: str) -> tuple[str, str]:
     """The command's output and the machine line; a failing command stops the update."""
     before, start = load(), time.monotonic()
     print(f"$ {command}", file=sys.stderr, flush=True)
@@ -72,7 +75,7 @@ def run(command: str) -> str:
     took = time.monotonic() - start
     machine = (f"*Measured {time.strftime('%Y-%m-%d')} on {cpu_model()}, {os.cpu_count()} cores, "
                f"load {before} before and {load()} after; {took:.0f} s.*")
-    return f"{result.stdout.rstrip()}\n\n{machine}\n"
+    return result.stdout.rstrip(), machine
 
 
 def main() -> int:
@@ -87,13 +90,17 @@ def main() -> int:
         for command in dict.fromkeys(b.command for b in wanted):
             print(command)
         return 0
-    outputs: dict[str, str] = {}
+    outputs: dict[str, tuple[str, str]] = {}
     for block in wanted:
         if block.command not in outputs:
             outputs[block.command] = run(block.command)
 
     def filled(m: re.Match[str]) -> str:
-        return m[1] + outputs[m["command"]] + m[4] if m["command"] in outputs else m[0]
+        if m["command"] not in outputs:
+            return m[0]
+        output, machine = outputs[m["command"]]
+        body = f"```\n{output}\n```\n" if m["text"] else f"{output}\n"
+        return f"{m[1]}{body}\n{machine}\n{m[5]}"
 
     for path in dict.fromkeys(b.path for b in wanted):
         path.write_text(BLOCK.sub(filled, path.read_text()))
