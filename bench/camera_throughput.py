@@ -11,12 +11,16 @@ Frames come from the simulated camera (polsun_core.camera_sim: a 185° fisheye a
 from __future__ import annotations
 
 import argparse
+import os
 import statistics
 import sys
 import time
 from collections.abc import Callable
 from pathlib import Path
 
+# one core, as a node's frame callback runs: BLAS may not spread a product over the others
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src" / "polsun_core"))
 
 from polsun_core import mosaic

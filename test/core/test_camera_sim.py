@@ -102,7 +102,9 @@ def test_clouds_are_weakly_polarized_patches():
 
 def test_the_blocks_reach_the_cramer_rao_bound():
     # Monte Carlo of the sun from the camera's blocks (maximum likelihood, the frame's own σ_φ):
-    # its mean squared error is the bound's trace F⁻¹ (2 dof per frame)
+    # its mean squared error is the bound's trace F⁻¹ (2 dof per frame). A dim exposure: at 320
+    # pixels across a 185° fisheye a block is 6° wide, and the second-order difference between a
+    # block's mean Stokes vector and its centre's, coherent over the sky, would show at high SNR.
     simulator = CameraSimulator(CameraSimConfig(field_of_view_deg=170.0, zenith_level=0.02, seed=8), SMALL)
     head = CameraHead(CameraConfig(block_size=4, saturation_dn=4095.0))
     errors, bounds = [], []

@@ -39,7 +39,7 @@ from polsun_core.lens import Intrinsics, meridional_rows
 from polsun_core.validation import invalid
 
 MAX_BLOCK_SIZE = 256
-"""Superpixels per block side; block sums stay exact in float32 rows up to here."""
+"""Superpixels per block side (a block of 512 × 512 pixels is far beyond any use)."""
 
 _GEOMETRY_CACHE = 4
 

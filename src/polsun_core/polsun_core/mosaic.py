@@ -213,21 +213,21 @@ def block_sums(planes: np.ndarray, block_size: int) -> BlockSums:
         return BlockSums(plain, plain, np.zeros_like(plain))
     view = planes[:, :rows * b, :columns * b].reshape(4 * rows, b, columns * b)
     local = np.arange(b) - 0.5 * (b - 1)  # superpixel offsets from the block centre
-    # Down the rows in float32 (Σ I exact: B ≤ 256 samples of ≤ 16 bits stay below 2^24), then
-    # across by strided slices into float64. Plain ufunc loops: BLAS would thread these small
-    # products, which costs more than it saves on a loaded machine.
+    # Down the rows, then across by strided slices, in float32: Σ I of 16-bit samples is exact up
+    # to B = 16 (below 2^24) and within 1e-7 beyond. Plain ufunc loops: BLAS would thread these
+    # small products, which costs more than it saves on a loaded machine.
     down = np.empty((3, 4 * rows, columns * b), dtype=np.float32)
     view.sum(axis=1, out=down[0])
     np.einsum("kic,i->kc", view, local.astype(np.float32), out=down[1])
     np.einsum("kic,kic->kc", view, view, out=down[2])
-    across = down[:, :, 0::b].astype(np.float64)
-    moment_x = local[0] * across[0]
+    across = down[:, :, 0::b].copy()
+    moment_x = np.float32(local[0]) * down[0, :, 0::b]
     for j in range(1, b):
         across += down[:, :, j::b]
-        moment_x += local[j] * down[0, :, j::b]
+        moment_x += np.float32(local[j]) * down[0, :, j::b]
     shape = (4, rows, columns)
-    plain, moment_y, squares = (a.reshape(shape) for a in across)
-    moment_x = moment_x.reshape(shape)
+    plain, moment_y, squares = (a.reshape(shape).astype(np.float64) for a in across)
+    moment_x = moment_x.reshape(shape).astype(np.float64)
     count = b * b
     second = count * (count - 1) / 12.0  # Σ of a local coordinate squared over the block
     offset_x = 0.5 * (np.array([0.0, 1.0, 0.0, 1.0]) - 0.5)[:, None, None]  # px → superpixels
@@ -238,14 +238,15 @@ def block_sums(planes: np.ndarray, block_size: int) -> BlockSums:
 
 
 def block_total(plane: np.ndarray, block_size: int) -> np.ndarray:
-    """The sum of one per-superpixel quantity (H/2, W/2) over every whole block, float64."""
+    """The sum of one per-superpixel quantity (H/2, W/2) over every whole block, float64 (added
+    in the plane's dtype, as :func:`block_sums`)."""
     b = block_size
     rows, columns = plane.shape[0] // b, plane.shape[1] // b
     down = plane[:rows * b, :columns * b].reshape(rows, b, columns * b).sum(axis=1)
-    total = down[:, 0::b].astype(np.float64)
+    total = down[:, 0::b].copy()
     for j in range(1, b):
         total += down[:, j::b]
-    return total
+    return total.astype(np.float64)
 
 
 def centre_variance_factor(block_size: int) -> float:
