@@ -177,6 +177,7 @@ def test_angle_and_degree_against_a_least_squares_fit(name):
             k = i * loop.shape[2] + j
             assert _axial(images.aolp[i, j], psi) < 2e-6 and _axial(blocks.aolp[k], psi) < 1e-8
             assert images.dolp[i, j] == pytest.approx(d, abs=1e-6)
+            assert images.intensity[i, j] == pytest.approx(s0, rel=1e-6)
             assert blocks.dolp[k] == pytest.approx(d, abs=1e-8)
             assert blocks.intensity[k] == pytest.approx(s0, rel=1e-8)
 
