@@ -42,6 +42,8 @@ MAX_BLOCK_SIZE = 256
 """Superpixels per block side (a block of 512 × 512 pixels is far beyond any use)."""
 
 _GEOMETRY_CACHE = 4
+BAND_SUPERPIXELS = 1 << 17
+"""About this many superpixels (2 MB of float32 planes) are processed at a time."""
 
 
 class BlockStatus(Status):
@@ -243,15 +245,18 @@ class CameraHead:
         cfg, layout = self.config, self.layout
         geometry = self.geometry(intrinsics)
         saturation = float(mosaic.top_code(encoding) if cfg.saturation_dn is None else cfg.saturation_dn)
-        planes = mosaic.superpixel_planes(raw)
-        residual = mosaic.redundancy(planes, layout)
-        if noise is None:
-            noise = self._sensor_noise or mosaic.frame_noise(
-                planes, residual, layout, cfg.black_level_dn, saturation, geometry.excluded_superpixels)
         b = cfg.block_size
         count = b * b
-        low, high = mosaic.block_range(raw, b)
-        saturated = high.reshape(-1) >= saturation
+        bands = _Bands(raw.shape, b, layout, cfg.black_level_dn, saturation, images)
+        for start in range(0, raw.shape[0] // 2, bands.rows):
+            excluded = (None if geometry.excluded_superpixels is None
+                        else geometry.excluded_superpixels[start:start + bands.rows])
+            bands.add(raw[2 * start:2 * (start + bands.rows)], start, excluded)
+        if noise is None:
+            noise = self._sensor_noise or mosaic.fit_noise(*bands.noise_samples())
+        low, high = bands.low.reshape(-1), bands.high.reshape(-1)
+        plain, centre = bands.plain.reshape(4, -1), bands.centre.reshape(4, -1)
+        saturated = high >= saturation
         status = np.select(
             [geometry.masked, geometry.off_lens, saturated, np.full(saturated.shape, noise is None)],
             [BlockStatus.MASKED, BlockStatus.OFF_LENS, BlockStatus.SATURATED, BlockStatus.NO_NOISE],
@@ -259,20 +264,17 @@ class CameraHead:
         n = status.size
         phi = phi_stddev = degree = degree_stddev = intensity = np.full(n, np.nan)
         if noise is not None:
-            sums = mosaic.block_sums(planes, b)
-            plain, centre = sums.plain.reshape(4, -1), sums.centre.reshape(4, -1)
             pol = mosaic.block_polarization(centre, count, layout, noise, cfg.black_level_dn,
                                             mosaic.centre_variance_factor(b))
             signal = plain - count * cfg.black_level_dn
             # Σ r² over the block against its expectation: χ² with one dof per superpixel; and
             # each channel's residual from its plane against the channel's pixel variance
-            redundancy_chi2 = (mosaic.block_total(residual * residual, b).reshape(-1)
+            redundancy_chi2 = (bands.redundancy_total.reshape(-1)
                                / noise.variance((layout.redundancy**2) @ signal, count))
-            plane_chi2 = np.sum(sums.plane_residual.reshape(4, -1) / noise.variance(signal / count, 1.0),
+            plane_chi2 = np.sum(bands.plane_residual.reshape(4, -1) / noise.variance(signal / count, 1.0),
                                 axis=0)
             with np.errstate(invalid="ignore", divide="ignore"):
-                dark = (low.reshape(-1) <= 0) | ~(pol.intensity > cfg.min_intensity_snr
-                                                  * np.sqrt(pol.intensity_variance))
+                dark = (low <= 0) | ~(pol.intensity > cfg.min_intensity_snr * np.sqrt(pol.intensity_variance))
             inconsistent = ~(redundancy_chi2 <= self._chi2_limit[0]) | ~(plane_chi2 <= self._chi2_limit[1])
             status = np.select([status != BlockStatus.OK, dark, inconsistent],
                                [status, BlockStatus.DARK, BlockStatus.INCONSISTENT], BlockStatus.OK)
@@ -286,4 +288,55 @@ class CameraHead:
             grid_shape=geometry.grid_shape, a=geometry.a, b=geometry.b, view=geometry.rays,
             phi=phi, phi_stddev=phi_stddev, degree=degree, degree_stddev=degree_stddev,
             intensity=intensity, status=status, centres=geometry.centres, noise=noise,
-            images=mosaic.polarization_images(planes, layout, cfg.black_level_dn) if images else None)
+            images=bands.images)
+
+
+class _Bands:
+    """A frame taken in bands of whole block rows, so that each band's float32 planes and their
+    temporaries stay in the processor's cache: the blocks' sums, ranges and χ² terms, the noise
+    samples on the frame's sampling grid, and the per-superpixel images when asked for."""
+
+    def __init__(self, shape: tuple[int, int], block_size: int, layout: mosaic.MosaicLayout,
+                 black_level: float, saturation: float, images: bool) -> None:
+        superpixel_rows, superpixel_columns = shape[0] // 2, shape[1] // 2
+        self.rows = block_size * max(1, BAND_SUPERPIXELS // (superpixel_columns * block_size))
+        self.block_size, self.layout = block_size, layout
+        self.black_level, self.saturation = black_level, saturation
+        self.stride = mosaic.noise_stride(superpixel_rows * superpixel_columns)
+        self._samples: list[tuple[np.ndarray, np.ndarray]] = []
+        grid = mosaic.block_grid(shape, block_size)
+        self.low = np.empty(grid, dtype=np.int64)
+        self.high = np.empty(grid, dtype=np.int64)
+        self.plain, self.centre, self.plane_residual = (np.empty((4, *grid)) for _ in range(3))
+        self.redundancy_total = np.empty(grid)
+        """Per block: the raw range, each channel's plain and centre sums and plane residual
+        (4, rows, columns), Σ r² of its superpixels."""
+        self.images = (mosaic.PolarizationImages(
+            *(np.empty((superpixel_rows, superpixel_columns), dtype=np.float32) for _ in range(3)))
+            if images else None)
+
+    def add(self, raw: np.ndarray, start: int, excluded: np.ndarray | None) -> None:
+        """The band of pixel rows `raw` that starts at superpixel row `start`."""
+        b = self.block_size
+        planes = mosaic.superpixel_planes(raw)
+        residual = mosaic.redundancy(planes, self.layout)
+        self._samples.append(mosaic.noise_samples(planes, residual, self.layout, self.black_level,
+                                                  self.saturation, self.stride, -start % self.stride,
+                                                  excluded))
+        sums = mosaic.block_sums(planes, b)
+        blocks = slice(start // b, start // b + sums.plain.shape[1])
+        self.low[blocks], self.high[blocks] = mosaic.block_range(raw, b)
+        self.plain[:, blocks], self.centre[:, blocks] = sums.plain, sums.centre
+        self.plane_residual[:, blocks] = sums.plane_residual
+        residual *= residual
+        self.redundancy_total[blocks] = mosaic.block_total(residual, b)
+        if self.images is not None:
+            band = mosaic.polarization_images(planes, self.layout, self.black_level)
+            rows = slice(start, start + planes.shape[1])
+            self.images.aolp[rows], self.images.dolp[rows] = band.aolp, band.dolp
+            self.images.intensity[rows] = band.intensity
+
+    def noise_samples(self) -> tuple[np.ndarray, np.ndarray]:
+        """The frame's noise samples, x and r²."""
+        return (np.concatenate([x for x, _ in self._samples]),
+                np.concatenate([r2 for _, r2 in self._samples]))

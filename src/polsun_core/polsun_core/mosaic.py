@@ -226,15 +226,21 @@ def block_sums(planes: np.ndarray, block_size: int) -> BlockSums:
         across += down[:, :, j::b]
         moment_x += np.float32(local[j]) * down[0, :, j::b]
     shape = (4, rows, columns)
-    plain, moment_y, squares = (a.reshape(shape).astype(np.float64) for a in across)
+    plain, moment_y, residual = (a.reshape(shape).astype(np.float64) for a in across)
     moment_x = moment_x.reshape(shape).astype(np.float64)
     count = b * b
     second = count * (count - 1) / 12.0  # Σ of a local coordinate squared over the block
     offset_x = 0.5 * (np.array([0.0, 1.0, 0.0, 1.0]) - 0.5)[:, None, None]  # px → superpixels
     offset_y = 0.5 * (np.array([0.0, 0.0, 1.0, 1.0]) - 0.5)[:, None, None]
     centre = plain - (count / second) * (offset_x * moment_x + offset_y * moment_y)
-    residual = squares - plain * plain / count - (moment_x * moment_x + moment_y * moment_y) / second
-    return BlockSums(plain, centre, np.maximum(residual, 0.0))
+    # Σ I² less what the plane explains, (Σ I)²/N + (Σ I x)²/Σx² + (Σ I y)²/Σy², in place
+    residual -= plain * plain / count
+    moment_x *= moment_x
+    moment_y *= moment_y
+    moment_x += moment_y
+    moment_x /= second
+    residual -= moment_x
+    return BlockSums(plain, centre, np.maximum(residual, 0.0, out=residual))
 
 
 def block_total(plane: np.ndarray, block_size: int) -> np.ndarray:
@@ -357,29 +363,40 @@ def redundancy(planes: np.ndarray, layout: MosaicLayout) -> np.ndarray:
     return _combine(planes, layout.redundancy)
 
 
-def frame_noise(planes: np.ndarray, residual: np.ndarray, layout: MosaicLayout, black_level: float,
-                saturation: float, excluded: np.ndarray | None = None) -> NoiseModel | None:
-    """The frame's own noise (module docstring) from the redundancy `residual` (H/2, W/2) of its
-    superpixels; None when fewer than MIN_NOISE_SAMPLES superpixels with every channel inside
-    the converter's range (above 0, below `saturation`) and outside `excluded` (H/2, W/2,
-    True = not used) are left.
+def noise_stride(superpixels: int) -> int:
+    """Every how many superpixel rows and columns the frame's noise is sampled, for about
+    NOISE_SAMPLES samples of a frame of `superpixels`."""
+    return max(1, math.ceil(math.sqrt(superpixels / NOISE_SAMPLES)))
 
-    The fit is iteratively reweighted least squares of r² on x (weights 1/σ⁴(x), the inverse
-    variance of r²), each pass keeping the samples within 2.5 of their σ(x) and dividing
-    by the mean of clipped squares; it starts from sigma-clipped variances of equal-count bins
-    of x, so that edges and cloud borders, whose |r| is far above the noise, drop out.
-    """
-    stride = max(1, math.ceil(math.sqrt(residual.size / NOISE_SAMPLES)))
-    sample = planes[:, ::stride, ::stride].reshape(4, -1).astype(np.float64)
-    r2 = residual[::stride, ::stride].reshape(-1).astype(np.float64) ** 2
+
+def noise_samples(planes: np.ndarray, residual: np.ndarray, layout: MosaicLayout, black_level: float,
+                  saturation: float, stride: int, first_row: int = 0,
+                  excluded: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """x = Σ n_k² (I_k − black) and r² of the superpixels on the sampling grid (rows
+    first_row, first_row + stride, ..., every stride-th column) whose channels are all inside
+    the converter's range (above 0, below `saturation`) and which `excluded` (True = not used)
+    leaves; `residual` is their redundancy n·I."""
+    rows = slice(first_row, None, stride)
+    sample = planes[:, rows, ::stride].reshape(4, -1).astype(np.float64)
+    r2 = residual[rows, ::stride].reshape(-1).astype(np.float64) ** 2
     usable = (sample.max(axis=0) < saturation) & (sample.min(axis=0) > 0.0)
     if excluded is not None:
-        usable &= ~excluded[::stride, ::stride].reshape(-1)
-    if np.count_nonzero(usable) < MIN_NOISE_SAMPLES:
-        return None
+        usable &= ~excluded[rows, ::stride].reshape(-1)
     n = layout.redundancy
-    x = (n * n) @ (sample[:, usable] - black_level)
-    r2 = r2[usable]
+    return (n * n) @ (sample[:, usable] - black_level), r2[usable]
+
+
+def fit_noise(x: np.ndarray, r2: np.ndarray) -> NoiseModel | None:
+    """The pixel noise from samples of x and r² (:func:`noise_samples`); None with fewer than
+    MIN_NOISE_SAMPLES.
+
+    Iteratively reweighted least squares of r² on x (weights 1/σ⁴(x), the inverse variance of
+    r²), each pass keeping the samples within 2.5 of their σ(x) and dividing by the mean of
+    clipped squares; it starts from sigma-clipped variances of equal-count bins of x, so that
+    edges and cloud borders, whose |r| is far above the noise, drop out.
+    """
+    if x.size < MIN_NOISE_SAMPLES:
+        return None
     bins = min(NOISE_BINS, x.size // (MIN_NOISE_SAMPLES // 4))
     per_bin = x.size // bins
     order = np.argsort(x)[:bins * per_bin].reshape(bins, per_bin)
@@ -395,6 +412,14 @@ def frame_noise(planes: np.ndarray, residual: np.ndarray, layout: MosaicLayout, 
         kept = r2 < _CLIP * _CLIP * line
         slope, intercept = _fit_variance(x[kept], r2[kept] / _CLIPPED_MEAN, line[kept])
     return NoiseModel(slope, intercept, int(x.size))
+
+
+def frame_noise(planes: np.ndarray, residual: np.ndarray, layout: MosaicLayout, black_level: float,
+                saturation: float, excluded: np.ndarray | None = None) -> NoiseModel | None:
+    """The noise of a whole frame (module docstring) from its superpixels' redundancy
+    `residual` (H/2, W/2): :func:`noise_samples` on its sampling grid, :func:`fit_noise`."""
+    return fit_noise(*noise_samples(planes, residual, layout, black_level, saturation,
+                                    noise_stride(residual.size), excluded=excluded))
 
 
 def _fit_variance(x: np.ndarray, variance: np.ndarray, weight_variance: np.ndarray) -> tuple[float, float]:
@@ -437,23 +462,29 @@ def block_polarization(sums: np.ndarray, count: int, layout: MosaicLayout, noise
 
     Channels are independent with variance variance_factor · noise.variance(sum − count·black);
     ψ = ½ atan2(S2, S1) has gradient (S1 ∇S2 − S2 ∇S1) / (2 L²) and d = L/S0 has
-    (S1 ∇S1 + S2 ∇S2)/(L S0) − L ∇S0/S0² (L² = S1² + S2², ∇Sⱼ = row j of P).
+    (S1 ∇S1 + S2 ∇S2)/(L S0) − L ∇S0/S0² (L² = S1² + S2², ∇Sⱼ = row j of P: S = P I).
     """
     p = layout.stokes_matrix
     signal = np.asarray(sums, dtype=float) - count * black_level
     v = variance_factor * noise.variance(signal, count)
     s0, s1, s2 = np.einsum("jk,k...->j...", p, signal)
+    # Σ_k P_ik P_jk v_k for (i, j) = 00, 11, 22, 01, 02, 12: every variance below is a quadratic
+    # form in these, so no per-channel gradient is ever formed
+    pairs = np.stack([p[0] * p[0], p[1] * p[1], p[2] * p[2], p[0] * p[1], p[0] * p[2], p[1] * p[2]])
+    v00, v11, v22, v01, v02, v12 = np.einsum("jk,k...->j...", pairs, v)
     with np.errstate(divide="ignore", invalid="ignore"):
         l2 = s1 * s1 + s2 * s2
         length = np.sqrt(l2)
-        g_angle = (np.multiply.outer(p[2], s1) - np.multiply.outer(p[1], s2)) / (2.0 * l2)
-        g_degree = ((np.multiply.outer(p[1], s1) + np.multiply.outer(p[2], s2)) / (length * s0)
-                    - np.multiply.outer(p[0], length / (s0 * s0)))
+        # ∇ψ = (S1 ∇S2 − S2 ∇S1) / (2 L²); unpolarized to the last count, the angle is anything
+        angle_variance = (s1 * s1 * v22 - 2.0 * s1 * s2 * v12 + s2 * s2 * v11) / (4.0 * l2 * l2)
+        # ∇d = a ∇S1 + b ∇S2 + c ∇S0 with a, b = S1, S2 / (L S0) and c = −L / S0²
+        a, b, c = s1 / (length * s0), s2 / (length * s0), -length / (s0 * s0)
+        degree_variance = (a * a * v11 + b * b * v22 + c * c * v00
+                           + 2.0 * (a * b * v12 + a * c * v01 + b * c * v02))
         return BlockPolarization(
             aolp=0.5 * np.arctan2(s2, s1),
-            # unpolarized to the last count: the angle is anything
-            aolp_variance=np.where(l2 > 0.0, np.sum(g_angle * g_angle * v, axis=0), np.inf),
+            aolp_variance=np.where(l2 > 0.0, angle_variance, np.inf),
             dolp=length / s0,
-            dolp_variance=np.sum(g_degree * g_degree * v, axis=0),
+            dolp_variance=degree_variance,
             intensity=s0 / count,
-            intensity_variance=np.einsum("k,k...->...", p[0] * p[0], v) / count**2)
+            intensity_variance=v00 / count**2)
