@@ -1,7 +1,9 @@
-"""What a polarization camera frame costs in polsun_core: a raw mono16 mosaic to per-superpixel
-AoLP/DoLP images and per-block measurements, by stage, against resolution and block size.
+"""What a polarization camera frame costs in polsun_core: a raw mono16 mosaic to per-block
+measurements, and with per-superpixel AoLP/DoLP images, against resolution and block size.
 Prints one Markdown table (ms per frame on one core: the median of --repeat runs, and the
-fastest), and the one-off cost of a camera info's rays and rows.
+fastest in brackets), with three stages on their own for scale (CameraHead.measure runs them
+in bands of block rows, so they do not add up to it), and the one-off cost of a camera info's
+rays and rows.
 
 Frames come from the simulated camera (polsun_core.camera_sim: a 185° fisheye at the zenith,
 12-bit), so the blocks' statuses are those of a clear sky. Runs without a colcon build:
@@ -47,35 +49,33 @@ def main() -> int:
     parser.add_argument("--repeat", type=int, default=15)
     parser.add_argument("--sizes", nargs="+", default=["640x480", "1280x1024", "2448x2048"])
     args = parser.parse_args()
-    print("| frame | block | superpixels → planes | noise fit | blocks (sums, statuses, φ, σ) "
-          "| measure | AoLP/DoLP images | measure + images | blocks | ok |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
+    print("| frame | block | measure: blocks | measure: blocks + AoLP/DoLP images | blocks | ok "
+          "| whole-frame stages: planes, noise fit, images |")
+    print("|---|---|---|---|---|---|---|")
     one_off = []
     for size in args.sizes:
         width, height = (int(v) for v in size.split("x"))
         intrinsics = Intrinsics.ideal_fisheye(width, height, FIELD_OF_VIEW_DEG)
         frame = CameraSimulator(CameraSimConfig(), intrinsics).render()
         raw = frame.image
-        planes = mosaic.superpixel_planes(raw)
-        residual = mosaic.redundancy(planes, mosaic.MosaicLayout())
         layout = mosaic.MosaicLayout()
-        t_planes = timed(lambda: mosaic.superpixel_planes(raw), args.repeat)
-        t_noise = timed(lambda: mosaic.frame_noise(planes, residual, layout, 0.0, 4095.0), args.repeat)
-        t_images = timed(lambda: mosaic.polarization_images(planes, layout), args.repeat)
+        planes = mosaic.superpixel_planes(raw)
+        residual = mosaic.redundancy(planes, layout)
+        stages = [timed(lambda: mosaic.superpixel_planes(raw), args.repeat),
+                  timed(lambda: mosaic.frame_noise(planes, residual, layout, 0.0, 4095.0), args.repeat),
+                  timed(lambda: mosaic.polarization_images(planes, layout), args.repeat)]
         for block_size in BLOCK_SIZES:
             head = CameraHead(CameraConfig(block_size=block_size, saturation_dn=4095.0))
             start = time.perf_counter()
             head.geometry(intrinsics)
             one_off.append((size, block_size, 1e3 * (time.perf_counter() - start)))
-            t_measure = timed(lambda: head.measure(raw, frame.encoding, intrinsics), args.repeat)
-            t_both = timed(lambda: head.measure(raw, frame.encoding, intrinsics, images=True), args.repeat)
+            blocks = timed(lambda: head.measure(raw, frame.encoding, intrinsics), args.repeat)
+            both = timed(lambda: head.measure(raw, frame.encoding, intrinsics, images=True), args.repeat)
             result = head.measure(raw, frame.encoding, intrinsics)
-            blocks = t_measure[0] - t_planes[0] - t_noise[0]
             print(f"| {width}×{height} ({width * height / 1e6:.1f} MP) | {block_size} "
-                  f"| {t_planes[0]:.1f} ({t_planes[1]:.1f}) | {t_noise[0]:.1f} ({t_noise[1]:.1f}) "
-                  f"| {blocks:.1f} | {t_measure[0]:.1f} ({t_measure[1]:.1f}) "
-                  f"| {t_images[0]:.1f} ({t_images[1]:.1f}) | {t_both[0]:.1f} ({t_both[1]:.1f}) "
-                  f"| {result.status.size} | {int(result.ok.sum())} |")
+                  f"| {blocks[0]:.1f} ({blocks[1]:.1f}) | {both[0]:.1f} ({both[1]:.1f}) "
+                  f"| {result.status.size} | {int(result.ok.sum())} "
+                  f"| {', '.join(f'{m:.1f} ({f:.1f})' for m, f in stages)} |")
     print()
     print("| frame | block | rays and rows, once per camera info (ms) |")
     print("|---|---|---|")
