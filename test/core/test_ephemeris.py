@@ -115,3 +115,28 @@ def test_delta_t_model_against_observed_values():
     observed = {1970: 40.18, 1990: 56.86, 2000: 63.83, 2005: 64.69}
     t = np.array([np.datetime64(f"{y}-01-01") for y in observed])
     np.testing.assert_allclose(delta_t_seconds(t), list(observed.values()), atol=1.0)
+
+
+def test_the_sun_track_is_the_spa_on_its_knots_and_within_1e_8_rad_between(monkeypatch):
+    from polsun_core import ephemeris
+
+    site = (-33.9, 18.4, 10.0)
+    track = ephemeris.SunTrack(*site, origin_s=1436227200.25)
+    knots = track.origin_s + np.arange(5) * ephemeris.KNOT_S
+    np.testing.assert_allclose(track.at(knots), ephemeris.sun_direction_enu(knots, *site), rtol=0, atol=1e-15)
+    between = track.origin_s + np.random.default_rng(2).uniform(0.0, 120.0, 300)
+    direct = ephemeris.sun_direction_enu(between, *site)
+    angle = 2.0 * np.arcsin(np.linalg.norm(track.at(between) - direct, axis=-1) / 2.0)
+    assert angle.max() < 1e-8
+    # A time on a knot costs that knot alone; the cache keeps the newest knots.
+    calls: list[int] = []
+    real = ephemeris.sun_direction_enu
+    monkeypatch.setattr(ephemeris, "sun_direction_enu",
+                        lambda t, *a: calls.append(np.size(t)) or real(t, *a))
+    fresh = ephemeris.SunTrack(*site)
+    fresh.at(1436227300.0)
+    assert calls == [1]
+    fresh.at(1436227300.5)
+    assert calls == [1, 1]  # the knot before it is cached
+    fresh.at(1436227300.0 + np.arange(200))
+    assert len(fresh._knots) == ephemeris.KNOT_CACHE and max(fresh._knots) == 1436227499

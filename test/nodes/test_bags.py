@@ -343,8 +343,12 @@ def test_replayed_live_estimator_and_process_bag_agree(tmp_path, voltages_bag, p
     assert [m.header for m in live["/sun_vector"]] == [m.header for _, m in offline["/sun_vector"]]
     assert [m.header for m in live["/polarization"]] == \
         [m.header for _, m in offline["/polarization"]]
-    assert all(math.isnan(m.direction.x) for m in live["/sun_estimate"]
-               if m.status == SunEstimate.STATUS_INSUFFICIENT)
+    # What a cycle did not estimate goes out as not reported (REP-145), never as NaN.
+    insufficient = [m for m in live["/sun_estimate"] if m.status == SunEstimate.STATUS_INSUFFICIENT]
+    assert insufficient and all(
+        (m.direction.x, m.direction.y, m.direction.z) == (0.0, 0.0, 0.0) and m.covariance[0] == -1.0
+        and m.azimuth_stddev == -1.0 for m in insufficient)
+    assert all(math.isfinite(v) for _, v in flatten(list(live.values())) if isinstance(v, float))
 
 
 # -- record_bag -----------------------------------------------------------------------------

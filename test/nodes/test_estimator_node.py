@@ -169,7 +169,7 @@ def test_malformed_voltages_are_counted_on_diagnostics_and_the_next_is_estimated
     def rejected_reported() -> bool:
         for data in bad.values():
             publisher.publish(data)
-        return all(int(values().get(f"voltages_rejected.{reason}", 0)) > 0 for reason in bad)
+        return all(int(values().get(f"input_rejected.voltages.{reason}", 0)) > 0 for reason in bad)
 
     assert spin_until(executor, rejected_reported, timeout_s=10.0), values()
     assert int(values()["cycles"]) == 0 and estimates == []
@@ -183,8 +183,8 @@ def test_malformed_voltages_are_counted_on_diagnostics_and_the_next_is_estimated
 
     assert spin_until(executor, estimated)
     assert estimates[0].status == SunEstimate.STATUS_OK and estimates[0].header.stamp == STAMP
-    total = sum(estimator._rejected.values())
-    assert total >= len(bad) and set(estimator._rejected) == set(bad)
+    rejected = estimator._inputs.rejected
+    assert sum(rejected.values()) >= len(bad) and set(rejected) == {f"voltages.{r}" for r in bad}
 
 
 def test_rejected_runtime_parameter_keeps_the_old_value(estimator):

@@ -127,3 +127,45 @@ def sun_direction_enu(
     return np.stack(
         [cos_el * np.sin(azimuth), cos_el * np.cos(azimuth), np.sin(elevation)], axis=-1
     )
+
+
+KNOT_S = 1.0
+"""s between the SPA evaluations of a `SunTrack`: the sun moves ~7e-5 rad/s, so a linear
+interpolation between knots 1 s apart is off by a few 1e-9 rad (tested < 1e-8), while the SPA
+costs milliseconds a time (sunposition evaluates one time at a time)."""
+KNOT_CACHE = 64
+
+
+class SunTrack:
+    """The sun in ENU at one site at any instants: the SPA at knots `origin_s + k · KNOT_S`,
+    linearly interpolated, the knots cached (the newest kept: time runs forward). A time on a
+    knot is the SPA's own value (renormalised). For the simulator (knots from its start), the sun compass and
+    the tools that process recordings, where one SPA per estimate would cost more than the
+    estimate."""
+
+    def __init__(self, latitude_deg: float, longitude_deg: float, altitude_m: float,
+                 origin_s: float = 0.0) -> None:
+        self.site = (float(latitude_deg), float(longitude_deg), float(altitude_m))
+        self.origin_s = float(origin_s)
+        self._knots: dict[int, np.ndarray] = {}
+
+    def at(self, time_s: ArrayLike) -> np.ndarray:
+        """Unit sun vectors (..., 3) at POSIX seconds (...,)."""
+        position = (np.asarray(time_s, dtype=float) - self.origin_s) / KNOT_S
+        left = np.floor(position).astype(np.int64)
+        fraction = position - left
+        # A knot only weighs where the time falls between it and the one before.
+        wanted = np.unique(np.concatenate([left.ravel(), (left + 1)[fraction > 0.0]]))
+        missing = [int(k) for k in wanted if int(k) not in self._knots]
+        if missing:
+            suns = sun_direction_enu(self.origin_s + np.array(missing) * KNOT_S, *self.site)
+            self._knots.update(zip(missing, np.atleast_2d(suns)))
+        table = np.stack([self._knots[int(k)] for k in wanted])
+        i = np.searchsorted(wanted, left)
+        after = np.minimum(i + 1, len(wanted) - 1)
+        f = fraction[..., None]
+        sun = np.where(f > 0.0, (1.0 - f) * table[i] + f * table[after], table[i])
+        if len(self._knots) > KNOT_CACHE:
+            for k in sorted(self._knots)[:-KNOT_CACHE]:
+                del self._knots[k]
+        return sun / np.linalg.norm(sun, axis=-1, keepdims=True)

@@ -1,7 +1,7 @@
 """Simulated sensor head: attitude and turntable, sky → per-sensor (φ, d) → voltages.
 
 Pure numpy and deterministic for a given seed. Per cycle k at t = start + k / rate:
-sun ENU from the ephemeris (evaluated once a second and interpolated, see `EPHEMERIS_KNOT_S`);
+sun ENU from the ephemeris (evaluated once a second and interpolated: ephemeris.SunTrack);
 head attitude R (head → ENU: the configured one, the turntable decreasing yaw; or an attitude
 function of the elapsed seconds, e.g. a `vehicle_sim.Drive`, evaluated at each cycle's time);
 each sensor's view R z_A in ENU; the sky model's d and E-vector there (ENU, zenith +z);
@@ -25,7 +25,7 @@ from numpy.typing import ArrayLike
 
 from polsun_core import calibration as cal
 from polsun_core import sensor_model as sm
-from polsun_core.ephemeris import sun_direction_enu
+from polsun_core.ephemeris import SunTrack
 from polsun_core.geometry import (
     matrix_from_quaternion,
     quaternion_from_matrix,
@@ -35,11 +35,6 @@ from polsun_core.geometry import (
 from polsun_core.head import ChannelStatus, HeadGeometry
 from polsun_core.sky import SKY_MODELS, make_sky_model
 from polsun_core.validation import invalid, per_sensor
-
-# The SPA costs ~0.3 ms per time, too much for a 1 kHz head; the sun moves ~7e-5 rad/s, so
-# linear interpolation between knots 1 s apart is off by a few 1e-9 rad (tested < 1e-8).
-EPHEMERIS_KNOT_S = 1.0
-_KNOT_CACHE_SIZE = 64
 
 
 def parse_utc_iso8601(text: str) -> float:
@@ -290,7 +285,7 @@ class HeadSimulator:
         self._noise_rng = np.random.default_rng(seeds[1])
         self._cloud_rng = np.random.default_rng(seeds[2])
         self._next_index = 0
-        self._knots: dict[int, np.ndarray] = {}
+        self._sun: SunTrack | None = None
 
     def _start(self) -> float:
         """The start time, taken from the wall clock at the first use when none was set."""
@@ -299,24 +294,11 @@ class HeadSimulator:
         return self.start_time
 
     def sun_enu(self, elapsed_s: np.ndarray) -> np.ndarray:
-        """Sun direction in ENU `elapsed_s` seconds after the start, from ephemeris knots."""
-        cfg = self.config
-        position = np.asarray(elapsed_s, dtype=float) / EPHEMERIS_KNOT_S
-        left = np.floor(position).astype(np.int64)
-        wanted = np.unique(np.concatenate([left, left + 1]))
-        missing = [int(k) for k in wanted if int(k) not in self._knots]
-        if missing:
-            suns = sun_direction_enu(self._start() + np.array(missing) * EPHEMERIS_KNOT_S,
-                                     cfg.latitude_deg, cfg.longitude_deg, cfg.altitude_m)
-            self._knots.update(zip(missing, np.atleast_2d(suns)))
-        table = np.stack([self._knots[int(k)] for k in wanted])
-        i = np.searchsorted(wanted, left)
-        fraction = (position - left)[..., None]
-        sun = (1.0 - fraction) * table[i] + fraction * table[i + 1]
-        if len(self._knots) > _KNOT_CACHE_SIZE:  # keep the newest knots: time runs forward
-            for k in sorted(self._knots)[:-_KNOT_CACHE_SIZE]:
-                del self._knots[k]
-        return sun / np.linalg.norm(sun, axis=-1, keepdims=True)
+        """Sun direction in ENU `elapsed_s` seconds after the start (ephemeris.SunTrack)."""
+        if self._sun is None:
+            cfg = self.config
+            self._sun = SunTrack(cfg.latitude_deg, cfg.longitude_deg, cfg.altitude_m, self._start())
+        return self._sun.at(self._start() + np.asarray(elapsed_s, dtype=float))
 
     @staticmethod
     def _sky_params(config: HeadSimConfig) -> dict[str, float]:

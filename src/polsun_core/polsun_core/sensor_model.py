@@ -46,7 +46,8 @@ def forward(phi: np.ndarray, degree: np.ndarray, unit_angle: np.ndarray) -> tupl
 
 def _cosines(u1: np.ndarray, u2: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Invert each channel of eq. 2: c1 = d cos 2phi, c2 = d cos 2(phi + alpha)."""
-    return -np.tanh(np.asarray(u1) * LN10), -np.tanh(np.asarray(u2) * LN10)
+    with np.errstate(over="ignore"):  # a voltage beyond any rail: tanh saturates, as it should
+        return -np.tanh(np.asarray(u1) * LN10), -np.tanh(np.asarray(u2) * LN10)
 
 
 def inverse(u1: np.ndarray, u2: np.ndarray, unit_angle: np.ndarray) -> Inversion:

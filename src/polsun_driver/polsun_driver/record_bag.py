@@ -31,6 +31,7 @@ from std_msgs.msg import Header
 
 from polsun_common import diagnostics
 from polsun_common.bags import EXIT_BAG_ERROR, STORAGES, BagError, BagWriteError, BagWriter, message_class
+from polsun_common.inputs import InputGuard
 from polsun_common.runner import destroyed_on_failure, run
 
 NAME = "record_bag"
@@ -68,12 +69,14 @@ class Recorder(Node):
         self._wanted = {self.resolve_topic_name(t) for t in topics}
         self._skipped: set[str] = set()
         self._diagnostics = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics)
+        # Every callback guarded: a message recorded is its bytes as they came, whatever they hold.
+        self._inputs = InputGuard(self)
+        self._inputs.timer(DIAGNOSTICS_PERIOD_S, self._publish_diagnostics, "diagnostics")
         if max_loss_s > 0.0:
             # On the node's clock (the log time's), so a quiet topic is flushed in time too;
             # with the flush at half the bound on write, the oldest message is on disk by 3/4.
-            self.create_timer(max_loss_s / 4, self._flush_due)
-        self.create_timer(DISCOVERY_PERIOD_S, self._discover)
+            self._inputs.timer(max_loss_s / 4, self._flush_due, "flush")
+        self._inputs.timer(DISCOVERY_PERIOD_S, self._discover, "discovery")
         self._discover()
         if self._wanted:
             self.get_logger().info(f"waiting for {', '.join(sorted(self._wanted))}")
@@ -104,8 +107,8 @@ class Recorder(Node):
                 self._skipped.add(topic)
                 self.get_logger().error(f"not recording {topic}: {error}")
                 continue
-            self.create_subscription(msg_type, topic, partial(self._on_message, topic),
-                                     subscription_qos(offered), raw=True)
+            self._inputs.subscribe(msg_type, topic, partial(self._on_message, topic),
+                                   subscription_qos(offered), raw=True)
             self.get_logger().info(f"recording {topic} ({types[0]})")
 
     def _on_message(self, topic: str, data: bytes) -> None:
@@ -143,7 +146,8 @@ class Recorder(Node):
             Header(stamp=self.get_clock().now().to_msg()),
             [diagnostics.status(f"{self.get_name()}: recorder", str(self._writer.path), level,
                                 message, {"messages": self._writer.count,
-                                          "flushes": self._writer.flushes})]))
+                                          "flushes": self._writer.flushes,
+                                          **self._inputs.values()})]))
 
 
 def main(argv: list[str] | None = None) -> int:

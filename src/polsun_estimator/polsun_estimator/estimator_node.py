@@ -28,14 +28,15 @@ from rclpy.subscription import Subscription
 from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
-from polsun_common import cdr, diagnostics
+from polsun_common import cdr, diagnostics, inputs
 from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS, calibration
+from polsun_common.inputs import InputGuard
 from polsun_common.listening import listened
 from polsun_common.markers import MARKER_PARAMETERS, MarkerThrottle, sun_markers
 from polsun_common.messages import estimate_cdr, polarization_message
 from polsun_common.parameters import HEAD_PARAMETERS, SITE_PARAMETERS, ConfigError, declare, listed_options
 from polsun_common.runner import destroyed_on_failure, main_of
-from polsun_common.stamps import NS_PER_S, StampBuffer, nanoseconds
+from polsun_common.stamps import NS_PER_S, StampBuffer
 from polsun_core.calibrated_head import CalibratedEstimator, estimator_for
 from polsun_core.ephemeris import sun_direction_enu
 from polsun_core.head import EstimateStatus, HeadGeometry, status_label
@@ -91,9 +92,11 @@ class EstimatorNode(Node):
                                                               "sun_markers", 10)
         self._markers_throttle = MarkerThrottle(self._values["markers_period_s"])
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
+        # Every input checked where it enters, every callback guarded (polsun_common.inputs).
+        self._inputs = InputGuard(self)
         if subscribe_voltages:
-            self.create_subscription(SensorVoltages, "voltages", self._on_voltages_cdr,
-                                     VOLTAGES_QOS, raw=True)
+            self._inputs.subscribe(SensorVoltages, "voltages", self._on_voltages_cdr, VOLTAGES_QOS,
+                                   raw=True)
         self._orientation_sub: Subscription | None = None
         self._orientations: StampBuffer[tuple[float, float, float, float]] = \
             StampBuffer(ORIENTATION_BUFFER)
@@ -101,7 +104,7 @@ class EstimatorNode(Node):
         # Voltages waiting for their head orientation, oldest first, with their arrival time.
         self._waiting: deque[tuple[cdr.Voltages, float]] = deque()
         # Releases voltages whose orientation never came (orientation_wait_s).
-        self.create_timer(0.05, self._release_waiting)
+        self._inputs.timer(0.05, self._release_waiting, "orientation_wait")
 
         self._cycles = 0
         self._cycles_at_last_report = 0
@@ -109,14 +112,13 @@ class EstimatorNode(Node):
         """Estimates by status code (labelled only for diagnostics: a label costs per cycle)."""
         self._dropped: Counter[str] = Counter()
         self._ignored_sensors = 0
-        self._rejected: Counter[str] = Counter()
-        """`voltages` messages whose bytes were not a SensorVoltages, by CdrError.reason."""
         self._sign_evidence: Counter[str] = Counter()
         self._last_report = self.get_clock().now()
         # On the monotonic clock, as the queue's arrival times: a stall of the input, whatever
         # the (simulated) node clock does, and no rclpy Time made per cycle.
         self._last_input = time.monotonic()
-        self.create_timer(self._values["diagnostics_period_s"], self._publish_diagnostics)
+        self._inputs.timer(self._values["diagnostics_period_s"], self._publish_diagnostics,
+                           "diagnostics")
         self.get_logger().info(
             f"estimating the sun from {self._geometry.size} sensors with solver "
             f"'{self._values['solver']}'{', calibrated' if self._calibration else ''}")
@@ -158,7 +160,7 @@ class EstimatorNode(Node):
         fusing = self._uses_orientation()
         if fusing and self._orientation_sub is None:
             # Reliable and deep: a dropped attitude would rotate an epoch into the wrong frame.
-            self._orientation_sub = self.create_subscription(
+            self._orientation_sub = self._inputs.subscribe(
                 QuaternionStamped, "head_orientation", self._on_orientation,
                 QoSProfile(depth=ORIENTATION_BUFFER))
         elif not fusing and self._orientation_sub is not None:
@@ -166,9 +168,10 @@ class EstimatorNode(Node):
             self._orientation_sub = None
 
     def _on_orientation(self, msg: QuaternionStamped) -> None:
-        q = msg.quaternion
+        stamp = inputs.stamp(msg.header.stamp, self.get_clock().now().nanoseconds)
+        orientation = inputs.quaternion(msg.quaternion)
         with self._lock:
-            self._orientations.add(nanoseconds(msg.header.stamp), (q.x, q.y, q.z, q.w))
+            self._orientations.add(stamp, orientation)
             self._release_ready()
 
     def _orientation_at(self, stamp: int) -> tuple[float, float, float, float] | None:
@@ -178,14 +181,11 @@ class EstimatorNode(Node):
         return self._orientations.at(stamp)
 
     def _on_voltages_cdr(self, data: bytes) -> None:
-        """`voltages` as received: unpacked, or counted and dropped when malformed."""
+        """`voltages` as received: unpacked, or rejected (counted by reason) when malformed."""
         try:
             voltages = cdr.unpack_voltages(data)
         except cdr.CdrError as error:
-            with self._lock:
-                self._rejected[error.reason] += 1
-            self.get_logger().warning(f"voltages rejected: {error}", throttle_duration_sec=1.0)
-            return
+            raise inputs.Rejected(error.reason, str(error)) from None
         self.on_voltages(voltages)
 
     def on_voltages(self, voltages: cdr.Voltages) -> None:
@@ -213,7 +213,9 @@ class EstimatorNode(Node):
                     and time.monotonic() - arrived < self._values["orientation_wait_s"]:
                 return
             self._waiting.popleft()
-            self._estimate(voltages)
+            # One cycle that cannot be estimated costs that cycle, never the node.
+            with self._inputs.handling("voltages", voltages):
+                self._estimate(voltages)
 
     def _estimate(self, voltages: cdr.Voltages) -> None:
         sec, nanosec = voltages.sec, voltages.nanosec
@@ -228,7 +230,10 @@ class EstimatorNode(Node):
         # The plain vector first: it is what a navigation stack waits for.
         if sun_vector is not None:
             self._sun_vector_pub.publish(sun_vector)
-        self._sun_estimate_pub.publish(sun_estimate)
+        if sun_estimate is None:
+            self._inputs.drop("sun_estimate", "not_finite")
+        else:
+            self._sun_estimate_pub.publish(sun_estimate)
         if self._polarization_listeners:
             self._polarization_pub.publish(
                 polarization_message(estimate, self._header(sec, nanosec, frame_id)))
@@ -282,8 +287,8 @@ class EstimatorNode(Node):
             statuses[status_label(code)] += count
         bad = self._cycles - statuses["ok"]
         silent_s = time.monotonic() - self._last_input
-        if self._cycles == 0 and self._rejected:
-            level, message = diagnostics.ERROR, "every voltages message was malformed"
+        if self._cycles == 0 and self._inputs.any():
+            level, message = diagnostics.ERROR, "every input message was rejected"
         elif self._cycles == 0:
             level, message = diagnostics.STALE, "no voltages received yet"
         elif silent_s > self._values["input_timeout_s"]:
@@ -292,16 +297,14 @@ class EstimatorNode(Node):
             level, message = diagnostics.ERROR, "no usable sun estimate"
         elif self._dropped or bad:
             level, message = diagnostics.WARN, "sensors dropped or estimates flagged"
-        elif self._rejected:
-            level, message = diagnostics.WARN, "malformed voltages rejected"
+        elif self._inputs.any():
+            level, message = diagnostics.WARN, "input messages rejected"
         else:
             level, message = diagnostics.OK, "ok"
         values = {"rate_hz": f"{rate:.2f}", "cycles": self._cycles,
                   "solver": self._values["solver"],
-                  "sensors_not_in_geometry": self._ignored_sensors,
-                  "voltages_rejected": sum(self._rejected.values())}
-        values.update({f"voltages_rejected.{reason}": count
-                       for reason, count in sorted(self._rejected.items())})
+                  "sensors_not_in_geometry": self._ignored_sensors}
+        values.update(self._inputs.values())
         values.update({f"status.{name}": statuses[name]
                        for name in (status.label for status in EstimateStatus)})
         values.update({f"dropped.{key}": count for key, count in sorted(self._dropped.items())})

@@ -23,16 +23,17 @@ from geometry_msgs.msg import Quaternion
 from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
-from sensor_msgs.msg import Imu, NavSatFix, NavSatStatus
+from sensor_msgs.msg import Imu, NavSatFix
 from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
-from polsun_common import diagnostics
+from polsun_common import diagnostics, inputs
+from polsun_common.inputs import InputGuard
 from polsun_common.listening import listened
 from polsun_common.markers import MARKER_PARAMETERS, MarkerThrottle, heading_markers
 from polsun_common.parameters import SITE_PARAMETERS, ConfigError, ParameterSpec, declare, listed_options
 from polsun_common.runner import destroyed_on_failure, main_of
-from polsun_common.stamps import NS_PER_S, StampBuffer, nanoseconds
+from polsun_common.stamps import NS_PER_S, StampBuffer
 from polsun_core.ephemeris import sun_direction_enu
 from polsun_core.geometry import matrix_from_quaternion, quaternion_from_matrix, rotation_from_ypr
 from polsun_core.head import status_label
@@ -117,54 +118,51 @@ class HeadingNode(Node):
                                                               "heading_markers", 10)
         self._markers_throttle = MarkerThrottle(self._values["markers_period_s"])
         self._diagnostics_pub = self.create_publisher(DiagnosticArray, "/diagnostics", 10)
-        self.create_subscription(SunEstimate, "sun_estimate", self._on_sun_estimate,
-                                 qos_profile_sensor_data)
-        self.create_subscription(NavSatFix, "fix", self._on_fix, qos_profile_sensor_data)
+        # Every input checked where it enters, every callback guarded (polsun_common.inputs).
+        self._inputs = InputGuard(self)
+        self._inputs.subscribe(SunEstimate, "sun_estimate", self._on_sun_estimate,
+                               qos_profile_sensor_data)
+        self._inputs.subscribe(NavSatFix, "fix", self._on_fix, qos_profile_sensor_data)
         # Imu tilts by stamp (ns), for matching to the sun estimate of the same instant.
         self._imu_tilts: StampBuffer[Tilt] = StampBuffer(IMU_BUFFER)
         if v["use_imu_tilt"]:
-            self.create_subscription(Imu, "imu", self._on_imu, qos_profile_sensor_data)
+            self._inputs.subscribe(Imu, "imu", self._on_imu, qos_profile_sensor_data)
 
         self._received = 0
         self._published = 0
         self._received_at_last_report = 0
         self._published_at_last_report = 0
         self._rejected: Counter[str] = Counter()
-        self._ignored: Counter[str] = Counter()
+        """Sun estimates that gave no heading, by reason."""
         self._last_reason = ""
         self._last: tuple[float, float, float] | None = None
-        self.create_timer(v["diagnostics_period_s"], self._publish_diagnostics)
+        self._inputs.timer(v["diagnostics_period_s"], self._publish_diagnostics, "diagnostics")
         self.get_logger().info(
             f"sun compass at {self._position[0]:.5f}°, {self._position[1]:.5f}° (until a fix), "
             f"tilt from {'imu' if v['use_imu_tilt'] else 'parameters'}")
 
     # -- inputs -------------------------------------------------------------------------------
     def _on_fix(self, msg: NavSatFix) -> None:
-        if msg.status.status < NavSatStatus.STATUS_FIX or not (
-                math.isfinite(msg.latitude) and math.isfinite(msg.longitude)):
-            self._ignored["fix_without_position"] += 1
-            return
-        # NavSatFix may leave the altitude NaN (2-D fix); the sun barely depends on it.
-        altitude = msg.altitude if math.isfinite(msg.altitude) else self._position[2]
+        """A fix that passes its check is the site from then on; a rejected one keeps the last."""
+        latitude, longitude, altitude = inputs.fix(msg)
+        # NavSatFix leaves the altitude NaN for a 2-D fix; the sun barely depends on it.
+        if math.isnan(altitude):
+            altitude = self._position[2]
         if self._position_source != "fix":
-            self.get_logger().info(f"position from fix: {msg.latitude:.5f}°, {msg.longitude:.5f}°")
-        self._position = (msg.latitude, msg.longitude, altitude)
+            self.get_logger().info(f"position from fix: {latitude:.5f}°, {longitude:.5f}°")
+        self._position = (latitude, longitude, altitude)
         self._position_source = "fix"
 
     def _on_imu(self, msg: Imu) -> None:
-        cov = np.asarray(msg.orientation_covariance, dtype=float).reshape(3, 3)
-        if cov[0, 0] == -1.0:
-            self._ignored["imu_without_orientation"] += 1
-            return
-        q = msg.orientation
-        try:
-            rotation = matrix_from_quaternion((q.x, q.y, q.z, q.w))
-        except ValueError:
-            self._ignored["imu_invalid_orientation"] += 1
-            return
+        stamp = inputs.stamp(msg.header.stamp, self.get_clock().now().nanoseconds)
+        cov = inputs.covariance(msg.orientation_covariance, "orientation_covariance")
+        if cov is None:
+            raise inputs.Rejected("no_orientation", "the imu reports no orientation "
+                                  "(orientation_covariance[0] = -1)")
+        rotation = matrix_from_quaternion(inputs.quaternion(msg.orientation, "orientation"))
         # All zeros = covariance unknown (sensor_msgs/Imu): fall back to tilt_stddev_deg.
         tilt_cov = cov[:2, :2] if np.any(cov) else self._default_tilt_covariance
-        self._imu_tilts.add(nanoseconds(msg.header.stamp), Tilt.from_rotation(rotation, tilt_cov))
+        self._imu_tilts.add(stamp, Tilt.from_rotation(rotation, tilt_cov))
 
     def _tilt_at(self, stamp: int) -> Tilt | None:
         """The tilt in force at the stamp; None when the imu has none close enough."""
@@ -182,17 +180,9 @@ class HeadingNode(Node):
         if msg.status != SunEstimate.STATUS_OK:
             self._reject(f"estimate_{status_label(msg.status)}")
             return
-        stamp = nanoseconds(msg.header.stamp)
-        if stamp == 0:
-            # The time of observation is the stamp; without one the ephemeris would be 1970's.
-            self._reject("no_stamp")
-            return
-        direction = np.array([msg.direction.x, msg.direction.y, msg.direction.z])
-        covariance = np.asarray(msg.covariance, dtype=float)
-        if not (np.all(np.isfinite(direction)) and np.all(np.isfinite(covariance))
-                and np.linalg.norm(direction) > 0.0):
-            self._reject("invalid_estimate")
-            return
+        # The time of observation is the stamp: without one the ephemeris would be 1970's.
+        stamp = inputs.stamp(msg.header.stamp, self.get_clock().now().nanoseconds)
+        direction, covariance = inputs.sun_estimate(msg)
         tilt = self._tilt_at(stamp)
         if tilt is None:
             self._reject("no_imu_tilt")
@@ -204,16 +194,20 @@ class HeadingNode(Node):
             return
         yaw, roll, pitch = float(heading.yaw), float(tilt.roll), float(tilt.pitch)
         rotation = rotation_from_ypr(yaw, pitch, roll)
-        q = quaternion_from_matrix(rotation)
+        q = [float(c) for c in quaternion_from_matrix(rotation)]
+        covariance_out = [float(c) for c in heading.covariance.ravel()]
+        yaw_variance = float(heading.yaw_variance)
+        if not (inputs.finite(q) and inputs.finite(covariance_out) and yaw_variance >= 0.0):
+            self._inputs.drop("heading", "not_finite")
+            return
         header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id)
         self._heading_pub.publish(Imu(
-            header=header,
-            orientation=Quaternion(x=float(q[0]), y=float(q[1]), z=float(q[2]), w=float(q[3])),
-            orientation_covariance=[float(c) for c in heading.covariance.ravel()],
+            header=header, orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]),
+            orientation_covariance=covariance_out,
             angular_velocity_covariance=NOT_REPORTED,
             linear_acceleration_covariance=NOT_REPORTED))
         self._published += 1
-        self._last = (yaw, math.sqrt(float(heading.yaw_variance)), float(heading.sun_elevation))
+        self._last = (yaw, math.sqrt(yaw_variance), float(heading.sun_elevation))
         if self._markers_listeners and self._markers_throttle.due(stamp):
             self._markers_pub.publish(heading_markers(rotation, yaw, self._last[1], header))
 
@@ -240,7 +234,7 @@ class HeadingNode(Node):
                            "last_yaw_stddev_deg": f"{math.degrees(self._last[1]):.4f}",
                            "last_sun_elevation_deg": f"{math.degrees(self._last[2]):.2f}"})
         values.update({f"rejected.{key}": n for key, n in sorted(self._rejected.items())})
-        values.update({f"ignored.{key}": n for key, n in sorted(self._ignored.items())})
+        values.update(self._inputs.values())
         self._diagnostics_pub.publish(diagnostics.array(
             Header(stamp=now.to_msg()),
             [diagnostics.status(f"{self.get_name()}: sun compass", self._frame_id, level,

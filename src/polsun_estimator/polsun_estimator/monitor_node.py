@@ -14,6 +14,8 @@ from rclpy.node import Node
 from rclpy.parameter import Parameter
 from rclpy.qos import qos_profile_sensor_data
 
+from polsun_common import inputs
+from polsun_common.inputs import InputGuard
 from polsun_common.parameters import ParameterSpec, declare, listed_options
 from polsun_common.runner import destroyed_on_failure, main_of
 from polsun_common.stamps import nanoseconds
@@ -38,26 +40,28 @@ class MonitorNode(Node):
         values = declare(self, MONITOR_PARAMETERS)
         self._estimates: OrderedDict[int, SunEstimate] = OrderedDict()
         self._truths: OrderedDict[int, np.ndarray] = OrderedDict()
-        self.create_subscription(SunEstimate, "sun_estimate", self._on_estimate,
-                                 qos_profile_sensor_data)
-        self.create_subscription(Vector3Stamped, "sun_vector_truth", self._on_truth,
-                                 qos_profile_sensor_data)
+        # Every input checked where it enters, every callback guarded (polsun_common.inputs).
+        self._inputs = InputGuard(self)
+        self._inputs.subscribe(SunEstimate, "sun_estimate", self._on_estimate, qos_profile_sensor_data)
+        self._inputs.subscribe(Vector3Stamped, "sun_vector_truth", self._on_truth,
+                               qos_profile_sensor_data)
         self._last: tuple[SunEstimate, np.ndarray] | None = None
         self._paired = 0
         self._flagged = 0
         self._sum_error2 = 0.0
         self._sum_nees = 0.0
-        self.create_timer(values["print_period_s"], self._print)
+        self._inputs.timer(values["print_period_s"], self._print, "print")
         print(f"{'stamp':>17} {'status':>12} {'az_est':>8} {'el_est':>8} {'az_true':>8} "
               f"{'el_true':>8} {'err_deg':>8} {'1σ_deg':>7} {'rms_deg':>8} {'NEES':>6} {'n':>6}",
               flush=True)
 
     def _on_estimate(self, msg: SunEstimate) -> None:
+        if msg.status == SunEstimate.STATUS_OK:
+            inputs.sun_estimate(msg)  # only estimates that pass are scored
         self._pair(nanoseconds(msg.header.stamp), estimate=msg)
 
     def _on_truth(self, msg: Vector3Stamped) -> None:
-        v = msg.vector
-        self._pair(nanoseconds(msg.header.stamp), truth=np.array([v.x, v.y, v.z]))
+        self._pair(nanoseconds(msg.header.stamp), truth=inputs.unit_vector(msg.vector, "truth"))
 
     def _pair(self, stamp: int, estimate: SunEstimate | None = None,
               truth: np.ndarray | None = None) -> None:

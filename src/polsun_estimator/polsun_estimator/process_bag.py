@@ -35,10 +35,10 @@ from rclpy.serialization import deserialize_message, serialize_message
 from rclpy.utilities import remove_ros_args
 from std_msgs.msg import Header
 
-from polsun_common import cdr
+from polsun_common import cdr, inputs
 from polsun_common.bags import EXIT_BAG_ERROR, STORAGES, BagError, BagReader, BagWriter
 from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS, calibration
-from polsun_common.messages import estimate_messages
+from polsun_common.messages import batch_fields, estimate_messages
 from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, read_files
 from polsun_common.runner import EXIT_BAD_CONFIG
 from polsun_common.shutdown import stop_request
@@ -83,11 +83,20 @@ class Summary:
     cycles: int = 0
     total: int = 0
     statuses: Counter[str] = field(default_factory=Counter)
+    rejected: Counter[str] = field(default_factory=Counter)
+    """Input messages not used, by `topic.reason` (as the live node counts them)."""
+    dropped: int = 0
+    """Cycles whose sun_estimate failed its check and was not written."""
     stopped: bool = False
 
     def __str__(self) -> str:
         counts = ", ".join(f"{name} {count}" for name, count in sorted(self.statuses.items()))
-        return f"{self.cycles} of {self.total} cycles ({counts or 'none'})"
+        text = f"{self.cycles} of {self.total} cycles ({counts or 'none'})"
+        if self.rejected:
+            text += "; rejected " + ", ".join(f"{k} {n}" for k, n in sorted(self.rejected.items()))
+        if self.dropped:
+            text += f"; {self.dropped} sun_estimate not written (not finite)"
+        return text
 
 
 class BagProcessor:
@@ -123,11 +132,15 @@ class BagProcessor:
             writer.add_topic(topic, type_name, [OUTPUT_QOS])
 
     def orientation(self, data: bytes) -> None:
-        """One recorded head_orientation message (CDR bytes); only the window uses them."""
+        """One recorded head_orientation message (CDR bytes); only the window uses them, and
+        only those that pass the live node's checks."""
         if self._per_cycle:
-            msg = _deserialize(data, QuaternionStamped)
-            q = msg.quaternion
-            self._orientations.add(nanoseconds(msg.header.stamp), (q.x, q.y, q.z, q.w))
+            try:
+                msg = _deserialize(data, QuaternionStamped)
+                stamp = inputs.stamp(msg.header.stamp, 0)
+                self._orientations.add(stamp, inputs.quaternion(msg.quaternion))
+            except (inputs.Rejected, cdr.CdrError) as rejection:
+                self.summary.rejected[f"{ORIENTATION[0].lstrip('/')}.{rejection.reason}"] += 1
 
     def block(self, topic: np.ndarray, log_times: np.ndarray, data: list[bytes]) -> None:
         """Recorded messages in log-time order: topic 0 voltages, 1 head_orientation."""
@@ -149,7 +162,11 @@ class BagProcessor:
 
     def voltages(self, log_time: int, data: bytes) -> None:
         """One recorded voltages message (CDR bytes), on the per-cycle path."""
-        msg = _deserialize(data, SensorVoltages, self.summary.cycles)
+        try:
+            msg = _deserialize(data, SensorVoltages, self.summary.cycles)
+        except cdr.CdrError as error:
+            self.summary.rejected[f"voltages.{error.reason}"] += 1
+            return
         sensors = msg.sensors
         # As the live node: the window gets the orientation only when it fuses several cycles.
         orientation = (self._orientations.at(nanoseconds(msg.header.stamp))
@@ -171,10 +188,15 @@ class BagProcessor:
         try:
             voltages = cdr.decode_voltages([data for _, data in pending], first)
         except cdr.CdrError as error:
-            # What came before the bad message is processed before the error goes on.
-            self._pending = pending[:error.index - first]
+            # A malformed message costs that message, as in the live node: counted, skipped,
+            # and the block processed without it.
+            self.summary.rejected[f"voltages.{error.reason}"] += 1
+            bad = error.index - first
+            self._pending = pending[:bad]
             self.flush()
-            raise
+            self._pending = pending[bad + 1:]
+            self.flush()
+            return
         # SensorOrder: the mapping of SunEstimator.estimate (geometry order, absent sensors
         # MISSING, unknown ones left out), for the whole block at once.
         u1, u2, status, _ = self._order.padded(voltages.sensor_id, voltages.u1, voltages.u2,
@@ -185,25 +207,31 @@ class BagProcessor:
         headers = dataclasses.replace(voltages, frame_ids=tuple(
             f or self._frame_id for f in voltages.frame_ids)).headers()
         ids = self._geometry.sensor_ids
+        fields = batch_fields(batch)
         polarization = cdr.encode_polarization(
-            headers, sensor_ids=ids, angle=batch.phi, angle_stddev=batch.phi_stddev,
-            degree=batch.degree, e_vector=batch.e_vector, used=batch.used)
+            headers, sensor_ids=ids, angle=fields["angle"], angle_stddev=fields["angle_stddev"],
+            degree=fields["degree"], e_vector=fields["e_vector"], used=batch.used)
+        publishable = fields["publishable"]
+        estimated = headers.headers(publishable)
         sun_estimate = cdr.encode_sun_estimates(
-            headers, direction=batch.direction, covariance=batch.covariance,
-            azimuth=batch.azimuth, elevation=batch.elevation,
-            azimuth_stddev=batch.azimuth_stddev, elevation_stddev=batch.elevation_stddev,
-            used=batch.used, sensor_ids=ids, solver=self._estimator.config.solver,
-            status=batch.status, chi2=batch.chi2)
-        ok = batch.status == EstimateStatus.OK
+            estimated, **{name: fields[name][publishable] for name in (
+                "direction", "covariance", "azimuth", "elevation", "azimuth_stddev",
+                "elevation_stddev", "chi2")},
+            used=batch.used[publishable], sensor_ids=ids, solver=self._estimator.config.solver,
+            status=batch.status[publishable])
+        ok = (batch.status == EstimateStatus.OK) & publishable
         assert self._writer is not None
-        sun_vector = cdr.encode_vectors(headers.headers(ok), batch.direction[ok])
-        # Per cycle, as the node publishes: polarization, sun_estimate, sun_vector if OK.
+        sun_vector = cdr.encode_vectors(headers.headers(ok), fields["direction"][ok])
+        # Per cycle, as the node publishes: polarization, sun_estimate if it passes its check,
+        # sun_vector if OK too.
         count = len(pending)
         data = np.empty(3 * count, dtype=object)
-        data[0::3], data[1::3] = polarization, sun_estimate
+        data[0::3] = polarization
+        data[3 * np.flatnonzero(publishable) + 1] = sun_estimate
         data[3 * np.flatnonzero(ok) + 2] = sun_vector
         keep = np.ones(3 * count, dtype=bool)
-        keep[2::3] = ok
+        keep[1::3], keep[2::3] = publishable, ok
+        self.summary.dropped += int(count - np.count_nonzero(publishable))
         log_times = np.repeat(np.fromiter((t for t, _ in pending), np.int64, count), 3)
         self._writer.write_block(OUTPUT_TOPICS, np.tile(np.arange(3), count)[keep],
                                  log_times[keep], data[keep].tolist())
@@ -217,7 +245,10 @@ class BagProcessor:
         header = Header(stamp=msg.header.stamp, frame_id=msg.header.frame_id or self._frame_id)
         polarization, sun_estimate, sun_vector = estimate_messages(estimate, header)
         self._writer.write(POLARIZATION[0], log_time, serialize_message(polarization))
-        self._writer.write(SUN_ESTIMATE[0], log_time, serialize_message(sun_estimate))
+        if sun_estimate is None:
+            self.summary.dropped += 1
+        else:
+            self._writer.write(SUN_ESTIMATE[0], log_time, serialize_message(sun_estimate))
         if sun_vector is not None:
             self._writer.write(SUN_VECTOR[0], log_time, serialize_message(sun_vector))
         self.summary.cycles += 1

@@ -1,4 +1,6 @@
-# What one sensor saw of the sky in one cycle.
+# What one sensor saw of the sky in one cycle. Every number is finite: a sensor without a
+# measurement (missing, saturated, invalid voltages) has angle 0, -1 (not reported) as
+# angle_stddev and degree, and a zero e_vector.
 uint16 sensor_id
 float64 angle               # rad, angle of polarization φ in the sensor frame, (−π/2, π/2]
 float64 angle_stddev        # rad, 1σ of angle from the voltage noise (seed eq. 5)

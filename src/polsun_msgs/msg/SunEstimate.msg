@@ -1,4 +1,7 @@
-# The least-squares sun vector of one cycle, with its uncertainty.
+# The least-squares sun vector of one cycle, with its uncertainty. Every number is finite: a
+# cycle that estimated nothing (STATUS_INSUFFICIENT) has a zero direction, azimuth and
+# elevation, and -1 (REP-145: not reported) as covariance[0], both stddevs and chi2; one whose
+# covariance is unbounded (STATUS_DEGENERATE) -1 as covariance[0] and both stddevs.
 uint8 STATUS_OK=0
 uint8 STATUS_DEGENERATE=1   # the E-vectors do not fix the sun (parallel E-vectors, coplanar views)
 uint8 STATUS_INSUFFICIENT=2 # fewer than two usable sensors
