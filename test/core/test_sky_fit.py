@@ -11,13 +11,7 @@ from polsun_core import geometry as g
 from polsun_core import information as info
 from polsun_core import sensor_model as sm
 from polsun_core.head import HeadGeometry
-from polsun_core.sky import (
-    BerrySky,
-    RayleighSky,
-    angle_jacobian,
-    angle_neutral_point_derivative,
-    predicted_angles,
-)
+from polsun_core.sky import BerrySky, RayleighSky, SkyModel, berry_angles, berry_views, predicted_angles
 from polsun_core.sky_fit import SkyFit, SkyFitConfig
 from polsun_core.solvers import ml, ml_model
 
@@ -56,61 +50,144 @@ def test_berry_predicted_angle_is_the_simulators_e_vector_in_the_sensor_frame():
                                    atol=1e-12)
 
 
-def test_rayleigh_jacobian_matches_the_analytic_one():
+STEP = 1e-5
+"""rad, step of the central differences below: truncation ~ step² φ‴ and rounding ~ 1e-16 / step
+are both ~1e-10 of a unit derivative away from the neutral points."""
+
+
+def central_jacobian(model: SkyModel, sun, a, b, basis, zenith=(0.0, 0.0, 1.0)):
+    """The oracle: dφ/dt (..., n, 2) along the basis columns by central differences of φ from
+    the model's E-vector field (predicted_angles, the simulator's path)."""
+    h = STEP
+    steps = np.stack([sun + h * basis[..., 0], sun - h * basis[..., 0],
+                      sun + h * basis[..., 1], sun - h * basis[..., 1]])
+    phi, _ = predicted_angles(model, steps, a, b, zenith)
+    return np.stack([g.wrap_half_turn(phi[0] - phi[1]), g.wrap_half_turn(phi[2] - phi[3])], axis=-1) / (2 * h)
+
+
+def central_delta_derivative(delta_deg, sun, a, b, zenith=(0.0, 0.0, 1.0)):
+    """The oracle: dφ/dδ per rad by central differences of predicted_angles (δ > step)."""
+    h = math.degrees(STEP)
+    up, _ = predicted_angles(BerrySky(1.0, delta_deg + h), sun, a, b, zenith)
+    down, _ = predicted_angles(BerrySky(1.0, delta_deg - h), sun, a, b, zenith)
+    return g.wrap_half_turn(up - down) / (2 * STEP)
+
+
+def _random_cycles(count, seed):
+    """Random rows of 6 sensors (views over the whole sphere), suns of either sign and tilted
+    verticals, one of each per cycle."""
+    rng = np.random.default_rng(seed)
+    rows = g.mount_matrix(rng.uniform(-math.pi, math.pi, (count, 6)),
+                          rng.uniform(-1.2, math.pi / 2, (count, 6)))
+    sun = rng.normal(size=(count, 3))
+    zenith = rng.normal(size=(count, 3)) * [0.3, 0.3, 1.0]
+    zenith *= np.where(zenith[:, 2:] < 0.0, -1.0, 1.0)
+    return (rows[..., 0, :], rows[..., 1, :], sun / np.linalg.norm(sun, axis=1, keepdims=True),
+            zenith / np.linalg.norm(zenith, axis=1, keepdims=True))
+
+
+def test_rayleigh_central_differences_match_the_analytic_jacobian():
+    # The oracle itself, where the exact Jacobian is known.
     suns = _suns(500, 3)
     basis = info.tangent_basis(suns)
-    _, _, jac = angle_jacobian(RayleighSky(), suns, A, B, basis)
+    jac = central_jacobian(RayleighSky(), suns, A, B, basis)
     _, exact, _ = info.residuals(np.zeros((500, 6)), A, B, suns)
     np.testing.assert_allclose(jac, exact, atol=1e-6 * max(1.0, np.abs(exact).max()))
+
+
+@pytest.mark.parametrize("delta", [1.0, 10.0, 20.0, 40.0])
+def test_berry_angles_are_the_simulators_and_their_derivatives_its_differences(delta):
+    # Oracle: φ and d from the E-vector of BerrySky.polarization (predicted_angles), its
+    # derivatives by central differences; random rows, verticals, suns above and below the
+    # horizon. Away from the neutral points (d > 0.05) the differences' own error is ~1e-7.
+    a, b, suns, zenith = _random_cycles(3000, 20)
+    basis = info.tangent_basis(suns)
+    views = berry_views(a, b, zenith)
+    phi, modulus, jac, d_delta = berry_angles(views, suns, basis, math.radians(delta), True)
+    phi_ref, degree = predicted_angles(BerrySky(1.0, delta), suns, a, b, zenith)
+    np.testing.assert_allclose(g.wrap_half_turn(phi - phi_ref)[degree > 1e-6], 0.0, atol=1e-12)
+    np.testing.assert_allclose(modulus / (2.0 - modulus), degree, atol=1e-12)
+    ok = degree > 0.05
+    numeric = central_jacobian(BerrySky(1.0, delta), suns, a, b, basis, zenith)
+    scale = np.maximum(1.0, np.abs(numeric))
+    assert np.max((np.abs(jac - numeric) / scale)[ok]) < 1e-6
+    assert np.median((np.abs(jac - numeric) / scale)[ok]) < 1e-9
+    numeric = central_delta_derivative(delta, suns, a, b, zenith)
+    scale = np.maximum(1.0, np.abs(numeric))
+    assert np.max((np.abs(d_delta - numeric) / scale)[ok]) < 1e-6
+    assert np.median((np.abs(d_delta - numeric) / scale)[ok]) < 1e-9
 
 
 @pytest.mark.parametrize("delta", [10.0, 20.0])
 def test_berry_jacobian_matches_geodesic_differences_in_any_direction(delta):
     # Oracle: phi along the great circle cos(h) s + sin(h) t, a route the central differences
-    # along the basis columns do not take, with a 100x larger step.
+    # along the basis columns do not take, with a 10x larger step.
     sky = BerrySky(1.0, delta)
     suns = _suns(300, 4)
-    basis = info.tangent_basis(suns)
     rng = np.random.default_rng(5)
     c = rng.normal(size=(300, 2))
     c /= np.linalg.norm(c, axis=1, keepdims=True)
-    t = np.einsum("nij,nj->ni", basis, c)
-    _, degree, jac = angle_jacobian(sky, suns, A, B, basis)
+    res = info.model_residuals(sky, np.zeros((300, 6)), A, B, suns)
+    t = np.einsum("nij,nj->ni", res.basis, c)
     h = 1e-4
     up, _ = predicted_angles(sky, math.cos(h) * suns + math.sin(h) * t, A, B)
     down, _ = predicted_angles(sky, math.cos(h) * suns - math.sin(h) * t, A, B)
     numeric = g.wrap_half_turn(up - down) / (2 * h)
-    ok = degree > 0.05  # away from the neutral points, where phi turns fast
-    err = np.abs(np.einsum("nki,ni->nk", jac, c) - numeric)[ok]
+    ok = res.degree > 0.05  # away from the neutral points, where phi turns fast
+    err = np.abs(np.einsum("nki,ni->nk", res.jacobian, c) - numeric)[ok]
     assert err.max() < 1e-5 * max(1.0, np.abs(numeric[ok]).max())
 
 
 def test_berry_with_no_neutral_point_split_is_rayleigh():
-    suns = _suns(100, 6)
-    basis = info.tangent_basis(suns)
-    phi_b, d_b, j_b = angle_jacobian(BerrySky(1.0, 0.0), suns, A, B, basis)
-    phi_r, d_r, j_r = angle_jacobian(RayleighSky(), suns, A, B, basis)
-    np.testing.assert_allclose(g.wrap_half_turn(phi_b - phi_r), 0.0, atol=1e-12)
-    np.testing.assert_allclose(j_b, j_r, atol=1e-9)
-    np.testing.assert_allclose(d_b, d_r, atol=1e-12)
+    # δ = 0: the analytic Berry field is single scattering, angle, degree and Jacobian (so the
+    # δ fit loses nothing on a Rayleigh sky); dφ/dδ vanishes there (φ is even in δ).
+    a, b, suns, zenith = _random_cycles(1000, 6)
+    phi = np.random.default_rng(7).uniform(-1.5, 1.5, (1000, 6))
+    berry = info.model_residuals(BerrySky(0.7, 0.0), phi, a, b, suns, zenith, with_delta=True)
+    rayleigh = info.model_residuals(RayleighSky(0.7), phi, a, b, suns)
+    lit = rayleigh.degree > 1e-9  # not a view at the sun
+    np.testing.assert_allclose(g.wrap_half_turn(berry.residual - rayleigh.residual)[lit], 0.0, atol=1e-12)
+    np.testing.assert_allclose(berry.degree, rayleigh.degree, atol=1e-12)
+    scale = np.maximum(1.0, np.abs(rayleigh.jacobian))
+    np.testing.assert_allclose((berry.jacobian / scale)[lit], (rayleigh.jacobian / scale)[lit], atol=1e-11)
+    np.testing.assert_array_equal(berry.delta_derivative, 0.0)
 
 
-def test_neutral_point_derivative_matches_a_coarse_difference():
-    suns = _suns(50, 7)
-    fine = angle_neutral_point_derivative(BerrySky(1.0, 20.0), suns, A, B)
-    step = 0.05  # deg
-    up, _ = predicted_angles(BerrySky(1.0, 20.0 + step), suns, A, B)
-    down, _ = predicted_angles(BerrySky(1.0, 20.0 - step), suns, A, B)
-    coarse = g.wrap_half_turn(up - down) / math.radians(2 * step)
-    np.testing.assert_allclose(fine, coarse, atol=2e-3 * max(1.0, np.abs(coarse).max()))
-    # The zenith sensor sees the E-vector across the solar meridian whatever δ is (symmetry).
-    np.testing.assert_allclose(fine[:, 0], 0.0, atol=1e-6)
+def test_zenith_sensor_does_not_see_the_neutral_points_move():
+    # Symmetry: the zenith sensor sees the E-vector across the solar meridian whatever δ is.
+    res = info.model_residuals(BerrySky(1.0, 20.0), np.zeros(6), A, B, _suns(50, 7), with_delta=True)
+    np.testing.assert_allclose(res.delta_derivative[:, 0], 0.0, atol=1e-12)
+    assert np.all(np.abs(res.delta_derivative[:, 1:]) > 1e-6)
+
+
+def test_berry_singular_points_give_no_information_and_the_zenith_crossing_none():
+    sky = BerrySky(1.0, 20.0)
+    sun = g.from_azimuth_elevation(0.4, math.radians(30.0))
+    points = sky.neutral_points(sun)
+    # A sensor looking at a neutral point: d = 0, a finite Jacobian (0 at the point itself).
+    for name, p in points.items():
+        look = np.cross(p, [0.3, -0.5, 0.8])
+        a_row = look / np.linalg.norm(look)
+        rows = np.array([[a_row, np.cross(p, a_row)]])  # a, b with a × b = p
+        res = info.model_residuals(sky, np.zeros(1), rows[:, 0], rows[:, 1], sun)
+        assert res.degree[0] < 1e-12, name
+        assert np.all(np.isfinite(res.jacobian)), name
+    # The Babinet point passes the zenith at a sun elevation of 70°: φ and its Jacobian are
+    # continuous there, also for the zenith sensor looking at it.
+    suns = g.from_azimuth_elevation(0.4, np.radians([70.0 - 1e-6, 70.0 + 1e-6]))
+    near = [info.model_residuals(sky, np.zeros(6), A, B, sun) for sun in suns]
+    ok = near[0].degree > 1e-3
+    np.testing.assert_allclose(near[0].jacobian[ok], near[1].jacobian[ok], atol=1e-3)
+    np.testing.assert_allclose(g.wrap_half_turn(near[0].residual - near[1].residual)[ok], 0.0, atol=1e-6)
+    # The sun at the zenith: the meridian is arbitrary, the Jacobian finite.
+    res = info.model_residuals(sky, np.zeros(6), A, B, np.array([0.0, 0.0, 1.0]))
+    assert np.all(np.isfinite(res.jacobian))
 
 
 def test_model_residuals_of_rayleigh_are_the_analytic_residuals():
     suns = _suns(50, 8)
     phi = np.random.default_rng(9).uniform(-1.5, 1.5, (50, 6))
-    r, jac, _, degree = info.model_residuals(RayleighSky(), phi, A, B, suns)
+    r, jac, _, degree, _ = info.model_residuals(RayleighSky(), phi, A, B, suns)
     r0, jac0, _ = info.residuals(phi, A, B, suns)
     np.testing.assert_array_equal(r, r0)
     np.testing.assert_array_equal(jac, jac0)

@@ -363,7 +363,7 @@ def solve(name: str, meas: Sequence[Measurement], u: Sequence[Vec]) -> Vec:
 
 
 # ----------------------------------------------------------------- kernels.solve_arrays
-def _argmax_nan_first(values: Sequence[float]) -> int:
+def argmax_nan_first(values: Sequence[float]) -> int:
     """np.argmax: the first NaN if there is one, else the first maximum."""
     best = 0
     for k, v in enumerate(values):
@@ -413,7 +413,7 @@ def solve_outliers(name: str, meas: Sequence[Measurement], u: Sequence[Vec],
             wk = m[10]
             lev = wk * (j0 * (i00 * j0 + i01 * j1) + j1 * (i01 * j0 + i11 * j1))
             scores.append(wk * r * r / max(1.0 - lev, 1e-12))
-        rejected.append(used.pop(_argmax_nan_first(scores)))
+        rejected.append(used.pop(argmax_nan_first(scores)))
 
 
 def covariance(basis: tuple[Vec, Vec], f: tuple[float, float, float]) -> list[float]:

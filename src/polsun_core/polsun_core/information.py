@@ -10,11 +10,13 @@ w = 0 marks a measurement that is not used.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from polsun_core.geometry import wrap_half_turn
-from polsun_core.sky import RayleighSky, SkyModel, Zenith, angle_jacobian
+from polsun_core.sky import BerrySky, BerryViews, RayleighSky, SkyModel, Zenith, berry_angles, berry_views
 
 _TINY = 1e-300
 
@@ -83,21 +85,39 @@ def residuals(phi: np.ndarray, a: np.ndarray, b: np.ndarray, s: np.ndarray
     return wrap_half_turn(phi - np.arctan2(q, p)), jac, basis
 
 
-def model_residuals(model: SkyModel, phi: np.ndarray, a: np.ndarray, b: np.ndarray, s: np.ndarray,
-                    zenith: Zenith = (0.0, 0.0, 1.0)
-                    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """`residuals` under a sky model (polsun_core.sky): r, J, B and the model's degree d (..., n).
+class ModelResiduals(NamedTuple):
+    """`model_residuals`: residual r (..., n), Jacobian J (..., n, 2) on basis B (..., 3, 2), the
+    model's degree d (..., n) and, when asked for, dφ/dδ (..., n) per rad (zeros for Rayleigh)."""
 
-    Rayleigh takes the analytic path above (the exact special case); other models the
-    model's own E-vector field with a central-difference Jacobian (sky.angle_jacobian).
+    residual: np.ndarray
+    jacobian: np.ndarray
+    basis: np.ndarray
+    degree: np.ndarray
+    delta_derivative: np.ndarray | None
+
+
+def model_residuals(model: SkyModel, phi: np.ndarray, a: np.ndarray, b: np.ndarray, s: np.ndarray,
+                    zenith: Zenith = (0.0, 0.0, 1.0), views: BerryViews | None = None,
+                    delta: ArrayLike | None = None, with_delta: bool = False) -> ModelResiduals:
+    """`residuals` under a sky model (polsun_core.sky), both analytic.
+
+    Rayleigh takes the path above (the exact special case), the Berry model sky.berry_angles;
+    `views` (sky.berry_views of these rows and `zenith`) saves recomputing what does not depend
+    on the sun, `delta` (rad, one per sun) replaces the model's neutral-point distance.
     """
     if isinstance(model, RayleighSky):
         r, jac, basis = residuals(phi, a, b, s)
         sin_sq = 1.0 - np.clip(np.sum(np.cross(a, b) * np.asarray(s)[..., None, :], axis=-1), -1, 1) ** 2
-        return r, jac, basis, model.max_degree_of_polarization * sin_sq / (2.0 - sin_sq)
+        return ModelResiduals(r, jac, basis, model.max_degree_of_polarization * sin_sq / (2.0 - sin_sq),
+                              np.zeros(r.shape) if with_delta else None)
+    if not isinstance(model, BerrySky):
+        raise TypeError(f"model_residuals: no Jacobian for {type(model).__name__}")
     basis = tangent_basis(s)
-    predicted, degree, jac = angle_jacobian(model, s, a, b, basis, zenith)
-    return wrap_half_turn(phi - predicted), jac, basis, degree
+    angle = math.radians(model.neutral_point_distance_deg) if delta is None else delta
+    predicted, modulus, jac, d_delta = berry_angles(berry_views(a, b, zenith) if views is None else views,
+                                                    s, basis, angle, with_delta)
+    degree = model.max_degree_of_polarization * modulus / (2.0 - modulus)
+    return ModelResiduals(wrap_half_turn(phi - predicted), jac, basis, degree, d_delta)
 
 
 def model_error_variance(degree: np.ndarray, model_error: float) -> np.ndarray:
@@ -142,8 +162,13 @@ def inverse_2x2(f: np.ndarray) -> np.ndarray:
 
 def reciprocal_condition(f: np.ndarray) -> np.ndarray:
     """lambda_min / lambda_max of symmetric PSD 2x2 matrices (0 when singular or non-finite)."""
-    tr = f[..., 0, 0] + f[..., 1, 1]
-    det = f[..., 0, 0] * f[..., 1, 1] - f[..., 0, 1] * f[..., 1, 0]
+    return reciprocal_condition_of(f[..., 0, 0], f[..., 0, 1], f[..., 1, 1])
+
+
+def reciprocal_condition_of(f00: np.ndarray, f01: np.ndarray, f11: np.ndarray) -> np.ndarray:
+    """`reciprocal_condition` of the symmetric 2x2 matrices with these components."""
+    tr = f00 + f11
+    det = f00 * f11 - f01 * f01
     with np.errstate(invalid="ignore", divide="ignore"):
         root = np.sqrt(np.maximum(0.25 * tr * tr - det, 0.0))
         lmax = 0.5 * tr + root
@@ -184,7 +209,7 @@ def crlb_model(model: SkyModel, sun: np.ndarray, a: np.ndarray, b: np.ndarray,
                phi_stddev: np.ndarray, zenith: Zenith = (0.0, 0.0, 1.0)) -> np.ndarray:
     """`crlb` under a sky model: trace F⁻¹ (rad²) with F = Σ J_iᵀ J_i / σ_i² of the model's
     E-vector field at the TRUE sun (the Berry model's bound for BerrySky; δ known)."""
-    _, jac, _, _ = model_residuals(model, np.zeros(np.shape(phi_stddev)), a, b, sun, zenith)
+    jac = model_residuals(model, np.zeros(np.shape(phi_stddev)), a, b, sun, zenith).jacobian
     inv = inverse_2x2(fisher_information(jac, 1.0 / np.asarray(phi_stddev) ** 2))
     return inv[..., 0, 0] + inv[..., 1, 1]
 

@@ -51,6 +51,7 @@ from polsun_core.signs import (
     MAX_LOG_ODDS,
     SignChain,
     decisive_ratio,
+    decisive_run,
     ephemeris_log_odds,
     prior_log_odds,
     tangent_elevation_and_stddev,
@@ -224,7 +225,7 @@ class SunEstimator:
         """Head rotation of the sign chain's last direction (None: the current head frame)."""
         self._window: deque[Epoch] = deque(maxlen=self.config.window_cycles - 1)
         self._sky = (SkyKernel(self._settings, self.config.sky_fit_config(), self._axis,
-                               self.config.degeneracy_threshold)
+                               self.config.degeneracy_threshold, kernel)
                      if self.config.fit_sky_model else None)
         # seed_lsq (the seed's own method, unweighted) is far from the χ² minimum and its
         # covariance from the ML one, which both tests assume: `auto` leaves it as it is.
@@ -520,16 +521,7 @@ class SunEstimator:
                    + f[:, 0, 0] * g[:, 1] ** 2) / det
             dot = np.clip(sc @ self._axis, -1.0, 1.0)
             t = np.arcsin(dot) * np.sqrt(1.0 - dot * dot) / np.sqrt(var)
-        signed = sc * sign[idx, None]
-        prev = np.empty_like(signed)
-        prev[1:] = signed[:-1]
-        chain = self._signs
-        prev[0] = np.nan if chain.last is None else chain.last
-        cont = np.einsum("ij,ij->i", signed, prev)
-        contradicted = cont <= -chain.cos_continuity  # NaN compares False
-        if np.all((det > 0.0) & (np.abs(t) >= self._decisive_t)) and not np.any(contradicted):
-            last = signed[-1].tolist()
-            chain.last, chain.log_odds = (last[0], last[1], last[2]), MAX_LOG_ODDS
+        if decisive_run(self._signs, sc * sign[idx, None], np.where(det > 0.0, t, np.nan), self._decisive_t):
             self._last_rotation = None
             return sign, ambiguous
         # Plain floats, as `estimate` gives them to `_sign`: both paths take the same decisions.

@@ -37,7 +37,7 @@ def elevation_and_stddev(s: np.ndarray, cov: np.ndarray, zenith: np.ndarray) -> 
     """Elevation asin(s·z) (rad) of unit s against unit `zenith` and its first-order 1σ from the
     3×3 covariance `cov` of s."""
     z = np.asarray(zenith, dtype=float)
-    return _elevation(float(s @ z), float(z @ cov @ z))
+    return elevation_from(float(s @ z), float(z @ cov @ z))
 
 
 def tangent_elevation_and_stddev(s: Sequence[float], basis: tuple[Sequence[float], Sequence[float]],
@@ -53,10 +53,10 @@ def tangent_elevation_and_stddev(s: Sequence[float], basis: tuple[Sequence[float
     f00, f01, f11 = fisher
     det = f00 * f11 - f01 * f01
     var = (f11 * g0 * g0 - 2.0 * f01 * g0 * g1 + f00 * g1 * g1) / det if det > 0.0 else math.inf
-    return _elevation(s[0] * z0 + s[1] * z1 + s[2] * z2, var)
+    return elevation_from(s[0] * z0 + s[1] * z1 + s[2] * z2, var)
 
 
-def _elevation(dot: float, var: float) -> tuple[float, float]:
+def elevation_from(dot: float, var: float) -> tuple[float, float]:
     """asin(dot) and the 1σ of the elevation from var(dot) (first order: d asin = d dot / cos)."""
     if dot > 1.0:
         dot = 1.0
@@ -101,6 +101,28 @@ def ephemeris_log_odds(elevation: float, stddev: float, reference: float, refere
     if not var > 0.0 or not math.isfinite(var):
         return 0.0
     return 2.0 * elevation * reference / var
+
+
+def decisive_run(chain: SignChain, signed: np.ndarray, ratio: np.ndarray, decisive: float,
+                 previous: np.ndarray | None = None) -> bool:
+    """`SignChain.decide` over consecutive candidates (K, 3) in one step, where it is trivial:
+    each candidate on its prior's side (`signed`) with its elevation over its 1σ (`ratio`, NaN
+    where unknown) at least `decisive` (`decisive_ratio` of a full chain plus the threshold:
+    the prior evidence outweighs a full chain against it) and none contradicted by continuity
+    with the direction before it (`previous` (K, 3) in its frame; default the chain's last,
+    then each candidate's predecessor). Then `decide` would keep every prior side as good and
+    leave the chain full at the last candidate: so done, and True; else nothing changes, False.
+    """
+    if previous is None:
+        previous = np.empty_like(signed)
+        previous[0] = math.nan if chain.last is None else chain.last
+        previous[1:] = signed[:-1]
+    contradicted = np.einsum("ij,ij->i", signed, previous) <= -chain.cos_continuity  # NaN: False
+    if not (np.all(np.abs(ratio) >= decisive) and not np.any(contradicted)):
+        return False
+    last = signed[-1].tolist()
+    chain.last, chain.log_odds = (last[0], last[1], last[2]), MAX_LOG_ODDS
+    return True
 
 
 def wrong_sign_probability(log_odds: float) -> float:

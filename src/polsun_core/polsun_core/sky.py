@@ -16,8 +16,8 @@ arbitrary, and where d = 0 (at the sun, the antisun or a neutral point) so is th
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
-from typing import Protocol
+from dataclasses import dataclass
+from typing import NamedTuple, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -188,13 +188,11 @@ class BerrySky:
 
 SKY_MODELS: dict[str, type] = {"rayleigh": RayleighSky, "berry": BerrySky}
 
-ANGLE_STEP = 1e-5
-"""rad, step of the central differences in :func:`angle_jacobian` and
-:func:`angle_neutral_point_derivative`: truncation ~ step² φ‴ and rounding ~ 1e-16 / step are
-both ~1e-10 of a unit derivative; near a neutral point, where φ turns fast, d is ~0 and so is
-the sensor's weight."""
-
 Zenith = np.ndarray | tuple[float, float, float]
+
+TINY = 1e-300
+"""Floor of the distances the Berry Jacobian divides by (its singular points, see
+:func:`berry_angles`), as information.residuals floors a sensor's distance from the sun."""
 
 
 def _rows_project(rows: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -224,34 +222,156 @@ def predicted_angles(model: SkyModel, sun: np.ndarray, a: np.ndarray, b: np.ndar
     return wrap_half_turn(np.arctan2(-_rows_project(a, e), _rows_project(b, e))), degree
 
 
-def angle_jacobian(model: SkyModel, sun: np.ndarray, a: np.ndarray, b: np.ndarray,
-                   basis: np.ndarray, zenith: Zenith = _ZENITH
-                   ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """φ (..., n), d (..., n) and dφ/dt (..., n, 2) on the tangent plane of the sun with basis
-    B (..., 3, 2), by central differences along B's columns (:data:`ANGLE_STEP`).
+class BerryViews(NamedTuple):
+    """What the Berry field needs of sensors' views and the local vertical, whatever the sun
+    (:func:`berry_views`). Per-sensor fields (n, 1) for rows and vertical shared by every sun,
+    else (n, M) for M suns (sensors first: numpy broadcasts along the long axis fastest)."""
 
-    The five suns go through the model in one call. For ``RayleighSky`` the analytic
-    Jacobian of polsun_core.information.residuals agrees to ~1e-9 (tested).
+    zeta: np.ndarray
+    """ζ of each view (of its antipode below the horizon) in the vertical's fixed frame."""
+    sign: np.ndarray
+    """+1, or −1 where the antipode was taken: there the angle turns the other way."""
+    psi: np.ndarray
+    """φ of the ζ-plane's real axis carried to the view, as the sensor measures φ."""
+    scale: np.ndarray
+    """1 + |ζ|²."""
+    axes: np.ndarray
+    """ex, ey, ez of the fixed frame: (3, 3), or (M, 3, 3) with one vertical per sun."""
+
+    def cycles(self, index: np.ndarray | slice) -> BerryViews:
+        """These views for the suns `index` of M (all of them when shared)."""
+        if self.axes.ndim == 2 and self.zeta.shape[1] == 1:
+            return self
+        return BerryViews(self.zeta[:, index], self.sign[:, index], self.psi[:, index],
+                          self.scale[:, index], self.axes[index] if self.axes.ndim == 3 else self.axes)
+
+
+def berry_views(a: np.ndarray, b: np.ndarray, zenith: Zenith = _ZENITH) -> BerryViews:
+    """The sun-independent half of :func:`berry_angles` for sensor rows a = x_A, b = y_A
+    ((n, 3), or (..., n, 3) for as many suns) and the local vertical ((3,), or (..., 3)).
+
+    The fixed frame: ez the vertical, ex the head's x made horizontal (as BerrySky takes for
+    a sun at the zenith), ey = ez × ex. A view's ζ = (x + iy)/(1 + z) there. The inverse
+    projection is conformal and keeps the orientation, so the E-vector at angle χ from the
+    image U = ∂P/∂Re ζ of the real axis (counter-clockwise about the outward normal) has
+    φ = ψ + χ, ψ = atan2(−U·a, U·b); at an antipode (normal −view) φ = ψ − χ.
+    """
+    a = np.asarray(a, dtype=float)
+    b = np.asarray(b, dtype=float)
+    ez = _unit(np.asarray(zenith, dtype=float))
+    lead = np.broadcast_shapes(a.shape[:-2], ez.shape[:-1])
+    n = a.shape[-2]
+    if lead:
+        a = np.broadcast_to(a, (*lead, n, 3)).reshape(-1, n, 3)
+        b = np.broadcast_to(b, (*lead, n, 3)).reshape(-1, n, 3)
+        ez = np.broadcast_to(ez, (*lead, 3)).reshape(-1, 3)
+    ex = _perpendicular(ez, np.array([1.0, 0.0, 0.0]))
+    axes = np.stack([ex, np.cross(ez, ex), ez], axis=-2)
+    views = np.cross(a, b)
+    local = np.einsum("...ij,...nj->...in", axes, views)  # (3, n) or (M, 3, n)
+    sign = np.where(local[..., 2, :] < 0.0, -1.0, 1.0)  # antipodal symmetry (BerrySky.polarization)
+    x, y, z = (sign * local[..., k, :] for k in range(3))
+    re, im = x / (1.0 + z), y / (1.0 + z)
+    r2 = re * re + im * im
+    u = np.einsum("...n,...i->...ni", 1.0 + r2 - 2.0 * re * re, axes[..., 0, :]) \
+        - np.einsum("...n,...i->...ni", 2.0 * re * im, axes[..., 1, :]) \
+        - np.einsum("...n,...i->...ni", 2.0 * re, axes[..., 2, :])
+    psi = np.arctan2(-np.sum(u * a, axis=-1), np.sum(u * b, axis=-1))
+
+    def sensors_first(v: np.ndarray) -> np.ndarray:
+        return np.ascontiguousarray(v.T) if lead else v[:, None]
+    return BerryViews(sensors_first(re + 1j * im), sensors_first(sign), sensors_first(psi),
+                      sensors_first(1.0 + r2), axes)
+
+
+def berry_angles(views: BerryViews, sun: np.ndarray, basis: np.ndarray, delta: ArrayLike,
+                 with_delta: bool = False
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """The Berry field at the sensors of `views` for suns (..., 3): φ (..., n) modulo π, |w|
+    (..., n) (BerrySky's degree is d_max |w| / (2 − |w|)), the analytic Jacobian dφ/dt
+    (..., n, 2) on the sun's tangent plane with basis B (..., 3, 2) and, with `with_delta`,
+    dφ/dδ (..., n) per rad. δ (rad) is one value or one per sun (...,). With one vertical per
+    sun, `views` must have been made for as many suns.
+
+    In the vertical's fixed frame (berry_views) the neutral points are ζ_B = (ζ_S − T u)/(1 + Tτ)
+    and ζ_Br = (ζ_S + T u)/(1 − Tτ): tan((θ_S ∓ δ)/2) e^{iα} written with the sun's own
+    ζ_S = τ u (τ = tan(θ_S/2), u = e^{iα}) and T = tan(δ/2). The pattern is antipodally symmetric
+    in the sun too (ζ_p ↦ −1/ζ_p* maps each pair of neutral points onto itself), so a sun below
+    the horizon is taken at its antipode, which keeps τ ≤ 1 and Tτ < 1. Then
+    arg w = π + Σ_p arg((ζ − ζ_p)(1 + ζ_p* ζ)), χ = ½ arg w, and the change of each pair's arg
+    with ζ_p is −Im(dζ_p (1 + |ζ|²) / E_p), E_p = (ζ − ζ_p)(1 + ζ_p ζ*), so
+    dφ = −½ sign (1 + |ζ|²) Im(Σ_p dζ_p / E_p). The sun moves ζ_S by (dH − ζ_S dh_z)/(1 + h_z)
+    (H, h_z: its horizontal and vertical components), u by i u Im(u* dζ_S)/τ and τ by
+    Re(u* dζ_S); δ moves T by (1 + T²)/2 per rad.
+
+    Singular points, where the field's angle is undefined and |w| = 0 (so the degree, and with
+    it a sensor's weight in the sky fit, vanish; the Jacobian grows as 1/distance): a view at a
+    neutral point, E_p = 0, where |E_p|² is floored at TINY (the Jacobian there is 0, no
+    information, as information.residuals gives a view at the sun); and for δ > 0 the sun at
+    the zenith, where the meridian is arbitrary (τ = 0: T/τ floored at T/TINY, the meridian
+    along ex). δ = 0 (T = 0) is single scattering, smooth at the zenith; its singular point,
+    the view at the sun, is E_p = 0. The Babinet point crossing the zenith (θ_S = δ, ζ_B = 0)
+    is no singular point.
     """
     sun = np.asarray(sun, dtype=float)
-    h = ANGLE_STEP
-    steps = np.stack([sun, sun + h * basis[..., 0], sun - h * basis[..., 0],
-                      sun + h * basis[..., 1], sun - h * basis[..., 1]])
-    phi, degree = predicted_angles(model, steps, a, b, zenith)
-    jac = np.stack([wrap_half_turn(phi[1] - phi[2]), wrap_half_turn(phi[3] - phi[4])], axis=-1)
-    return phi[0], degree[0], jac / (2.0 * h)
+    lead = sun.shape[:-1]
+    s = sun.reshape(-1, 3)
+    s = s / np.sqrt(s[:, 0] * s[:, 0] + s[:, 1] * s[:, 1] + s[:, 2] * s[:, 2])[:, None]
+    t = np.broadcast_to(np.asarray(basis, dtype=float), (*lead, 3, 2)).reshape(-1, 3, 2)
+    axes = views.axes
+    # the sun and the basis columns in the fixed frame (M, 3)
+    if axes.ndim == 2:
+        h, h0, h1 = s @ axes.T, t[:, :, 0] @ axes.T, t[:, :, 1] @ axes.T
+    else:
+        h, h0, h1 = (np.einsum("mji,mi->mj", axes, v) for v in (s, t[:, :, 0], t[:, :, 1]))
+    # the antipode of a sun below the horizon: the same field, and φ(−s − h t) = φ(s + h t)
+    kappa = np.where(h[:, 2] < 0.0, -1.0, 1.0)
+    inv = 1.0 / (1.0 + kappa * h[:, 2])
+    zs = kappa * inv * (h[:, 0] + 1j * h[:, 1])
+    tau = np.abs(zs)
+    u = np.where(tau > 0.0, zs / np.where(tau > 0.0, tau, 1.0), 1.0)
+    big_t = np.broadcast_to(np.tan(0.5 * np.asarray(delta, dtype=float)), lead).reshape(-1)
+    up, down = 1.0 + big_t * tau, 1.0 - big_t * tau
+    z_b, z_br = (zs - big_t * u) / up, (zs + big_t * u) / down
+    ratio = big_t / np.maximum(tau, TINY)
+    u_conj = np.conj(u)
 
+    def moved(hk: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """dζ_B, dζ_Br (M,) along the basis column whose fixed-frame components are hk."""
+        d_zs = kappa * inv * (hk[:, 0] + 1j * hk[:, 1] - zs * hk[:, 2])
+        turned = u_conj * d_zs
+        t_du = 1j * u * (turned.imag * ratio)  # T du
+        t_dtau = turned.real * big_t  # T dτ
+        return (d_zs - t_du - z_b * t_dtau) / up, (d_zs + t_du + z_br * t_dtau) / down
 
-def angle_neutral_point_derivative(model: BerrySky, sun: np.ndarray, a: np.ndarray, b: np.ndarray,
-                                   zenith: Zenith = _ZENITH) -> np.ndarray:
-    """dφ/dδ (..., n) per radian of the neutral-point distance δ, by central differences."""
-    h = math.degrees(ANGLE_STEP)
-    delta = model.neutral_point_distance_deg
-    up = replace(model, neutral_point_distance_deg=delta + h)
-    down = replace(model, neutral_point_distance_deg=max(delta - h, 0.0))
-    span = math.radians(up.neutral_point_distance_deg - down.neutral_point_distance_deg)
-    return wrap_half_turn(predicted_angles(up, sun, a, b, zenith)[0]
-                          - predicted_angles(down, sun, a, b, zenith)[0]) / span
+    zeta = views.zeta
+    zc = np.conj(zeta)
+    dist_b, dist_br = zeta - z_b, zeta - z_br
+    pair_b, pair_br = 1.0 + z_b * zc, 1.0 + z_br * zc
+    e_b, e_br = dist_b * pair_b, dist_br * pair_br
+    # arg w = π + arg((ζ − ζ_B)(1 + ζ_B* ζ)(ζ − ζ_Br)(1 + ζ_Br* ζ)); 1 + ζ_p* ζ = (1 + ζ_p ζ*)*
+    chi = 0.5 * np.angle(dist_b * dist_br * np.conj(pair_b * pair_br))
+    phi = views.psi + views.sign * (chi + 0.5 * math.pi)
+    abs_b, abs_br = np.abs(e_b), np.abs(e_br)
+    norm = (1.0 + (z_b * np.conj(z_b)).real) * (1.0 + (z_br * np.conj(z_br)).real)
+    modulus = 4.0 * abs_b * abs_br / (norm * views.scale * views.scale)
+    factor = -0.5 * views.sign * views.scale
+    # Im(d / E) = Im(d E*) / |E|²
+    c_b = np.conj(e_b) * (factor / np.maximum(abs_b * abs_b, TINY))
+    c_br = np.conj(e_br) * (factor / np.maximum(abs_br * abs_br, TINY))
+
+    def out(v: np.ndarray) -> np.ndarray:
+        return v.T.reshape(*lead, -1)
+
+    columns = []
+    for hk in (h0, h1):
+        d_b, d_br = moved(hk)
+        columns.append(out(np.imag(d_b * c_b + d_br * c_br)))
+    d_delta = None
+    if with_delta:
+        half = 0.5 * (1.0 + big_t * big_t)
+        d_delta = out(np.imag((-half / up) * (u + z_b * tau) * c_b + (half / down) * (u + z_br * tau) * c_br))
+    return out(phi), out(modulus), np.stack(columns, axis=-1), d_delta
 
 
 def make_sky_model(name: str, **params: float) -> SkyModel:

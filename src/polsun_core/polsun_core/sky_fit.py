@@ -32,19 +32,23 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
 from polsun_core import information as info
-from polsun_core.signs import SignChain, elevation_and_stddev, ephemeris_log_odds, prior_log_odds
-from polsun_core.sky import (
-    SKY_MODELS,
-    BerrySky,
-    SkyModel,
-    Zenith,
-    angle_neutral_point_derivative,
-    make_sky_model,
+from polsun_core.fast_cycle import rotate
+from polsun_core.signs import (
+    MAX_LOG_ODDS,
+    SignChain,
+    decisive_ratio,
+    decisive_run,
+    elevation_and_stddev,
+    elevation_from,
+    ephemeris_log_odds,
+    prior_log_odds,
 )
+from polsun_core.sky import SKY_MODELS, BerrySky, BerryViews, SkyModel, Zenith, berry_views, make_sky_model
 from polsun_core.solvers import e_vectors, eigen, ml_model
 
 MIN_SENSORS_FOR_SOFT_DEGREE = 4
@@ -131,6 +135,122 @@ class SkyFitState:
     """1σ of the fitted δ (inf while not fitted or not identifiable)."""
 
 
+BATCH_CYCLES = 20
+"""Cycles of `SkyFit.fit_batch` fitted with one window state (inflation, δ): as many cycles in
+one `fit` would leave the early cycles of a bag with the configured δ's prior uncertainty in
+their covariance (NEES 1.2 at 300 cycles in one fit, tested)."""
+
+NEUTRAL_POINT_TOLERANCE_DEG = 1e-3
+"""`SkyFit.fit_batch` fits each block of BATCH_CYCLES again until the δ it was fitted at is
+within this of the window's δ at the block's start: a sun then differs from `fit` block by
+block by ~|ds/dδ| × 1e-3° (≲ 1e-3°, against a 1σ of ~0.4°)."""
+
+MAX_PASSES = 6
+"""Passes of `SkyFit.fit_batch` over its cycles at most (it needs 2–4)."""
+
+
+class NuisanceWindow:
+    """The window's trackers of the module docstring (λ's χ² and dof sums, δ and its
+    information), in plain floats: one update a cycle, shared by every path of the fit."""
+
+    __slots__ = ("chi2_sum", "delta", "dof_sum", "forget", "information")
+
+    def __init__(self, forget: float, delta_deg: float) -> None:
+        self.forget = forget
+        self.delta = float(delta_deg)
+        """δ (deg)."""
+        self.information = 0.0
+        """rad⁻² of δ from the window (the prior's apart)."""
+        self.chi2_sum = 0.0
+        self.dof_sum = 0.0
+
+    def copy(self) -> NuisanceWindow:
+        other = NuisanceWindow(self.forget, self.delta)
+        other.information, other.chi2_sum, other.dof_sum = self.information, self.chi2_sum, self.dof_sum
+        return other
+
+    @property
+    def inflation(self) -> float:
+        return max(1.0, self.chi2_sum / self.dof_sum) if self.dof_sum > 0.0 else 1.0
+
+    @property
+    def total_information(self) -> float:
+        """rad⁻² of δ: the prior's and the window's."""
+        return NEUTRAL_POINT_PRIOR_INFORMATION + self.information
+
+    def take(self, chi2: float, dof: float, information: float, score: float, at: float) -> None:
+        """One cycle of ≥ 3 measurements: its χ² and dof and, with δ fitted (else information
+        NaN), δ's information and score with the sun marginalised, at the δ `at` (rad) the cycle
+        was fitted at: the score at the current δ follows from it linearised."""
+        lam = self.forget
+        self.chi2_sum = lam * self.chi2_sum + chi2
+        self.dof_sum = lam * self.dof_sum + dof
+        if information > 0.0 and math.isfinite(information):
+            self.information = lam * self.information + information
+            step = math.degrees((score - information * (math.radians(self.delta) - at))
+                                / (NEUTRAL_POINT_PRIOR_INFORMATION + self.information))
+            low, high = NEUTRAL_POINT_RANGE_DEG
+            self.delta = min(max(self.delta + step, low), high)
+
+
+NEUTRAL_POINT_PRIOR_INFORMATION = math.radians(NEUTRAL_POINT_PRIOR_STDDEV_DEG) ** -2
+"""rad⁻² of the configured δ as the fit's prior."""
+
+
+class _Sky:
+    """The fit's sky model at its cycles' rows (a, b: (m, 3) shared or (N, m, 3)) and vertical
+    ((3,) or (N, 3)), with δ (rad, (N,)) per cycle: residuals and ML, the views computed once."""
+
+    def __init__(self, model: SkyModel, a: np.ndarray, b: np.ndarray, zenith: np.ndarray,
+                 delta: np.ndarray | None, views: BerryViews | None = None) -> None:
+        self.model, self.a, self.b, self.zenith, self.delta = model, a, b, zenith, delta
+        if views is None and isinstance(model, BerrySky):
+            views = berry_views(a, b, zenith)
+        self.views = views
+
+    def at(self, idx: np.ndarray) -> _Sky:
+        """The same for cycles idx."""
+        a, b = (self.a, self.b) if self.a.ndim == 2 else (self.a[idx], self.b[idx])
+        return _Sky(self.model, a, b, self.zenith if self.zenith.ndim == 1 else self.zenith[idx],
+                    None if self.delta is None else self.delta[idx],
+                    None if self.views is None else self.views.cycles(idx))
+
+    def residuals(self, phi: np.ndarray, s: np.ndarray, with_delta: bool) -> info.ModelResiduals:
+        return info.model_residuals(self.model, phi, self.a, self.b, s, self.zenith, self.views, self.delta,
+                                    with_delta)
+
+    def solve(self, phi: np.ndarray, w: np.ndarray, s: np.ndarray) -> np.ndarray:
+        return ml_model(self.model, self.a, self.b, phi, w, s, self.zenith, self.views, self.delta)
+
+
+_Terms = tuple[float, float, float, float, float]
+"""A cycle as the window takes it: χ², dof, δ's information and score, the δ it was fitted at."""
+
+
+class _Solved(NamedTuple):
+    """Cycles solved under the model, before the window's state enters (unsigned s)."""
+
+    direction: np.ndarray
+    residual: np.ndarray
+    jacobian: np.ndarray
+    basis: np.ndarray
+    weight: np.ndarray
+    used: np.ndarray
+    outlier: np.ndarray
+    delta_derivative: np.ndarray | None
+    """dφ/dδ of the used measurements, 0 elsewhere (with δ fitted)."""
+
+    def merged(self, idx: np.ndarray, part: _Solved) -> _Solved:
+        """These cycles with cycles idx replaced by `part`'s."""
+        g, h = self.delta_derivative, part.delta_derivative
+        return _Solved(_merged(self.direction, idx, part.direction),
+                       _merged(self.residual, idx, part.residual),
+                       _merged(self.jacobian, idx, part.jacobian), _merged(self.basis, idx, part.basis),
+                       _merged(self.weight, idx, part.weight), _merged(self.used, idx, part.used),
+                       _merged(self.outlier, idx, part.outlier),
+                       None if g is None or h is None else _merged(g, idx, h))
+
+
 class SkyFit:
     """The fit with its window state (see the module docstring)."""
 
@@ -138,25 +258,24 @@ class SkyFit:
         self.config = config
         self.a = np.asarray(a, dtype=float)
         self.b = np.asarray(b, dtype=float)
-        self._forget = 1.0 - 1.0 / config.window_cycles
         self._chi2_limits = [math.inf, info.chi2_quantile(1.0 - config.chi2_significance, 1)]
         self.signs = SignChain(config.max_sign_error_probability,
                                math.cos(config.continuity_max_angle))
+        self._decisive = decisive_ratio(MAX_LOG_ODDS + math.log(1.0 / config.max_sign_error_probability))
+        """|elevation / 1σ| whose prior evidence outweighs a full chain against it (`fit_batch`)."""
+        self.window = NuisanceWindow(1.0 - 1.0 / config.window_cycles, config.neutral_point_distance_deg)
         self.reset()
 
     def reset(self) -> None:
         """Back to the configured δ and model error; forget the window and the sign chain."""
-        self._delta = self.config.neutral_point_distance_deg
-        self._delta_information = 0.0
-        self._chi2_sum = 0.0
-        self._dof_sum = 0.0
+        self.window = NuisanceWindow(self.window.forget, self.config.neutral_point_distance_deg)
         self.signs.reset()
 
     @property
     def model(self) -> SkyModel:
         """The sky model with the current δ and d_max = 1 (the estimator's degrees are relative)."""
         if self.config.sky_model == "berry":
-            return BerrySky(1.0, self._delta)
+            return BerrySky(1.0, self.window.delta)
         return make_sky_model(self.config.sky_model)
 
     @property
@@ -165,26 +284,22 @@ class SkyFit:
         return MODEL_ERROR_DEFAULT_DEG[self.config.sky_model] if configured < 0.0 else configured
 
     @property
-    def _fits_delta(self) -> bool:
+    def fits_delta(self) -> bool:
         return self.config.sky_model == "berry" and self.config.fit_neutral_point_distance
 
     @property
-    def _delta_total_information(self) -> float:
-        """rad⁻² of δ: the prior's and the window's."""
-        return math.radians(NEUTRAL_POINT_PRIOR_STDDEV_DEG) ** -2 + self._delta_information
-
-    @property
     def inflation(self) -> float:
-        return max(1.0, self._chi2_sum / self._dof_sum) if self._dof_sum > 0.0 else 1.0
+        return self.window.inflation
 
     def state(self) -> SkyFitState:
-        sd = (math.degrees(math.sqrt(self.inflation / self._delta_total_information))
-              if self._fits_delta else math.inf)
+        window = self.window
+        sd = (math.degrees(math.sqrt(window.inflation / window.total_information))
+              if self.fits_delta else math.inf)
         return SkyFitState(
-            covariance_inflation=self.inflation,
-            chi2_per_dof=self._chi2_sum / self._dof_sum if self._dof_sum > 0.0 else math.nan,
+            covariance_inflation=window.inflation,
+            chi2_per_dof=window.chi2_sum / window.dof_sum if window.dof_sum > 0.0 else math.nan,
             model_error_deg=self.model_error_deg,
-            neutral_point_distance_deg=self._delta if self.config.sky_model == "berry" else math.nan,
+            neutral_point_distance_deg=window.delta if self.config.sky_model == "berry" else math.nan,
             neutral_point_distance_stddev_deg=sd)
 
     def usable(self, valid: np.ndarray, degree: np.ndarray) -> np.ndarray:
@@ -194,17 +309,16 @@ class SkyFit:
         soft = np.count_nonzero(valid, axis=-1) >= MIN_SENSORS_FOR_SOFT_DEGREE
         return np.where(soft[..., None], valid, high)
 
-    def _limits(self, size: int) -> np.ndarray:
+    def limits(self, size: int) -> np.ndarray:
         """χ² limits by residual dof 0..size (dof 0: none; dof 1 only for the final check)."""
         while len(self._chi2_limits) <= size:
             self._chi2_limits.append(info.chi2_quantile(1.0 - self.config.chi2_significance,
                                                         len(self._chi2_limits)))
         return np.asarray(self._chi2_limits)
 
-    def _weights(self, a: np.ndarray, b: np.ndarray, s: np.ndarray, phi: np.ndarray,
-                 noise_var: np.ndarray, used: np.ndarray, zenith: Zenith
-                 ) -> tuple[np.ndarray, np.ndarray]:
-        """Weights at sun s and the residuals.
+    def _weights(self, sky: _Sky, phi: np.ndarray, s: np.ndarray, noise_var: np.ndarray, used: np.ndarray
+                 ) -> tuple[np.ndarray, info.ModelResiduals]:
+        """Weights at sun s and the model's residuals there.
 
         Besides noise and model error, each sensor's variance has the curvature term
         ½ (|J_i|² σ_s,−i²)², σ_s,−i² = ½ tr F_−i⁻¹ the sun's variance from the other sensors:
@@ -213,61 +327,44 @@ class SkyFit:
         for ordinary sensors (~1e-9 rad² against σ_φ² ~ 1e-4) and keeps an estimate that
         sits on a sensor's singular point from claiming that sensor's unbounded information.
         """
-        r, jac, _, degree = info.model_residuals(self.model, phi, a, b, s, zenith)
-        model_var = info.model_error_variance(degree, math.radians(self.model_error_deg))
-        with np.errstate(invalid="ignore", divide="ignore"):
+        res = sky.residuals(phi, s, self.fits_delta)
+        model_var = info.model_error_variance(res.degree, math.radians(self.model_error_deg))
+        jac = res.jacobian
+        j0, j1 = jac[..., 0], jac[..., 1]
+        with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
             w = np.where(used, 1.0 / (noise_var + model_var), 0.0)
-            own = w[..., None, None] * np.einsum("...ni,...nj->...nij", jac, jac)
-            f_others = info.fisher_information(jac, w)[..., None, :, :] - own
-            others = info.inverse_2x2(f_others)
-            sun_var = 0.5 * (others[..., 0, 0] + others[..., 1, 1])
-            curvature = 0.5 * (np.sum(jac * jac, axis=-1) * sun_var) ** 2
+            # F − w_i J_iᵀ J_i of each sensor, by its components
+            w0, w1 = w * j0, w * j1
+            o00 = np.sum(w0 * j0, axis=-1, keepdims=True) - w0 * j0
+            o01 = np.sum(w0 * j1, axis=-1, keepdims=True) - w0 * j1
+            o11 = np.sum(w1 * j1, axis=-1, keepdims=True) - w1 * j1
+            det = o00 * o11 - o01 * o01
+            sun_var = np.where(det > 0.0, 0.5 * (o00 + o11) / det, np.inf)
+            curvature = 0.5 * ((j0 * j0 + j1 * j1) * sun_var) ** 2
             # Only where the others do locate the sun (not with two sensors, say): else their
             # "variance" is that of a degenerate geometry, not of the sun.
-            located = info.reciprocal_condition(f_others) >= LOCATED_RCOND
+            located = info.reciprocal_condition_of(o00, o01, o11) >= LOCATED_RCOND
             curvature = np.where(located & np.isfinite(curvature), curvature, 0.0)
             w = np.where(used, 1.0 / (noise_var + model_var + curvature), 0.0)
-        return w, r
+        return w, res
 
-    def fit(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
-            zenith: Zenith = (0.0, 0.0, 1.0), prior_axis: np.ndarray | None = None,
-            rows: tuple[np.ndarray, np.ndarray] | None = None,
-            sun_elevation: np.ndarray | None = None, sun_elevation_stddev: float = 0.0
-            ) -> dict[str, np.ndarray]:
-        """Fit N cycles: φ, noise variance σ_φ², use mask (N, n) in the rows' order; a start
-        direction (N, 3) of either sign (e.g. the Rayleigh ml solution); the local vertical
-        (head frame); the hemisphere prior's axis (default `zenith`). Returns direction (sign
-        chosen), covariance (N, 3, 3), chi2, count, consistent (the residuals pass the χ² test
-        at their dof), outlier mask, rcond, p_wrong_sign and sign_ok, and updates the window
-        state cycle by cycle. `rows` = (a, b) of shape (N, m, 3) replace the head's rows, e.g.
-        with a window's older epochs rotated into the current head frame. `sun_elevation` (N,)
-        (rad, against `zenith`; from the ephemeris, a known site and the head's tilt) replaces
-        the hemisphere prior as the sign's evidence."""
-        model = self.model
-        zen = np.asarray(zenith, dtype=float)
-
-        a, b = (self.a, self.b) if rows is None else (np.asarray(rows[0]), np.asarray(rows[1]))
-
-        def at(idx: np.ndarray) -> np.ndarray:
-            return zen if zen.ndim == 1 else zen[idx]
-
-        def rows_at(idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-            return (a, b) if a.ndim == 2 else (a[idx], b[idx])
-
+    def _solve(self, sky: _Sky, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray,
+               start: np.ndarray) -> _Solved:
+        """Steps 1–3 of the module docstring for N cycles from start directions (N, 3)."""
         used = np.array(used, dtype=bool)
         phi = np.where(used, phi, 0.0)
         noise_var = np.where(used, noise_var, 1.0)
         s = np.array(start, dtype=float)
         for _ in range(2):  # weights at the start, then at the solution
-            w, _ = self._weights(a, b, s, phi, noise_var, used, zenith)
-            s = ml_model(model, a, b, phi, w, s, zenith)
-        w, r = self._weights(a, b, s, phi, noise_var, used, zenith)
+            w, _ = self._weights(sky, phi, s, noise_var, used)
+            s = sky.solve(phi, w, s)
+        w, res = self._weights(sky, phi, s, noise_var, used)
+        r, jac, basis, g = res.residual, res.jacobian, res.basis, res.delta_derivative
         outlier = np.zeros(used.shape, dtype=bool)
         check = np.arange(s.shape[0])
-        limits = self._limits(used.shape[-1])
+        limits = self.limits(used.shape[-1])
         limits_test = np.where(np.arange(limits.size) >= 2, limits, np.inf)
         while check.size:
-            _, jac, _, _ = info.model_residuals(model, phi[check], *rows_at(check), s[check], at(check))
             wc = w[check]
             chi2 = np.sum(wc * r[check] ** 2, axis=-1)
             dof = np.count_nonzero(wc > 0.0, axis=-1) - 2
@@ -275,51 +372,160 @@ class SkyFit:
             if not np.any(fail):
                 break
             idx = check[fail]
-            jf, wf = jac[fail], wc[fail]
-            lev = wf * np.einsum("...ni,...ij,...nj->...n", jf,
-                                 info.inverse_2x2(info.fisher_information(jf, wf)), jf)
-            score = np.where(wf > 0.0, wf * r[idx] ** 2 / np.maximum(1.0 - lev, 1e-12), -1.0)
+            jf, wf = jac[idx], w[idx]
+            with np.errstate(invalid="ignore", over="ignore"):
+                lev = wf * np.einsum("...ni,...ij,...nj->...n", jf,
+                                     info.inverse_2x2(info.fisher_information(jf, wf)), jf)
+                score = np.where(wf > 0.0, wf * r[idx] ** 2 / np.maximum(1.0 - lev, 1e-12), -1.0)
             worst = np.argmax(score, axis=-1)
             used[idx, worst] = False
             outlier[idx, worst] = True
             # Afresh from the rest's eigenvector: the old solution was pulled by the outlier,
             # and from there the next worst residual can be a good sensor's (masking).
             wi = np.where(used[idx], w[idx], 0.0)
-            ai, bi = rows_at(idx)
-            s[idx] = eigen(e_vectors(ai, bi, phi[idx]), wi)
+            sub = sky.at(idx)
+            si = eigen(e_vectors(sub.a, sub.b, phi[idx]), wi)
             for _ in range(2):
-                s[idx] = ml_model(model, ai, bi, phi[idx], wi, s[idx], at(idx))
-                w[idx], r[idx] = self._weights(ai, bi, s[idx], phi[idx], noise_var[idx], used[idx], at(idx))
-                wi = w[idx]
+                si = sub.solve(phi[idx], wi, si)
+                wi, part = self._weights(sub, phi[idx], si, noise_var[idx], used[idx])
+            s[idx], w[idx] = si, wi
+            r[idx], jac[idx], basis[idx] = part.residual, part.jacobian, part.basis
+            if g is not None and part.delta_derivative is not None:
+                g[idx] = part.delta_derivative
             check = idx
-        r, jac, basis, _ = info.model_residuals(model, phi, a, b, s, zenith)
+        return _Solved(s, r, jac, basis, w, used, outlier, None if g is None else np.where(used, g, 0.0))
+
+    def _window_terms(self, solved: _Solved) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """What the window takes of each cycle: χ², count of measurements, and with δ fitted δ's
+        information and score with the sun marginalised (Schur complement; else NaN)."""
+        w, used, jac, g = solved.weight, solved.used, solved.jacobian, solved.delta_derivative
+        chi2 = np.sum(w * np.where(used, solved.residual, 0.0) ** 2, axis=-1)
+        count = np.count_nonzero(used, axis=-1)
+        if g is None:
+            nan = np.full(count.shape, math.nan)
+            return chi2, count, nan, nan
+        with np.errstate(invalid="ignore", over="ignore"):
+            jwg = np.einsum("...ni,...n->...i", jac, w * g)
+            finv = info.inverse_2x2(info.fisher_information(jac, w))
+            information = np.sum(w * g * g, axis=-1) - np.einsum("...i,...ij,...j->...", jwg, finv, jwg)
+        return chi2, count, information, np.sum(w * g * solved.residual, axis=-1)
+
+    def _summarise(self, solved: _Solved, inflation: np.ndarray | float,
+                   delta_information: np.ndarray | float) -> dict[str, np.ndarray]:
+        """Step 4 with the window's inflation and δ's total information (one value or one per
+        cycle): covariance, χ², count, consistency, rcond."""
+        w, used, jac, g = solved.weight, solved.used, solved.jacobian, solved.delta_derivative
         f = info.fisher_information(jac, w)
-        chi2 = np.sum(w * np.where(used, r, 0.0) ** 2, axis=-1)
+        chi2 = np.sum(w * np.where(used, solved.residual, 0.0) ** 2, axis=-1)
         count = np.count_nonzero(used, axis=-1)
         # What the outlier test left must itself pass a χ² test (dof 1 too, where no sensor can
         # be singled out): else the cycle is inconsistent and must not count as good.
-        dof = count - 2
-        consistent = ~(chi2 > limits[np.clip(dof, 0, None)])
-        rcond = info.reciprocal_condition(f)
+        consistent = ~(chi2 > self.limits(used.shape[-1])[np.clip(count - 2, 0, None)])
         finv = info.inverse_2x2(f)
         cov_t = finv
-        g = None
-        if self._fits_delta:
-            assert isinstance(model, BerrySky)
-            g = np.where(used, angle_neutral_point_derivative(model, s, a, b, zenith), 0.0)
-            # The fitted δ's own 1σ, carried into the sun: ds/dδ = F⁻¹ Jᵀ W g on the tangent plane.
-            with np.errstate(invalid="ignore"):
+        with np.errstate(invalid="ignore", over="ignore"):  # inf * 0 where F is singular
+            if g is not None:
+                # The fitted δ's own 1σ, carried into the sun: ds/dδ = F⁻¹ Jᵀ W g on the tangent plane.
                 sens = np.einsum("...ij,...j->...i", finv, np.einsum("...ni,...n->...i", jac, w * g))
-                cov_t = finv + np.einsum("...i,...j->...ij", sens, sens) / self._delta_total_information
-        with np.errstate(invalid="ignore"):  # inf * 0 where F is singular
-            cov = basis @ cov_t @ np.swapaxes(basis, -1, -2) * self.inflation
-        direction, p_wrong, sign_ok = self._signs(s, cov, zenith if prior_axis is None else prior_axis,
-                                                  count >= 2, sun_elevation, sun_elevation_stddev)
-        self._update(r, jac, w, used, chi2, count, g)
-        return {"direction": direction, "covariance": cov, "chi2": chi2, "count": count,
-                "consistent": consistent,
-                "outlier": outlier, "rcond": rcond, "p_wrong_sign": p_wrong, "sign_ok": sign_ok,
-                "used": used}
+                cov_t = finv + np.einsum("...i,...j->...ij", sens, sens) / np.reshape(
+                    delta_information, (-1, 1, 1))
+            basis = solved.basis
+            cov = basis @ cov_t @ np.swapaxes(basis, -1, -2) * np.reshape(inflation, (-1, 1, 1))
+        return {"covariance": cov, "chi2": chi2, "count": count, "consistent": consistent,
+                "outlier": solved.outlier, "rcond": info.reciprocal_condition(f), "used": used}
+
+    @staticmethod
+    def _take(window: NuisanceWindow, terms: list[_Terms | None]) -> None:
+        """Cycles into `window`, in order: (χ², dof, δ's information and score, the δ (rad) they
+        were fitted at), None for a cycle of fewer than 3 measurements."""
+        for cycle in terms:
+            if cycle is not None:
+                window.take(*cycle)
+
+    def _terms(self, solved: _Solved, at: np.ndarray) -> list[_Terms | None]:
+        """`_take`'s cycles from solved ones fitted at δ `at` (deg, one per cycle)."""
+        chi2, count, information, score = (v.tolist() for v in self._window_terms(solved))
+        angle = np.radians(at).tolist()
+        return [(c, n - 2.0, i, sc, d) if n >= 3 else None
+                for c, n, i, sc, d in zip(chi2, count, information, score, angle)]
+
+    def fit(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
+            zenith: Zenith = (0.0, 0.0, 1.0), prior_axis: np.ndarray | None = None,
+            rows: tuple[np.ndarray, np.ndarray] | None = None,
+            sun_elevation: np.ndarray | None = None, sun_elevation_stddev: float = 0.0
+            ) -> dict[str, np.ndarray]:
+        """Fit N cycles with the window's state at their start: φ, noise variance σ_φ², use mask
+        (N, n) in the rows' order; a start direction (N, 3) of either sign (e.g. the Rayleigh ml
+        solution); the local vertical (head frame, (3,) or (N, 3)); the hemisphere prior's axis
+        (default `zenith`). Returns direction (sign chosen), covariance (N, 3, 3), chi2, count,
+        consistent (the residuals pass the χ² test at their dof), outlier mask, rcond,
+        p_wrong_sign and sign_ok, and updates the window state cycle by cycle. `rows` = (a, b)
+        of shape (N, m, 3) replace the head's rows, e.g. with a window's older epochs rotated
+        into the current head frame. `sun_elevation` (N,) (rad, against `zenith`; from the
+        ephemeris, a known site and the head's tilt) replaces the hemisphere prior as the
+        sign's evidence."""
+        a, b = (self.a, self.b) if rows is None else (np.asarray(rows[0]), np.asarray(rows[1]))
+        zen = np.asarray(zenith, dtype=float)
+        window = self.window
+        solved = self._solve(_Sky(self.model, a, b, zen, None), phi, noise_var, used, start)
+        out = self._summarise(solved, window.inflation, window.total_information)
+        count = out["count"]
+        direction, p_wrong, sign_ok = self._signs(solved.direction, out["covariance"],
+                                                  zen if prior_axis is None else prior_axis, count >= 2,
+                                                  sun_elevation, sun_elevation_stddev)
+        self._take(window, self._terms(solved, np.full(count.size, window.delta)))
+        out.update({"direction": direction, "p_wrong_sign": p_wrong, "sign_ok": sign_ok})
+        return out
+
+    def fit_batch(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
+                  zenith: np.ndarray, prior_axis: np.ndarray,
+                  turns: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """`fit` of consecutive cycles BATCH_CYCLES at a time, each block with the window's state
+        at its start, as `fit` called block after block, but vectorised over all N cycles.
+
+        Which state each block starts from depends on the blocks before it, so the cycles are
+        fitted in passes: the first at the current δ; then the window takes the cycles in order
+        (NuisanceWindow.take, whose linearised score allows for the δ a cycle was fitted at),
+        and the blocks whose start δ moved by more than NEUTRAL_POINT_TOLERANCE_DEG from the one
+        they were fitted at are fitted again, until none is (MAX_PASSES at most). Without a δ
+        fit one pass is exact. The covariance takes each block's inflation and δ information,
+        the signs go cycle by cycle through the chain (vectorised where every cycle's evidence
+        is decisive, SignChain). `zenith` and `prior_axis` are (3,) or (N, 3); `turns` (N, 3, 3)
+        rotate the chain's direction from each cycle's head frame into the next's (None: the
+        head frame stays)."""
+        count = used.shape[0]
+        zen = np.asarray(zenith, dtype=float)
+        sky = _Sky(self.model, self.a, self.b, zen, None)
+        block = np.arange(count) // BATCH_CYCLES
+        fitted = np.full(count, self.window.delta, dtype=float)  # the δ each cycle was fitted at (deg)
+        fits = self.fits_delta
+        if fits:
+            sky.delta = np.radians(fitted)
+        solved = self._solve(sky, phi, noise_var, used, start)
+        terms = self._terms(solved, fitted)
+        for _ in range(MAX_PASSES):
+            window = self.window.copy()
+            states = []
+            for k in range(0, count, BATCH_CYCLES):
+                states.append(window.copy())
+                self._take(window, terms[k:k + BATCH_CYCLES])
+            at_start = np.array([w.delta for w in states])[block]
+            redo = np.flatnonzero(np.abs(at_start - fitted) > NEUTRAL_POINT_TOLERANCE_DEG)
+            if not fits or redo.size == 0:
+                break
+            fitted[redo] = at_start[redo]
+            sky.delta = np.radians(fitted)
+            part = self._solve(sky.at(redo), phi[redo], noise_var[redo], used[redo], start[redo])
+            solved = solved.merged(redo, part)
+            for k, cycle in zip(redo.tolist(), self._terms(part, fitted[redo])):
+                terms[k] = cycle
+        self.window = window
+        out = self._summarise(solved, np.array([w.inflation for w in states])[block],
+                              np.array([w.total_information for w in states])[block])
+        direction, sign_ok = self._chain_signs(solved.direction, out["covariance"], prior_axis,
+                                               out["count"] >= 2, turns)
+        out.update({"direction": direction, "sign_ok": sign_ok})
+        return out
 
     def _signs(self, s: np.ndarray, cov: np.ndarray, axis: Zenith, candidate: np.ndarray,
                reference: np.ndarray | None, reference_stddev: float
@@ -337,31 +543,44 @@ class SkyFit:
             out[k] = sign * s[k]
         return out, p_wrong, ok
 
-    def _update(self, r: np.ndarray, jac: np.ndarray, w: np.ndarray, used: np.ndarray,
-                chi2: np.ndarray, count: np.ndarray, g: np.ndarray | None) -> None:
-        """Take the cycles' residuals into the window, in order (g = dφ/dδ when δ is fitted)."""
-        rows = np.flatnonzero(count >= 3)
-        if rows.size == 0:
-            return
-        jr, wr = jac[rows], w[rows]
-        finv = info.inverse_2x2(info.fisher_information(jr, wr))
-        dof = (count[rows] - 2).astype(float)
-        if g is not None:
-            # δ's information with the sun marginalised (Schur complement) and its score.
-            gr = g[rows]
-            jwg = np.einsum("...ni,...n->...i", jr, wr * gr)
-            info_d = np.sum(wr * gr * gr, axis=-1) - np.einsum("...i,...ij,...j->...", jwg, finv, jwg)
-            score_d = np.sum(wr * gr * r[rows], axis=-1)
-        lam = self._forget
-        start = math.radians(self._delta)  # the residuals of the whole batch are at this δ
-        for j in range(rows.size):
-            self._chi2_sum = lam * self._chi2_sum + chi2[rows[j]]
-            self._dof_sum = lam * self._dof_sum + dof[j]
-            if g is not None and np.isfinite(info_d[j]) and info_d[j] > 0.0:
-                self._delta_information = lam * self._delta_information + info_d[j]
-                # the score at the current δ, from the one at the batch's δ (linearised)
-                score = score_d[j] - info_d[j] * (math.radians(self._delta) - start)
-                low, high = NEUTRAL_POINT_RANGE_DEG
-                step = math.degrees(score / self._delta_total_information)
-                self._delta = min(max(self._delta + step, low), high)
+    def _chain_signs(self, s: np.ndarray, cov: np.ndarray, axis: np.ndarray, candidate: np.ndarray,
+                     turns: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+        """`_signs` with the hemisphere prior over consecutive cycles (direction, good), the head
+        frame turning by `turns` from each cycle to the next: in one step where every cycle is a
+        candidate whose evidence is decisive (signs.decisive_run), else cycle by cycle in plain
+        floats as `_signs`."""
+        count = s.shape[0]
+        axes = np.broadcast_to(np.asarray(axis, dtype=float), s.shape)
+        axes = axes / np.linalg.norm(axes, axis=-1, keepdims=True)
+        dot = np.clip(np.einsum("ni,ni->n", s, axes), -1.0, 1.0)
+        var = np.einsum("ni,nij,nj->n", axes, cov, axes)
+        chain = self.signs
+        if count and np.all(candidate):
+            signed = s * np.where(dot < 0.0, -1.0, 1.0)[:, None]
+            previous = None
+            if turns is not None:
+                previous = np.empty_like(signed)
+                previous[0] = math.nan if chain.last is None else chain.last
+                previous[1:] = np.einsum("nij,nj->ni", turns[1:], signed[:-1])
+            with np.errstate(invalid="ignore", divide="ignore"):
+                ratio = np.arcsin(dot) * np.sqrt(1.0 - dot * dot) / np.sqrt(var)
+            if decisive_run(chain, signed, np.where(var > 0.0, ratio, math.nan), self._decisive, previous):
+                return signed, np.ones(count, dtype=bool)
+        out = s.copy()
+        ok = np.zeros(count, dtype=bool)
+        rows, dots, variances = s.tolist(), dot.tolist(), var.tolist()
+        turned = None if turns is None else turns.tolist()
+        for k in range(count):
+            if turned is not None and k > 0 and chain.last is not None:
+                chain.last = rotate(turned[k], chain.last)
+            if candidate[k]:
+                sign, _, ok[k] = chain.decide(rows[k], prior_log_odds(*elevation_from(dots[k], variances[k])))
+                out[k] = sign * s[k]
+        return out, ok
 
+
+def _merged(whole: np.ndarray, idx: np.ndarray, part: np.ndarray) -> np.ndarray:
+    """`whole` with the rows idx replaced by `part`."""
+    merged = whole.copy()
+    merged[idx] = part
+    return merged

@@ -19,24 +19,32 @@ from typing import NamedTuple
 
 import numpy as np
 
+from polsun_core import fast_cycle as fc
+from polsun_core import fast_sky as fs
 from polsun_core import sensor_model as sm
 from polsun_core.head import EstimateStatus
 from polsun_core.kernels import (
     ArrayKernel,
     Epoch,
+    FastKernel,
     KernelSettings,
     Matrix,
     Measured,
+    Vec,
     angles_arrays,
     measure_arrays,
 )
-from polsun_core.sky_fit import SkyFit, SkyFitConfig, SkyFitState
+from polsun_core.sky_fit import MIN_SENSORS_FOR_SOFT_DEGREE, SkyFit, SkyFitConfig, SkyFitState
 from polsun_core.solvers import e_vectors, eigen, ml
 
-BATCH_CYCLES = 20
-"""Cycles of a batch fitted with one window state (inflation, δ): fewer would cost time, more
-would leave the early cycles of a bag with the configured δ's prior uncertainty in their
-covariance (NEES 1.2 at 300 cycles in one fit, tested)."""
+FAST_SKY_MAX_MEASUREMENTS = 40
+"""Measurements of a cycle (sensors × window epochs) up to which `SkyKernel.cycle` runs the
+plain-float fit (polsun_core.fast_sky), beyond which the array code (bench/sky_accuracy.py
+--throughput)."""
+
+CHUNK_CYCLES = 500
+"""Cycles that `SkyKernel.batch` fits at a time (a multiple of sky_fit.BATCH_CYCLES): the Berry
+field's temporaries of more cycles outgrow the cache and the allocator's reuse."""
 
 
 class SkyCycle(NamedTuple):
@@ -57,15 +65,25 @@ class SkyKernel:
     """measure → sky fit (with the window) → status and sign, for one cycle or a batch."""
 
     def __init__(self, settings: KernelSettings, config: SkyFitConfig, prior_axis: np.ndarray,
-                 degeneracy_threshold: float) -> None:
+                 degeneracy_threshold: float, kernel: str = "auto") -> None:
+        """kernel: `auto` (plain floats up to FAST_SKY_MAX_MEASUREMENTS measurements a cycle),
+        `fast` or `arrays` for every cycle (pipeline.KERNELS)."""
         # Low degree is the fit's to weight (or gate, with too few sensors for a χ² test).
         self._settings = replace(settings, min_degree=0.0)
-        self._measure = ArrayKernel(self._settings)
+        self._arrays = ArrayKernel(self._settings)
+        self._fast = FastKernel(self._settings)
+        self._choice = kernel
         rows = settings.rows
         self.fit = SkyFit(config, rows[:, 0], rows[:, 1])
         self._axis = np.asarray(prior_axis, dtype=float)
+        self._axis_floats: Vec = (float(self._axis[0]), float(self._axis[1]), float(self._axis[2]))
+        self._a: list[Vec] = [(r[0], r[1], r[2]) for r in rows[:, 0].tolist()]
+        self._b: list[Vec] = [(r[0], r[1], r[2]) for r in rows[:, 1].tolist()]
+        self._berry = config.sky_model == "berry"
+        self._views = fs.berry_views(self._a, self._b, self._axis_floats) if self._berry else None
+        """The Berry field's views of the head's sensors about the prior axis (no orientation)."""
         self._degeneracy = degeneracy_threshold
-        self._last_rotation: np.ndarray | None = None
+        self._last_rotation: Matrix | None = None
 
     def reset(self) -> None:
         self.fit.reset()
@@ -79,69 +97,101 @@ class SkyKernel:
                         np.where(rcond < self._degeneracy, EstimateStatus.DEGENERATE,
                                  np.where(good, EstimateStatus.OK, EstimateStatus.AMBIGUOUS)))
 
+    def _code(self, count: int, rcond: float, good: bool) -> int:
+        """`_status` of one cycle."""
+        if count < 2:
+            return int(EstimateStatus.INSUFFICIENT)
+        if rcond < self._degeneracy:
+            return int(EstimateStatus.DEGENERATE)
+        return int(EstimateStatus.OK if good else EstimateStatus.AMBIGUOUS)
+
     def cycle(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int],
               window: Sequence[Epoch], rotation: Matrix | None) -> SkyCycle:
-        measured = self._measure.measure(v1, v2, status)
-        rows = self._settings.rows
-        n = rows.shape[0]
-        a, b = rows[:, 0], rows[:, 1]
-        phi = np.nan_to_num(np.array(measured.phi))
-        sigma = np.array(measured.sigma)
-        valid = np.array(measured.reason) == sm.REASON_NONE
-        noise_var = np.where(valid, sigma**2, 1.0)
-        degree = np.nan_to_num(np.array(measured.degree))
-        if rotation is None:
-            zenith = self._axis
-        else:
-            r = np.array(rotation)
-            zenith = r[2]  # Rᵀ e_z: the ENU vertical in the head frame
+        """One cycle; `window` (older epochs, rows in the fixed frame) needs its `rotation`."""
+        older = sum(len(e.phi) for e in window) if rotation is not None else 0
+        fast = (self._choice == "fast" or (self._choice == "auto"
+                and self._settings.rows.shape[0] + older <= FAST_SKY_MAX_MEASUREMENTS))
+        measured = (self._fast if fast else self._arrays).measure(v1, v2, status)
+        n = len(measured.phi)
+        a, b = self._a, self._b
+        phi = [0.0 if p != p else p for p in measured.phi]
+        valid = [why == sm.REASON_NONE for why in measured.reason]
+        noise_var = [sd * sd if ok else 1.0 for sd, ok in zip(measured.sigma, valid)]
+        degree = [0.0 if d != d else d for d in measured.degree]
+        zenith, views = self._axis_floats, self._views
+        if rotation is not None:
+            zenith = rotation[2]  # Rᵀ e_z: the ENU vertical in the head frame
             if window:
                 # older constraints rotated into the current head frame: u_now = R_now^T R_k u_k
-                a = np.concatenate([a] + [np.reshape(e.a, (-1, 3)) @ r for e in window])
-                b = np.concatenate([b] + [np.reshape(e.b, (-1, 3)) @ r for e in window])
-                older_phi = np.concatenate([np.asarray(e.phi, dtype=float) for e in window])
-                older_var = 1.0 / np.concatenate([np.asarray(e.weight, dtype=float) for e in window])
-                phi = np.concatenate([phi, older_phi])
-                noise_var = np.concatenate([noise_var, older_var])
-                valid = np.concatenate([valid, np.ones(older_phi.size, dtype=bool)])
-                degree = np.concatenate([degree, np.full(older_phi.size, np.inf)])
+                a = a + [fc.rotate_transposed(rotation, v) for e in window for v in e.a]
+                b = b + [fc.rotate_transposed(rotation, v) for e in window for v in e.b]
+                phi = phi + [p for e in window for p in e.phi]
+                noise_var = noise_var + [1.0 / wk for e in window for wk in e.weight]
+                valid = valid + [True] * older
+                degree = degree + [math.inf] * older
             last = self.fit.signs.last
             if last is not None and self._last_rotation is not None:
-                x, y, z = (r.T @ (self._last_rotation @ last)).tolist()
-                self.fit.signs.last = (x, y, z)
-        used = self.fit.usable(valid, degree)
-        start_w = np.where(used, 1.0 / noise_var, 0.0)
-        start = ml(a, b, phi, start_w, eigen(e_vectors(a, b, phi), start_w))
-        out = self.fit.fit(phi[None], noise_var[None], used[None], start[None], zenith, zenith,
-                           rows=(a[None], b[None]))
-        self._last_rotation = None if rotation is None else np.array(rotation)
+                self.fit.signs.last = fc.rotate_transposed(rotation, fc.rotate(self._last_rotation, last))
+            views = fs.berry_views(a, b, zenith) if self._berry else None
+        self._last_rotation = rotation
+        # SkyFit.usable
+        if sum(valid) >= MIN_SENSORS_FOR_SOFT_DEGREE:
+            used = valid
+        else:
+            low = self.fit.config.min_degree_of_polarization
+            used = [ok and d >= low for ok, d in zip(valid, degree)]
+        start_w = [1.0 / v if u else 0.0 for v, u in zip(noise_var, used)]
+        if fast:
+            meas = fc.pack(a, b, [fs.cross(ai, bi) for ai, bi in zip(a, b)], phi, start_w)
+            start = fc.gauss_newton(meas, fc.eigen([fc.e_vector(ai, bi, p) for ai, bi, p in zip(a, b, phi)],
+                                                   start_w))
+            out = fs.fit_cycle(self.fit, a, b, phi, noise_var, used, start, views, zenith)
+            s, cov, chi2, count = out.direction, out.covariance, out.chi2, out.measurements
+            rcond, outlier, good = out.rcond, out.outlier, out.sign_ok and out.consistent
+        else:
+            s, cov, chi2, count, rcond, outlier, good = self._fit_arrays(a, b, phi, noise_var, used, start_w,
+                                                                         zenith)
         reason = list(measured.reason)
         for k in range(n):
             if valid[k] and not used[k]:
                 reason[k] = sm.REASON_LOW_DEGREE
-            elif out["outlier"][0, k]:
+            elif outlier[k]:
                 reason[k] = sm.REASON_OUTLIER
-        count = int(out["count"][0])
-        code = int(self._status(out["count"], out["rcond"], out["sign_ok"] & out["consistent"])[0])
+        code = self._code(count, rcond, good)
         if code == EstimateStatus.INSUFFICIENT:
             nan = math.nan
             return SkyCycle(measured, reason, (nan, nan, nan), [nan] * 9, (nan, nan, nan, nan), code,
-                            nan, float(out["rcond"][0]), count)
-        s = out["direction"][0]
-        cov = out["covariance"][0]
-        az, el, az_sd, el_sd = angles_arrays(s, cov)
-        return SkyCycle(measured, reason, (float(s[0]), float(s[1]), float(s[2])), cov.reshape(9).tolist(),
-                        (float(az), float(el), float(az_sd), float(el_sd)), code, float(out["chi2"][0]),
-                        float(out["rcond"][0]), count)
+                            nan, rcond, count)
+        angles = fc.azimuth_elevation(s, cov) if fast else angles_arrays(np.array(s), np.reshape(cov, (3, 3)))
+        return SkyCycle(measured, reason, s, cov, (float(angles[0]), float(angles[1]), float(angles[2]),
+                                                   float(angles[3])), code, chi2, rcond, count)
 
-    def batch(self, u1: np.ndarray, u2: np.ndarray, status: np.ndarray) -> dict[str, np.ndarray]:
-        """`SunEstimator.estimate_batch`'s fields for consecutive cycles without orientation, fitted
-        BATCH_CYCLES at a time so that the window state follows the cycles."""
-        parts = [self._batch(u1[k:k + BATCH_CYCLES], u2[k:k + BATCH_CYCLES], status[k:k + BATCH_CYCLES])
-                 for k in range(0, max(u1.shape[0], 1), BATCH_CYCLES)]
+    def _fit_arrays(self, a: list[Vec], b: list[Vec], phi: list[float], noise_var: list[float],
+                    used: list[bool], start_w: list[float], zenith: Sequence[float]
+                    ) -> tuple[Vec, list[float], float, int, float, list[bool], bool]:
+        """The cycle through the array code (SkyFit.fit with N = 1), the reference."""
+        ra, rb, p, w = np.array(a), np.array(b), np.array(phi), np.array(start_w)
+        start = ml(ra, rb, p, w, eigen(e_vectors(ra, rb, p), w))
+        zen = np.array(zenith, dtype=float)
+        out = self.fit.fit(p[None], np.array(noise_var)[None], np.array(used)[None], start[None], zen, zen,
+                           rows=(ra[None], rb[None]))
+        x, y, z = out["direction"][0].tolist()
+        return ((x, y, z), out["covariance"][0].reshape(9).tolist(), float(out["chi2"][0]),
+                int(out["count"][0]), float(out["rcond"][0]), out["outlier"][0].tolist(),
+                bool(out["sign_ok"][0] and out["consistent"][0]))
+
+    def batch(self, u1: np.ndarray, u2: np.ndarray, status: np.ndarray,
+              rotation: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """`SunEstimator.estimate_batch`'s fields for consecutive cycles (SkyFit.fit_batch: the
+        window's state follows them BATCH_CYCLES at a time), CHUNK_CYCLES at a time; `rotation`
+        (N, 3, 3): each cycle's head orientation (head → ENU), as `cycle` takes it, else None."""
+        parts = [self._batch(u1[k:k + CHUNK_CYCLES], u2[k:k + CHUNK_CYCLES], status[k:k + CHUNK_CYCLES],
+                             None if rotation is None else rotation[k:k + CHUNK_CYCLES])
+                 for k in range(0, max(u1.shape[0], 1), CHUNK_CYCLES)]
         return {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
 
-    def _batch(self, u1: np.ndarray, u2: np.ndarray, status: np.ndarray) -> dict[str, np.ndarray]:
+    def _batch(self, u1: np.ndarray, u2: np.ndarray, status: np.ndarray,
+               rotation: np.ndarray | None) -> dict[str, np.ndarray]:
         st = self._settings
         phi, sigma, degree, reason, _ = measure_arrays(u1, u2, status, st.unit_angle, st.noise, 0.0)
         valid = reason == sm.REASON_NONE
@@ -152,8 +202,24 @@ class SkyKernel:
         phi0 = np.nan_to_num(phi)
         start_w = np.where(used, 1.0 / noise_var, 0.0)
         start = ml(a, b, phi0, start_w, eigen(e_vectors(a, b, phi0), start_w))
-        out = self.fit.fit(phi0, noise_var, used, start, self._axis, self._axis)
-        self._last_rotation = None
+        turns = None
+        if rotation is None or not len(rotation):
+            zenith = self._axis
+        else:
+            r = np.asarray(rotation, dtype=float)
+            zenith = r[:, 2]  # Rᵀ e_z: the ENU vertical in each cycle's head frame
+            last = self.fit.signs.last
+            if last is not None and self._last_rotation is not None:
+                x, y, z = (r[0].T @ (np.array(self._last_rotation) @ last)).tolist()
+                self.fit.signs.last = (x, y, z)
+            # u_k = R_kᵀ R_(k-1) u_(k-1): the chain's direction from one cycle's frame into the next's
+            turns = np.swapaxes(r, -1, -2) @ np.concatenate([r[:1], r[:-1]])
+        out = self.fit.fit_batch(phi0, noise_var, used, start, zenith, zenith, turns)
+        if rotation is None or not len(rotation):
+            self._last_rotation = None
+        else:
+            (r0, r1, r2) = np.asarray(rotation[-1], dtype=float).tolist()
+            self._last_rotation = ((r0[0], r0[1], r0[2]), (r1[0], r1[1], r1[2]), (r2[0], r2[1], r2[2]))
         reason = np.where(valid & ~used, sm.REASON_LOW_DEGREE, np.where(out["outlier"], sm.REASON_OUTLIER,
                                                                           reason))
         code = self._status(out["count"], out["rcond"], out["sign_ok"] & out["consistent"])

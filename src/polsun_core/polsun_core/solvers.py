@@ -16,7 +16,7 @@ from collections.abc import Callable
 import numpy as np
 
 from polsun_core.information import fisher_information, inverse_2x2, model_residuals, residuals
-from polsun_core.sky import RayleighSky, SkyModel, Zenith
+from polsun_core.sky import BerryViews, RayleighSky, SkyModel, Zenith, berry_views
 
 SEED_RCOND = 1e-10
 """Reciprocal condition of the seed's 2x2 normal matrix below which the next component is fixed."""
@@ -118,29 +118,37 @@ def ml(a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray,
         sa, sb = (a, b) if shared else (a[sub], b[sub])
         return residuals(phi[sub], sa, sb, s_sub)
 
-    return _gauss_newton(s, weight, linearize).reshape(shape)
+    return gauss_newton(s, weight, linearize).reshape(shape)
 
 
 def ml_model(model: SkyModel, a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray,
-             start: np.ndarray, zenith: Zenith = (0.0, 0.0, 1.0)) -> np.ndarray:
+             start: np.ndarray, zenith: Zenith = (0.0, 0.0, 1.0), views: BerryViews | None = None,
+             delta: np.ndarray | None = None) -> np.ndarray:
     """`ml` with the residuals of a sky model (polsun_core.sky) whose local vertical in the
     head frame is `zenith` ((3,) or (..., 3)); Rayleigh is `ml` itself.
 
-    Same Gauss-Newton on the tangent plane and the same per-cycle stop; the Jacobian is the
-    model's central-difference one (information.model_residuals).
+    Same Gauss-Newton on the tangent plane and the same per-cycle stop, with the model's
+    analytic Jacobian (information.model_residuals). `views` (sky.berry_views of the rows and
+    `zenith`, flattened over the cycles) saves recomputing them call after call; `delta` (rad,
+    one per cycle) replaces the Berry model's neutral-point distance.
     """
     if isinstance(model, RayleighSky):
         return ml(a, b, phi, weight, start)
     s, shape, a, b, phi, weight = _flat(start, a, b, phi, weight)
-    zen = np.broadcast_to(np.asarray(zenith, dtype=float), (*shape[:-1], 3)).reshape(-1, 3)
+    zen = np.asarray(zenith, dtype=float)
+    if views is None:
+        views = berry_views(a, b, zen if zen.ndim == 1 else
+                            np.broadcast_to(zen, (*shape[:-1], 3)).reshape(-1, 3))
+    angle = None if delta is None else np.broadcast_to(delta, shape[:-1]).reshape(-1)
     shared = np.ndim(a) == 2
 
     def linearize(sub: slice | np.ndarray, s_sub: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         sa, sb = (a, b) if shared else (a[sub], b[sub])
-        r, jac, basis, _ = model_residuals(model, phi[sub], sa, sb, s_sub, zen[sub])
-        return r, jac, basis
+        out = model_residuals(model, phi[sub], sa, sb, s_sub, views=views.cycles(sub),
+                              delta=None if angle is None else angle[sub])
+        return out.residual, out.jacobian, out.basis
 
-    return _gauss_newton(s, weight, linearize).reshape(shape)
+    return gauss_newton(s, weight, linearize).reshape(shape)
 
 
 def _flat(start: np.ndarray, a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray
@@ -158,10 +166,11 @@ def _flat(start: np.ndarray, a: np.ndarray, b: np.ndarray, phi: np.ndarray, weig
     return s.reshape(-1, 3), shape, a, b, phi, weight
 
 
-def _gauss_newton(s: np.ndarray, weight: np.ndarray,
+def gauss_newton(s: np.ndarray, weight: np.ndarray,
                   linearize: Callable[[slice | np.ndarray, np.ndarray],
                                       tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
-    """The iterations of `ml` and `ml_model`: linearize(cycles, their s) -> r, J, B."""
+    """The iterations of `ml` and `ml_model` on cycles s (N, 3) with weights (N, n):
+    linearize(cycles, their s) -> r, J, B."""
     active = np.arange(s.shape[0])
     for _ in range(ML_MAX_ITERATIONS):
         every = active.size == s.shape[0]  # no copies while every cycle is still moving

@@ -1,0 +1,387 @@
+"""The sky fit of one small cycle in plain Python floats (sky_kernel.SkyKernel's fast path).
+
+Why it exists: as for fast_cycle, the numpy array code of the sky fit (sky_fit.SkyFit.fit with
+N = 1, and the Berry field of sky.berry_angles) spends nearly all its time in per-call overhead
+on one cycle of a few sensors (about 15 ms a cycle). This module computes the same a second
+time on Python floats and complex numbers: the Berry field, its analytic Jacobian and dφ/dδ
+(sky.berry_angles, whose docstring has the formulas), the single-scattering one
+(information.residuals), the weights with their curvature term, Gauss–Newton on the sphere
+under the model, the χ² outlier loop, the covariance with δ's share and the inflation, the
+sign, and the window's update (sky_fit.NuisanceWindow, shared). The Rayleigh start is
+fast_cycle's.
+
+The array code stays the reference: test/core/test_fast_sky.py compares both paths through
+`SunEstimator` over random cycles. Every step mirrors the array code's formulas, in the same
+order, so the two agree to rounding, but for the rare cycle whose Gauss–Newton step straddles
+its tolerance (fast_cycle's caveat). A change to sky_fit, sky.berry_angles or the residuals
+there must be made here too.
+
+Vectors are 3-tuples; a cycle's measurements are lists (current sensors first, then the
+window's older epochs, as sky_kernel orders them).
+"""
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from math import atan2, isfinite, sqrt
+from typing import NamedTuple
+
+from polsun_core import fast_cycle as fc
+from polsun_core.signs import elevation_from, prior_log_odds
+from polsun_core.sky import TINY
+from polsun_core.sky_fit import LOCATED_RCOND, SkyFit
+from polsun_core.solvers import ML_MAX_ITERATIONS, ML_STEP_TOLERANCE
+
+Vec = tuple[float, float, float]
+
+_HALF_PI = 0.5 * math.pi
+_PI = math.pi
+_INF = math.inf
+_NAN = math.nan
+
+
+class Views(NamedTuple):
+    """sky.berry_views of one cycle's measurements: per measurement ζ, its conjugate, sign, ψ,
+    1 + |ζ|² and −½ sign (1 + |ζ|²); the fixed frame's axes."""
+
+    sensors: list[tuple[complex, complex, float, float, float, float]]
+    ex: Vec
+    ey: Vec
+    ez: Vec
+
+
+def cross(a: Vec, b: Vec) -> Vec:
+    """a × b (np.cross)."""
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _dot(a: Sequence[float], b: Sequence[float]) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _unit(v: Vec) -> Vec:
+    norm = sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    return (v[0] / norm, v[1] / norm, v[2] / norm)
+
+
+def berry_views(a: Sequence[Vec], b: Sequence[Vec], zenith: Vec) -> Views:
+    """sky.berry_views for one cycle: rows a, b of its measurements and the unit-able vertical."""
+    ez = _unit(zenith)
+    # sky._perpendicular(ez, x): x made horizontal, else the axis least aligned with ez
+    c = ez[0]
+    ex = (1.0 - c * ez[0], -c * ez[1], -c * ez[2])
+    norm = sqrt(ex[0] * ex[0] + ex[1] * ex[1] + ex[2] * ex[2])
+    if norm > 1e-12:
+        ex = (ex[0] / norm, ex[1] / norm, ex[2] / norm)
+    else:
+        magnitudes = (abs(ez[0]), abs(ez[1]), abs(ez[2]))
+        k = magnitudes.index(min(magnitudes))
+        ex = _unit(cross(ez, (1.0 if k == 0 else 0.0, 1.0 if k == 1 else 0.0, 1.0 if k == 2 else 0.0)))
+    ey = cross(ez, ex)
+    sensors = []
+    for ai, bi in zip(a, b):
+        view = cross(ai, bi)
+        x, y, z = _dot(ex, view), _dot(ey, view), _dot(ez, view)
+        sign = -1.0 if z < 0.0 else 1.0
+        x, y, z = sign * x, sign * y, sign * z
+        re, im = x / (1.0 + z), y / (1.0 + z)
+        r2 = re * re + im * im
+        c0, c1, c2 = 1.0 + r2 - 2.0 * re * re, 2.0 * re * im, 2.0 * re
+        u = (c0 * ex[0] - c1 * ey[0] - c2 * ez[0], c0 * ex[1] - c1 * ey[1] - c2 * ez[1],
+             c0 * ex[2] - c1 * ey[2] - c2 * ez[2])
+        zeta = complex(re, im)
+        scale = 1.0 + r2
+        sensors.append((zeta, zeta.conjugate(), sign, atan2(-_dot(u, ai), _dot(u, bi)), scale,
+                        -0.5 * sign * scale))
+    return Views(sensors, ex, ey, ez)
+
+
+# ----------------------------------------------------------------- the models at one sun
+Linear = tuple[list[float], list[float], list[float], list[float], list[float] | None, tuple[Vec, Vec]]
+"""A model at one sun: residuals, J columns j0 and j1, degrees (d_max 1), dφ/dδ (or None) per
+measurement, and the tangent basis (e1, e2)."""
+
+
+def berry_residuals(views: Views, phi: Sequence[float], s: Vec, big_t: float, with_delta: bool) -> Linear:
+    """information.model_residuals of the Berry model (sky.berry_angles) with T = tan(δ/2)."""
+    basis = fc.tangent_basis(s)
+    e1, e2 = basis
+    norm = sqrt(s[0] * s[0] + s[1] * s[1] + s[2] * s[2])
+    sx, sy, sz = s[0] / norm, s[1] / norm, s[2] / norm
+    ex, ey, ez = views.ex, views.ey, views.ez
+    hz = sx * ez[0] + sy * ez[1] + sz * ez[2]
+    kappa = -1.0 if hz < 0.0 else 1.0
+    inv = 1.0 / (1.0 + kappa * hz)
+    ki = kappa * inv
+    zs = ki * complex(sx * ex[0] + sy * ex[1] + sz * ex[2], sx * ey[0] + sy * ey[1] + sz * ey[2])
+    tau = abs(zs)
+    u = zs / tau if tau > 0.0 else 1.0 + 0.0j
+    up, down = 1.0 + big_t * tau, 1.0 - big_t * tau
+    z_b, z_br = (zs - big_t * u) / up, (zs + big_t * u) / down
+    ratio = big_t / (tau if tau > TINY else TINY)
+    u_conj = u.conjugate()
+    moved = []
+    for e in (e1, e2):
+        h0, h1, h2 = e[0] * ex[0] + e[1] * ex[1] + e[2] * ex[2], e[0] * ey[0] + e[1] * ey[1] + e[2] * ey[2], \
+            e[0] * ez[0] + e[1] * ez[1] + e[2] * ez[2]
+        d_zs = ki * (complex(h0, h1) - zs * h2)
+        turned = u_conj * d_zs
+        t_du = 1j * u * (turned.imag * ratio)
+        t_dtau = turned.real * big_t
+        moved.append(((d_zs - t_du - z_b * t_dtau) / up, (d_zs + t_du + z_br * t_dtau) / down))
+    (d_b0, d_br0), (d_b1, d_br1) = moved
+    if with_delta:
+        half = 0.5 * (1.0 + big_t * big_t)
+        g_b, g_br = (-half / up) * (u + z_b * tau), (half / down) * (u + z_br * tau)
+    nb = 1.0 + (z_b * z_b.conjugate()).real
+    norm_pairs = nb * (1.0 + (z_br * z_br.conjugate()).real)
+    r_out, j0_out, j1_out, d_out = [], [], [], []
+    g_out: list[float] | None = [] if with_delta else None
+    half_pi, pi, tiny = _HALF_PI, _PI, TINY
+    for (zeta, zc, sign, psi, scale, factor), ph in zip(views.sensors, phi):
+        dist_b, dist_br = zeta - z_b, zeta - z_br
+        pair_b, pair_br = 1.0 + z_b * zc, 1.0 + z_br * zc
+        e_b, e_br = dist_b * pair_b, dist_br * pair_br
+        w = dist_b * dist_br * (pair_b * pair_br).conjugate()
+        predicted = psi + sign * (0.5 * atan2(w.imag, w.real) + half_pi)
+        abs_b, abs_br = abs(e_b), abs(e_br)
+        modulus = 4.0 * abs_b * abs_br / (norm_pairs * scale * scale)
+        sq_b, sq_br = abs_b * abs_b, abs_br * abs_br
+        c_b = e_b.conjugate() * (factor / (sq_b if sq_b > tiny else tiny))
+        c_br = e_br.conjugate() * (factor / (sq_br if sq_br > tiny else tiny))
+        r_out.append(half_pi - (half_pi - (ph - predicted)) % pi)
+        j0_out.append((d_b0 * c_b + d_br0 * c_br).imag)
+        j1_out.append((d_b1 * c_b + d_br1 * c_br).imag)
+        d_out.append(modulus / (2.0 - modulus))
+        if g_out is not None:
+            g_out.append((g_b * c_b + g_br * c_br).imag)
+    return r_out, j0_out, j1_out, d_out, g_out, basis
+
+
+def rayleigh_residuals(a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[float], s: Vec) -> Linear:
+    """information.model_residuals of RayleighSky (d_max 1): information.residuals and the
+    single-scattering degree."""
+    basis = fc.tangent_basis(s)
+    (e1x, e1y, e1z), (e2x, e2y, e2z) = basis
+    sx, sy, sz = s
+    r_out, j0_out, j1_out, d_out = [], [], [], []
+    half_pi, pi, tiny = _HALF_PI, _PI, TINY
+    for ai, bi, ph in zip(a, b, phi):
+        p = ai[0] * sx + ai[1] * sy + ai[2] * sz
+        q = bi[0] * sx + bi[1] * sy + bi[2] * sz
+        rho2 = p * p + q * q
+        if rho2 < tiny:
+            rho2 = tiny
+        zx, zy, zz = cross(ai, bi)
+        j0_out.append((zx * e2x + zy * e2y + zz * e2z) / rho2)
+        j1_out.append(-(zx * e1x + zy * e1y + zz * e1z) / rho2)
+        r_out.append(half_pi - (half_pi - (ph - atan2(q, p))) % pi)
+        c = zx * sx + zy * sy + zz * sz
+        c = -1.0 if c < -1.0 else 1.0 if c > 1.0 else c
+        sin_sq = 1.0 - c * c
+        d_out.append(sin_sq / (2.0 - sin_sq))
+    return r_out, j0_out, j1_out, d_out, None, basis
+
+
+class _Model:
+    """The fit's model at one cycle: Berry (its views and T) or Rayleigh (the rows)."""
+
+    __slots__ = ("a", "b", "big_t", "views")
+
+    def __init__(self, a: Sequence[Vec], b: Sequence[Vec], views: Views | None, big_t: float) -> None:
+        self.a, self.b, self.views, self.big_t = a, b, views, big_t
+
+    def residuals(self, phi: Sequence[float], s: Vec, with_delta: bool) -> Linear:
+        if self.views is None:
+            return rayleigh_residuals(self.a, self.b, phi, s)
+        return berry_residuals(self.views, phi, s, self.big_t, with_delta)
+
+
+# ----------------------------------------------------------------- the fit of one cycle
+def _fisher(j0: Sequence[float], j1: Sequence[float], w: Sequence[float]) -> tuple[float, float, float]:
+    f00 = f01 = f11 = 0.0
+    for a, b, wi in zip(j0, j1, w):
+        wa = wi * a
+        f00 += wa * a
+        f01 += wa * b
+        f11 += wi * b * b
+    return f00, f01, f11
+
+
+def _inverse(f00: float, f01: float, f11: float) -> tuple[float, float, float]:
+    """information.inverse_2x2: inf where det <= 0."""
+    det = f00 * f11 - f01 * f01
+    if det > 0.0:
+        return f11 / det, -f01 / det, f00 / det
+    return _INF, _INF, _INF
+
+
+def gauss_newton(model: _Model, phi: Sequence[float], w: Sequence[float], start: Vec) -> Vec:
+    """solvers.gauss_newton under the model, one cycle: same iterates, same stop."""
+    sx, sy, sz = start
+    for _ in range(ML_MAX_ITERATIONS):
+        r, j0, j1, _, _, (e1, e2) = model.residuals(phi, (sx, sy, sz), False)
+        f00 = f01 = f11 = g0 = g1 = 0.0
+        for a, b, wi, ri in zip(j0, j1, w, r):
+            wa, wb = wi * a, wi * b
+            f00 += wa * a
+            f01 += wa * b
+            f11 += wb * b
+            wr = wi * ri
+            g0 += a * wr
+            g1 += b * wr
+        det = f00 * f11 - f01 * f01
+        if det > 0.0:
+            st0 = (f11 / det) * g0 + (-f01 / det) * g1
+            st1 = (-f01 / det) * g0 + (f00 / det) * g1
+            if not isfinite(st0):
+                st0 = 0.0
+            if not isfinite(st1):
+                st1 = 0.0
+        else:
+            st0 = st1 = 0.0
+        x = sx + (e1[0] * st0 + e2[0] * st1)
+        y = sy + (e1[1] * st0 + e2[1] * st1)
+        z = sz + (e1[2] * st0 + e2[2] * st1)
+        norm = sqrt(x * x + y * y + z * z)
+        sx, sy, sz = (x / norm, y / norm, z / norm) if norm != 0.0 else (_NAN, _NAN, _NAN)
+        if not sqrt(st0 * st0 + st1 * st1) > ML_STEP_TOLERANCE:
+            break
+    return sx, sy, sz
+
+
+def weights(model: _Model, phi: Sequence[float], s: Vec, noise_var: Sequence[float], used: Sequence[bool],
+            model_error: float, with_delta: bool) -> tuple[list[float], Linear]:
+    """SkyFit._weights of one cycle (model_error in rad)."""
+    lin = model.residuals(phi, s, with_delta)
+    _, j0, j1, degree, _, _ = lin
+    base = []
+    for d, nv, u in zip(degree, noise_var, used):
+        q = model_error / (d if d > 1e-12 else 1e-12)
+        base.append(nv + q * q if u else 0.0)
+    w = [1.0 / v if u else 0.0 for v, u in zip(base, used)]
+    f00, f01, f11 = _fisher(j0, j1, w)
+    out = []
+    for a, b, wi, v, u in zip(j0, j1, w, base, used):
+        if not u:
+            out.append(0.0)
+            continue
+        wa, wb = wi * a, wi * b
+        o00, o01, o11 = f00 - wa * a, f01 - wa * b, f11 - wb * b
+        det = o00 * o11 - o01 * o01
+        curvature = 0.0
+        if fc.reciprocal_condition(o00, o01, o11) >= LOCATED_RCOND and det > 0.0:
+            x = (a * a + b * b) * (0.5 * (o00 + o11) / det)
+            curvature = 0.5 * (x * x)
+            if not isfinite(curvature):
+                curvature = 0.0
+        out.append(1.0 / (v + curvature))
+    return out, lin
+
+
+class CycleFit(NamedTuple):
+    """`SkyFit.fit` of one cycle: the signed direction, its covariance (9, row-major), χ², the
+    number of measurements used, consistency, outlier flags, rcond of F and whether the sign is
+    good."""
+
+    direction: Vec
+    covariance: list[float]
+    chi2: float
+    measurements: int
+    consistent: bool
+    outlier: list[bool]
+    rcond: float
+    sign_ok: bool
+
+
+def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[float],
+              noise_var: Sequence[float], used: Sequence[bool], start: Vec, views: Views | None,
+              prior_axis: Vec) -> CycleFit:
+    """`fit.fit` of one cycle (hemisphere prior on `prior_axis`), with its window and sign chain:
+    rows a, b, φ, σ_φ² and use of its measurements; `views` (berry_views of the rows and the
+    vertical) for the Berry model, None for Rayleigh."""
+    window = fit.window
+    fits_delta = fit.fits_delta
+    model = _Model(a, b, views, math.tan(0.5 * math.radians(window.delta)))
+    model_error = math.radians(fit.model_error_deg)
+    used = list(used)
+    m = len(used)
+    phi = [p if u else 0.0 for p, u in zip(phi, used)]
+    noise_var = [v if u else 1.0 for v, u in zip(noise_var, used)]
+    s = start
+    for _ in range(2):
+        w, _ = weights(model, phi, s, noise_var, used, model_error, fits_delta)
+        s = gauss_newton(model, phi, w, s)
+    w, lin = weights(model, phi, s, noise_var, used, model_error, fits_delta)
+    outlier = [False] * m
+    limits = fit.limits(m).tolist()
+    while True:
+        r, j0, j1, _, _, _ = lin
+        chi2 = 0.0
+        for wi, ri in zip(w, r):
+            chi2 += wi * (ri * ri)
+        dof = sum(1 for wi in w if wi > 0.0) - 2
+        if not (dof >= 2 and chi2 > limits[dof]):
+            break
+        i00, i01, i11 = _inverse(*_fisher(j0, j1, w))
+        scores = []
+        for ja, jb, wi, ri in zip(j0, j1, w, r):
+            if wi > 0.0:
+                lev = wi * (ja * (i00 * ja + i01 * jb) + jb * (i01 * ja + i11 * jb))
+                scores.append(wi * (ri * ri) / max(1.0 - lev, 1e-12))
+            else:
+                scores.append(-1.0)
+        worst = fc.argmax_nan_first(scores)
+        used[worst] = False
+        outlier[worst] = True
+        w = [wi if u else 0.0 for wi, u in zip(w, used)]
+        # Afresh from the rest's eigenvector (SkyFit._solve)
+        s = fc.eigen([fc.e_vector(ai, bi, p) for ai, bi, p in zip(a, b, phi)], w)
+        for _ in range(2):
+            s = gauss_newton(model, phi, w, s)
+            w, lin = weights(model, phi, s, noise_var, used, model_error, fits_delta)
+    r, j0, j1, _, g, (e1, e2) = lin
+    f00, f01, f11 = _fisher(j0, j1, w)
+    chi2 = 0.0
+    count = 0
+    for wi, ri, u in zip(w, r, used):
+        rr = ri if u else 0.0
+        chi2 += wi * (rr * rr)
+        count += u
+    consistent = not chi2 > limits[max(count - 2, 0)]
+    i00, i01, i11 = _inverse(f00, f01, f11)
+    c00, c01, c11 = i00, i01, i11
+    information = score = _NAN
+    if fits_delta and g is not None:
+        g = [gi if u else 0.0 for gi, u in zip(g, used)]
+        jwg0 = jwg1 = gg = score = 0.0
+        for ja, jb, wi, gi, ri in zip(j0, j1, w, g, r):
+            wg = wi * gi
+            jwg0 += ja * wg
+            jwg1 += jb * wg
+            gg += wg * gi
+            score += wg * ri
+        sens0 = i00 * jwg0 + i01 * jwg1
+        sens1 = i01 * jwg0 + i11 * jwg1
+        total = window.total_information
+        c00, c01, c11 = i00 + sens0 * sens0 / total, i01 + sens0 * sens1 / total, i11 + sens1 * sens1 / total
+        information = gg - (jwg0 * sens0 + jwg1 * sens1)
+    lam = window.inflation
+    # B C Bᵀ λ, as fast_cycle.covariance
+    tx0, tx1 = e1[0] * c00 + e2[0] * c01, e1[0] * c01 + e2[0] * c11
+    ty0, ty1 = e1[1] * c00 + e2[1] * c01, e1[1] * c01 + e2[1] * c11
+    tz0, tz1 = e1[2] * c00 + e2[2] * c01, e1[2] * c01 + e2[2] * c11
+    cov = [v * lam for v in (tx0 * e1[0] + tx1 * e2[0], tx0 * e1[1] + tx1 * e2[1], tx0 * e1[2] + tx1 * e2[2],
+                             ty0 * e1[0] + ty1 * e2[0], ty0 * e1[1] + ty1 * e2[1], ty0 * e1[2] + ty1 * e2[2],
+                             tz0 * e1[0] + tz1 * e2[0], tz0 * e1[1] + tz1 * e2[1], tz0 * e1[2] + tz1 * e2[2])]
+    sign_ok = False
+    if count >= 2:
+        z = _unit(prior_axis)
+        var = (z[0] * (cov[0] * z[0] + cov[3] * z[1] + cov[6] * z[2])
+               + z[1] * (cov[1] * z[0] + cov[4] * z[1] + cov[7] * z[2])
+               + z[2] * (cov[2] * z[0] + cov[5] * z[1] + cov[8] * z[2]))
+        sign, _, sign_ok = fit.signs.decide(s, prior_log_odds(*elevation_from(_dot(s, z), var)))
+        s = (sign * s[0], sign * s[1], sign * s[2])
+    if count >= 3:
+        window.take(chi2, count - 2.0, information, score, math.radians(window.delta))
+    return CycleFit(s, cov, chi2, count, consistent, outlier, fc.reciprocal_condition(f00, f01, f11), sign_ok)
