@@ -7,6 +7,7 @@ import numpy as np
 import pytest
 
 from polsun_core import information as info
+from polsun_core import sky_fit
 from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
@@ -92,3 +93,44 @@ def test_batch_path_runs_the_sky_fit_too():
     assert 1.4 < errors["fitted"][1] < 2.6 and errors["blind"][1] > 5.0
     # The single-scattering default sees the sky it does not explain and says so.
     assert plain.model_error_state().active and errors["plain"][1] < 3.0
+
+
+def test_batch_with_the_orientation_is_the_single_cycle_path(berry_morning, monkeypatch):
+    # With one cycle a block, fit_batch's window state follows the cycles as `estimate`'s does:
+    # the batch then is the single-cycle path, vertical and sign chain through the head's turns
+    # included (to the δ tolerance of the passes, sky_fit.NEUTRAL_POINT_TOLERANCE_DEG).
+    monkeypatch.setattr(sky_fit, "BATCH_CYCLES", 1)
+    batch = berry_morning
+    config = EstimatorConfig(voltage_noise_stddev=SIGMA, fit_sky_model="berry",
+                             neutral_point_distance_deg=23.0)
+    single, batched = SunEstimator(HEAD, config), SunEstimator(HEAD, config)
+    out = [single.estimate(HEAD.sensor_ids, batch.u1[k], batch.u2[k], batch.status[k], batch.attitude[k])
+           for k in range(len(batch))]
+    # in two calls: the state carries over from one to the next
+    parts = [batched.estimate_batch(batch.u1[k], batch.u2[k], batch.status[k], orientation=batch.attitude[k])
+             for k in (slice(0, 250), slice(250, None))]
+    np.testing.assert_array_equal(np.concatenate([p.status for p in parts]), [e.status for e in out])
+    direction = np.concatenate([p.direction for p in parts])
+    reference = np.array([e.direction for e in out])
+    ok = np.isfinite(reference[:, 0])
+    cos = np.sum(direction[ok] * reference[ok], axis=-1)
+    assert np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).max() < 1e-3
+    covariance = np.concatenate([p.covariance for p in parts])[ok]
+    ref_cov = np.array([e.covariance for e in out])[ok]
+    scale = np.abs(ref_cov).max(axis=1)[:, None]
+    np.testing.assert_allclose(covariance / scale, ref_cov / scale, atol=1e-3)
+    a, b = batched.sky_state(), single.sky_state()
+    assert a.neutral_point_distance_deg == pytest.approx(b.neutral_point_distance_deg, abs=1e-4)
+    assert a.covariance_inflation == pytest.approx(b.covariance_inflation, rel=1e-4)
+
+
+def test_batch_orientation_is_checked():
+    zeros = np.zeros((3, HEAD.size))
+    level = np.tile([0.0, 0.0, 0.0, 1.0], (3, 1))
+    with pytest.raises(ValueError, match=r"^orientation"):
+        SunEstimator(HEAD).estimate_batch(zeros, zeros, zeros.astype(int), orientation=level)
+    sky = SunEstimator(HEAD, EstimatorConfig(fit_sky_model="berry"))
+    with pytest.raises(ValueError, match=r"^orientation"):
+        sky.estimate_batch(zeros, zeros, zeros.astype(int), orientation=np.zeros((2, 4)))
+    with pytest.raises(ValueError, match=r"^orientation"):
+        sky.estimate_batch(zeros, zeros, zeros.astype(int), orientation=np.zeros((3, 4)))

@@ -12,8 +12,8 @@ from polsun_core import information as info
 from polsun_core import sensor_model as sm
 from polsun_core.head import HeadGeometry
 from polsun_core.sky import BerrySky, RayleighSky, SkyModel, berry_angles, berry_views, predicted_angles
-from polsun_core.sky_fit import SkyFit, SkyFitConfig
-from polsun_core.solvers import ml, ml_model
+from polsun_core.sky_fit import BATCH_CYCLES, SkyFit, SkyFitConfig
+from polsun_core.solvers import e_vectors, eigen, ml, ml_model
 
 HEAD = HeadGeometry.from_degrees(range(6), [0, 0, 72, 144, 216, 288], [90, 60, 60, 60, 60, 60])
 A, B = HEAD.rows[:, 0], HEAD.rows[:, 1]
@@ -361,3 +361,52 @@ def test_config_validation_names_the_parameter():
                          ({"max_sign_error_probability": 0.6}, "max_sign_error_probability")):
         with pytest.raises(ValueError, match=name):
             SkyFitConfig(**kwargs)
+
+
+def _fit_inputs(suns, sigma, rng, delta=20.0):
+    _, _, u1, u2 = _berry_voltages(suns, sigma, rng, delta)
+    phi, var, valid, degree = _measure(u1, u2, sigma)
+    fit = SkyFit(SkyFitConfig(), A, B)
+    used = fit.usable(valid, np.nan_to_num(degree))
+    phi, var = np.nan_to_num(phi), np.where(valid, var, 1.0)
+    w = np.where(used, 1.0 / var, 0.0)
+    return phi, var, used, ml(A, B, phi, w, eigen(e_vectors(A, B, phi), w))
+
+
+@pytest.mark.parametrize(("sky_model", "fitted", "offset"),
+                         [("berry", True, 3.0), ("berry", True, -4.0), ("berry", False, 0.0),
+                          ("rayleigh", False, 0.0)])
+def test_fit_batch_fits_block_after_block_as_fit_does(sky_model, fitted, offset):
+    # Oracle: `fit` called on BATCH_CYCLES cycles at a time, each block at the window's state
+    # after the blocks before it. fit_batch refits until every block's δ is within
+    # NEUTRAL_POINT_TOLERANCE_DEG of that state's: the suns then agree to < 1e-3° (1σ ~0.4°);
+    # without a δ fit it is one pass, the same to rounding.
+    rng = np.random.default_rng(21)
+    config = SkyFitConfig(sky_model=sky_model, neutral_point_distance_deg=20.0 + offset,
+                          fit_neutral_point_distance=fitted)
+    for sun in _suns(3, 22, 10.0, 75.0):
+        cycles = 7 * BATCH_CYCLES + 3
+        phi, var, used, start = _fit_inputs(np.broadcast_to(sun, (cycles, 3)), 0.002, rng)
+        zenith = np.array([0.0, 0.0, 1.0])
+        ref_fit, fit = SkyFit(config, A, B), SkyFit(config, A, B)
+        blocks = [slice(k, k + BATCH_CYCLES) for k in range(0, cycles, BATCH_CYCLES)]
+        parts = [ref_fit.fit(phi[k], var[k], used[k], start[k], zenith, zenith) for k in blocks]
+        ref = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
+        out = fit.fit_batch(phi, var, used, start, zenith, zenith)
+        exact = not fitted
+        for name in ("count", "consistent", "outlier", "sign_ok"):
+            np.testing.assert_array_equal(out[name], ref[name], err_msg=name)
+        angle = _angle_deg(out["direction"], ref["direction"])
+        assert angle.max() < (1e-10 if exact else 1e-3)
+        assert np.all(np.sum(out["direction"] * ref["direction"], axis=-1) > 0.0)  # the same signs
+        scale = np.abs(ref["covariance"]).max(axis=(1, 2))[:, None, None]
+        np.testing.assert_allclose(out["covariance"] / scale, ref["covariance"] / scale,
+                                   atol=1e-10 if exact else 1e-4)
+        np.testing.assert_allclose(out["chi2"], ref["chi2"], rtol=1e-10, atol=1e-10 if exact else 1e-2)
+        a, b = fit.state(), ref_fit.state()
+        rel = 1e-10 if exact else 1e-4
+        assert a.neutral_point_distance_deg == pytest.approx(b.neutral_point_distance_deg, abs=1e-4,
+                                                             nan_ok=True)
+        assert a.covariance_inflation == pytest.approx(b.covariance_inflation, rel=rel)
+        assert a.neutral_point_distance_stddev_deg == pytest.approx(b.neutral_point_distance_stddev_deg,
+                                                                    rel=rel)

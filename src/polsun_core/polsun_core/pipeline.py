@@ -26,6 +26,7 @@ from polsun_core.estimate import BatchEstimate as BatchEstimate  # re-exported f
 from polsun_core.estimate import Estimate as Estimate
 from polsun_core.estimate import SensorMeasurement as SensorMeasurement
 from polsun_core.estimate import SensorOrder, build_estimate
+from polsun_core.geometry import matrix_from_quaternion
 from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.kernels import (
     ArrayKernel,
@@ -402,12 +403,17 @@ class SunEstimator:
 
     # ----------------------------------------------------------------- many cycles
     def estimate_batch(self, u1: np.ndarray, u2: np.ndarray, channel_status: np.ndarray,
-                       sensors_ignored: np.ndarray | None = None) -> BatchEstimate:
-        """Estimate N cycles at once; columns follow geometry.sensor_ids; no orientation (no window).
+                       sensors_ignored: np.ndarray | None = None,
+                       orientation: np.ndarray | None = None) -> BatchEstimate:
+        """Estimate N cycles at once; columns follow geometry.sensor_ids; no window.
 
         Gives the same numbers (to rounding) as calling `estimate` on each cycle in order, and
-        updates the continuity state the same way.  sensors_ignored (N,) is carried into the
-        result for `BatchEstimate.cycle` (estimate.SensorOrder.batch gives all four arrays).
+        updates the continuity state the same way (the sky fit: its window's state follows the
+        cycles BATCH_CYCLES at a time, sky_fit.SkyFit.fit_batch).  sensors_ignored (N,) is
+        carried into the result for `BatchEstimate.cycle` (estimate.SensorOrder.batch gives all
+        four arrays).  orientation (N, 4): each cycle's head orientation (x, y, z, w, head →
+        ENU) for the sky fit, which takes its local vertical from it and carries the sign
+        chain through the head's turns, as `estimate` does (without fusing epochs).
         """
         u1 = np.asarray(u1, dtype=float)
         u2 = np.asarray(u2, dtype=float)
@@ -423,21 +429,31 @@ class SunEstimator:
             np.asarray(sensors_ignored, dtype=np.int64)
         if ignored.shape != shape[:1]:
             invalid("sensors_ignored", f"expected shape ({shape[0]},), got {ignored.shape}")
+        rotation = None
+        if orientation is not None:
+            if self._sky is None:
+                invalid("orientation", "a batch's orientation is for the sky fit (fit_sky_model) only")
+            quaternions = np.asarray(orientation, dtype=float)
+            if quaternions.shape != (shape[0], 4):
+                invalid("orientation", f"expected shape ({shape[0]}, 4), got {quaternions.shape}")
+            rotation = matrix_from_quaternion(quaternions)
         self._window.clear()
         # Chunks keep the (cycles, sensors) temporaries in cache; the continuity state carries
         # over from chunk to chunk exactly as from cycle to cycle.
         step = max(1, BATCH_CHUNK_ELEMENTS // self.geometry.size)
-        parts = [self._estimate_chunk(u1[k:k + step], u2[k:k + step], status[k:k + step])
+        parts = [self._estimate_chunk(u1[k:k + step], u2[k:k + step], status[k:k + step],
+                                      None if rotation is None else rotation[k:k + step])
                  for k in range(0, max(shape[0], 1), step)]
         arrays = {name: parts[0][name] if len(parts) == 1 else np.concatenate([p[name] for p in parts])
                   for name in parts[0]}
         return BatchEstimate(**arrays, sensors_ignored=ignored, sensor_ids=self.geometry.sensor_ids,
                              solver=self.config.solver)
 
-    def _estimate_chunk(self, u1: np.ndarray, u2: np.ndarray, status: np.ndarray) -> dict[str, np.ndarray]:
+    def _estimate_chunk(self, u1: np.ndarray, u2: np.ndarray, status: np.ndarray,
+                        rotation: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """The array fields of `estimate_batch` for consecutive cycles, continuing the state."""
         if self._sky is not None:
-            return self._sky.batch(u1, u2, status)
+            return self._sky.batch(u1, u2, status, rotation)
         st = self._settings
         phi, sigma, degree, reason, weight = measure_arrays(u1, u2, status, st.unit_angle, st.noise,
                                                             st.min_degree)
