@@ -21,6 +21,7 @@ from __future__ import annotations
 import argparse
 import math
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -214,13 +215,33 @@ def random_layouts(trials: int, sigma: float, rng: np.random.Generator) -> None:
               f"{100 * ok.mean():.1f} % |")
 
 
+def best_rate(estimator: SunEstimator, u1: np.ndarray, u2: np.ndarray, status: np.ndarray, single: bool,
+              repeat: int, ids: list[int] | None = None) -> float:
+    """Best of `repeat` 1-s runs: `estimate` calls/s on the cycles in turn (single), else
+    `estimate_batch` cycles/s on all of them at once."""
+    rows = (u1.tolist(), u2.tolist(), status.tolist())
+    ids = ids if ids is not None else list(range(u1.shape[1]))
+    best = 0.0
+    for _ in range(repeat):
+        cycles, start = 0, time.perf_counter()
+        while time.perf_counter() - start < 1.0:
+            if single:
+                k = cycles % u1.shape[0]
+                estimator.estimate(ids, rows[0][k], rows[1][k], rows[2][k])
+                cycles += 1
+            else:
+                estimator.estimate_batch(u1, u2, status)
+                cycles += u1.shape[0]
+        best = max(best, cycles / (time.perf_counter() - start))
+    return best
+
+
 def throughput(repeat: int) -> None:
     """SunEstimator.estimate calls per second on single cycles and estimate_batch cycles per
     second on 1000 (head of config/polsun.yaml at 2 mV, best of `repeat` 1-s runs): the
     single-scattering estimator's model_error modes on a Rayleigh and the Berry sky (where
-    `auto` is on), and the sky fits."""
-    import time
-
+    `auto` is on), and the sky fits; then the Berry sky fit's cost against the single-scattering
+    path's in this run, and the sky fit's two single-cycle kernels against the head's size."""
     head = config_head()
     sun = g.from_azimuth_elevation(0.3, math.radians(30.0))
     rng = np.random.default_rng(0)
@@ -233,28 +254,39 @@ def throughput(repeat: int) -> None:
              ("berry", {"fit_sky_model": "berry"})]
     print("| sky | estimator | estimate, one cycle (calls/s) | estimate_batch of 1000 (cycles/s) |")
     print("|---|---|---|---|")
+    rates = {}
     for sky, settings in rows:
         u1, u2 = skies[sky]
         estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=0.002, **settings))
-        u1_rows, u2_rows, status_rows = u1.tolist(), u2.tolist(), status.tolist()
-        rates = []
-        for single in (True, False):
-            best = 0.0
-            for _ in range(repeat):
-                cycles, start = 0, time.perf_counter()
-                while time.perf_counter() - start < 1.0:
-                    if single:
-                        k = cycles % 1000
-                        estimator.estimate(ids, u1_rows[k], u2_rows[k], status_rows[k])
-                        cycles += 1
-                    else:
-                        estimator.estimate_batch(u1, u2, status)
-                        cycles += 1000
-                best = max(best, cycles / (time.perf_counter() - start))
-            rates.append(best)
+        rate = tuple(best_rate(estimator, u1, u2, status, single, repeat, ids) for single in (True, False))
         label = (f"fit_sky_model {settings['fit_sky_model']}" if "fit_sky_model" in settings
                  else f"single scattering, model_error {settings['model_error']}")
-        print(f"| {sky} | {label} | {rates[0]:,.0f} | {rates[1]:,.0f} |")
+        rates[sky, label] = rate
+        print(f"| {sky} | {label} | {rate[0]:,.0f} | {rate[1]:,.0f} |")
+    plain = rates["rayleigh", "single scattering, model_error never"]
+    berry = rates["berry", "fit_sky_model berry"]
+    print("\nThe Berry sky fit (δ fitted, Berry sky) against the single-scattering path (model_error never, "
+          "Rayleigh sky), this run:\n")
+    print("| | single scattering (cycles/s) | Berry sky fit (cycles/s) | cost ratio | target |")
+    print("|---|---|---|---|---|")
+    for k, (name, target) in enumerate((("estimate, one cycle", 10), ("estimate_batch", 8))):
+        print(f"| {name} | {plain[k]:,.0f} | {berry[k]:,.0f} | {plain[k] / berry[k]:.2f} × | ≤ {target} × |")
+    print("\nOne cycle of the Berry sky fit by kernel (a zenith sensor and rings at 60° and 30°, "
+          "the Berry sky, 2 mV; calls/s):\n")
+    print("| sensors | fast (plain floats) | arrays (numpy) |")
+    print("|---|---|---|")
+    for n in (6, 12, 24, 48):
+        ring, outer = (n - 1) // 2, n - 1 - (n - 1) // 2
+        azimuth = np.r_[0.0, np.linspace(0, 360, ring, endpoint=False),
+                        np.linspace(10, 370, outer, endpoint=False)]
+        elevation = np.r_[90.0, np.full(ring, 60.0), np.full(outer, 30.0)]
+        layout = HeadGeometry.from_degrees(range(n), azimuth, elevation)
+        u1, u2 = simulate(layout, sun, 200, 0.002, rng)[2:]
+        kernels = [best_rate(SunEstimator(layout, EstimatorConfig(voltage_noise_stddev=0.002,
+                                                                  fit_sky_model="berry"), kernel),
+                             u1, u2, np.zeros(u1.shape, dtype=int), True, repeat)
+                   for kernel in ("fast", "arrays")]
+        print(f"| {n} | {kernels[0]:,.0f} | {kernels[1]:,.0f} |")
 
 
 def main() -> None:

@@ -98,7 +98,7 @@ def test_batch_path_runs_the_sky_fit_too():
 def test_batch_with_the_orientation_is_the_single_cycle_path(berry_morning, monkeypatch):
     # With one cycle a block, fit_batch's window state follows the cycles as `estimate`'s does:
     # the batch then is the single-cycle path, vertical and sign chain through the head's turns
-    # included (to the δ tolerance of the passes, sky_fit.NEUTRAL_POINT_TOLERANCE_DEG).
+    # included (to 1 % of a sun's 1σ: the passes' δ tolerance, sky_fit.NEUTRAL_POINT_TOLERANCE).
     monkeypatch.setattr(sky_fit, "BATCH_CYCLES", 1)
     batch = berry_morning
     config = EstimatorConfig(voltage_noise_stddev=SIGMA, fit_sky_model="berry",
@@ -114,9 +114,10 @@ def test_batch_with_the_orientation_is_the_single_cycle_path(berry_morning, monk
     reference = np.array([e.direction for e in out])
     ok = np.isfinite(reference[:, 0])
     cos = np.sum(direction[ok] * reference[ok], axis=-1)
-    assert np.degrees(np.arccos(np.clip(cos, -1.0, 1.0))).max() < 1e-3
     covariance = np.concatenate([p.covariance for p in parts])[ok]
     ref_cov = np.array([e.covariance for e in out])[ok]
+    sigma = np.sqrt(ref_cov[:, 0] + ref_cov[:, 4] + ref_cov[:, 8])
+    assert np.all(np.arccos(np.clip(cos, -1.0, 1.0)) < 0.01 * sigma)
     scale = np.abs(ref_cov).max(axis=1)[:, None]
     np.testing.assert_allclose(covariance / scale, ref_cov / scale, atol=1e-3)
     a, b = batched.sky_state(), single.sky_state()

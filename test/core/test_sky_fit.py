@@ -160,11 +160,11 @@ def test_zenith_sensor_does_not_see_the_neutral_points_move():
     assert np.all(np.abs(res.delta_derivative[:, 1:]) > 1e-6)
 
 
-def test_berry_singular_points_give_no_information_and_the_zenith_crossing_none():
+def test_berry_singular_points_stay_finite_and_the_zenith_crossing_is_smooth():
     sky = BerrySky(1.0, 20.0)
     sun = g.from_azimuth_elevation(0.4, math.radians(30.0))
     points = sky.neutral_points(sun)
-    # A sensor looking at a neutral point: d = 0, a finite Jacobian (0 at the point itself).
+    # A sensor looking at a neutral point: d = 0 and a finite Jacobian.
     for name, p in points.items():
         look = np.cross(p, [0.3, -0.5, 0.8])
         a_row = look / np.linalg.norm(look)
@@ -379,8 +379,8 @@ def _fit_inputs(suns, sigma, rng, delta=20.0):
 def test_fit_batch_fits_block_after_block_as_fit_does(sky_model, fitted, offset):
     # Oracle: `fit` called on BATCH_CYCLES cycles at a time, each block at the window's state
     # after the blocks before it. fit_batch refits until every block's δ is within
-    # NEUTRAL_POINT_TOLERANCE_DEG of that state's: the suns then agree to < 1e-3° (1σ ~0.4°);
-    # without a δ fit it is one pass, the same to rounding.
+    # NEUTRAL_POINT_TOLERANCE of δ's 1σ of that state's: the suns then agree to 1 % of their 1σ
+    # (δ's share of it is smaller); without a δ fit it is one pass, the same to rounding.
     rng = np.random.default_rng(21)
     config = SkyFitConfig(sky_model=sky_model, neutral_point_distance_deg=20.0 + offset,
                           fit_neutral_point_distance=fitted)
@@ -396,8 +396,9 @@ def test_fit_batch_fits_block_after_block_as_fit_does(sky_model, fitted, offset)
         exact = not fitted
         for name in ("count", "consistent", "outlier", "sign_ok"):
             np.testing.assert_array_equal(out[name], ref[name], err_msg=name)
-        angle = _angle_deg(out["direction"], ref["direction"])
-        assert angle.max() < (1e-10 if exact else 1e-3)
+        angle = np.radians(_angle_deg(out["direction"], ref["direction"]))
+        sigma = np.sqrt(np.trace(ref["covariance"], axis1=1, axis2=2))
+        assert np.all(angle < (1e-12 if exact else 0.01 * sigma))
         assert np.all(np.sum(out["direction"] * ref["direction"], axis=-1) > 0.0)  # the same signs
         scale = np.abs(ref["covariance"]).max(axis=(1, 2))[:, None, None]
         np.testing.assert_allclose(out["covariance"] / scale, ref["covariance"] / scale,

@@ -102,8 +102,23 @@ Linear = tuple[list[float], list[float], list[float], list[float], list[float] |
 measurement, and the tangent basis (e1, e2)."""
 
 
-def berry_residuals(views: Views, phi: Sequence[float], s: Vec, big_t: float, with_delta: bool) -> Linear:
-    """information.model_residuals of the Berry model (sky.berry_angles) with T = tan(δ/2)."""
+class _Sun(NamedTuple):
+    """sky.berry_angles' terms of one sun: the neutral points ζ_B, ζ_Br, their moves along the
+    basis columns (and with δ), and |.|-normalisation of the pairs."""
+
+    basis: tuple[Vec, Vec]
+    z_b: complex
+    z_br: complex
+    d_b0: complex
+    d_br0: complex
+    d_b1: complex
+    d_br1: complex
+    g_b: complex
+    g_br: complex
+    norm: float
+
+
+def _sun(views: Views, s: Vec, big_t: float) -> _Sun:
     basis = fc.tangent_basis(s)
     e1, e2 = basis
     norm = sqrt(s[0] * s[0] + s[1] * s[1] + s[2] * s[2])
@@ -111,8 +126,7 @@ def berry_residuals(views: Views, phi: Sequence[float], s: Vec, big_t: float, wi
     ex, ey, ez = views.ex, views.ey, views.ez
     hz = sx * ez[0] + sy * ez[1] + sz * ez[2]
     kappa = -1.0 if hz < 0.0 else 1.0
-    inv = 1.0 / (1.0 + kappa * hz)
-    ki = kappa * inv
+    ki = kappa * (1.0 / (1.0 + kappa * hz))
     zs = ki * complex(sx * ex[0] + sy * ex[1] + sz * ex[2], sx * ey[0] + sy * ey[1] + sz * ey[2])
     tau = abs(zs)
     u = zs / tau if tau > 0.0 else 1.0 + 0.0j
@@ -122,19 +136,21 @@ def berry_residuals(views: Views, phi: Sequence[float], s: Vec, big_t: float, wi
     u_conj = u.conjugate()
     moved = []
     for e in (e1, e2):
-        h0, h1, h2 = e[0] * ex[0] + e[1] * ex[1] + e[2] * ex[2], e[0] * ey[0] + e[1] * ey[1] + e[2] * ey[2], \
-            e[0] * ez[0] + e[1] * ez[1] + e[2] * ez[2]
-        d_zs = ki * (complex(h0, h1) - zs * h2)
+        d_zs = ki * (complex(_dot(e, ex), _dot(e, ey)) - zs * _dot(e, ez))
         turned = u_conj * d_zs
         t_du = 1j * u * (turned.imag * ratio)
         t_dtau = turned.real * big_t
         moved.append(((d_zs - t_du - z_b * t_dtau) / up, (d_zs + t_du + z_br * t_dtau) / down))
     (d_b0, d_br0), (d_b1, d_br1) = moved
-    if with_delta:
-        half = 0.5 * (1.0 + big_t * big_t)
-        g_b, g_br = (-half / up) * (u + z_b * tau), (half / down) * (u + z_br * tau)
-    nb = 1.0 + (z_b * z_b.conjugate()).real
-    norm_pairs = nb * (1.0 + (z_br * z_br.conjugate()).real)
+    half = 0.5 * (1.0 + big_t * big_t)
+    return _Sun(basis, z_b, z_br, d_b0, d_br0, d_b1, d_br1, (-half / up) * (u + z_b * tau),
+                (half / down) * (u + z_br * tau),
+                (1.0 + (z_b * z_b.conjugate()).real) * (1.0 + (z_br * z_br.conjugate()).real))
+
+
+def berry_residuals(views: Views, phi: Sequence[float], s: Vec, big_t: float, with_delta: bool) -> Linear:
+    """information.model_residuals of the Berry model (sky.berry_angles) with T = tan(δ/2)."""
+    basis, z_b, z_br, d_b0, d_br0, d_b1, d_br1, g_b, g_br, norm_pairs = _sun(views, s, big_t)
     r_out, j0_out, j1_out, d_out = [], [], [], []
     g_out: list[float] | None = [] if with_delta else None
     half_pi, pi, tiny = _HALF_PI, _PI, TINY
@@ -156,6 +172,37 @@ def berry_residuals(views: Views, phi: Sequence[float], s: Vec, big_t: float, wi
         if g_out is not None:
             g_out.append((g_b * c_b + g_br * c_br).imag)
     return r_out, j0_out, j1_out, d_out, g_out, basis
+
+
+def berry_normal(views: Views, phi: Sequence[float], w: Sequence[float], s: Vec, big_t: float
+                 ) -> tuple[float, float, float, float, float, tuple[Vec, Vec]]:
+    """`berry_residuals` summed into Gauss-Newton's normal equations: F (f00, f01, f11), Jᵀ W r
+    (g0, g1) and the basis; measurements of weight 0 add nothing and are skipped."""
+    basis, z_b, z_br, d_b0, d_br0, d_b1, d_br1, _, _, _ = _sun(views, s, big_t)
+    f00 = f01 = f11 = g0 = g1 = 0.0
+    half_pi, pi, tiny = _HALF_PI, _PI, TINY
+    for (zeta, zc, sign, psi, _, factor), ph, wi in zip(views.sensors, phi, w):
+        if wi == 0.0:
+            continue
+        dist_b, dist_br = zeta - z_b, zeta - z_br
+        pair_b, pair_br = 1.0 + z_b * zc, 1.0 + z_br * zc
+        e_b, e_br = dist_b * pair_b, dist_br * pair_br
+        v = dist_b * dist_br * (pair_b * pair_br).conjugate()
+        abs_b, abs_br = abs(e_b), abs(e_br)
+        sq_b, sq_br = abs_b * abs_b, abs_br * abs_br
+        c_b = e_b.conjugate() * (factor / (sq_b if sq_b > tiny else tiny))
+        c_br = e_br.conjugate() * (factor / (sq_br if sq_br > tiny else tiny))
+        r = half_pi - (half_pi - (ph - (psi + sign * (0.5 * atan2(v.imag, v.real) + half_pi)))) % pi
+        j0 = (d_b0 * c_b + d_br0 * c_br).imag
+        j1 = (d_b1 * c_b + d_br1 * c_br).imag
+        wa, wb = wi * j0, wi * j1
+        f00 += wa * j0
+        f01 += wa * j1
+        f11 += wb * j1
+        wr = wi * r
+        g0 += j0 * wr
+        g1 += j1 * wr
+    return f00, f01, f11, g0, g1, basis
 
 
 def rayleigh_residuals(a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[float], s: Vec) -> Linear:
@@ -196,6 +243,23 @@ class _Model:
             return rayleigh_residuals(self.a, self.b, phi, s)
         return berry_residuals(self.views, phi, s, self.big_t, with_delta)
 
+    def normal(self, phi: Sequence[float], w: Sequence[float], s: Vec
+               ) -> tuple[float, float, float, float, float, tuple[Vec, Vec]]:
+        """Gauss-Newton's normal equations at s: F, Jᵀ W r, basis."""
+        if self.views is not None:
+            return berry_normal(self.views, phi, w, s, self.big_t)
+        r, j0, j1, _, _, basis = rayleigh_residuals(self.a, self.b, phi, s)
+        f00 = f01 = f11 = g0 = g1 = 0.0
+        for a, b, wi, ri in zip(j0, j1, w, r):
+            wa, wb = wi * a, wi * b
+            f00 += wa * a
+            f01 += wa * b
+            f11 += wb * b
+            wr = wi * ri
+            g0 += a * wr
+            g1 += b * wr
+        return f00, f01, f11, g0, g1, basis
+
 
 # ----------------------------------------------------------------- the fit of one cycle
 def _fisher(j0: Sequence[float], j1: Sequence[float], w: Sequence[float]) -> tuple[float, float, float]:
@@ -220,16 +284,7 @@ def gauss_newton(model: _Model, phi: Sequence[float], w: Sequence[float], start:
     """solvers.gauss_newton under the model, one cycle: same iterates, same stop."""
     sx, sy, sz = start
     for _ in range(ML_MAX_ITERATIONS):
-        r, j0, j1, _, _, (e1, e2) = model.residuals(phi, (sx, sy, sz), False)
-        f00 = f01 = f11 = g0 = g1 = 0.0
-        for a, b, wi, ri in zip(j0, j1, w, r):
-            wa, wb = wi * a, wi * b
-            f00 += wa * a
-            f01 += wa * b
-            f11 += wb * b
-            wr = wi * ri
-            g0 += a * wr
-            g1 += b * wr
+        f00, f01, f11, g0, g1, (e1, e2) = model.normal(phi, w, (sx, sy, sz))
         det = f00 * f11 - f01 * f01
         if det > 0.0:
             st0 = (f11 / det) * g0 + (-f01 / det) * g1
@@ -383,5 +438,5 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
         sign, _, sign_ok = fit.signs.decide(s, prior_log_odds(*elevation_from(_dot(s, z), var)))
         s = (sign * s[0], sign * s[1], sign * s[2])
     if count >= 3:
-        window.take(chi2, count - 2.0, information, score, math.radians(window.delta))
+        window.advance([(chi2, count - 2.0, information, score, math.radians(window.delta))])
     return CycleFit(s, cov, chi2, count, consistent, outlier, fc.reciprocal_condition(f00, f01, f11), sign_ok)

@@ -191,8 +191,8 @@ SKY_MODELS: dict[str, type] = {"rayleigh": RayleighSky, "berry": BerrySky}
 Zenith = np.ndarray | tuple[float, float, float]
 
 TINY = 1e-300
-"""Floor of the distances the Berry Jacobian divides by (its singular points, see
-:func:`berry_angles`), as information.residuals floors a sensor's distance from the sun."""
+"""Floor of what the Berry Jacobian divides by at its singular points (:func:`berry_angles`), as
+information.residuals floors a sensor's distance from the sun."""
 
 
 def _rows_project(rows: np.ndarray, v: np.ndarray) -> np.ndarray:
@@ -225,7 +225,7 @@ def predicted_angles(model: SkyModel, sun: np.ndarray, a: np.ndarray, b: np.ndar
 class BerryViews(NamedTuple):
     """What the Berry field needs of sensors' views and the local vertical, whatever the sun
     (:func:`berry_views`). Per-sensor fields (n, 1) for rows and vertical shared by every sun,
-    else (n, M) for M suns (sensors first: numpy broadcasts along the long axis fastest)."""
+    else (n, M) for M suns (sensors first: berry_angles takes them one at a time)."""
 
     zeta: np.ndarray
     """ζ of each view (of its antipode below the horizon) in the vertical's fixed frame."""
@@ -304,14 +304,15 @@ def berry_angles(views: BerryViews, sun: np.ndarray, basis: np.ndarray, delta: A
     (H, h_z: its horizontal and vertical components), u by i u Im(u* dζ_S)/τ and τ by
     Re(u* dζ_S); δ moves T by (1 + T²)/2 per rad.
 
-    Singular points, where the field's angle is undefined and |w| = 0 (so the degree, and with
-    it a sensor's weight in the sky fit, vanish; the Jacobian grows as 1/distance): a view at a
-    neutral point, E_p = 0, where |E_p|² is floored at TINY (the Jacobian there is 0, no
-    information, as information.residuals gives a view at the sun); and for δ > 0 the sun at
-    the zenith, where the meridian is arbitrary (τ = 0: T/τ floored at T/TINY, the meridian
-    along ex). δ = 0 (T = 0) is single scattering, smooth at the zenith; its singular point,
-    the view at the sun, is E_p = 0. The Babinet point crossing the zenith (θ_S = δ, ζ_B = 0)
-    is no singular point.
+    Singular points, where the field's angle is undefined: a view at a neutral point, E_p = 0
+    (|w| = 0, so the degree vanishes, and the Jacobian grows as 1/distance: the sky fit's
+    curvature term takes the sensor's weight away near it); |E_p|² is floored at TINY, so at
+    the point itself that pair adds nothing to a finite Jacobian, as information.residuals
+    gives a view at the sun none. For δ > 0, the sun at the zenith, where the meridian is
+    arbitrary: τ is floored at TINY in T/τ, the meridian taken along ex. δ = 0 (T = 0) is
+    single scattering, smooth at the zenith, its singular point the view at the sun (E_p = 0).
+    The Babinet point crossing the zenith (θ_S = δ, ζ_B = 0) is no singular point: the field
+    and its derivatives are continuous there (tested).
     """
     sun = np.asarray(sun, dtype=float)
     lead = sun.shape[:-1]
@@ -344,34 +345,41 @@ def berry_angles(views: BerryViews, sun: np.ndarray, basis: np.ndarray, delta: A
         t_dtau = turned.real * big_t  # T dτ
         return (d_zs - t_du - z_b * t_dtau) / up, (d_zs + t_du + z_br * t_dtau) / down
 
-    zeta = views.zeta
-    zc = np.conj(zeta)
-    dist_b, dist_br = zeta - z_b, zeta - z_br
-    pair_b, pair_br = 1.0 + z_b * zc, 1.0 + z_br * zc
-    e_b, e_br = dist_b * pair_b, dist_br * pair_br
-    # arg w = π + arg((ζ − ζ_B)(1 + ζ_B* ζ)(ζ − ζ_Br)(1 + ζ_Br* ζ)); 1 + ζ_p* ζ = (1 + ζ_p ζ*)*
-    chi = 0.5 * np.angle(dist_b * dist_br * np.conj(pair_b * pair_br))
-    phi = views.psi + views.sign * (chi + 0.5 * math.pi)
-    abs_b, abs_br = np.abs(e_b), np.abs(e_br)
+    # Sensor by sensor: (M,) temporaries stay in the cache and the allocator's reuse, where
+    # (n, M) ones cost page faults from a few thousand suns on.
+    count, n = s.shape[0], views.zeta.shape[0]
+    phi, modulus = np.empty((count, n)), np.empty((count, n))
+    jac = np.empty((count, n, 2))
+    d_delta = np.empty((count, n)) if with_delta else None
     norm = (1.0 + (z_b * np.conj(z_b)).real) * (1.0 + (z_br * np.conj(z_br)).real)
-    modulus = 4.0 * abs_b * abs_br / (norm * views.scale * views.scale)
-    factor = -0.5 * views.sign * views.scale
-    # Im(d / E) = Im(d E*) / |E|²
-    c_b = np.conj(e_b) * (factor / np.maximum(abs_b * abs_b, TINY))
-    c_br = np.conj(e_br) * (factor / np.maximum(abs_br * abs_br, TINY))
+    moves = [moved(hk) for hk in (h0, h1)]
+    half = 0.5 * (1.0 + big_t * big_t)
+    g_b, g_br = (-half / up) * (u + z_b * tau), (half / down) * (u + z_br * tau)
+    shared = views.zeta.shape[1] == 1
+    for i in range(n):
+        zeta, sign, psi, scale = (v[i, 0] if shared else v[i]
+                                  for v in (views.zeta, views.sign, views.psi, views.scale))
+        zc = np.conj(zeta)
+        dist_b, dist_br = zeta - z_b, zeta - z_br
+        pair_b, pair_br = 1.0 + z_b * zc, 1.0 + z_br * zc
+        e_b, e_br = dist_b * pair_b, dist_br * pair_br
+        # arg w = π + arg((ζ − ζ_B)(1 + ζ_B* ζ)(ζ − ζ_Br)(1 + ζ_Br* ζ)); 1 + ζ_p* ζ = (1 + ζ_p ζ*)*
+        chi = 0.5 * np.angle(dist_b * dist_br * np.conj(pair_b * pair_br))
+        phi[:, i] = psi + sign * (chi + 0.5 * math.pi)
+        abs_b, abs_br = np.abs(e_b), np.abs(e_br)
+        modulus[:, i] = 4.0 * abs_b * abs_br / (norm * scale * scale)
+        factor = -0.5 * sign * scale
+        # Im(d / E) = Im(d E*) / |E|²
+        c_b = np.conj(e_b) * (factor / np.maximum(abs_b * abs_b, TINY))
+        c_br = np.conj(e_br) * (factor / np.maximum(abs_br * abs_br, TINY))
+        for k, (d_b, d_br) in enumerate(moves):
+            jac[:, i, k] = np.imag(d_b * c_b + d_br * c_br)
+        if d_delta is not None:
+            d_delta[:, i] = np.imag(g_b * c_b + g_br * c_br)
 
     def out(v: np.ndarray) -> np.ndarray:
-        return v.T.reshape(*lead, -1)
-
-    columns = []
-    for hk in (h0, h1):
-        d_b, d_br = moved(hk)
-        columns.append(out(np.imag(d_b * c_b + d_br * c_br)))
-    d_delta = None
-    if with_delta:
-        half = 0.5 * (1.0 + big_t * big_t)
-        d_delta = out(np.imag((-half / up) * (u + z_b * tau) * c_b + (half / down) * (u + z_br * tau) * c_br))
-    return out(phi), out(modulus), np.stack(columns, axis=-1), d_delta
+        return v.reshape(*lead, *v.shape[1:])
+    return out(phi), out(modulus), out(jac), None if d_delta is None else out(d_delta)
 
 
 def make_sky_model(name: str, **params: float) -> SkyModel:

@@ -7,7 +7,8 @@ eq. 5), `SkyFit.fit`:
    the sensor's model degree d (information.model_error_variance: large near the sun, the
    antisun and, for Berry, the neutral points);
 2. solves maximum likelihood under the sky model (solvers.ml_model, the model of
-   polsun_core.sky, which the simulator uses too), re-weighting once at the solution;
+   polsun_core.sky, which the simulator uses too, with its analytic Jacobian), re-weighting
+   once at the solution;
 3. drops χ² outliers (clouds: random E-vectors) one at a time, worst leverage-corrected
    standardized residual first; low degree of polarization is weighted by eq. 5, not gated,
    except where fewer than 4 sensors leave no χ² test to catch a cloud;
@@ -24,13 +25,18 @@ Why the model error is a fixed parameter and not also fitted from the residuals:
 error that is smooth over the sky (Rayleigh on a Berry sky near the sun) looks much like a
 shifted sun, so most of it goes into the estimate and little into the residuals. Fitting its
 scale to the residuals gave a mean NEES of 13 there, a fixed 1° with λ 2.9, 1.5° 1.4
-(bench/sky_accuracy.py). A batch uses the state at its start; the state then
-takes each cycle in order, so results depend on how the cycles are split into batches, as a
-slowly varying estimate does.
+(bench/sky_accuracy.py).
+
+`fit` uses the state at the start of its cycles, which it then takes in order, so results
+depend on how the cycles are split, as a slowly varying estimate does; `fit_batch` splits them
+into blocks of BATCH_CYCLES, each at the state the blocks before it leave, vectorised over all
+of them. polsun_core.fast_sky is `fit` of one cycle on plain floats (the estimator's single
+cycles).
 """
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -140,34 +146,34 @@ BATCH_CYCLES = 20
 one `fit` would leave the early cycles of a bag with the configured δ's prior uncertainty in
 their covariance (NEES 1.2 at 300 cycles in one fit, tested)."""
 
-NEUTRAL_POINT_TOLERANCE_DEG = 1e-3
-"""`SkyFit.fit_batch` fits each block of BATCH_CYCLES again until the δ it was fitted at is
-within this of the window's δ at the block's start: a sun then differs from `fit` block by
-block by ~|ds/dδ| × 1e-3° (≲ 1e-3°, against a 1σ of ~0.4°)."""
+NEUTRAL_POINT_TOLERANCE = 0.01
+"""`SkyFit.fit_batch` fits a block of BATCH_CYCLES again until the δ it was fitted at is within
+this many of the window's δ's 1σ of the state's δ at the block's start: its sun then differs
+from `fit`'s, block by block, by at most ~1 % of the share δ's uncertainty has in its 1σ."""
 
 MAX_PASSES = 6
-"""Passes of `SkyFit.fit_batch` over its cycles at most (it needs 2–4)."""
+"""Passes of `SkyFit.fit_batch` over its cycles at most (it needs 2–3)."""
+
+_Terms = tuple[float, float, float, float, float]
+"""A cycle as the window takes it: χ², dof, δ's information and score, the δ (rad) it was
+fitted at."""
 
 
 class NuisanceWindow:
     """The window's trackers of the module docstring (λ's χ² and dof sums, δ and its
-    information), in plain floats: one update a cycle, shared by every path of the fit."""
+    information), in plain floats, shared by every path of the fit."""
 
     __slots__ = ("chi2_sum", "delta", "dof_sum", "forget", "information")
 
-    def __init__(self, forget: float, delta_deg: float) -> None:
+    def __init__(self, forget: float, delta_deg: float, information: float = 0.0, chi2_sum: float = 0.0,
+                 dof_sum: float = 0.0) -> None:
         self.forget = forget
         self.delta = float(delta_deg)
         """δ (deg)."""
-        self.information = 0.0
+        self.information = information
         """rad⁻² of δ from the window (the prior's apart)."""
-        self.chi2_sum = 0.0
-        self.dof_sum = 0.0
-
-    def copy(self) -> NuisanceWindow:
-        other = NuisanceWindow(self.forget, self.delta)
-        other.information, other.chi2_sum, other.dof_sum = self.information, self.chi2_sum, self.dof_sum
-        return other
+        self.chi2_sum = chi2_sum
+        self.dof_sum = dof_sum
 
     @property
     def inflation(self) -> float:
@@ -178,19 +184,35 @@ class NuisanceWindow:
         """rad⁻² of δ: the prior's and the window's."""
         return NEUTRAL_POINT_PRIOR_INFORMATION + self.information
 
-    def take(self, chi2: float, dof: float, information: float, score: float, at: float) -> None:
-        """One cycle of ≥ 3 measurements: its χ² and dof and, with δ fitted (else information
-        NaN), δ's information and score with the sun marginalised, at the δ `at` (rad) the cycle
-        was fitted at: the score at the current δ follows from it linearised."""
-        lam = self.forget
-        self.chi2_sum = lam * self.chi2_sum + chi2
-        self.dof_sum = lam * self.dof_sum + dof
-        if information > 0.0 and math.isfinite(information):
-            self.information = lam * self.information + information
-            step = math.degrees((score - information * (math.radians(self.delta) - at))
-                                / (NEUTRAL_POINT_PRIOR_INFORMATION + self.information))
-            low, high = NEUTRAL_POINT_RANGE_DEG
-            self.delta = min(max(self.delta + step, low), high)
+    @property
+    def delta_stddev_deg(self) -> float:
+        """δ's 1σ, inflated as the covariance is."""
+        return math.degrees(math.sqrt(self.inflation / self.total_information))
+
+    def advance(self, cycles: Sequence[_Terms | None], block: int = 0) -> list[NuisanceWindow]:
+        """Take the cycles in order (None: fewer than 3 measurements, nothing to take); with
+        `block`, return the state before each `block` of them. Each adds its χ² and dof and,
+        with δ fitted (else its information is NaN), δ's information and score with the sun
+        marginalised, at the δ it was fitted at: the score at the current δ is that one
+        linearised, and a Gauss-Newton step moves δ."""
+        lam, prior = self.forget, NEUTRAL_POINT_PRIOR_INFORMATION
+        low, high = NEUTRAL_POINT_RANGE_DEG
+        delta, information, chi2_sum, dof_sum = self.delta, self.information, self.chi2_sum, self.dof_sum
+        states = []
+        for k, cycle in enumerate(cycles):
+            if block and k % block == 0:
+                states.append(NuisanceWindow(lam, delta, information, chi2_sum, dof_sum))
+            if cycle is None:
+                continue
+            chi2, dof, gain, score, at = cycle
+            chi2_sum = lam * chi2_sum + chi2
+            dof_sum = lam * dof_sum + dof
+            if gain > 0.0 and math.isfinite(gain):
+                information = lam * information + gain
+                step = math.degrees((score - gain * (math.radians(delta) - at)) / (prior + information))
+                delta = min(max(delta + step, low), high)
+        self.delta, self.information, self.chi2_sum, self.dof_sum = delta, information, chi2_sum, dof_sum
+        return states
 
 
 NEUTRAL_POINT_PRIOR_INFORMATION = math.radians(NEUTRAL_POINT_PRIOR_STDDEV_DEG) ** -2
@@ -221,10 +243,6 @@ class _Sky:
 
     def solve(self, phi: np.ndarray, w: np.ndarray, s: np.ndarray) -> np.ndarray:
         return ml_model(self.model, self.a, self.b, phi, w, s, self.zenith, self.views, self.delta)
-
-
-_Terms = tuple[float, float, float, float, float]
-"""A cycle as the window takes it: χ², dof, δ's information and score, the δ it was fitted at."""
 
 
 class _Solved(NamedTuple):
@@ -293,8 +311,7 @@ class SkyFit:
 
     def state(self) -> SkyFitState:
         window = self.window
-        sd = (math.degrees(math.sqrt(window.inflation / window.total_information))
-              if self.fits_delta else math.inf)
+        sd = window.delta_stddev_deg if self.fits_delta else math.inf
         return SkyFitState(
             covariance_inflation=window.inflation,
             chi2_per_dof=window.chi2_sum / window.dof_sum if window.dof_sum > 0.0 else math.nan,
@@ -434,14 +451,6 @@ class SkyFit:
         return {"covariance": cov, "chi2": chi2, "count": count, "consistent": consistent,
                 "outlier": solved.outlier, "rcond": info.reciprocal_condition(f), "used": used}
 
-    @staticmethod
-    def _take(window: NuisanceWindow, terms: list[_Terms | None]) -> None:
-        """Cycles into `window`, in order: (χ², dof, δ's information and score, the δ (rad) they
-        were fitted at), None for a cycle of fewer than 3 measurements."""
-        for cycle in terms:
-            if cycle is not None:
-                window.take(*cycle)
-
     def _terms(self, solved: _Solved, at: np.ndarray) -> list[_Terms | None]:
         """`_take`'s cycles from solved ones fitted at δ `at` (deg, one per cycle)."""
         chi2, count, information, score = (v.tolist() for v in self._window_terms(solved))
@@ -473,7 +482,7 @@ class SkyFit:
         direction, p_wrong, sign_ok = self._signs(solved.direction, out["covariance"],
                                                   zen if prior_axis is None else prior_axis, count >= 2,
                                                   sun_elevation, sun_elevation_stddev)
-        self._take(window, self._terms(solved, np.full(count.size, window.delta)))
+        window.advance(self._terms(solved, np.full(count.size, window.delta)))
         out.update({"direction": direction, "p_wrong_sign": p_wrong, "sign_ok": sign_ok})
         return out
 
@@ -486,8 +495,9 @@ class SkyFit:
         Which state each block starts from depends on the blocks before it, so the cycles are
         fitted in passes: the first at the current δ; then the window takes the cycles in order
         (NuisanceWindow.take, whose linearised score allows for the δ a cycle was fitted at),
-        and the blocks whose start δ moved by more than NEUTRAL_POINT_TOLERANCE_DEG from the one
-        they were fitted at are fitted again, until none is (MAX_PASSES at most). Without a δ
+        and the blocks whose start δ is more than NEUTRAL_POINT_TOLERANCE of δ's 1σ from the one
+        they were fitted at are fitted again (from their last solution), until none is
+        (MAX_PASSES at most). Without a δ
         fit one pass is exact. The covariance takes each block's inflation and δ information,
         the signs go cycle by cycle through the chain (vectorised where every cycle's evidence
         is decisive, SignChain). `zenith` and `prior_axis` are (3,) or (N, 3); `turns` (N, 3, 3)
@@ -504,18 +514,19 @@ class SkyFit:
         solved = self._solve(sky, phi, noise_var, used, start)
         terms = self._terms(solved, fitted)
         for _ in range(MAX_PASSES):
-            window = self.window.copy()
-            states = []
-            for k in range(0, count, BATCH_CYCLES):
-                states.append(window.copy())
-                self._take(window, terms[k:k + BATCH_CYCLES])
+            window = NuisanceWindow(self.window.forget, self.window.delta, self.window.information,
+                                    self.window.chi2_sum, self.window.dof_sum)
+            states = window.advance(terms, BATCH_CYCLES)
             at_start = np.array([w.delta for w in states])[block]
-            redo = np.flatnonzero(np.abs(at_start - fitted) > NEUTRAL_POINT_TOLERANCE_DEG)
+            tolerance = NEUTRAL_POINT_TOLERANCE * np.array([w.delta_stddev_deg for w in states])[block]
+            redo = np.flatnonzero(np.abs(at_start - fitted) > tolerance)
             if not fits or redo.size == 0:
                 break
             fitted[redo] = at_start[redo]
             sky.delta = np.radians(fitted)
-            part = self._solve(sky.at(redo), phi[redo], noise_var[redo], used[redo], start[redo])
+            # from the last pass's solution: it differs from `start`'s by < 1e-4° (the weights
+            # hardly depend on the start) and saves Gauss-Newton iterations
+            part = self._solve(sky.at(redo), phi[redo], noise_var[redo], used[redo], solved.direction[redo])
             solved = solved.merged(redo, part)
             for k, cycle in zip(redo.tolist(), self._terms(part, fitted[redo])):
                 terms[k] = cycle

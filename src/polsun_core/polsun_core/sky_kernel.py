@@ -8,7 +8,12 @@ state (covariance inflation, neutral-point distance), shown by `SunEstimator.sky
 
 The local vertical (the Berry model's neutral points are on the solar meridian) and the
 hemisphere prior: with the head orientation (head → ENU) of the cycle, Rᵀ e_z; without it,
-`hemisphere_prior_axis` (default the head's +z, i.e. a level head).
+`hemisphere_prior_axis` (default the head's +z, i.e. a level head). Both `cycle` and `batch`
+take an orientation per cycle.
+
+A single cycle runs on plain floats (polsun_core.fast_sky) up to FAST_SKY_MAX_MEASUREMENTS
+measurements, else, or with kernel `arrays`, the array code (SkyFit.fit), the reference; a
+batch runs SkyFit.fit_batch.
 """
 from __future__ import annotations
 
@@ -41,11 +46,6 @@ FAST_SKY_MAX_MEASUREMENTS = 40
 """Measurements of a cycle (sensors × window epochs) up to which `SkyKernel.cycle` runs the
 plain-float fit (polsun_core.fast_sky), beyond which the array code (bench/sky_accuracy.py
 --throughput)."""
-
-CHUNK_CYCLES = 500
-"""Cycles that `SkyKernel.batch` fits at a time (a multiple of sky_fit.BATCH_CYCLES): the Berry
-field's temporaries of more cycles outgrow the cache and the allocator's reuse."""
-
 
 class SkyCycle(NamedTuple):
     """One cycle through the sky fit, in the estimator's terms."""
@@ -183,15 +183,8 @@ class SkyKernel:
     def batch(self, u1: np.ndarray, u2: np.ndarray, status: np.ndarray,
               rotation: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """`SunEstimator.estimate_batch`'s fields for consecutive cycles (SkyFit.fit_batch: the
-        window's state follows them BATCH_CYCLES at a time), CHUNK_CYCLES at a time; `rotation`
-        (N, 3, 3): each cycle's head orientation (head → ENU), as `cycle` takes it, else None."""
-        parts = [self._batch(u1[k:k + CHUNK_CYCLES], u2[k:k + CHUNK_CYCLES], status[k:k + CHUNK_CYCLES],
-                             None if rotation is None else rotation[k:k + CHUNK_CYCLES])
-                 for k in range(0, max(u1.shape[0], 1), CHUNK_CYCLES)]
-        return {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
-
-    def _batch(self, u1: np.ndarray, u2: np.ndarray, status: np.ndarray,
-               rotation: np.ndarray | None) -> dict[str, np.ndarray]:
+        window's state follows them BATCH_CYCLES at a time); `rotation` (N, 3, 3): each cycle's
+        head orientation (head → ENU), as `cycle` takes it, else None."""
         st = self._settings
         phi, sigma, degree, reason, _ = measure_arrays(u1, u2, status, st.unit_angle, st.noise, 0.0)
         valid = reason == sm.REASON_NONE
