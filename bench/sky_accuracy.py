@@ -275,13 +275,13 @@ def throughput(repeat: int) -> None:
           "the Berry sky, 2 mV; calls/s):\n")
     print("| sensors | fast (plain floats) | arrays (numpy) |")
     print("|---|---|---|")
-    for n in (6, 12, 24, 48):
+    for n in (6, 12, 24, 48, 96, 192, 384):
         ring, outer = (n - 1) // 2, n - 1 - (n - 1) // 2
         azimuth = np.r_[0.0, np.linspace(0, 360, ring, endpoint=False),
                         np.linspace(10, 370, outer, endpoint=False)]
         elevation = np.r_[90.0, np.full(ring, 60.0), np.full(outer, 30.0)]
         layout = HeadGeometry.from_degrees(range(n), azimuth, elevation)
-        u1, u2 = simulate(layout, sun, 200, 0.002, rng)[2:]
+        u1, u2 = simulate(layout, sun, 100, 0.002, rng)[2:]
         kernels = [best_rate(SunEstimator(layout, EstimatorConfig(voltage_noise_stddev=0.002,
                                                                   fit_sky_model="berry"), kernel),
                              u1, u2, np.zeros(u1.shape, dtype=int), True, repeat)

@@ -42,7 +42,7 @@ _NAN = math.nan
 
 class Views(NamedTuple):
     """sky.berry_views of one cycle's measurements: per measurement ζ, its conjugate, sign, ψ,
-    1 + |ζ|² and −½ sign (1 + |ζ|²); the fixed frame's axes."""
+    −½ sign (1 + |ζ|²) and 4 / (1 + |ζ|²)²; the fixed frame's axes."""
 
     sensors: list[tuple[complex, complex, float, float, float, float]]
     ex: Vec
@@ -89,10 +89,9 @@ def berry_views(a: Sequence[Vec], b: Sequence[Vec], zenith: Vec) -> Views:
         c0, c1, c2 = 1.0 + r2 - 2.0 * re * re, 2.0 * re * im, 2.0 * re
         u = (c0 * ex[0] - c1 * ey[0] - c2 * ez[0], c0 * ex[1] - c1 * ey[1] - c2 * ez[1],
              c0 * ex[2] - c1 * ey[2] - c2 * ez[2])
-        zeta = complex(re, im)
         scale = 1.0 + r2
-        sensors.append((zeta, zeta.conjugate(), sign, atan2(-_dot(u, ai), _dot(u, bi)), scale,
-                        -0.5 * sign * scale))
+        sensors.append((complex(re, im), complex(re, -im), sign, atan2(-_dot(u, ai), _dot(u, bi)),
+                        -0.5 * sign * scale, 4.0 / (scale * scale)))
     return Views(sensors, ex, ey, ez)
 
 
@@ -102,20 +101,9 @@ Linear = tuple[list[float], list[float], list[float], list[float], list[float] |
 measurement, and the tangent basis (e1, e2)."""
 
 
-class _Sun(NamedTuple):
-    """sky.berry_angles' terms of one sun: the neutral points ζ_B, ζ_Br, their moves along the
-    basis columns (and with δ), and |.|-normalisation of the pairs."""
-
-    basis: tuple[Vec, Vec]
-    z_b: complex
-    z_br: complex
-    d_b0: complex
-    d_br0: complex
-    d_b1: complex
-    d_br1: complex
-    g_b: complex
-    g_br: complex
-    norm: float
+_Sun = tuple[tuple[Vec, Vec], complex, complex, complex, complex, complex, complex, complex, complex, float]
+"""sky.berry_angles' terms of one sun: the basis, the neutral points ζ_B and ζ_Br, their moves
+along the two basis columns and with δ, and the pairs' normalisation (1 + |ζ_B|²)(1 + |ζ_Br|²)."""
 
 
 def _sun(views: Views, s: Vec, big_t: float) -> _Sun:
@@ -123,11 +111,11 @@ def _sun(views: Views, s: Vec, big_t: float) -> _Sun:
     e1, e2 = basis
     norm = sqrt(s[0] * s[0] + s[1] * s[1] + s[2] * s[2])
     sx, sy, sz = s[0] / norm, s[1] / norm, s[2] / norm
-    ex, ey, ez = views.ex, views.ey, views.ez
-    hz = sx * ez[0] + sy * ez[1] + sz * ez[2]
+    (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = views.ex, views.ey, views.ez
+    hz = sx * zx + sy * zy + sz * zz
     kappa = -1.0 if hz < 0.0 else 1.0
     ki = kappa * (1.0 / (1.0 + kappa * hz))
-    zs = ki * complex(sx * ex[0] + sy * ex[1] + sz * ex[2], sx * ey[0] + sy * ey[1] + sz * ey[2])
+    zs = ki * complex(sx * xx + sy * xy + sz * xz, sx * yx + sy * yy + sz * yz)
     tau = abs(zs)
     u = zs / tau if tau > 0.0 else 1.0 + 0.0j
     up, down = 1.0 + big_t * tau, 1.0 - big_t * tau
@@ -135,17 +123,18 @@ def _sun(views: Views, s: Vec, big_t: float) -> _Sun:
     ratio = big_t / (tau if tau > TINY else TINY)
     u_conj = u.conjugate()
     moved = []
-    for e in (e1, e2):
-        d_zs = ki * (complex(_dot(e, ex), _dot(e, ey)) - zs * _dot(e, ez))
+    for c0, c1, c2 in (e1, e2):
+        d_zs = ki * (complex(c0 * xx + c1 * xy + c2 * xz, c0 * yx + c1 * yy + c2 * yz)
+                     - zs * (c0 * zx + c1 * zy + c2 * zz))
         turned = u_conj * d_zs
         t_du = 1j * u * (turned.imag * ratio)
         t_dtau = turned.real * big_t
-        moved.append(((d_zs - t_du - z_b * t_dtau) / up, (d_zs + t_du + z_br * t_dtau) / down))
-    (d_b0, d_br0), (d_b1, d_br1) = moved
+        moved.append((d_zs - t_du - z_b * t_dtau) / up)
+        moved.append((d_zs + t_du + z_br * t_dtau) / down)
     half = 0.5 * (1.0 + big_t * big_t)
-    return _Sun(basis, z_b, z_br, d_b0, d_br0, d_b1, d_br1, (-half / up) * (u + z_b * tau),
-                (half / down) * (u + z_br * tau),
-                (1.0 + (z_b * z_b.conjugate()).real) * (1.0 + (z_br * z_br.conjugate()).real))
+    return (basis, z_b, z_br, moved[0], moved[1], moved[2], moved[3], (-half / up) * (u + z_b * tau),
+            (half / down) * (u + z_br * tau),
+            (1.0 + (z_b * z_b.conjugate()).real) * (1.0 + (z_br * z_br.conjugate()).real))
 
 
 def berry_residuals(views: Views, phi: Sequence[float], s: Vec, big_t: float, with_delta: bool) -> Linear:
@@ -154,14 +143,14 @@ def berry_residuals(views: Views, phi: Sequence[float], s: Vec, big_t: float, wi
     r_out, j0_out, j1_out, d_out = [], [], [], []
     g_out: list[float] | None = [] if with_delta else None
     half_pi, pi, tiny = _HALF_PI, _PI, TINY
-    for (zeta, zc, sign, psi, scale, factor), ph in zip(views.sensors, phi):
+    for (zeta, zc, sign, psi, factor, gain), ph in zip(views.sensors, phi):
         dist_b, dist_br = zeta - z_b, zeta - z_br
         pair_b, pair_br = 1.0 + z_b * zc, 1.0 + z_br * zc
         e_b, e_br = dist_b * pair_b, dist_br * pair_br
         w = dist_b * dist_br * (pair_b * pair_br).conjugate()
         predicted = psi + sign * (0.5 * atan2(w.imag, w.real) + half_pi)
         abs_b, abs_br = abs(e_b), abs(e_br)
-        modulus = 4.0 * abs_b * abs_br / (norm_pairs * scale * scale)
+        modulus = abs_b * abs_br * gain / norm_pairs
         sq_b, sq_br = abs_b * abs_b, abs_br * abs_br
         c_b = e_b.conjugate() * (factor / (sq_b if sq_b > tiny else tiny))
         c_br = e_br.conjugate() * (factor / (sq_br if sq_br > tiny else tiny))
@@ -181,7 +170,7 @@ def berry_normal(views: Views, phi: Sequence[float], w: Sequence[float], s: Vec,
     basis, z_b, z_br, d_b0, d_br0, d_b1, d_br1, _, _, _ = _sun(views, s, big_t)
     f00 = f01 = f11 = g0 = g1 = 0.0
     half_pi, pi, tiny = _HALF_PI, _PI, TINY
-    for (zeta, zc, sign, psi, _, factor), ph, wi in zip(views.sensors, phi, w):
+    for (zeta, zc, sign, psi, factor, _), ph, wi in zip(views.sensors, phi, w):
         if wi == 0.0:
             continue
         dist_b, dist_br = zeta - z_b, zeta - z_br
@@ -325,11 +314,15 @@ def weights(model: _Model, phi: Sequence[float], s: Vec, noise_var: Sequence[flo
         o00, o01, o11 = f00 - wa * a, f01 - wa * b, f11 - wb * b
         det = o00 * o11 - o01 * o01
         curvature = 0.0
-        if fc.reciprocal_condition(o00, o01, o11) >= LOCATED_RCOND and det > 0.0:
-            x = (a * a + b * b) * (0.5 * (o00 + o11) / det)
-            curvature = 0.5 * (x * x)
-            if not isfinite(curvature):
-                curvature = 0.0
+        if det > 0.0:
+            # located: the others' reciprocal condition (fast_cycle.reciprocal_condition)
+            tr = o00 + o11
+            lmax = 0.5 * tr + sqrt(max(0.25 * tr * tr - det, 0.0))
+            if lmax != 0.0 and isfinite(lmax) and (det / lmax) / lmax >= LOCATED_RCOND:
+                x = (a * a + b * b) * (0.5 * tr / det)
+                curvature = 0.5 * (x * x)
+                if not isfinite(curvature):
+                    curvature = 0.0
         out.append(1.0 / (v + curvature))
     return out, lin
 

@@ -229,12 +229,15 @@ class BerryViews(NamedTuple):
 
     zeta: np.ndarray
     """ζ of each view (of its antipode below the horizon) in the vertical's fixed frame."""
+    zeta_conj: np.ndarray
     sign: np.ndarray
     """+1, or −1 where the antipode was taken: there the angle turns the other way."""
     psi: np.ndarray
     """φ of the ζ-plane's real axis carried to the view, as the sensor measures φ."""
-    scale: np.ndarray
-    """1 + |ζ|²."""
+    factor: np.ndarray
+    """−½ sign (1 + |ζ|²), the Jacobian's factor."""
+    gain: np.ndarray
+    """4 / (1 + |ζ|²)², the modulus' factor."""
     axes: np.ndarray
     """ex, ey, ez of the fixed frame: (3, 3), or (M, 3, 3) with one vertical per sun."""
 
@@ -242,8 +245,9 @@ class BerryViews(NamedTuple):
         """These views for the suns `index` of M (all of them when shared)."""
         if self.axes.ndim == 2 and self.zeta.shape[1] == 1:
             return self
-        return BerryViews(self.zeta[:, index], self.sign[:, index], self.psi[:, index],
-                          self.scale[:, index], self.axes[index] if self.axes.ndim == 3 else self.axes)
+        return BerryViews(self.zeta[:, index], self.zeta_conj[:, index], self.sign[:, index],
+                          self.psi[:, index], self.factor[:, index], self.gain[:, index],
+                          self.axes[index] if self.axes.ndim == 3 else self.axes)
 
 
 def berry_views(a: np.ndarray, b: np.ndarray, zenith: Zenith = _ZENITH) -> BerryViews:
@@ -280,8 +284,10 @@ def berry_views(a: np.ndarray, b: np.ndarray, zenith: Zenith = _ZENITH) -> Berry
 
     def sensors_first(v: np.ndarray) -> np.ndarray:
         return np.ascontiguousarray(v.T) if lead else v[:, None]
-    return BerryViews(sensors_first(re + 1j * im), sensors_first(sign), sensors_first(psi),
-                      sensors_first(1.0 + r2), axes)
+    scale = 1.0 + r2
+    return BerryViews(sensors_first(re + 1j * im), sensors_first(re - 1j * im), sensors_first(sign),
+                      sensors_first(psi), sensors_first(-0.5 * sign * scale),
+                      sensors_first(4.0 / (scale * scale)), axes)
 
 
 def berry_angles(views: BerryViews, sun: np.ndarray, basis: np.ndarray, delta: ArrayLike,
@@ -345,41 +351,55 @@ def berry_angles(views: BerryViews, sun: np.ndarray, basis: np.ndarray, delta: A
         t_dtau = turned.real * big_t  # T dτ
         return (d_zs - t_du - z_b * t_dtau) / up, (d_zs + t_du + z_br * t_dtau) / down
 
-    # Sensor by sensor: (M,) temporaries stay in the cache and the allocator's reuse, where
-    # (n, M) ones cost page faults from a few thousand suns on.
     count, n = s.shape[0], views.zeta.shape[0]
-    phi, modulus = np.empty((count, n)), np.empty((count, n))
-    jac = np.empty((count, n, 2))
-    d_delta = np.empty((count, n)) if with_delta else None
     norm = (1.0 + (z_b * np.conj(z_b)).real) * (1.0 + (z_br * np.conj(z_br)).real)
-    moves = [moved(hk) for hk in (h0, h1)]
     half = 0.5 * (1.0 + big_t * big_t)
-    g_b, g_br = (-half / up) * (u + z_b * tau), (half / down) * (u + z_br * tau)
+    moved0, moved1 = moved(h0), moved(h1)
+    g_b = (-half / up) * (u + z_b * tau) if with_delta else None
+    g_br = (half / down) * (u + z_br * tau)
+    phi, modulus, jac = np.empty((count, n)), np.empty((count, n)), np.empty((count, n, 2))
+    d_delta = np.empty((count, n)) if with_delta else None
+    # All sensors at once while the (n, M) temporaries stay small, else sensor by sensor: big
+    # fresh temporaries cost page faults, small calls numpy's overhead.
     shared = views.zeta.shape[1] == 1
-    for i in range(n):
-        zeta, sign, psi, scale = (v[i, 0] if shared else v[i]
-                                  for v in (views.zeta, views.sign, views.psi, views.scale))
-        zc = np.conj(zeta)
-        dist_b, dist_br = zeta - z_b, zeta - z_br
-        pair_b, pair_br = 1.0 + z_b * zc, 1.0 + z_br * zc
-        e_b, e_br = dist_b * pair_b, dist_br * pair_br
-        # arg w = π + arg((ζ − ζ_B)(1 + ζ_B* ζ)(ζ − ζ_Br)(1 + ζ_Br* ζ)); 1 + ζ_p* ζ = (1 + ζ_p ζ*)*
-        chi = 0.5 * np.angle(dist_b * dist_br * np.conj(pair_b * pair_br))
-        phi[:, i] = psi + sign * (chi + 0.5 * math.pi)
-        abs_b, abs_br = np.abs(e_b), np.abs(e_br)
-        modulus[:, i] = 4.0 * abs_b * abs_br / (norm * scale * scale)
-        factor = -0.5 * sign * scale
-        # Im(d / E) = Im(d E*) / |E|²
-        c_b = np.conj(e_b) * (factor / np.maximum(abs_b * abs_b, TINY))
-        c_br = np.conj(e_br) * (factor / np.maximum(abs_br * abs_br, TINY))
-        for k, (d_b, d_br) in enumerate(moves):
-            jac[:, i, k] = np.imag(d_b * c_b + d_br * c_br)
-        if d_delta is not None:
-            d_delta[:, i] = np.imag(g_b * c_b + g_br * c_br)
+    bulk = n * count <= BERRY_BULK_ELEMENTS
+    for index in [slice(None)] if bulk else range(n):
+        zeta, zc, sign, psi, factor, gain = (v if bulk else v[index, 0] if shared else v[index]
+                                             for v in views[:6])
+        field = _field(zeta, zc, sign, psi, factor, gain, z_b, z_br, norm, moved0, moved1, g_b, g_br)
+        for target, values in zip((phi, modulus, jac[..., 0], jac[..., 1], d_delta), field):
+            if target is not None and values is not None:
+                target[:, index] = values.T
 
     def out(v: np.ndarray) -> np.ndarray:
         return v.reshape(*lead, *v.shape[1:])
     return out(phi), out(modulus), out(jac), None if d_delta is None else out(d_delta)
+
+
+BERRY_BULK_ELEMENTS = 4096
+"""Sensors × suns up to which :func:`berry_angles` takes all sensors in one go."""
+
+
+def _field(zeta: np.ndarray, zc: np.ndarray, sign: np.ndarray, psi: np.ndarray, factor: np.ndarray,
+           gain: np.ndarray, z_b: np.ndarray, z_br: np.ndarray, norm: np.ndarray,
+           moved0: tuple[np.ndarray, np.ndarray], moved1: tuple[np.ndarray, np.ndarray],
+           g_b: np.ndarray | None, g_br: np.ndarray
+           ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
+    """`berry_angles` at views (BerryViews' first six fields: one sensor's, or every sensor's)
+    for the suns' neutral points (M,): φ, |w|, the Jacobian's two columns and dφ/dδ (without
+    g_b: None)."""
+    dist_b, dist_br = zeta - z_b, zeta - z_br
+    pair_b, pair_br = 1.0 + z_b * zc, 1.0 + z_br * zc
+    e_b, e_br = dist_b * pair_b, dist_br * pair_br
+    # arg w = π + arg((ζ − ζ_B)(1 + ζ_B* ζ)(ζ − ζ_Br)(1 + ζ_Br* ζ)); 1 + ζ_p* ζ = (1 + ζ_p ζ*)*
+    chi = 0.5 * np.angle(dist_b * dist_br * np.conj(pair_b * pair_br))
+    abs_b, abs_br = np.abs(e_b), np.abs(e_br)
+    # Im(d / E) = Im(d E*) / |E|²
+    c_b = np.conj(e_b) * (factor / np.maximum(abs_b * abs_b, TINY))
+    c_br = np.conj(e_br) * (factor / np.maximum(abs_br * abs_br, TINY))
+    return (psi + sign * (chi + 0.5 * math.pi), abs_b * abs_br * gain / norm,
+            np.imag(moved0[0] * c_b + moved0[1] * c_br), np.imag(moved1[0] * c_b + moved1[1] * c_br),
+            None if g_b is None else np.imag(g_b * c_b + g_br * c_br))
 
 
 def make_sky_model(name: str, **params: float) -> SkyModel:

@@ -42,10 +42,11 @@ from polsun_core.kernels import (
 from polsun_core.sky_fit import MIN_SENSORS_FOR_SOFT_DEGREE, SkyFit, SkyFitConfig, SkyFitState
 from polsun_core.solvers import e_vectors, eigen, ml
 
-FAST_SKY_MAX_MEASUREMENTS = 40
+FAST_SKY_MAX_MEASUREMENTS = 250
 """Measurements of a cycle (sensors × window epochs) up to which `SkyKernel.cycle` runs the
-plain-float fit (polsun_core.fast_sky), beyond which the array code (bench/sky_accuracy.py
---throughput)."""
+plain-float fit (polsun_core.fast_sky), beyond which the array code: the two cost the same
+between 192 and 384 sensors (bench/sky_accuracy.py --throughput)."""
+
 
 class SkyCycle(NamedTuple):
     """One cycle through the sky fit, in the estimator's terms."""
