@@ -2,7 +2,8 @@
 
 Why it exists: as for fast_cycle, the numpy array code of the sky fit (sky_fit.SkyFit.fit with
 N = 1, and the Berry field of sky.berry_angles) spends nearly all its time in per-call overhead
-on one cycle of a few sensors (about 15 ms a cycle). This module computes the same a second
+on one cycle of a few sensors (4–8 ms a cycle at 6 sensors, bench/sky_accuracy.py
+--throughput). This module computes the same a second
 time on Python floats and complex numbers: the Berry field, its analytic Jacobian and dφ/dδ
 (sky.berry_angles, whose docstring has the formulas), the single-scattering one
 (information.residuals), the weights with their curvature term, Gauss–Newton on the sphere
@@ -65,7 +66,7 @@ def _unit(v: Vec) -> Vec:
 
 
 def berry_views(a: Sequence[Vec], b: Sequence[Vec], zenith: Vec) -> Views:
-    """sky.berry_views for one cycle: rows a, b of its measurements and the unit-able vertical."""
+    """sky.berry_views for one cycle: rows a, b of its measurements and the vertical (any length)."""
     ez = _unit(zenith)
     # sky._perpendicular(ez, x): x made horizontal, else the axis least aligned with ez
     c = ez[0]

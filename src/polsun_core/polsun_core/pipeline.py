@@ -408,11 +408,11 @@ class SunEstimator:
         """Estimate N cycles at once; columns follow geometry.sensor_ids; no window.
 
         Gives the same numbers (to rounding) as calling `estimate` on each cycle in order, and
-        updates the continuity state the same way (the sky fit: its window's state follows the
-        cycles BATCH_CYCLES at a time, sky_fit.SkyFit.fit_batch).  sensors_ignored (N,) is
-        carried into the result for `BatchEstimate.cycle` (estimate.SensorOrder.batch gives all
-        four arrays).  orientation (N, 4): each cycle's head orientation (x, y, z, w, head →
-        ENU) for the sky fit, which takes its local vertical from it and carries the sign
+        updates the continuity state the same way; the sky fit's window state follows the
+        cycles BATCH_CYCLES at a time instead (sky_fit.SkyFit.fit_batch).  sensors_ignored (N,)
+        is carried into the result for `BatchEstimate.cycle` (estimate.SensorOrder.batch gives
+        all four arrays).  orientation (N, 4): each cycle's head orientation (x, y, z, w, head
+        → ENU) for the sky fit, which takes its local vertical from it and carries the sign
         chain through the head's turns, as `estimate` does (without fusing epochs).
         """
         u1 = np.asarray(u1, dtype=float)

@@ -84,6 +84,9 @@ NEUTRAL_POINT_PRIOR_STDDEV_DEG = 5.0
 """1σ of the configured δ as a prior of the fit (observed skies: 15–25°): it keeps the first
 cycles' steps, when the data say little, from throwing δ (and with it the sun) about."""
 
+NEUTRAL_POINT_PRIOR_INFORMATION = math.radians(NEUTRAL_POINT_PRIOR_STDDEV_DEG) ** -2
+"""rad⁻² of the configured δ as the fit's prior."""
+
 
 @dataclass(frozen=True)
 class SkyFitConfig:
@@ -142,9 +145,10 @@ class SkyFitState:
 
 
 BATCH_CYCLES = 20
-"""Cycles of `SkyFit.fit_batch` fitted with one window state (inflation, δ): as many cycles in
-one `fit` would leave the early cycles of a bag with the configured δ's prior uncertainty in
-their covariance (NEES 1.2 at 300 cycles in one fit, tested)."""
+"""Cycles of `SkyFit.fit_batch` fitted with one window state (inflation, δ). One a block would
+follow the state as `estimate` does (tested), for a fifth more time; hundreds would leave the
+early cycles of a bag with the configured δ's prior uncertainty in their covariance (NEES 1.2
+at 300 cycles in one fit)."""
 
 NEUTRAL_POINT_TOLERANCE = 0.01
 """`SkyFit.fit_batch` fits a block of BATCH_CYCLES again until the δ it was fitted at is within
@@ -215,10 +219,6 @@ class NuisanceWindow:
         return states
 
 
-NEUTRAL_POINT_PRIOR_INFORMATION = math.radians(NEUTRAL_POINT_PRIOR_STDDEV_DEG) ** -2
-"""rad⁻² of the configured δ as the fit's prior."""
-
-
 class _Sky:
     """The fit's sky model at its cycles' rows (a, b: (m, 3) shared or (N, m, 3)) and vertical
     ((3,) or (N, 3)), with δ (rad, (N,)) per cycle: residuals and ML, the views computed once."""
@@ -257,6 +257,11 @@ class _Solved(NamedTuple):
     outlier: np.ndarray
     delta_derivative: np.ndarray | None
     """dφ/dδ of the used measurements, 0 elsewhere (with δ fitted)."""
+
+    def chi2(self) -> tuple[np.ndarray, np.ndarray]:
+        """χ² of the used measurements and their count, per cycle."""
+        return (np.sum(self.weight * np.where(self.used, self.residual, 0.0) ** 2, axis=-1),
+                np.count_nonzero(self.used, axis=-1))
 
     def merged(self, idx: np.ndarray, part: _Solved) -> _Solved:
         """These cycles with cycles idx replaced by `part`'s."""
@@ -415,9 +420,8 @@ class SkyFit:
     def _window_terms(self, solved: _Solved) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """What the window takes of each cycle: χ², count of measurements, and with δ fitted δ's
         information and score with the sun marginalised (Schur complement; else NaN)."""
-        w, used, jac, g = solved.weight, solved.used, solved.jacobian, solved.delta_derivative
-        chi2 = np.sum(w * np.where(used, solved.residual, 0.0) ** 2, axis=-1)
-        count = np.count_nonzero(used, axis=-1)
+        w, jac, g = solved.weight, solved.jacobian, solved.delta_derivative
+        chi2, count = solved.chi2()
         if g is None:
             nan = np.full(count.shape, math.nan)
             return chi2, count, nan, nan
@@ -433,8 +437,7 @@ class SkyFit:
         cycle): covariance, χ², count, consistency, rcond."""
         w, used, jac, g = solved.weight, solved.used, solved.jacobian, solved.delta_derivative
         f = info.fisher_information(jac, w)
-        chi2 = np.sum(w * np.where(used, solved.residual, 0.0) ** 2, axis=-1)
-        count = np.count_nonzero(used, axis=-1)
+        chi2, count = solved.chi2()
         # What the outlier test left must itself pass a χ² test (dof 1 too, where no sensor can
         # be singled out): else the cycle is inconsistent and must not count as good.
         consistent = ~(chi2 > self.limits(used.shape[-1])[np.clip(count - 2, 0, None)])
@@ -452,7 +455,7 @@ class SkyFit:
                 "outlier": solved.outlier, "rcond": info.reciprocal_condition(f), "used": used}
 
     def _terms(self, solved: _Solved, at: np.ndarray) -> list[_Terms | None]:
-        """`_take`'s cycles from solved ones fitted at δ `at` (deg, one per cycle)."""
+        """The cycles as NuisanceWindow.advance takes them, fitted at δ `at` (deg, one per cycle)."""
         chi2, count, information, score = (v.tolist() for v in self._window_terms(solved))
         angle = np.radians(at).tolist()
         return [(c, n - 2.0, i, sc, d) if n >= 3 else None
