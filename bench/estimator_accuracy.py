@@ -1,7 +1,8 @@
 """Monte Carlo accuracy of the sun estimator: RMS angular error / CRLB and mean NEES per solver.
 
 Runs the full pipeline (SunEstimator.estimate_batch) on simulated voltages: Rayleigh sky
-(polsun_core.sky), random suns above the head's horizon, Gaussian channel noise.
+(polsun_core.sky), random suns above the head's horizon, Gaussian channel noise; the solvers,
+and the sky fits under the Rayleigh and the Berry model.
 Usage: python bench/estimator_accuracy.py [--trials 10000] [--seed 1]
 """
 
@@ -87,8 +88,9 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for label, head in LAYOUTS.items():
         data = simulate(head, args.trials, rng)
-        for solver, sky in (("ml", ""), ("eigen", ""), ("seed_lsq", ""), ("ml", "rayleigh")):
-            # The sky fit without model error: this sky is Rayleigh's (docs/sky.md).
+        for solver, sky in (("ml", ""), ("eigen", ""), ("seed_lsq", ""), ("ml", "rayleigh"), ("ml", "berry")):
+            # The sky fits without model error: this sky is Rayleigh's (docs/sky.md), which is
+            # Berry's with δ = 0 (berry fits δ from its 20° start).
             config = EstimatorConfig(solver=solver, voltage_noise_stddev=SIGMA_U, fit_sky_model=sky,
                                      model_error_deg=0.0 if sky else -1.0)
             ratio, nees, ok, rms = evaluate(head, config,

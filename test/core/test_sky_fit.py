@@ -411,3 +411,32 @@ def test_fit_batch_fits_block_after_block_as_fit_does(sky_model, fitted, offset)
         assert a.covariance_inflation == pytest.approx(b.covariance_inflation, rel=rel)
         assert a.neutral_point_distance_stddev_deg == pytest.approx(b.neutral_point_distance_stddev_deg,
                                                                     rel=rel)
+
+
+@pytest.mark.parametrize("fitted", [False, True])
+def test_berry_fit_at_no_neutral_point_split_is_the_rayleigh_fit(fitted):
+    # δ = 0 is single scattering, so the Berry fit there is the Rayleigh fit, cycle for cycle;
+    # fitted, δ stays at 0 (dφ/dδ vanishes there) and adds nothing to the covariance.
+    rng = np.random.default_rng(23)
+    suns = _suns(200, 24)
+    phi, degree = predicted_angles(RayleighSky(0.6), suns, A, B)
+    u1, u2 = sm.forward(phi, degree, HEAD.unit_angle)
+    u1, u2 = u1 + rng.normal(0, 0.002, u1.shape), u2 + rng.normal(0, 0.002, u2.shape)
+    phi, var, valid, measured = _measure(u1, u2, 0.002)
+    berry = SkyFit(SkyFitConfig(sky_model="berry", neutral_point_distance_deg=0.0,
+                                fit_neutral_point_distance=fitted, model_error_deg=1.5), A, B)
+    rayleigh = SkyFit(SkyFitConfig(sky_model="rayleigh"), A, B)
+    used = berry.usable(valid, np.nan_to_num(measured))
+    phi, var = np.nan_to_num(phi), np.where(valid, var, 1.0)
+    w = np.where(used, 1.0 / var, 0.0)
+    start = ml(A, B, phi, w, eigen(e_vectors(A, B, phi), w))
+    out_b, out_r = (fit.fit(phi, var, used, start) for fit in (berry, rayleigh))
+    for name in ("count", "outlier", "consistent", "sign_ok"):
+        np.testing.assert_array_equal(out_b[name], out_r[name], err_msg=name)
+    np.testing.assert_allclose(out_b["direction"], out_r["direction"], atol=1e-9)
+    scale = np.abs(out_r["covariance"]).max()
+    np.testing.assert_allclose(out_b["covariance"], out_r["covariance"], atol=1e-9 * scale)
+    np.testing.assert_allclose(out_b["chi2"], out_r["chi2"], rtol=1e-9, atol=1e-9)
+    assert berry.state().neutral_point_distance_deg == 0.0
+    inflation = rayleigh.state().covariance_inflation
+    assert berry.state().covariance_inflation == pytest.approx(inflation, rel=1e-9)
