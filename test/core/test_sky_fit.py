@@ -50,27 +50,31 @@ def test_berry_predicted_angle_is_the_simulators_e_vector_in_the_sensor_frame():
                                    atol=1e-12)
 
 
-STEP = 1e-5
-"""rad, step of the central differences below: truncation ~ step² φ‴ and rounding ~ 1e-16 / step
-are both ~1e-10 of a unit derivative away from the neutral points."""
+STEP = 3e-5
+"""rad, step of the central differences below, Richardson-extrapolated from h and 2h: their
+truncation (~h⁴ φ⁽⁵⁾) and rounding (~1e-16 / h) stay below ~1e-10 of a unit derivative away from
+the neutral points."""
+
+
+def _richardson(f, h):
+    """(4 D(h) − D(2h)) / 3 of the central difference D of f along a step h."""
+    d1 = g.wrap_half_turn(f(h) - f(-h)) / (2 * h)
+    d2 = g.wrap_half_turn(f(2 * h) - f(-2 * h)) / (4 * h)
+    return (4 * d1 - d2) / 3
 
 
 def central_jacobian(model: SkyModel, sun, a, b, basis, zenith=(0.0, 0.0, 1.0)):
     """The oracle: dφ/dt (..., n, 2) along the basis columns by central differences of φ from
     the model's E-vector field (predicted_angles, the simulator's path)."""
-    h = STEP
-    steps = np.stack([sun + h * basis[..., 0], sun - h * basis[..., 0],
-                      sun + h * basis[..., 1], sun - h * basis[..., 1]])
-    phi, _ = predicted_angles(model, steps, a, b, zenith)
-    return np.stack([g.wrap_half_turn(phi[0] - phi[1]), g.wrap_half_turn(phi[2] - phi[3])], axis=-1) / (2 * h)
+    def along(k):
+        return lambda h: predicted_angles(model, sun + h * basis[..., k], a, b, zenith)[0]
+    return np.stack([_richardson(along(k), STEP) for k in range(2)], axis=-1)
 
 
 def central_delta_derivative(delta_deg, sun, a, b, zenith=(0.0, 0.0, 1.0)):
-    """The oracle: dφ/dδ per rad by central differences of predicted_angles (δ > step)."""
-    h = math.degrees(STEP)
-    up, _ = predicted_angles(BerrySky(1.0, delta_deg + h), sun, a, b, zenith)
-    down, _ = predicted_angles(BerrySky(1.0, delta_deg - h), sun, a, b, zenith)
-    return g.wrap_half_turn(up - down) / (2 * STEP)
+    """The oracle: dφ/dδ per rad by central differences of predicted_angles (δ > 2 steps)."""
+    return _richardson(lambda h: predicted_angles(BerrySky(1.0, delta_deg + math.degrees(h)), sun, a, b,
+                                                  zenith)[0], STEP)
 
 
 def _random_cycles(count, seed):
@@ -99,7 +103,7 @@ def test_rayleigh_central_differences_match_the_analytic_jacobian():
 def test_berry_angles_are_the_simulators_and_their_derivatives_its_differences(delta):
     # Oracle: φ and d from the E-vector of BerrySky.polarization (predicted_angles), its
     # derivatives by central differences; random rows, verticals, suns above and below the
-    # horizon. Away from the neutral points (d > 0.05) the differences' own error is ~1e-7.
+    # horizon, away from the neutral points (d > 0.05), where the differences hold to ~1e-10.
     a, b, suns, zenith = _random_cycles(3000, 20)
     basis = info.tangent_basis(suns)
     views = berry_views(a, b, zenith)
@@ -109,13 +113,9 @@ def test_berry_angles_are_the_simulators_and_their_derivatives_its_differences(d
     np.testing.assert_allclose(modulus / (2.0 - modulus), degree, atol=1e-12)
     ok = degree > 0.05
     numeric = central_jacobian(BerrySky(1.0, delta), suns, a, b, basis, zenith)
-    scale = np.maximum(1.0, np.abs(numeric))
-    assert np.max((np.abs(jac - numeric) / scale)[ok]) < 1e-6
-    assert np.median((np.abs(jac - numeric) / scale)[ok]) < 1e-9
+    assert np.max((np.abs(jac - numeric) / np.maximum(1.0, np.abs(numeric)))[ok]) < 1e-8
     numeric = central_delta_derivative(delta, suns, a, b, zenith)
-    scale = np.maximum(1.0, np.abs(numeric))
-    assert np.max((np.abs(d_delta - numeric) / scale)[ok]) < 1e-6
-    assert np.median((np.abs(d_delta - numeric) / scale)[ok]) < 1e-9
+    assert np.max((np.abs(d_delta - numeric) / np.maximum(1.0, np.abs(numeric)))[ok]) < 1e-8
 
 
 @pytest.mark.parametrize("delta", [10.0, 20.0])
