@@ -384,7 +384,8 @@ def test_fit_batch_fits_block_after_block_as_fit_does(sky_model, fitted, offset)
     rng = np.random.default_rng(21)
     config = SkyFitConfig(sky_model=sky_model, neutral_point_distance_deg=20.0 + offset,
                           fit_neutral_point_distance=fitted)
-    for sun in _suns(3, 22, 10.0, 75.0):
+    # the low sun's sign evidence is not decisive: the batch's signs go cycle by cycle there
+    for sun in np.concatenate([_suns(3, 22, 10.0, 75.0), _suns(1, 25, 1.0, 2.0)]):
         cycles = 7 * BATCH_CYCLES + 3
         phi, var, used, start = _fit_inputs(np.broadcast_to(sun, (cycles, 3)), 0.002, rng)
         zenith = np.array([0.0, 0.0, 1.0])

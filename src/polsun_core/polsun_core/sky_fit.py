@@ -560,26 +560,30 @@ class SkyFit:
     def _chain_signs(self, s: np.ndarray, cov: np.ndarray, axis: np.ndarray, candidate: np.ndarray,
                      turns: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
         """`_signs` with the hemisphere prior over consecutive cycles (direction, good), the head
-        frame turning by `turns` from each cycle to the next: in one step where every cycle is a
-        candidate whose evidence is decisive (signs.decisive_run), else cycle by cycle in plain
-        floats as `_signs`."""
+        frame turning by `turns` from each cycle to the next: in one step where every candidate's
+        evidence is decisive (signs.decisive_run; with turns, only when every cycle is one),
+        else cycle by cycle in plain floats as `_signs`."""
         count = s.shape[0]
         axes = np.broadcast_to(np.asarray(axis, dtype=float), s.shape)
         axes = axes / np.linalg.norm(axes, axis=-1, keepdims=True)
         dot = np.clip(np.einsum("ni,ni->n", s, axes), -1.0, 1.0)
         var = np.einsum("ni,nij,nj->n", axes, cov, axes)
         chain = self.signs
-        if count and np.all(candidate):
-            signed = s * np.where(dot < 0.0, -1.0, 1.0)[:, None]
+        idx = np.flatnonzero(candidate)
+        if idx.size and (turns is None or idx.size == count):
+            signed = s[idx] * np.where(dot[idx] < 0.0, -1.0, 1.0)[:, None]
             previous = None
             if turns is not None:
                 previous = np.empty_like(signed)
                 previous[0] = math.nan if chain.last is None else chain.last
                 previous[1:] = np.einsum("nij,nj->ni", turns[1:], signed[:-1])
             with np.errstate(invalid="ignore", divide="ignore"):
-                ratio = np.arcsin(dot) * np.sqrt(1.0 - dot * dot) / np.sqrt(var)
-            if decisive_run(chain, signed, np.where(var > 0.0, ratio, math.nan), self._decisive, previous):
-                return signed, np.ones(count, dtype=bool)
+                ratio = np.arcsin(dot[idx]) * np.sqrt(1.0 - dot[idx] ** 2) / np.sqrt(var[idx])
+            ratio = np.where(var[idx] > 0.0, ratio, math.nan)
+            if decisive_run(chain, signed, ratio, self._decisive, previous):
+                out = s.copy()
+                out[idx] = signed
+                return out, candidate.copy()
         out = s.copy()
         ok = np.zeros(count, dtype=bool)
         rows, dots, variances = s.tolist(), dot.tolist(), var.tolist()
