@@ -8,7 +8,7 @@ time on Python floats and complex numbers: the Berry field, its analytic Jacobia
 (sky.berry_angles, whose docstring has the formulas), the single-scattering one
 (information.residuals), the weights with their curvature term, Gauss–Newton on the sphere
 under the model, the χ² outlier loop, the covariance with δ's share and the inflation, the
-sign, and the window's update (sky_fit.NuisanceWindow, shared). The Rayleigh start is
+sign, and the window's update (sky_window.NuisanceWindow, shared). The Rayleigh start is
 fast_cycle's.
 
 The array code stays the reference: test/core/test_fast_sky.py compares both paths through

@@ -16,10 +16,10 @@ eq. 5), `SkyFit.fit`:
    Berry adds the fitted δ's own uncertainty carried into the sun;
 5. picks the sign from the probability of a wrong sign (polsun_core.signs).
 
-Slowly varying nuisances tracked over a window of ``window_cycles`` (exponential forgetting,
-factor 1 − 1/window): λ, and for Berry the neutral-point distance δ (recursive Gauss-Newton on
-δ with the sun marginalised, from a prior of NEUTRAL_POINT_PRIOR_STDDEV_DEG about the
-configured δ; its 1σ from the accumulated information).
+Slowly varying nuisances tracked over a window of ``window_cycles`` (polsun_core.sky_window:
+exponential forgetting, factor 1 − 1/window): λ, and for Berry the neutral-point distance δ
+(recursive Gauss-Newton on δ with the sun marginalised, from a prior about the configured δ;
+its 1σ from the accumulated information).
 
 Why the model error is a fixed parameter and not also fitted from the residuals: a model
 error that is smooth over the sky (Rayleigh on a Berry sky near the sun) looks much like a
@@ -36,7 +36,6 @@ cycles).
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import NamedTuple
 
@@ -55,6 +54,7 @@ from polsun_core.signs import (
     prior_log_odds,
 )
 from polsun_core.sky import SKY_MODELS, BerrySky, BerryViews, SkyModel, Zenith, berry_views, make_sky_model
+from polsun_core.sky_window import NEUTRAL_POINT_RANGE_DEG, NuisanceWindow, Terms
 from polsun_core.solvers import e_vectors, eigen, ml_model
 
 MIN_SENSORS_FOR_SOFT_DEGREE = 4
@@ -64,9 +64,6 @@ down-weighted; below that the `min_degree_of_polarization` gate stays."""
 LOCATED_RCOND = 1e-3
 """Reciprocal condition of the other sensors' information from which they locate the sun well
 enough for the curvature term (the estimator's default degeneracy threshold)."""
-
-NEUTRAL_POINT_RANGE_DEG = (0.0, 45.0)
-"""Fitted δ is kept within this range (observed values are 15–25°)."""
 
 MODEL_ERROR_DEFAULT_DEG = {"rayleigh": 1.5, "berry": 0.0}
 """Default model-error angle (1σ at degree 1) per sky model. Rayleigh: its angles differ from
@@ -79,14 +76,6 @@ real sky set it from data, the covariance inflation covers what residuals show."
 
 MODEL_ERROR_MAX_DEG = 30.0
 """Largest model-error angle accepted (at degree 1)."""
-
-NEUTRAL_POINT_PRIOR_STDDEV_DEG = 5.0
-"""1σ of the configured δ as a prior of the fit (observed skies: 15–25°): it keeps the first
-cycles' steps, when the data say little, from throwing δ (and with it the sun) about."""
-
-NEUTRAL_POINT_PRIOR_INFORMATION = math.radians(NEUTRAL_POINT_PRIOR_STDDEV_DEG) ** -2
-"""rad⁻² of the configured δ as the fit's prior."""
-
 
 @dataclass(frozen=True)
 class SkyFitConfig:
@@ -157,67 +146,6 @@ from `fit`'s, block by block, by at most ~1 % of the share δ's uncertainty has 
 
 MAX_PASSES = 6
 """Passes of `SkyFit.fit_batch` over its cycles at most (it needs 2–3)."""
-
-_Terms = tuple[float, float, float, float, float]
-"""A cycle as the window takes it: χ², dof, δ's information and score, the δ (rad) it was
-fitted at."""
-
-
-class NuisanceWindow:
-    """The window's trackers of the module docstring (λ's χ² and dof sums, δ and its
-    information), in plain floats, shared by every path of the fit."""
-
-    __slots__ = ("chi2_sum", "delta", "dof_sum", "forget", "information")
-
-    def __init__(self, forget: float, delta_deg: float, information: float = 0.0, chi2_sum: float = 0.0,
-                 dof_sum: float = 0.0) -> None:
-        self.forget = forget
-        self.delta = float(delta_deg)
-        """δ (deg)."""
-        self.information = information
-        """rad⁻² of δ from the window (the prior's apart)."""
-        self.chi2_sum = chi2_sum
-        self.dof_sum = dof_sum
-
-    @property
-    def inflation(self) -> float:
-        return max(1.0, self.chi2_sum / self.dof_sum) if self.dof_sum > 0.0 else 1.0
-
-    @property
-    def total_information(self) -> float:
-        """rad⁻² of δ: the prior's and the window's."""
-        return NEUTRAL_POINT_PRIOR_INFORMATION + self.information
-
-    @property
-    def delta_stddev_deg(self) -> float:
-        """δ's 1σ, inflated as the covariance is."""
-        return math.degrees(math.sqrt(self.inflation / self.total_information))
-
-    def advance(self, cycles: Sequence[_Terms | None], block: int = 0) -> list[NuisanceWindow]:
-        """Take the cycles in order (None: fewer than 3 measurements, nothing to take); with
-        `block`, return the state before each `block` of them. Each adds its χ² and dof and,
-        with δ fitted (else its information is NaN), δ's information and score with the sun
-        marginalised, at the δ it was fitted at: the score at the current δ is that one
-        linearised, and a Gauss-Newton step moves δ."""
-        lam, prior = self.forget, NEUTRAL_POINT_PRIOR_INFORMATION
-        low, high = NEUTRAL_POINT_RANGE_DEG
-        delta, information, chi2_sum, dof_sum = self.delta, self.information, self.chi2_sum, self.dof_sum
-        states = []
-        for k, cycle in enumerate(cycles):
-            if block and k % block == 0:
-                states.append(NuisanceWindow(lam, delta, information, chi2_sum, dof_sum))
-            if cycle is None:
-                continue
-            chi2, dof, gain, score, at = cycle
-            chi2_sum = lam * chi2_sum + chi2
-            dof_sum = lam * dof_sum + dof
-            if gain > 0.0 and math.isfinite(gain):
-                information = lam * information + gain
-                step = math.degrees((score - gain * (math.radians(delta) - at)) / (prior + information))
-                delta = min(max(delta + step, low), high)
-        self.delta, self.information, self.chi2_sum, self.dof_sum = delta, information, chi2_sum, dof_sum
-        return states
-
 
 class _Sky:
     """The fit's sky model at its cycles' rows (a, b: (m, 3) shared or (N, m, 3)) and vertical
@@ -454,7 +382,7 @@ class SkyFit:
         return {"covariance": cov, "chi2": chi2, "count": count, "consistent": consistent,
                 "outlier": solved.outlier, "rcond": info.reciprocal_condition(f), "used": used}
 
-    def _terms(self, solved: _Solved, at: np.ndarray) -> list[_Terms | None]:
+    def _terms(self, solved: _Solved, at: np.ndarray) -> list[Terms | None]:
         """The cycles as NuisanceWindow.advance takes them, fitted at δ `at` (deg, one per cycle)."""
         chi2, count, information, score = (v.tolist() for v in self._window_terms(solved))
         angle = np.radians(at).tolist()
