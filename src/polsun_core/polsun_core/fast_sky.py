@@ -300,12 +300,21 @@ def weights(model: _Model, phi: Sequence[float], s: Vec, noise_var: Sequence[flo
     """SkyFit._weights of one cycle (model_error in rad)."""
     lin = model.residuals(phi, s, with_delta)
     _, j0, j1, degree, _, _ = lin
-    base = []
-    for d, nv, u in zip(degree, noise_var, used):
-        q = model_error / (d if d > 1e-12 else 1e-12)
-        base.append(nv + q * q if u else 0.0)
-    w = [1.0 / v if u else 0.0 for v, u in zip(base, used)]
-    f00, f01, f11 = _fisher(j0, j1, w)
+    base, w = [], []
+    f00 = f01 = f11 = 0.0
+    for a, b, d, nv, u in zip(j0, j1, degree, noise_var, used):
+        if u:
+            q = model_error / (d if d > 1e-12 else 1e-12)
+            v = nv + q * q
+            wi = 1.0 / v
+            wa = wi * a
+            f00 += wa * a
+            f01 += wa * b
+            f11 += wi * b * b
+        else:
+            v = wi = 0.0
+        base.append(v)
+        w.append(wi)
     out = []
     for a, b, wi, v, u in zip(j0, j1, w, base, used):
         if not u:

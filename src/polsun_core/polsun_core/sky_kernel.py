@@ -80,6 +80,8 @@ class SkyKernel:
         self._axis_floats: Vec = (float(self._axis[0]), float(self._axis[1]), float(self._axis[2]))
         self._a: list[Vec] = [(r[0], r[1], r[2]) for r in rows[:, 0].tolist()]
         self._b: list[Vec] = [(r[0], r[1], r[2]) for r in rows[:, 1].tolist()]
+        self._geometry = [ai + bi + fs.cross(ai, bi) for ai, bi in zip(self._a, self._b)]
+        """a + b + a × b of each sensor, the head of its fast_cycle.Measurement."""
         self._berry = config.sky_model == "berry"
         self._views = fs.berry_views(self._a, self._b, self._axis_floats) if self._berry else None
         """The Berry field's views of the head's sensors about the prior axis (no orientation)."""
@@ -119,13 +121,14 @@ class SkyKernel:
         valid = [why == sm.REASON_NONE for why in measured.reason]
         noise_var = [sd * sd if ok else 1.0 for sd, ok in zip(measured.sigma, valid)]
         degree = [0.0 if d != d else d for d in measured.degree]
-        zenith, views = self._axis_floats, self._views
+        zenith, views, geometry = self._axis_floats, self._views, self._geometry
         if rotation is not None:
             zenith = rotation[2]  # Rᵀ e_z: the ENU vertical in the head frame
             if window:
                 # older constraints rotated into the current head frame: u_now = R_now^T R_k u_k
                 a = a + [fc.rotate_transposed(rotation, v) for e in window for v in e.a]
                 b = b + [fc.rotate_transposed(rotation, v) for e in window for v in e.b]
+                geometry = geometry + [ai + bi + fs.cross(ai, bi) for ai, bi in zip(a[n:], b[n:])]
                 phi = phi + [p for e in window for p in e.phi]
                 noise_var = noise_var + [1.0 / wk for e in window for wk in e.weight]
                 valid = valid + [True] * older
@@ -143,9 +146,11 @@ class SkyKernel:
             used = [ok and d >= low for ok, d in zip(valid, degree)]
         start_w = [1.0 / v if u else 0.0 for v, u in zip(noise_var, used)]
         if fast:
-            meas = fc.pack(a, b, [fs.cross(ai, bi) for ai, bi in zip(a, b)], phi, start_w)
-            start = fc.gauss_newton(meas, fc.eigen([fc.e_vector(ai, bi, p) for ai, bi, p in zip(a, b, phi)],
-                                                   start_w))
+            # the measured E-vectors, but with φ = 0 (e = b) where φ is NaN, as the array code has it
+            u = [e if ok else bi for e, ok, bi in zip(measured.e_vector, valid, b)]
+            u += [fc.e_vector(ai, bi, p) for ai, bi, p in zip(a[n:], b[n:], phi[n:])]
+            start = fc.gauss_newton([(*g, p, wi) for g, p, wi in zip(geometry, phi, start_w)],
+                                    fc.eigen(u, start_w))
             out = fs.fit_cycle(self.fit, a, b, phi, noise_var, used, start, views, zenith)
             s, cov, chi2, count = out.direction, out.covariance, out.chi2, out.measurements
             rcond, outlier, good = out.rcond, out.outlier, out.sign_ok and out.consistent
