@@ -241,7 +241,8 @@ def throughput(repeat: int) -> None:
     second on 1000 (head of config/polsun.yaml at 2 mV, best of `repeat` 1-s runs): the
     single-scattering estimator's model_error modes on a Rayleigh and the Berry sky (where
     `auto` is on), and the sky fits; then the Berry sky fit's cost against the single-scattering
-    path's in this run, and the sky fit's two single-cycle kernels against the head's size."""
+    path's, their 1-s runs alternating, and the sky fit's two single-cycle kernels against the
+    head's size."""
     head = config_head()
     sun = g.from_azimuth_elevation(0.3, math.radians(30.0))
     rng = np.random.default_rng(0)
@@ -254,23 +255,30 @@ def throughput(repeat: int) -> None:
              ("berry", {"fit_sky_model": "berry"})]
     print("| sky | estimator | estimate, one cycle (calls/s) | estimate_batch of 1000 (cycles/s) |")
     print("|---|---|---|---|")
-    rates = {}
     for sky, settings in rows:
         u1, u2 = skies[sky]
         estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=0.002, **settings))
         rate = tuple(best_rate(estimator, u1, u2, status, single, repeat, ids) for single in (True, False))
         label = (f"fit_sky_model {settings['fit_sky_model']}" if "fit_sky_model" in settings
                  else f"single scattering, model_error {settings['model_error']}")
-        rates[sky, label] = rate
         print(f"| {sky} | {label} | {rate[0]:,.0f} | {rate[1]:,.0f} |")
-    plain = rates["rayleigh", "single scattering, model_error never"]
-    berry = rates["berry", "fit_sky_model berry"]
+    # The two estimators' 1-s runs alternate, so that a change of the machine's load between the
+    # rows above does not enter their ratio.
+    compared = (("rayleigh", {"model_error": "never"}), ("berry", {"fit_sky_model": "berry"}))
+    pair = [(SunEstimator(head, EstimatorConfig(voltage_noise_stddev=0.002, **settings)), skies[sky])
+            for sky, settings in compared]
+    best = [[0.0, 0.0], [0.0, 0.0]]
+    for _ in range(repeat + 2):
+        for k, single in enumerate((True, False)):
+            for j, (estimator, (u1, u2)) in enumerate(pair):
+                best[j][k] = max(best[j][k], best_rate(estimator, u1, u2, status, single, 1, ids))
     print("\nThe Berry sky fit (δ fitted, Berry sky) against the single-scattering path (model_error never, "
-          "Rayleigh sky), this run:\n")
+          f"Rayleigh sky), their runs alternating, best of {repeat + 2}:\n")
     print("| | single scattering (cycles/s) | Berry sky fit (cycles/s) | cost ratio | target |")
     print("|---|---|---|---|---|")
-    for k, (name, target) in enumerate((("estimate, one cycle", 10), ("estimate_batch", 8))):
-        print(f"| {name} | {plain[k]:,.0f} | {berry[k]:,.0f} | {plain[k] / berry[k]:.2f} × | ≤ {target} × |")
+    for k, (name, target) in enumerate((("estimate, one cycle", 10), ("estimate_batch of 1000", 8))):
+        plain, berry = best[0][k], best[1][k]
+        print(f"| {name} | {plain:,.0f} | {berry:,.0f} | {plain / berry:.2f} × | ≤ {target} × |")
     print("\nOne cycle of the Berry sky fit by kernel (a zenith sensor and rings at 60° and 30°, "
           "the Berry sky, 2 mV; calls/s):\n")
     print("| sensors | fast (plain floats) | arrays (numpy) |")

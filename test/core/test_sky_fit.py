@@ -373,17 +373,19 @@ def _fit_inputs(suns, sigma, rng, delta=20.0):
     return phi, var, used, ml(A, B, phi, w, eigen(e_vectors(A, B, phi), w))
 
 
-@pytest.mark.parametrize(("sky_model", "fitted", "offset"),
-                         [("berry", True, 3.0), ("berry", True, -4.0), ("berry", False, 0.0),
-                          ("rayleigh", False, 0.0)])
-def test_fit_batch_fits_block_after_block_as_fit_does(sky_model, fitted, offset):
+@pytest.mark.parametrize(("sky_model", "fitted", "offset", "model_error"),
+                         [("berry", True, 3.0, -1.0), ("berry", True, -4.0, -1.0), ("berry", True, 2.0, 1.5),
+                          ("berry", False, 0.0, -1.0), ("rayleigh", False, 0.0, -1.0)])
+def test_fit_batch_fits_block_after_block_as_fit_does(sky_model, fitted, offset, model_error):
     # Oracle: `fit` called on BATCH_CYCLES cycles at a time, each block at the window's state
     # after the blocks before it. fit_batch refits until every block's δ is within
     # NEUTRAL_POINT_TOLERANCE of δ's 1σ of that state's: the suns then agree to 1 % of their 1σ
-    # (δ's share of it is smaller); without a δ fit it is one pass, the same to rounding.
+    # (δ's share of it is smaller), the covariances to 0.2 %, δ to 1 % of its 1σ, the inflation
+    # and δ's 1σ to 0.1 %; without a δ fit it is one pass, the same to rounding. Refits without
+    # a model error start from the last pass's solution, with one (1.5°) from the Rayleigh start.
     rng = np.random.default_rng(21)
     config = SkyFitConfig(sky_model=sky_model, neutral_point_distance_deg=20.0 + offset,
-                          fit_neutral_point_distance=fitted)
+                          fit_neutral_point_distance=fitted, model_error_deg=model_error)
     # the low sun's sign evidence is not decisive: the batch's signs go cycle by cycle there
     for sun in np.concatenate([_suns(3, 22, 10.0, 75.0), _suns(1, 25, 1.0, 2.0)]):
         cycles = 7 * BATCH_CYCLES + 3
@@ -403,12 +405,12 @@ def test_fit_batch_fits_block_after_block_as_fit_does(sky_model, fitted, offset)
         assert np.all(np.sum(out["direction"] * ref["direction"], axis=-1) > 0.0)  # the same signs
         scale = np.abs(ref["covariance"]).max(axis=(1, 2))[:, None, None]
         np.testing.assert_allclose(out["covariance"] / scale, ref["covariance"] / scale,
-                                   atol=1e-10 if exact else 1e-4)
+                                   atol=1e-10 if exact else 2e-3)
         np.testing.assert_allclose(out["chi2"], ref["chi2"], rtol=1e-10, atol=1e-10 if exact else 1e-2)
         a, b = fit.state(), ref_fit.state()
-        rel = 1e-10 if exact else 1e-4
-        assert a.neutral_point_distance_deg == pytest.approx(b.neutral_point_distance_deg, abs=1e-4,
-                                                             nan_ok=True)
+        rel = 1e-10 if exact else 1e-3
+        assert a.neutral_point_distance_deg == pytest.approx(
+            b.neutral_point_distance_deg, abs=0.01 * b.neutral_point_distance_stddev_deg, nan_ok=True)
         assert a.covariance_inflation == pytest.approx(b.covariance_inflation, rel=rel)
         assert a.neutral_point_distance_stddev_deg == pytest.approx(b.neutral_point_distance_stddev_deg,
                                                                     rel=rel)

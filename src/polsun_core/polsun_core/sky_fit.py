@@ -299,13 +299,14 @@ class SkyFit:
         return w, res
 
     def _solve(self, sky: _Sky, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray,
-               start: np.ndarray) -> _Solved:
-        """Steps 1–3 of the module docstring for N cycles from start directions (N, 3)."""
+               start: np.ndarray, rounds: int = 2) -> _Solved:
+        """Steps 1–3 of the module docstring for N cycles from start directions (N, 3), with
+        `rounds` of weights and ML before the final weights."""
         used = np.array(used, dtype=bool)
         phi = np.where(used, phi, 0.0)
         noise_var = np.where(used, noise_var, 1.0)
         s = np.array(start, dtype=float)
-        for _ in range(2):  # weights at the start, then at the solution
+        for _ in range(rounds):  # weights at the start, then at the solution
             w, _ = self._weights(sky, phi, s, noise_var, used)
             s = sky.solve(phi, w, s)
         w, res = self._weights(sky, phi, s, noise_var, used)
@@ -427,8 +428,7 @@ class SkyFit:
         fitted in passes: the first at the current δ; then the window takes the cycles in order
         (NuisanceWindow.take, whose linearised score allows for the δ a cycle was fitted at),
         and the blocks whose start δ is more than NEUTRAL_POINT_TOLERANCE of δ's 1σ from the one
-        they were fitted at are fitted again (from their last solution), until none is
-        (MAX_PASSES at most). Without a δ
+        they were fitted at are fitted again, until none is (MAX_PASSES at most). Without a δ
         fit one pass is exact. The covariance takes each block's inflation and δ information,
         the signs go cycle by cycle through the chain (vectorised where every cycle's evidence
         is decisive, SignChain). `zenith` and `prior_axis` are (3,) or (N, 3); `turns` (N, 3, 3)
@@ -455,9 +455,16 @@ class SkyFit:
                 break
             fitted[redo] = at_start[redo]
             sky.delta = np.radians(fitted)
-            # from the last pass's solution: it differs from `start`'s by < 1e-4° (the weights
-            # hardly depend on the start) and saves Gauss-Newton iterations
-            part = self._solve(sky.at(redo), phi[redo], noise_var[redo], used[redo], solved.direction[redo])
+            if self.model_error_deg == 0.0:
+                # Without a model error the weights depend on the sun only through the curvature
+                # term, ~0 away from singular points: from the last pass's solution, weighted
+                # once, the sun is the one from `start` to < 1e-4° (bench: 5e-5° at most), for
+                # half the Gauss-Newton steps. With one, the weights follow the sun, and so would
+                # the result (by up to 0.05°): from `start`, as `fit`.
+                part = self._solve(sky.at(redo), phi[redo], noise_var[redo], used[redo],
+                                   solved.direction[redo], rounds=1)
+            else:
+                part = self._solve(sky.at(redo), phi[redo], noise_var[redo], used[redo], start[redo])
             solved = solved.merged(redo, part)
             for k, cycle in zip(redo.tolist(), self._terms(part, fitted[redo])):
                 terms[k] = cycle
