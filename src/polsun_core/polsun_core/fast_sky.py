@@ -2,14 +2,13 @@
 
 Why it exists: as for fast_cycle, the numpy array code of the sky fit (sky_fit.SkyFit.fit with
 N = 1, and the Berry field of sky.berry_angles) spends nearly all its time in per-call overhead
-on one cycle of a few sensors (4–8 ms a cycle at 6 sensors, bench/sky_accuracy.py
---throughput). This module computes the same a second
-time on Python floats and complex numbers: the Berry field, its analytic Jacobian and dφ/dδ
-(sky.berry_angles, whose docstring has the formulas), the single-scattering one
-(information.residuals), the weights with their curvature term, Gauss–Newton on the sphere
-under the model, the χ² outlier loop, the covariance with δ's share and the inflation, the
-sign, and the window's update (sky_window.NuisanceWindow, shared). The Rayleigh start is
-fast_cycle's.
+on one cycle of a few sensors (several ms a cycle at 6 sensors, bench/sky_accuracy.py
+--throughput). This module computes the same a second time on Python floats and complex
+numbers: the Berry field, its analytic Jacobian and dφ/dδ (sky.berry_angles, whose docstring
+has the formulas), the single-scattering one (information.residuals), the weights with their
+curvature term, Gauss–Newton on the sphere under the model, the χ² outlier loop, the
+covariance with δ's share and the inflation, the sign, and the window's update
+(sky_window.NuisanceWindow, shared). The Rayleigh start is fast_cycle's.
 
 The array code stays the reference: test/core/test_fast_sky.py compares both paths through
 `SunEstimator` over random cycles. Every step mirrors the array code's formulas, in the same

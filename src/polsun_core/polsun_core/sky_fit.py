@@ -135,9 +135,9 @@ class SkyFitState:
 
 BATCH_CYCLES = 20
 """Cycles of `SkyFit.fit_batch` fitted with one window state (inflation, δ). One a block would
-follow the state as `estimate` does (tested), for a fifth more time; hundreds would leave the
-early cycles of a bag with the configured δ's prior uncertainty in their covariance (NEES 1.2
-at 300 cycles in one fit)."""
+follow the state as `estimate` does (tested), at more refits; hundreds would leave the early
+cycles of a bag with the configured δ's prior uncertainty in their covariance (NEES 1.2 at 300
+cycles in one fit)."""
 
 NEUTRAL_POINT_TOLERANCE = 0.01
 """`SkyFit.fit_batch` fits a block of BATCH_CYCLES again until the δ it was fitted at is within
@@ -145,7 +145,8 @@ this many of the window's δ's 1σ of the state's δ at the block's start: its s
 from `fit`'s, block by block, by at most ~1 % of the share δ's uncertainty has in its 1σ."""
 
 MAX_PASSES = 6
-"""Passes of `SkyFit.fit_batch` over its cycles at most (it needs 2–3)."""
+"""Passes of `SkyFit.fit_batch` over its cycles at most; the refits converge fast, as each one
+follows a linearised score."""
 
 class _Sky:
     """The fit's sky model at its cycles' rows (a, b: (m, 3) shared or (N, m, 3)) and vertical
@@ -458,9 +459,9 @@ class SkyFit:
             if self.model_error_deg == 0.0:
                 # Without a model error the weights depend on the sun only through the curvature
                 # term, ~0 away from singular points: from the last pass's solution, weighted
-                # once, the sun is the one from `start` to < 1e-4° (bench: 5e-5° at most), for
-                # half the Gauss-Newton steps. With one, the weights follow the sun, and so would
-                # the result (by up to 0.05°): from `start`, as `fit`.
+                # once, the sun is the one from `start` well within the passes' tolerance
+                # (tested), for half the Gauss-Newton steps. With one, the weights follow the
+                # sun, and so would the result: from `start`, as `fit`.
                 part = self._solve(sky.at(redo), phi[redo], noise_var[redo], used[redo],
                                    solved.direction[redo], rounds=1)
             else:
