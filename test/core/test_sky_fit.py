@@ -11,15 +11,9 @@ from polsun_core import geometry as g
 from polsun_core import information as info
 from polsun_core import sensor_model as sm
 from polsun_core.head import HeadGeometry
-from polsun_core.sky import (
-    BerrySky,
-    RayleighSky,
-    angle_jacobian,
-    angle_neutral_point_derivative,
-    predicted_angles,
-)
-from polsun_core.sky_fit import SkyFit, SkyFitConfig
-from polsun_core.solvers import ml, ml_model
+from polsun_core.sky import BerrySky, RayleighSky, SkyModel, berry_angles, berry_views, predicted_angles
+from polsun_core.sky_fit import BATCH_CYCLES, SkyFit, SkyFitConfig
+from polsun_core.solvers import e_vectors, eigen, ml, ml_model
 
 HEAD = HeadGeometry.from_degrees(range(6), [0, 0, 72, 144, 216, 288], [90, 60, 60, 60, 60, 60])
 A, B = HEAD.rows[:, 0], HEAD.rows[:, 1]
@@ -56,61 +50,144 @@ def test_berry_predicted_angle_is_the_simulators_e_vector_in_the_sensor_frame():
                                    atol=1e-12)
 
 
-def test_rayleigh_jacobian_matches_the_analytic_one():
+STEP = 3e-5
+"""rad, step of the central differences below, Richardson-extrapolated from h and 2h: their
+truncation (~h⁴ φ⁽⁵⁾) and rounding (~1e-16 / h) stay below ~1e-10 of a unit derivative away from
+the neutral points."""
+
+
+def _richardson(f, h):
+    """(4 D(h) − D(2h)) / 3 of the central difference D of f along a step h."""
+    d1 = g.wrap_half_turn(f(h) - f(-h)) / (2 * h)
+    d2 = g.wrap_half_turn(f(2 * h) - f(-2 * h)) / (4 * h)
+    return (4 * d1 - d2) / 3
+
+
+def central_jacobian(model: SkyModel, sun, a, b, basis, zenith=(0.0, 0.0, 1.0)):
+    """The oracle: dφ/dt (..., n, 2) along the basis columns by central differences of φ from
+    the model's E-vector field (predicted_angles, the simulator's path)."""
+    def along(k):
+        return lambda h: predicted_angles(model, sun + h * basis[..., k], a, b, zenith)[0]
+    return np.stack([_richardson(along(k), STEP) for k in range(2)], axis=-1)
+
+
+def central_delta_derivative(delta_deg, sun, a, b, zenith=(0.0, 0.0, 1.0)):
+    """The oracle: dφ/dδ per rad by central differences of predicted_angles (δ > 2 steps)."""
+    return _richardson(lambda h: predicted_angles(BerrySky(1.0, delta_deg + math.degrees(h)), sun, a, b,
+                                                  zenith)[0], STEP)
+
+
+def _random_cycles(count, seed):
+    """Random rows of 6 sensors (views over the whole sphere), suns of either sign and tilted
+    verticals, one of each per cycle."""
+    rng = np.random.default_rng(seed)
+    rows = g.mount_matrix(rng.uniform(-math.pi, math.pi, (count, 6)),
+                          rng.uniform(-1.2, math.pi / 2, (count, 6)))
+    sun = rng.normal(size=(count, 3))
+    zenith = rng.normal(size=(count, 3)) * [0.3, 0.3, 1.0]
+    zenith *= np.where(zenith[:, 2:] < 0.0, -1.0, 1.0)
+    return (rows[..., 0, :], rows[..., 1, :], sun / np.linalg.norm(sun, axis=1, keepdims=True),
+            zenith / np.linalg.norm(zenith, axis=1, keepdims=True))
+
+
+def test_rayleigh_central_differences_match_the_analytic_jacobian():
+    # The oracle itself, where the exact Jacobian is known.
     suns = _suns(500, 3)
     basis = info.tangent_basis(suns)
-    _, _, jac = angle_jacobian(RayleighSky(), suns, A, B, basis)
+    jac = central_jacobian(RayleighSky(), suns, A, B, basis)
     _, exact, _ = info.residuals(np.zeros((500, 6)), A, B, suns)
     np.testing.assert_allclose(jac, exact, atol=1e-6 * max(1.0, np.abs(exact).max()))
+
+
+@pytest.mark.parametrize("delta", [1.0, 10.0, 20.0, 40.0])
+def test_berry_angles_are_the_simulators_and_their_derivatives_its_differences(delta):
+    # Oracle: φ and d from the E-vector of BerrySky.polarization (predicted_angles), its
+    # derivatives by central differences; random rows, verticals, suns above and below the
+    # horizon, away from the neutral points (d > 0.05), where the differences hold to ~1e-10.
+    a, b, suns, zenith = _random_cycles(3000, 20)
+    basis = info.tangent_basis(suns)
+    views = berry_views(a, b, zenith)
+    phi, modulus, jac, d_delta = berry_angles(views, suns, basis, math.radians(delta), True)
+    phi_ref, degree = predicted_angles(BerrySky(1.0, delta), suns, a, b, zenith)
+    np.testing.assert_allclose(g.wrap_half_turn(phi - phi_ref)[degree > 1e-6], 0.0, atol=1e-12)
+    np.testing.assert_allclose(modulus / (2.0 - modulus), degree, atol=1e-12)
+    ok = degree > 0.05
+    numeric = central_jacobian(BerrySky(1.0, delta), suns, a, b, basis, zenith)
+    assert np.max((np.abs(jac - numeric) / np.maximum(1.0, np.abs(numeric)))[ok]) < 1e-8
+    numeric = central_delta_derivative(delta, suns, a, b, zenith)
+    assert np.max((np.abs(d_delta - numeric) / np.maximum(1.0, np.abs(numeric)))[ok]) < 1e-8
 
 
 @pytest.mark.parametrize("delta", [10.0, 20.0])
 def test_berry_jacobian_matches_geodesic_differences_in_any_direction(delta):
     # Oracle: phi along the great circle cos(h) s + sin(h) t, a route the central differences
-    # along the basis columns do not take, with a 100x larger step.
+    # along the basis columns do not take, with a 10x larger step.
     sky = BerrySky(1.0, delta)
     suns = _suns(300, 4)
-    basis = info.tangent_basis(suns)
     rng = np.random.default_rng(5)
     c = rng.normal(size=(300, 2))
     c /= np.linalg.norm(c, axis=1, keepdims=True)
-    t = np.einsum("nij,nj->ni", basis, c)
-    _, degree, jac = angle_jacobian(sky, suns, A, B, basis)
+    res = info.model_residuals(sky, np.zeros((300, 6)), A, B, suns)
+    t = np.einsum("nij,nj->ni", res.basis, c)
     h = 1e-4
     up, _ = predicted_angles(sky, math.cos(h) * suns + math.sin(h) * t, A, B)
     down, _ = predicted_angles(sky, math.cos(h) * suns - math.sin(h) * t, A, B)
     numeric = g.wrap_half_turn(up - down) / (2 * h)
-    ok = degree > 0.05  # away from the neutral points, where phi turns fast
-    err = np.abs(np.einsum("nki,ni->nk", jac, c) - numeric)[ok]
+    ok = res.degree > 0.05  # away from the neutral points, where phi turns fast
+    err = np.abs(np.einsum("nki,ni->nk", res.jacobian, c) - numeric)[ok]
     assert err.max() < 1e-5 * max(1.0, np.abs(numeric[ok]).max())
 
 
 def test_berry_with_no_neutral_point_split_is_rayleigh():
-    suns = _suns(100, 6)
-    basis = info.tangent_basis(suns)
-    phi_b, d_b, j_b = angle_jacobian(BerrySky(1.0, 0.0), suns, A, B, basis)
-    phi_r, d_r, j_r = angle_jacobian(RayleighSky(), suns, A, B, basis)
-    np.testing.assert_allclose(g.wrap_half_turn(phi_b - phi_r), 0.0, atol=1e-12)
-    np.testing.assert_allclose(j_b, j_r, atol=1e-9)
-    np.testing.assert_allclose(d_b, d_r, atol=1e-12)
+    # δ = 0: the analytic Berry field is single scattering, angle, degree and Jacobian (so the
+    # δ fit loses nothing on a Rayleigh sky); dφ/dδ vanishes there (φ is even in δ).
+    a, b, suns, zenith = _random_cycles(1000, 6)
+    phi = np.random.default_rng(7).uniform(-1.5, 1.5, (1000, 6))
+    berry = info.model_residuals(BerrySky(0.7, 0.0), phi, a, b, suns, zenith, with_delta=True)
+    rayleigh = info.model_residuals(RayleighSky(0.7), phi, a, b, suns)
+    lit = rayleigh.degree > 1e-9  # not a view at the sun
+    np.testing.assert_allclose(g.wrap_half_turn(berry.residual - rayleigh.residual)[lit], 0.0, atol=1e-12)
+    np.testing.assert_allclose(berry.degree, rayleigh.degree, atol=1e-12)
+    scale = np.maximum(1.0, np.abs(rayleigh.jacobian))
+    np.testing.assert_allclose((berry.jacobian / scale)[lit], (rayleigh.jacobian / scale)[lit], atol=1e-11)
+    np.testing.assert_array_equal(berry.delta_derivative, 0.0)
 
 
-def test_neutral_point_derivative_matches_a_coarse_difference():
-    suns = _suns(50, 7)
-    fine = angle_neutral_point_derivative(BerrySky(1.0, 20.0), suns, A, B)
-    step = 0.05  # deg
-    up, _ = predicted_angles(BerrySky(1.0, 20.0 + step), suns, A, B)
-    down, _ = predicted_angles(BerrySky(1.0, 20.0 - step), suns, A, B)
-    coarse = g.wrap_half_turn(up - down) / math.radians(2 * step)
-    np.testing.assert_allclose(fine, coarse, atol=2e-3 * max(1.0, np.abs(coarse).max()))
-    # The zenith sensor sees the E-vector across the solar meridian whatever δ is (symmetry).
-    np.testing.assert_allclose(fine[:, 0], 0.0, atol=1e-6)
+def test_zenith_sensor_does_not_see_the_neutral_points_move():
+    # Symmetry: the zenith sensor sees the E-vector across the solar meridian whatever δ is.
+    res = info.model_residuals(BerrySky(1.0, 20.0), np.zeros(6), A, B, _suns(50, 7), with_delta=True)
+    np.testing.assert_allclose(res.delta_derivative[:, 0], 0.0, atol=1e-12)
+    assert np.all(np.abs(res.delta_derivative[:, 1:]) > 1e-6)
+
+
+def test_berry_singular_points_stay_finite_and_the_zenith_crossing_is_smooth():
+    sky = BerrySky(1.0, 20.0)
+    sun = g.from_azimuth_elevation(0.4, math.radians(30.0))
+    points = sky.neutral_points(sun)
+    # A sensor looking at a neutral point: d = 0 and a finite Jacobian.
+    for name, p in points.items():
+        look = np.cross(p, [0.3, -0.5, 0.8])
+        a_row = look / np.linalg.norm(look)
+        rows = np.array([[a_row, np.cross(p, a_row)]])  # a, b with a × b = p
+        res = info.model_residuals(sky, np.zeros(1), rows[:, 0], rows[:, 1], sun)
+        assert res.degree[0] < 1e-12, name
+        assert np.all(np.isfinite(res.jacobian)), name
+    # The Babinet point passes the zenith at a sun elevation of 70°: φ and its Jacobian are
+    # continuous there, also for the zenith sensor looking at it.
+    suns = g.from_azimuth_elevation(0.4, np.radians([70.0 - 1e-6, 70.0 + 1e-6]))
+    near = [info.model_residuals(sky, np.zeros(6), A, B, sun) for sun in suns]
+    ok = near[0].degree > 1e-3
+    np.testing.assert_allclose(near[0].jacobian[ok], near[1].jacobian[ok], atol=1e-3)
+    np.testing.assert_allclose(g.wrap_half_turn(near[0].residual - near[1].residual)[ok], 0.0, atol=1e-6)
+    # The sun at the zenith: the meridian is arbitrary, the Jacobian finite.
+    res = info.model_residuals(sky, np.zeros(6), A, B, np.array([0.0, 0.0, 1.0]))
+    assert np.all(np.isfinite(res.jacobian))
 
 
 def test_model_residuals_of_rayleigh_are_the_analytic_residuals():
     suns = _suns(50, 8)
     phi = np.random.default_rng(9).uniform(-1.5, 1.5, (50, 6))
-    r, jac, _, degree = info.model_residuals(RayleighSky(), phi, A, B, suns)
+    r, jac, _, degree, _ = info.model_residuals(RayleighSky(), phi, A, B, suns)
     r0, jac0, _ = info.residuals(phi, A, B, suns)
     np.testing.assert_array_equal(r, r0)
     np.testing.assert_array_equal(jac, jac0)
@@ -284,3 +361,85 @@ def test_config_validation_names_the_parameter():
                          ({"max_sign_error_probability": 0.6}, "max_sign_error_probability")):
         with pytest.raises(ValueError, match=name):
             SkyFitConfig(**kwargs)
+
+
+def _fit_inputs(suns, sigma, rng, delta=20.0):
+    _, _, u1, u2 = _berry_voltages(suns, sigma, rng, delta)
+    phi, var, valid, degree = _measure(u1, u2, sigma)
+    fit = SkyFit(SkyFitConfig(), A, B)
+    used = fit.usable(valid, np.nan_to_num(degree))
+    phi, var = np.nan_to_num(phi), np.where(valid, var, 1.0)
+    w = np.where(used, 1.0 / var, 0.0)
+    return phi, var, used, ml(A, B, phi, w, eigen(e_vectors(A, B, phi), w))
+
+
+@pytest.mark.parametrize(("sky_model", "fitted", "offset", "model_error"),
+                         [("berry", True, 3.0, -1.0), ("berry", True, -4.0, -1.0), ("berry", True, 2.0, 1.5),
+                          ("berry", False, 0.0, -1.0), ("rayleigh", False, 0.0, -1.0)])
+def test_fit_batch_fits_block_after_block_as_fit_does(sky_model, fitted, offset, model_error):
+    # Oracle: `fit` called on BATCH_CYCLES cycles at a time, each block at the window's state
+    # after the blocks before it. fit_batch refits until every block's δ is within
+    # NEUTRAL_POINT_TOLERANCE of δ's 1σ of that state's: the suns then agree to 1 % of their 1σ
+    # (δ's share of it is smaller), the covariances to 0.2 %, δ to 1 % of its 1σ, the inflation
+    # and δ's 1σ to 0.1 %; without a δ fit it is one pass, the same to rounding. Refits without
+    # a model error start from the last pass's solution, with one (1.5°) from the Rayleigh start.
+    rng = np.random.default_rng(21)
+    config = SkyFitConfig(sky_model=sky_model, neutral_point_distance_deg=20.0 + offset,
+                          fit_neutral_point_distance=fitted, model_error_deg=model_error)
+    # the low sun's sign evidence is not decisive: the batch's signs go cycle by cycle there
+    for sun in np.concatenate([_suns(3, 22, 10.0, 75.0), _suns(1, 25, 1.0, 2.0)]):
+        cycles = 7 * BATCH_CYCLES + 3
+        phi, var, used, start = _fit_inputs(np.broadcast_to(sun, (cycles, 3)), 0.002, rng)
+        zenith = np.array([0.0, 0.0, 1.0])
+        ref_fit, fit = SkyFit(config, A, B), SkyFit(config, A, B)
+        blocks = [slice(k, k + BATCH_CYCLES) for k in range(0, cycles, BATCH_CYCLES)]
+        parts = [ref_fit.fit(phi[k], var[k], used[k], start[k], zenith, zenith) for k in blocks]
+        ref = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
+        out = fit.fit_batch(phi, var, used, start, zenith, zenith)
+        exact = not fitted
+        for name in ("count", "consistent", "outlier", "sign_ok"):
+            np.testing.assert_array_equal(out[name], ref[name], err_msg=name)
+        angle = np.radians(_angle_deg(out["direction"], ref["direction"]))
+        sigma = np.sqrt(np.trace(ref["covariance"], axis1=1, axis2=2))
+        assert np.all(angle < (1e-12 if exact else 0.01 * sigma))
+        assert np.all(np.sum(out["direction"] * ref["direction"], axis=-1) > 0.0)  # the same signs
+        scale = np.abs(ref["covariance"]).max(axis=(1, 2))[:, None, None]
+        np.testing.assert_allclose(out["covariance"] / scale, ref["covariance"] / scale,
+                                   atol=1e-10 if exact else 2e-3)
+        np.testing.assert_allclose(out["chi2"], ref["chi2"], rtol=1e-10, atol=1e-10 if exact else 1e-2)
+        a, b = fit.state(), ref_fit.state()
+        rel = 1e-10 if exact else 1e-3
+        assert a.neutral_point_distance_deg == pytest.approx(
+            b.neutral_point_distance_deg, abs=0.01 * b.neutral_point_distance_stddev_deg, nan_ok=True)
+        assert a.covariance_inflation == pytest.approx(b.covariance_inflation, rel=rel)
+        assert a.neutral_point_distance_stddev_deg == pytest.approx(b.neutral_point_distance_stddev_deg,
+                                                                    rel=rel)
+
+
+@pytest.mark.parametrize("fitted", [False, True])
+def test_berry_fit_at_no_neutral_point_split_is_the_rayleigh_fit(fitted):
+    # δ = 0 is single scattering, so the Berry fit there is the Rayleigh fit, cycle for cycle;
+    # fitted, δ stays at 0 (dφ/dδ vanishes there) and adds nothing to the covariance.
+    rng = np.random.default_rng(23)
+    suns = _suns(200, 24)
+    phi, degree = predicted_angles(RayleighSky(0.6), suns, A, B)
+    u1, u2 = sm.forward(phi, degree, HEAD.unit_angle)
+    u1, u2 = u1 + rng.normal(0, 0.002, u1.shape), u2 + rng.normal(0, 0.002, u2.shape)
+    phi, var, valid, measured = _measure(u1, u2, 0.002)
+    berry = SkyFit(SkyFitConfig(sky_model="berry", neutral_point_distance_deg=0.0,
+                                fit_neutral_point_distance=fitted, model_error_deg=1.5), A, B)
+    rayleigh = SkyFit(SkyFitConfig(sky_model="rayleigh"), A, B)
+    used = berry.usable(valid, np.nan_to_num(measured))
+    phi, var = np.nan_to_num(phi), np.where(valid, var, 1.0)
+    w = np.where(used, 1.0 / var, 0.0)
+    start = ml(A, B, phi, w, eigen(e_vectors(A, B, phi), w))
+    out_b, out_r = (fit.fit(phi, var, used, start) for fit in (berry, rayleigh))
+    for name in ("count", "outlier", "consistent", "sign_ok"):
+        np.testing.assert_array_equal(out_b[name], out_r[name], err_msg=name)
+    np.testing.assert_allclose(out_b["direction"], out_r["direction"], atol=1e-9)
+    scale = np.abs(out_r["covariance"]).max()
+    np.testing.assert_allclose(out_b["covariance"], out_r["covariance"], atol=1e-9 * scale)
+    np.testing.assert_allclose(out_b["chi2"], out_r["chi2"], rtol=1e-9, atol=1e-9)
+    assert berry.state().neutral_point_distance_deg == 0.0
+    inflation = rayleigh.state().covariance_inflation
+    assert berry.state().covariance_inflation == pytest.approx(inflation, rel=1e-9)
