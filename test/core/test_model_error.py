@@ -236,3 +236,18 @@ def test_a_bad_mode_is_refused_naming_the_parameter():
         EstimatorConfig(model_error_deg=45.0)
     with pytest.raises(ValueError, match="nuisance_window_cycles"):
         EstimatorConfig(nuisance_window_cycles=0)
+
+
+@pytest.mark.parametrize("window", [1, 3, 200, 100000])
+def test_forgetting_sums_are_the_recursion(window):
+    from polsun_core.model_error import forgetting_sums
+
+    rng = np.random.default_rng(window)
+    x = rng.exponential(2.0, 1000) * (rng.random(1000) < 0.9)
+    forget = 1.0 - 1.0 / window
+    expected, y = [], 3.5
+    for v in x:
+        y = forget * y + v
+        expected.append(y)
+    np.testing.assert_allclose(forgetting_sums(x, forget, 3.5), expected, rtol=1e-12, atol=0.0)
+    assert forgetting_sums(np.zeros(0), forget, 1.0).size == 0

@@ -47,7 +47,6 @@ from statistics import NormalDist
 from typing import TypeVar
 
 import numpy as np
-from scipy.signal import lfilter
 
 FloatOrArray = TypeVar("FloatOrArray", float, np.ndarray)
 
@@ -95,12 +94,39 @@ class _BirgeRatio:
         return self.dof > 0.0 and self.chi2 > level * chi2_upper_quantile(self.dof, z)
 
 
+FORGETTING_BLOCK = 64
+"""Elements summed at once by `forgetting_sums`: the block's largest term, x f^−64 (2^64 x at the
+shortest window), stays far from overflow, and the rounding of the sum is relative to its
+newest terms, which dominate y."""
+
+
+def forgetting_sums(x: np.ndarray, forget: float, start: float) -> np.ndarray:
+    """y[k] = forget · y[k − 1] + x[k] from y[−1] = start, for every k (1-D).
+
+    Within a block, y[k] = f^(k+1) (y_before + Σ_{j ≤ k} x_j f^−(j+1)): a cumulative sum, the
+    blocks chained one after the other. (scipy.signal.lfilter computes the same; importing
+    scipy.signal costs every node 1.5 s at start-up.)
+    """
+    x = np.asarray(x, dtype=float)
+    if forget == 0.0:  # a window of one: nothing is remembered
+        return x.copy()
+    out = np.empty_like(x)
+    powers = forget ** np.arange(1, min(FORGETTING_BLOCK, x.size) + 1)
+    y = float(start)
+    for k in range(0, x.size, FORGETTING_BLOCK):
+        block = x[k:k + FORGETTING_BLOCK]
+        p = powers[:block.size]
+        out[k:k + block.size] = p * (y + np.cumsum(block / p))
+        y = float(out[k + block.size - 1])
+    return out
+
+
 def _forgetting_sums(ratio: _BirgeRatio, chi2: np.ndarray, dof: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """`ratio.add` over a sequence, from its current sums: the sums after each element."""
     valid = (dof >= 1) & np.isfinite(chi2)
     f = ratio.forget
-    return (lfilter([1.0], [1.0, -f], np.where(valid, chi2, 0.0), zi=[f * ratio.chi2])[0],
-            lfilter([1.0], [1.0, -f], np.where(valid, dof, 0).astype(float), zi=[f * ratio.dof])[0])
+    return (forgetting_sums(np.where(valid, chi2, 0.0), f, ratio.chi2),
+            forgetting_sums(np.where(valid, dof, 0).astype(float), f, ratio.dof))
 
 
 def _above(chi2: np.ndarray, dof: np.ndarray, level: float, z: float) -> np.ndarray:
