@@ -31,6 +31,7 @@ setup(
             "process_bag = polsun_estimator.entry_points:process_bag",
             # not a node: Python's own Ctrl-C (KeyboardInterrupt) is what stops its fit
             "calibrate = polsun_estimator.calibrate:main",
+            "time_offset = polsun_estimator.time_offset:main",
         ],
     },
 )
