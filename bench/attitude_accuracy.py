@@ -53,10 +53,11 @@ CLEAN = ImuSimConfig(tilt_stddev_deg=0.0, yaw_error_deg=0.0, yaw_random_walk_deg
                      gyro_bias_stddev_deg_s=0.0)
 NOISY = ImuSimConfig(yaw_random_walk_deg=0.1)
 NOISY_CONFIG = AttitudeConfig(
-    drift_rate=math.radians(NOISY.gyro_bias_stddev_deg_s),
+    drift_rate=math.radians(NOISY.gyro_bias_stddev_deg_s), tilt_drift_rate=0.0,
     random_walk=math.radians(NOISY.tilt_stddev_deg) * math.sqrt(2.0 / NOISY.tilt_correlation_s))
-"""The AHRS as the buffer is told it: the bias's 1σ, and the random walk of the yaw and of the
-Gauss–Markov tilt over times short against its correlation time, σ √(2 / τ)."""
+"""The AHRS as the buffer is told it: the bias's 1σ (in yaw: gravity holds the tilt), and the
+random walk of the yaw and of the Gauss–Markov tilt over times short against its correlation
+time, σ √(2 / τ)."""
 
 
 def world_error(truth: np.ndarray, estimate: np.ndarray) -> np.ndarray:

@@ -1,7 +1,7 @@
 """Attitude at the instant of observation: slerp and its rate correction against the matrix
 exponential and the drive's exact attitude, extrapolation, the error model's honesty (NEES on
-vibrating drives), reasons, the mounting's and time offset's signs, covariance frames, and the
-array path against the buffer."""
+vibrating drives), relative rotations' joint errors, reasons, the mounting's and time offset's
+signs, covariance frames, and the array path against the buffer."""
 from __future__ import annotations
 
 import dataclasses
@@ -12,7 +12,16 @@ import pytest
 from scipy.linalg import expm, logm
 
 from polsun_core import float_rotations as fr
-from polsun_core.attitude import AttitudeBuffer, AttitudeConfig, AttitudeStatus, SampleStatus
+from polsun_core.attitude import (
+    Attitude,
+    AttitudeBuffer,
+    AttitudeConfig,
+    AttitudeStatus,
+    SampleStatus,
+    between,
+    exact_attitude,
+    relative_errors,
+)
 from polsun_core.attitude_arrays import AttitudeTrack, ImuSamples, feed
 from polsun_core.geometry import (
     matrix_from_quaternion,
@@ -34,10 +43,11 @@ CLEAN = ImuSimConfig(tilt_stddev_deg=0.0, yaw_error_deg=0.0, yaw_random_walk_deg
 NOISY = ImuSimConfig(yaw_random_walk_deg=0.1)
 """An AHRS: tilt 0.1° (Gauss–Markov, 2 s), yaw 40° off and drifting, gyro bias and noise."""
 NOISY_CONFIG = AttitudeConfig(
-    drift_rate=math.radians(NOISY.gyro_bias_stddev_deg_s),
+    drift_rate=math.radians(NOISY.gyro_bias_stddev_deg_s), tilt_drift_rate=0.0,
     random_walk=math.radians(NOISY.tilt_stddev_deg) * math.sqrt(2.0 / NOISY.tilt_correlation_s))
-"""The AHRS as the buffer is told it: the bias's 1σ, and the random walk of both the yaw and
-the Gauss–Markov tilt over times short against its correlation time, σ √(2 / τ)."""
+"""The AHRS as the buffer is told it: the bias's 1σ (in yaw: gravity holds the tilt), and the
+random walk of both the yaw and the Gauss–Markov tilt over times short against its correlation
+time, σ √(2 / τ)."""
 SMALL_COV = [1e-8, 0, 0, 0, 1e-8, 0, 0, 0, 1e-8]
 
 
@@ -234,6 +244,52 @@ def test_a_relative_rotation_leaves_out_the_common_yaw_error():
     assert max(ra.covariance) < math.radians(0.1) ** 2
 
 
+def test_relative_errors_are_betweens_jointly_and_the_drift_is_per_world_axis():
+    """The joint errors of several relative rotations against the attitude's model in numpy:
+    Cov(ε_k, ε_l) = Rᵀ (M_now + [k = l] M_k + min(span) W + span_k span_l D) R, R = R_now."""
+    rng = np.random.default_rng(4)
+    config = AttitudeConfig(drift_rate=0.01, random_walk=0.02, tilt_drift_rate=0.0, tilt_random_walk=0.005)
+    walk, drift = np.diag([0.005 ** 2, 0.005 ** 2, 0.02 ** 2]), np.diag([0.0, 0.0, 0.01 ** 2])
+
+    def lookup(stamp: int) -> Attitude:
+        m = rng.normal(size=(3, 3)) * 1e-3
+        motion = tuple((m @ m.T).ravel().tolist())
+        q = tuple(quaternion_from_ypr(*rng.uniform(-3, 3, 3)).tolist())
+        return Attitude(stamp, q, (0.0, 0.0, 0.0), motion, motion, 0.0,
+                        config.per_axis(config.tilt_random_walk, config.random_walk),
+                        config.per_axis(config.tilt_drift_rate, config.drift_rate))
+
+    now = lookup(2_000 * MS)
+    thens = [lookup(stamp * MS) for stamp in (1_900, 1_500, 200)]
+    errors = relative_errors(now, thens)
+    r = matrix_from_quaternion(np.array(now.quaternion))
+    span = np.array([0.1, 0.5, 1.8])
+    np.testing.assert_allclose(errors.span, span, rtol=1e-12)
+    for k, then in enumerate(thens):
+        for j in range(3):
+            joint = (np.reshape(errors.common, (3, 3)) + (k == j) * np.reshape(errors.own[k], (3, 3))
+                     + min(span[k], span[j]) * np.reshape(errors.random_walk, (3, 3))
+                     + span[k] * span[j] * np.reshape(errors.drift_rate, (3, 3)))
+            model = r.T @ (np.reshape(now.motion_covariance, (3, 3))
+                           + (k == j) * np.reshape(thens[k].motion_covariance, (3, 3))
+                           + min(span[k], span[j]) * walk + span[k] * span[j] * drift) @ r
+            np.testing.assert_allclose(joint, model, rtol=1e-12, atol=1e-20)
+        alone = r.T @ (np.reshape(now.motion_covariance, (3, 3)) + np.reshape(then.motion_covariance, (3, 3))
+                       + span[k] * walk + span[k] ** 2 * drift) @ r
+        np.testing.assert_allclose(np.reshape(between(now, then).covariance, (3, 3)), alone, rtol=1e-12,
+                                   atol=1e-20)
+    # None: the tilt's as the yaw's (isotropic)
+    assert AttitudeConfig(drift_rate=0.01).per_axis(None, 0.01) == tuple((np.eye(3) * 1e-4).ravel())
+
+
+def test_an_exact_attitude_is_the_quaternion_without_error():
+    found = exact_attitude([0.0, 0.0, 2.0, 2.0], 7)
+    np.testing.assert_allclose(found.quaternion, [0.0, 0.0, math.sqrt(0.5), math.sqrt(0.5)], rtol=1e-15)
+    assert found.stamp == 7 and not any(found.covariance) and not any(between(found, found).covariance)
+    with pytest.raises(ValueError, match=r"^orientation: "):
+        exact_attitude([0.0, 0.0, 0.0, 0.0])
+
+
 # ------------------------------------------------------------------ conventions
 def test_mounting_and_time_offset_have_the_documented_signs():
     mounting = tuple(quaternion_from_ypr(1.2, 0.3, math.pi).tolist())  # an IMU upside down, turned
@@ -372,7 +428,8 @@ def test_array_path_gives_the_buffers_numbers():
                          None if not rated else s.angular_velocity[keep],
                          None if not rated else s.angular_velocity_covariance[keep])
         config = AttitudeConfig(time_offset=float(rng.uniform(-0.05, 0.05)), mounting=mounting,
-                                max_gap=0.06)
+                                max_gap=0.06,
+                                tilt_drift_rate=None if case < 2 else float(rng.uniform(0.0, 0.01)))
         buffer = _buffer(cut, config)
         stamps = np.sort(rng.integers(-200 * MS, 4_200 * MS, 400))
         batch = AttitudeTrack(cut, config).at(stamps)
@@ -424,7 +481,8 @@ def test_array_path_of_an_empty_recording():
 @pytest.mark.parametrize(("field", "value"), [
     ("capacity", 1), ("capacity", 2.5), ("max_gap", 0.0), ("max_extrapolation", -1.0),
     ("time_offset", math.nan), ("mounting", (0, 0, 0, 0)), ("unknown_orientation_stddev", (1, 1, 0)),
-    ("unknown_rate_stddev", -1.0), ("drift_rate", math.inf), ("random_walk", -0.1)])
+    ("unknown_rate_stddev", -1.0), ("drift_rate", math.inf), ("random_walk", -0.1),
+    ("tilt_drift_rate", -1e-3), ("tilt_random_walk", math.nan)])
 def test_config_validation_names_the_field(field, value):
     with pytest.raises(ValueError, match=f"^{field}:"):
         AttitudeConfig(**{field: value})

@@ -44,6 +44,5 @@ def test_sandwich_transpose_and_sums_are_the_matrix_algebra():
         cc, mm = tuple(c.ravel()), tuple(m.ravel())
         np.testing.assert_allclose(fr.blend(0.3, cc, 0.7, mm, mm), (0.3 * c + 1.7 * m).ravel(), rtol=1e-14)
         np.testing.assert_allclose(fr.scaled(2.0, cc, 0.5), (2.0 * c + 0.5 * np.eye(3)).ravel(), rtol=1e-15)
-        np.testing.assert_allclose(fr.isotropic(cc, 0.5), (c + 0.5 * np.eye(3)).ravel(), rtol=1e-15)
         np.testing.assert_allclose(fr.plus(cc, mm), (c + m).ravel(), rtol=1e-15)
     np.testing.assert_array_equal(fr.diagonal(2.0), (2.0 * np.eye(3)).ravel())

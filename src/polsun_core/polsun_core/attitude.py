@@ -36,12 +36,15 @@ rad at these rates):
 - without rates: slerp's own error ab/2 · |ω̇|, ω̇ from the last two brackets' mean rates.
 
 Past the newest sample n (by τ ≤ max_extrapolation, once the caller stops waiting) the
-attitude is R_n exp(ω τ): ω the sample's rate, error τ² (Σω + drift_rate² I) + (τ²/2 |ω̇|)²/3;
-or without one the last bracket's mean rate θ/h, centred h/2 earlier, error
-drift_rate² τ² + (τ(τ + h)/2 |ω̇|)²/3. A relative rotation R(t_now)ᵀ R(t_then) keeps the errors
-that differ between the two instants: both lookups' motion terms and the IMU's own drift
-between them, random_walk² |Δt| + drift_rate² Δt² per axis; the common absolute error (the
-yaw of an IMU without magnetometer, a slow tilt bias) cancels.
+attitude is R_n exp(ω τ): ω the sample's rate, error τ² (Σω + D) + (τ²/2 |ω̇|)²/3; or without
+one the last bracket's mean rate θ/h, centred h/2 earlier, error D τ² + (τ(τ + h)/2 |ω̇|)²/3.
+A relative rotation R(t_now)ᵀ R(t_then) (`between`) keeps the errors that differ between the
+two instants: both lookups' motion terms and the IMU's own drift between them, W |Δt| + D Δt²;
+the common absolute error (the yaw of an IMU without magnetometer, a slow tilt bias) cancels.
+W and D are diagonal in the world frame: random_walk² and drift_rate² in yaw (z), their tilt_
+counterparts in roll and pitch (x, y). Each `Attitude` carries its source's W and D, so that two
+lookups relate without the buffer; several relative rotations into one instant share errors
+(`relative_errors`), which the estimator's window takes into its covariance.
 
 The lookup is plain Python floats (a few µs, like fast_cycle); the array path is tested against it.
 """
@@ -66,7 +69,6 @@ from polsun_core.float_rotations import (
     blend,
     diagonal,
     euler_axes,
-    isotropic,
     plus,
     quaternion_from_rotation_vector,
     quaternion_multiply,
@@ -144,11 +146,17 @@ class AttitudeConfig:
     unknown_rate_stddev: float = math.radians(0.1)
     """1σ per axis of a reported angular velocity whose covariance is all zeros (rad/s)."""
     drift_rate: float = math.radians(0.05)
-    """1σ of the rate at which the IMU's attitude error drifts (the gyro bias its filter leaves,
-    chiefly in yaw), rad/s: in extrapolations and relative rotations."""
+    """1σ of the rate at which the IMU's yaw error drifts (the gyro bias its filter leaves),
+    rad/s: in extrapolations and relative rotations."""
     random_walk: float = math.radians(0.05)
-    """The IMU's attitude error's random walk (its angle random walk and its filter's
-    corrections), rad/√s: in relative rotations."""
+    """The IMU's yaw error's random walk (its angle random walk and its filter's corrections),
+    rad/√s: in relative rotations."""
+    tilt_drift_rate: float | None = None
+    """`drift_rate` of the roll and pitch error (about the world's x and y); None: drift_rate.
+    An AHRS's gravity reference holds its tilt, so its gyro bias drifts the yaw alone (0)."""
+    tilt_random_walk: float | None = None
+    """`random_walk` of the roll and pitch error; None: random_walk. A tilt error correlated
+    over τ with 1σ σ wanders by about σ √(2/τ) per √s over times short against τ."""
 
     def __post_init__(self) -> None:
         if isinstance(self.capacity, bool) or not isinstance(self.capacity, int) or self.capacity < 2:
@@ -166,10 +174,18 @@ class AttitudeConfig:
         if sd.shape != (3,) or not np.all(np.isfinite(sd) & (sd > 0.0)):
             invalid("unknown_orientation_stddev",
                     f"must be 3 positive rad (roll, pitch, yaw), got {self.unknown_orientation_stddev}")
-        for name in ("unknown_rate_stddev", "drift_rate", "random_walk"):
+        for name in ("unknown_rate_stddev", "drift_rate", "random_walk", "tilt_drift_rate",
+                     "tilt_random_walk"):
             value = getattr(self, name)
+            if value is None and name.startswith("tilt_"):
+                continue
             if not (isfinite(value) and value >= 0.0):
                 invalid(name, f"must be finite and >= 0, got {value}")
+
+    def per_axis(self, tilt: float | None, yaw: float) -> Cov:
+        """diag(t², t², yaw²) in the world frame, t = tilt (None: yaw)."""
+        t = yaw if tilt is None else tilt
+        return (t * t, 0.0, 0.0, 0.0, t * t, 0.0, 0.0, 0.0, yaw * yaw)
 
 
 class Attitude(NamedTuple):
@@ -188,6 +204,12 @@ class Attitude(NamedTuple):
     extrapolation), which two lookups at different instants do not share."""
     extrapolation: float
     """Seconds past the newest sample (0 between two samples)."""
+    random_walk_covariance: Cov = _ZERO9
+    """The source's error's random walk per second, world frame (rad²/s: `random_walk`² and
+    `tilt_random_walk`² on the diagonal)."""
+    drift_rate_covariance: Cov = _ZERO9
+    """Its drift rate's (rad²/s²): how its error moves away from this lookup's, so that
+    `between` relates two lookups without the buffer."""
 
     def rotation(self) -> Matrix:
         """Head → world matrix, rows."""
@@ -213,6 +235,15 @@ class Attitude(NamedTuple):
         t11 = -sy * c[1] + cy * c[4]
         rr, rp, pp = t00 * j00 + t01 * j01, t00 * -sy + t01 * cy, t10 * -sy + t11 * cy
         return Tilt(np.array(roll), np.array(pitch), np.array(((rr, rp), (rp, pp))))
+
+
+def exact_attitude(quaternion: Sequence[float], stamp: int = 0) -> Attitude:
+    """An attitude known without error (head → world (x, y, z, w), normalised): what a plain
+    quaternion means to the estimator; a zero or non-finite one is an `orientation` ValueError."""
+    matrix_from_quaternion(quaternion)  # its validation and message
+    x, y, z, w = (float(c) for c in quaternion)
+    norm = sqrt(x * x + y * y + z * z + w * w)
+    return Attitude(stamp, (x / norm, y / norm, z / norm, w / norm), _ZERO3, _ZERO9, _ZERO9, 0.0)
 
 
 class Relative(NamedTuple):
@@ -319,8 +350,9 @@ class AttitudeBuffer:
         self._unknown_covariance: Cov = (sr * sr, 0.0, 0.0, 0.0, sp * sp, 0.0, 0.0, 0.0, sy * sy)
         v = config.unknown_rate_stddev ** 2
         self._unknown_rate_covariance: Cov = (v, 0.0, 0.0, 0.0, v, 0.0, 0.0, 0.0, v)
-        self.drift_var = config.drift_rate ** 2
-        self.walk_var = config.random_walk ** 2
+        self.drift = config.per_axis(config.tilt_drift_rate, config.drift_rate)
+        """`Attitude.drift_rate_covariance` of every lookup."""
+        self.walk = config.per_axis(config.tilt_random_walk, config.random_walk)
         self.restarts = 0
         self.counts: Counter[str] = Counter()
         self._stamps: list[int] = []
@@ -519,7 +551,8 @@ class AttitudeBuffer:
             rate = mean_rate
             accel_sq = 0.0 if d is None else d[0] * d[0] + d[1] * d[1] + d[2] * d[2]
             motion = diagonal(half * half * accel_sq / 3.0)
-        return Attitude(stamp, q, rate, blend(beta, c0, alpha, c1, motion), motion, 0.0)
+        return Attitude(stamp, q, rate, blend(beta, c0, alpha, c1, motion), motion, 0.0, self.walk,
+                        self.drift)
 
     def _extrapolate(self, stamp: int, ahead_ns: int) -> Attitude | AttitudeStatus:
         """Past the newest sample by ahead_ns >= 0."""
@@ -536,17 +569,18 @@ class AttitudeBuffer:
             rate = sample.rate
             tau2 = tau * tau
             curvature = 0.5 * tau2
-            motion = scaled(tau2, sample.rate_covariance,
-                             tau2 * self.drift_var + curvature * curvature * accel_sq / 3.0)
+            motion = plus(scaled(tau2, sample.rate_covariance, curvature * curvature * accel_sq / 3.0),
+                          scaled(tau2, self.drift, 0.0))
         elif bracket is not None:
             rate = bracket.mean_rate
             curvature = 0.5 * tau * (tau + bracket.h)
-            motion = diagonal(tau * tau * self.drift_var + curvature * curvature * accel_sq / 3.0)
+            motion = scaled(tau * tau, self.drift, curvature * curvature * accel_sq / 3.0)
         else:
             return AttitudeStatus.NO_RATE
         q = quaternion_multiply(sample.q,
                                 quaternion_from_rotation_vector(rate[0] * tau, rate[1] * tau, rate[2] * tau))
-        return Attitude(stamp, q, rate, plus(sample.covariance, motion), motion, tau)
+        return Attitude(stamp, q, rate, plus(sample.covariance, motion), motion, tau, self.walk,
+                        self.drift)
 
     def tilt_at(self, stamp: int, extrapolate: bool = False) -> Tilt | AttitudeStatus:
         """Roll, pitch and their covariance at the stamp (`Attitude.tilt`), or why there is none."""
@@ -561,18 +595,43 @@ class AttitudeBuffer:
         at_then = self.at(then, extrapolate)
         if isinstance(at_then, AttitudeStatus):
             return at_then
-        return self.between(at_now, at_then)
+        return between(at_now, at_then)
 
-    def between(self, now: Attitude, then: Attitude) -> Relative:
-        """R(now)ᵀ R(then) of two looked-up attitudes, with the error they do not share.
 
-        ε = R_nowᵀ (δ_then − δ_now): the two motion terms, rotated into the head frame at now,
-        and the drift between them, random_walk² |Δt| + drift_rate² Δt² per axis.
-        """
-        x, y, z, w = now.quaternion
-        q = quaternion_multiply((-x, -y, -z, w), then.quaternion)
-        dt = abs(now.stamp - then.stamp) * NS
-        motion = plus(now.motion_covariance, then.motion_covariance)
-        cov = isotropic(sandwich(transposed(now.rotation()), motion),
-                         self.walk_var * dt + self.drift_var * dt * dt)
-        return Relative(q, cov)
+def between(now: Attitude, then: Attitude) -> Relative:
+    """R(now)ᵀ R(then) of two lookups of one source, with the error they do not share.
+
+    ε = R_nowᵀ (δ_then − δ_now): the two motion terms and the source's drift between them,
+    random_walk² |Δt| + drift_rate² Δt² (now's, per world axis), rotated into the head frame at now.
+    """
+    x, y, z, w = now.quaternion
+    q = quaternion_multiply((-x, -y, -z, w), then.quaternion)
+    dt = abs(now.stamp - then.stamp) * NS
+    drift = plus(scaled(dt, now.random_walk_covariance, 0.0), scaled(dt * dt, now.drift_rate_covariance, 0.0))
+    return Relative(q, sandwich(transposed(now.rotation()),
+                                plus(plus(now.motion_covariance, then.motion_covariance), drift)))
+
+
+class RelativeErrors(NamedTuple):
+    """The errors ε_k of the relative rotations `between(now, then_k)` of lookups before now,
+    jointly (all head frame at now): Cov(ε_k, ε_l) = common + [k = l] own_k + min(span_k, span_l)
+    random_walk + span_k span_l drift_rate. Now's motion term is in all of them, and the drift
+    over the time two of them both span in both (a random walk and a constant rate); for k = l
+    it is `between`'s covariance."""
+
+    common: Cov
+    own: list[Cov]
+    span: list[float]
+    """now − then_k, s."""
+    random_walk: Cov
+    drift_rate: Cov
+
+
+def relative_errors(now: Attitude, thens: Sequence[Attitude]) -> RelativeErrors:
+    """The joint errors of `between(now, then)` for each of `thens` (all before now)."""
+    into_now = transposed(now.rotation())
+    return RelativeErrors(sandwich(into_now, now.motion_covariance),
+                          [sandwich(into_now, then.motion_covariance) for then in thens],
+                          [(now.stamp - then.stamp) * NS for then in thens],
+                          sandwich(into_now, now.random_walk_covariance),
+                          sandwich(into_now, now.drift_rate_covariance))

@@ -115,7 +115,7 @@ class AttitudeTrack:
         self.counts = buffer.counts
         self._offset_ns = buffer.offset_ns
         self._max_extrapolation_ns = buffer.max_extrapolation_ns
-        self._drift_var = buffer.drift_var
+        self._drift = np.reshape(buffer.drift, (3, 3))
         self._held: Held = buffer.snapshot()
 
     def __len__(self) -> int:
@@ -210,13 +210,14 @@ class AttitudeTrack:
             rate = held.rate[last]
             tau2 = tau * tau
             curvature = 0.5 * tau2
-            isotropic = tau2 * self._drift_var + curvature * curvature * accel_sq / 3.0
-            motion = tau2[:, None, None] * held.rate_covariance[last] + isotropic[:, None, None] * _EYE
+            isotropic = curvature * curvature * accel_sq / 3.0
+            motion = (tau2[:, None, None] * (held.rate_covariance[last] + self._drift)
+                      + isotropic[:, None, None] * _EYE)
         else:
             rate = held.mean_rate[last]
             curvature = 0.5 * tau * (tau + held.h[last])
-            isotropic = tau * tau * self._drift_var + curvature * curvature * accel_sq / 3.0
-            motion = isotropic[:, None, None] * _EYE
+            isotropic = curvature * curvature * accel_sq / 3.0
+            motion = (tau * tau)[:, None, None] * self._drift + isotropic[:, None, None] * _EYE
         q = quaternion_multiply(held.quaternion[last], quaternion_from_rotation_vector(rate * tau[:, None]))
         quaternion, rates, covariance, motion_out = out
         quaternion[rows], rates[rows] = q, rate

@@ -83,11 +83,6 @@ def euler_axes(q: Quat) -> Matrix:
     return ((r00, -sy, 0.0), (r10, cy, 0.0), (r20, 0.0, 1.0))
 
 
-def isotropic(c: Cov, variance: float) -> Cov:
-    """C + variance I."""
-    return (c[0] + variance, c[1], c[2], c[3], c[4] + variance, c[5], c[6], c[7], c[8] + variance)
-
-
 def scaled(f: float, c: Cov, variance: float) -> Cov:
     """f C + variance I."""
     return (f * c[0] + variance, f * c[1], f * c[2], f * c[3], f * c[4] + variance, f * c[5],
