@@ -2,7 +2,8 @@
 
 The array kernel (`SunEstimator(..., kernel="arrays")`, the code behind `estimate_batch`) is
 the oracle: random heads of 3-12 sensors, random suns, noise, missing/bad channels, low degree,
-outliers, all three solvers, multi-epoch windows with orientations.  Also: the chunked batch
+outliers, all three solvers, multi-epoch windows with orientations (quaternions, and attitudes
+whose errors reweight the older epochs and enter the covariance).  Also: the chunked batch
 path equals one pass.
 """
 
@@ -18,6 +19,7 @@ from polsun_core import fast_cycle as fc
 from polsun_core import geometry as g
 from polsun_core import pipeline
 from polsun_core import sensor_model as sm
+from polsun_core.attitude import Attitude
 from polsun_core.estimate import SensorOrder
 from polsun_core.head import ChannelStatus, EstimateStatus, HeadGeometry
 from polsun_core.pipeline import FAST_PATH_MAX_MEASUREMENTS, EstimatorConfig, SunEstimator
@@ -43,14 +45,25 @@ def _random_config(rng: np.random.Generator, solver: str, n: int) -> EstimatorCo
                            nuisance_window_cycles=int(rng.integers(5, 300)))
 
 
-def _cycles(rng: np.random.Generator, head: HeadGeometry, config: EstimatorConfig, count: int):
-    """Sequences of (ids, u1, u2, status, orientation) with a slowly moving sun and head."""
+def _random_covariance(rng: np.random.Generator, scale: float) -> tuple[float, ...]:
+    m = rng.normal(size=(3, 3)) * scale
+    return tuple((m @ m.T).ravel().tolist())
+
+
+def _cycles(rng: np.random.Generator, head: HeadGeometry, config: EstimatorConfig, count: int,
+            errors: np.random.Generator | None = None):
+    """Sequences of (ids, u1, u2, status, attitude) with a slowly moving sun and head; the
+    attitude a quaternion, or with `errors` (their own stream) half the time an Attitude with
+    an error (interpolation, drift) of its own."""
     n = head.size
     sun_enu = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), rng.uniform(-0.2, 1.5))
     ypr = rng.uniform(-np.pi, np.pi, 3) * (1.0, 0.1, 0.1)
     with_attitude = rng.random() < 0.6
+    with_error = errors is not None and errors.random() < 0.5
+    if errors is not None:
+        walk, drift = _random_covariance(errors, 0.003), _random_covariance(errors, 0.003)
     sigma = np.broadcast_to(np.asarray(config.voltage_noise_stddev), (n,))
-    for _ in range(count):
+    for k in range(count):
         ypr = ypr + rng.normal(0, 0.05, 3) * (3.0, 1.0, 1.0)
         r = g.rotation_from_ypr(*ypr)
         sun = r.T @ sun_enu if with_attitude else sun_enu
@@ -70,6 +83,9 @@ def _cycles(rng: np.random.Generator, head: HeadGeometry, config: EstimatorConfi
         pick = [i for i in order if keep[i]]
         extra = [0.1] if len(ids) > len(pick) else []
         q = g.quaternion_from_matrix(r).tolist() if with_attitude else None
+        if q is not None and errors is not None and with_error:
+            motion = _random_covariance(errors, 0.002)
+            q = Attitude(20_000_000 * k, tuple(q), (0.0, 0.0, 0.0), motion, motion, 0.0, walk, drift)
         yield (ids, u1[pick].tolist() + extra, u2[pick].tolist() + extra,
                status[pick].tolist() + [0] * len(extra), q)
 
@@ -105,13 +121,14 @@ def _assert_same(fast, ref, where: str) -> None:
 @pytest.mark.parametrize("solver", ["ml", "eigen", "seed_lsq"])
 def test_fast_path_equals_array_path_on_random_cycles(solver):
     rng = np.random.default_rng({"ml": 1, "eigen": 2, "seed_lsq": 3}[solver])
+    errors = np.random.default_rng(11)
     seen = set()
     cycles = 0
     for trial in range(120):
         head = _random_head(rng)
         config = _random_config(rng, solver, head.size)
         fast, ref = SunEstimator(head, config, "fast"), SunEstimator(head, config, "arrays")
-        for k, (ids, u1, u2, status, q) in enumerate(_cycles(rng, head, config, 8)):
+        for k, (ids, u1, u2, status, q) in enumerate(_cycles(rng, head, config, 8, errors)):
             est = fast.estimate(ids, u1, u2, status, q)
             _assert_same(est, ref.estimate(ids, u1, u2, status, q), f"trial {trial} cycle {k}")
             seen.add(est.status)

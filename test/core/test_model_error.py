@@ -74,7 +74,7 @@ def _degree_case(rng, head):
     estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="never"))
     kernel = estimator._fast
     m = kernel.measure(u1[0].tolist(), u2[0].tolist(), [0] * head.size)
-    return u1[0], u2[0], m, kernel.solve(m, [], None), kernel
+    return u1[0], u2[0], m, kernel.solve(m, []), kernel
 
 
 def test_degree_test_fast_equals_arrays_equals_explicit_generalised_least_squares():
@@ -121,7 +121,7 @@ def test_degree_test_is_chi2_distributed_on_a_single_scattering_sky(head):
         sun = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), rng.uniform(0.1, 1.3))
         u1, u2 = _voltages(head, RayleighSky(0.6), sun, 1, rng)
         m = kernel.measure(u1[0].tolist(), u2[0].tolist(), [0] * head.size)
-        sol = kernel.solve(m, [], None)
+        sol = kernel.solve(m, [])
         if sol.used < 2:
             continue
         chi2, k = kernel.degree_test(u1[0].tolist(), u2[0].tolist(), m, sol)

@@ -22,6 +22,7 @@ from numpy.typing import NDArray
 
 from polsun_core import calibration as cal
 from polsun_core import information as info
+from polsun_core.attitude import Attitude
 from polsun_core.calibration_parameters import Calibration
 from polsun_core.geometry import HALF_PI, wrap_half_turn
 from polsun_core.head import EstimateStatus, HeadGeometry
@@ -174,9 +175,9 @@ class CalibratedEstimator:
         return self._inner.model_error_state()
 
     def estimate(self, sensor_ids: Sequence[int], u1: Sequence[float], u2: Sequence[float],
-                 channel_status: Sequence[int], orientation: Sequence[float] | None = None,
+                 channel_status: Sequence[int], attitude: Attitude | Sequence[float] | None = None,
                  sun_elevation: float | None = None) -> Estimate:
-        """`SunEstimator.estimate` of the calibrated head (orientation only for its sign's
+        """`SunEstimator.estimate` of the calibrated head (the attitude only for its sign's
         continuity: no window; sun_elevation as there, the ephemeris' evidence of the sign)."""
         channels = self._channels
         c1, c2 = [], []
@@ -184,7 +185,7 @@ class CalibratedEstimator:
             b1, g1, b2, g2 = channels.get(sid, (0.0, 1.0, 0.0, 1.0))  # unknown ids are ignored
             c1.append((x1 - b1) / g1)
             c2.append((x2 - b2) / g2)
-        out = self._inner.estimate(sensor_ids, c1, c2, channel_status, orientation, sun_elevation)
+        out = self._inner.estimate(sensor_ids, c1, c2, channel_status, attitude, sun_elevation)
         n = self.geometry.size
         raw1, raw2 = np.full(n, np.nan), np.full(n, np.nan)
         for sid, x1, x2 in zip(sensor_ids, u1, u2):

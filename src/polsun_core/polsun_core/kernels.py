@@ -2,7 +2,7 @@
 
 A `CycleKernel` does what needs no memory of earlier cycles:
   measure  voltages in geometry order -> per-sensor phi, sigma, degree, reason, weight, E-vector;
-  solve    those plus the window's older epochs (rotated into the current head frame) -> the
+  solve    those plus the window's older epochs (in the current head frame) -> the
            unsigned sun vector, the measurements used, F, chi2, tangent basis, the rejected
            measurements (chi-squared outlier loop) and the reciprocal condition of F;
   spread   covariance and azimuth/elevation with their stddevs of the signed sun vector.
@@ -72,7 +72,8 @@ class Solution(NamedTuple):
 
 @dataclass
 class Epoch:
-    """Used measurements of an older cycle, rows rotated into the fixed frame (plain floats)."""
+    """Used measurements of an older cycle, rows in the current head frame (plain floats;
+    polsun_core.window carries them there)."""
 
     a: list[Vec]
     b: list[Vec]
@@ -105,7 +106,7 @@ class CycleKernel(Protocol):
 
     def measure(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int]) -> Measured: ...
 
-    def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None,
+    def solve(self, measured: Measured, window: Sequence[Epoch],
               reweighting: Reweighting | None = None) -> Solution: ...
 
     def spread(self, s: Vec, solution: Solution) -> tuple[list[float], Angles]: ...
@@ -125,8 +126,11 @@ class Chi2Limits:
     def array(self, size: int) -> np.ndarray:
         """Limits for dof 0..size-1 at least."""
         if self._array.size < size:
-            self._array = np.array([info.chi2_quantile(self._p, k) if k >= _MIN_RESIDUAL_DOF_FOR_TEST
-                                    else np.inf for k in range(size)])
+            # at least doubled: a filling window asks for one more epoch's worth each cycle
+            more = range(self._array.size, max(size, 2 * self._array.size))
+            self._array = np.concatenate([self._array, [info.chi2_quantile(self._p, k)
+                                                        if k >= _MIN_RESIDUAL_DOF_FOR_TEST else np.inf
+                                                        for k in more]])
         return self._array
 
     def floats(self, size: int) -> list[float]:
@@ -293,15 +297,13 @@ class ArrayKernel:
         return Measured(phi[0].tolist(), sigma[0].tolist(), degree[0].tolist(), reason[0].tolist(),
                         weight[0].tolist(), [(u[0], u[1], u[2]) for u in e_vec.tolist()])
 
-    def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None,
+    def solve(self, measured: Measured, window: Sequence[Epoch],
               reweighting: Reweighting | None = None) -> Solution:
         a, b = self._s.rows[:, 0], self._s.rows[:, 1]
         phi, weight = np.array(measured.phi), np.array(measured.weight)
-        if rotation is not None and window:
-            # Older E-vector constraints rotated into the current head frame: u_now = R_now^T R_k u_k.
-            r = np.array(rotation)
-            a = np.concatenate([a] + [np.reshape(e.a, (-1, 3)) @ r for e in window])
-            b = np.concatenate([b] + [np.reshape(e.b, (-1, 3)) @ r for e in window])
+        if window:
+            a = np.concatenate([a] + [np.reshape(e.a, (-1, 3)) for e in window])
+            b = np.concatenate([b] + [np.reshape(e.b, (-1, 3)) for e in window])
             phi = np.concatenate([phi] + [np.asarray(e.phi) for e in window])
             weight = np.concatenate([weight] + [np.asarray(e.weight) for e in window])
         if reweighting is not None:
@@ -361,20 +363,16 @@ class FastKernel:
     def measure(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int]) -> Measured:
         return Measured(*fc.measure_cycle(v1, v2, status, self._sensors, self._a, self._b, self._min_degree))
 
-    def solve(self, measured: Measured, window: Sequence[Epoch], rotation: Matrix | None,
+    def solve(self, measured: Measured, window: Sequence[Epoch],
               reweighting: Reweighting | None = None) -> Solution:
         meas: list[fc.Measurement] = [(*g, p, wi) for g, p, wi in
                                       zip(self._geometry, measured.phi, measured.weight)]
         u = measured.e_vector
-        if rotation is not None and window:
+        if window:
             u = list(u)
-            # Older E-vector constraints rotated into the current head frame: u_now = R_now^T R_k u_k.
             for e in window:
-                ea = [fc.rotate_transposed(rotation, v) for v in e.a]
-                eb = [fc.rotate_transposed(rotation, v) for v in e.b]
-                ez = [fc.rotate_transposed(rotation, v) for v in e.z]
-                meas += fc.pack(ea, eb, ez, e.phi, e.weight)
-                u += [fc.e_vector(ai, bi, p) for ai, bi, p in zip(ea, eb, e.phi)]
+                meas += fc.pack(e.a, e.b, e.z, e.phi, e.weight)
+                u += [fc.e_vector(ai, bi, p) for ai, bi, p in zip(e.a, e.b, e.phi)]
         kept_out: list[int] = []
         if reweighting is not None:
             meas = fc.model_error_weights(meas, *reweighting)

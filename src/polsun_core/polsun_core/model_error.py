@@ -37,7 +37,11 @@ re-solved cycles, λ = max(1, Σχ² / Σdof), as the sky fit does. A DEGENERATE
 re-solved: its geometry, not the sky, is what is wrong with it.
 
 The tests always take the ordinary solutions, whatever the mode: the mode does not feed back
-into its own tests, so `estimate` and `estimate_batch` take the same decisions.
+into its own tests, so `estimate` and `estimate_batch` take the same decisions. With a
+multi-epoch window consecutive cycles share their older epochs, and each measurement's residual
+is in up to K cycles' χ²: each cycle's angle χ² and dof count 1/epochs, so that the window sums
+count every measurement about once (counted K times, the ratio's spread is √K times what its dof
+claim, and a moving head on a single-scattering sky switched the model error on).
 """
 from __future__ import annotations
 
@@ -81,10 +85,10 @@ class _BirgeRatio:
         self.forget = forget
         self.chi2 = self.dof = 0.0
 
-    def add(self, chi2: float, dof: int) -> None:
+    def add(self, chi2: float, dof: int, weight: float = 1.0) -> None:
         if dof >= 1 and math.isfinite(chi2):
-            self.chi2 = self.forget * self.chi2 + chi2
-            self.dof = self.forget * self.dof + dof
+            self.chi2 = self.forget * self.chi2 + weight * chi2
+            self.dof = self.forget * self.dof + weight * dof
 
     @property
     def ratio(self) -> float:
@@ -151,11 +155,14 @@ class ModelErrorCheck:
             return np.zeros(count, dtype=bool)
         return (self._cycles + np.arange(count)) % DEGREE_TEST_EVERY == 0
 
-    def observe(self, chi2: float, dof: int, degree_chi2: float, degree_dof: int) -> bool:
+    def observe(self, chi2: float, dof: int, degree_chi2: float, degree_dof: int,
+                weight: float = 1.0) -> bool:
         """Take a cycle's ordinary χ² and degree χ² (NaN where not due); whether the model error
         applies to this cycle, decided on the window including it (on the degree test's cycles:
-        a sky changes slowly, and the decision costs as much as the rest of this)."""
-        self._angles.add(chi2, dof)
+        a sky changes slowly, and the decision costs as much as the rest of this). `weight`:
+        the share of the cycle's angle χ² that is its own (1 / epochs of a multi-epoch window,
+        whose epochs consecutive cycles share)."""
+        self._angles.add(chi2, dof, weight)
         if self.degree_test_due:
             self._degrees.add(degree_chi2, degree_dof)
             z = SWITCH_OFF_Z if self._active else self._z
@@ -163,9 +170,10 @@ class ModelErrorCheck:
         self._cycles += 1
         return self._active
 
-    def inflation(self, chi2: float, dof: int) -> float:
-        """Take a model-error solution's χ²; λ = max(1, the window's χ²/dof of those)."""
-        self._inflation.add(chi2, dof)
+    def inflation(self, chi2: float, dof: int, weight: float = 1.0) -> float:
+        """Take a model-error solution's χ² (`weight` as in `observe`); λ = max(1, the window's
+        χ²/dof of those)."""
+        self._inflation.add(chi2, dof, weight)
         return self._lambda
 
     @property

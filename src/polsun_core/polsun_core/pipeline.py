@@ -1,7 +1,7 @@
 """The sun estimator: voltages of one cycle (or a batch of cycles) -> sun estimate.
 
 Stages: sensor-model inversion and gating (channel status, rails, d >= 1, low degree), optional
-multi-epoch window (needs the head orientation), solver, chi-squared outlier rejection,
+multi-epoch window (needs the head's attitude: polsun_core.window), solver, chi-squared outlier rejection,
 degeneracy test on the Fisher information, sign (polsun_core.signs: the probability of a wrong
 sign from the hemisphere prior or the ephemeris, chained by continuity).
 `SunEstimator` holds what carries from cycle to cycle (window, last good estimate) and decides
@@ -13,7 +13,6 @@ over many cycles at once for bag processing).  Inputs and results: polsun_core.e
 from __future__ import annotations
 
 import math
-from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -22,6 +21,7 @@ import numpy as np
 from polsun_core import fast_cycle as fc
 from polsun_core import information as info
 from polsun_core import sensor_model as sm
+from polsun_core.attitude import Attitude, exact_attitude
 from polsun_core.estimate import BatchEstimate as BatchEstimate  # re-exported for the nodes
 from polsun_core.estimate import Estimate as Estimate
 from polsun_core.estimate import SensorMeasurement as SensorMeasurement
@@ -59,6 +59,7 @@ from polsun_core.sky_fit import MODEL_ERROR_DEFAULT_DEG, MODEL_ERROR_MAX_DEG, Sk
 from polsun_core.sky_kernel import SkyKernel
 from polsun_core.solvers import SOLVERS, e_vectors
 from polsun_core.validation import invalid, per_sensor
+from polsun_core.window import Carried, Window, rotation_weights
 
 # The statuses as module constants for `estimate`: an attribute of an enum class costs
 # 0.16 us a read on Python 3.11, ten times a global's.
@@ -77,7 +78,7 @@ class EstimatorConfig:
     voltage_noise_stddev: float | tuple[float, ...] = 0.005
     """Channel noise stddev (V), one value or one per sensor of the geometry."""
     window_cycles: int = 1
-    """Cycles fused (current + K-1 older); needs orientation input, else only the current one."""
+    """Cycles fused (current + K-1 older); needs the attitude of each, else only the current one."""
     hemisphere_prior_axis: tuple[float, float, float] = (0.0, 0.0, 1.0)
     degeneracy_threshold: float = 1e-3
     """Minimum lambda_min / lambda_max of the Fisher information; below it: DEGENERATE."""
@@ -179,10 +180,12 @@ page faults and cache misses.  The results depend on it only through BLAS roundi
 class SunEstimator:
     """The estimator's state around the kernels (polsun_core.kernels).
 
-    State: the multi-epoch window (used measurements of older cycles in the fixed frame) and
-    the sign chain (polsun_core.signs.SignChain: last direction, its head rotation and log-odds).
+    State: the multi-epoch window (polsun_core.window: used measurements of older cycles with
+    the head's attitude at each) and the sign chain (polsun_core.signs.SignChain: last
+    direction, its head rotation and log-odds).
     A cycle of `estimate`: input to geometry order (estimate.SensorOrder) -> kernel.measure ->
-    kernel.solve with the window -> status (insufficient, degenerate) and the sign (`_sign`:
+    kernel.solve with the window carried into the current head frame (again with the rotations'
+    uncertainty in the older weights, `_solve`) -> status (insufficient, degenerate) and the sign (`_sign`:
     the probability of a wrong sign, else AMBIGUOUS) -> kernel.spread -> Estimate; then the
     window is updated.  The kernel is the fast one up to FAST_PATH_MAX_MEASUREMENTS, else the
     array one; both see the same state.  `estimate_batch` runs the array code on many cycles at
@@ -216,11 +219,11 @@ class SunEstimator:
             MAX_LOG_ODDS + math.log(1.0 / self.config.max_sign_error_probability))
         """|elevation / 1σ| whose prior evidence outweighs a full chain against it with margin
         (`_batch_signs`' vectorised case)."""
-        self._rows: list[tuple[Vec, Vec, Vec]] = [((a[0], a[1], a[2]), (b[0], b[1], b[2]), (z[0], z[1], z[2]))
-                                                  for a, b, z in geometry.rows.tolist()]
+        rows: list[tuple[Vec, Vec, Vec]] = [((a[0], a[1], a[2]), (b[0], b[1], b[2]), (z[0], z[1], z[2]))
+                                            for a, b, z in geometry.rows.tolist()]
         self._last_rotation: Matrix | None = None
         """Head rotation of the sign chain's last direction (None: the current head frame)."""
-        self._window: deque[Epoch] = deque(maxlen=self.config.window_cycles - 1)
+        self._window = Window(rows, self.config.window_cycles - 1)
         self._sky = (SkyKernel(self._settings, self.config.sky_fit_config(), self._axis,
                                self.config.degeneracy_threshold)
                      if self.config.fit_sky_model else None)
@@ -256,24 +259,32 @@ class SunEstimator:
 
     # ----------------------------------------------------------------- one cycle
     def estimate(self, sensor_ids: Sequence[int], u1: Sequence[float], u2: Sequence[float],
-                 channel_status: Sequence[int], orientation: Sequence[float] | None = None,
+                 channel_status: Sequence[int], attitude: Attitude | Sequence[float] | None = None,
                  sun_elevation: float | None = None) -> Estimate:
-        """Estimate the sun from one cycle; orientation = quaternion (x, y, z, w) head -> ENU.
+        """Estimate the sun from one cycle.
 
+        attitude: the head's at the cycle's stamp, head -> ENU (or the IMU's world, whose yaw
+        may be far off): an `attitude.Attitude` with its error (`AttitudeBuffer.at`), or a plain
+        quaternion (x, y, z, w) known without error; None: no window, the hemisphere prior.
         sun_elevation: the ephemeris sun's elevation (rad, ENU) at the time of observation; with
-        an orientation it is the sign's evidence instead of the hemisphere prior (ignored
-        without one).
+        an attitude it is the sign's evidence instead of the hemisphere prior (ignored without).
         """
-        if orientation is None:
+        now = None if attitude is None else attitude if isinstance(attitude, Attitude) \
+            else exact_attitude(attitude)
+        if now is None:
             self._window.clear()
         v1, v2, status, ignored = self._order.cycle(sensor_ids, u1, u2, channel_status)
-        rotation = None if orientation is None else fc.matrix_from_quaternion(orientation)
+        rotation = None if now is None else fc.matrix_from_quaternion(now.quaternion)
+        carried = None if now is None or not self._window else self._window.carried(now)
         if self._sky is not None:
-            return self._estimate_sky(v1, v2, status, rotation, ignored)
+            return self._estimate_sky(v1, v2, status, now, rotation, carried, ignored)
         kernel = self._kernel()
         measured = kernel.measure(v1, v2, status)
-        solution = self._with_model_error(kernel, v1, v2, measured, rotation,
-                                          kernel.solve(measured, self._window, rotation))
+        window, solution = self._solve(kernel, measured, carried)
+        epochs = 1 + len(window)
+        solution = self._with_model_error(kernel, v1, v2, measured, window, epochs, solution)
+        if carried is not None and carried.uncertain and self._solved(solution):
+            solution = solution._replace(fisher=self._window.fisher(solution, measured, carried, window))
         n = self.geometry.size
         reason = measured.reason
         if solution.rejected:
@@ -285,7 +296,6 @@ class SunEstimator:
         code = (_INSUFFICIENT if count < 2 else
                 _DEGENERATE if rcond < self.config.degeneracy_threshold else _OK)
         s = solution.direction
-        epochs = 1 if rotation is None else 1 + len(self._window)
         if code == _OK:
             sign, ambiguous = self._sign(s, solution.basis, solution.fisher, rotation, epochs,
                                          sun_elevation)
@@ -300,65 +310,79 @@ class SunEstimator:
             s = (sign * s[0], sign * s[1], sign * s[2])
             cov, angles = kernel.spread(s, solution)
             chi2 = solution.chi2
-        if rotation is not None:
-            self._remember(rotation, measured)
+        if now is not None:
+            self._window.push(now, measured)
         return build_estimate(self.geometry.sensor_ids, measured.phi, measured.sigma, measured.degree,
                               measured.e_vector, reason, np.array(s), np.array(cov), angles,
                               self.config.solver, code, chi2, rcond, count, epochs, ignored)
 
+    def _solve(self, kernel: CycleKernel, measured: Measured, carried: Carried | None
+               ) -> tuple[list[Epoch], Solution]:
+        """The cycle with the window's older epochs: solved, and when their rotations into the
+        current head frame have an error, solved again with it in the older weights at that
+        solution (polsun_core.window.rotation_weights); the older epochs as weighted. The
+        errors' correlations go into the covariance afterwards (`Window.fisher`). A degenerate
+        solution is left as it is: it fixes no sun to linearise at."""
+        if carried is None:
+            return [], kernel.solve(measured, [])
+        solution = kernel.solve(measured, carried.epochs)
+        if not carried.uncertain or not self._solved(solution):
+            return carried.epochs, solution
+        window = rotation_weights(carried, solution.direction)
+        return window, kernel.solve(measured, window)
+
+    def _solved(self, solution: Solution) -> bool:
+        """A sun the measurements fix: neither INSUFFICIENT nor DEGENERATE."""
+        return solution.used >= 2 and solution.rcond >= self.config.degeneracy_threshold
+
     def _estimate_sky(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int],
-                      rotation: Matrix | None, ignored: int) -> Estimate:
-        """`estimate` through the sky fit, which decides status and sign itself."""
+                      now: Attitude | None, rotation: Matrix | None, carried: Carried | None,
+                      ignored: int) -> Estimate:
+        """`estimate` through the sky fit, which decides status and sign itself (the older
+        epochs with their own weights: the fit weights its measurements itself)."""
         assert self._sky is not None
-        c = self._sky.cycle(v1, v2, status, self._window, rotation)
-        epochs = 1
-        if rotation is not None:
-            epochs += len(self._window)
-            self._remember(rotation, c.measured)
+        window = [] if carried is None else carried.epochs
+        c = self._sky.cycle(v1, v2, status, window, rotation)
+        if now is not None:
+            self._window.push(now, c.measured)
         m = c.measured
         return build_estimate(self.geometry.sensor_ids, m.phi, m.sigma, m.degree, m.e_vector, c.reason,
                               np.array(c.direction), np.array(c.covariance), c.angles, self.config.solver,
-                              c.status, c.chi2, c.rcond, c.used, epochs, ignored)
+                              c.status, c.chi2, c.rcond, c.used, 1 + len(window), ignored)
 
     def _with_model_error(self, kernel: CycleKernel, v1: Sequence[float], v2: Sequence[float],
-                          measured: Measured, rotation: Matrix | None, solution: Solution) -> Solution:
+                          measured: Measured, window: list[Epoch], epochs: int,
+                          solution: Solution) -> Solution:
         """The cycle's solution under the model-error check: the ordinary one, or while the
         model error is on, the cycle re-solved with model-error weights at it and its Fisher
         information divided by the inflation.  A degenerate cycle stays as it is: its geometry,
-        not the sky, is what is wrong with it."""
+        not the sky, is what is wrong with it.  The window's cycles share their older epochs:
+        each cycle's χ² counts 1/epochs in the check's windows (ModelErrorCheck.observe)."""
         if solution.used < 2:
             return solution
         degree_chi2, degree_dof = (kernel.degree_test(v1, v2, measured, solution)
                                    if self._check.degree_test_due else (math.nan, 0))
         angle_dof = solution.used - 2 if self._angle_test else 0
-        if not self._check.observe(solution.chi2, angle_dof, degree_chi2, degree_dof) \
+        share = 1.0 / epochs
+        if not self._check.observe(solution.chi2, angle_dof, degree_chi2, degree_dof, share) \
                 or solution.rcond < self.config.degeneracy_threshold:
             return solution
-        again = kernel.solve(measured, self._window, rotation, Reweighting(
+        again = kernel.solve(measured, window, Reweighting(
             solution.direction, self._model_error_variance, solution.rejected, solution.basis,
             solution.fisher, self._readmit_limit))
-        inflation = self._check.inflation(again.chi2, again.used - 2)
+        inflation = self._check.inflation(again.chi2, again.used - 2, share)
         f00, f01, f11 = again.fisher
         return again._replace(fisher=(f00 / inflation, f01 / inflation, f11 / inflation))
 
     def _kernel(self) -> CycleKernel:
         """The chosen kernel; `auto`: the fast one unless the cycle and its window hold more
-        than FAST_PATH_MAX_MEASUREMENTS measurements (the window is empty without orientation)."""
+        than FAST_PATH_MAX_MEASUREMENTS measurements (the window is empty without an attitude)."""
         if self._choice != "auto":
             return self._fast if self._choice == "fast" else self._arrays
         if not self._window:
             return self._small
-        older = sum(len(e.phi) for e in self._window)
+        older = self._window.measurements
         return self._fast if self.geometry.size + older <= FAST_PATH_MAX_MEASUREMENTS else self._arrays
-
-    def _remember(self, rotation: Matrix, measured: Measured) -> None:
-        """Push this cycle's used measurements into the window, rows in the fixed frame."""
-        keep = [i for i, wi in enumerate(measured.weight) if wi > 0.0]
-        rows, rotate = self._rows, fc.rotate
-        self._window.appendleft(Epoch([rotate(rotation, rows[i][0]) for i in keep],
-                                      [rotate(rotation, rows[i][1]) for i in keep],
-                                      [rotate(rotation, rows[i][2]) for i in keep],
-                                      [measured.phi[i] for i in keep], [measured.weight[i] for i in keep]))
 
     def _prior_sign(self, s: Sequence[float]) -> float:
         """The hemisphere prior's side of s, for cycles that are not OK (no chain, no flag)."""

@@ -96,9 +96,9 @@ class SkyKernel:
             r = np.array(rotation)
             zenith = r[2]  # Rᵀ e_z: the ENU vertical in the head frame
             if window:
-                # older constraints rotated into the current head frame: u_now = R_now^T R_k u_k
-                a = np.concatenate([a] + [np.reshape(e.a, (-1, 3)) @ r for e in window])
-                b = np.concatenate([b] + [np.reshape(e.b, (-1, 3)) @ r for e in window])
+                # the older epochs' rows, already in the current head frame (polsun_core.window)
+                a = np.concatenate([a] + [np.reshape(e.a, (-1, 3)) for e in window])
+                b = np.concatenate([b] + [np.reshape(e.b, (-1, 3)) for e in window])
                 older_phi = np.concatenate([np.asarray(e.phi, dtype=float) for e in window])
                 older_var = 1.0 / np.concatenate([np.asarray(e.weight, dtype=float) for e in window])
                 phi = np.concatenate([phi, older_phi])
