@@ -27,8 +27,10 @@ from polsun_core.vehicle_sim import (
     ImuSimConfig,
     Sines,
     SmoothSteps,
+    bumpy_circuit,
     bumpy_road,
     circuit,
+    combined,
     sharp_turn,
     simulate_imu,
     stop_and_go,
@@ -119,6 +121,18 @@ def test_sharp_turn_turns_ninety_degrees_at_ninety_degrees_a_second():
     first = angles[(t > 3.0) & (t < 4.0), 2]  # straight before the first turn
     after = angles[(t > 6.1) & (t < 9.9), 2]  # straight after it
     assert math.degrees(float(np.mean(after) - np.mean(first))) == pytest.approx(90.0, abs=1e-9)
+
+
+def test_the_bumpy_circuit_is_the_circuit_on_the_bumpy_road():
+    drive = bumpy_circuit(duration=60.0, seed=6)
+    t = np.linspace(0.0, 60.0, 60001)
+    parts = [part.euler(t) for part in (circuit(60.0, seed=6), bumpy_road(60.0, seed=6))]
+    angles, rates = drive.euler(t)
+    np.testing.assert_allclose(angles, parts[0][0] + parts[1][0], atol=1e-15)
+    np.testing.assert_allclose(rates, parts[0][1] + parts[1][1], atol=1e-15)
+    assert 50.0 < _peak(rates[:, 2]) < 60.0  # the weave, and the road's own meander and shake
+    assert 6.0 < _peak(angles[:, 1]) < 10.0
+    assert combined("two", circuit(10.0), circuit(20.0)).duration == 10.0
 
 
 def test_stop_and_go_stands_still_when_stopped():

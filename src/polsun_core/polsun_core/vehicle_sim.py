@@ -7,7 +7,8 @@ the attitude and the body angular velocity are exact at any stamp; the body rate
 the Euler rates, ω = (ṙ − sin p ẏ, cos r ṗ + cos p sin r ẏ, −sin r ṗ + cos p cos r ẏ).
 The profiles (`DRIVES`) are parameterised and seeded: `circuit` (laps with a weave, yaw rate
 to ~40°/s), `bumpy_road` (6–8° of roll and pitch sway and a 1.5–2° vibration at 5 Hz),
-`stop_and_go` and `sharp_turn` (90° at 90°/s). `Drive.quaternion` is the attitude function
+`stop_and_go`, `sharp_turn` (90° at 90°/s) and `bumpy_circuit` (the circuit on the bumpy road,
+`combined`). `Drive.quaternion` is the attitude function
 `head_sim.HeadSimulator` takes, so the head's cycles see the drive at their exact times.
 
 `simulate_imu` samples a drive as an AHRS does (attitude.py's conventions): a free-running
@@ -250,8 +251,21 @@ def sharp_turn(duration: float = 60.0, turn_deg: float = 90.0, rate_deg_s: float
     return Drive("sharp_turn", duration, roll, pitch, yaw)
 
 
+def combined(name: str, *drives: Drive) -> Drive:
+    """Drives superposed: roll, pitch and yaw the sums of theirs, as long as the shortest."""
+    return Drive(name, min(d.duration for d in drives), Sum(tuple(d.roll for d in drives)),
+                 Sum(tuple(d.pitch for d in drives)), Sum(tuple(d.yaw for d in drives)))
+
+
+def bumpy_circuit(duration: float = 120.0, seed: int = 0) -> Drive:
+    """The circuit's laps and weave (yaw rate ~44°/s) on the bumpy road: its sway (6–8°), its
+    vibration (1.5–2° at 5 Hz) and its yaw's meander and shake (peak yaw rate ~55°/s)."""
+    return combined("bumpy_circuit", circuit(duration, seed=seed), bumpy_road(duration, seed=seed))
+
+
 DRIVES: dict[str, Callable[..., Drive]] = {
-    "circuit": circuit, "bumpy_road": bumpy_road, "stop_and_go": stop_and_go, "sharp_turn": sharp_turn}
+    "circuit": circuit, "bumpy_road": bumpy_road, "stop_and_go": stop_and_go, "sharp_turn": sharp_turn,
+    "bumpy_circuit": bumpy_circuit}
 """The drive profiles by name; each takes its parameters as keywords, and a seed."""
 
 
