@@ -32,7 +32,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "src" / "polsun_core"))
 
-from polsun_core.attitude import AttitudeBuffer, AttitudeConfig, AttitudeStatus
+from polsun_core.attitude import AttitudeBuffer, AttitudeStatus
 from polsun_core.attitude_arrays import AttitudeTrack, ImuSamples, feed
 from polsun_core.geometry import (
     quaternion_conjugate,
@@ -52,12 +52,8 @@ RATES = (50.0, 100.0, 200.0, 400.0)
 CLEAN = ImuSimConfig(tilt_stddev_deg=0.0, yaw_error_deg=0.0, yaw_random_walk_deg=0.0,
                      gyro_bias_stddev_deg_s=0.0)
 NOISY = ImuSimConfig(yaw_random_walk_deg=0.1)
-NOISY_CONFIG = AttitudeConfig(
-    drift_rate=math.radians(NOISY.gyro_bias_stddev_deg_s), tilt_drift_rate=0.0,
-    random_walk=math.radians(NOISY.tilt_stddev_deg) * math.sqrt(2.0 / NOISY.tilt_correlation_s))
-"""The AHRS as the buffer is told it: the bias's 1σ (in yaw: gravity holds the tilt), and the
-random walk of the yaw and of the Gauss–Markov tilt over times short against its correlation
-time, σ √(2 / τ)."""
+NOISY_CONFIG = NOISY.attitude_config()
+"""The AHRS as the buffer is told it (ImuSimConfig.attitude_config)."""
 
 
 def world_error(truth: np.ndarray, estimate: np.ndarray) -> np.ndarray:

@@ -42,12 +42,8 @@ CLEAN = ImuSimConfig(tilt_stddev_deg=0.0, yaw_error_deg=0.0, yaw_random_walk_deg
 """Orientation exact, gyro noise only: what is left of an error is the lookup's own."""
 NOISY = ImuSimConfig(yaw_random_walk_deg=0.1)
 """An AHRS: tilt 0.1° (Gauss–Markov, 2 s), yaw 40° off and drifting, gyro bias and noise."""
-NOISY_CONFIG = AttitudeConfig(
-    drift_rate=math.radians(NOISY.gyro_bias_stddev_deg_s), tilt_drift_rate=0.0,
-    random_walk=math.radians(NOISY.tilt_stddev_deg) * math.sqrt(2.0 / NOISY.tilt_correlation_s))
-"""The AHRS as the buffer is told it: the bias's 1σ (in yaw: gravity holds the tilt), and the
-random walk of both the yaw and the Gauss–Markov tilt over times short against its correlation
-time, σ √(2 / τ)."""
+NOISY_CONFIG = NOISY.attitude_config()
+"""The AHRS as the buffer is told it (ImuSimConfig.attitude_config)."""
 SMALL_COV = [1e-8, 0, 0, 0, 1e-8, 0, 0, 0, 1e-8]
 
 

@@ -24,6 +24,7 @@ from polsun_core.heading import Tilt
 from polsun_core.vehicle_sim import (
     DRIVES,
     Drive,
+    DriveAttitude,
     ImuSimConfig,
     Sines,
     SmoothSteps,
@@ -147,6 +148,26 @@ def test_stop_and_go_stands_still_when_stopped():
 
 
 # ------------------------------------------------------------------ the IMU
+def test_the_drives_attitude_source_is_the_drive_without_error():
+    drive = circuit(duration=10.0, seed=2)
+    source = DriveAttitude(drive, start_ns=7_000_000_000)
+    found = source.at(7_000_000_000 + 3_250_000_000)
+    np.testing.assert_allclose(found.quaternion, drive.quaternion([3.25])[0], atol=1e-15)
+    assert found.stamp == 10_250_000_000
+    assert not any(found.covariance) and not any(found.random_walk_covariance)
+
+
+def test_the_imus_errors_as_the_attitude_buffer_takes_them():
+    imu = ImuSimConfig(tilt_stddev_deg=0.2, tilt_correlation_s=8.0, yaw_random_walk_deg=0.03,
+                       gyro_bias_stddev_deg_s=0.07, time_offset_s=0.015, mounting=(0.0, 0.0, 1.0, 0.0))
+    config = imu.attitude_config(capacity=99)
+    assert config.capacity == 99 and config.time_offset == 0.015 and config.mounting == (0.0, 0.0, 1.0, 0.0)
+    assert config.drift_rate == pytest.approx(math.radians(0.07)) and config.tilt_drift_rate == 0.0
+    assert config.random_walk == pytest.approx(math.radians(0.03))
+    assert config.tilt_random_walk == pytest.approx(math.radians(0.1))  # 0.2° √(2 / 8 s)
+    assert imu.attitude_config(time_offset=0.0).time_offset == 0.0
+
+
 def test_imu_clock_rate_phase_and_offset():
     drive = bumpy_road(duration=10.0)
     config = ImuSimConfig(rate_hz=200.0, phase_s=0.004, rate_error_ppm=100.0, time_offset_s=0.02)

@@ -15,18 +15,21 @@ to ~40°/s), `bumpy_road` (6–8° of roll and pitch sway and a 1.5–2° vibrat
 clock (its rate, its phase against the head's cycles, a constant offset of its stamps), a
 mounting, roll and pitch held by gravity within a Gauss–Markov error, a yaw that starts far
 off and drifts with the gyro's bias and a random walk, and gyro noise; it reports the
-orientation covariance (roll, pitch, yaw) and the angular velocity as a driver does.
+orientation covariance (roll, pitch, yaw) and the angular velocity as a driver does;
+`ImuSimConfig.attitude_config` states its errors to an attitude buffer, and `DriveAttitude` is
+the drive's exact attitude as a source to score against.
 """
 from __future__ import annotations
 
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Protocol
+from typing import Any, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
 
+from polsun_core.attitude import Attitude, AttitudeConfig, AttitudeStatus, exact_attitude
 from polsun_core.attitude_arrays import ImuSamples
 from polsun_core.geometry import (
     matrix_from_quaternion,
@@ -318,6 +321,19 @@ class ImuSimConfig:
             invalid("tilt_correlation_s", f"must be positive, got {self.tilt_correlation_s}")
 
 
+    def attitude_config(self, **changes: Any) -> AttitudeConfig:
+        """The attitude buffer's settings that state this IMU's errors as its model takes them:
+        the gyro bias drifts the yaw (gravity holds the tilt), the yaw's random walk, and the
+        Gauss–Markov tilt's over times short against its correlation time, σ √(2 / τ); its time
+        offset and mounting. `changes` replace fields (capacity, an unknown time_offset: 0)."""
+        tilt_walk = math.radians(self.tilt_stddev_deg) * math.sqrt(2.0 / self.tilt_correlation_s)
+        fields: dict[str, Any] = {
+            "drift_rate": math.radians(self.gyro_bias_stddev_deg_s), "tilt_drift_rate": 0.0,
+            "random_walk": math.radians(self.yaw_random_walk_deg), "tilt_random_walk": tilt_walk,
+            "time_offset": self.time_offset_s, "mounting": self.mounting}
+        return AttitudeConfig(**(fields | changes))
+
+
 @dataclass(frozen=True)
 class ImuSimulation:
     """The IMU's messages (`samples`) and the truth behind them, per sample."""
@@ -333,6 +349,17 @@ class ImuSimulation:
     """The roll and pitch error as a rotation about ENU's x and y (N, 2) rad."""
     yaw_error: np.ndarray
     """The IMU's world's yaw from ENU (N,) rad."""
+
+
+class DriveAttitude:
+    """The drive's attitude at each head stamp without error: an attitude source (as
+    `AttitudeBuffer.at`) to score an IMU's against; stamps ns, the drive's time 0 at start_ns."""
+
+    def __init__(self, drive: Drive, start_ns: int = 0) -> None:
+        self.drive, self.start_ns = drive, start_ns
+
+    def at(self, stamp: int, extrapolate: bool = False) -> Attitude | AttitudeStatus:
+        return exact_attitude(self.drive.quaternion([(stamp - self.start_ns) * 1e-9])[0].tolist(), stamp)
 
 
 def simulate_imu(drive: Drive, config: ImuSimConfig | None = None, start_ns: int = 0) -> ImuSimulation:
