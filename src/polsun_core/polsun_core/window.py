@@ -1,5 +1,5 @@
 """The estimator's multi-epoch window on a moving head: older epochs carried into the current
-head frame, and the uncertainty of that rotation in their weights.
+head frame, and the uncertainty of that rotation in their weights and in the covariance.
 
 `Window` keeps the used measurements of the last K − 1 cycles, each with the head's attitude
 at its stamp (`attitude.Attitude`, e.g. from `AttitudeBuffer.at`; a plain quaternion is an
@@ -122,7 +122,7 @@ class Window:
         F_k from the older epochs as solved (`weighted`) at the solution, F_s the solution's own
         (the same, or while the model error is on, its model-error F). A singular F_s stays."""
         s, (e1, e2), f_s = solution.direction, solution.basis, solution.fisher
-        if not f_s[0] * f_s[2] - f_s[1] * f_s[1] > 0.0:
+        if not _positive(f_s):
             return f_s
         rejected = set(solution.rejected)
         rows = self._rows
@@ -157,8 +157,10 @@ class Window:
             span = abs(errors.span[m])
             q = _plus(q, _scaled(span - before, _outer(tail, walk)))
             tail, before = _plus(tail, _scaled(-1.0, shares[m])), span
-        extra = _outer(_inverse(total), _plus(q, _scaled(-1.0, taken)))
-        return _inverse(_plus(_inverse(f_s), extra))
+        if not _positive(total):
+            return f_s
+        covariance = _plus(_inverse(f_s), _outer(_inverse(total), _plus(q, _scaled(-1.0, taken))))
+        return _inverse(covariance) if _positive(covariance) else f_s
 
 
 def _packed(epoch: Epoch, used: Sequence[int], weight: Sequence[float]) -> list[fc.Measurement]:
@@ -195,6 +197,11 @@ def _plus(x: Fisher, y: Fisher) -> Fisher:
 
 def _scaled(f: float, x: Fisher) -> Fisher:
     return f * x[0], f * x[1], f * x[2]
+
+
+def _positive(x: Fisher) -> bool:
+    """Positive definite (NaN: not)."""
+    return x[0] > 0.0 and x[0] * x[2] - x[1] * x[1] > 0.0
 
 
 def _inverse(x: Fisher) -> Fisher:
