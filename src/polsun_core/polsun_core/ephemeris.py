@@ -19,6 +19,7 @@ and temperature): the polarization pattern is set by the geometric sun direction
 """
 from __future__ import annotations
 
+import math
 from datetime import datetime
 from typing import Any
 
@@ -169,3 +170,7 @@ class SunTrack:
             for k in sorted(self._knots)[:-KNOT_CACHE]:
                 del self._knots[k]
         return sun / np.linalg.norm(sun, axis=-1, keepdims=True)
+
+    def elevation(self, time_s: float) -> float:
+        """The sun's elevation (rad) at POSIX seconds."""
+        return math.asin(min(1.0, max(-1.0, float(self.at(time_s)[2]))))

@@ -110,7 +110,8 @@ class SkyKernel:
 
     def cycle(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int],
               window: Sequence[Epoch], rotation: Matrix | None) -> SkyCycle:
-        """One cycle; `window` (older epochs, rows in the fixed frame) needs its `rotation`."""
+        """One cycle; `window`: older epochs, rows already in this cycle's head frame (the window
+        needs this cycle's `rotation`, which also gives the vertical)."""
         older = sum(len(e.phi) for e in window) if rotation is not None else 0
         fast = (self._choice == "fast" or (self._choice == "auto"
                 and self._settings.rows.shape[0] + older <= FAST_SKY_MAX_MEASUREMENTS))
@@ -125,9 +126,9 @@ class SkyKernel:
         if rotation is not None:
             zenith = rotation[2]  # Rᵀ e_z: the ENU vertical in the head frame
             if window:
-                # older constraints rotated into the current head frame: u_now = R_now^T R_k u_k
-                a = a + [fc.rotate_transposed(rotation, v) for e in window for v in e.a]
-                b = b + [fc.rotate_transposed(rotation, v) for e in window for v in e.b]
+                # the older epochs' rows, already in the current head frame (polsun_core.window)
+                a = a + [v for e in window for v in e.a]
+                b = b + [v for e in window for v in e.b]
                 geometry = geometry + [ai + bi + fs.cross(ai, bi) for ai, bi in zip(a[n:], b[n:])]
                 phi = phi + [p for e in window for p in e.phi]
                 noise_var = noise_var + [1.0 / wk for e in window for wk in e.weight]
