@@ -14,13 +14,14 @@ from pathlib import Path
 
 from rclpy.parameter import Parameter
 
+from polsun_common.attitude_parameters import ATTITUDE_PARAMETERS
 from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS
 from polsun_common.markers import MARKER_PARAMETERS
 from polsun_common.parameters import HEAD_PARAMETERS, SITE_PARAMETERS, ParameterSpec
 from polsun_driver.driver_node import DRIVER_PARAMETERS
 from polsun_driver.simulated_head import SIM_PARAMETERS
 from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS
-from polsun_estimator.heading_node import HEADING_PARAMETERS
+from polsun_estimator.heading_parameters import HEADING_PARAMETERS
 from polsun_estimator.monitor_node import MONITOR_PARAMETERS
 
 OUTPUT = Path(__file__).resolve().parents[1] / "docs" / "parameters.md"
@@ -68,7 +69,11 @@ SECTIONS: tuple[tuple[str, str, tuple[ParameterSpec, ...]], ...] = (
     ("Calibration file", "Written by `calibrate` as a second parameters file; the head's "
      "`mount_azimuth_deg`, `mount_elevation_deg` and `unit_angle_deg` in it are the calibrated "
      "ones. Absent = no calibration.", CALIBRATION_PARAMETERS),
-    ("Sun compass: `ros2 run polsun_estimator heading`", "With the site above.", HEADING_PARAMETERS),
+    ("Sun compass: `ros2 run polsun_estimator heading`", "With the site above, and the head's "
+     "`frame_id`.", HEADING_PARAMETERS),
+    ("The attitude source", "The compass's `imu` (with `use_imu_tilt`) and the estimator's "
+     "`head_orientation`: how their samples give the head's attitude at each cycle's stamp "
+     "([attitude.md](attitude.md)).", ATTITUDE_PARAMETERS),
     ("Monitor: `ros2 run polsun_estimator monitor`", "", MONITOR_PARAMETERS),
 )
 

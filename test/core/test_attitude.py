@@ -376,7 +376,9 @@ def test_every_reason_for_no_attitude():
     assert buffer.at(50 * MS) is AttitudeStatus.BEFORE_FIRST
     assert not isinstance(buffer.at(105 * MS), AttitudeStatus)
     assert buffer.at(300 * MS) is AttitudeStatus.GAP
-    assert buffer.at(510 * MS) is AttitudeStatus.WAIT  # the sample after it may still come
+    # On the newest sample: that sample, at once; after it, the one after it may still come.
+    on_newest = buffer.at(510 * MS)
+    assert isinstance(on_newest, Attitude) and on_newest == buffer.at(510 * MS, extrapolate=True)
     assert buffer.at(515 * MS) is AttitudeStatus.WAIT
     assert not isinstance(buffer.at(510 * MS, extrapolate=True), AttitudeStatus)
     assert not isinstance(buffer.at(560 * MS, extrapolate=True), AttitudeStatus)
@@ -476,7 +478,7 @@ def test_array_path_of_an_empty_recording():
 # ------------------------------------------------------------------ bad settings
 @pytest.mark.parametrize(("field", "value"), [
     ("capacity", 1), ("capacity", 2.5), ("max_gap", 0.0), ("max_extrapolation", -1.0),
-    ("time_offset", math.nan), ("mounting", (0, 0, 0, 0)), ("unknown_orientation_stddev", (1, 1, 0)),
+    ("time_offset", math.nan), ("mounting", (0, 0, 0, 0)), ("unknown_orientation_stddev", (1, 1, -1)),
     ("unknown_rate_stddev", -1.0), ("drift_rate", math.inf), ("random_walk", -0.1),
     ("tilt_drift_rate", -1e-3), ("tilt_random_walk", math.nan)])
 def test_config_validation_names_the_field(field, value):

@@ -234,10 +234,11 @@ def test_sun_estimate(ros_context):
     assert_answers_as_the_control(heading_node(), valid, hostile, rng, ["heading"])
 
 
-def imu_at(k: int, yaw: float, pitch: float, roll: float, covariance=None) -> Imu:
+def imu_at(k: int, yaw: float, pitch: float, roll: float, covariance=None, ns: int = 0) -> Imu:
     x, y, z, w = (float(c) for c in quaternion_from_matrix(rotation_from_ypr(yaw + 2.0, pitch, roll)))
     cov = np.diag([1e-6, 1e-6, 1.0]) if covariance is None else covariance
-    return Imu(header=Header(stamp=Time(sec=HEADING_AT + k), frame_id="polsun_head"),
+    at = Time(sec=HEADING_AT + k - (ns < 0), nanosec=ns % 1_000_000_000)
+    return Imu(header=Header(stamp=at, frame_id="polsun_head"),
                orientation=Quaternion(x=x, y=y, z=z, w=w),
                orientation_covariance=[float(c) for c in np.asarray(cov).ravel()])
 
@@ -247,7 +248,10 @@ def test_imu(ros_context):
     valid = []
     for k in range(VALID):
         yaw, pitch, roll = 0.1 * k, 0.05 * math.sin(k), 0.03 * math.cos(k)
-        valid += [("imu", imu_at(k, yaw, pitch, roll)), ("sun_estimate", estimate_at(k, yaw, pitch, roll))]
+        # the estimate's stamp bracketed by two of the imu's samples 20 ms apart
+        valid += [("imu", imu_at(k, yaw, pitch, roll, ns=-10_000_000)),
+                  ("sun_estimate", estimate_at(k, yaw, pitch, roll)),
+                  ("imu", imu_at(k, yaw, pitch, roll, ns=10_000_000))]
     hostile = []
     for k, q in enumerate(hostile_quaternions(rng)):
         if k % 2:

@@ -109,7 +109,7 @@ def first_heading(executor, rig: Rig, publish) -> Imu:
         if not rig.headings:
             publish()
         return bool(rig.headings)
-    assert spin_until(executor, arrived)
+    assert spin_until(executor, arrived), rig.values()
     return rig.headings[0]
 
 
@@ -235,26 +235,31 @@ def imu_msg(stamp: Time, pitch: float, roll: float, variances=(1e-5, 2e-5)) -> I
 
 
 def test_imu_tilt_is_used_and_required(make_node, executor, probe):
-    make_node(use_imu_tilt=True, imu_max_age_s=0.5)
+    node = make_node(use_imu_tilt=True, attitude_wait_s=0.05)
     rig = Rig(probe)
     yaw, pitch, roll = math.radians(-40.0), math.radians(6.0), math.radians(-9.0)
     msg = estimate_msg(truth_sun(SEED_SITE, STAMP, yaw, pitch, roll))
     # No imu yet: no heading rather than one levelled with a guessed tilt.
-    assert_nothing_published(executor, rig, lambda: rig.estimates.publish(msg), "no_imu_tilt")
-    # An imu tilt 2 s away from the estimate's stamp is too old.
-    stale = imu_msg(Time(sec=STAMP.sec - 2), pitch, roll)
+    assert_nothing_published(executor, rig, lambda: rig.estimates.publish(msg), "no_imu_tilt.empty")
 
-    def stale_then_estimate():
-        rig.imu.publish(stale)
-        rig.estimates.publish(msg)
-    assert_nothing_published(executor, rig, stale_then_estimate, "no_imu_tilt")
+    def imu_in(*messages: Imu) -> None:
+        """Each sample published until the node has it (the SensorData queue is 5 deep)."""
+        for m in messages:
+            stamp = m.header.stamp.sec * 10**9 + m.header.stamp.nanosec
+            assert spin_until(executor, lambda m=m, s=stamp: rig.imu.publish(m)
+                              or node._compass.attitudes.newest == s)
 
-    current = imu_msg(Time(sec=STAMP.sec, nanosec=20_000_000), pitch, roll)
-
-    def imu_then_estimate():
-        rig.imu.publish(current)
-        rig.estimates.publish(msg)
-    heading = first_heading(executor, rig, imu_then_estimate)
+    # An imu tilt 2 s before the estimate's stamp is too old to be carried to it.
+    imu_in(imu_msg(Time(sec=STAMP.sec - 2), pitch, roll))
+    assert_nothing_published(executor, rig, lambda: rig.estimates.publish(msg), "no_imu_tilt.stale")
+    # Samples 2 s apart bracket nothing: the imu stopped in between.
+    imu_in(imu_msg(Time(sec=STAMP.sec, nanosec=10_000_000), pitch, roll))
+    assert_nothing_published(executor, rig, lambda: rig.estimates.publish(msg), "no_imu_tilt.gap")
+    # The samples around the stamp (after a restart of the imu's stamps): the tilt there.
+    imu_in(*[imu_msg(Time(sec=STAMP.sec - 1, nanosec=990_000_000 + k * 10_000_000), pitch, roll)
+             for k in range(3)])
+    assert node._compass.attitudes.restarts == 1
+    heading = first_heading(executor, rig, lambda: rig.estimates.publish(msg))
     assert angle_error(yaw_of(heading), yaw) < 1e-9
     r = matrix_from_quaternion([getattr(heading.orientation, k) for k in "xyzw"])
     np.testing.assert_allclose(r, rotation_from_ypr(yaw, pitch, roll), atol=1e-9)

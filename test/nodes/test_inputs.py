@@ -225,8 +225,10 @@ def test_the_compass_neither_dies_nor_publishes_from_a_bad_imu_covariance(
         return int(probe.diagnostics("sun compass").get(f"input_rejected.imu.{reason}", 0)) > 3
 
     assert spin_until(executor, hostile, timeout_s=10.0)
-    assert headings == []  # no tilt from the hostile imu: no heading at all
-    assert int(probe.diagnostics("sun compass")["rejected.no_imu_tilt"]) > 0
+    # no tilt from the hostile imu: no heading at all, once the estimates have waited for one
+    assert spin_until(executor, lambda: int(probe.diagnostics("sun compass").get(
+        "rejected.no_imu_tilt.empty", 0)) > 0, timeout_s=10.0)
+    assert headings == []
 
     def good() -> bool:
         probe.publish(Imu, "imu", imu_msg(GOOD_IMU))
@@ -247,7 +249,7 @@ def test_a_fix_off_the_earth_keeps_the_last_good_site(ros_context, executor, pro
         return int(probe.diagnostics("sun compass").get("input_rejected.fix.latitude", 0)) > 0
 
     assert spin_until(executor, counted, timeout_s=10.0)
-    assert node._position == SEED_SITE and probe.diagnostics("sun compass")["position_source"] == "parameters"
+    assert node._compass.site == SEED_SITE and probe.diagnostics("sun compass")["position_source"] == "parameters"
 
     def answered() -> bool:
         probe.publish(SunEstimate, "sun_estimate", estimate_msg(sun, HEADING_STAMP))

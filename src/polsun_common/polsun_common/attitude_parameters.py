@@ -33,12 +33,15 @@ ATTITUDE_PARAMETERS = (
                   "its rate; beyond it no attitude (stale).", default=0.05, read_only=True,
                   floating_range=(0.0, 1.0)),
     ParameterSpec("attitude_drift_rate_deg_s", Parameter.Type.DOUBLE,
-                  "deg/s, 1σ of the rate at which the source's attitude error drifts (the gyro "
-                  "bias its filter leaves): in extrapolations and in the rotations between epochs.",
-                  default=0.05, read_only=True, floating_range=(0.0, 10.0)),
+                  "deg/s, 1σ of the rate at which the source's attitude error drifts (an AHRS's "
+                  "leftover gyro bias): in extrapolations and in the rotations between the "
+                  "window's epochs. 0: the source is exact between its samples, as a turntable's "
+                  "encoder and the simulated head are; set it (and the random walk) for an IMU.",
+                  default=0.0, read_only=True, floating_range=(0.0, 10.0)),
     ParameterSpec("attitude_random_walk_deg_sqrt_s", Parameter.Type.DOUBLE,
-                  "deg/√s, the source's attitude error's random walk: in the rotations between "
-                  "epochs.", default=0.05, read_only=True, floating_range=(0.0, 10.0)),
+                  "deg/√s, the source's attitude error's random walk (an AHRS's angle random walk "
+                  "and filter corrections): in the rotations between the window's epochs.",
+                  default=0.0, read_only=True, floating_range=(0.0, 10.0)),
 )
 
 
@@ -53,7 +56,7 @@ def attitude_config(values: dict[str, Any], unknown_tilt_stddev: float = math.ra
                           f"got {list(mounting)}")
     return AttitudeConfig(
         max_gap=values["attitude_max_gap_s"], max_extrapolation=values["attitude_max_extrapolation_s"],
-        time_offset=values["attitude_time_offset_s"], mounting=mounting,  # type: ignore[arg-type]
+        time_offset=values["attitude_time_offset_s"], mounting=mounting,
         unknown_orientation_stddev=(unknown_tilt_stddev, unknown_tilt_stddev, math.pi),
         drift_rate=math.radians(values["attitude_drift_rate_deg_s"]),
         random_walk=math.radians(values["attitude_random_walk_deg_sqrt_s"]))

@@ -1,5 +1,5 @@
-"""The estimator's outputs as messages, built in one place for the live node and process_bag,
-so the two publish equal messages for equal input.
+"""The estimator's and the compass's outputs as messages, built in one place for the live nodes
+and process_bag, so the two publish equal messages for equal input.
 
 Every number that leaves a node is finite: a navigation stack that fuses a NaN is poisoned by
 it. What a cycle did not estimate or a sensor did not measure is published as REP-145 marks
@@ -16,12 +16,15 @@ import math
 from typing import NamedTuple
 
 import numpy as np
-from geometry_msgs.msg import Vector3, Vector3Stamped
+from geometry_msgs.msg import Quaternion, Vector3, Vector3Stamped
+from sensor_msgs.msg import Imu
 from std_msgs.msg import Header
 
 from polsun_common import cdr
 from polsun_common.inputs import finite
+from polsun_core.geometry import quaternion_from_matrix, rotation_from_ypr
 from polsun_core.head import EstimateStatus
+from polsun_core.heading import Heading, Tilt
 from polsun_core.pipeline import BatchEstimate, Estimate, SensorMeasurement
 from polsun_msgs.msg import PolarizationArray, PolarizationMeasurement, SunEstimate
 
@@ -154,3 +157,18 @@ def estimate_cdr(estimate: Estimate, sec: int, nanosec: int, frame_id: str
     sun_vector = (cdr.pack_vector3_stamped(sec, nanosec, frame_id, fields.direction)
                   if estimate.status == EstimateStatus.OK else None)
     return sun_estimate, sun_vector
+
+
+def heading_message(header: Header, heading: Heading, tilt: Tilt) -> Imu | None:
+    """The compass's sensor_msgs/Imu: the attitude Rz(yaw) Ry(pitch) Rx(roll) with the (roll,
+    pitch, yaw) covariance; angular velocity and acceleration not reported (REP-145). None when
+    a number of it is not finite (it is then not published)."""
+    yaw, roll, pitch = float(heading.yaw), float(tilt.roll), float(tilt.pitch)
+    q = [float(c) for c in quaternion_from_matrix(rotation_from_ypr(yaw, pitch, roll))]
+    covariance = [float(c) for c in np.asarray(heading.covariance).ravel()]
+    if not (finite(q) and finite(covariance) and float(heading.yaw_variance) >= 0.0):
+        return None
+    return Imu(header=header, orientation=Quaternion(x=q[0], y=q[1], z=q[2], w=q[3]),
+               orientation_covariance=covariance,
+               angular_velocity_covariance=list(NOT_REPORTED_COVARIANCE),
+               linear_acceleration_covariance=list(NOT_REPORTED_COVARIANCE))

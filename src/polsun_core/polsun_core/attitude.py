@@ -171,9 +171,9 @@ class AttitudeConfig:
         if q.shape != (4,) or not np.all(np.isfinite(q)) or not np.linalg.norm(q) > 0.0:
             invalid("mounting", f"must be a finite non-zero quaternion (x, y, z, w), got {self.mounting}")
         sd = np.asarray(self.unknown_orientation_stddev, dtype=float)
-        if sd.shape != (3,) or not np.all(np.isfinite(sd) & (sd > 0.0)):
+        if sd.shape != (3,) or not np.all(np.isfinite(sd) & (sd >= 0.0)):
             invalid("unknown_orientation_stddev",
-                    f"must be 3 positive rad (roll, pitch, yaw), got {self.unknown_orientation_stddev}")
+                    f"must be 3 rad >= 0 (roll, pitch, yaw), got {self.unknown_orientation_stddev}")
         for name in ("unknown_rate_stddev", "drift_rate", "random_walk", "tilt_drift_rate",
                      "tilt_random_walk"):
             value = getattr(self, name)
@@ -511,11 +511,19 @@ class AttitudeBuffer:
         """The head's attitude at head stamp `stamp` (ns), or why there is none.
 
         Between two samples: interpolated. Past the newest: WAIT, or with `extrapolate`
-        extrapolated up to max_extrapolation (STALE beyond).
+        extrapolated up to max_extrapolation (STALE beyond); on the newest, at once (the
+        extrapolation by 0 s, which a later sample would not change: a source that stamps its
+        samples with the head's cycles needs no wait).
         """
         t = stamp - self.offset_ns
         stamps = self._stamps
         i = bisect_right(stamps, t)
+        if i and i == len(stamps) and stamps[-1] == t:
+            found = self._extrapolate(stamp, 0)
+            if found is AttitudeStatus.NO_RATE:  # no rate is needed to go nowhere
+                q, _, covariance, _ = self._samples[-1]
+                return Attitude(stamp, q, _ZERO3, covariance, _ZERO9, 0.0, self.walk, self.drift)
+            return found
         if i == len(stamps):
             if not extrapolate:
                 return _WAIT

@@ -9,13 +9,16 @@ composed head (`head_node`) the driver hands the same values to `on_voltages` di
 of through the `voltages` topic.
 With `ephemeris_sign` the sign's evidence is the ephemeris sun's elevation at the stamp and
 site, given the head orientation of the stamp (else the hemisphere prior decides).
+The head orientation at each cycle's stamp (for the window and the ephemeris sign) is
+interpolated between the `head_orientation` samples around it (polsun_core.attitude; a cycle
+waits up to `attitude_wait_s` for the sample after its stamp), and each cycle goes through
+polsun_core.moving_head.estimate_cycle, as process_bag runs it.
 """
 from __future__ import annotations
 
-import math
 import threading
 import time
-from collections import Counter, deque
+from collections import Counter
 
 from builtin_interfaces.msg import Time
 from diagnostic_msgs.msg import DiagnosticArray
@@ -29,6 +32,7 @@ from std_msgs.msg import Header
 from visualization_msgs.msg import MarkerArray
 
 from polsun_common import cdr, diagnostics, inputs
+from polsun_common.attitude_parameters import ATTITUDE_PARAMETERS, attitude_config
 from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS, calibration
 from polsun_common.inputs import InputGuard
 from polsun_common.listening import listened
@@ -36,18 +40,19 @@ from polsun_common.markers import MARKER_PARAMETERS, MarkerThrottle, sun_markers
 from polsun_common.messages import estimate_cdr, polarization_message
 from polsun_common.parameters import HEAD_PARAMETERS, SITE_PARAMETERS, ConfigError, declare, listed_options
 from polsun_common.runner import destroyed_on_failure, main_of
-from polsun_common.stamps import NS_PER_S, StampBuffer
+from polsun_common.stamps import NS_PER_S
+from polsun_core.attitude import Attitude, AttitudeBuffer, AttitudeStatus
 from polsun_core.calibrated_head import CalibratedEstimator, estimator_for
-from polsun_core.ephemeris import sun_direction_enu
+from polsun_core.ephemeris import SunTrack
 from polsun_core.head import EstimateStatus, HeadGeometry, status_label
+from polsun_core.moving_head import CycleEstimate, Waiting, estimate_cycle
 from polsun_core.pipeline import Estimate, SunEstimator
 from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, NODE_NAME, TUNABLE, estimator_config
 from polsun_msgs.msg import PolarizationArray, SensorVoltages, SunEstimate
 
-ORIENTATION_BUFFER = 256
-EPHEMERIS_REFRESH_NS = NS_PER_S
-"""The ephemeris sun's elevation is recomputed once its stamp is this far off: it changes by at
-most 0.0042° a second, far below its 1σ for the sign (SPA takes ~0.1 ms, a 1 kHz head's cycle)."""
+ORIENTATION_QUEUE = 256
+UNKNOWN_COVARIANCE = [0.0] * 9
+"""head_orientation's covariance: QuaternionStamped has none (sensor_msgs/Imu's all-zeros)."""
 # The SensorData profile (best effort, REP-2003) with a deep queue: after a stall of the
 # machine (a few hundred ms seen here) the driver catches up in a burst faster than this node
 # estimates, and at 1 kHz a second of cycles must wait here rather than be dropped.
@@ -65,13 +70,17 @@ class EstimatorNode(Node):
         head = declare(self, HEAD_PARAMETERS)
         self._values = {**head, **declare(self, ESTIMATOR_PARAMETERS),
                         **declare(self, MARKER_PARAMETERS)}
+        self._values.update(declare(self, ATTITUDE_PARAMETERS))
         # The site is needed (and declared) only for the ephemeris sign.
-        self._site: tuple[float, float, float] | None = None
+        self._ephemeris: SunTrack | None = None
         if self._values["ephemeris_sign"]:
             site = declare(self, SITE_PARAMETERS)
-            self._site = (site["latitude_deg"], site["longitude_deg"], site["altitude_m"])
-        self._ephemeris: tuple[int, float] | None = None
-        """(stamp ns, sun elevation rad) of the last ephemeris evaluation."""
+            self._ephemeris = SunTrack(site["latitude_deg"], site["longitude_deg"], site["altitude_m"])
+        # head_orientation (QuaternionStamped) reports no covariance: its samples are known only
+        # up to the motion between them, which is what the window needs.
+        self._attitudes = AttitudeBuffer(attitude_config(self._values))
+        self._attitude_lookups: Counter[str] = Counter()
+        """Cycles by what the head orientation at their stamp was (ok, or why there was none)."""
         self._frame_id = head["frame_id"]
         self._geometry = HeadGeometry.from_degrees(
             head["sensor_ids"], head["mount_azimuth_deg"], head["mount_elevation_deg"],
@@ -98,12 +107,10 @@ class EstimatorNode(Node):
             self._inputs.subscribe(SensorVoltages, "voltages", self._on_voltages_cdr, VOLTAGES_QOS,
                                    raw=True)
         self._orientation_sub: Subscription | None = None
-        self._orientations: StampBuffer[tuple[float, float, float, float]] = \
-            StampBuffer(ORIENTATION_BUFFER)
         self._sync_orientation_subscription()
-        # Voltages waiting for their head orientation, oldest first, with their arrival time.
-        self._waiting: deque[tuple[cdr.Voltages, float]] = deque()
-        # Releases voltages whose orientation never came (orientation_wait_s).
+        # Voltages waiting for the head orientation after their stamp, oldest first.
+        self._waiting: Waiting[cdr.Voltages] = Waiting(self._values["attitude_wait_s"])
+        # Releases voltages whose orientation never came (attitude_wait_s).
         self._inputs.timer(0.05, self._release_waiting, "orientation_wait")
 
         self._cycles = 0
@@ -112,7 +119,6 @@ class EstimatorNode(Node):
         """Estimates by status code (labelled only for diagnostics: a label costs per cycle)."""
         self._dropped: Counter[str] = Counter()
         self._ignored_sensors = 0
-        self._sign_evidence: Counter[str] = Counter()
         self._last_report = self.get_clock().now()
         # On the monotonic clock, as the queue's arrival times: a stall of the input, whatever
         # the (simulated) node clock does, and no rclpy Time made per cycle.
@@ -152,7 +158,7 @@ class EstimatorNode(Node):
 
     # -- inputs -------------------------------------------------------------------------------
     def _uses_orientation(self) -> bool:
-        return self._values["window_cycles"] > 1 or self._site is not None
+        return self._values["window_cycles"] > 1 or self._ephemeris is not None
 
     def _sync_orientation_subscription(self) -> None:
         """Listen to head_orientation only while epochs are fused or the ephemeris gives the
@@ -162,23 +168,20 @@ class EstimatorNode(Node):
             # Reliable and deep: a dropped attitude would rotate an epoch into the wrong frame.
             self._orientation_sub = self._inputs.subscribe(
                 QuaternionStamped, "head_orientation", self._on_orientation,
-                QoSProfile(depth=ORIENTATION_BUFFER))
+                QoSProfile(depth=ORIENTATION_QUEUE))
         elif not fusing and self._orientation_sub is not None:
             self.destroy_subscription(self._orientation_sub)
             self._orientation_sub = None
 
     def _on_orientation(self, msg: QuaternionStamped) -> None:
+        if msg.header.frame_id != self._values["world_frame_id"]:
+            raise inputs.Rejected("frame_id", f"frame_id '{msg.header.frame_id}', not the world's "
+                                  f"'{self._values['world_frame_id']}' (world_frame_id)")
         stamp = inputs.stamp(msg.header.stamp, self.get_clock().now().nanoseconds)
         orientation = inputs.quaternion(msg.quaternion)
         with self._lock:
-            self._orientations.add(stamp, orientation)
+            self._attitudes.add(stamp, orientation, UNKNOWN_COVARIANCE)
             self._release_ready()
-
-    def _orientation_at(self, stamp: int) -> tuple[float, float, float, float] | None:
-        """The head orientation for the window or the ephemeris sign (None when neither is on)."""
-        if not self._uses_orientation():
-            return None
-        return self._orientations.at(stamp)
 
     def _on_voltages_cdr(self, data: bytes) -> None:
         """`voltages` as received: unpacked, or rejected (counted by reason) when malformed."""
@@ -193,7 +196,7 @@ class EstimatorNode(Node):
         is in (when fusing epochs)."""
         with self._lock:
             self._last_input = time.monotonic()
-            self._waiting.append((voltages, self._last_input))
+            self._waiting.add(voltages, self._last_input)
             self._release_ready()
 
     def _release_waiting(self) -> None:
@@ -205,25 +208,31 @@ class EstimatorNode(Node):
         # Before the first orientation, ask the graph whether one is coming (once one has
         # arrived, the cheap test decides).
         fusing = self._uses_orientation() and (
-            bool(self._orientations) or self.count_publishers("head_orientation") > 0)
-        while self._waiting:
-            voltages, arrived = self._waiting[0]
-            stamp_ns = voltages.sec * NS_PER_S + voltages.nanosec
-            if fusing and not self._orientations.reached(stamp_ns) \
-                    and time.monotonic() - arrived < self._values["orientation_wait_s"]:
-                return
-            self._waiting.popleft()
-            # One cycle that cannot be estimated costs that cycle, never the node.
+            bool(len(self._attitudes)) or self.count_publishers("head_orientation") > 0)
+        attitudes = self._attitudes if fusing else None
+        for voltages, cycle in self._waiting.release(
+                time.monotonic(), lambda v, waited: self._cycle(v, attitudes, waited)):
+            # One cycle that cannot be published costs that cycle, never the node.
             with self._inputs.handling("voltages", voltages):
-                self._estimate(voltages)
+                self._publish(voltages, cycle)
 
-    def _estimate(self, voltages: cdr.Voltages) -> None:
+    def _cycle(self, voltages: cdr.Voltages, attitudes: AttitudeBuffer | None,
+               waited: bool) -> CycleEstimate | AttitudeStatus | None:
+        stamp_ns = voltages.sec * NS_PER_S + voltages.nanosec
+        with self._inputs.handling("voltages", voltages):
+            return estimate_cycle(self._estimator, stamp_ns, voltages.sensor_ids, voltages.u1,
+                                  voltages.u2, voltages.status, attitudes, self._ephemeris, waited)
+        return None  # the guard counted it: the cycle is dropped
+
+    def _publish(self, voltages: cdr.Voltages, cycle: CycleEstimate | AttitudeStatus | None) -> None:
+        if not isinstance(cycle, CycleEstimate):
+            return
+        estimate = cycle.estimate
+        if cycle.attitude is not None:
+            found = cycle.attitude
+            self._attitude_lookups["ok" if isinstance(found, Attitude) else found.label] += 1
         sec, nanosec = voltages.sec, voltages.nanosec
         stamp_ns = sec * NS_PER_S + nanosec
-        orientation = self._orientation_at(stamp_ns)
-        estimate = self._estimator.estimate(
-            voltages.sensor_ids, voltages.u1, voltages.u2, voltages.status, orientation,
-            self._sun_elevation(stamp_ns, orientation))
         frame_id = voltages.frame_id or self._frame_id
         self._count(estimate)
         sun_estimate, sun_vector = estimate_cdr(estimate, sec, nanosec, frame_id)
@@ -249,20 +258,6 @@ class EstimatorNode(Node):
             sec, nanosec = divmod(stamp_ns, NS_PER_S)
             self._markers_pub.publish(sun_markers(estimate, self._geometry,
                                                   self._header(sec, nanosec, frame_id)))
-
-    def _sun_elevation(self, stamp: int, orientation: tuple[float, ...] | None) -> float | None:
-        """The ephemeris sun's elevation for the sign, when `ephemeris_sign` is on and the cycle
-        has an orientation and a stamp (without one the ephemeris would be 1970's)."""
-        if self._site is None:
-            return None
-        if orientation is None or stamp == 0:
-            self._sign_evidence["prior"] += 1
-            return None
-        self._sign_evidence["ephemeris"] += 1
-        if self._ephemeris is None or abs(stamp - self._ephemeris[0]) > EPHEMERIS_REFRESH_NS:
-            up = float(sun_direction_enu(stamp / NS_PER_S, *self._site)[2])
-            self._ephemeris = (stamp, math.asin(min(1.0, max(-1.0, up))))
-        return self._ephemeris[1]
 
     def _count(self, estimate: Estimate) -> None:
         self._cycles += 1
@@ -308,9 +303,10 @@ class EstimatorNode(Node):
         values.update({f"status.{name}": statuses[name]
                        for name in (status.label for status in EstimateStatus)})
         values.update({f"dropped.{key}": count for key, count in sorted(self._dropped.items())})
-        if self._site is not None:
-            values.update({f"sign_evidence.{key}": self._sign_evidence[key]
-                           for key in ("ephemeris", "prior")})
+        values.update({f"attitude.{key}": n for key, n in sorted(self._attitude_lookups.items())})
+        if self._uses_orientation():
+            values.update({f"head_orientation.{k}": n for k, n in sorted(self._attitudes.counts.items())})
+            values["head_orientation.restarts"] = self._attitudes.restarts
         check = self._estimator.model_error_state()
         if check is not None:
             values.update({"model_error.active": str(check.active).lower(),

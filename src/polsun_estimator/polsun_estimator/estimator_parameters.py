@@ -62,10 +62,10 @@ ESTIMATOR_PARAMETERS = (
     ParameterSpec("nuisance_window_cycles", Parameter.Type.INTEGER,
                   "Effective window (cycles) of the model-error tests, the chi2/dof inflation and "
                   "the neutral-point fit.", default=200, integer_range=(1, 1000000)),
-    ParameterSpec("orientation_wait_s", Parameter.Type.DOUBLE,
-                  "s that voltages wait for the head orientation of their stamp when fusing "
-                  "epochs (the two topics arrive in no fixed order).", default=0.2,
-                  read_only=True, floating_range=(0.0, 10.0)),
+    ParameterSpec("world_frame_id", Parameter.Type.STRING,
+                  "The fixed frame head_orientation is given in (its header.frame_id, the "
+                  "driver's world_frame_id); an orientation in another frame is rejected.",
+                  default="enu", read_only=True),
     ParameterSpec("input_timeout_s", Parameter.Type.DOUBLE,
                   "s of wall-clock time without voltages before diagnostics report the input lost.",
                   default=1.0, read_only=True, floating_range=(0.01, 3600.0)),

@@ -1,5 +1,5 @@
 """`ros2 run polsun_estimator process_bag IN [IN ...] OUT [--params-file F] [--jobs N]
-[--storage mcap|sqlite3] [--per-cycle]`.
+[--storage mcap|sqlite3] [--per-cycle] [--heading]`.
 
 Runs recordings' `voltages` (and `head_orientation`) through the estimator offline: the same
 core, the same parameters (read from the same YAML by a node named like the live one) and the
@@ -9,8 +9,11 @@ Every output keeps its input's log time; header stamps are the voltages' stamps.
 Bag in → core → bag out, a block of 4096 cycles at a time: the raw CDR of a chunk of the input
 (`BagReader.message_blocks`) → arrays (`cdr.decode_voltages`) → `SunEstimator.estimate_batch`
 → CDR (`cdr.encode_*`) → the output (`BagWriter.write_block`), with no message object on the
-way. Only when the head orientation is recorded and the window fuses several cycles does the
-window need the per-cycle path (rclpy messages, `estimate_messages`, as the node).
+way. When the head orientation is recorded and the window fuses several cycles, and for the
+sun compass (`--heading`), the cycles go one by one (rclpy messages, as the nodes): through
+polsun_core.moving_head, the attitude at each stamp from the recording's `head_orientation`
+(and the compass's tilt from its `imu`, its site from its `fix`), each cycle waiting for the
+sample after its stamp by the recording's log time as the live nodes wait by the wall clock.
 """
 from __future__ import annotations
 
@@ -26,39 +29,50 @@ from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 from geometry_msgs.msg import QuaternionStamped
 from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
 from rclpy.utilities import remove_ros_args
+from sensor_msgs.msg import Imu, NavSatFix
 from std_msgs.msg import Header
 
 from polsun_common import cdr, inputs
+from polsun_common.attitude_parameters import ATTITUDE_PARAMETERS, attitude_config
 from polsun_common.bags import EXIT_BAG_ERROR, STORAGES, BagError, BagReader, BagWriter
 from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS, calibration
-from polsun_common.messages import batch_fields, estimate_messages
+from polsun_common.messages import batch_fields, estimate_messages, heading_message
 from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, read_files
 from polsun_common.runner import EXIT_BAD_CONFIG
 from polsun_common.shutdown import stop_request
-from polsun_common.stamps import StampBuffer, nanoseconds
+from polsun_common.stamps import nanoseconds
+from polsun_core.attitude import AttitudeBuffer, AttitudeStatus
 from polsun_core.calibrated_head import estimator_for
 from polsun_core.estimate import Estimate, SensorOrder
 from polsun_core.head import EstimateStatus, HeadGeometry, status_label
+from polsun_core.heading import HeadingStatus
+from polsun_core.moving_head import NS, CycleEstimate, CycleHeading, Waiting, estimate_cycle
 from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, NODE_NAME, estimator_config
-from polsun_msgs.msg import SensorVoltages
+from polsun_estimator.heading_parameters import COMPASS_TABLES, compass
+from polsun_estimator.heading_parameters import NODE_NAME as HEADING_NODE
+from polsun_msgs.msg import SensorVoltages, SunEstimate
 
 NAME = "process_bag"
 VOLTAGES = ("/voltages", "polsun_msgs/msg/SensorVoltages")
 ORIENTATION = ("/head_orientation", "geometry_msgs/msg/QuaternionStamped")
+IMU = ("/imu", "sensor_msgs/msg/Imu")
+FIX = ("/fix", "sensor_msgs/msg/NavSatFix")
+HEADING = ("/heading", "sensor_msgs/msg/Imu")
 POLARIZATION = ("/polarization", "polsun_msgs/msg/PolarizationArray")
 SUN_ESTIMATE = ("/sun_estimate", "polsun_msgs/msg/SunEstimate")
 SUN_VECTOR = ("/sun_vector", "geometry_msgs/msg/Vector3Stamped")
 OUTPUT_TOPICS = (POLARIZATION[0], SUN_ESTIMATE[0], SUN_VECTOR[0])
 # The live estimator's publishers: reliable, volatile, keep last 10.
 OUTPUT_QOS = QoSProfile(depth=10)
-ORIENTATION_BUFFER = 256
+UNKNOWN_COVARIANCE = [0.0] * 9
+"""head_orientation's covariance: QuaternionStamped has none (as the estimator node takes it)."""
 BLOCK_CYCLES = 4096
 """Cycles per estimate_batch call: large enough for numpy to pay off, small enough for progress."""
 
@@ -66,14 +80,21 @@ Progress = Callable[[int, int], None]
 
 
 def load_parameters(params_files: list[str], args: list[str] | None) -> tuple[dict, dict]:
-    """Head and estimator parameters (with a calibration's, when a file gives them) exactly as
-    the live node gets them from the same files.
+    """Head and estimator parameters (with a calibration's, when a file gives them, and the
+    attitude source's) exactly as the live node gets them from the same files.
 
     Raises ConfigError naming a bad parameter.
     """
-    head, estimator, calibrated = read_files(
-        NODE_NAME, params_files, (HEAD_PARAMETERS, ESTIMATOR_PARAMETERS, CALIBRATION_PARAMETERS), args)
-    return head, {**head, **estimator, **calibrated}
+    head, estimator, calibrated, attitude = read_files(
+        NODE_NAME, params_files,
+        (HEAD_PARAMETERS, ESTIMATOR_PARAMETERS, CALIBRATION_PARAMETERS, ATTITUDE_PARAMETERS), args)
+    return head, {**head, **estimator, **calibrated, **attitude}
+
+
+def load_heading(params_files: list[str], args: list[str] | None) -> dict:
+    """The compass's parameters as the heading node gets them; raises ConfigError."""
+    return {key: value for table in read_files(HEADING_NODE, params_files, COMPASS_TABLES, args)
+            for key, value in table.items()}
 
 
 @dataclass
@@ -85,6 +106,8 @@ class Summary:
     statuses: Counter[str] = field(default_factory=Counter)
     rejected: Counter[str] = field(default_factory=Counter)
     """Input messages not used, by `topic.reason` (as the live node counts them)."""
+    headings: int = 0
+    """Headings written (with the compass)."""
     dropped: int = 0
     """Cycles whose sun_estimate failed its check and was not written."""
     stopped: bool = False
@@ -96,14 +119,35 @@ class Summary:
             text += "; rejected " + ", ".join(f"{k} {n}" for k, n in sorted(self.rejected.items()))
         if self.dropped:
             text += f"; {self.dropped} sun_estimate not written (not finite)"
+        if self.headings:
+            text += f"; {self.headings} headings"
         return text
 
 
-class BagProcessor:
-    """Voltages messages in, the estimator's three outputs into a bag writer."""
+class Voltage(NamedTuple):
+    """A recorded voltages message waiting for the head orientation of its stamp."""
 
-    def __init__(self, head: dict, values: dict) -> None:
-        """Raises ValueError naming a bad head or estimator setting."""
+    log_time: int
+    msg: SensorVoltages
+
+
+class Estimated(NamedTuple):
+    """An OK estimate waiting for the compass's tilt at its stamp."""
+
+    log_time: int
+    header: Header
+    stamp: int
+    direction: np.ndarray
+    covariance: np.ndarray
+
+
+class BagProcessor:
+    """Voltages messages in, the estimator's three outputs (and the compass's heading) into a
+    bag writer."""
+
+    def __init__(self, head: dict, values: dict, heading: dict | None = None) -> None:
+        """heading: the compass's parameters (heading_parameters.compass), or None for none.
+        Raises ValueError naming a bad head, estimator or compass setting."""
         self._frame_id = head["frame_id"]
         self._geometry = HeadGeometry.from_degrees(
             head["sensor_ids"], head["mount_azimuth_deg"], head["mount_elevation_deg"],
@@ -114,8 +158,13 @@ class BagProcessor:
         self._window = values["window_cycles"] > 1
         self._per_cycle = False
         self._order = SensorOrder(self._geometry.sensor_ids)
-        self._orientations: StampBuffer[tuple[float, float, float, float]] = \
-            StampBuffer(ORIENTATION_BUFFER)
+        self._attitudes = AttitudeBuffer(attitude_config(values))
+        self._with_orientation = False
+        self._waiting: Waiting[Voltage] = Waiting(values["attitude_wait_s"])
+        self._compass = None if heading is None else compass(heading)
+        self._imu_frame_id = "" if heading is None else heading["imu_frame_id"] or heading["frame_id"]
+        self._compass_waiting: Waiting[Estimated] = Waiting(
+            0.0 if heading is None else heading["attitude_wait_s"])
         self._pending: list[tuple[int, bytes]] = []
         self._writer: BagWriter | None = None
         self.summary = Summary()
@@ -125,25 +174,76 @@ class BagProcessor:
         """The window fuses several cycles, so it needs the head orientation of each."""
         return self._window
 
-    def start(self, writer: BagWriter, per_cycle: bool) -> None:
-        """Write into writer, per cycle or in batches."""
+    @property
+    def heading(self) -> bool:
+        return self._compass is not None
+
+    @property
+    def needs_imu(self) -> bool:
+        return self._compass is not None and self._compass.attitudes is not None
+
+    def start(self, writer: BagWriter, per_cycle: bool, with_orientation: bool = False) -> None:
+        """Write into writer, per cycle or in batches; with_orientation: the bag has it."""
         self._writer, self._per_cycle = writer, per_cycle
+        self._with_orientation = with_orientation and self.needs_orientation
         for topic, type_name in (POLARIZATION, SUN_ESTIMATE, SUN_VECTOR):
             writer.add_topic(topic, type_name, [OUTPUT_QOS])
+        if self.heading:
+            writer.add_topic(*HEADING, [OUTPUT_QOS])
 
-    def orientation(self, data: bytes) -> None:
+    def _reject(self, topic: tuple[str, str], rejection: inputs.Rejected | cdr.CdrError) -> None:
+        self.summary.rejected[f"{topic[0].lstrip('/')}.{rejection.reason}"] += 1
+
+    def orientation(self, log_time: int, data: bytes) -> None:
         """One recorded head_orientation message (CDR bytes); only the window uses them, and
         only those that pass the live node's checks."""
-        if self._per_cycle:
-            try:
-                msg = _deserialize(data, QuaternionStamped)
-                stamp = inputs.stamp(msg.header.stamp, 0)
-                self._orientations.add(stamp, inputs.quaternion(msg.quaternion))
-            except (inputs.Rejected, cdr.CdrError) as rejection:
-                self.summary.rejected[f"{ORIENTATION[0].lstrip('/')}.{rejection.reason}"] += 1
+        if not self._with_orientation:
+            return
+        try:
+            msg = _deserialize(data, QuaternionStamped)
+            stamp = inputs.stamp(msg.header.stamp, 0)
+            self._attitudes.add(stamp, inputs.quaternion(msg.quaternion), UNKNOWN_COVARIANCE)
+        except (inputs.Rejected, cdr.CdrError) as rejection:
+            self._reject(ORIENTATION, rejection)
+        self._release(log_time)
+
+    def imu(self, log_time: int, data: bytes) -> None:
+        """One recorded imu message, into the compass's attitude source (as the heading node)."""
+        try:
+            msg = _deserialize(data, Imu)
+            if msg.header.frame_id != self._imu_frame_id:
+                raise inputs.Rejected("frame_id", f"frame_id '{msg.header.frame_id}'")
+            stamp = inputs.stamp(msg.header.stamp, 0)
+            cov = inputs.covariance(msg.orientation_covariance, "orientation_covariance")
+            if cov is None:
+                raise inputs.Rejected("no_orientation", "no orientation")
+            orientation = inputs.quaternion(msg.orientation, "orientation")
+            rate_cov = inputs.covariance(msg.angular_velocity_covariance, "angular_velocity_covariance")
+            w = msg.angular_velocity
+            rate = None if rate_cov is None else (float(w.x), float(w.y), float(w.z))
+            if rate is not None and not inputs.finite(rate):
+                raise inputs.Rejected("angular_velocity_not_finite", "not finite")
+            assert self._compass is not None and isinstance(self._compass.attitudes, AttitudeBuffer)
+            self._compass.attitudes.add(stamp, orientation, cov.ravel().tolist(), rate,
+                                        None if rate_cov is None else rate_cov.ravel().tolist())
+        except (inputs.Rejected, cdr.CdrError) as rejection:
+            self._reject(IMU, rejection)
+        self._release_headings(log_time)
+
+    def fix(self, data: bytes) -> None:
+        """One recorded fix: the compass's site from then on (as the heading node)."""
+        try:
+            latitude, longitude, altitude = inputs.fix(_deserialize(data, NavSatFix))
+        except (inputs.Rejected, cdr.CdrError) as rejection:
+            self._reject(FIX, rejection)
+            return
+        assert self._compass is not None
+        self._compass.move_to(latitude, longitude,
+                              self._compass.site[2] if math.isnan(altitude) else altitude)
 
     def block(self, topic: np.ndarray, log_times: np.ndarray, data: list[bytes]) -> None:
-        """Recorded messages in log-time order: topic 0 voltages, 1 head_orientation."""
+        """Recorded messages in log-time order: topic 0 voltages, 1 head_orientation, 2 imu,
+        3 fix."""
         if not self._per_cycle:
             # The batch path has no use for the orientation.
             chosen = np.flatnonzero(topic == 0).tolist()
@@ -157,24 +257,62 @@ class BagProcessor:
         for which, log_time, payload in zip(topic.tolist(), log_times.tolist(), data):
             if which == 0:
                 self.voltages(log_time, payload)
+            elif which == 1:
+                self.orientation(log_time, payload)
+            elif which == 2:
+                self.imu(log_time, payload)
             else:
-                self.orientation(payload)
+                self.fix(payload)
 
     def voltages(self, log_time: int, data: bytes) -> None:
         """One recorded voltages message (CDR bytes), on the per-cycle path."""
         try:
             msg = _deserialize(data, SensorVoltages, self.summary.cycles)
         except cdr.CdrError as error:
-            self.summary.rejected[f"voltages.{error.reason}"] += 1
+            self._reject(VOLTAGES, error)
             return
-        sensors = msg.sensors
-        # As the live node: the window gets the orientation only when it fuses several cycles.
-        orientation = (self._orientations.at(nanoseconds(msg.header.stamp))
-                       if self.needs_orientation else None)
-        estimate = self._estimator.estimate(
-            [c.sensor_id for c in sensors], [c.u1 for c in sensors], [c.u2 for c in sensors],
-            [c.status for c in sensors], orientation)
-        self._write(log_time, msg, estimate)
+        self._waiting.add(Voltage(log_time, msg), log_time * NS)
+        self._release(log_time)
+
+    def _release(self, log_time: float) -> None:
+        """The cycles whose head orientation is in (or never will be), in order, as the
+        estimator node releases them, on the recording's log time."""
+        attitudes = self._attitudes if self._with_orientation else None
+
+        def attempt(item: Voltage, waited: bool) -> CycleEstimate | AttitudeStatus:
+            sensors = item.msg.sensors
+            return estimate_cycle(
+                self._estimator, nanoseconds(item.msg.header.stamp), [c.sensor_id for c in sensors],
+                [c.u1 for c in sensors], [c.u2 for c in sensors], [c.status for c in sensors],
+                attitudes, None, waited)
+
+        for item, cycle in self._waiting.release(log_time * NS, attempt):
+            assert isinstance(cycle, CycleEstimate)
+            self._write(item.log_time, item.msg, cycle.estimate)
+
+    def _release_headings(self, log_time: float) -> None:
+        """The estimates whose tilt is in (or never will be), as the heading node releases them."""
+        if self._compass is None:
+            return
+        compass_ = self._compass
+
+        def attempt(item: Estimated, waited: bool) -> CycleHeading | AttitudeStatus:
+            return compass_.heading(item.direction, item.covariance, item.stamp, waited)
+
+        assert self._writer is not None
+        for item, found in self._compass_waiting.release(log_time * NS, attempt):
+            if isinstance(found, CycleHeading) and found.heading.status == HeadingStatus.OK:
+                msg = heading_message(item.header, *found)
+                if msg is not None:
+                    self._writer.write(HEADING[0], item.log_time, serialize_message(msg))
+                    self.summary.headings += 1
+
+    def finish(self) -> None:
+        """What still waits at the end of the recording, released (it has waited enough)."""
+        if self._per_cycle:
+            self._release(math.inf)
+            self._release_headings(math.inf)
+        self.flush()
 
     def flush(self) -> None:
         """Estimate and write the block of cycles waiting: CDR in, arrays through the core's
@@ -253,13 +391,21 @@ class BagProcessor:
             self._writer.write(SUN_VECTOR[0], log_time, serialize_message(sun_vector))
         self.summary.cycles += 1
         self.summary.statuses[status_label(estimate.status)] += 1
+        if sun_estimate is not None and self._compass is not None \
+                and sun_estimate.status == SunEstimate.STATUS_OK:
+            # What the heading node takes from the published sun_estimate, checked as it checks it.
+            direction, covariance = inputs.sun_estimate(sun_estimate)
+            self._compass_waiting.add(Estimated(log_time, header, nanoseconds(header.stamp), direction,
+                                                covariance), log_time * NS)
+            self._release_headings(log_time)
 
 
 def process_bag(source: str | Path, target: str | Path, head: dict, values: dict,
                 storage: str = "mcap", per_cycle: bool = False,
                 progress: Progress | None = None,
-                stop: Callable[[], bool] | None = None) -> Summary:
-    """Process the bag at source into a new bag at target; return what was done.
+                stop: Callable[[], bool] | None = None, heading: dict | None = None) -> Summary:
+    """Process the bag at source into a new bag at target; return what was done. heading: the
+    compass's parameters, to write its `heading` too (its `imu` and `fix` from the bag).
 
     `stop`, asked between blocks of messages, ends the run early (summary.stopped) with the
     cycles read so far processed and target closed.
@@ -268,7 +414,7 @@ def process_bag(source: str | Path, target: str | Path, head: dict, values: dict
     on an unreadable or corrupt input; then the cycles read before the failure are processed
     and target is closed, so it stays a readable bag.
     """
-    processor = BagProcessor(head, values)
+    processor = BagProcessor(head, values, heading)
     summary = processor.summary
     with BagReader(source) as reader:
         topics = reader.topics()
@@ -276,31 +422,42 @@ def process_bag(source: str | Path, target: str | Path, head: dict, values: dict
             found = ", ".join(f"{t} ({ty})" for t, (ty, _) in sorted(topics.items())) or "none"
             raise BagError(f"{reader.path}: no {VOLTAGES[0]} topic of type {VOLTAGES[1]} "
                            f"(topics: {found})")
-        with_orientation = topics.get(ORIENTATION[0], ("", 0))[0] == ORIENTATION[1]
+
+        def recorded(topic: tuple[str, str]) -> bool:
+            return topics.get(topic[0], ("", 0))[0] == topic[1]
+
+        with_orientation = recorded(ORIENTATION)
         summary.total = topics[VOLTAGES[0]][1]
-        wanted = [VOLTAGES[0]] + ([ORIENTATION[0]] if with_orientation else [])
+        # The kinds BagProcessor.block takes: 0 voltages, 1 head_orientation, 2 imu, 3 fix.
+        inputs_ = [(VOLTAGES, 0), (ORIENTATION, 1)] + (
+            [(IMU, 2)] * processor.needs_imu + [(FIX, 3)] * processor.heading)
+        present = [(topic, kind) for topic, kind in inputs_ if recorded(topic)]
+        wanted = [topic[0] for topic, _ in present]
+        kinds = np.array([kind for _, kind in present])
         with BagWriter(target, storage) as writer:
-            # Only the per-cycle path gives the window the orientation of every cycle.
-            processor.start(writer, per_cycle or (with_orientation and processor.needs_orientation))
+            # Only the per-cycle path gives the window the orientation of every cycle, and the
+            # compass the estimates in order with its imu and fix.
+            one_by_one = processor.heading or (with_orientation and processor.needs_orientation)
+            processor.start(writer, per_cycle or one_by_one, with_orientation)
             read = 0
             try:
                 for topic, log_times, data in reader.message_blocks(wanted):
                     if stop is not None and stop():
                         summary.stopped = True
                         break
-                    processor.block(topic, log_times, data)
+                    processor.block(kinds[topic], log_times, data)
                     read += int(np.count_nonzero(topic == 0))
                     if progress is not None:
                         progress(read, summary.total)
-                processor.flush()
+                processor.finish()
             except cdr.CdrError as error:
                 raise BagError(f"{reader.path}: {error}; processed {summary}, written to "
                                f"{writer.path}") from None
             except BagError as error:
-                processor.flush()
+                processor.finish()
                 raise BagError(f"{error}; processed {summary}, written to {writer.path}") from None
             except KeyboardInterrupt:
-                processor.flush()  # the cycles read so far go into the output before it closes
+                processor.finish()  # the cycles read so far go into the output before it closes
                 raise
             if progress is not None:
                 progress(read, summary.total)
@@ -370,7 +527,7 @@ def _init_worker(queue: Any, stopping: Any) -> None:
 
 
 def _worker(index: int, source: str, target: Path, head: dict, values: dict, storage: str,
-            per_cycle: bool) -> tuple[int, Summary | str]:
+            per_cycle: bool, heading: dict | None) -> tuple[int, Summary | str]:
     """One bag in a worker process: its summary, or the one-line error."""
     def report(done: int, total: int) -> None:
         _queue.put((index, done, total))
@@ -379,7 +536,7 @@ def _worker(index: int, source: str, target: Path, head: dict, values: dict, sto
         return stop_request().requested or _stopping.is_set()
     try:
         return index, process_bag(source, target, head, values, storage, per_cycle, report,
-                                  stop)
+                                  stop, heading)
     except BagError as error:
         return index, str(error)
 
@@ -387,10 +544,11 @@ def _worker(index: int, source: str, target: Path, head: dict, values: dict, sto
 def run_all(inputs: list[str], targets: list[Path], head: dict, values: dict, storage: str,
             per_cycle: bool, jobs: int, progress: Progress | None,
             done: Callable[[int, Summary | str], None],
-            stop: Callable[[], bool] = lambda: False) -> None:
+            stop: Callable[[], bool] = lambda: False, heading: dict | None = None) -> None:
     """Process each input into its target, `jobs` bags at a time in worker processes (in this
     process for one job); done(index, summary or error text) as each bag finishes. Once
-    `stop()`, the bags being processed end early with what they hold and no other starts."""
+    `stop()`, the bags being processed end early with what they hold and no other starts.
+    heading: the compass's parameters, for its heading too."""
     totals = [0] * len(inputs)
     finished = [0] * len(inputs)
 
@@ -405,7 +563,7 @@ def run_all(inputs: list[str], targets: list[Path], head: dict, values: dict, st
                 break
             try:
                 done(index, process_bag(source, target, head, values, storage, per_cycle,
-                                        functools.partial(update, index), stop))
+                                        functools.partial(update, index), stop, heading))
             except BagError as error:
                 done(index, str(error))
         return
@@ -414,7 +572,7 @@ def run_all(inputs: list[str], targets: list[Path], head: dict, values: dict, st
     stopping = context.Event()
     with concurrent.futures.ProcessPoolExecutor(jobs, context, _init_worker,
                                                 (queue, stopping)) as pool:
-        pending = {pool.submit(_worker, i, s, t, head, values, storage, per_cycle)
+        pending = {pool.submit(_worker, i, s, t, head, values, storage, per_cycle, heading)
                    for i, (s, t) in enumerate(zip(inputs, targets))}
         while pending:
             if stop() and not stopping.is_set():
@@ -446,6 +604,9 @@ def main(argv: list[str] | None = None) -> int:
                         help="estimate cycle by cycle instead of in batches (same results, slower)")
     parser.add_argument("--jobs", type=int, default=1,
                         help="bags processed at once, each in a process of its own (default 1)")
+    parser.add_argument("--heading", action="store_true",
+                        help="the sun compass too: heading from the estimates, the bag's imu "
+                             "(with use_imu_tilt) and fix, with the heading node's parameters")
     args = parser.parse_args(remove_ros_args(argv)[1:])
     progress = terminal_progress()
     # After a progress line, the closing messages start on a line of their own.
@@ -469,12 +630,13 @@ def main(argv: list[str] | None = None) -> int:
         targets = output_paths(args.input, args.output)
         with stop_request() as stop:
             head, values = load_parameters(args.params_file, argv)
+            heading = load_heading(args.params_file, argv) if args.heading else None
             # Settings are checked here, before any file is touched (a worker would fail per bag).
-            BagProcessor(head, values)
+            BagProcessor(head, values, heading)
             if len(targets) > 1:
                 Path(args.output).mkdir(parents=True, exist_ok=True)
             run_all(args.input, targets, head, values, args.storage, args.per_cycle, args.jobs,
-                    progress, done, lambda: stop.requested)
+                    progress, done, lambda: stop.requested, heading)
     except (ConfigError, ValueError) as error:
         # ValueError: polsun_core's validation of the head and estimator settings.
         print(f"{NAME}: {error}", file=sys.stderr, flush=True)
