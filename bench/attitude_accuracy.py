@@ -7,7 +7,7 @@ Tables:
 
 1. Interpolation against the drive's exact attitude (orientation exact, gyro noise 0.05°/s):
    RMS and max error (deg) of the sample at or before the stamp (a zero-order hold, as
-   StampBuffer.at), the nearest sample (StampBuffer.nearest), slerp (no rates reported) and
+   a sample-and-hold), the nearest sample, slerp (no rates reported) and
    the rate-corrected slerp (rates reported); the error model as actual / predicted RMS
    (√ mean |δ|² over √ mean trace Σ_motion) and the mean NEES (3 expected).
 2. Extrapolation τ past the newest sample, bumpy road, 100 Hz: RMS error, predicted, NEES.

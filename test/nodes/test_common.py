@@ -1,4 +1,4 @@
-"""polsun_common's small helpers: the stamp buffer, and the simulator's parameter table."""
+"""polsun_common's small helpers: the simulator's parameter table."""
 from __future__ import annotations
 
 import dataclasses
@@ -6,24 +6,10 @@ import dataclasses
 import pytest
 
 from polsun_common.parameters import HEAD_PARAMETERS, SITE_PARAMETERS
-from polsun_common.stamps import StampBuffer
 from polsun_core.head_sim import HeadSimConfig
 from polsun_driver.simulated_head import SIM_FIELDS, SIM_PARAMETERS, sim_config
 
 pytestmark = pytest.mark.ros
-
-
-def test_stamp_buffer_matches_by_time_and_forgets_on_a_time_jump():
-    buffer: StampBuffer[str] = StampBuffer(3)
-    assert not buffer and buffer.at(5) is None and buffer.nearest(5, 10) is None
-    for stamp, value in ((10, "a"), (20, "b"), (30, "c"), (40, "d")):
-        buffer.add(stamp, value)
-    assert buffer.at(25) == "b" and buffer.at(40) == "d" and buffer.at(15) is None  # 10 is gone
-    assert buffer.nearest(26, 5) == "c" and buffer.nearest(24, 5) == "b"
-    assert buffer.nearest(55, 10) is None
-    assert buffer.reached(40) and not buffer.reached(41)
-    buffer.add(5, "replay")  # time went backwards: a replay restarted
-    assert buffer.at(39) == "replay" and buffer.nearest(30, 5) is None
 
 
 def test_every_described_simulator_setting_is_a_parameter_with_its_default():

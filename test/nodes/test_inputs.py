@@ -249,7 +249,8 @@ def test_a_fix_off_the_earth_keeps_the_last_good_site(ros_context, executor, pro
         return int(probe.diagnostics("sun compass").get("input_rejected.fix.latitude", 0)) > 0
 
     assert spin_until(executor, counted, timeout_s=10.0)
-    assert node._compass.site == SEED_SITE and probe.diagnostics("sun compass")["position_source"] == "parameters"
+    assert node._compass.site == SEED_SITE
+    assert probe.diagnostics("sun compass")["position_source"] == "parameters"
 
     def answered() -> bool:
         probe.publish(SunEstimate, "sun_estimate", estimate_msg(sun, HEADING_STAMP))
