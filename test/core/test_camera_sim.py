@@ -8,11 +8,14 @@ import pytest
 from polsun_core import solvers
 from polsun_core.camera import CameraConfig, CameraHead
 from polsun_core.camera_sim import (
+    GAUSSIAN_SHOT_NOISE_E,
     GROUND_RADIANCE,
     SUN_RADIANCE,
+    SUN_RADIUS,
     CameraSimConfig,
     CameraSimulator,
     clear_sky_radiance,
+    sky_step_for,
     sun_crlb,
 )
 from polsun_core.ephemeris import sun_direction_enu
@@ -143,3 +146,57 @@ def test_settings_are_checked_by_name():
         with pytest.raises(ValueError, match=rf"^{name}:"):
             CameraSimConfig(**change)
     assert CameraSimConfig(bit_depth=8).encoding == "mono8"
+
+
+def test_the_interpolated_sky_is_the_pixel_by_pixel_sky():
+    # the oracle: every pixel's own ray (sky_step=1) against the sky grid the simulator chooses
+    pinhole = Intrinsics(640, 480, (520.0, 0.0, 322.0, 0.0, 518.0, 236.0, 0.0, 0.0, 1.0),
+                         (-0.12, 0.03, 0.0004, -0.0003, 0.0), "plumb_bob")
+    assert sky_step_for(pinhole) == 4 and sky_step_for(SMALL) == 1
+    looking = rotation_from_ypr(np.radians(30.0), np.radians(-20.0), 0.0)
+    for model in ("rayleigh", "berry"):
+        config = CameraSimConfig(sky_model=model, bit_depth=16, zenith_level=0.5,
+                                 attitude_xyzw=tuple(quaternion_from_matrix(looking)))
+        exact, grid = CameraSimulator(config, pinhole, sky_step=1), CameraSimulator(config, pinhole)
+        frame = exact.render()
+        truth = exact._expected(frame.sun_enu, frame.sun_camera)
+        interpolated = grid._expected(frame.sun_enu, frame.sun_camera)
+        v, u = np.mgrid[0:pinhole.height, 0:pinhole.width]
+        rays = pinhole.rays(np.stack([u, v], axis=-1).astype(float)) @ frame.rotation.T
+        away = (np.degrees(np.arccos(np.clip(rays @ frame.sun_enu, -1.0, 1.0))) > 5.0) & (rays[..., 2] > 0.02)
+        assert away.mean() > 0.5
+        relative = np.abs(interpolated - truth)[away] / truth[away]
+        assert relative.max() < 1e-3 and np.median(relative) < 1e-4, model
+        # the sun's disc is pixel by pixel on either path
+        np.testing.assert_array_equal(interpolated >= 0.9 * SUN_RADIANCE, truth >= 0.9 * SUN_RADIANCE)
+
+
+def test_the_suns_disc_is_rendered_pixel_by_pixel_on_a_fine_camera():
+    fine = Intrinsics.ideal_fisheye(1600, 1280, 185.0)
+    simulator = CameraSimulator(CameraSimConfig(zenith_level=0.02), fine)
+    assert simulator.sky_step > 1
+    frame = simulator.render()
+    u, v = np.rint(fine.project(frame.sun_camera)).astype(int)
+    window = np.stack(np.meshgrid(np.arange(u - 10, u + 11), np.arange(v - 10, v + 11)), axis=-1)
+    disc = fine.rays(window.astype(float)) @ frame.sun_camera > np.cos(SUN_RADIUS)
+    assert disc.sum() >= 9
+    np.testing.assert_array_equal(frame.noiseless[v - 10:v + 11, u - 10:u + 11] == simulator.config.top_code,
+                                  disc)
+
+
+@pytest.mark.parametrize("zenith_level", [0.0004, 0.4])
+def test_the_pixel_noise_is_the_stated_noise(zenith_level):
+    # a dim exposure (Poisson shot noise, under GAUSSIAN_SHOT_NOISE_E electrons) and a bright one
+    # (its Gaussian): the variance of image − noiseless against slope·x + intercept
+    config = CameraSimConfig(field_of_view_deg=150.0, zenith_level=zenith_level, bit_depth=16, seed=3)
+    simulator = CameraSimulator(config, Intrinsics.ideal_fisheye(640, 512, 185.0))
+    frame = simulator.render()
+    electrons = frame.noiseless.astype(float) * config.gain_e_per_dn
+    lit = (frame.noiseless > 0) & (frame.noiseless < 0.8 * config.top_code)  # not clipped
+    assert (np.median(electrons[lit]) < GAUSSIAN_SHOT_NOISE_E) == (zenith_level < 0.001)
+    residual = frame.image.astype(float) - frame.noiseless
+    # 1/12 DN² of the noiseless image's own rounding
+    expected = simulator.noise.variance(frame.noiseless.astype(float), 1.0) + 1.0 / 12.0
+    z2 = residual[lit] ** 2 / expected[lit]
+    assert z2.size > 100_000
+    assert abs(z2.mean() - 1.0) < 0.02
