@@ -222,3 +222,23 @@ def test_the_default_convention_is_polanalysers_on_a_real_mosaic():
     mirrored = CameraHead(CameraConfig(block_size=1, angle_direction="clockwise")).measure(
         raw, "mono8", Intrinsics.ideal_pinhole(64, 64, 60.0), images=True).images
     assert np.median(np.abs(wrap_half_turn(mirrored.aolp[polarized] - reference["aolp"][polarized]))) > 1.0
+
+
+def test_the_images_say_which_superpixels_are_valid():
+    # the sun saturates, the unlit rim is clipped at 0, a mast is masked: against a loop over
+    # the superpixels' own pixels
+    simulator, frame = _frame(field_of_view_deg=170.0, seed=10)
+    mask = np.zeros((FISHEYE.height, FISHEYE.width), dtype=np.uint8)
+    mask[301:363, 101:223] = 1
+    m = _head(simulator, block_size=4, mask=mask).measure(frame.image, frame.encoding, frame.intrinsics,
+                                                          images=True)
+    top = simulator.config.top_code
+    expected = np.zeros(m.images.valid.shape, dtype=bool)
+    for i in range(expected.shape[0]):
+        for j in range(expected.shape[1]):
+            pixels = frame.image[2 * i:2 * i + 2, 2 * j:2 * j + 2]
+            expected[i, j] = (pixels.min() > 0 and pixels.max() < top
+                              and not mask[2 * i:2 * i + 2, 2 * j:2 * j + 2].any())
+    assert 0.3 < expected.mean() < 0.9 and not expected.all()
+    np.testing.assert_array_equal(m.images.valid, expected)
+    assert np.all(np.isfinite(m.images.dolp[m.images.valid]))

@@ -158,7 +158,7 @@ class CameraMeasurement:
     ``phi``, ``phi_stddev``, ``degree``, ``degree_stddev``, ``intensity`` (S0 per superpixel
     above black, DN): NaN unless ``status`` is OK; ``centres`` (n, 2) pixel (u, v); ``noise``:
     the pixel noise used (None if it could not be measured); ``images``: per-superpixel AoLP and
-    DoLP when asked for.
+    DoLP when asked for, ``images.valid`` also False where the mask covers a pixel.
     """
 
     grid_shape: tuple[int, int]
@@ -311,9 +311,10 @@ class _Bands:
         self.redundancy_total = np.empty(grid)
         """Per block: the raw range, each channel's plain and centre sums and plane residual
         (4, rows, columns), Σ r² of its superpixels."""
+        shape = (superpixel_rows, superpixel_columns)
         self.images = (mosaic.PolarizationImages(
-            *(np.empty((superpixel_rows, superpixel_columns), dtype=np.float32) for _ in range(3)))
-            if images else None)
+            np.empty(shape, dtype=np.float32), np.empty(shape, dtype=np.float32),
+            np.empty(shape, dtype=np.float32), np.empty(shape, dtype=bool)) if images else None)
 
     def add(self, raw: np.ndarray, start: int, excluded: np.ndarray | None) -> None:
         """The band of pixel rows `raw` that starts at superpixel row `start`."""
@@ -331,10 +332,12 @@ class _Bands:
         residual *= residual
         self.redundancy_total[blocks] = mosaic.block_total(residual, b)
         if self.images is not None:
-            band = mosaic.polarization_images(planes, self.layout, self.black_level)
+            band = mosaic.polarization_images(planes, self.layout, self.black_level, self.saturation)
             rows = slice(start, start + planes.shape[1])
             self.images.aolp[rows], self.images.dolp[rows] = band.aolp, band.dolp
             self.images.intensity[rows] = band.intensity
+            # masked superpixels are not valid either
+            self.images.valid[rows] = band.valid if excluded is None else band.valid & ~excluded
 
     def noise_samples(self) -> tuple[np.ndarray, np.ndarray]:
         """The frame's noise samples, x and r²."""

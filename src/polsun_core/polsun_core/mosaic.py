@@ -309,19 +309,26 @@ def stokes(intensity: np.ndarray, layout: MosaicLayout) -> tuple[np.ndarray, np.
 @dataclass(frozen=True)
 class PolarizationImages:
     """Per-superpixel images (H/2, W/2) float32: AoLP (rad, counter-clockwise on the displayed
-    image from +x, in [−π/2, π/2]), DoLP and S0 above the black level (DN)."""
+    image from +x, in [−π/2, π/2]), DoLP and S0 above the black level (DN); and bool `valid`:
+    the superpixels whose four pixels are inside the converter's range (above 0, below the
+    saturation level) with S0 above black, where AoLP and DoLP mean something."""
 
     aolp: np.ndarray
     dolp: np.ndarray
     intensity: np.ndarray
+    valid: np.ndarray
 
 
-def polarization_images(planes: np.ndarray, layout: MosaicLayout,
-                        black_level: float = 0.0) -> PolarizationImages:
-    """AoLP, DoLP and S0 of every superpixel, in float32 (exact Stokes for integer data)."""
+def polarization_images(planes: np.ndarray, layout: MosaicLayout, black_level: float = 0.0,
+                        saturation: float = math.inf) -> PolarizationImages:
+    """AoLP, DoLP and S0 of every superpixel, in float32 (exact Stokes for integer data), and
+    which are valid (pixels below `saturation`)."""
+    valid = planes.max(axis=0) < np.float32(saturation)
+    valid &= planes.min(axis=0) > 0.0
     s0, s1, s2 = stokes(planes, layout)
     # S0 = Σ P₀ₖ Iₖ and Σ P₀ₖ = 2: the black level of every channel counts twice
     s0 -= np.float32(2.0 * black_level)
+    valid &= s0 > 0.0
     aolp = np.arctan2(s2, s1)
     aolp *= np.float32(0.5)
     s1 *= s1
@@ -330,7 +337,7 @@ def polarization_images(planes: np.ndarray, layout: MosaicLayout,
     np.sqrt(s1, out=s1)
     with np.errstate(divide="ignore", invalid="ignore"):
         s1 /= s0
-    return PolarizationImages(aolp, s1, s0)
+    return PolarizationImages(aolp, s1, s0, valid)
 
 
 @dataclass(frozen=True)
