@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import array
 import atexit
+import dataclasses
 import hashlib
 import shutil
 import tempfile
@@ -81,6 +82,34 @@ class ParameterSpec:
 
 _LISTED: dict[str, type] = {}
 """Element type of each `scalar_or_list` parameter declared anywhere in this process."""
+
+
+def field_parameter(f: dataclasses.Field[Any], name: str | None = None, default: Any = None,
+                    scalar_or_list: bool = False) -> ParameterSpec:
+    """The read-only parameter of a core settings field made with polsun_core.validation.setting:
+    the field's name (or `name`), description, range and default (or `default`, for one a
+    parameter cannot carry: None, an empty tuple), typed from that default."""
+    value: Any = f.default if default is None else default
+    kind: Parameter.Type
+    if isinstance(value, bool):
+        kind = Parameter.Type.BOOL
+    elif isinstance(value, int):
+        kind = Parameter.Type.INTEGER
+    elif isinstance(value, float):
+        kind = Parameter.Type.DOUBLE
+    elif isinstance(value, str):
+        kind = Parameter.Type.STRING
+    elif all(isinstance(v, int) and not isinstance(v, bool) for v in value):
+        kind, value = Parameter.Type.INTEGER_ARRAY, list(value)
+    else:
+        kind, value = Parameter.Type.DOUBLE_ARRAY, [float(v) for v in value]
+    limits = f.metadata["range"]
+    integer = kind == Parameter.Type.INTEGER
+    return ParameterSpec(
+        name or f.name, kind, f.metadata["description"], default=value, read_only=True,
+        scalar_or_list=scalar_or_list,
+        floating_range=None if limits is None or integer else limits,
+        integer_range=(int(limits[0]), int(limits[1])) if limits is not None and integer else None)
 
 
 # The head, shared by the driver and the estimator; both read it from config/polsun.yaml.

@@ -18,7 +18,6 @@ import time as _time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from datetime import UTC, datetime
-from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -34,7 +33,7 @@ from polsun_core.geometry import (
 )
 from polsun_core.head import ChannelStatus, HeadGeometry
 from polsun_core.sky import SKY_MODELS, make_sky_model
-from polsun_core.validation import invalid, per_sensor
+from polsun_core.validation import invalid, per_sensor, setting
 
 
 def parse_utc_iso8601(text: str) -> float:
@@ -46,12 +45,6 @@ def parse_utc_iso8601(text: str) -> float:
     if parsed.tzinfo is None:
         parsed = parsed.replace(tzinfo=UTC)
     return parsed.timestamp()
-
-
-def _setting(default: Any, description: str,
-             limits: tuple[float, float] | None = None) -> Any:
-    """A field that is also a parameter of the driver's simulator: its description and range."""
-    return field(default=default, metadata={"description": description, "range": limits})
 
 
 @dataclass(frozen=True)
@@ -66,59 +59,59 @@ class HeadSimConfig:
     are (sensor_id, start_s, end_s), seconds since the start, half-open [start_s, end_s).
     """
 
-    # Settings with a `_setting` description are the driver's simulator parameters, declared
+    # Settings with a `setting` description are the driver's simulator parameters, declared
     # from this table (polsun_driver.simulated_head); the site and the noise are the head's own
     # shared parameters (polsun_common.parameters), the explicit error arrays are for tests.
     latitude_deg: float = 34.1447  # the seed's site, Xi'an (34°8′41″ N, 108°32′48″ E)
     longitude_deg: float = 108.5467
     altitude_m: float = 400.0
-    sim_start_time: str = _setting(
+    sim_start_time: str = setting(
         "", "ISO-8601 UTC time of the first simulated cycle; empty = now (the wall clock at "
         "the first cycle, and the cycles go out at their stamps).")
-    rate_hz: float = _setting(10.0, "Hz, simulated acquisition rate.", (0.001, 100000.0))
-    head_yaw_deg: float = _setting(0.0, "deg, head yaw in ENU (counter-clockwise from east).",
+    rate_hz: float = setting(10.0, "Hz, simulated acquisition rate.", (0.001, 100000.0))
+    head_yaw_deg: float = setting(0.0, "deg, head yaw in ENU (counter-clockwise from east).",
                                    (-360.0, 360.0))
-    head_pitch_deg: float = _setting(0.0, "deg, head pitch.", (-90.0, 90.0))
-    head_roll_deg: float = _setting(0.0, "deg, head roll.", (-180.0, 180.0))
-    turntable_step_deg: float = _setting(
+    head_pitch_deg: float = setting(0.0, "deg, head pitch.", (-90.0, 90.0))
+    head_roll_deg: float = setting(0.0, "deg, head roll.", (-180.0, 180.0))
+    turntable_step_deg: float = setting(
         0.0, "deg per turntable step, clockwise seen from above (yaw decreases); 0 = no turntable.",
         (0.0, 360.0))
-    turntable_dwell_s: float = _setting(12.0, "s at each turntable position.", (0.001, 1e6))
-    turntable_max_deg: float = _setting(
+    turntable_dwell_s: float = setting(12.0, "s at each turntable position.", (0.001, 1e6))
+    turntable_max_deg: float = setting(
         180.0, "deg, last turntable position (0, step, ..., <= max; the seed: 10° steps, "
         "0-180°) before it starts again at 0.", (0.0, 360.0))
-    sky_model: str = _setting("rayleigh", "rayleigh or berry.")
-    max_degree_of_polarization: float = _setting(
+    sky_model: str = setting("rayleigh", "rayleigh or berry.")
+    max_degree_of_polarization: float = setting(
         0.6, "Sky's maximum degree of polarization (seed eq. 1).", (0.001, 1.0))
-    neutral_point_distance_deg: float = _setting(
+    neutral_point_distance_deg: float = setting(
         20.0, "deg, berry sky only: the neutral points' distance from the sun and antisun.",
         (0.0, 89.9))
     voltage_noise_stddev: float | tuple[float, ...] = 0.0
     """V, 1σ of each channel: one value, or one per sensor."""
-    polarizer_offset_stddev_deg: float = _setting(
+    polarizer_offset_stddev_deg: float = setting(
         0.0, "deg, 1σ of each sensor's first polarizer pair's offset.", (0.0, 45.0))
-    gain_error_stddev: float = _setting(0.0, "1σ relative gain error of each channel.", (0.0, 1.0))
-    offset_error_stddev_v: float = _setting(0.0, "V, 1σ offset error of each channel.", (0.0, 1.0))
-    mount_error_stddev_deg: float = _setting(
+    gain_error_stddev: float = setting(0.0, "1σ relative gain error of each channel.", (0.0, 1.0))
+    offset_error_stddev_v: float = setting(0.0, "V, 1σ offset error of each channel.", (0.0, 1.0))
+    mount_error_stddev_deg: float = setting(
         0.0, "deg, 1σ of each of a sensor's mount azimuth and elevation errors.", (0.0, 45.0))
-    roll_error_stddev_deg: float = _setting(
+    roll_error_stddev_deg: float = setting(
         0.0, "deg, 1σ of each sensor's roll about its view axis.", (0.0, 45.0))
-    unit_angle_error_stddev_deg: float = _setting(
+    unit_angle_error_stddev_deg: float = setting(
         0.0, "deg, 1σ of each sensor's second polarizer pair's angle error.", (0.0, 45.0))
     polarizer_offset_deg: Sequence[float] | None = None
     gain_error: Sequence[float] | Sequence[Sequence[float]] | None = None
     offset_error_v: Sequence[float] | Sequence[Sequence[float]] | None = None
-    clouded_sensors: Sequence[int] = _setting(
+    clouded_sensors: Sequence[int] = setting(
         (), "Sensors under cloud throughout: d uniform in cloud_degree_range, random E-vector.")
-    cloud_probability: float = _setting(
+    cloud_probability: float = setting(
         0.0, "Chance per sensor and cycle of a passing cloud (independent of clouded_sensors).",
         (0.0, 1.0))
-    cloud_degree_range: tuple[float, float] = _setting(
+    cloud_degree_range: tuple[float, float] = setting(
         (0.02, 0.05), "Degree of polarization under a cloud: low, high.")
-    dropout: Sequence[tuple[int, float, float]] = _setting(
+    dropout: Sequence[tuple[int, float, float]] = setting(
         (), "Triples sensor_id, start_s, end_s (since the start, half-open): the sensor sends "
         "nothing then.")
-    seed: int = _setting(0, "Seed of the simulator's random numbers.", (0, 2**31 - 1))
+    seed: int = setting(0, "Seed of the simulator's random numbers.", (0, 2**31 - 1))
 
     def __post_init__(self) -> None:
         if not -90.0 <= self.latitude_deg <= 90.0:

@@ -5,10 +5,18 @@ parameter was wrong (the core's field names are the parameters' names, less a `_
 """
 from __future__ import annotations
 
-from typing import NoReturn
+from dataclasses import field
+from typing import Any, NoReturn
 
 import numpy as np
 from numpy.typing import ArrayLike
+
+
+def setting(default: Any, description: str, limits: tuple[float, float] | None = None) -> Any:
+    """A settings dataclass's field that is also a node parameter of the same name: its
+    description and range go with it, so the node's parameter table is built from the
+    dataclass (polsun_common.parameters.field_parameter) and cannot drift from it."""
+    return field(default=default, metadata={"description": description, "range": limits})
 
 
 def invalid(name: str, message: str) -> NoReturn:

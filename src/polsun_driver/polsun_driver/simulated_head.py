@@ -1,7 +1,7 @@
 """The simulated head as a frame source's step function, and its parameters.
 
 The simulator's parameters are declared from `HeadSimConfig` itself: every field with a
-description (polsun_core.head_sim `_setting`) is a parameter of the same name, type, default and
+description (polsun_core.validation `setting`) is a parameter of the same name, type, default and
 range, so the two cannot drift apart. The site and the voltage noise are the head's shared
 parameters (polsun_common.parameters); two names differ for the user's sake: the field `seed`
 is `sim_seed` and `dropout` is `sensor_dropout` (flat triples).
@@ -16,7 +16,7 @@ from typing import Any
 
 from rclpy.parameter import Parameter
 
-from polsun_common.parameters import ConfigError, ParameterSpec
+from polsun_common.parameters import ConfigError, ParameterSpec, field_parameter
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimBatch, SimCycle
 from polsun_driver.sources import FrameCycle
 
@@ -32,30 +32,9 @@ _NONE = -1
 
 
 def _spec(f: dataclasses.Field[Any]) -> ParameterSpec:
-    default: Any = f.default
-    kind: Parameter.Type
-    value: Any
-    low_high = f.metadata["range"]
-    name = _RENAMED.get(f.name, f.name)
-    if isinstance(default, bool):
-        kind, value = Parameter.Type.BOOL, default
-    elif isinstance(default, int):
-        kind, value = Parameter.Type.INTEGER, default
-    elif isinstance(default, float):
-        kind, value = Parameter.Type.DOUBLE, default
-    elif isinstance(default, str):
-        kind, value = Parameter.Type.STRING, default
-    elif f.name == "clouded_sensors":
-        kind, value = Parameter.Type.INTEGER_ARRAY, list(default) or [_NONE]
-    else:
-        kind, value = Parameter.Type.DOUBLE_ARRAY, [float(v) for v in default] or [float(_NONE)]
-    is_int = kind == Parameter.Type.INTEGER
-    return ParameterSpec(
-        name, kind, f.metadata["description"], default=value, read_only=True,
-        scalar_or_list=f.name == "clouded_sensors",
-        floating_range=None if low_high is None or is_int else low_high,
-        integer_range=(int(low_high[0]), int(low_high[1])) if low_high is not None and is_int
-        else None)
+    empty = {"clouded_sensors": [_NONE], "dropout": [float(_NONE)]}
+    return field_parameter(f, _RENAMED.get(f.name), empty.get(f.name) if not f.default else None,
+                           scalar_or_list=f.name == "clouded_sensors")
 
 
 SIM_FIELDS = tuple(f for f in dataclasses.fields(HeadSimConfig) if "description" in f.metadata)
