@@ -1,15 +1,18 @@
 """The vectorised CDR codec against rclpy's serialization (and rosbags', which zero-pads)."""
 from __future__ import annotations
 
+import array
 import dataclasses
 import math
 
 import numpy as np
 import pytest
+from builtin_interfaces.msg import Time
 from geometry_msgs.msg import Quaternion, QuaternionStamped, Vector3, Vector3Stamped
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 from rclpy.serialization import deserialize_message, serialize_message
+from sensor_msgs.msg import Image
 from std_msgs.msg import Header
 
 from polsun_common import cdr
@@ -466,3 +469,18 @@ def test_voltages_padded_as_fast_dds_delivers_them_decode_as_unpadded(messages, 
     got, expected = cdr.decode_voltages(padded), cdr.decode_voltages(exact)
     for field in dataclasses.fields(expected):
         assert plain(getattr(got, field.name)) == plain(getattr(expected, field.name)), field.name
+
+
+@pytest.mark.parametrize(("frame_id", "encoding", "height", "width", "bigendian"),
+                         [("", "mono8", 2, 4, False), ("camera_optical_frame", "mono16", 4, 6, True),
+                          ("c", "32FC1", 3, 2, False), ("ab", "bayer_rggb16", 2, 2, False)])
+def test_an_image_packs_as_rclpy_and_rosbags(frame_id, encoding, height, width, bigendian):
+    step = width * (1 if encoding.endswith("8") else 4 if encoding == "32FC1" else 2) + 3  # padded rows
+    data = np.random.default_rng(height).integers(0, 256, step * height, dtype=np.uint8).tobytes()
+    msg = Image(header=Header(stamp=Time(sec=1_700_000_000, nanosec=123), frame_id=frame_id),
+                height=height, width=width, encoding=encoding, is_bigendian=bigendian, step=step,
+                data=array.array("B", data))
+    packed = cdr.pack_image(1_700_000_000, 123, frame_id, height, width, encoding, bigendian, step, data)
+    assert packed == rosbags_bytes(msg, "sensor_msgs/msg/Image")  # padding zeroed
+    assert deserialize_message(packed, Image) == msg
+    assert len(packed) == len(serialize_message(msg))

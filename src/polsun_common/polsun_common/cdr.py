@@ -58,9 +58,12 @@ class Layout:
         self.fields: dict[str, tuple[np.dtype, list[int]]] = {}
         self.strings: dict[str, int] = {}
         """Byte length (NUL included) of each string field."""
+        self._steps: dict[str, int | None] = {}
+        """Each field's even spacing of its elements (None: uneven), once asked for."""
 
     def put(self, name: str, dtype: str) -> None:
         """One primitive, aligned to its size; a name put again is the next element of a sequence."""
+        self._steps.pop(name, None)
         kind = np.dtype(dtype)
         position = self.size - _HEADER
         self.size += -position % kind.itemsize
@@ -106,8 +109,13 @@ class Layout:
         """The field in rows (messages × size, uint8) as a strided (messages, elements) view,
         or None when its elements are not evenly spaced (then it is gathered)."""
         kind, offsets = self.fields[name]
-        step = offsets[1] - offsets[0] if len(offsets) > 1 else kind.itemsize
-        if not rows.flags.c_contiguous or any(b - a != step for a, b in itertools.pairwise(offsets)):
+        if name not in self._steps:
+            # checked once per field: a PolarizationArray of a camera has thousands of elements
+            step = offsets[1] - offsets[0] if len(offsets) > 1 else kind.itemsize
+            self._steps[name] = (None if any(b - a != step for a, b in itertools.pairwise(offsets))
+                                 else step)
+        step = self._steps[name]
+        if step is None or not rows.flags.c_contiguous:
             return None
         return np.ndarray((len(rows), len(offsets)), kind, buffer=rows, offset=offsets[0],
                           strides=(rows.strides[0], step))
@@ -190,9 +198,10 @@ def sun_estimate_layout(frame_id_length: int, sensors_used: int, solver_length: 
     return layout
 
 
-@functools.cache
+@functools.lru_cache(maxsize=16)
 def polarization_layout(frame_id_length: int, measurements: int) -> Layout:
-    """polsun_msgs/PolarizationArray."""
+    """polsun_msgs/PolarizationArray (bounded: a camera's block count follows its camera info,
+    and a layout of tens of thousands of measurements takes megabytes)."""
     layout = Layout()
     layout.header(frame_id_length)
     layout.put("measurements.count", "<u4")
@@ -513,6 +522,26 @@ def pack_vector3_stamped(sec: int, nanosec: int, frame_id: str, vector: Sequence
     frame = frame_id.encode() + b"\x00"
     return vector3_layout(len(frame)).packer.pack(ENCAPSULATION, sec, nanosec, len(frame), frame,
                                                   *vector)
+
+
+_IMAGE_SIZE = struct.Struct("<III")
+"""sensor_msgs/Image's height, width and the encoding's length."""
+_IMAGE_DATA = struct.Struct("<II")
+"""sensor_msgs/Image's step and the data's length."""
+
+
+def pack_image(sec: int, nanosec: int, frame_id: str, height: int, width: int, encoding: str,
+               is_bigendian: bool, step: int, data: bytes | memoryview) -> bytes:
+    """One sensor_msgs/Image (padding zeroed), its pixels copied once: a camera's frames are
+    megabytes, which an rclpy message would copy three more times on the way out."""
+    frame, name = frame_id.encode() + b"\x00", encoding.encode() + b"\x00"
+    fixed = bytearray(ENCAPSULATION)
+    fixed += _STAMP_AND_LENGTH.pack(sec, nanosec, len(frame)) + frame
+    fixed += bytes(-(len(fixed) - _HEADER) % 4)
+    fixed += _IMAGE_SIZE.pack(height, width, len(name)) + name + bytes([bool(is_bigendian)])
+    fixed += bytes(-(len(fixed) - _HEADER) % 4)
+    fixed += _IMAGE_DATA.pack(step, len(data))
+    return b"".join((fixed, data))
 
 
 class Voltages(NamedTuple):

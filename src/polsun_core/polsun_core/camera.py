@@ -36,7 +36,7 @@ from polsun_core.geometry import wrap_half_turn
 from polsun_core.head import Status
 from polsun_core.information import chi2_quantile
 from polsun_core.lens import Intrinsics, meridional_rows
-from polsun_core.validation import invalid
+from polsun_core.validation import invalid, setting
 
 MAX_BLOCK_SIZE = 256
 """Superpixels per block side (a block of 512 × 512 pixels is far beyond any use)."""
@@ -80,18 +80,35 @@ class CameraConfig:
     (mast, vehicle, trees).
     """
 
-    layout_deg: tuple[float, ...] = mosaic.SONY_IMX250MZR
-    angle_direction: str = "counter_clockwise"
-    grid_angle_deg: float = 0.0
-    reverse_x: bool = False
-    reverse_y: bool = False
-    block_size: int = 8
-    black_level_dn: float = 0.0
-    saturation_dn: float | None = None
-    min_intensity_snr: float = 10.0
-    inconsistency_significance: float = 1e-6
-    gain_e_per_dn: float | None = None
-    read_noise_e: float | None = None
+    layout_deg: tuple[float, ...] = setting(
+        mosaic.SONY_IMX250MZR, "deg, the four polarizer angles of the 2x2 calculation unit, row-major, "
+        "as the sensor reads out unmirrored (Sony IMX250MZR: 90, 45, 135, 0).")
+    angle_direction: str = setting(
+        "counter_clockwise", "How layout_deg counts on the displayed image from image +x: "
+        "counter_clockwise (towards -y, Sony's) or clockwise.")
+    grid_angle_deg: float = setting(
+        0.0, "deg, the polarizer grid's 0° axis from image +x, counted as angle_direction says "
+        "(a sensor glued in rotated).", (-180.0, 180.0))
+    reverse_x: bool = setting(False, "The camera reads out mirrored left to right (GenICam ReverseX).")
+    reverse_y: bool = setting(False, "The camera reads out mirrored top to bottom (GenICam ReverseY).")
+    block_size: int = setting(8, "Superpixels (2x2 pixels) per block side: one measurement per block.",
+                              (1, MAX_BLOCK_SIZE))
+    black_level_dn: float = setting(0.0, "DN, the pixels' offset (the camera's black level).",
+                                    (0.0, 65535.0))
+    saturation_dn: float | None = setting(
+        None, "DN, a pixel at or above it is saturated; 0 = the encoding's top code (a 12-bit "
+        "camera in mono16: 4095, or 65520 left-aligned).", (0.0, 65535.0))
+    min_intensity_snr: float = setting(
+        10.0, "Blocks whose S0 is below this many of its own standard deviations are dark.",
+        (0.0, 1e6))
+    inconsistency_significance: float = setting(
+        1e-6, "The chance that a block without an edge inside is called inconsistent (two χ² tests).",
+        (1e-15, 0.5))
+    gain_e_per_dn: float | None = setting(
+        None, "e-/DN, the camera's stated conversion gain; 0 = measure the noise from each frame "
+        "(with read_noise_e).", (0.0, 1e6))
+    read_noise_e: float | None = setting(
+        None, "e- rms, the camera's stated read noise, used with gain_e_per_dn.", (0.0, 1e6))
     mask: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
