@@ -353,3 +353,13 @@ def test_sensor_noise_from_gain_and_read_noise():
         mosaic.sensor_noise(0.0, 3.0)
     with pytest.raises(ValueError, match=r"^read_noise_e:"):
         mosaic.sensor_noise(2.5, -1.0)
+
+
+@pytest.mark.parametrize(("gain", "read"), [(2.5, 3.0), (0.3, 0.0), (40.0, 12.0)])
+def test_a_noise_says_its_gain_and_read_noise(gain, read):
+    # the inverse of sensor_noise
+    noise = mosaic.sensor_noise(gain, read)
+    assert noise.gain_e_per_dn == pytest.approx(gain, rel=1e-12)
+    assert noise.read_noise_e == pytest.approx(read, rel=1e-12, abs=1e-12)
+    flat = mosaic.NoiseModel(0.0, 2.0)  # no shot noise: no gain to speak of
+    assert flat.gain_e_per_dn == math.inf and math.isnan(flat.read_noise_e)

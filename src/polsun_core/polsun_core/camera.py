@@ -77,7 +77,8 @@ class CameraConfig:
     inconsistent (module docstring);
     ``gain_e_per_dn`` and ``read_noise_e``: the camera's stated noise, both or neither (None:
     measured from each frame); ``mask``: an image of the frame's size, nonzero = excluded
-    (mast, vehicle, trees).
+    (mast, vehicle, trees). The fields made with `setting` are the camera node's parameters
+    (polsun_camera.camera_parameters, where 0 stands for None).
     """
 
     layout_deg: tuple[float, ...] = setting(

@@ -37,7 +37,7 @@ from polsun_core.information import crlb_model
 from polsun_core.lens import Intrinsics, meridional_rows
 from polsun_core.mosaic import MosaicLayout, NoiseModel, sensor_noise
 from polsun_core.sky import SKY_MODELS, SkyModel, make_sky_model
-from polsun_core.validation import invalid
+from polsun_core.validation import invalid, setting
 
 CIE_CLEAR_SKY = (-1.0, -0.32, 10.0, -3.0, 0.45)
 """CIE standard sky type 12 (clear, low turbidity): a, b of the gradation, c, d, e of the
@@ -68,28 +68,41 @@ class CameraSimConfig:
     ``zenith_level``: the exposure, the zenith's mean pixel as a fraction of the range above
     the black level; ``field_of_view_deg``: the lens's field stop; ``attitude_xyzw``: camera
     optical frame → ENU quaternion; ``sim_start_time``: ISO-8601 UTC of the first frame (empty:
-    the wall clock at the first frame).
+    the wall clock at the first frame). The fields made with `setting` are the camera
+    simulator node's parameters (polsun_camera.camera_sim_node).
     """
 
     latitude_deg: float = HeadSimConfig.latitude_deg
     longitude_deg: float = HeadSimConfig.longitude_deg
     altitude_m: float = HeadSimConfig.altitude_m
-    sim_start_time: str = "2018-06-21T02:00:00"
+    sim_start_time: str = setting(
+        "2018-06-21T02:00:00", "ISO-8601 UTC time of the first simulated frame; empty = now (the "
+        "wall clock at the first frame, and the frames go out at their stamps).")
     attitude_xyzw: tuple[float, float, float, float] = (0.0, 0.0, 0.0, 1.0)
-    sky_model: str = "rayleigh"
-    max_degree_of_polarization: float = 0.7
-    neutral_point_distance_deg: float = 20.0
-    field_of_view_deg: float = 180.0
-    bit_depth: int = 12
-    black_level_dn: float = 0.0
-    gain_e_per_dn: float = 2.5
-    read_noise_e: float = 2.5
-    zenith_level: float = 0.25
-    cloud_count: int = 0
-    cloud_radius_deg: float = 10.0
-    cloud_degree_range: tuple[float, float] = (0.02, 0.05)
-    cloud_brightness: float = 1.5
-    seed: int = 0
+    sky_model: str = setting("rayleigh", "rayleigh or berry.")
+    max_degree_of_polarization: float = setting(0.7, "The sky's largest degree of polarization.",
+                                                (0.01, 1.0))
+    neutral_point_distance_deg: float = setting(
+        20.0, "deg, berry: the neutral points' distance from the sun and the antisun.", (0.0, 45.0))
+    field_of_view_deg: float = setting(
+        180.0, "deg, the lens's field stop: no light reaches the sensor from beyond half of it "
+        "off the axis.", (1.0, 360.0))
+    bit_depth: int = setting(12, "Bits of the converter: 8 or fewer publish mono8, more mono16 "
+                                 "(right-aligned).", (1, 16))
+    black_level_dn: float = setting(0.0, "DN, the offset the simulated camera adds.", (0.0, 65534.0))
+    gain_e_per_dn: float = setting(2.5, "e-/DN, the simulated camera's conversion gain.", (1e-3, 1e4))
+    read_noise_e: float = setting(2.5, "e- rms, the simulated camera's read noise.", (0.0, 1e4))
+    zenith_level: float = setting(
+        0.25, "The exposure: the zenith's mean pixel as a fraction of the range above black.",
+        (1e-6, 100.0))
+    cloud_count: int = setting(0, "Clouds in the sky (random places; each its own E-vector).",
+                               (0, 1000))
+    cloud_radius_deg: float = setting(10.0, "deg, each cloud's radius.", (0.1, 90.0))
+    cloud_degree_range: tuple[float, float] = setting(
+        (0.02, 0.05), "Degree of polarization under a cloud: low, high.")
+    cloud_brightness: float = setting(1.5, "A cloud's radiance relative to the clear sky it covers.",
+                                      (0.01, 100.0))
+    seed: int = setting(0, "Seed of the simulator's random numbers (noise and clouds).", (0, 2**31 - 1))
 
     def __post_init__(self) -> None:
         if self.sim_start_time:

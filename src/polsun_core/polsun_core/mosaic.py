@@ -353,6 +353,19 @@ class NoiseModel:
         """Variance of sums of `count` pixels whose signal above black sums to `signal`."""
         return self.slope * np.maximum(signal, 0.0) + count * self.intercept
 
+    @property
+    def gain_e_per_dn(self) -> float:
+        """The conversion gain (e⁻/DN) of this noise's shot noise, 1/slope (inf without any)."""
+        return 1.0 / self.slope if self.slope > 0.0 else math.inf
+
+    @property
+    def read_noise_e(self) -> float:
+        """The read noise (e⁻ rms) of this noise: what the intercept holds beyond rounding, in
+        electrons (NaN without shot noise to convert by)."""
+        if self.slope <= 0.0:
+            return math.nan
+        return math.sqrt(max(self.intercept - QUANTIZATION_VARIANCE, 0.0)) / self.slope
+
 
 def sensor_noise(gain_e_per_dn: float, read_noise_e: float) -> NoiseModel:
     """The noise of a camera's stated conversion gain (e⁻/DN) and read noise (e⁻ rms):
