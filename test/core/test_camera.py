@@ -242,3 +242,12 @@ def test_the_images_say_which_superpixels_are_valid():
     assert 0.3 < expected.mean() < 0.9 and not expected.all()
     np.testing.assert_array_equal(m.images.valid, expected)
     assert np.all(np.isfinite(m.images.dolp[m.images.valid]))
+
+
+def test_a_black_frame_is_dark_and_a_white_one_saturated():
+    # neither has the noise measured from it, but a pixel at 0 or at the top says enough
+    head = CameraHead(CameraConfig(block_size=4, saturation_dn=4095.0))
+    for value, status in ((0, BlockStatus.DARK), (4095, BlockStatus.SATURATED)):
+        m = head.measure(np.full((FISHEYE.height, FISHEYE.width), value, np.uint16), "mono16", FISHEYE)
+        assert m.noise is None
+        np.testing.assert_array_equal(m.status[~np.isnan(m.view[:, 0])], status)

@@ -12,9 +12,9 @@ so φ = −ψ − π/2, wrapped to (−π/2, π/2], and σ_φ = σ_ψ.
 
 Blocks are left out with a :class:`BlockStatus`: masked (any pixel of the mask nonzero), off
 the lens (the lens model has no ray for the block centre), saturated (any pixel at or above the
-saturation level: the sun's glare), no noise (the frame had too few usable superpixels to
-measure its noise), dark (any pixel at 0, clipped below the converter's range, or S0 below
-``min_intensity_snr`` of its own noise) and inconsistent. That is two χ² tests of what the
+saturation level: the sun's glare), dark (any pixel at 0, clipped below the converter's
+range), no noise (the frame had too few usable superpixels to measure its noise), dark also
+with S0 below ``min_intensity_snr`` of its own noise, and inconsistent, in that order. That is two χ² tests of what the
 measurement assumes, each at half ``inconsistency_significance``: the superpixels'
 redundancies n·I, zero for any light, against their noise (B² dof), and each channel's
 residual from a plane across the block against its noise (4(B² − 3) dof). Either finds an
@@ -275,10 +275,12 @@ class CameraHead:
         low, high = bands.low.reshape(-1), bands.high.reshape(-1)
         plain, centre = bands.plain.reshape(4, -1), bands.centre.reshape(4, -1)
         saturated = high >= saturation
+        # a pixel at 0 is clipped whatever the noise: dark before the noise is asked for
         status = np.select(
-            [geometry.masked, geometry.off_lens, saturated, np.full(saturated.shape, noise is None)],
-            [BlockStatus.MASKED, BlockStatus.OFF_LENS, BlockStatus.SATURATED, BlockStatus.NO_NOISE],
-            BlockStatus.OK).astype(np.int64)
+            [geometry.masked, geometry.off_lens, saturated, low <= 0,
+             np.full(saturated.shape, noise is None)],
+            [BlockStatus.MASKED, BlockStatus.OFF_LENS, BlockStatus.SATURATED, BlockStatus.DARK,
+             BlockStatus.NO_NOISE], BlockStatus.OK).astype(np.int64)
         n = status.size
         phi = phi_stddev = degree = degree_stddev = intensity = np.full(n, np.nan)
         if noise is not None:
@@ -292,7 +294,7 @@ class CameraHead:
             plane_chi2 = np.sum(bands.plane_residual.reshape(4, -1) / noise.variance(signal / count, 1.0),
                                 axis=0)
             with np.errstate(invalid="ignore", divide="ignore"):
-                dark = (low <= 0) | ~(pol.intensity > cfg.min_intensity_snr * np.sqrt(pol.intensity_variance))
+                dark = ~(pol.intensity > cfg.min_intensity_snr * np.sqrt(pol.intensity_variance))
             inconsistent = ~(redundancy_chi2 <= self._chi2_limit[0]) | ~(plane_chi2 <= self._chi2_limit[1])
             status = np.select([status != BlockStatus.OK, dark, inconsistent],
                                [status, BlockStatus.DARK, BlockStatus.INCONSISTENT], BlockStatus.OK)
