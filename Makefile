@@ -33,7 +33,8 @@ $(VENV)/.polsun-ros2-tools: $(VENV)/.polsun-bootstrap $(wildcard $(ROS2_TOOLS)/i
 lint: build
 	$(ENV) && ruff check src test bench scripts \
 	  && mypy src/polsun_core/polsun_core \
-	  && mypy src/polsun_common/polsun_common src/polsun_driver/polsun_driver src/polsun_estimator/polsun_estimator
+	  && mypy src/polsun_common/polsun_common src/polsun_driver/polsun_driver src/polsun_estimator/polsun_estimator \
+	       src/polsun_camera/polsun_camera
 
 # pytest in parallel worker processes (pytest-xdist), each on a DDS domain of its own
 # (test/nodes/conftest.py); PYTEST_WORKERS=0 runs it in one process.

@@ -119,3 +119,38 @@ def test_bag_writer_chunks_equal_rosbags_own_byte_for_byte(tmp_path):
     files = sorted(p.name for p in theirs.iterdir())
     match, mismatch, errors = filecmp.cmpfiles(ours, theirs, files, shallow=False)
     assert match == files and mismatch == errors == []
+
+
+def test_messages_larger_than_a_chunk_are_written_as_rosbags_writes_them(tmp_path):
+    """A camera's frames close their chunk on their own: BagWriter writes them from their own
+    buffers (mcap_block.write_large), and the file is the one rosbags' Writer gives."""
+    rng = np.random.default_rng(12)
+    count = 60
+    topic = rng.integers(0, 3, count)
+    times = np.cumsum(rng.integers(0, 1000, count)) + 10**18
+    # small ones between frames of 1-3 MB, and some just around the chunk's limit
+    sizes = np.where(rng.random(count) < 0.5, rng.integers(1_000_000, 3_000_000, count),
+                     rng.integers(0, 2000, count))
+    sizes[:6] = [mcap_block.CHUNK_LIMIT - mcap_block.MESSAGE_RECORD - d for d in (-1, 0, 1, 2, 100, 5000)]
+    data = [rng.bytes(int(n)) for n in sizes]
+    ours, theirs = tmp_path / "ours" / "bag", tmp_path / "theirs" / "bag"
+    ours.parent.mkdir()
+    theirs.parent.mkdir()
+    with BagWriter(ours) as writer:
+        for name, type_name in zip(TOPICS, TYPES):
+            writer.add_topic(name, type_name)
+        for k, t, d in zip(topic.tolist(), times.tolist(), data):
+            writer.write(TOPICS[k], t, memoryview(d))
+    reference = Writer(theirs, version=9, storage_plugin=StoragePlugin.MCAP)
+    reference.open()
+    connections = [reference.add_connection(name, type_name, typestore=typestore(),
+                                            offered_qos_profiles=[])
+                   for name, type_name in zip(TOPICS, TYPES)]
+    for k, t, d in zip(topic.tolist(), times.tolist(), data):
+        reference.write(connections[k], t, d)
+    reference.close()
+    files = sorted(p.name for p in theirs.iterdir())
+    match, mismatch, errors = filecmp.cmpfiles(ours, theirs, files, shallow=False)
+    assert match == files and mismatch == errors == []
+    with BagReader(ours) as reader:
+        assert [(t, d) for _, _, t, d in reader.messages(TOPICS)] == list(zip(times.tolist(), data))

@@ -156,8 +156,20 @@ class DurableMcapWriter(McapWriter):
         self._on_disk_end = self.bio.tell()
         self._on_disk_chunks = 0
 
+    def write(self, connection: Connection, timestamp: int, data: bytes | memoryview) -> None:
+        if self.chunk.bio.tell() + mcap_block.MESSAGE_RECORD + len(data) <= mcap_block.CHUNK_LIMIT:
+            super().write(connection, timestamp, data)
+            return
+        # The message closes the chunk (a camera's frame does on its own): the same records,
+        # written from the message's buffer rather than copied into the chunk's.
+        mcap_block.write_large(self, connection.id, timestamp, data)
+        self._chunk_written()
+
     def close_chunk(self) -> None:
         mcap_block.close_chunk(self)  # rosbags' records, written faster
+        self._chunk_written()
+
+    def _chunk_written(self) -> None:
         # A chunk and its message index are in the file: that much survives a SIGKILL.
         self._on_disk = OnDisk(dict(self.channel_stats), self.message_start_time,
                                self.message_end_time)

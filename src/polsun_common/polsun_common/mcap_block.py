@@ -42,6 +42,8 @@ from rosbags.rosbag2.storage_mcap import (
 MESSAGE_OPCODE = 0x05
 CHUNK_LIMIT = 2**20
 """rosbags closes a chunk once its records pass this many bytes."""
+MESSAGE_RECORD = 31
+"""Bytes of a Message record besides its data (opcode, length, channel, sequence, two times)."""
 # opcode, record length, channel id, sequence (0), log time, publish time (= log time)
 _RECORD_HEADER = np.dtype([("op", "u1"), ("length", "<u8"), ("channel", "<u2"),
                            ("sequence", "<u4"), ("log_time", "<u8"), ("publish_time", "<u8")])
@@ -118,14 +120,43 @@ def close_chunk(storage: McapWriter) -> None:
     """rosbags' `McapWriter.close_chunk`: the same records, with each channel's message index
     packed by numpy rather than written entry by entry (a fifth of process_bag's time).
     `bag_storage.DurableMcapWriter` closes its chunks with it."""
+    chunk = storage.chunk
+    _write_chunk(storage, [chunk.bio.getbuffer()])
+
+
+def write_large(storage: McapWriter, channel: int, timestamp: int, data: bytes | memoryview) -> None:
+    """rosbags' `McapWriter.write` of a message that takes the pending chunk past CHUNK_LIMIT,
+    so that the chunk closes after it: the same records, the message written to the file from
+    its own buffer. rosbags copies it six times on the way, which for a camera's frames of
+    megabytes is most of a recorder's time."""
+    chunk = storage.chunk
+    storage.message_start_time = min(timestamp, storage.message_start_time)
+    storage.message_end_time = max(timestamp, storage.message_end_time)
+    storage.channel_stats[channel] += 1
+    chunk.message_start_time = min(timestamp, chunk.message_start_time)
+    chunk.message_end_time = max(timestamp, chunk.message_end_time)
+    chunk.msgs[channel].append((timestamp, chunk.bio.tell()))
+    header = np.zeros(1, _RECORD_HEADER)
+    header[0] = (MESSAGE_OPCODE, _RECORD_HEADER.itemsize - 9 + len(data), channel, 0, timestamp, timestamp)
+    _write_chunk(storage, [chunk.bio.getbuffer(), header.tobytes(), data])
+
+
+def _write_chunk(storage: McapWriter, records: list[bytes | memoryview]) -> None:
+    """The pending chunk's Chunk record, its records being `records` one after another, with its
+    message indexes, and a new pending chunk. Without compression the records go to the file
+    as they are, each with one write."""
     chunk, out = storage.chunk, storage.bio
-    uncompressed = chunk.bio.getvalue()
-    compressed = storage.compressor(uncompressed)
+    size = sum(len(r) for r in records)
+    if storage.compression:
+        records = [storage.compressor(b"".join(records))]
+    compressed = sum(len(r) for r in records)
     times = (np.array([chunk.message_start_time, chunk.message_end_time], "<u8").tobytes())
     chunk_start = out.tell()
-    out.write(_record(0x06, times + len(uncompressed).to_bytes(8, "little") + bytes(4)
-                      + _string(storage.compression) + len(compressed).to_bytes(8, "little")
-                      + compressed))
+    head = (times + size.to_bytes(8, "little") + bytes(4) + _string(storage.compression)
+            + compressed.to_bytes(8, "little"))
+    out.write(bytes((0x06,)) + (len(head) + compressed).to_bytes(8, "little") + head)
+    for record in records:
+        out.write(record)
     chunk_end = out.tell()
     offsets = []
     for cid, msgs in chunk.msgs.items():
@@ -140,7 +171,7 @@ def close_chunk(storage: McapWriter) -> None:
     for cid, offset in offsets:
         index.write(cid.to_bytes(2, "little") + offset.to_bytes(8, "little"))
     index.write((out.tell() - chunk_end).to_bytes(8, "little") + _string(storage.compression)
-                + len(compressed).to_bytes(8, "little") + len(uncompressed).to_bytes(8, "little"))
+                + compressed.to_bytes(8, "little") + size.to_bytes(8, "little"))
     storage.chunks.append(index)
     storage.chunk = PendingChunk(2**63 - 1, 0, BytesIO(), defaultdict(list))
 
