@@ -111,9 +111,9 @@ class Layout:
         kind, offsets = self.fields[name]
         if name not in self._steps:
             # checked once per field: a PolarizationArray of a camera has thousands of elements
-            step = offsets[1] - offsets[0] if len(offsets) > 1 else kind.itemsize
-            self._steps[name] = (None if any(b - a != step for a, b in itertools.pairwise(offsets))
-                                 else step)
+            even = offsets[1] - offsets[0] if len(offsets) > 1 else kind.itemsize
+            self._steps[name] = (None if any(b - a != even for a, b in itertools.pairwise(offsets))
+                                 else even)
         step = self._steps[name]
         if step is None or not rows.flags.c_contiguous:
             return None
