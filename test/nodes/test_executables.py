@@ -15,9 +15,10 @@ from ament_index_python.packages import get_package_prefix
 from conftest import load_script
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "polsun.yaml"
+CAMERA_CONFIG = CONFIG.with_name("camera.yaml")
 NODES = [("polsun_driver", "driver"), ("polsun_estimator", "estimator"),
          ("polsun_estimator", "head"), ("polsun_estimator", "monitor"),
-         ("polsun_estimator", "heading")]
+         ("polsun_estimator", "heading"), ("polsun_camera", "camera"), ("polsun_camera", "camera_sim")]
 STARTED = "[INFO]"  # every node logs one line once it is up
 # ... except the monitor, which prints (flushed) once its timer runs.
 UP = {"monitor": "waiting for"}
@@ -37,8 +38,9 @@ def executable(package: str, name: str) -> str:
 
 
 def start(package: str, name: str, *ros_args: str) -> subprocess.Popen:
+    config = CAMERA_CONFIG if package == "polsun_camera" else CONFIG
     return subprocess.Popen(
-        [executable(package, name), "--ros-args", "--params-file", str(CONFIG), *ros_args],
+        [executable(package, name), "--ros-args", "--params-file", str(config), *ros_args],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
@@ -115,6 +117,13 @@ BAD_PARAMETERS = [
     ("polsun_estimator", "monitor", "print_period_s", "0.0"),
     ("polsun_estimator", "heading", "latitude_deg", "95.0"),
     ("polsun_estimator", "heading", "max_sun_elevation_deg", "-10.0"),
+    ("polsun_camera", "camera", "block_size", "0"),
+    ("polsun_camera", "camera", "angle_direction", "widdershins"),
+    ("polsun_camera", "camera", "mask_file", "/nonexistent/mask.png"),
+    ("polsun_camera", "camera_sim", "lens", "telephoto"),
+    ("polsun_camera", "camera_sim", "image_width", "321"),
+    ("polsun_camera", "camera_sim", "sky_model", "mie"),
+    ("polsun_camera", "camera_sim", "latitude_deg", "91.0"),
 ]
 
 
