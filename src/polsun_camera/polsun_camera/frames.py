@@ -167,20 +167,21 @@ def polarization_images(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
 def false_colour(aolp: np.ndarray, dolp: np.ndarray, valid: np.ndarray) -> np.ndarray:
     """rgb8 (..., 3) for people: hue = AoLP (0 at ±90°, axial), saturation 1, value = DoLP
     (clipped to [0, 1]), black where not valid."""
-    hue = (aolp.astype(np.float64) + 0.5 * math.pi) * (6.0 / math.pi)  # [0, 6]: sectors
-    sector = np.floor(hue)
-    rising = hue - sector  # within the sector
-    sector = sector.astype(np.int64) % 6
-    value = np.where(valid, np.clip(dolp, 0.0, 1.0), 0.0)
-    falling = value * (1.0 - rising)
-    rising *= value
-    zero = np.zeros_like(value)
-    # (r, g, b) per sector of the HSV hexcone, with s = 1
-    channels = [np.choose(sector, options) for options in (
-        (value, falling, zero, zero, rising, value),
-        (rising, value, value, falling, zero, zero),
-        (zero, zero, rising, value, value, falling))]
-    return np.rint(255.0 * np.stack(channels, axis=-1)).astype(np.uint8)
+    hue = aolp.astype(np.float32) + np.float32(0.5 * math.pi)
+    hue *= np.float32(6.0 / math.pi)  # [0, 6]: the six sectors of the HSV hexcone
+    value = np.where(valid, np.clip(dolp, 0.0, 1.0), 0.0).astype(np.float32)
+    value *= np.float32(255.0)
+    out = np.empty((*aolp.shape, 3), dtype=np.uint8)
+    # with s = 1, each channel is a trapezoid in the hue: r = |h − 3| − 1, g = 2 − |h − 2|,
+    # b = 2 − |h − 4|, each clipped to [0, 1]
+    for channel, (centre, sign, offset) in enumerate(((3.0, 1.0, -1.0), (2.0, -1.0, 2.0), (4.0, -1.0, 2.0))):
+        level = np.abs(hue - np.float32(centre))
+        level *= np.float32(sign)
+        level += np.float32(offset)
+        np.clip(level, 0.0, 1.0, out=level)
+        level *= value
+        out[..., channel] = np.rint(level)
+    return out
 
 
 def image_outputs(frame: Frame) -> tuple[bytes, bytes, bytes]:
