@@ -1,4 +1,5 @@
-# The two commands of the README: `make demo` and `make test`. Both set up what they need.
+# The two commands of the README: `make demo` and `make test`. Both set up what they need; so does
+# `make demo-camera` (docs/camera.md).
 SHELL := /bin/bash
 .SHELLFLAGS := -eo pipefail -c
 VENV ?= .venv
@@ -12,7 +13,7 @@ DEMO_SECONDS ?= 20
 ROS2_TOOLS ?= ../shared/ros2-tools
 ROS2_TOOLS_STAMP := $(if $(filter jazzy,$(ROS_DISTRO)),,$(if $(wildcard $(ROS2_TOOLS)/install.sh),$(VENV)/.polsun-ros2-tools))
 
-.PHONY: build tools lint test demo reproduce bench clean
+.PHONY: build tools lint test demo demo-camera reproduce bench clean
 
 build: install/.polsun-built
 
@@ -45,6 +46,11 @@ test: build tools lint
 
 demo: build
 	$(ENV) && python scripts/demo.py --seconds $(DEMO_SECONDS)
+
+# The polarization camera: the simulated camera through the camera node, per frame the blocks
+# measured and the noise measured from the frames (docs/camera.md).
+demo-camera: build
+	$(ENV) && python scripts/demo_camera.py --seconds $(DEMO_SECONDS)
 
 # The seed's turntable experiment: docs/seed_reproduction.md and docs/figures/seed_*.png.
 reproduce: build

@@ -234,13 +234,17 @@ class CameraSimNode(Node):
 
     # -- diagnostics --------------------------------------------------------------------------
     def _publish_diagnostics(self) -> None:
+        config = self._simulator.config
         level = diagnostics.WARN if self._late else diagnostics.OK
         message = f"{self._late} frames late" if self._late else self._state
         self._diagnostics_pub.publish(diagnostics.array(
             Header(stamp=self.get_clock().now().to_msg()),
             [diagnostics.status(f"{self.get_name()}: simulated camera", self._frame_id, level, message,
                                 {"frames_published": self._published, "frames_late": self._late,
-                                 "render_ms": f"{1e3 * self._render_s:.1f}", "state": self._state})]))
+                                 "render_ms": f"{1e3 * self._render_s:.1f}", "state": self._state,
+                                 # the truth a camera node's measured noise compares with
+                                 "noise.gain_e_per_dn": f"{config.gain_e_per_dn:.4g}",
+                                 "noise.read_noise_e": f"{config.read_noise_e:.4g}"})]))
 
 
 main = main_of(NODE_NAME, CameraSimNode)
