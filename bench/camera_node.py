@@ -8,7 +8,8 @@
    fastest in brackets), against resolution and block size; and the simulated camera's render.
 2. record_bag (a process of its own, as `ros2 run`) recording `image_raw` and `camera_info`
    from a publisher of 2448×2048 mono16 frames (10 MB) at --fps: frames published and recorded,
-   messages and megabytes per second written, with its default crash bound (--max-loss-s 1).
+   messages and megabytes per second written, with its default crash bound (--max-loss-s 1);
+   with Fast DDS's default transports and with config/fastdds_large_data.xml.
 
     python bench/camera_node.py [--repeat 7] [--frames 50] [--fps 10]
 
@@ -112,6 +113,13 @@ def per_frame(repeat: int) -> None:
         print(f"| {width}×{height} | {cell(figures)} |")
 
 
+def describe(lost: dict[str, list[int]]) -> str:
+    """Which frames' messages a recording lacks, by topic."""
+    text = "; ".join(f"{topic.lstrip('/')} " + ", ".join(f"#{k}" for k in frames)
+                     for topic, frames in lost.items() if frames)
+    return text or "none"
+
+
 def cpu_seconds(pid: int) -> float:
     """User and system CPU time of a process so far (Linux /proc)."""
     fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
@@ -159,26 +167,46 @@ def recorder(frames: int, fps: float) -> None:
         node.destroy_node()
         rclpy.try_shutdown()
         process.send_signal(signal.SIGINT)
-        process.communicate(timeout=60)
+        _, errors = process.communicate(timeout=60)
+        for line in errors.splitlines():
+            if "WARN" in line or "ERROR" in line:
+                print(f"record_bag: {line}", file=sys.stderr)
     with BagReader(bag) as reader:
         counts = {topic: count for topic, (_, count) in reader.topics().items()}
         log_times = [t for _, _, t, _ in reader.messages(["/image_raw"])]
-        stamps = {int.from_bytes(d[4:8], "little", signed=True) * NS_PER_S + int.from_bytes(d[8:12], "little")
-                  for _, _, _, d in reader.messages(["/image_raw"])}
-    lost = [k for k in range(frames) if STAMP + round(k * NS_PER_S / fps) not in stamps]
+        stamps = {topic: {int.from_bytes(d[4:8], "little", signed=True) * NS_PER_S
+                          + int.from_bytes(d[8:12], "little") for _, _, _, d in reader.messages([topic])}
+                  for topic in ("/image_raw", "/camera_info")}
+    lost = {topic: [k for k in range(frames) if STAMP + round(k * NS_PER_S / fps) not in recorded]
+            for topic, recorded in stamps.items()}
     size_mb = sum(f.stat().st_size for f in bag.iterdir()) / 1e6
     span = (log_times[-1] - log_times[0]) / NS_PER_S if len(log_times) > 1 else float("nan")
     shutil.rmtree(directory, ignore_errors=True)
     recorded = counts.get("/image_raw", 0)
-    print("| frames published | at | acknowledged | image_raw recorded | frames lost | camera_info recorded "
-          "| messages/s written | MB/s written | recorder's CPU per frame | bag |")
-    print("|---|---|---|---|---|---|---|---|---|---|")
     print(f"| {frames} ({frames / published_s:.1f} fps) | {width}×{height} mono16, "
           f"{2 * width * height / 1e6:.1f} MB | {'yes' if acknowledged else 'no'} | {recorded} "
-          f"| {', '.join(f'#{k}' for k in lost) or 'none'} "
-          f"| {counts.get('/camera_info', 0)} | {(recorded + counts.get('/camera_info', 0)) / span:.1f} "
+          f"| {counts.get('/camera_info', 0)} | {describe(lost)} "
+          f"| {(recorded + counts.get('/camera_info', 0)) / span:.1f} "
           f"| {size_mb * (recorded - 1) / max(recorded, 1) / span:.0f} | {1e3 * busy_s / frames:.0f} ms "
-          f"| {size_mb:.0f} MB |")
+          f"| {size_mb:.0f} MB |", flush=True)
+
+
+TRANSPORTS = {"Fast DDS's defaults": None, "config/fastdds_large_data.xml":
+              Path(__file__).resolve().parents[1] / "config" / "fastdds_large_data.xml"}
+"""Fast DDS reads its profiles once per process: each is measured in a process of its own."""
+
+
+def recorders(frames: int, fps: float) -> None:
+    print("| transport | frames published | at | acknowledged | image_raw recorded | camera_info recorded "
+          "| lost | messages/s written | MB/s written | recorder's CPU per frame | bag |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|")
+    for name, profile in TRANSPORTS.items():
+        env = {k: v for k, v in os.environ.items() if k != "FASTRTPS_DEFAULT_PROFILES_FILE"}
+        if profile is not None:
+            env["FASTRTPS_DEFAULT_PROFILES_FILE"] = str(profile)
+        row = subprocess.run([sys.executable, __file__, "--recorder-row", "--frames", str(frames), "--fps",
+                              str(fps)], env=env, capture_output=True, text=True, check=True).stdout
+        print(f"| {name} {row.strip().splitlines()[-1]}")
 
 
 def main() -> int:
@@ -190,13 +218,18 @@ def main() -> int:
                         help="the per-frame figures only")
     parser.add_argument("--recorder-only", dest="per_frame", action="store_false",
                         help="the recorder's figures only")
+    parser.add_argument("--recorder-row", action="store_true",
+                        help="one recorder run with this process's transport, as a table row")
     args = parser.parse_args()
+    if args.recorder_row:
+        recorder(args.frames, args.fps)
+        return 0
     if args.per_frame:
         per_frame(args.repeat)
     if args.recorder:
         if args.per_frame:
             print()
-        recorder(args.frames, args.fps)
+        recorders(args.frames, args.fps)
     return 0
 
 

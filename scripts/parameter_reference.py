@@ -14,6 +14,8 @@ from pathlib import Path
 
 from rclpy.parameter import Parameter
 
+from polsun_camera.camera_parameters import CAMERA_NODE_PARAMETERS, CAMERA_PARAMETERS
+from polsun_camera.camera_sim_node import CAMERA_SIM_PARAMETERS
 from polsun_common.attitude_parameters import ATTITUDE_PARAMETERS
 from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS
 from polsun_common.markers import MARKER_PARAMETERS
@@ -55,8 +57,8 @@ naming the parameter and exit code 2.
 SECTIONS: tuple[tuple[str, str, tuple[ParameterSpec, ...]], ...] = (
     ("The head", "Shared by the driver, the estimator, `head`, `process_bag` and `calibrate` "
      "(read-only in the driver).", HEAD_PARAMETERS),
-    ("The site", "Shared by the simulated head, the sun compass and the estimator's "
-     "`ephemeris_sign`.", SITE_PARAMETERS),
+    ("The site", "Shared by the simulated head, the simulated camera, the sun compass and the "
+     "estimator's `ephemeris_sign`.", SITE_PARAMETERS),
     ("Driver: `ros2 run polsun_driver driver`", "Frames from a CAN bus, a CAN log or the simulated "
      "head; all go through the same decoding and cycle assembly.", DRIVER_PARAMETERS),
     ("Simulated head (`source: sim`)", "Declared from the fields of "
@@ -75,6 +77,13 @@ SECTIONS: tuple[tuple[str, str, tuple[ParameterSpec, ...]], ...] = (
      "`head_orientation`: how their samples give the head's attitude at each cycle's stamp "
      "([attitude.md](attitude.md)).", ATTITUDE_PARAMETERS),
     ("Monitor: `ros2 run polsun_estimator monitor`", "", MONITOR_PARAMETERS),
+    ("Polarization camera: `ros2 run polsun_camera camera`", "The camera head's settings are "
+     "declared from the fields of `polsun_core.camera.CameraConfig`, where 0 stands for none; also "
+     "read by `process_camera_bag` (docs/camera.md).", CAMERA_PARAMETERS + CAMERA_NODE_PARAMETERS),
+    ("Simulated camera: `ros2 run polsun_camera camera_sim`", "With the site above; the sky, the "
+     "clouds and the sensor are declared from the fields of `polsun_core.camera_sim.CameraSimConfig` "
+     "(the simulated sensor's noise and offset as `sim_*`, so that a shared file does not give them "
+     "to the camera node).", CAMERA_SIM_PARAMETERS),
 )
 
 _TYPE = {Parameter.Type.BOOL: "bool", Parameter.Type.INTEGER: "int", Parameter.Type.DOUBLE: "double",

@@ -57,8 +57,9 @@ CAMERA_SIM_PARAMETERS = (
     ParameterSpec("frame_rate_hz", Parameter.Type.DOUBLE, "Hz, frames per second of simulated time.",
                   default=2.0, read_only=True, floating_range=(0.001, 1000.0)),
     ParameterSpec("playback_rate", Parameter.Type.DOUBLE,
-                  "Pacing when sim_start_time is set: 1.0 = real time, 0 = as fast as the frames "
-                  "render.", default=1.0, read_only=True, floating_range=(0.0, 1000.0)),
+                  "Pacing: 1.0 = real time (without sim_start_time: each frame at its wall-clock "
+                  "stamp), 0 = as fast as the frames render.", default=1.0, read_only=True,
+                  floating_range=(0.0, 1000.0)),
     ParameterSpec("sim_duration_s", Parameter.Type.DOUBLE,
                   "s of simulated time, then the node stops; 0 = no end.", default=0.0,
                   read_only=True, floating_range=(0.0, 1e9)),

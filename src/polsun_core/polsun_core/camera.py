@@ -14,8 +14,9 @@ Blocks are left out with a :class:`BlockStatus`: masked (any pixel of the mask n
 the lens (the lens model has no ray for the block centre), saturated (any pixel at or above the
 saturation level: the sun's glare), dark (any pixel at 0, clipped below the converter's
 range), no noise (the frame had too few usable superpixels to measure its noise), dark also
-with S0 below ``min_intensity_snr`` of its own noise, and inconsistent, in that order. That is two χ² tests of what the
-measurement assumes, each at half ``inconsistency_significance``: the superpixels'
+with S0 below ``min_intensity_snr`` of its own noise, and inconsistent, in that order.
+Inconsistent is two χ² tests of what the measurement assumes, each at half
+``inconsistency_significance``: the superpixels'
 redundancies n·I, zero for any light, against their noise (B² dof), and each channel's
 residual from a plane across the block against its noise (4(B² − 3) dof). Either finds an
 edge inside the block (the horizon, a cloud's border, the lens's field stop), which would bias
