@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import colorsys
 import math
+import subprocess
 
 import numpy as np
 import pytest
@@ -472,3 +473,14 @@ def test_the_simulated_camera_stamps_frames_at_its_rate_and_sim_start_time(ros_c
     assert set(stamps) & {nanoseconds(c.clock) for c in clocks}
     assert images[0].encoding == "mono8" and max(images[0].data) <= 255
     sim.close()
+
+
+def test_the_simulated_camera_stops_after_its_duration(tmp_path):
+    # as ros2 run starts it: the frames of sim_duration_s as fast as they render, then exit 0
+    from test_executables import executable
+    process = subprocess.run(
+        [executable("polsun_camera", "camera_sim"), "--ros-args", *(a for p in (
+            *SIM_PARAMETERS, "playback_rate:=0.0", "sim_duration_s:=1.0") for a in ("-p", p))],
+        capture_output=True, text=True, timeout=60)
+    assert process.returncode == 0, process.stderr
+    assert "4 frames published" in process.stderr and "Traceback" not in process.stderr
