@@ -23,6 +23,7 @@ from sensor_msgs.msg import CameraInfo, Image
 from test_inputs import Probe, _failing
 
 from polsun_camera.camera_node import CameraNode
+from polsun_camera.camera_parameters import read_mask
 from polsun_camera.camera_sim_node import CameraSimNode, camera_info
 from polsun_common import cdr
 from polsun_common.parameters import ConfigError
@@ -484,3 +485,20 @@ def test_the_simulated_camera_stops_after_its_duration(tmp_path):
         capture_output=True, text=True, timeout=60)
     assert process.returncode == 0, process.stderr
     assert "4 frames published" in process.stderr and "Traceback" not in process.stderr
+
+
+def test_a_mask_is_read_by_its_colours(tmp_path):
+    rgba = np.zeros((4, 6, 4), np.uint8)
+    rgba[1, 2, 3] = 255  # alpha alone excludes nothing
+    rgba[2, 3, 0] = 9
+    PngImage.fromarray(rgba, "RGBA").save(tmp_path / "rgba.png")
+    np.testing.assert_array_equal(np.argwhere(read_mask(str(tmp_path / "rgba.png"))), [[2, 3]])
+    palette = PngImage.fromarray(np.array([[0, 1], [1, 0]], np.uint8), "P")
+    palette.putpalette([255, 0, 0, 0, 0, 0])  # index 0 is red, index 1 black
+    palette.save(tmp_path / "palette.png")
+    np.testing.assert_array_equal(read_mask(str(tmp_path / "palette.png")) != 0,
+                                  [[True, False], [False, True]])
+    grey = np.zeros((3, 3), np.uint16)
+    grey[0, 1] = 1
+    PngImage.fromarray(grey).save(tmp_path / "grey16.png")
+    np.testing.assert_array_equal(np.argwhere(read_mask(str(tmp_path / "grey16.png"))), [[0, 1]])

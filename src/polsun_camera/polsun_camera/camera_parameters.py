@@ -53,11 +53,12 @@ def read_mask(path: str) -> np.ndarray:
 
     try:
         with Image.open(path) as image:
-            pixels = np.asarray(image)
+            # a palette's indices say nothing of black: its colours do
+            pixels = np.asarray(image.convert("RGBA") if image.mode in ("P", "PA") else image)
     except (OSError, UnidentifiedImageError) as error:
         raise ConfigError(f"parameter 'mask_file': cannot read {path!r}: {error}") from None
-    if pixels.ndim == 3:
-        pixels = pixels[..., :3].max(axis=-1) if pixels.shape[-1] in (3, 4) else pixels.max(axis=-1)
+    if pixels.ndim == 3:  # grey and alpha, RGB, RGBA: the colour channels
+        pixels = pixels[..., :3 if pixels.shape[-1] >= 3 else 1].max(axis=-1)
     return pixels
 
 

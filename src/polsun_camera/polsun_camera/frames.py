@@ -32,6 +32,7 @@ import numpy as np
 
 from polsun_common import cdr, inputs
 from polsun_common.inputs import Rejected
+from polsun_common.messages import NOT_REPORTED
 from polsun_common.stamps import NS_PER_S
 from polsun_core import mosaic
 from polsun_core.camera import BlockStatus, CameraConfig, CameraHead, CameraMeasurement
@@ -42,8 +43,6 @@ MAX_BLOCKS = 2**16
 """Blocks a PolarizationArray can number (PolarizationMeasurement.sensor_id is uint16)."""
 CAMERA_INFO_BUFFER = 32
 """Camera infos kept by stamp, for images that arrive after the next one's camera info."""
-NOT_MEASURED = -1.0
-"""REP-145's "not reported": the σ and degree of a block, the DoLP of a superpixel, without one."""
 _NO_MEASUREMENT_IGNORES = (BlockStatus.OK, BlockStatus.MASKED, BlockStatus.OFF_LENS)
 
 
@@ -56,10 +55,6 @@ class Frame:
     sec: int
     nanosec: int
     frame_id: str
-
-    @property
-    def stamp_ns(self) -> int:
-        return self.sec * NS_PER_S + self.nanosec
 
     def unusable(self) -> str | None:
         """Why the frame has no measurement (the status most of its blocks have, beyond the
@@ -113,6 +108,7 @@ class FrameProcessor:
             raise Rejected(str(error).split(":")[0], str(error)) from None
         self.intrinsics = intrinsics
         self._by_stamp[stamp] = intrinsics
+        self._by_stamp.move_to_end(stamp)
         while len(self._by_stamp) > CAMERA_INFO_BUFFER:
             self._by_stamp.popitem(last=False)
         return intrinsics
@@ -160,7 +156,7 @@ def polarization_images(frame: Frame) -> tuple[np.ndarray, np.ndarray]:
     images = frame.measurement.images
     assert images is not None, "measured without images"
     aolp = np.where(images.valid, images.aolp, np.float32(0.0))
-    dolp = np.where(images.valid, images.dolp, np.float32(NOT_MEASURED))
+    dolp = np.where(images.valid, images.dolp, np.float32(NOT_REPORTED))
     return aolp, dolp
 
 
@@ -200,8 +196,8 @@ def polarization_fields(m: CameraMeasurement) -> dict[str, np.ndarray]:
     measured = m.ok & np.isfinite(m.phi) & np.isfinite(m.phi_stddev)
     phi = np.where(measured, m.phi, 0.0)
     return {"angle": phi,
-            "angle_stddev": np.where(measured, m.phi_stddev, NOT_MEASURED),
-            "degree": np.where(measured & np.isfinite(m.degree), m.degree, NOT_MEASURED),
+            "angle_stddev": np.where(measured, m.phi_stddev, NOT_REPORTED),
+            "degree": np.where(measured & np.isfinite(m.degree), m.degree, NOT_REPORTED),
             "e_vector": np.where(measured[:, None], e_vectors(m.a, m.b, phi), 0.0),
             "used": measured}
 
