@@ -1,4 +1,5 @@
-# The two commands of the README: `make demo` and `make test`. Both set up what they need.
+# The two commands of the README: `make demo` and `make test`. Both set up what they need; so does
+# `make demo-camera` (docs/camera.md).
 SHELL := /bin/bash
 .SHELLFLAGS := -eo pipefail -c
 VENV ?= .venv
@@ -12,7 +13,7 @@ DEMO_SECONDS ?= 20
 ROS2_TOOLS ?= ../shared/ros2-tools
 ROS2_TOOLS_STAMP := $(if $(filter jazzy,$(ROS_DISTRO)),,$(if $(wildcard $(ROS2_TOOLS)/install.sh),$(VENV)/.polsun-ros2-tools))
 
-.PHONY: build tools lint test demo reproduce bench clean
+.PHONY: build tools lint test demo demo-camera reproduce bench clean
 
 build: install/.polsun-built
 
@@ -33,7 +34,8 @@ $(VENV)/.polsun-ros2-tools: $(VENV)/.polsun-bootstrap $(wildcard $(ROS2_TOOLS)/i
 lint: build
 	$(ENV) && ruff check src test bench scripts \
 	  && mypy src/polsun_core/polsun_core \
-	  && mypy src/polsun_common/polsun_common src/polsun_driver/polsun_driver src/polsun_estimator/polsun_estimator
+	  && mypy src/polsun_common/polsun_common src/polsun_driver/polsun_driver src/polsun_estimator/polsun_estimator \
+	       src/polsun_camera/polsun_camera
 
 # pytest in parallel worker processes (pytest-xdist), each on a DDS domain of its own
 # (test/nodes/conftest.py); PYTEST_WORKERS=0 runs it in one process.
@@ -44,6 +46,11 @@ test: build tools lint
 
 demo: build
 	$(ENV) && python scripts/demo.py --seconds $(DEMO_SECONDS)
+
+# The polarization camera: the simulated camera through the camera node, per frame the blocks
+# measured and the noise measured from the frames (docs/camera.md).
+demo-camera: build
+	$(ENV) && python scripts/demo_camera.py --seconds $(DEMO_SECONDS)
 
 # The seed's turntable experiment: docs/seed_reproduction.md and docs/figures/seed_*.png.
 reproduce: build

@@ -12,10 +12,11 @@ so φ = −ψ − π/2, wrapped to (−π/2, π/2], and σ_φ = σ_ψ.
 
 Blocks are left out with a :class:`BlockStatus`: masked (any pixel of the mask nonzero), off
 the lens (the lens model has no ray for the block centre), saturated (any pixel at or above the
-saturation level: the sun's glare), no noise (the frame had too few usable superpixels to
-measure its noise), dark (any pixel at 0, clipped below the converter's range, or S0 below
-``min_intensity_snr`` of its own noise) and inconsistent. That is two χ² tests of what the
-measurement assumes, each at half ``inconsistency_significance``: the superpixels'
+saturation level: the sun's glare), dark (any pixel at 0, clipped below the converter's
+range), no noise (the frame had too few usable superpixels to measure its noise), dark also
+with S0 below ``min_intensity_snr`` of its own noise, and inconsistent, in that order.
+Inconsistent is two χ² tests of what the measurement assumes, each at half
+``inconsistency_significance``: the superpixels'
 redundancies n·I, zero for any light, against their noise (B² dof), and each channel's
 residual from a plane across the block against its noise (4(B² − 3) dof). Either finds an
 edge inside the block (the horizon, a cloud's border, the lens's field stop), which would bias
@@ -36,7 +37,7 @@ from polsun_core.geometry import wrap_half_turn
 from polsun_core.head import Status
 from polsun_core.information import chi2_quantile
 from polsun_core.lens import Intrinsics, meridional_rows
-from polsun_core.validation import invalid
+from polsun_core.validation import invalid, setting
 
 MAX_BLOCK_SIZE = 256
 """Superpixels per block side (a block of 512 × 512 pixels is far beyond any use)."""
@@ -77,21 +78,39 @@ class CameraConfig:
     inconsistent (module docstring);
     ``gain_e_per_dn`` and ``read_noise_e``: the camera's stated noise, both or neither (None:
     measured from each frame); ``mask``: an image of the frame's size, nonzero = excluded
-    (mast, vehicle, trees).
+    (mast, vehicle, trees). The fields made with `setting` are the camera node's parameters
+    (polsun_camera.camera_parameters, where 0 stands for None).
     """
 
-    layout_deg: tuple[float, ...] = mosaic.SONY_IMX250MZR
-    angle_direction: str = "counter_clockwise"
-    grid_angle_deg: float = 0.0
-    reverse_x: bool = False
-    reverse_y: bool = False
-    block_size: int = 8
-    black_level_dn: float = 0.0
-    saturation_dn: float | None = None
-    min_intensity_snr: float = 10.0
-    inconsistency_significance: float = 1e-6
-    gain_e_per_dn: float | None = None
-    read_noise_e: float | None = None
+    layout_deg: tuple[float, ...] = setting(
+        mosaic.SONY_IMX250MZR, "deg, the four polarizer angles of the 2x2 calculation unit, row-major, "
+        "as the sensor reads out unmirrored (Sony IMX250MZR: 90, 45, 135, 0).")
+    angle_direction: str = setting(
+        "counter_clockwise", "How layout_deg counts on the displayed image from image +x: "
+        "counter_clockwise (towards -y, Sony's) or clockwise.")
+    grid_angle_deg: float = setting(
+        0.0, "deg, the polarizer grid's 0° axis from image +x, counted as angle_direction says "
+        "(a sensor glued in rotated).", (-180.0, 180.0))
+    reverse_x: bool = setting(False, "The camera reads out mirrored left to right (GenICam ReverseX).")
+    reverse_y: bool = setting(False, "The camera reads out mirrored top to bottom (GenICam ReverseY).")
+    block_size: int = setting(8, "Superpixels (2x2 pixels) per block side: one measurement per block.",
+                              (1, MAX_BLOCK_SIZE))
+    black_level_dn: float = setting(0.0, "DN, the pixels' offset (the camera's black level).",
+                                    (0.0, 65535.0))
+    saturation_dn: float | None = setting(
+        None, "DN, a pixel at or above it is saturated; 0 = the encoding's top code (a 12-bit "
+        "camera in mono16: 4095, or 65520 left-aligned).", (0.0, 65535.0))
+    min_intensity_snr: float = setting(
+        10.0, "Blocks whose S0 is below this many of its own standard deviations are dark.",
+        (0.0, 1e6))
+    inconsistency_significance: float = setting(
+        1e-6, "The chance that a block without an edge inside is called inconsistent (two χ² tests).",
+        (1e-15, 0.5))
+    gain_e_per_dn: float | None = setting(
+        None, "e-/DN, the camera's stated conversion gain; 0 = measure the noise from each frame "
+        "(with read_noise_e).", (0.0, 1e6))
+    read_noise_e: float | None = setting(
+        None, "e- rms, the camera's stated read noise, used with gain_e_per_dn.", (0.0, 1e6))
     mask: np.ndarray | None = field(default=None, compare=False, repr=False)
 
     def __post_init__(self) -> None:
@@ -158,7 +177,7 @@ class CameraMeasurement:
     ``phi``, ``phi_stddev``, ``degree``, ``degree_stddev``, ``intensity`` (S0 per superpixel
     above black, DN): NaN unless ``status`` is OK; ``centres`` (n, 2) pixel (u, v); ``noise``:
     the pixel noise used (None if it could not be measured); ``images``: per-superpixel AoLP and
-    DoLP when asked for.
+    DoLP when asked for, ``images.valid`` also False where the mask covers a pixel.
     """
 
     grid_shape: tuple[int, int]
@@ -257,10 +276,12 @@ class CameraHead:
         low, high = bands.low.reshape(-1), bands.high.reshape(-1)
         plain, centre = bands.plain.reshape(4, -1), bands.centre.reshape(4, -1)
         saturated = high >= saturation
+        # a pixel at 0 is clipped whatever the noise: dark before the noise is asked for
         status = np.select(
-            [geometry.masked, geometry.off_lens, saturated, np.full(saturated.shape, noise is None)],
-            [BlockStatus.MASKED, BlockStatus.OFF_LENS, BlockStatus.SATURATED, BlockStatus.NO_NOISE],
-            BlockStatus.OK).astype(np.int64)
+            [geometry.masked, geometry.off_lens, saturated, low <= 0,
+             np.full(saturated.shape, noise is None)],
+            [BlockStatus.MASKED, BlockStatus.OFF_LENS, BlockStatus.SATURATED, BlockStatus.DARK,
+             BlockStatus.NO_NOISE], BlockStatus.OK).astype(np.int64)
         n = status.size
         phi = phi_stddev = degree = degree_stddev = intensity = np.full(n, np.nan)
         if noise is not None:
@@ -274,7 +295,7 @@ class CameraHead:
             plane_chi2 = np.sum(bands.plane_residual.reshape(4, -1) / noise.variance(signal / count, 1.0),
                                 axis=0)
             with np.errstate(invalid="ignore", divide="ignore"):
-                dark = (low <= 0) | ~(pol.intensity > cfg.min_intensity_snr * np.sqrt(pol.intensity_variance))
+                dark = ~(pol.intensity > cfg.min_intensity_snr * np.sqrt(pol.intensity_variance))
             inconsistent = ~(redundancy_chi2 <= self._chi2_limit[0]) | ~(plane_chi2 <= self._chi2_limit[1])
             status = np.select([status != BlockStatus.OK, dark, inconsistent],
                                [status, BlockStatus.DARK, BlockStatus.INCONSISTENT], BlockStatus.OK)
@@ -311,9 +332,10 @@ class _Bands:
         self.redundancy_total = np.empty(grid)
         """Per block: the raw range, each channel's plain and centre sums and plane residual
         (4, rows, columns), Σ r² of its superpixels."""
+        shape = (superpixel_rows, superpixel_columns)
         self.images = (mosaic.PolarizationImages(
-            *(np.empty((superpixel_rows, superpixel_columns), dtype=np.float32) for _ in range(3)))
-            if images else None)
+            np.empty(shape, dtype=np.float32), np.empty(shape, dtype=np.float32),
+            np.empty(shape, dtype=np.float32), np.empty(shape, dtype=bool)) if images else None)
 
     def add(self, raw: np.ndarray, start: int, excluded: np.ndarray | None) -> None:
         """The band of pixel rows `raw` that starts at superpixel row `start`."""
@@ -331,10 +353,12 @@ class _Bands:
         residual *= residual
         self.redundancy_total[blocks] = mosaic.block_total(residual, b)
         if self.images is not None:
-            band = mosaic.polarization_images(planes, self.layout, self.black_level)
+            band = mosaic.polarization_images(planes, self.layout, self.black_level, self.saturation)
             rows = slice(start, start + planes.shape[1])
             self.images.aolp[rows], self.images.dolp[rows] = band.aolp, band.dolp
             self.images.intensity[rows] = band.intensity
+            # masked superpixels are not valid either
+            self.images.valid[rows] = band.valid if excluded is None else band.valid & ~excluded
 
     def noise_samples(self) -> tuple[np.ndarray, np.ndarray]:
         """The frame's noise samples, x and r²."""
