@@ -10,12 +10,14 @@ w = 0 marks a measurement that is not used.
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from polsun_core.geometry import wrap_half_turn
+from polsun_core.model_error import chi2_upper_quantile
 from polsun_core.sky import BerrySky, BerryViews, RayleighSky, SkyModel, Zenith, berry_angles, berry_views
 
 _TINY = 1e-300
@@ -281,3 +283,16 @@ def chi2_quantile(probability: float, dof: int) -> float:
         if hi - lo <= 1e-12 * hi:
             break
     return 0.5 * (lo + hi)
+
+
+EXACT_CHI2_DOF = 100
+"""dof up to which `chi2_limit` is the exact quantile; beyond, Wilson–Hilferty's."""
+
+
+def chi2_limit(probability: float, dof: int) -> float:
+    """`chi2_quantile`, exact up to EXACT_CHI2_DOF dof; beyond, Wilson–Hilferty's
+    (model_error.chi2_upper_quantile, within 1 % from 10 dof), whose cost does not grow with
+    the dof: a camera's frame has thousands."""
+    if dof <= EXACT_CHI2_DOF:
+        return chi2_quantile(probability, dof)
+    return float(chi2_upper_quantile(float(dof), NormalDist().inv_cdf(probability)))

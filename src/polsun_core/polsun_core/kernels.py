@@ -17,8 +17,10 @@ per-call overhead dominates.  test/core/test_fast_cycle.py checks one against th
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from statistics import NormalDist
 from typing import NamedTuple, Protocol
 
 import numpy as np
@@ -272,6 +274,60 @@ def solve_arrays(solver: str, a: np.ndarray, b: np.ndarray, phi: np.ndarray, wei
         chi2_value[fail] = np.einsum("...n,...n->...", wf, np.where(wf > 0.0, r[fail], 0.0) ** 2)
         check = fail
     return ArraySolution(s, f, chi2_value, basis, outlier, np.count_nonzero(weight > 0.0, axis=-1),
+                         info.reciprocal_condition(f))
+
+
+REJECTION_ROUNDS = 10
+"""Rounds of `solve_rejecting` at most: each drops every measurement beyond its limit at once,
+so a cloud over hundreds of a camera's blocks goes in one or two."""
+
+
+def chi2_limit(significance: float, dof: int) -> float:
+    """The χ² test's limit at `dof` residual dof: the 1 − significance quantile (inf below 2 dof,
+    where `solve_arrays` does not test either)."""
+    if dof < _MIN_RESIDUAL_DOF_FOR_TEST:
+        return math.inf
+    return info.chi2_limit(1.0 - significance, dof)
+
+
+def solve_rejecting(solver: str, a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray,
+                    significance: float, rounds: int = REJECTION_ROUNDS) -> ArraySolution:
+    """`solve_arrays` for one cycle of many measurements (a camera's blocks: rows a, b (m, 3),
+    phi and weight (m,)), its outliers dropped many at a time; an ArraySolution of N = 1.
+
+    One at a time costs a solve per outlier, and a cloud covers hundreds of blocks. Here, while
+    the cycle's χ² fails its test (chi2_limit), every measurement whose leverage-corrected
+    standardized residual w r² / (1 − h) (the score `solve_arrays` ranks by) exceeds the one-dof
+    quantile at significance / m is dropped at once, m the measurements in use: a measurement of
+    noise alone crosses it with probability `significance` over the whole cycle (Bonferroni).
+    The rest are solved again afresh (the solver from its own start: the old solution was pulled
+    by the outliers), for at most `rounds` rounds. A χ² that still fails with no residual beyond
+    the limit is what no single measurement explains (a sky model's error over many blocks):
+    nothing more is dropped, it is the model-error check's and the covariance inflation's.
+    Outliers that stand out of the noise are each dropped by both, so on such a cycle this
+    gives `solve_arrays`' answer (tested)."""
+    weight = np.array(weight, dtype=float)
+    phi = np.where(weight > 0.0, phi, 0.0)[None]
+    outlier = np.zeros(weight.shape, dtype=bool)
+    s = solve(solver, a, b, phi, weight[None])
+    for round_ in range(rounds + 1):
+        r, jac, basis = info.residuals(phi, a, b, s)
+        f = info.fisher_information(jac, weight[None])
+        used = weight > 0.0
+        count = int(np.count_nonzero(used))
+        chi2_value = float(np.sum(weight * np.where(used, r[0], 0.0) ** 2))
+        if round_ == rounds or not chi2_value > chi2_limit(significance, count - 2):
+            break
+        with np.errstate(invalid="ignore", divide="ignore"):
+            lev = weight * np.einsum("ni,ij,nj->n", jac[0], info.inverse_2x2(f[0]), jac[0])
+            score = np.where(used, weight * r[0] ** 2 / np.maximum(1.0 - lev, 1e-12), -1.0)
+        beyond = score > NormalDist().inv_cdf(1.0 - 0.5 * significance / count) ** 2
+        if not np.any(beyond):
+            break
+        weight[beyond] = 0.0
+        outlier |= beyond
+        s = solve(solver, a, b, phi, weight[None])
+    return ArraySolution(s, f, np.array([chi2_value]), basis, outlier[None], np.array([count]),
                          info.reciprocal_condition(f))
 
 

@@ -53,9 +53,6 @@ from polsun_core.signs import (
     SignChain,
     decisive_ratio,
     decisive_run,
-    ephemeris_log_odds,
-    prior_log_odds,
-    tangent_elevation_and_stddev,
 )
 from polsun_core.sky_fit import MODEL_ERROR_DEFAULT_DEG, MODEL_ERROR_MAX_DEG, SkyFitConfig, SkyFitState
 from polsun_core.sky_kernel import SkyKernel
@@ -413,15 +410,8 @@ class SunEstimator:
         # The evidence's vertical: R^T e_z (the ENU vertical in the head frame, R's third row)
         # against the ephemeris, else the prior's axis.
         up = self._axis_floats if rotation is None or reference is None else rotation[2]
-        side = s[0] * up[0] + s[1] * up[1] + s[2] * up[2]
-        side = -1.0 if (side if reference is None else side * reference) < 0.0 else 1.0
-        if chain.continues_full(s, side):
-            return side, False
-        elevation, stddev = tangent_elevation_and_stddev(s, basis, fisher, up)
-        evidence = (prior_log_odds(elevation, stddev) if reference is None else
-                    ephemeris_log_odds(elevation, stddev, reference, self.config.sun_elevation_stddev))
-        sign, _, good = chain.decide(s, evidence, evidence_weight=1.0 / epochs)
-        return sign, not good
+        return chain.decide_at(s, basis, fisher, up, reference, self.config.sun_elevation_stddev,
+                               1.0 / epochs)
 
     # ----------------------------------------------------------------- many cycles
     def estimate_batch(self, u1: np.ndarray, u2: np.ndarray, channel_status: np.ndarray,

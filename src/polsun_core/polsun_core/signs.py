@@ -191,3 +191,20 @@ class SignChain:
             self.last = (sign * s[0], sign * s[1], sign * s[2])
             self.log_odds = min(abs(total), MAX_LOG_ODDS)
         return sign, p_wrong, good
+
+    def decide_at(self, s: Sequence[float], basis: tuple[Sequence[float], Sequence[float]],
+                  fisher: tuple[float, float, float], up: Sequence[float], reference: float | None,
+                  reference_stddev: float, evidence_weight: float = 1.0) -> tuple[float, bool]:
+        """(sign, ambiguous) of candidate s whose covariance is E F⁻¹ Eᵀ (tangent basis E, 2×2
+        F = (f00, f01, f11)): the evidence is its elevation against its own 1σ above `up`, the
+        hemisphere prior's horizon (`reference` None), or with the ephemeris sun's elevation
+        `reference` ± `reference_stddev` above the true horizon (`up` the local vertical)."""
+        side = s[0] * up[0] + s[1] * up[1] + s[2] * up[2]
+        side = -1.0 if (side if reference is None else side * reference) < 0.0 else 1.0
+        if self.continues_full(s, side):
+            return side, False
+        elevation, stddev = tangent_elevation_and_stddev(s, basis, fisher, up)
+        evidence = (prior_log_odds(elevation, stddev) if reference is None else
+                    ephemeris_log_odds(elevation, stddev, reference, reference_stddev))
+        sign, _, good = self.decide(s, evidence, evidence_weight=evidence_weight)
+        return sign, not good

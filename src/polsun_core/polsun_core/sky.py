@@ -359,13 +359,12 @@ def berry_angles(views: BerryViews, sun: np.ndarray, basis: np.ndarray, delta: A
     g_br = (half / down) * (u + z_br * tau)
     phi, modulus, jac = np.empty((count, n)), np.empty((count, n)), np.empty((count, n, 2))
     d_delta = np.empty((count, n)) if with_delta else None
-    # All sensors at once while the (n, M) temporaries stay small, else sensor by sensor: big
+    # Sensors in groups whose (sensors, M) temporaries stay small (all at once for a small
+    # cycle, one by one for a large batch, thousands of a camera's blocks in a few groups): big
     # fresh temporaries cost page faults, small calls numpy's overhead.
-    shared = views.zeta.shape[1] == 1
-    bulk = n * count <= BERRY_BULK_ELEMENTS
-    for index in [slice(None)] if bulk else range(n):
-        zeta, zc, sign, psi, factor, gain = (v if bulk else v[index, 0] if shared else v[index]
-                                             for v in views[:6])
+    step = max(1, BERRY_BULK_ELEMENTS // max(count, 1))
+    for index in (slice(k, k + step) for k in range(0, n, step)):
+        zeta, zc, sign, psi, factor, gain = (v[index] for v in views[:6])
         field = _field(zeta, zc, sign, psi, factor, gain, z_b, z_br, norm, moved0, moved1, g_b, g_br)
         for target, values in zip((phi, modulus, jac[..., 0], jac[..., 1], d_delta), field):
             if target is not None and values is not None:
@@ -377,7 +376,7 @@ def berry_angles(views: BerryViews, sun: np.ndarray, basis: np.ndarray, delta: A
 
 
 BERRY_BULK_ELEMENTS = 4096
-"""Sensors × suns up to which :func:`berry_angles` takes all sensors in one go."""
+"""Sensors × suns that :func:`berry_angles` takes in one go."""
 
 
 def _field(zeta: np.ndarray, zc: np.ndarray, sign: np.ndarray, psi: np.ndarray, factor: np.ndarray,

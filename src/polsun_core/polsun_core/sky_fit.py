@@ -263,8 +263,8 @@ class SkyFit:
     def limits(self, size: int) -> np.ndarray:
         """χ² limits by residual dof 0..size (dof 0: none; dof 1 only for the final check)."""
         while len(self._chi2_limits) <= size:
-            self._chi2_limits.append(info.chi2_quantile(1.0 - self.config.chi2_significance,
-                                                        len(self._chi2_limits)))
+            self._chi2_limits.append(info.chi2_limit(1.0 - self.config.chi2_significance,
+                                                     len(self._chi2_limits)))
         return np.asarray(self._chi2_limits)
 
     def _weights(self, sky: _Sky, phi: np.ndarray, s: np.ndarray, noise_var: np.ndarray, used: np.ndarray
