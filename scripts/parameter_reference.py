@@ -14,7 +14,12 @@ from pathlib import Path
 
 from rclpy.parameter import Parameter
 
-from polsun_camera.camera_parameters import CAMERA_NODE_PARAMETERS, CAMERA_PARAMETERS
+from polsun_camera.camera_parameters import (
+    CAMERA_NODE_PARAMETERS,
+    CAMERA_NOT_ESTIMATOR,
+    CAMERA_PARAMETERS,
+    SUN_ESTIMATE_PARAMETERS,
+)
 from polsun_camera.camera_sim_node import CAMERA_SIM_PARAMETERS
 from polsun_common.attitude_parameters import ATTITUDE_PARAMETERS
 from polsun_common.calibration_parameters import CALIBRATION_PARAMETERS
@@ -80,6 +85,9 @@ SECTIONS: tuple[tuple[str, str, tuple[ParameterSpec, ...]], ...] = (
     ("Polarization camera: `ros2 run polsun_camera camera`", "The camera head's settings are "
      "declared from the fields of `polsun_core.camera.CameraConfig`, where 0 stands for none; also "
      "read by `process_camera_bag` (docs/camera.md).", CAMERA_PARAMETERS + CAMERA_NODE_PARAMETERS),
+    ("The camera's sun estimate", "The estimator's own parameters (the same names, meanings and "
+     "defaults), read-only in the camera node and read by `process_camera_bag`; not "
+     + ", ".join(f"`{name}`" for name in CAMERA_NOT_ESTIMATOR) + ".", SUN_ESTIMATE_PARAMETERS),
     ("Simulated camera: `ros2 run polsun_camera camera_sim`", "With the site above; the sky, the "
      "clouds and the sensor are declared from the fields of `polsun_core.camera_sim.CameraSimConfig` "
      "(the simulated sensor's noise and offset as `sim_*`, so that a shared file does not give them "

@@ -17,6 +17,7 @@
   <exec_depend>polsun_msgs</exec_depend>
   <exec_depend>polsun_core</exec_depend>
   <exec_depend>polsun_common</exec_depend>
+  <exec_depend>polsun_estimator</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
   <!-- the mask image (PNG); pillow comes with matplotlib on the pip path -->
   <exec_depend>python3-pil</exec_depend>

@@ -1,11 +1,13 @@
 """Camera frames in bags: process_camera_bag writes what the live camera node publishes, byte for
-byte; the simulated camera recorded with record_bag and replayed with play_bag through the live
-node gives what process_camera_bag gives from the recording; the tool's command line."""
+byte, its sun_vector and sun_estimate too; the simulated camera recorded with record_bag and
+replayed with play_bag through the live node gives what process_camera_bag gives from the
+recording; the tool's command line."""
 from __future__ import annotations
 
 import subprocess
 
 from conftest import spin_until
+from geometry_msgs.msg import Vector3Stamped
 from rclpy.node import Node
 from rclpy.qos import QoSProfile
 from rclpy.serialization import deserialize_message, serialize_message
@@ -13,23 +15,26 @@ from sensor_msgs.msg import Image
 from test_bags import executable
 from test_camera_node import (
     FRAME_ID,
-    OUTPUTS,
     PARAMETERS,
     SIM_PARAMETERS,
+    SUN_OUTPUTS,
     camera_node,
     listening,
     messages,
     render,
 )
+from test_camera_node import OUTPUTS as IMAGE_AND_BLOCK_OUTPUTS
 
 from polsun_camera.camera_sim_node import CameraSimNode
 from polsun_camera.process_camera_bag import load_parameters, process_camera_bag
 from polsun_common.bags import BagReader, BagWriter
 from polsun_common.stamps import NS_PER_S
 from polsun_driver.record_bag import Recorder
-from polsun_msgs.msg import PolarizationArray
+from polsun_msgs.msg import PolarizationArray, SunEstimate
 
 START = 1_529_546_400 * NS_PER_S
+OUTPUTS = IMAGE_AND_BLOCK_OUTPUTS + SUN_OUTPUTS
+TYPES = {"polarization": PolarizationArray, "sun_vector": Vector3Stamped, "sun_estimate": SunEstimate}
 
 
 def bag_outputs(path, namespace: str = "") -> dict[str, list[tuple[int, bytes]]]:
@@ -124,8 +129,7 @@ def test_recorded_and_replayed_frames_through_the_live_node_equal_process_camera
     probe = Node("camera_bags_probe", context=ros_context)
     live: dict[str, list] = {t: [] for t in OUTPUTS}
     for topic in OUTPUTS:
-        probe.create_subscription(PolarizationArray if topic == "polarization" else Image, topic,
-                                  live[topic].append, QoSProfile(depth=100))
+        probe.create_subscription(TYPES.get(topic, Image), topic, live[topic].append, QoSProfile(depth=100))
     executor.add_node(camera)
     executor.add_node(probe)
     player = subprocess.Popen(
@@ -141,7 +145,7 @@ def test_recorded_and_replayed_frames_through_the_live_node_equal_process_camera
         camera.destroy_node()
         probe.destroy_node()
     for topic in OUTPUTS:
-        msg_type = PolarizationArray if topic == "polarization" else Image
+        msg_type = TYPES.get(topic, Image)
         assert live[topic] == [deserialize_message(d, msg_type) for _, d in offline[topic]], topic
         assert {m.header.frame_id for m in live[topic]} == {FRAME_ID}
 

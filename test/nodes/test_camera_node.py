@@ -1,7 +1,8 @@
-"""The camera node in-process: a simulated frame's images and blocks are the core's, every bad
-input is rejected with its reason and costs nothing else, a failure in a callback costs one
-message, and the simulated camera's frames come back through the node within noise of its
-truth."""
+"""The camera node in-process: a simulated frame's images and blocks are the core's, its sun
+estimate the core's at the image's stamp and frame (INSUFFICIENT without a usable block), every
+bad input is rejected with its reason and costs nothing else, a failure in a callback costs one
+message, and the simulated camera's frames and sun come back through the node within noise of
+its truth."""
 from __future__ import annotations
 
 import colorsys
@@ -16,6 +17,7 @@ from geometry_msgs.msg import Vector3Stamped
 from harness import Harness, non_finite
 from PIL import Image as PngImage
 from rclpy.node import Node
+from rclpy.parameter import Parameter
 from rclpy.qos import ReliabilityPolicy
 from rclpy.serialization import deserialize_message
 from rosgraph_msgs.msg import Clock
@@ -23,22 +25,26 @@ from sensor_msgs.msg import CameraInfo, Image
 from test_inputs import Probe, _failing
 
 from polsun_camera.camera_node import CameraNode
-from polsun_camera.camera_parameters import read_mask
+from polsun_camera.camera_parameters import block_estimator_config, read_mask
 from polsun_camera.camera_sim_node import CameraSimNode, camera_info
 from polsun_common import cdr
 from polsun_common.parameters import ConfigError
 from polsun_common.stamps import NS_PER_S, nanoseconds
-from polsun_core import mosaic, solvers
+from polsun_core import information, mosaic, solvers
+from polsun_core.block_estimator import BlockEstimator
 from polsun_core.camera import BlockStatus, CameraConfig, CameraHead
 from polsun_core.camera_sim import CameraFrame, CameraSimConfig, CameraSimulator, sun_crlb
+from polsun_core.head import EstimateStatus
 from polsun_core.lens import Intrinsics
-from polsun_msgs.msg import PolarizationArray
+from polsun_core.pipeline import EstimatorConfig
+from polsun_msgs.msg import PolarizationArray, SunEstimate
 
 SMALL = Intrinsics.ideal_fisheye(320, 256, 185.0)
 TOP = 4095
 PARAMETERS = ("block_size:=4", f"saturation_dn:={float(TOP)}")
 FRAME_ID = "polsun_camera"
 OUTPUTS = ("aolp", "dolp", "aolp_color", "polarization")
+SUN_OUTPUTS = ("sun_vector", "sun_estimate")
 
 
 def render(seed: int = 1, intrinsics: Intrinsics = SMALL, elapsed_s: float = 0.0, **settings) -> CameraFrame:
@@ -101,6 +107,47 @@ def node(ros_context):
 
 
 # -- outputs ----------------------------------------------------------------------------------
+
+def test_the_sun_estimate_is_the_cores_at_the_images_stamp_and_frame(node):
+    harness = listening(node)
+    frame = render()
+    feed_frame(harness, frame)
+    estimate, = harness.published["sun_estimate"]
+    vector, = harness.published["sun_vector"]
+    m = CameraHead(CameraConfig(block_size=4, saturation_dn=float(TOP))).measure(frame.image, "mono16", SMALL)
+    core = BlockEstimator(EstimatorConfig()).estimate(m.phi, m.phi_stddev, m.degree, m.degree_stddev, m.ok,
+                                                      m.a, m.b)
+    direction = [estimate.direction.x, estimate.direction.y, estimate.direction.z]
+    assert direction == core.direction.tolist() and list(estimate.covariance) == core.covariance.tolist()
+    assert estimate.status == EstimateStatus.OK and estimate.solver == "ml"
+    assert list(estimate.sensors_used) == [s.sensor_id for s in core.measurements if s.used]
+    assert [vector.vector.x, vector.vector.y, vector.vector.z] == direction
+    for msg in (estimate, vector):
+        assert nanoseconds(msg.header.stamp) == stamp_of(frame) and msg.header.frame_id == FRAME_ID
+    # the truth within the estimate's covariance
+    covariance = np.array(estimate.covariance)
+    # χ²(2) at 0.999
+    assert information.nees_from_covariance(np.array(direction), frame.sun_camera, covariance) < 13.8
+    # as the estimator node publishes them: reliable, keep last 10
+    for publisher in (node._sun_estimate_pub, node._sun_vector_pub):
+        assert publisher.qos_profile.reliability == ReliabilityPolicy.RELIABLE
+        assert publisher.qos_profile.depth == 10
+
+
+def test_the_sun_estimate_takes_the_estimators_parameters(ros_context):
+    made = camera_node(ros_context, "fit_sky_model:=berry", "chi2_significance:=0.01")
+    try:
+        config = made._estimator.config
+        assert config.fit_sky_model == "berry" and config.chi2_significance == 0.01
+        assert config == block_estimator_config(made._values)
+        harness = listening(made)
+        feed_frame(harness, render())
+        assert harness.published["sun_estimate"][0].status == EstimateStatus.OK
+        # read at start-up: a change would not reach the estimator
+        assert not made.set_parameters([Parameter("fit_sky_model", value="")])[0].successful
+    finally:
+        made.destroy_node()
+
 
 def test_a_frame_gives_the_cores_images_and_blocks(node):
     harness = listening(node)
@@ -319,10 +366,19 @@ def test_a_saturated_or_dark_frame_is_answered_without_a_measurement(node, value
     assert np.all(pixels(harness.published["dolp"][0]) == -1.0)
     assert not non_finite([polarization])
     assert dict(node._unusable) == {reason: 1} and not node._inputs.rejected
+    # as the estimator answers a cycle without a usable sensor: an INSUFFICIENT sun_estimate,
+    # nothing estimated not reported, and no sun_vector
+    estimate, = harness.published["sun_estimate"]
+    assert estimate.status == EstimateStatus.INSUFFICIENT and not harness.published["sun_vector"]
+    assert (estimate.direction.x, estimate.direction.y, estimate.direction.z) == (0.0, 0.0, 0.0)
+    assert estimate.covariance[0] == -1.0 and estimate.azimuth_stddev == -1.0 and estimate.chi2 == -1.0
+    assert list(estimate.sensors_used) == [] and not non_finite([estimate])
+    assert nanoseconds(estimate.header.stamp) == stamp_of(frame) and estimate.header.frame_id == FRAME_ID
     node._publish_diagnostics()
     status = harness.published["diagnostics"][-1].status[0]
     values = {kv.key: kv.value for kv in status.values}
     assert values[f"frames_unusable.{reason}"] == "1" and reason in status.message
+    assert values["status.insufficient"] == "1" and values["status.ok"] == "0"
 
 
 # -- diagnostics ----------------------------------------------------------------------------
@@ -346,6 +402,7 @@ def test_diagnostics_report_frames_blocks_noise_time_and_rejections(node):
     assert float(values["processing_ms.max"]) >= float(values["processing_ms.mean"]) > 0.0
     assert values["input_rejected.image_raw.encoding"] == "1"
     assert values["input_rejected.camera_info.k"] == "1"
+    assert values["status.ok"] == "1" and values["status.ambiguous"] == "0"
     assert status.level == b"\x01" and status.message == "input messages rejected"
 
 
@@ -425,6 +482,7 @@ def test_the_simulated_camera_through_the_camera_recovers_its_truth(ros_context,
     for made in (sim, camera, probe.node):
         executor.add_node(made)
     polarization = probe.listen(PolarizationArray, "polarization")
+    estimates = probe.listen(SunEstimate, "sun_estimate")
     truths = probe.listen(Vector3Stamped, "sun_vector_truth")
     images = probe.listen(Image, "image_raw")
     infos = probe.listen(CameraInfo, "camera_info")
@@ -448,6 +506,16 @@ def test_the_simulated_camera_through_the_camera_recovers_its_truth(ros_context,
         error = math.acos(min(1.0, abs(float(sun @ s))))
         assert error < 5.0 * bound, (math.degrees(error), math.degrees(bound))
         assert p.header.frame_id == truth.header.frame_id == FRAME_ID
+    # the camera's own sun, within its covariance of the truth
+    by_stamp = {nanoseconds(t.header.stamp): t for t in truths}
+    scored = [(e, by_stamp[nanoseconds(e.header.stamp)]) for e in estimates
+              if nanoseconds(e.header.stamp) in by_stamp]
+    assert scored
+    for e, truth in scored:
+        assert e.status == EstimateStatus.OK and e.header.frame_id == FRAME_ID
+        direction = np.array([e.direction.x, e.direction.y, e.direction.z])
+        s = np.array([truth.vector.x, truth.vector.y, truth.vector.z])
+        assert information.nees_from_covariance(direction, s, np.array(e.covariance)) < 13.8  # χ²(2) at 0.999
     # as a driver publishes: the raw mosaic and its camera info with every frame, at one stamp
     assert images[0].encoding == "mono16" and (images[0].width, images[0].height) == (320, 256)
     assert {nanoseconds(i.header.stamp) for i in infos} >= {nanoseconds(i.header.stamp) for i in images[:3]}

@@ -1,11 +1,16 @@
 """The camera node's parameters, one table for the live node and process_camera_bag, and their
-mapping onto the core's CameraConfig.
+mapping onto the core's CameraConfig and, for the sun estimate, EstimatorConfig.
 
 The camera head's settings are declared from `polsun_core.camera.CameraConfig` itself (every
 field made with `setting` is a parameter of the same name, type, default and range), so the two
 cannot drift apart; a parameter cannot be None, so 0 stands for the fields' None
 (`saturation_dn`: the encoding's top code; `gain_e_per_dn`: the noise measured from each frame).
 The mask is an image file rather than an array.
+
+The sun estimate's settings are the estimator's own parameters (polsun_estimator's table, the
+same names, meanings and defaults), read-only here, less those that are not the camera's
+(CAMERA_NOT_ESTIMATOR): the node fuses no window and takes no head orientation, so neither the
+window nor the ephemeris sign.
 """
 from __future__ import annotations
 
@@ -15,8 +20,10 @@ from typing import Any
 import numpy as np
 from rclpy.parameter import Parameter
 
-from polsun_common.parameters import ConfigError, ParameterSpec, field_parameter
+from polsun_common.parameters import HEAD_PARAMETERS, ConfigError, ParameterSpec, field_parameter
 from polsun_core.camera import CameraConfig
+from polsun_core.pipeline import EstimatorConfig
+from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, estimator_config
 
 NODE_NAME = "polsun_camera"
 
@@ -33,6 +40,14 @@ CAMERA_PARAMETERS = (
                   "The camera's optical frame (the head frame) for the outputs; empty = the "
                   "image's header.frame_id.", default="", read_only=True),
 )
+
+CAMERA_NOT_ESTIMATOR = ("window_cycles", "ephemeris_sign", "ephemeris_elevation_stddev_deg",
+                        "world_frame_id", "input_timeout_s", "diagnostics_period_s")
+"""The estimator's parameters the camera does not take: no window, no head orientation (so no
+ephemeris sign), and its own input timeout and diagnostics period."""
+SUN_ESTIMATE_PARAMETERS = tuple(dataclasses.replace(spec, read_only=True) for spec in ESTIMATOR_PARAMETERS
+                                if spec.name not in CAMERA_NOT_ESTIMATOR)
+"""The camera's sun estimate: the estimator's parameters, read at start-up."""
 
 CAMERA_NODE_PARAMETERS = (
     ParameterSpec("input_timeout_s", Parameter.Type.DOUBLE,
@@ -78,3 +93,16 @@ def camera_config(values: dict[str, Any]) -> CameraConfig:
     mask = read_mask(values["mask_file"]) if values["mask_file"] else None
     return CameraConfig(**settings, mask=mask)
 
+
+def _listed(spec: ParameterSpec) -> Any:
+    """A spec's default as its declared value reads (a one-or-many parameter as a list)."""
+    return [spec.default] if spec.scalar_or_list and not isinstance(spec.default, list) else spec.default
+
+
+def block_estimator_config(values: dict[str, Any]) -> EstimatorConfig:
+    """The sun estimate's settings from the camera's values (the estimator's mapping,
+    polsun_estimator.estimator_parameters.estimator_config, with the estimator's defaults for
+    what the camera does not take); raises ValueError naming the bad parameter."""
+    defaults = {spec.name: _listed(spec) for spec in HEAD_PARAMETERS + ESTIMATOR_PARAMETERS}
+    taken = {spec.name: values[spec.name] for spec in SUN_ESTIMATE_PARAMETERS}
+    return estimator_config({**defaults, **taken})

@@ -18,8 +18,11 @@ and DoLP −1 (not measured); `aolp_color` (rgb8) shows the AoLP as hue and the 
 invalid superpixels black; `polarization` has one measurement per block, sensor_id its index
 (row-major over the block grid), the angle φ in the block's sensor frame, its σ, the degree
 and the head-frame E-vector, `used` where the block is a measurement; a block without one has
-angle 0, −1 as σ and degree, and a zero E-vector. All are stamped with the image's stamp and
-carry the camera's frame (`camera_frame_id`, else the image's).
+angle 0, −1 as σ and degree, and a zero E-vector; `sun_estimate` and `sun_vector` are the
+estimator's (polsun_common.messages: `sun_estimate` every frame, INSUFFICIENT when no block is
+a measurement, `sun_vector` only when it is OK), from the frame's blocks
+(polsun_core.block_estimator). All are stamped with the image's stamp and carry the camera's
+frame (`camera_frame_id`, else the image's).
 """
 from __future__ import annotations
 
@@ -32,10 +35,12 @@ import numpy as np
 
 from polsun_common import cdr, inputs
 from polsun_common.inputs import Rejected
-from polsun_common.messages import NOT_REPORTED
+from polsun_common.messages import NOT_REPORTED, estimate_cdr
 from polsun_common.stamps import NS_PER_S
 from polsun_core import mosaic
+from polsun_core.block_estimator import BlockEstimator
 from polsun_core.camera import BlockStatus, CameraConfig, CameraHead, CameraMeasurement
+from polsun_core.estimate import Estimate
 from polsun_core.lens import Intrinsics
 from polsun_core.solvers import e_vectors
 
@@ -209,3 +214,15 @@ def polarization_output(frame: Frame) -> bytes:
                           np.zeros(1, np.int64), (frame.frame_id,))
     return cdr.encode_polarization(headers, sensor_ids=range(fields["used"].size),
                                    **{name: values[None] for name, values in fields.items()})[0]
+
+
+def sun_estimate(estimator: BlockEstimator, frame: Frame) -> Estimate:
+    """The frame's sun from its blocks (the estimator's state carries from frame to frame)."""
+    m = frame.measurement
+    return estimator.estimate(m.phi, m.phi_stddev, m.degree, m.degree_stddev, m.ok, m.a, m.b)
+
+
+def sun_outputs(estimate: Estimate, frame: Frame) -> tuple[bytes | None, bytes | None]:
+    """sun_estimate (None if it fails its check) and sun_vector (None unless OK), as CDR bytes
+    (polsun_common.messages.estimate_cdr, the estimator's)."""
+    return estimate_cdr(estimate, frame.sec, frame.nanosec, frame.frame_id)

@@ -4,8 +4,10 @@
 Runs a recording's `image_raw` and `camera_info` through the camera head offline: the same
 per-frame code (polsun_camera.frames), the same parameters (read from the same YAML by a node
 named like the live one) and the same messages as the live camera node, so OUT holds what the
-live node would have published: `aolp`, `dolp`, `aolp_color` and `polarization`, in the image
-topic's namespace, each at its image's log time, in the live node's order. The messages are
+live node would have published: `sun_vector`, `sun_estimate`, `aolp`, `dolp`, `aolp_color` and
+`polarization`, in the image topic's namespace, each at its image's log time, in the live
+node's order (the sun estimate's state carried from frame to frame as the live node carries
+it). The messages are
 taken in log-time order, each camera info before the images that follow it, as the live node
 received them; what the live node would reject is counted by the same reasons and skipped.
 """
@@ -25,28 +27,38 @@ from rclpy.utilities import remove_ros_args
 from sensor_msgs.msg import CameraInfo, Image
 
 from polsun_camera.camera_node import IMAGE_QOS
-from polsun_camera.camera_parameters import CAMERA_PARAMETERS, NODE_NAME, camera_config
-from polsun_camera.frames import FrameProcessor, image_outputs, polarization_output
+from polsun_camera.camera_parameters import (
+    CAMERA_PARAMETERS,
+    NODE_NAME,
+    SUN_ESTIMATE_PARAMETERS,
+    block_estimator_config,
+    camera_config,
+)
+from polsun_camera.frames import FrameProcessor, image_outputs, polarization_output, sun_estimate, sun_outputs
 from polsun_common import inputs
 from polsun_common.bags import EXIT_BAG_ERROR, STORAGES, BagError, BagReader, BagWriter, topic_name
 from polsun_common.parameters import ConfigError, read_files
 from polsun_common.runner import EXIT_BAD_CONFIG
 from polsun_common.shutdown import stop_request
+from polsun_core.block_estimator import BlockEstimator
 
 NAME = "process_camera_bag"
 IMAGE_TYPE = "sensor_msgs/msg/Image"
 CAMERA_INFO_TYPE = "sensor_msgs/msg/CameraInfo"
 POLARIZATION_TYPE = "polsun_msgs/msg/PolarizationArray"
+SUN_OUTPUTS = (("sun_vector", "geometry_msgs/msg/Vector3Stamped"),
+               ("sun_estimate", "polsun_msgs/msg/SunEstimate"))
 IMAGE_OUTPUTS = ("aolp", "dolp", "aolp_color")
 POLARIZATION_QOS = QoSProfile(depth=10)
-"""The live node's polarization publisher: reliable, volatile, keep last 10."""
+"""The live node's polarization, sun_vector and sun_estimate publishers: reliable, volatile,
+keep last 10."""
 
 
 def load_parameters(params_files: list[str], args: list[str] | None) -> dict[str, Any]:
     """The camera node's parameters exactly as the live node gets them from the same files.
 
     Raises ConfigError naming a bad parameter."""
-    return read_files(NODE_NAME, params_files, (CAMERA_PARAMETERS,), args)[0]
+    return read_files(NODE_NAME, params_files, (CAMERA_PARAMETERS + SUN_ESTIMATE_PARAMETERS,), args)[0]
 
 
 @dataclass
@@ -90,9 +102,11 @@ def process_camera_bag(source: str | Path, target: str | Path, values: dict[str,
     an unreadable or corrupt input (target is closed, a readable bag of the frames before it).
     """
     processor = FrameProcessor(camera_config(values), values["camera_frame_id"])
+    estimator = BlockEstimator(block_estimator_config(values))
     image_topic, camera_info_topic = topic_name(image_topic), topic_name(camera_info_topic)
     namespace = image_topic.rpartition("/")[0]
     outputs = [f"{namespace}/{name}" for name in (*IMAGE_OUTPUTS, "polarization")]
+    sun_topics = [f"{namespace}/{name}" for name, _ in SUN_OUTPUTS]
     summary = Summary()
     with BagReader(source) as reader:
         topics = reader.topics()
@@ -104,6 +118,8 @@ def process_camera_bag(source: str | Path, target: str | Path, values: dict[str,
             for name in outputs[:3]:
                 writer.add_topic(name, IMAGE_TYPE, [IMAGE_QOS])
             writer.add_topic(outputs[3], POLARIZATION_TYPE, [POLARIZATION_QOS])
+            for name, (_, type_name) in zip(sun_topics, SUN_OUTPUTS):
+                writer.add_topic(name, type_name, [POLARIZATION_QOS])
             try:
                 for topic, _, log_time, data in reader.messages([image_topic, camera_info_topic]):
                     if stop is not None and stop():
@@ -118,6 +134,10 @@ def process_camera_bag(source: str | Path, target: str | Path, values: dict[str,
                     except inputs.Rejected as rejection:
                         summary.rejected[f"{name}.{rejection.reason}"] += 1
                         continue
+                    estimate_bytes, vector_bytes = sun_outputs(sun_estimate(estimator, frame), frame)
+                    for output, payload in zip(sun_topics, (vector_bytes, estimate_bytes)):
+                        if payload is not None:
+                            writer.write(output, log_time, payload)
                     for output, payload in zip(outputs, (*image_outputs(frame), polarization_output(frame))):
                         writer.write(output, log_time, payload)
                     summary.frames += 1

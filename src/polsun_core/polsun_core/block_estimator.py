@@ -47,7 +47,8 @@ from polsun_core.sky_fit import SkyFit, SkyFitState
 from polsun_core.solvers import e_vectors
 from polsun_core.validation import invalid
 
-Vec = tuple[float, float, float]
+_NOTHING = (np.full(3, math.nan), np.full((3, 3), math.nan), math.nan)
+"""Direction, covariance and χ² of a frame that estimates nothing."""
 
 
 class BlockEstimator:
@@ -136,6 +137,8 @@ class BlockEstimator:
         low = ~(d >= cfg.min_degree_of_polarization)
         reason[low] = sm.REASON_LOW_DEGREE
         weight = np.where(low, 0.0, 1.0 / sd**2)
+        if np.count_nonzero(weight) < 2:
+            return (*_NOTHING, int(np.count_nonzero(weight)), 0.0, int(EstimateStatus.INSUFFICIENT))
         out = solve_rejecting(cfg.solver, a, b, p, weight, cfg.chi2_significance)
         if int(out.used[0]) >= 2:
             out = self._with_model_error(out, p, d, d_sd, a, b, weight)
@@ -182,9 +185,8 @@ class BlockEstimator:
         cfg, fit = self.config, self._sky
         assert fit is not None
         weight = 1.0 / sd**2
-        nan = (np.full(3, math.nan), np.full((3, 3), math.nan), math.nan)
         if p.size < 2:
-            return (*nan, p.size, 0.0, int(EstimateStatus.INSUFFICIENT))
+            return (*_NOTHING, p.size, 0.0, int(EstimateStatus.INSUFFICIENT))
         # the start: single scattering under the model-error weights, which cover a sky the
         # model explains (the Berry sky near the sun), its outliers (clouds) out many at a time
         ordinary = solve_rejecting(cfg.solver, a, b, p, weight, cfg.chi2_significance, rounds=0)

@@ -295,20 +295,23 @@ def solve_rejecting(solver: str, a: np.ndarray, b: np.ndarray, phi: np.ndarray, 
     """`solve_arrays` for one cycle of many measurements (a camera's blocks: rows a, b (m, 3),
     phi and weight (m,)), its outliers dropped many at a time; an ArraySolution of N = 1.
 
-    One at a time costs a solve per outlier, and a cloud covers hundreds of blocks. Here, while
-    the cycle's χ² fails its test (chi2_limit), every measurement whose leverage-corrected
-    standardized residual w r² / (1 − h) (the score `solve_arrays` ranks by) exceeds the one-dof
-    quantile at significance / m is dropped at once, m the measurements in use: a measurement of
-    noise alone crosses it with probability `significance` over the whole cycle (Bonferroni).
-    The rest are solved again afresh (the solver from its own start: the old solution was pulled
-    by the outliers), for at most `rounds` rounds. A χ² that still fails with no residual beyond
-    the limit is what no single measurement explains (a sky model's error over many blocks):
-    nothing more is dropped, it is the model-error check's and the covariance inflation's.
-    Outliers that stand out of the noise are each dropped by both, so on such a cycle this
-    gives `solve_arrays`' answer (tested)."""
-    weight = np.array(weight, dtype=float)
-    phi = np.where(weight > 0.0, phi, 0.0)[None]
-    outlier = np.zeros(weight.shape, dtype=bool)
+    One at a time costs a solve per outlier, and a cloud covers hundreds of blocks. Here each
+    round scores every measurement at the current solution: one in use by its leverage-corrected
+    standardized residual w r² / (1 − h) (the score `solve_arrays` ranks by), one dropped by its
+    residual as a prediction, w r² / (1 + h). While the cycle's χ² fails its test (chi2_limit),
+    every measurement in use scoring above the one-dof quantile at significance / m (m the
+    measurements given: noise alone crosses it with probability `significance` over the whole
+    cycle, Bonferroni) is dropped at once, and a dropped one scoring below it is taken back (an
+    outlier's pull on the first solution can push good measurements beyond the limit); the
+    rest are solved again afresh (the solver from its own start), for at most `rounds` rounds.
+    A χ² that still fails with no residual beyond the limit is what no single measurement
+    explains (a sky model's error over many blocks): nothing more is dropped, it is the
+    model-error check's and the covariance inflation's. Outliers that stand out of the noise
+    are each dropped by both, so on such a cycle this gives `solve_arrays`' answer (tested)."""
+    given = np.array(weight, dtype=float)
+    weight = given.copy()
+    phi = np.where(given > 0.0, phi, 0.0)[None]
+    limit = NormalDist().inv_cdf(1.0 - 0.5 * significance / max(int(np.count_nonzero(given > 0.0)), 1)) ** 2
     s = solve(solver, a, b, phi, weight[None])
     for round_ in range(rounds + 1):
         r, jac, basis = info.residuals(phi, a, b, s)
@@ -316,17 +319,19 @@ def solve_rejecting(solver: str, a: np.ndarray, b: np.ndarray, phi: np.ndarray, 
         used = weight > 0.0
         count = int(np.count_nonzero(used))
         chi2_value = float(np.sum(weight * np.where(used, r[0], 0.0) ** 2))
-        if round_ == rounds or not chi2_value > chi2_limit(significance, count - 2):
+        if round_ == rounds:
             break
         with np.errstate(invalid="ignore", divide="ignore"):
-            lev = weight * np.einsum("ni,ij,nj->n", jac[0], info.inverse_2x2(f[0]), jac[0])
-            score = np.where(used, weight * r[0] ** 2 / np.maximum(1.0 - lev, 1e-12), -1.0)
-        beyond = score > NormalDist().inv_cdf(1.0 - 0.5 * significance / count) ** 2
-        if not np.any(beyond):
+            lev = given * np.einsum("ni,ij,nj->n", jac[0], info.inverse_2x2(f[0]), jac[0])
+            score = given * r[0] ** 2 / np.where(used, np.maximum(1.0 - lev, 1e-12), 1.0 + lev)
+        failing = chi2_value > chi2_limit(significance, count - 2)
+        beyond = used & (score > limit) & failing
+        back = (given > 0.0) & ~used & (score <= limit)
+        if not (np.any(beyond) or np.any(back)):
             break
-        weight[beyond] = 0.0
-        outlier |= beyond
+        weight = np.where(beyond, 0.0, np.where(back, given, weight))
         s = solve(solver, a, b, phi, weight[None])
+    outlier = (given > 0.0) & ~(weight > 0.0)
     return ArraySolution(s, f, np.array([chi2_value]), basis, outlier[None], np.array([count]),
                          info.reciprocal_condition(f))
 
