@@ -3,9 +3,13 @@
 1. The node's per-frame code (polsun_camera.frames, what the live node and process_camera_bag
    run): a raw mono16 frame from the simulated camera (a 185° fisheye at the zenith, 12-bit) as
    the node receives it (rclpy's deserialization of the Image), measured by the camera head,
-   and its outputs encoded: polarization alone (what the sun estimate will need) and with the
-   AoLP/DoLP/false-colour images. ms per frame on one core (the median of --repeat runs, the
-   fastest in brackets), against resolution and block size; and the simulated camera's render.
+   and its outputs encoded: polarization alone; with the sun estimate of its blocks
+   (polsun_core.block_estimator, its sun_estimate and sun_vector encoded) by the
+   single-scattering estimator and by the Berry sky fit; and the whole frame as the node runs
+   it with every output subscribed: the AoLP/DoLP/false-colour images, polarization and the
+   sun estimate of the estimator's default settings. ms per frame on one core (the median of
+   --repeat runs, the fastest in brackets), against resolution and block size; and the
+   simulated camera's render.
 2. record_bag (a process of its own, as `ros2 run`) recording `image_raw` and `camera_info`
    from a publisher of 2448×2048 mono16 frames (10 MB) at --fps: frames published and recorded,
    messages and megabytes per second written, with its default crash bound (--max-loss-s 1);
@@ -43,13 +47,22 @@ from rclpy.serialization import deserialize_message
 from sensor_msgs.msg import CameraInfo, Image
 
 from polsun_camera.camera_sim_node import camera_info
-from polsun_camera.frames import MAX_BLOCKS, FrameProcessor, image_outputs, polarization_output
+from polsun_camera.frames import (
+    MAX_BLOCKS,
+    FrameProcessor,
+    image_outputs,
+    polarization_output,
+    sun_estimate,
+    sun_outputs,
+)
 from polsun_common import cdr
 from polsun_common.bags import BagReader
 from polsun_common.stamps import NS_PER_S
+from polsun_core.block_estimator import BlockEstimator
 from polsun_core.camera import CameraConfig
 from polsun_core.camera_sim import CameraSimConfig, CameraSimulator
 from polsun_core.lens import Intrinsics
+from polsun_core.pipeline import EstimatorConfig
 
 SIZES = ((640, 512), (1224, 1024), (2448, 2048))
 BLOCK_SIZES = (5, 8, 16, 32)
@@ -72,9 +85,11 @@ def cell(figures: tuple[float, float]) -> str:
 
 
 def per_frame(repeat: int) -> None:
+    default = EstimatorConfig().fit_sky_model or "single scattering"
     print("| frame | block | blocks | ok | take the Image | blocks + polarization "
-          "| + AoLP/DoLP/colour images |")
-    print("|---|---|---|---|---|---|---|")
+          "| + sun_estimate, single scattering | + sun_estimate, Berry sky fit "
+          f"| the whole frame: images, polarization, sun_estimate ({default}) |")
+    print("|---|---|---|---|---|---|---|---|---|")
     renders = []
     for width, height in SIZES:
         intrinsics = Intrinsics.ideal_fisheye(width, height, FIELD_OF_VIEW_DEG)
@@ -97,15 +112,29 @@ def per_frame(repeat: int) -> None:
             def blocks() -> None:
                 polarization_output(processor.image(message, 0, images=False))
 
-            def everything() -> None:
+            def with_sun(estimator: BlockEstimator) -> Callable[[], None]:
+                def run() -> None:
+                    frame_out = processor.image(message, 0, images=False)
+                    polarization_output(frame_out)
+                    sun_outputs(sun_estimate(estimator, frame_out), frame_out)
+                return run
+
+            def everything(estimator: BlockEstimator) -> None:
                 frame_out = processor.image(message, 0, images=True)
+                sun_outputs(sun_estimate(estimator, frame_out), frame_out)
                 image_outputs(frame_out)
                 polarization_output(frame_out)
 
+            single = BlockEstimator(EstimatorConfig(fit_sky_model=""))
+            berry = BlockEstimator(EstimatorConfig(fit_sky_model="berry"))
+            node = BlockEstimator(EstimatorConfig())
+            for estimator in (single, berry, node):  # the sky fit's χ² limits, once
+                sun_estimate(estimator, processor.image(message, 0, images=False))
             result = processor.image(message, 0, images=False).measurement
             print(f"| {width}×{height} ({width * height / 1e6:.1f} MP) | {block_size} | {result.status.size} "
                   f"| {int(result.ok.sum())} | {cell(take)} | {cell(timed(blocks, repeat))} "
-                  f"| {cell(timed(everything, repeat))} |")
+                  f"| {cell(timed(with_sun(single), repeat))} | {cell(timed(with_sun(berry), repeat))} "
+                  f"| {cell(timed(lambda: everything(node), repeat))} |", flush=True)
     print()
     print("| frame | the simulated camera's render, ms |")
     print("|---|---|")
