@@ -1,4 +1,5 @@
-"""Field calibration fit: drawn errors recovered within their σ, undetermined parameters held."""
+"""Field calibration fit: drawn errors recovered within their σ, undetermined parameters held,
+under the sky the estimator assumes (Rayleigh, or Berry with δ fitted)."""
 from __future__ import annotations
 
 import dataclasses
@@ -38,8 +39,13 @@ def _record(config: HeadSimConfig, seconds: float) -> tuple[HeadSimulator, cf.Fi
 
 
 @pytest.fixture(scope="module")
-def turntable_fit():
-    sim, data, clouded = _record(DRAWN, 120.0)
+def turntable():
+    return _record(DRAWN, 120.0)
+
+
+@pytest.fixture(scope="module")
+def turntable_fit(turntable):
+    sim, data, clouded = turntable
     return sim, cf.fit_field(HEAD, data, SITE, SIGMA_U, PRIOR), clouded
 
 
@@ -53,19 +59,25 @@ def effective(errors: cal.SensorErrors) -> cal.SensorErrors:
                                mount_azimuth=np.where(zenith, 0.0, errors.mount_azimuth))
 
 
+def _parameter_nees(result: cf.FitResult, truth: np.ndarray, without: tuple[str, ...] = ()
+                    ) -> tuple[float, int, np.ndarray]:
+    """NEES of the fitted parameters against the truth (absorbed and `without` left out), their
+    count and standardized errors."""
+    absorbed = [result.names.index(h.name) for h in result.held if h.absorbed]
+    keep = np.setdiff1d(np.arange(truth.size), absorbed + [result.names.index(n) for n in without])
+    error = (result.vector - truth)[keep]
+    nees = float(error @ np.linalg.solve(result.covariance[np.ix_(keep, keep)], error))
+    return nees, keep.size, error / result.stddev[keep]
+
+
 def test_turntable_recovers_drawn_errors_within_their_sigma(turntable_fit):
     sim, result, _ = turntable_fit
     truth = np.append(effective(sim.errors).as_matrix().ravel(), 0.6)
-    absorbed = [result.names.index(h.name) for h in result.held if h.absorbed]
-    assert len(absorbed) == 7
-    keep = np.setdiff1d(np.arange(truth.size), absorbed)
-    error = (result.vector - truth)[keep]
-    names = [result.names[k] for k in keep]
-    z = error / result.stddev[keep]
-    assert np.sum(np.abs(z) > 3.0) <= 1, [(n, round(v, 2)) for n, v in zip(names, z) if abs(v) > 3]
-    nees = error @ np.linalg.solve(result.covariance[np.ix_(keep, keep)], error)
-    p = error.size
+    assert sum(h.absorbed for h in result.held) == 7
+    nees, p, z = _parameter_nees(result, truth)
+    assert np.sum(np.abs(z) > 3.0) <= 1, z
     assert chi2.ppf(0.001, p) < nees < chi2.ppf(0.999, p), nees
+    assert result.sky_model == "rayleigh" and math.isnan(result.neutral_point_distance)
     # the data, not the prior, determine the mounts, gains and offsets: far below the prior's σ
     sd = result.stddev[:-1].reshape(6, len(cal.KINDS))
     prior_sd = PRIOR.stddev
@@ -131,17 +143,115 @@ def test_fixed_polarizer_angles_make_the_roll_measurable():
     assert np.all(sd < math.radians(0.1))
 
 
-def test_jacobian_sparsity_covers_the_numeric_jacobian():
-    _, data, _ = _record(dataclasses.replace(DRAWN, cloud_probability=0.0), 12.0)
-    light = cf.SkyLight(HEAD, cf.sun_at(data.time, SITE), data.rotation)
+@pytest.mark.parametrize("sky", [cf.FieldSky(), cf.FieldSky("berry")], ids=["rayleigh", "berry"])
+def test_jacobian_sparsity_covers_the_numeric_jacobian(sky):
+    _, data, _ = _record(dataclasses.replace(DRAWN, cloud_probability=0.0, sky_model=sky.sky_model), 12.0)
+    light = cf.SkyLight(HEAD, cf.sun_at(data.time, SITE), data.rotation, sky)
     model = cf._Model(HEAD, light, data.u1, data.u2, data.usable, np.asarray(SIGMA_U))
-    x = np.append(np.random.default_rng(0).normal(0, 0.01, 6 * len(cal.KINDS)), 0.6)
+    nuisance = len(sky.names)
+    x = np.concatenate([np.random.default_rng(0).normal(0, 0.01, 6 * len(cal.KINDS)), [0.6],
+                        np.radians([15.0] * nuisance)])
     jac = cf._jacobian(model.residuals, x, np.full(x.size, 1e-6))
-    pattern = cf._sparsity(HEAD, model, np.ones(model.measured.size, dtype=bool)).toarray() > 0
+    pattern = cf._sparsity(HEAD, model, np.ones(model.measured.size, dtype=bool), nuisance).toarray() > 0
+    samples = model.measured.size
     # rounding in the differences is ~1e-10 of a column's scale; a real dependence is not
     nonzero = np.abs(jac) > 1e-6 * np.max(np.abs(jac), axis=0)
-    assert not np.any(nonzero & ~pattern)
-    assert np.mean(nonzero[pattern]) > 0.95  # and is not just everything
+    assert not np.any(nonzero & ~pattern[:samples])
+    assert np.mean(nonzero[pattern[:samples]]) > 0.95  # and is not just everything
+    # δ is dense: every sample, and its prior's own row
+    assert np.all(nonzero[:, 6 * len(cal.KINDS) + 1:])
+    np.testing.assert_array_equal(pattern[samples:], np.eye(x.size, dtype=bool)[x.size - nuisance:])
+
+
+BERRY_DELTA_DEG = 15.0
+BERRY = dataclasses.replace(DRAWN, sky_model="berry", max_degree_of_polarization=0.6,
+                            neutral_point_distance_deg=BERRY_DELTA_DEG, seed=3)
+
+
+@pytest.fixture(scope="module")
+def berry_turntable():
+    return _record(BERRY, 120.0)
+
+
+def test_berry_sky_fit_recovers_drawn_errors_and_delta_within_their_sigma(berry_turntable):
+    sim, data, _ = berry_turntable
+    result = cf.fit_field(HEAD, data, SITE, SIGMA_U, PRIOR, sky=cf.FieldSky("berry", 20.0))
+    assert result.sky_model == "berry" and result.names[-1] == cf.NEUTRAL_POINT_DISTANCE
+    truth = np.concatenate([effective(sim.errors).as_matrix().ravel(), [0.6], np.radians([BERRY_DELTA_DEG])])
+    nees, p, z = _parameter_nees(result, truth)
+    assert np.sum(np.abs(z) > 3.0) <= 1, z
+    assert chi2.ppf(0.001, p) < nees < chi2.ppf(0.999, p), nees
+    # δ from the data, not its prior (20° ± 5°): within 3σ of the sky's, σ far below 5°
+    sd = result.stddev_of(cf.NEUTRAL_POINT_DISTANCE)
+    assert abs(result.neutral_point_distance - math.radians(BERRY_DELTA_DEG)) < 3.0 * sd
+    assert math.degrees(sd) < 0.5
+    assert 0.9 < result.chi2_per_dof < 1.1
+    assert "sky berry" in cf.summary(result)[2] and "neutral points" in cf.summary(result)[2]
+    # the file's covariance is the head's block of the joint one
+    head = HEAD.size * len(cal.KINDS)
+    np.testing.assert_array_equal(result.head_covariance, result.covariance[:head, :head])
+
+
+def test_rayleigh_fit_of_a_berry_sky_is_biased(berry_turntable):
+    """The converse: single scattering fitted to Berry's sky puts the sky into the head."""
+    sim, data, _ = berry_turntable
+    result = cf.fit_field(HEAD, data, SITE, SIGMA_U, PRIOR)
+    truth = np.append(effective(sim.errors).as_matrix().ravel(), 0.6)
+    # without the d scale, which there also absorbs Berry's lower peak degree
+    nees, p, _ = _parameter_nees(result, truth, without=(cf.DOP_SCALE,))
+    assert nees > 10 * chi2.ppf(0.999, p)
+    assert result.chi2_per_dof > 1.2
+
+
+def test_berry_fit_of_a_rayleigh_sky_is_the_rayleigh_fit(turntable, turntable_fit):
+    sim, data, _ = turntable
+    _, rayleigh, _ = turntable_fit
+    sd = np.where(rayleigh.stddev > 0.0, rayleigh.stddev, 1.0)
+    # δ held at 0 (a prior of 1e-6°): Berry's pattern is single scattering's, the fit is too
+    pinned = cf.fit_field(HEAD, data, SITE, SIGMA_U, PRIOR, sky=cf.FieldSky("berry", 0.0, 1e-6))
+    assert {h.name for h in pinned.held} == {h.name for h in rayleigh.held}
+    # to the solver's tolerance, a hundredth of each σ (the gains' common direction is flat)
+    np.testing.assert_allclose((pinned.vector[:-1] - rayleigh.vector) / sd, 0.0, atol=1e-2)
+    np.testing.assert_allclose(pinned.covariance[:-1, :-1] / np.outer(sd, sd),
+                               rayleigh.covariance / np.outer(sd, sd), atol=1e-2)
+    # δ free from the estimator's default 20° ± 5°: it goes to a few degrees, where the sky
+    # changes as δ² (below the data's reach), and the head is as honest as the Rayleigh fit's
+    free = cf.fit_field(HEAD, data, SITE, SIGMA_U, PRIOR, sky=cf.FieldSky("berry", 20.0))
+    assert math.degrees(free.neutral_point_distance) < 5.0
+    assert {h.name for h in free.held} == {h.name for h in rayleigh.held}
+    truth = np.concatenate([effective(sim.errors).as_matrix().ravel(), [0.6]])
+    nees, p, _ = _parameter_nees(free, np.append(truth, 0.0), without=(cf.NEUTRAL_POINT_DISTANCE,))
+    assert chi2.ppf(0.001, p) < nees < chi2.ppf(0.999, p), nees
+    assert free.chi2_per_dof == pytest.approx(rayleigh.chi2_per_dof, abs=0.01)
+
+
+def test_berry_light_is_even_in_delta_and_rayleigh_at_zero(turntable):
+    """What the fit's differences at δ = 0 rely on: BerrySky at δ = 0 is single scattering,
+    and away from it changes as δ² (its neutral points swap with the sign of δ)."""
+    _, data, _ = turntable
+    sun = cf.sun_at(data.time[:200], SITE)
+    errors = cal.SensorErrors.zeros(6)
+    rayleigh = cf.SkyLight(HEAD, sun, data.rotation[:200])(errors)
+    berry = cf.SkyLight(HEAD, sun, data.rotation[:200], cf.FieldSky("berry"))
+    phi0, d0 = berry(errors, np.zeros(1))
+    np.testing.assert_allclose(phi0, rayleigh[0], atol=1e-12)
+    np.testing.assert_allclose(d0, rayleigh[1], atol=1e-12)
+    change = [np.max(np.abs(berry(errors, np.radians([h]))[0] - phi0)) for h in (0.5, 1.0)]
+    assert change[1] / change[0] == pytest.approx(4.0, rel=0.05)
+
+
+def test_field_sky_is_the_estimators_and_refuses_bad_settings():
+    assert cf.FieldSky.of_estimator("", 20.0) == cf.FieldSky("rayleigh", 20.0)
+    assert cf.FieldSky.of_estimator("berry", 17.0).names == (cf.NEUTRAL_POINT_DISTANCE,)
+    assert cf.FieldSky().names == ()
+    with pytest.raises(ValueError, match=r"^fit_sky_model: "):
+        cf.FieldSky.of_estimator("mie", 20.0)
+    with pytest.raises(ValueError, match=r"^sky_model: "):
+        cf.FieldSky("mie")
+    with pytest.raises(ValueError, match=r"^neutral_point_distance_deg: "):
+        cf.FieldSky("berry", 60.0)
+    with pytest.raises(ValueError, match=r"^neutral_point_distance_stddev_deg: "):
+        cf.FieldSky("berry", 20.0, 0.0)
 
 
 def test_sun_interpolation_matches_the_ephemeris():

@@ -1,8 +1,12 @@
 """Field calibration: one joint nonlinear least-squares fit of a head's errors from the sky.
 
 Input: voltages and the head's orientation (head → ENU) at a known site; the sun comes from
-:mod:`polsun_core.ephemeris` at each stamp, the sky is single scattering (seed eq. 1) with its
-degree-of-polarization scale as a nuisance. The unknowns are the errors of
+:mod:`polsun_core.ephemeris` at each stamp. The sky is the one the estimator assumes
+(:class:`FieldSky`): single scattering (seed eq. 1), or Berry's (polsun_core.sky.BerrySky) with
+the neutral-point distance δ a nuisance of the fit, one δ for the recording with the estimator's
+prior about the configured δ; either with its degree-of-polarization scale a nuisance. The
+forward model is the simulator's (:func:`calibration.sensor_polarization`: the sky in ENU,
+each cycle's views through its orientation). The unknowns are the errors of
 :mod:`polsun_core.calibration` for every sensor.
 
 Steps (:func:`fit_field`):
@@ -12,7 +16,10 @@ Steps (:func:`fit_field`):
    direction less well than the prior does), the parameter of that direction first in
    :data:`HOLD_ORDER` is held at its prior, and the reason is recorded.
 2. A robust fit (``soft_l1``) of the rest: scipy's ``least_squares`` with the Jacobian's
-   sparsity (each sensor's parameters touch only that sensor's channels).
+   sparsity (each sensor's parameters touch only that sensor's channels; the sky's nuisances
+   every sample, a dense column each, one more evaluation per Jacobian). δ's prior is a
+   residual of its own, so δ is always fitted, never held: where the data say little of it
+   (near δ = 0 the sky changes as δ²) the prior carries it.
 3. Samples (one sensor in one cycle) whose residual is an outlier (clouds, occlusion) are
    rejected; a plain least-squares fit of the inliers follows, and identifiability is checked
    again at its solution.
@@ -26,6 +33,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -37,23 +45,29 @@ from polsun_core import calibration as cal
 from polsun_core import sensor_model as sm
 from polsun_core.ephemeris import sun_direction_enu
 from polsun_core.head import HeadGeometry
-from polsun_core.sky import RayleighSky, SkyModel
+from polsun_core.sky import SKY_MODELS, BerrySky, RayleighSky, SkyModel
+from polsun_core.sky_fit import NEUTRAL_POINT_PRIOR_STDDEV_DEG, NEUTRAL_POINT_RANGE_DEG
+from polsun_core.validation import invalid
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
 
 DOP_SCALE = "dop_scale"
+NEUTRAL_POINT_DISTANCE = "neutral_point_distance"
+"""Berry's δ (rad), the sky's nuisance besides d's scale."""
 IDENTIFIABLE_SINGULAR_VALUE = 1.0
 """Scaled singular value below which a direction is left to the prior (data σ > prior σ)."""
 EXACTLY_DEGENERATE = 1e-5
 """Scaled singular values below this are structural degeneracies (the model itself)."""
 HOLD_ORDER = ("roll", "mount_azimuth", "mount_elevation", "unit_angle", "polarizer_offset",
               "gain_u1", "gain_u2", "offset_u1", "offset_u2", DOP_SCALE)
-"""Which parameter of an undetermined direction is held first."""
+"""Which parameter of an undetermined direction is held first (the sky's δ is never held)."""
 OUTLIER_PROBABILITY = 1e-4
 """A sample whose two standardized residuals exceed χ²₂ at 1 − this is rejected."""
 _DIRECTION_SHARE = 0.3  # parameters with at least this share of a weak direction are involved
 _KNOT_S = 1.0  # ephemeris knots; the sun moves 7e-5 rad/s, interpolation error ~1e-9 rad
+_NONE = np.zeros(0)  # no nuisance of the sky
+_NONE.setflags(write=False)
 _UNITS = {"gain_u1": (100.0, "%"), "gain_u2": (100.0, "%"), "offset_u1": (1e3, " mV"),
           "offset_u2": (1e3, " mV"), DOP_SCALE: (1.0, "")}
 
@@ -112,6 +126,58 @@ class Prior:
 
 
 @dataclass(frozen=True)
+class FieldSky:
+    """The sky a field fit assumes: ``rayleigh`` (single scattering) or ``berry``, whose
+    neutral-point distance δ is fitted (one for the recording) with a Gaussian prior of
+    ``neutral_point_distance_stddev_deg`` about ``neutral_point_distance_deg``, as the
+    estimator's sky fit starts from. The degree's scale is fitted under either."""
+
+    sky_model: str = "rayleigh"
+    neutral_point_distance_deg: float = 20.0
+    neutral_point_distance_stddev_deg: float = NEUTRAL_POINT_PRIOR_STDDEV_DEG
+
+    def __post_init__(self) -> None:
+        if self.sky_model not in SKY_MODELS:
+            invalid("sky_model", f"must be one of {sorted(SKY_MODELS)}, got {self.sky_model!r}")
+        low, high = NEUTRAL_POINT_RANGE_DEG
+        if not low <= self.neutral_point_distance_deg <= high:
+            invalid("neutral_point_distance_deg",
+                    f"must be in [{low:g}, {high:g}], got {self.neutral_point_distance_deg}")
+        if not (math.isfinite(self.neutral_point_distance_stddev_deg)
+                and self.neutral_point_distance_stddev_deg > 0.0):
+            invalid("neutral_point_distance_stddev_deg",
+                    f"must be positive, got {self.neutral_point_distance_stddev_deg}")
+
+    @classmethod
+    def of_estimator(cls, fit_sky_model: str, neutral_point_distance_deg: float) -> FieldSky:
+        """The sky of the estimator's `fit_sky_model` ('' is its single-scattering path)."""
+        if fit_sky_model not in ("", *SKY_MODELS):
+            invalid("fit_sky_model", f"must be '' or one of {sorted(SKY_MODELS)}, got {fit_sky_model!r}")
+        return cls(fit_sky_model or "rayleigh", neutral_point_distance_deg)
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The sky's parameters fitted besides d's scale."""
+        return (NEUTRAL_POINT_DISTANCE,) if self.sky_model == "berry" else ()
+
+    def prior(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """Mean, 1σ, lower and upper bound (rad) of :attr:`names`."""
+        per_name = {NEUTRAL_POINT_DISTANCE: (self.neutral_point_distance_deg,
+                                             self.neutral_point_distance_stddev_deg,
+                                             *NEUTRAL_POINT_RANGE_DEG)}
+        table = np.radians(np.array([per_name[name] for name in self.names], dtype=float).reshape(-1, 4))
+        return table[:, 0], table[:, 1], table[:, 2], table[:, 3]
+
+    def model(self, nuisance: FloatArray) -> SkyModel:
+        """The sky with d_max 1 (the scale is fitted apart) at the values of :attr:`names`."""
+        if self.sky_model == "berry":
+            # the pattern is even in δ (its neutral points swap): |δ| keeps a central
+            # difference at δ = 0 on the model
+            return BerrySky(1.0, math.degrees(abs(float(nuisance[0]))))
+        return RayleighSky(1.0)
+
+
+@dataclass(frozen=True)
 class HeldParameter:
     name: str
     reason: str
@@ -122,11 +188,16 @@ class HeldParameter:
 
 @dataclass(frozen=True)
 class FitResult:
-    """The fitted head: errors, the sky's d scale, the joint covariance over :attr:`names`
-    (9 per sensor in :data:`calibration.KINDS` order, then ``dop_scale``), what was held and why."""
+    """The fitted head: errors, the sky's d scale (and δ), the joint covariance over :attr:`names`
+    (9 per sensor in :data:`calibration.KINDS` order, then ``dop_scale``, then the sky's
+    :attr:`FieldSky.names`), what was held and why."""
 
     errors: cal.SensorErrors
     dop_scale: float
+    sky_model: str
+    """The sky the fit assumed ('' for a lab sweep: a reference polarizer)."""
+    neutral_point_distance: float
+    """Berry: the fitted δ (rad); NaN under any other sky."""
     names: tuple[str, ...]
     covariance: FloatArray
     held: tuple[HeldParameter, ...]
@@ -145,11 +216,24 @@ class FitResult:
 
     @property
     def vector(self) -> FloatArray:
-        return np.append(self.errors.as_matrix().ravel(), self.dop_scale)
+        sky = [self.neutral_point_distance] if NEUTRAL_POINT_DISTANCE in self.names else []
+        return np.array([*self.errors.as_matrix().ravel(), self.dop_scale, *sky])
 
     @property
     def stddev(self) -> FloatArray:
         return np.sqrt(np.diag(self.covariance))
+
+    def stddev_of(self, name: str) -> float:
+        """1σ of one parameter of :attr:`names`."""
+        j = self.names.index(name)
+        return float(np.sqrt(self.covariance[j, j]))
+
+    @property
+    def head_covariance(self) -> FloatArray:
+        """The joint covariance of the head's parameters alone (9n × 9n): what a calibration
+        file carries; the sky's nuisances belong to the day, not to the head."""
+        p = self.errors.size * len(cal.KINDS)
+        return self.covariance[:p, :p]
 
     def correlations(self, threshold: float = 0.9) -> list[tuple[str, str, float]]:
         """Pairs of parameters whose correlation magnitude is at least `threshold`."""
@@ -160,8 +244,10 @@ class FitResult:
         return [(self.names[a], self.names[b], float(corr[a, b])) for a, b in zip(i, j)]
 
 
-def parameter_names(geometry: HeadGeometry) -> tuple[str, ...]:
-    return (*(f"{kind}[{sid}]" for sid in geometry.sensor_ids for kind in cal.KINDS), DOP_SCALE)
+def parameter_names(geometry: HeadGeometry, sky: FieldSky | None = None) -> tuple[str, ...]:
+    """The fit's parameters: the head's, d's scale and, under `sky`, the sky's nuisances."""
+    return (*(f"{kind}[{sid}]" for sid in geometry.sensor_ids for kind in cal.KINDS), DOP_SCALE,
+            *(sky.names if sky is not None else ()))
 
 
 def format_value(name: str, value: float) -> str:
@@ -182,32 +268,43 @@ def sun_at(time: FloatArray, site: Site) -> FloatArray:
     return np.asarray(sun / np.linalg.norm(sun, axis=-1, keepdims=True))
 
 
-Light = Callable[[cal.SensorErrors], tuple[FloatArray, FloatArray]]
-"""What a sensor sees: φ in its frame and the shape of d (K, n), for the head's errors."""
+class Light(Protocol):
+    """What a sensor sees: φ in its frame and the shape of d (K, n), for the head's errors and
+    the sky's nuisances (the values of :attr:`FieldSky.names`; none for a lab stage)."""
+
+    def __call__(self, errors: cal.SensorErrors, nuisance: FloatArray = ...
+                 ) -> tuple[FloatArray, FloatArray]: ...
 
 
 class SkyLight:
-    """The sky at a site: single scattering from the ephemeris' sun, through the mounts."""
+    """The sky at a site: the model of `sky` from the ephemeris' sun, through the mounts.
 
-    def __init__(self, geometry: HeadGeometry, sun: FloatArray, rotation: FloatArray) -> None:
+    The fit's derivatives of the sky (by δ among them) are differences of this light; an
+    analytic derivative of the sky model would enter here, as a Jacobian of what it returns.
+    """
+
+    def __init__(self, geometry: HeadGeometry, sun: FloatArray, rotation: FloatArray,
+                 sky: FieldSky | None = None) -> None:
         self.geometry = geometry
         self.sun = sun
         self.rotation = np.asarray(rotation, dtype=float)
-        self.sky: SkyModel = RayleighSky(1.0)
-        self._cache: dict[tuple[int, float, float], tuple[FloatArray, FloatArray]] = {}
+        self.sky = sky or FieldSky()
+        self._cache: dict[tuple[float, ...], tuple[FloatArray, FloatArray]] = {}
 
-    def __call__(self, errors: cal.SensorErrors) -> tuple[FloatArray, FloatArray]:
+    def __call__(self, errors: cal.SensorErrors, nuisance: FloatArray = _NONE
+                 ) -> tuple[FloatArray, FloatArray]:
         """Sensor by sensor: a step in one sensor's mount (most of the Jacobian's evaluations)
-        recomputes that sensor's sky only."""
+        recomputes that sensor's sky only; a step in the sky's nuisance every sensor's."""
         frames = cal.sensor_frames(self.geometry, errors)
+        sky = self.sky.model(nuisance)
         columns = []
         for i in range(self.geometry.size):
-            key = (i, float(errors.mount_azimuth[i]), float(errors.mount_elevation[i]))
+            key = (i, float(errors.mount_azimuth[i]), float(errors.mount_elevation[i]),
+                   *map(float, nuisance))
             if key not in self._cache:
                 if len(self._cache) > 8 * self.geometry.size:
                     self._cache.clear()
-                self._cache[key] = cal.sensor_polarization(self.sky, self.sun, self.rotation,
-                                                           frames[i:i + 1])
+                self._cache[key] = cal.sensor_polarization(sky, self.sun, self.rotation, frames[i:i + 1])
             columns.append(self._cache[key])
         return (np.concatenate([c[0] for c in columns], axis=1),
                 np.concatenate([c[1] for c in columns], axis=1))
@@ -225,7 +322,8 @@ class StageLight:
         self.phi = np.repeat(np.asarray(angle, dtype=float)[:, None], n, axis=1)
         self.shape = np.ones_like(self.phi)
 
-    def __call__(self, errors: cal.SensorErrors) -> tuple[FloatArray, FloatArray]:
+    def __call__(self, errors: cal.SensorErrors, nuisance: FloatArray = _NONE
+                 ) -> tuple[FloatArray, FloatArray]:
         return self.phi + errors.roll, self.shape
 
 
@@ -244,12 +342,13 @@ class _Model:
         self.sigma = sigma[self.sensor_of_row]
 
     def voltages(self, x: FloatArray) -> FloatArray:
-        """U1 then U2 of the usable samples."""
+        """U1 then U2 of the usable samples; x: the head's parameters, d's scale, the sky's."""
         n = self.geometry.size
-        errors = cal.SensorErrors.from_matrix(x[:-1].reshape(n, len(cal.KINDS)))
-        phi, shape = self.light(errors)
+        p = n * len(cal.KINDS)
+        errors = cal.SensorErrors.from_matrix(x[:p].reshape(n, len(cal.KINDS)))
+        phi, shape = self.light(errors, x[p + 1:])
         with np.errstate(divide="ignore", invalid="ignore"):
-            u1, u2 = cal.forward(phi, x[-1] * shape, self.geometry, errors)
+            u1, u2 = cal.forward(phi, x[p] * shape, self.geometry, errors)
         return np.concatenate([u1[self.mask], u2[self.mask]])
 
     def residuals(self, x: FloatArray) -> FloatArray:
@@ -257,8 +356,9 @@ class _Model:
         return np.asarray((self.measured - self.voltages(x)) / self.sigma)
 
 
-def _sparsity(geometry: HeadGeometry, model: _Model, rows: BoolArray) -> coo_matrix:
-    """Which residual rows each parameter touches: its sensor's channels; dop_scale all."""
+def _sparsity(geometry: HeadGeometry, model: _Model, rows: BoolArray, nuisance: int = 0) -> coo_matrix:
+    """Which residual rows each parameter touches: its sensor's channels; dop_scale and the
+    sky's `nuisance` parameters all, each of those also its prior's row after the samples'."""
     channel_kinds = {0: {"gain_u1", "offset_u1", "polarizer_offset"},
                      1: {"gain_u2", "offset_u2", "unit_angle"}}
     both = {"mount_azimuth", "mount_elevation", "roll"}
@@ -273,11 +373,14 @@ def _sparsity(geometry: HeadGeometry, model: _Model, rows: BoolArray) -> coo_mat
             idx = np.nonzero(hit)[0]
             r.append(idx)
             c.append(np.full(idx.size, i * len(cal.KINDS) + j))
-    r.append(np.arange(sensor.size))
-    c.append(np.full(sensor.size, geometry.size * len(cal.KINDS)))
+    p = geometry.size * len(cal.KINDS)
+    for k in range(1 + nuisance):
+        r.append(np.arange(sensor.size))
+        c.append(np.full(sensor.size, p + k))
+    r.append(sensor.size + np.arange(nuisance))
+    c.append(p + 1 + np.arange(nuisance))
     rr, cc = np.concatenate(r), np.concatenate(c)
-    p = geometry.size * len(cal.KINDS) + 1
-    return coo_matrix((np.ones(rr.size), (rr, cc)), shape=(sensor.size, p))
+    return coo_matrix((np.ones(rr.size), (rr, cc)), shape=(sensor.size + nuisance, p + 1 + nuisance))
 
 
 def _jacobian(fun: Callable[[FloatArray], FloatArray], x: FloatArray, step: FloatArray) -> FloatArray:
@@ -304,23 +407,27 @@ def _hold_undetermined(jac: FloatArray, scale: FloatArray, free: BoolArray, name
     """
     free = free.copy()
     held: list[HeldParameter] = []
-    for unseen in np.nonzero(free & ~np.any(jac != 0.0, axis=0))[0]:
+    priority = {kind: rank for rank, kind in enumerate(HOLD_ORDER)}
+    holdable = np.array([name.split("[")[0] in priority for name in names])
+    for unseen in np.nonzero(free & holdable & ~np.any(jac != 0.0, axis=0))[0]:
         name = names[unseen]
         held.append(HeldParameter(name, f"is out of these data's reach; held at its prior "
                                         f"{format_value(name, x[unseen])} ± "
                                         f"{format_value(name, scale[unseen])}", False))
         free[unseen] = False
-    priority = {kind: rank for rank, kind in enumerate(HOLD_ORDER)}
     while True:
         idx = np.nonzero(free)[0]
         js = jac[:, idx] * scale[idx]
         info = js.T @ js
         eigval, eigvec = np.linalg.eigh(info)
         s = np.sqrt(np.clip(eigval, 0.0, None))
-        weak = s < IDENTIFIABLE_SINGULAR_VALUE
+        # a direction of the sky's nuisances alone has their prior's information (1, scaled):
+        # it is not the head's to hold
+        weak = (s < IDENTIFIABLE_SINGULAR_VALUE) & (
+            np.linalg.norm(eigvec[holdable[idx]], axis=0) >= _DIRECTION_SHARE)
         if not weak.any():
             return free, held, float(s[-1] / s[0])
-        share = np.linalg.norm(eigvec[:, weak], axis=1)
+        share = np.where(holdable[idx], np.linalg.norm(eigvec[:, weak], axis=1), 0.0)
         candidates = []
         for c in (int(i) for i in np.nonzero(share >= _DIRECTION_SHARE * share.max())[0]):
             rest = np.delete(np.arange(idx.size), c)
@@ -350,12 +457,15 @@ def _hold_undetermined(jac: FloatArray, scale: FloatArray, free: BoolArray, name
 
 
 def fit_field(geometry: HeadGeometry, data: FieldData, site: Site, voltage_stddev: float | FloatArray,
-              prior: Prior | None = None, progress: Callable[[str], None] | None = None) -> FitResult:
-    """Fit the head's errors to a field recording (see the module docstring)."""
+              prior: Prior | None = None, progress: Callable[[str], None] | None = None,
+              sky: FieldSky | None = None) -> FitResult:
+    """Fit the head's errors to a field recording under `sky` (default Rayleigh's; see the
+    module docstring)."""
     say = progress or (lambda _text: None)
+    sky = sky or FieldSky()
     say(f"sun from the ephemeris at {len(data.time)} stamps")
-    light = SkyLight(geometry, sun_at(data.time, site), data.rotation)
-    return _fit(geometry, light, data.u1, data.u2, data.usable, voltage_stddev, prior, say)
+    light = SkyLight(geometry, sun_at(data.time, site), data.rotation, sky)
+    return _fit(geometry, light, data.u1, data.u2, data.usable, voltage_stddev, prior, say, sky)
 
 
 def fit_lab(geometry: HeadGeometry, stage_angle: FloatArray, u1: FloatArray, u2: FloatArray,
@@ -368,13 +478,14 @@ def fit_lab(geometry: HeadGeometry, stage_angle: FloatArray, u1: FloatArray, u2:
         raise ValueError(f"stage_angle: expected {np.shape(u1)[0]} values, got {np.shape(stage_angle)}")
     light = StageLight(stage_angle, geometry.size)
     return _fit(geometry, light, u1, u2, usable, voltage_stddev, prior, progress or (lambda _text: None),
-                dop_upper=0.9999)
+                None, dop_upper=0.9999)
 
 
 def _fit(geometry: HeadGeometry, light: Light, u1: FloatArray, u2: FloatArray, usable: BoolArray,
          voltage_stddev: float | FloatArray, prior: Prior | None, say: Callable[[str], None],
-         dop_upper: float = 0.99) -> FitResult:
-    """Identifiability, robust fit, outliers, plain fit and covariance for any light source."""
+         sky: FieldSky | None, dop_upper: float = 0.99) -> FitResult:
+    """Identifiability, robust fit, outliers, plain fit and covariance for any light source
+    (`sky`: the sky's nuisances and their prior; None for a lab stage)."""
     n = geometry.size
     if np.ndim(u1) != 2 or np.shape(u1)[1] != n:
         raise ValueError(f"voltages: {np.shape(u1)[-1]} sensors, the head has {n}")
@@ -384,7 +495,8 @@ def _fit(geometry: HeadGeometry, light: Light, u1: FloatArray, u2: FloatArray, u
     prior = prior or Prior.default(n)
     if np.shape(prior.stddev) != (n, len(cal.KINDS)) or np.any(np.asarray(prior.stddev) < 0.0):
         raise ValueError(f"prior: stddev must be >= 0 of shape {(n, len(cal.KINDS))}")
-    names = parameter_names(geometry)
+    names = parameter_names(geometry, sky)
+    sky_mean, sky_sd, sky_low, sky_high = (sky or FieldSky()).prior()
     usable = np.asarray(usable, dtype=bool) & np.isfinite(u1) & np.isfinite(u2)
     if usable.sum() < len(names):
         raise ValueError(f"voltages: {int(usable.sum())} usable samples for {len(names)} parameters")
@@ -392,18 +504,22 @@ def _fit(geometry: HeadGeometry, light: Light, u1: FloatArray, u2: FloatArray, u
 
     # d's scale from the ideal inversion: d measured / the light's shape of d
     ideal = cal.inverse(u1, u2, geometry, cal.SensorErrors.zeros(n))
-    _, shape = light(prior.errors)
+    _, shape = light(prior.errors, sky_mean)
     ratio = (ideal.degree / shape)[usable & (ideal.reason == sm.REASON_NONE) & (shape > 0.2)]
     dop0 = float(np.clip(np.median(ratio), 0.05, dop_upper)) if ratio.size else 0.5
-    prior_x = np.append(prior.errors.as_matrix().ravel(), dop0)
+    p = n * len(cal.KINDS)  # the head's parameters; then d's scale, then the sky's
+    prior_x = np.concatenate([prior.errors.as_matrix().ravel(), [dop0], sky_mean])
     x = prior_x.copy()
-    scale = np.append(np.asarray(prior.stddev, dtype=float).ravel(), _DOP_PRIOR_STDDEV)
+    scale = np.concatenate([np.asarray(prior.stddev, dtype=float).ravel(), [_DOP_PRIOR_STDDEV], sky_sd])
     fixed = scale == 0.0
     step = np.where(fixed, 1e-6, scale * 1e-4)
+    lower_all = np.concatenate([np.full(p, -np.inf), [0.01], sky_low])
+    upper_all = np.concatenate([np.full(p, np.inf), [dop_upper], sky_high])
     rows = np.ones(model.measured.size, dtype=bool)
 
     def res(x_full: FloatArray) -> FloatArray:
-        return model.residuals(x_full)[rows]
+        """The samples' residuals, then the sky's nuisances' against their prior."""
+        return np.concatenate([model.residuals(x_full)[rows], (x_full[p + 1:] - sky_mean) / sky_sd])
 
     say("identifiability at the prior")
     jac = _jacobian(res, x, step)
@@ -411,10 +527,8 @@ def _fit(geometry: HeadGeometry, light: Light, u1: FloatArray, u2: FloatArray, u
     loss = "soft_l1"
     for stage in range(4):
         idx = np.nonzero(free)[0]
-        sparsity = _sparsity(geometry, model, rows).tocsc()[:, idx]
-        lower = np.full(idx.size, -np.inf)
-        upper = np.full(idx.size, np.inf)
-        lower[idx == x.size - 1], upper[idx == x.size - 1] = 0.01, dop_upper
+        sparsity = _sparsity(geometry, model, rows, sky_mean.size).tocsc()[:, idx]
+        lower, upper = lower_all[idx], upper_all[idx]
 
         def res_free(x_free: FloatArray, idx: NDArray[np.intp] = idx) -> FloatArray:
             full = x.copy()
@@ -450,7 +564,7 @@ def _fit(geometry: HeadGeometry, light: Light, u1: FloatArray, u2: FloatArray, u
 
     idx = np.nonzero(free)[0]
     jf = jac[:, idx]
-    dof = max(int(rows.sum()) - idx.size, 1)
+    dof = max(int(rows.sum()) + sky_mean.size - idx.size, 1)
     chi2_dof = float(np.sum(res(x) ** 2) / dof)
     info_inv = np.linalg.inv(jf.T @ jf)
     covariance = np.zeros((x.size, x.size))
@@ -472,7 +586,9 @@ def _fit(geometry: HeadGeometry, light: Light, u1: FloatArray, u2: FloatArray, u
     before = (model.residuals(prior_x) * model.sigma)[rows]
     say("done")
     return FitResult(
-        errors=cal.SensorErrors.from_matrix(x[:-1].reshape(n, len(cal.KINDS))), dop_scale=float(x[-1]),
+        errors=cal.SensorErrors.from_matrix(x[:p].reshape(n, len(cal.KINDS))), dop_scale=float(x[p]),
+        sky_model=sky.sky_model if sky is not None else "",
+        neutral_point_distance=float(x[p + 1]) if NEUTRAL_POINT_DISTANCE in names else math.nan,
         names=names, covariance=covariance, held=tuple(held),
         fixed=tuple(names[j] for j in np.nonzero(fixed)[0]), cycles=len(u1),
         cycles_used=cycles_used, samples_used=int(keep.sum()), samples_rejected=int((~keep).sum()),
@@ -490,8 +606,12 @@ def summary(result: FitResult, correlation_threshold: float = 0.95) -> list[str]
         f"cycles: {result.cycles} ({result.cycles_used} used); sensor samples: "
         f"{result.samples_used} used, {result.samples_rejected} rejected as outliers, "
         f"{result.samples_unusable} unusable (status, NaN)",
-        f"condition of the fit (prior-scaled): {result.condition:.3g}; sky d scale "
-        f"{result.dop_scale:.4f} ± {result.stddev[-1]:.4f}",
+        f"condition of the fit (prior-scaled): {result.condition:.3g}; "
+        + (f"sky {result.sky_model}, " if result.sky_model else "")
+        + f"d scale {result.dop_scale:.4f} ± {result.stddev_of(DOP_SCALE):.4f}"
+        + (f", neutral points {math.degrees(result.neutral_point_distance):.3f}° ± "
+           f"{math.degrees(result.stddev_of(NEUTRAL_POINT_DISTANCE)):.3f}° from the sun and antisun"
+           if NEUTRAL_POINT_DISTANCE in result.names else ""),
     ]
     if result.fixed:
         lines.append(f"fixed by the prior: {', '.join(result.fixed)}")
@@ -500,7 +620,7 @@ def summary(result: FitResult, correlation_threshold: float = 0.95) -> list[str]
     per_sensor = len(cal.KINDS)
     lines.append("sensor  " + "  ".join(f"{kind:>22}" for kind in cal.KINDS))
     vector, sd = result.vector, result.stddev
-    for start in range(0, len(result.names) - 1, per_sensor):
+    for start in range(0, result.errors.size * per_sensor, per_sensor):
         name = result.names[start]
         cells = []
         for j in range(per_sensor):

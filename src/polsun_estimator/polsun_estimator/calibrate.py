@@ -1,11 +1,13 @@
 """`ros2 run polsun_estimator calibrate BAG... -o calibration.yaml --params-file config/polsun.yaml
-[--mode field|lab]`.
+[--mode field|lab] [--sky-model rayleigh|berry]`.
 
 field: recordings of `voltages` and `head_orientation` (head → ENU: a turntable's encoder or an
-attitude source) at the site of the parameters. lab: `voltages` and the stage angle of a
-reference polarizer over the sensors (`sensor_msgs/JointState`, what a rotary-stage driver
-publishes). The fits are polsun_core.calibration_fit; this reads the bags and writes the result
-as a ROS 2 parameters file (`/**: ros__parameters:`) to pass after the head's own file, e.g.
+attitude source) at the site of the parameters, fitted under the sky the estimator's parameters
+assume (`fit_sky_model`; a Berry sky's δ fitted from `neutral_point_distance_deg`). lab:
+`voltages` and the stage angle of a reference polarizer over the sensors
+(`sensor_msgs/JointState`, what a rotary-stage driver publishes). The fits are
+polsun_core.calibration_fit; this reads the bags and writes the result as a ROS 2 parameters
+file (`/**: ros__parameters:`) to pass after the head's own file, e.g.
 `--params-file config/polsun.yaml --params-file calibration.yaml`. A lab file can be the field
 fit's prior (`--prior-file`), as a start or kept fixed (`--keep-prior-file`).
 """
@@ -36,7 +38,7 @@ from polsun_core.calibration_fit import BoolArray, FloatArray
 from polsun_core.geometry import matrix_from_quaternion
 from polsun_core.head import ChannelStatus, HeadGeometry
 from polsun_core.validation import per_sensor
-from polsun_estimator.estimator_parameters import NODE_NAME
+from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, NODE_NAME
 from polsun_estimator.process_bag import ORIENTATION, VOLTAGES
 from polsun_msgs.msg import SensorVoltages
 
@@ -198,11 +200,20 @@ def _iso(seconds: float) -> str:
 
 
 def parameters_document(geometry: HeadGeometry, result: cf.FitResult, time: FloatArray, mode: str,
-                        site: cf.Site | None, bags: list[str], recording: Recording) -> dict[str, Any]:
-    """The calibration as a ROS 2 parameters file's content."""
-    values = cp.to_parameters(geometry, result.errors, result.covariance[:-1, :-1])
+                        site: cf.Site | None, bags: list[str], recording: Recording,
+                        sky: cf.FieldSky | None = None) -> dict[str, Any]:
+    """The calibration as a ROS 2 parameters file's content. The sky's fit (model, δ) goes into
+    the provenance only: it was that day's sky, and the estimator fits its own."""
+    values = cp.to_parameters(geometry, result.errors, result.head_covariance)
     where = {} if site is None else {"latitude_deg": site.latitude_deg,
                                      "longitude_deg": site.longitude_deg, "altitude_m": site.altitude_m}
+    day: dict[str, Any] = {} if sky is None else {"sky_model": sky.sky_model}
+    if sky is not None and cf.NEUTRAL_POINT_DISTANCE in result.names:
+        day |= {"neutral_point_distance_deg": math.degrees(result.neutral_point_distance),
+                "neutral_point_distance_stddev_deg":
+                    math.degrees(result.stddev_of(cf.NEUTRAL_POINT_DISTANCE)),
+                "neutral_point_distance_prior_deg": sky.neutral_point_distance_deg,
+                "neutral_point_distance_prior_stddev_deg": sky.neutral_point_distance_stddev_deg}
     values[PROVENANCE] = {
         "mode": mode,
         "written": _iso(datetime.now(UTC).timestamp()),
@@ -216,7 +227,8 @@ def parameters_document(geometry: HeadGeometry, result: cf.FitResult, time: Floa
         "samples_unusable": result.samples_unusable,
         "residual_rms_before_v": result.rms_before_v, "residual_rms_after_v": result.rms_after_v,
         "chi2_per_dof": result.chi2_per_dof, "condition": result.condition,
-        "degree_scale": result.dop_scale, "degree_scale_stddev": float(result.stddev[-1]),
+        **day,
+        "degree_scale": result.dop_scale, "degree_scale_stddev": result.stddev_of(cf.DOP_SCALE),
         "held": [f"{h.name}: {h.reason}" for h in result.held] or [""],
         "fixed": list(result.fixed) or [""],
     }
@@ -284,15 +296,23 @@ def main(argv: list[str] | None = None) -> int:
                         help="a calibration file (a lab one) to start from: its values and σ")
     parser.add_argument("--keep-prior-file", action="store_true",
                         help="keep the prior file's polarizer angles, gains and offsets fixed")
+    parser.add_argument("--sky-model", choices=["rayleigh", "berry"], default=None,
+                        help="field: the sky to fit under (default: the estimator's fit_sky_model, "
+                             "'' being rayleigh)")
     args = parser.parse_args(remove_ros_args(argv)[1:])
     try:
-        tables = (HEAD_PARAMETERS, SITE_PARAMETERS) if args.mode == "field" else (HEAD_PARAMETERS,)
+        tables = ((HEAD_PARAMETERS, SITE_PARAMETERS, ESTIMATOR_PARAMETERS) if args.mode == "field"
+                  else (HEAD_PARAMETERS,))
         head, *rest = read_files(NODE_NAME, args.params_file, tables, argv)
         geometry = HeadGeometry.from_degrees(head["sensor_ids"], head["mount_azimuth_deg"],
                                              head["mount_elevation_deg"], head["unit_angle_deg"])
         noise = per_sensor("voltage_noise_stddev", head["voltage_noise_stddev"], geometry.size)
-        site = cf.Site(rest[0]["latitude_deg"], rest[0]["longitude_deg"], rest[0]["altitude_m"]) \
-            if rest else None
+        site, sky = None, None
+        if rest:
+            where, estimator = rest
+            site = cf.Site(where["latitude_deg"], where["longitude_deg"], where["altitude_m"])
+            sky = cf.FieldSky.of_estimator(args.sky_model or estimator["fit_sky_model"],
+                                           estimator["neutral_point_distance_deg"])
         prior = (prior_from_file(args.prior_file, geometry, args.keep_prior_file) if args.prior_file
                  else cf.Prior.default(geometry.size))
         overrides = _prior_overrides(args.prior)
@@ -308,7 +328,7 @@ def main(argv: list[str] | None = None) -> int:
             recording = read_bags(args.bags, geometry, args.max_cycles)
             data = recording.field_data()
             time = data.time
-            result = cf.fit_field(geometry, data, site, noise, prior, progress=say)
+            result = cf.fit_field(geometry, data, site, noise, prior, progress=say, sky=sky)
         else:
             recording = read_bags(args.bags, geometry, args.max_cycles, second=STAGE,
                                   stage_joint=args.stage_joint)
@@ -325,7 +345,7 @@ def main(argv: list[str] | None = None) -> int:
         return 130
     lines = cf.summary(result)
     print("\n".join(lines), flush=True)
-    document = parameters_document(geometry, result, time, args.mode, site, args.bags, recording)
+    document = parameters_document(geometry, result, time, args.mode, site, args.bags, recording, sky)
     try:
         write_document(Path(args.output), document, [
             f"polsun head calibration ({NAME}, {args.mode} mode): pass after the head's own "
