@@ -1,7 +1,9 @@
-"""`calibrate`: bags in, a parameters file out that matches the core's fit; bad bags refused."""
+"""`calibrate`: bags in, a parameters file out that matches the core's fit under the estimator's
+sky; bad bags refused."""
 from __future__ import annotations
 
 import math
+import re
 import subprocess
 from pathlib import Path
 
@@ -11,6 +13,7 @@ import yaml
 from ament_index_python.packages import get_package_prefix
 from conftest import load_script
 
+from polsun_core import calibration as cal
 from polsun_core import calibration_fit as cf
 from polsun_core.head import ChannelStatus, HeadGeometry
 
@@ -46,6 +49,8 @@ def test_calibration_file_holds_the_cores_fit(tmp_path, recording):
     result = calibrate(str(path), "-o", str(out), "--params-file", str(CONFIG))
     assert result.returncode == 0, result.stderr
     assert "residual RMS" in result.stdout and "held: roll[0]" in result.stdout
+    assert "; sky rayleigh, d scale" in result.stdout  # config/polsun.yaml: fit_sky_model ''
+
     assert "read 1200/1200 cycles (100 %)" in result.stderr
     values = yaml.safe_load(out.read_text())["/**"]["ros__parameters"]
     # the oracle: the core's fit on the simulator's own arrays
@@ -68,6 +73,88 @@ def test_calibration_file_holds_the_cores_fit(tmp_path, recording):
     assert provenance["start"].startswith("2015-07-07T01:00:00")
     assert any(h.startswith("roll[3]: ") for h in provenance["held"])
     assert math.isclose(provenance["latitude_deg"], HEAD["latitude_deg"])
+    assert provenance["sky_model"] == "rayleigh" and "neutral_point_distance_deg" not in provenance
+
+
+BERRY = {**ERRORS, "sky_model": "berry", "max_degree_of_polarization": 0.6,
+         "neutral_point_distance_deg": 15.0, "seed": 4}
+
+
+def sky_file(path: Path, fit_sky_model: str, **more: float) -> Path:
+    """An estimator's parameters file choosing its sky, to pass after the head's."""
+    path.write_text(yaml.safe_dump({"/**": {"ros__parameters": {"fit_sky_model": fit_sky_model, **more}}}))
+    return path
+
+
+@pytest.fixture(scope="module")
+def berry_recording(tmp_path_factory):
+    batch = bench.simulate(1200, **BERRY)
+    path = tmp_path_factory.mktemp("berry") / "turntable"
+    bench.write_simulated_bag(path, batch, orientation=True)
+    return path, batch
+
+
+def test_calibration_under_the_estimators_berry_sky(tmp_path, berry_recording):
+    """fit_sky_model and neutral_point_distance_deg as the estimator reads them: the fit is the
+    core's under Berry, δ named in the summary and kept in the provenance, not in the head's
+    parameters (the estimator fits its own)."""
+    from polsun_common.parameters import read_files
+    from polsun_estimator.estimator_parameters import ESTIMATOR_PARAMETERS, NODE_NAME
+
+    path, batch = berry_recording
+    out = tmp_path / "calibration.yaml"
+    sky = sky_file(tmp_path / "sky.yaml", "berry", neutral_point_distance_deg=18.0)
+    result = calibrate(str(path), "-o", str(out), "--params-file", str(CONFIG), "--params-file", str(sky))
+    assert result.returncode == 0, result.stderr
+    geometry = HeadGeometry.from_degrees(HEAD["sensor_ids"], HEAD["mount_azimuth_deg"],
+                                         HEAD["mount_elevation_deg"], HEAD["unit_angle_deg"])
+    site = cf.Site(HEAD["latitude_deg"], HEAD["longitude_deg"], HEAD["altitude_m"])
+    fit = cf.fit_field(geometry, cf.FieldData(batch.time, batch.rotation, batch.u1, batch.u2,
+                                              batch.status == ChannelStatus.OK),
+                       site, HEAD["voltage_noise_stddev"], sky=cf.FieldSky("berry", 18.0))
+    delta = math.degrees(fit.neutral_point_distance)
+    sd = math.degrees(fit.stddev_of(cf.NEUTRAL_POINT_DISTANCE))
+    assert abs(delta - BERRY["neutral_point_distance_deg"]) < 3 * sd < 1.5
+    # the bag's round trip moves the solution by a fraction of the solver's tolerance
+    line = next(line for line in result.stdout.splitlines() if line.startswith("condition"))
+    shown = re.search(r"; sky berry, d scale ([\d.]+) ± [\d.]+, neutral points ([\d.]+)° ± ([\d.]+)° ", line)
+    assert shown, line
+    assert float(shown[1]) == pytest.approx(fit.dop_scale, abs=2e-4)
+    assert float(shown[2]) == pytest.approx(delta, abs=0.01 * sd + 1e-3)
+    assert float(shown[3]) == pytest.approx(sd, abs=1e-3)
+    values = yaml.safe_load(out.read_text())["/**"]["ros__parameters"]
+    sd_head = fit.stddev[:9 * 6].reshape(6, 9)
+    for name, kind, want in (("channel_gain_u2", "gain_u2", 1.0 + fit.errors.gain[:, 1]),
+                             ("polarizer_offset_deg", "polarizer_offset",
+                              np.degrees(fit.errors.polarizer_offset))):
+        sd_kind = sd_head[:, cal.KINDS.index(kind)] * (180.0 / math.pi if name.endswith("_deg") else 1.0)
+        assert np.all(np.abs(np.asarray(values[name]) - want) < 0.05 * sd_kind), name
+    np.testing.assert_allclose(values["calibration_covariance"], fit.head_covariance.ravel(),
+                               atol=0.05 * np.max(fit.head_covariance))
+    provenance = values["calibration_provenance"]
+    assert provenance["sky_model"] == "berry"
+    assert provenance["neutral_point_distance_deg"] == pytest.approx(delta, abs=0.01 * sd)
+    assert provenance["neutral_point_distance_stddev_deg"] == pytest.approx(sd, rel=1e-4)
+    assert provenance["neutral_point_distance_prior_deg"] == 18.0
+    assert provenance["neutral_point_distance_prior_stddev_deg"] == 5.0
+    # the estimator given the file keeps its own δ
+    estimator = read_files(NODE_NAME, [str(CONFIG), str(out)], (ESTIMATOR_PARAMETERS,), [])[0]
+    assert estimator["neutral_point_distance_deg"] == 20.0
+
+
+def test_sky_model_on_the_command_line_wins(tmp_path, berry_recording):
+    out = tmp_path / "calibration.yaml"
+    berry = sky_file(tmp_path / "berry.yaml", "berry")
+    result = calibrate(str(berry_recording[0]), "-o", str(out), "--params-file", str(CONFIG),
+                       "--params-file", str(berry), "--sky-model", "rayleigh")
+    assert result.returncode == 0, result.stderr
+    assert "sky rayleigh" in result.stdout and "neutral points" not in result.stdout
+    provenance = yaml.safe_load(out.read_text())["/**"]["ros__parameters"]["calibration_provenance"]
+    assert provenance["sky_model"] == "rayleigh" and "neutral_point_distance_deg" not in provenance
+    mie = sky_file(tmp_path / "mie.yaml", "mie")
+    result = calibrate(str(berry_recording[0]), "-o", str(out), "--params-file", str(CONFIG),
+                       "--params-file", str(mie))
+    assert result.returncode == 2 and result.stderr.startswith("calibrate: fit_sky_model: "), result.stderr
 
 
 def test_a_bag_without_orientation_is_refused_in_one_line(tmp_path):
