@@ -216,7 +216,12 @@ def test_berry_fit_of_a_rayleigh_sky_is_the_rayleigh_fit(turntable, turntable_fi
                                rayleigh.covariance / np.outer(sd, sd), atol=1e-2)
     # δ free from the estimator's default 20° ± 5°: it goes to a few degrees, where the sky
     # changes as δ² (below the data's reach), and the head is as honest as the Rayleigh fit's
-    free = cf.fit_field(HEAD, data, SITE, SIGMA_U, PRIOR, sky=cf.FieldSky("berry", 20.0))
+    steps: list[str] = []
+    free = cf.fit_field(HEAD, data, SITE, SIGMA_U, PRIOR, progress=steps.append,
+                        sky=cf.FieldSky("berry", 20.0))
+    # every solve converged on its tolerance, δ pulled towards 0 against its prior
+    solves = [s for s in steps if "evaluations" in s]
+    assert solves and all("termination condition is satisfied" in s for s in solves), solves
     assert math.degrees(free.neutral_point_distance) < 5.0
     assert {h.name for h in free.held} == {h.name for h in rayleigh.held}
     truth = np.concatenate([effective(sim.errors).as_matrix().ravel(), [0.6]])

@@ -19,7 +19,9 @@ Steps (:func:`fit_field`):
    sparsity (each sensor's parameters touch only that sensor's channels; the sky's nuisances
    every sample, a dense column each, one more evaluation per Jacobian). δ's prior is a
    residual of its own, so δ is always fitted, never held: where the data say little of it
-   (near δ = 0 the sky changes as δ²) the prior carries it.
+   the prior carries it. Berry's sky is even in δ (its neutral points swap with δ's sign), so
+   near δ = 0 it changes as δ²: the solver steps in δ² (for a prior above 0), in which
+   Gauss-Newton converges there too; the identifiability and the covariance stay in δ.
 3. Samples (one sensor in one cycle) whose residual is an outlier (clouds, occlusion) are
    rejected; a plain least-squares fit of the inliers follows, and identifiability is checked
    again at its solution.
@@ -521,6 +523,20 @@ def _fit(geometry: HeadGeometry, light: Light, u1: FloatArray, u2: FloatArray, u
         """The samples' residuals, then the sky's nuisances' against their prior."""
         return np.concatenate([model.residuals(x_full)[rows], (x_full[p + 1:] - sky_mean) / sky_sd])
 
+    # Berry's sky is even in δ: near δ = 0 the voltages change as δ², and Gauss-Newton in δ
+    # crawls where they pull δ there against its prior (a Rayleigh-like sky); the solver steps
+    # in δ² instead. Not for a prior at δ = 0: nothing to pull against, and in δ² the prior's
+    # residual, a square root, would be singular at its mean.
+    even = (np.arange(x.size) > p) & (prior_x > 0.0)
+    solver_scale = np.where(even, (2.0 * np.abs(prior_x) + scale) * scale, scale)
+
+    def solver(values: FloatArray, idx: NDArray[np.intp]) -> FloatArray:
+        """The fit's parameters → the solver's (the sky's nuisances squared, signed)."""
+        return np.where(even[idx], values * np.abs(values), values)
+
+    def unsolver(values: FloatArray, idx: NDArray[np.intp]) -> FloatArray:
+        return np.where(even[idx], np.sign(values) * np.sqrt(np.abs(values)), values)
+
     say("identifiability at the prior")
     jac = _jacobian(res, x, step)
     free, held, condition = _hold_undetermined(jac, scale, ~fixed, names, x)
@@ -530,19 +546,20 @@ def _fit(geometry: HeadGeometry, light: Light, u1: FloatArray, u2: FloatArray, u
         sparsity = _sparsity(geometry, model, rows, sky_mean.size).tocsc()[:, idx]
         lower, upper = lower_all[idx], upper_all[idx]
 
-        def res_free(x_free: FloatArray, idx: NDArray[np.intp] = idx) -> FloatArray:
+        def res_free(q: FloatArray, idx: NDArray[np.intp] = idx) -> FloatArray:
             full = x.copy()
-            full[idx] = x_free
+            full[idx] = unsolver(q, idx)
             return res(full)
 
         say(f"fit {stage + 1} ({loss}): {idx.size} parameters, {int(rows.sum())} residuals")
         # the robust pass only has to find the outliers; the plain one converges fully
         tol = 1e-5 if loss == "soft_l1" else 1e-8
-        solution = least_squares(res_free, x[idx], jac_sparsity=sparsity, loss=loss, f_scale=3.0,
-                                 x_scale=scale[idx], bounds=(lower, upper), method="trf",
+        solution = least_squares(res_free, solver(x[idx], idx), jac_sparsity=sparsity, loss=loss,
+                                 f_scale=3.0, x_scale=solver_scale[idx],
+                                 bounds=(solver(lower, idx), solver(upper, idx)), method="trf",
                                  xtol=tol, ftol=tol, max_nfev=100)
         say(f"  {solution.nfev} evaluations, {solution.message}")
-        x[idx] = solution.x
+        x[idx] = unsolver(solution.x, idx)
         if loss == "soft_l1":
             r = model.residuals(x).reshape(2, -1)
             spread = 1.4826 * np.median(np.abs(r))
