@@ -70,21 +70,32 @@ def simulate(seed: int, cycles: int, errors: bool = True,
     return simulator, simulator.simulate_batch(cycles)
 
 
-def calibrate(seed: int, minutes: float, workdir: Path) -> tuple[HeadSimulator, Path, str]:
-    """Record the turntable run as a bag and calibrate it with the installed tool."""
+def record_turntable(seed: int, minutes: float, workdir: Path, **sky: object) -> tuple[HeadSimulator, Path]:
+    """The turntable run (0-330° in 30° steps, 10 % clouded samples) as a bag, under `sky`."""
     dwell = minutes * 60.0 / 12
     sim, batch = simulate(seed, int(minutes * 600), sim_start_time=CALIBRATION_START,
                           turntable_step_deg=30.0, turntable_dwell_s=dwell, turntable_max_deg=330.0,
-                          cloud_probability=0.1)
+                          cloud_probability=0.1, **sky)
     bag = workdir / f"turntable_{seed}"
     write_simulated_bag(bag, batch, orientation=True)
-    out = workdir / f"calibration_{seed}.yaml"
+    return sim, bag
+
+
+def run_calibrate(bag: Path, out: Path, *options: str) -> str:
+    """The installed `calibrate` on the bag with the drawings' prior; its summary."""
     exe = Path(get_package_prefix("polsun_estimator")) / "lib" / "polsun_estimator" / "calibrate"
-    run = subprocess.run([str(exe), str(bag), "-o", str(out), "--params-file", str(CONFIG), *PRIOR],
-                         capture_output=True, text=True, timeout=600)
+    run = subprocess.run([str(exe), str(bag), "-o", str(out), "--params-file", str(CONFIG), *PRIOR,
+                          *options], capture_output=True, text=True, timeout=1800)
     if run.returncode != 0:
         raise SystemExit(f"calibrate failed: {run.stderr.strip()}")
-    return sim, out, run.stdout
+    return run.stdout
+
+
+def calibrate(seed: int, minutes: float, workdir: Path) -> tuple[HeadSimulator, Path, str]:
+    """Record the turntable run as a bag and calibrate it with the installed tool."""
+    sim, bag = record_turntable(seed, minutes, workdir)
+    out = workdir / f"calibration_{seed}.yaml"
+    return sim, out, run_calibrate(bag, out)
 
 
 def effective_truth(errors: cal.SensorErrors, g: HeadGeometry) -> np.ndarray:

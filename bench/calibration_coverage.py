@@ -48,7 +48,7 @@ TIMES = ("2015-07-06T22:30:00Z", "2015-07-07T00:00:00Z", "2015-07-07T01:30:00Z",
 
 def sun_sigma_deg(result: cf.FitResult) -> float:
     """Median over suns of the calibration's share of the sun direction's 1σ (deg)."""
-    cov = result.covariance[:-1, :-1]
+    cov = result.head_covariance
     az, el = np.meshgrid(np.radians(np.arange(0, 360, 30)), np.radians([10, 30, 50, 70]))
     suns = from_azimuth_elevation(az.ravel(), el.ravel())
     views = np.broadcast_to(HEAD.rows[:, 2, :], (len(suns), HEAD.size, 3))
@@ -91,7 +91,8 @@ def run(span_deg: float, start: str, minutes: float, seed: int) -> tuple[cf.FitR
 
 def row(label: str, results: list[tuple[cf.FitResult, float]]) -> str:
     held = np.mean([len(r.held) - STRUCTURAL for r, _ in results])
-    sd = np.median([r.stddev[:-1].reshape(6, len(cal.KINDS)) for r, _ in results], axis=0)
+    sd = np.median([np.sqrt(np.diag(r.head_covariance)).reshape(6, len(cal.KINDS)) for r, _ in results],
+                   axis=0)
     el = math.degrees(np.median(sd[:, cal.KINDS.index("mount_elevation")]))
     pol = math.degrees(np.median(sd[:, cal.KINDS.index("polarizer_offset")]))
     gain = 100 * np.median(sd[:, cal.KINDS.index("gain_u1")])

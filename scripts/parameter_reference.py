@@ -61,7 +61,8 @@ SECTIONS: tuple[tuple[str, str, tuple[ParameterSpec, ...]], ...] = (
     ("Simulated head (`source: sim`)", "Declared from the fields of "
      "`polsun_core.head_sim.HeadSimConfig`; an empty array cannot carry its type through YAML "
      "or `-p`, so `[-1]` stands for none.", SIM_PARAMETERS),
-    ("Estimator: `ros2 run polsun_estimator estimator`", "Also read by `head` and `process_bag`; "
+    ("Estimator: `ros2 run polsun_estimator estimator`", "Also read by `head` and `process_bag`, "
+     "and by `calibrate` for the sky to fit under (`fit_sky_model`, `neutral_point_distance_deg`); "
      "`voltage_noise_stddev` (the head) is tunable here too.", ESTIMATOR_PARAMETERS),
     ("Markers", "The estimator's `sun_markers` and the compass's `heading_markers`.",
      MARKER_PARAMETERS),

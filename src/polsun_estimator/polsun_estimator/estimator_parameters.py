@@ -47,7 +47,8 @@ ESTIMATOR_PARAMETERS = (
                   "under that model: model-error weights, covariance inflation, soft weights for low "
                   "degree, the sign from the probability of a wrong sign (docs/sky.md).", default=""),
     ParameterSpec("neutral_point_distance_deg", Parameter.Type.DOUBLE,
-                  "deg, berry: the neutral points' distance from the sun (the fit's start).",
+                  "deg, berry: the neutral points' distance from the sun (the fit's start; calibrate's "
+                  "prior of its own δ).",
                   default=20.0, floating_range=(0.0, 45.0)),
     ParameterSpec("fit_neutral_point_distance", Parameter.Type.BOOL,
                   "berry: fit the neutral-point distance over the window (else keep it).", default=True),
