@@ -47,6 +47,7 @@ from polsun_core.head_sim import HeadSimConfig, HeadSimulator, SimBatch, parse_u
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
 from polsun_core.sky import RayleighSky
 from polsun_core.sky_fit import SkyFit, SkyFitConfig
+from polsun_core.sky_kernel import measure_for_fit
 from polsun_core.solvers import e_vectors, eigen, seed_lsq
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -228,11 +229,10 @@ def ephemeris_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: 
     it, but with the ephemeris sun's elevation (the head is level: its +z is the zenith) as the
     sign's evidence instead of the hemisphere prior; one fit state per trial, positions in
     order, the estimator's statuses."""
-    inv = sm.inverse(u1, u2, GEOMETRY.unit_angle)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        var = sm.phi_variance(u1, u2, GEOMETRY.unit_angle, sigma)
-    valid = (inv.reason == sm.REASON_NONE) & np.isfinite(var) & (var > 0.0)
-    phi = np.where(valid, inv.phi, 0.0)
+    inputs = measure_for_fit(u1, u2, np.zeros(u1.shape, dtype=np.int64), GEOMETRY.unit_angle,
+                             np.full(GEOMETRY.size, sigma))
+    valid = inputs.reason == sm.REASON_NONE
+    phi, var = np.where(valid, inputs.phi, 0.0), inputs.noise_var
     trials, positions = u1.shape[:2]
     out = Estimates(np.empty((trials, positions, 3)), *(np.empty((trials, positions))
                                                          for _ in range(4)),
@@ -242,11 +242,10 @@ def ephemeris_estimates(batch: SimBatch, u1: np.ndarray, u2: np.ndarray, sigma: 
     fit = SkyFit(sky_config(), a, b)
     for k in range(trials):
         fit.reset()
-        used = fit.usable(valid[k], np.nan_to_num(inv.degree[k]))
-        var_k = np.where(used, var[k], 1.0)
-        start = eigen(e_vectors(a, b, phi[k]), np.where(used, 1.0 / var_k, 0.0))
-        r = fit.fit(phi[k], var_k, used, start, sun_elevation=reference,
-                    sun_elevation_stddev=EPHEMERIS_STDDEV_RAD)
+        used = valid[k]
+        start = eigen(e_vectors(a, b, phi[k]), np.where(used, 1.0 / var[k], 0.0))
+        r = fit.fit(phi[k], var[k], used, start, sun_elevation=reference,
+                    sun_elevation_stddev=EPHEMERIS_STDDEV_RAD, degrees=inputs.degrees.at(k))
         status = np.where(r["count"] < 2, EstimateStatus.INSUFFICIENT,
                           np.where(r["rcond"] < EstimatorConfig.degeneracy_threshold,
                                    EstimateStatus.DEGENERATE,

@@ -22,6 +22,8 @@ from polsun_core.estimate import SensorOrder
 from polsun_core.head import ChannelStatus, EstimateStatus, HeadGeometry
 from polsun_core.pipeline import FAST_PATH_MAX_MEASUREMENTS, EstimatorConfig, SunEstimator
 
+SINGLE = EstimatorConfig(fit_sky_model="")
+"""The single-scattering estimator, whose kernels this module compares."""
 TOL = 1e-9
 
 
@@ -34,7 +36,8 @@ def _random_head(rng: np.random.Generator) -> HeadGeometry:
 def _random_config(rng: np.random.Generator, solver: str, n: int) -> EstimatorConfig:
     axis = (0.0, 0.0, 1.0) if rng.random() < 0.5 else tuple(rng.normal(size=3))
     noise = float(rng.uniform(0.001, 0.01)) if rng.random() < 0.7 else tuple(rng.uniform(0.001, 0.01, n))
-    return EstimatorConfig(solver=solver, min_degree_of_polarization=float(rng.uniform(0.0, 0.1)),
+    return EstimatorConfig(fit_sky_model="", solver=solver,
+                           min_degree_of_polarization=float(rng.uniform(0.0, 0.1)),
                            voltage_noise_stddev=noise, window_cycles=int(rng.integers(1, 4)),
                            hemisphere_prior_axis=axis, degeneracy_threshold=float(10 ** rng.uniform(-4, -2)),
                            chi2_significance=float(10 ** rng.uniform(-3, -1)),
@@ -123,7 +126,7 @@ def test_fast_path_equals_array_path_on_random_cycles(solver):
 def test_sign_and_window_states_agree_through_ambiguous_and_rotating_sequences():
     # Sun near the head's horizon: AMBIGUOUS until continuity takes over; the window fuses epochs.
     head = HeadGeometry.from_degrees([1, 2, 3], [0, 0, 120], [90, 45, 45])
-    config = EstimatorConfig(window_cycles=3)
+    config = EstimatorConfig(fit_sky_model="", window_cycles=3)
     fast, ref = SunEstimator(head, config, "fast"), SunEstimator(head, config, "arrays")
     rng = np.random.default_rng(5)
     seen = set()
@@ -145,7 +148,7 @@ def test_sign_and_window_states_agree_through_ambiguous_and_rotating_sequences()
 
 def test_large_windows_use_the_array_path_with_the_same_state():
     head = HeadGeometry.from_degrees(range(64), np.linspace(0, 360, 64, endpoint=False), np.full(64, 45.0))
-    config = EstimatorConfig(window_cycles=6)
+    config = EstimatorConfig(fit_sky_model="", window_cycles=6)
     est = SunEstimator(head, config)
     sun = g.from_azimuth_elevation(0.3, 0.8)
     phi = g.phi_from_sun(sun, head.mount_azimuth, head.mount_elevation)
@@ -163,7 +166,7 @@ def test_bad_orientation_is_rejected_by_both_paths():
     head = HeadGeometry.from_degrees([1, 2, 3], [0, 0, 120], [90, 45, 45])
     for kernel in ("fast", "arrays"):
         with pytest.raises(ValueError, match=r"^orientation: "):
-            SunEstimator(head, kernel=kernel).estimate([1, 2, 3], [0.1] * 3, [0.1] * 3, [0] * 3,
+            SunEstimator(head, SINGLE, kernel).estimate([1, 2, 3], [0.1] * 3, [0.1] * 3, [0] * 3,
                                                        [0.0, 0.0, 0.0, 0.0])
 
 
@@ -179,7 +182,7 @@ def test_batch_chunks_equal_one_pass_including_the_sign_state(monkeypatch):
     u1 = u1 + rng.normal(0, 0.005, u1.shape)
     u2 = u2 + rng.normal(0, 0.005, u2.shape)
     status = np.zeros(u1.shape, dtype=int)
-    config = EstimatorConfig()
+    config = EstimatorConfig(fit_sky_model="")
     whole = SunEstimator(head, config)
     one = whole.estimate_batch(u1, u2, status)
     monkeypatch.setattr(pipeline, "BATCH_CHUNK_ELEMENTS", 4 * 7)
@@ -282,7 +285,7 @@ def test_vectorised_batch_signs_equal_the_rule_applied_in_order(decisive):
         f01 = rng.uniform(-0.3, 0.3, count) * scale
         fisher = np.stack([np.stack([scale, f01], -1), np.stack([f01, scale * 1.3], -1)], axis=-2)
         candidate = rng.random(count) < 0.9
-        batch, scalar = SunEstimator(head), SunEstimator(head)
+        batch, scalar = SunEstimator(head, SINGLE), SunEstimator(head, SINGLE)
         if rng.random() < 0.5:  # a chain from earlier cycles
             odds = float(rng.uniform(0, 30))
             for est in (batch, scalar):

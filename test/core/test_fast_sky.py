@@ -111,19 +111,19 @@ def _assert_same_state(fast: SunEstimator, ref: SunEstimator, where: str) -> Non
 
 @pytest.fixture()
 def unconverged(monkeypatch):
-    """A flag the array path's Gauss-Newton sets when it stops at ML_MAX_ITERATIONS: then its
-    iterates jump about (a sun near a sensor's neutral point, few sensors) and rounding decides
-    where it stops, so that cycle and what follows cannot be compared."""
+    """A flag the array path's Gauss-Newton sets when it stops at ML_MAX_ITERATIONS: then
+    rounding decides where it stops (a degenerate or inconsistent cycle, whose cost is flat or
+    torn along the steps), so that cycle and what follows cannot be compared."""
     flag = [False]
     plain = solvers.gauss_newton
 
-    def counted(s, weight, linearize):
+    def counted(s, weight, linearize, damped=False):
         calls = [0]
 
         def counting(sub, s_sub):
             calls[0] += 1
             return linearize(sub, s_sub)
-        out = plain(s, weight, counting)
+        out = plain(s, weight, counting, damped)
         flag[0] |= calls[0] >= solvers.ML_MAX_ITERATIONS
         return out
     monkeypatch.setattr(solvers, "gauss_newton", counted)
@@ -164,14 +164,14 @@ def test_berry_field_on_floats_is_the_array_field():
         sun = rng.normal(size=3)
         sun /= np.linalg.norm(sun)
         zenith = rng.normal(size=3) * (0.3, 0.3, 1.0) + (0.0, 0.0, 1.0)
-        delta = math.radians(rng.uniform(0.0, 45.0))
+        delta = math.radians(rng.uniform(0.0, 45.0)) if rng.random() < 0.9 else 0.0
         phi = rng.uniform(-1.5, 1.5, n)
         basis = info.tangent_basis(sun)
         predicted, modulus, jac, d_delta = berry_angles(berry_views(a, b, zenith), sun, basis, delta, True)
         fa, fb = [tuple(v) for v in a.tolist()], [tuple(v) for v in b.tolist()]
         views = fs.berry_views(fa, fb, tuple(zenith.tolist()))
-        r, j0, j1, degree, gd, fbasis = fs.berry_residuals(views, phi.tolist(), tuple(sun.tolist()),
-                                                           math.tan(0.5 * delta), True)
+        r, j0, j1, degree, gd, fbasis = fs.berry_residuals(views, phi.tolist(), tuple(sun.tolist()), delta,
+                                                           True)
         np.testing.assert_allclose(np.array(fbasis).T, basis, atol=1e-15)
         np.testing.assert_allclose(r, g.wrap_half_turn(phi - predicted), atol=1e-12)
         np.testing.assert_allclose(degree, modulus / (2.0 - modulus), atol=1e-12)
@@ -185,7 +185,8 @@ def test_berry_field_on_floats_is_the_array_field():
 
 
 def test_berry_on_floats_without_neutral_point_split_is_single_scattering():
-    # δ = 0 on the fast path: the single-scattering angle, degree and Jacobian (fast_cycle's).
+    # δ = 0 on the fast path: the single-scattering angle, degree and Jacobian (fast_cycle's);
+    # dφ/d(δ²) is the array path's there (test_berry_field_on_floats_is_the_array_field).
     rng = np.random.default_rng(4)
     for _ in range(200):
         n = int(rng.integers(1, 10))
@@ -200,4 +201,3 @@ def test_berry_on_floats_without_neutral_point_split_is_single_scattering():
         np.testing.assert_allclose(g.wrap_half_turn(np.subtract(berry[0], single[0])), 0.0, atol=1e-12)
         for got, want in zip(berry[1:4], single[1:4]):
             np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-11)
-        np.testing.assert_array_equal(berry[4], 0.0)

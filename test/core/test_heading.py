@@ -63,8 +63,11 @@ def _simulate(rng, count, low_deg, high_deg, voltage_noise, tilt_stddev, near_no
             voltage_noise_stddev=voltage_noise, seed=k), HeadGeometry(**HEAD))
         cycle = sim.step()
         # Noise-free voltages still need a noise model; it weights, the estimate stays exact.
+        # One cycle of a fresh estimator on the simulator's single-scattering sky, so the
+        # single-scattering estimator: the compass is what is tested, and the default sky fit
+        # learns its neutral-point distance over its first cycles.
         estimate = SunEstimator(sim.geometry, EstimatorConfig(
-            voltage_noise_stddev=voltage_noise or 0.002)).estimate(
+            voltage_noise_stddev=voltage_noise or 0.002, fit_sky_model="")).estimate(
             cycle.sensor_ids, cycle.u1, cycle.u2, cycle.status)
         measured_tilt = np.radians([roll, pitch]) + rng.normal(0.0, tilt_stddev, 2)
         rows.append((math.radians(yaw), cycle, estimate, measured_tilt))

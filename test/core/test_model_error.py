@@ -28,6 +28,11 @@ DUSK = HeadGeometry.from_degrees([1, 2], [0, 0], [90, 60], [45, 45])
 SIGMA = 0.002
 
 
+def _single(**settings) -> EstimatorConfig:
+    """The single-scattering estimator, whose model-error check this module tests."""
+    return EstimatorConfig(fit_sky_model="", voltage_noise_stddev=SIGMA, **settings)
+
+
 def _voltages(head, sky, sun, cycles, rng, sigma=SIGMA):
     phi, degree = predicted_angles(sky, sun, head.rows[:, 0], head.rows[:, 1])
     u1, u2 = sm.forward(phi, degree, head.unit_angle)
@@ -71,7 +76,7 @@ def test_degree_variance_is_the_inversions_own():
 def _degree_case(rng, head):
     sun = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), rng.uniform(0.1, 1.3))
     u1, u2 = _voltages(head, BerrySky(0.6, 20.0) if rng.random() < 0.5 else RayleighSky(0.6), sun, 1, rng)
-    estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="never"))
+    estimator = SunEstimator(head, _single(model_error="never"))
     kernel = estimator._fast
     m = kernel.measure(u1[0].tolist(), u2[0].tolist(), [0] * head.size)
     return u1[0], u2[0], m, kernel.solve(m, [], None), kernel
@@ -115,7 +120,7 @@ def test_degree_test_is_chi2_distributed_on_a_single_scattering_sky(head):
     # sensors (the sun's σ ~2° at dusk, over a curved pattern).
     total, dof = 0.0, 0
     rng = np.random.default_rng(4)
-    estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="never"))
+    estimator = SunEstimator(head, _single(model_error="never"))
     kernel = estimator._fast
     for _ in range(1500):
         sun = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), rng.uniform(0.1, 1.3))
@@ -135,8 +140,8 @@ def test_single_scattering_sky_leaves_the_estimator_as_it_was():
     for el in (5, 30, 60, 80):
         sun = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), math.radians(el))
         u1, u2 = _voltages(SIX, RayleighSky(0.6), sun, 300, rng)
-        auto = SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=SIGMA))
-        never = SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="never"))
+        auto = SunEstimator(SIX, _single())
+        never = SunEstimator(SIX, _single(model_error="never"))
         for a, b in zip(_run(auto, SIX, u1, u2), _run(never, SIX, u1, u2)):
             assert a.status == b.status
             np.testing.assert_array_equal(a.direction, b.direction)
@@ -150,11 +155,11 @@ def test_a_sky_with_neutral_points_turns_the_model_error_on_at_once_and_keeps_th
     rng = np.random.default_rng(6 + el)
     sun = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), math.radians(el))
     u1, u2 = _voltages(SIX, BerrySky(0.6, 20.0), sun, 200, rng)
-    auto = SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=SIGMA))
+    auto = SunEstimator(SIX, _single())
     first = auto.estimate(SIX.sensor_ids, u1[0].tolist(), u2[0].tolist(), [0] * 6)
     assert auto.model_error_state().active  # the degree test of the very first cycle
     rest = _run(auto, SIX, u1[1:], u2[1:])
-    never = _run(SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="never")),
+    never = _run(SunEstimator(SIX, _single(model_error="never")),
                  SIX, u1, u2)
     assert np.mean(_nees([first, *rest], sun)) < 3.0
     assert np.mean(_nees(never, sun)) > 8.0
@@ -165,7 +170,7 @@ def test_the_model_error_goes_off_when_the_sky_is_explained_again():
     sun = g.from_azimuth_elevation(0.4, math.radians(40.0))
     berry = _voltages(SIX, BerrySky(0.6, 20.0), sun, 100, rng)
     rayleigh = _voltages(SIX, RayleighSky(0.6), sun, 400, rng)
-    estimator = SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=SIGMA, nuisance_window_cycles=50))
+    estimator = SunEstimator(SIX, _single(nuisance_window_cycles=50))
     _run(estimator, SIX, *berry)
     assert estimator.model_error_state().active
     states = []
@@ -181,9 +186,9 @@ def test_always_is_conservative_on_a_single_scattering_sky_and_never_is_blind():
     rng = np.random.default_rng(8)
     sun = g.from_azimuth_elevation(1.0, math.radians(35.0))
     u1, u2 = _voltages(SIX, RayleighSky(0.6), sun, 300, rng)
-    always = _run(SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="always")),
+    always = _run(SunEstimator(SIX, _single(model_error="always")),
                   SIX, u1, u2)
-    never = _run(SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="never")),
+    never = _run(SunEstimator(SIX, _single(model_error="never")),
                  SIX, u1, u2)
     assert np.mean(_nees(always, sun)) < 0.5 < 1.5 < np.mean(_nees(never, sun)) < 2.6
     err = [math.degrees(math.acos(min(1.0, abs(float(np.dot(e.direction, sun)))))) for e in always]
@@ -199,7 +204,7 @@ def test_batch_and_single_cycles_take_the_same_decisions_through_the_switches(mo
                                                            RayleighSky(0.6))]
     u1 = np.concatenate([p[0] for p in parts])
     u2 = np.concatenate([p[1] for p in parts])
-    config = EstimatorConfig(voltage_noise_stddev=SIGMA, nuisance_window_cycles=30)
+    config = _single(nuisance_window_cycles=30)
     single = SunEstimator(SIX, config)
     cycles = _run(single, SIX, u1, u2)
     monkeypatch.setattr(pipeline, "BATCH_CHUNK_ELEMENTS", 6 * 37)  # chunk borders inside the runs

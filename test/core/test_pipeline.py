@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -14,6 +15,10 @@ from polsun_core.pipeline import EstimatorConfig, SunEstimator
 from polsun_core.sky import RayleighSky
 
 SIX = HeadGeometry.from_degrees([10, 11, 12, 13, 14, 15], [0, 0, 72, 144, 216, 288], [90, 45, 45, 45, 45, 45])
+SINGLE = EstimatorConfig(fit_sky_model="")
+"""The single-scattering estimator, whose kernels, gates and window most tests here are about."""
+PATHS = ["", "berry"]
+"""fit_sky_model of both estimator paths, for what both must do alike."""
 
 
 def _voltages(geometry, sun, degree=0.5, rng=None, sigma=0.0):
@@ -77,9 +82,11 @@ def test_per_sensor_noise_length_must_match_geometry():
 
 
 # ------------------------------------------------------------------ basic estimate
-def test_noise_free_estimate_recovers_sun_with_consistent_outputs():
+@pytest.mark.parametrize("sky", PATHS)
+def test_noise_free_estimate_recovers_sun_with_consistent_outputs(sky):
     sun = g.from_azimuth_elevation(0.9, 0.7)
-    est = _run(SunEstimator(SIX), SIX, *_voltages(SIX, sun))
+    est = _run(SunEstimator(SIX, EstimatorConfig(fit_sky_model=sky, neutral_point_distance_deg=0.0)), SIX,
+               *_voltages(SIX, sun))
     assert est.status == EstimateStatus.OK and est.sensors_used == 6 and est.solver == "ml"
     assert _angle(est.direction, sun) < 1e-9
     assert est.azimuth == pytest.approx(0.9) and est.elevation == pytest.approx(0.7)
@@ -90,32 +97,36 @@ def test_noise_free_estimate_recovers_sun_with_consistent_outputs():
         assert m.used and m.reason == "" and abs(np.dot(m.e_vector, sun)) < 1e-12
 
 
-def test_channel_status_missing_sensors_and_unknown_ids_are_reported():
+@pytest.mark.parametrize("sky", PATHS)
+def test_channel_status_missing_sensors_and_unknown_ids_are_reported(sky):
     sun = g.from_azimuth_elevation(0.9, 0.7)
     u1, u2 = _voltages(SIX, sun)
     u1[4] = np.nan
     u1[5] = 2.0
     ids = [10, 11, 12, 14, 15, 99]  # 13 is missing, 99 is not in the geometry
-    est = SunEstimator(SIX).estimate(ids, [u1[0], u1[1], u1[2], u1[4], u1[5], 0.0],
-                                     [u2[0], u2[1], u2[2], u2[4], u2[5], 0.0], [0, 2, 0, 0, 0, 0])
+    est = SunEstimator(SIX, EstimatorConfig(fit_sky_model=sky)).estimate(
+        ids, [u1[0], u1[1], u1[2], u1[4], u1[5], 0.0], [u2[0], u2[1], u2[2], u2[4], u2[5], 0.0],
+        [0, 2, 0, 0, 0, 0])
     reasons = {m.sensor_id: m.reason for m in est.measurements}
     assert reasons == {10: "", 11: "saturated", 12: "", 13: "missing", 14: "invalid_voltage", 15: "saturated"}
     assert est.sensors_used == 2 and est.sensors_ignored == 1
     assert math.isnan(est.measurements[3].phi)
 
 
-def test_fewer_than_two_usable_sensors_is_insufficient():
+@pytest.mark.parametrize("sky", PATHS)
+def test_fewer_than_two_usable_sensors_is_insufficient(sky):
     sun = g.from_azimuth_elevation(0.9, 0.7)
     u1, u2 = _voltages(SIX, sun)
-    est = _run(SunEstimator(SIX), SIX, u1, u2, [0, 1, 1, 1, 1, 3])
+    est = _run(SunEstimator(SIX, EstimatorConfig(fit_sky_model=sky)), SIX, u1, u2, [0, 1, 1, 1, 1, 3])
     assert est.status == EstimateStatus.INSUFFICIENT and est.sensors_used == 1
     assert np.all(np.isnan(est.direction))
 
 
 def test_low_degree_sensors_are_dropped():
+    # The single-scattering path's gate (the sky fit's is test_sky_fit's cloud test).
     sun = g.from_azimuth_elevation(0.9, 0.7)
     degree = np.array([0.5, 0.02, 0.5, 0.5, 0.03, 0.5])
-    est = _run(SunEstimator(SIX, EstimatorConfig(min_degree_of_polarization=0.05)), SIX,
+    est = _run(SunEstimator(SIX, EstimatorConfig(fit_sky_model="", min_degree_of_polarization=0.05)), SIX,
                *_voltages(SIX, sun, degree))
     assert [m.reason for m in est.measurements] == ["", "low_degree", "", "", "low_degree", ""]
     assert est.sensors_used == 4 and _angle(est.direction, sun) < 1e-9
@@ -127,8 +138,8 @@ def test_seed_two_sensor_jump_is_flagged_degenerate_by_ml():
     # of 10 deg turn the sun about z; at 90 deg the sun is coplanar with both view directions.
     head = HeadGeometry.from_degrees([1, 2], [0, 0], [90, 60], 45.0)
     rng = np.random.default_rng(7)
-    lsq = SunEstimator(head, EstimatorConfig(solver="seed_lsq", voltage_noise_stddev=0.001))
-    ml = SunEstimator(head, EstimatorConfig(solver="ml", voltage_noise_stddev=0.001))
+    lsq = SunEstimator(head, EstimatorConfig(fit_sky_model="", solver="seed_lsq", voltage_noise_stddev=0.001))
+    ml = SunEstimator(head, EstimatorConfig(fit_sky_model="", solver="ml", voltage_noise_stddev=0.001))
     for step in range(0, 190, 10):
         sun = g.from_azimuth_elevation(math.radians(90.0 + step), math.radians(5.0))
         u1, u2 = _voltages(head, sun, 0.6, rng, 0.001)
@@ -142,11 +153,13 @@ def test_seed_two_sensor_jump_is_flagged_degenerate_by_ml():
 
 
 # ------------------------------------------------------------------ sign
-def test_sign_follows_hemisphere_prior_axis():
+@pytest.mark.parametrize("sky", PATHS)
+def test_sign_follows_hemisphere_prior_axis(sky):
     sun = g.from_azimuth_elevation(0.9, 0.4)
-    u1, u2 = _voltages(SIX, sun)
-    up = _run(SunEstimator(SIX), SIX, u1, u2)
-    down = _run(SunEstimator(SIX, EstimatorConfig(hemisphere_prior_axis=(0, 0, -1))), SIX, u1, u2)
+    u1, u2 = _voltages(SIX, sun, None)
+    config = EstimatorConfig(fit_sky_model=sky, neutral_point_distance_deg=0.0)
+    up = _run(SunEstimator(SIX, config), SIX, u1, u2)
+    down = _run(SunEstimator(SIX, dataclasses.replace(config, hemisphere_prior_axis=(0, 0, -1))), SIX, u1, u2)
     assert _angle(up.direction, sun) < 1e-9 and _angle(down.direction, -sun) < 1e-9
 
 
@@ -155,7 +168,7 @@ def test_sign_follows_hemisphere_prior_axis():
 def test_sun_near_the_priors_horizon_is_ok_with_a_small_sigma_and_ambiguous_with_a_large_one(noise, status):
     # 1° above the prior's horizon: the sign is wrong with probability Φ(−1° / σ_el) (signs.py),
     # σ_el from the cycle's own covariance, which scales with the configured noise.
-    estimator = SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=noise))
+    estimator = SunEstimator(SIX, EstimatorConfig(fit_sky_model="", voltage_noise_stddev=noise))
     sun = g.from_azimuth_elevation(0.5, math.radians(1.0))
     est = _run(estimator, SIX, *_voltages(SIX, sun, None))
     p_wrong = 0.5 * math.erfc(math.radians(1.0) / est.elevation_stddev / math.sqrt(2.0))
@@ -165,7 +178,7 @@ def test_sun_near_the_priors_horizon_is_ok_with_a_small_sigma_and_ambiguous_with
 
 
 def test_sun_on_head_horizon_without_history_is_ambiguous_then_continuity_resolves():
-    estimator = SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=0.02))
+    estimator = SunEstimator(SIX, EstimatorConfig(fit_sky_model="", voltage_noise_stddev=0.02))
     on_horizon = g.from_azimuth_elevation(0.5, math.radians(1.0))
     assert _run(estimator, SIX, *_voltages(SIX, on_horizon)).status == EstimateStatus.AMBIGUOUS
     # A clear sun first, then the horizon sun: continuity with the last good estimate decides.
@@ -182,7 +195,7 @@ def test_a_wrong_sign_carried_by_continuity_is_dropped_once_the_evidence_turns()
     # ~3σ evidence for the true side.  The wrong sign must be dropped via AMBIGUOUS, never
     # flip straight to OK, and never come back.
     head = HeadGeometry.from_degrees([1, 2], [0, 0], [90, 60], [45, 45])
-    estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=0.002))
+    estimator = SunEstimator(head, EstimatorConfig(fit_sky_model="", voltage_noise_stddev=0.002))
     rng = np.random.default_rng(13)
     sun = g.from_azimuth_elevation(0.3, math.radians(3.0))
     estimator._signs.last, estimator._signs.log_odds = tuple((-sun).tolist()), 30.0
@@ -207,7 +220,7 @@ def test_chi2_rejects_one_wrong_e_vector_among_six():
     u1, u2 = sm.forward(phi, 0.5, SIX.unit_angle)
     u1 += rng.normal(0, 0.002, 6)
     u2 += rng.normal(0, 0.002, 6)
-    est = _run(SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=0.002)), SIX, u1, u2)
+    est = _run(SunEstimator(SIX, EstimatorConfig(fit_sky_model="", voltage_noise_stddev=0.002)), SIX, u1, u2)
     assert [m.reason for m in est.measurements] == ["", "", "", "outlier", "", ""]
     assert est.status == EstimateStatus.OK and est.sensors_used == 5
     assert math.degrees(_angle(est.direction, sun)) < 1.0
@@ -215,7 +228,8 @@ def test_chi2_rejects_one_wrong_e_vector_among_six():
 
 def test_consistent_noisy_cycles_rarely_lose_sensors():
     rng = np.random.default_rng(4)
-    estimator = SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=0.003, chi2_significance=0.01))
+    estimator = SunEstimator(SIX, EstimatorConfig(fit_sky_model="", voltage_noise_stddev=0.003,
+                                                  chi2_significance=0.01))
     sun = g.from_azimuth_elevation(0.3, 0.9)
     n = 400
     u1, u2 = _voltages(SIX, sun, 0.5)
@@ -231,8 +245,8 @@ def test_three_epochs_of_rotating_two_sensor_head_give_non_degenerate_fix():
     # 15° up: the fused fix's elevation 1σ is ~2.5°, so the prior decides the sign (at 5° it
     # would be wrong with probability ~2 %: AMBIGUOUS).
     sun_enu = g.from_azimuth_elevation(math.radians(180.0), math.radians(15.0))
-    single = SunEstimator(head)
-    fused = SunEstimator(head, EstimatorConfig(window_cycles=3))
+    single = SunEstimator(head, SINGLE)
+    fused = SunEstimator(head, EstimatorConfig(fit_sky_model="", window_cycles=3))
     for yaw in (20.0, 10.0, 0.0):
         # The turntable turns clockwise: yaw decreases; the last epoch is the degenerate one.
         r = g.rotation_from_ypr(math.radians(yaw), 0.0, 0.0)
@@ -249,7 +263,7 @@ def test_three_epochs_of_rotating_two_sensor_head_give_non_degenerate_fix():
 
 def test_window_is_off_without_orientation():
     head = HeadGeometry.from_degrees([1, 2], [0, 0], [90, 60], 45.0)
-    fused = SunEstimator(head, EstimatorConfig(window_cycles=3))
+    fused = SunEstimator(head, EstimatorConfig(fit_sky_model="", window_cycles=3))
     sun = g.from_azimuth_elevation(math.radians(180.0), math.radians(5.0))
     for _ in range(3):
         est = _run(fused, head, *_voltages(head, sun, 0.6))
@@ -269,7 +283,7 @@ def test_batch_path_equals_scalar_path(solver):
     u2 = np.array([v[1] for v in volts])
     status = np.where(rng.random((n_cycles, 6)) < 0.1, rng.integers(1, 4, (n_cycles, 6)), 0)
     u2[rng.random((n_cycles, 6)) < 0.03] += 0.3  # outliers
-    config = EstimatorConfig(solver=solver, voltage_noise_stddev=0.004)
+    config = EstimatorConfig(fit_sky_model="", solver=solver, voltage_noise_stddev=0.004)
     batch = SunEstimator(SIX, config).estimate_batch(u1, u2, status)
     scalar = SunEstimator(SIX, config)
     seen = set()

@@ -1,4 +1,5 @@
-"""SunEstimator with fit_sky_model: the sky fit behind the estimator, on the simulator's sky."""
+"""SunEstimator with fit_sky_model (the default: berry): the sky fit behind the estimator, on the
+simulator's sky."""
 from __future__ import annotations
 
 import math
@@ -80,8 +81,9 @@ def test_batch_path_runs_the_sky_fit_too():
                            voltage_noise_stddev=SIGMA, seed=int(rng.integers(1000)))
     batch = HeadSimulator(config, HEAD).simulate_batch(300)
     fitted = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA, fit_sky_model="berry"))
-    plain = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA))
-    blind = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="never"))
+    plain = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA, fit_sky_model=""))
+    blind = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA, fit_sky_model="",
+                                               model_error="never"))
     errors = {}
     for name, estimator in (("fitted", fitted), ("plain", plain), ("blind", blind)):
         out = estimator.estimate_batch(batch.u1, batch.u2, batch.status)
@@ -91,7 +93,7 @@ def test_batch_path_runs_the_sky_fit_too():
                         _nees(out.direction[ok], batch.sun_head[ok], out.covariance[ok]).mean())
     assert errors["fitted"][0] < 0.3 * errors["plain"][0]
     assert 1.4 < errors["fitted"][1] < 2.6 and errors["blind"][1] > 5.0
-    # The single-scattering default sees the sky it does not explain and says so.
+    # The single-scattering estimator sees the sky it does not explain and says so.
     assert plain.model_error_state().active and errors["plain"][1] < 3.0
 
 
@@ -129,7 +131,8 @@ def test_batch_orientation_is_checked():
     zeros = np.zeros((3, HEAD.size))
     level = np.tile([0.0, 0.0, 0.0, 1.0], (3, 1))
     with pytest.raises(ValueError, match=r"^orientation"):
-        SunEstimator(HEAD).estimate_batch(zeros, zeros, zeros.astype(int), orientation=level)
+        SunEstimator(HEAD, EstimatorConfig(fit_sky_model="")).estimate_batch(zeros, zeros, zeros.astype(int),
+                                                                          orientation=level)
     sky = SunEstimator(HEAD, EstimatorConfig(fit_sky_model="berry"))
     with pytest.raises(ValueError, match=r"^orientation"):
         sky.estimate_batch(zeros, zeros, zeros.astype(int), orientation=np.zeros((2, 4)))

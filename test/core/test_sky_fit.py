@@ -3,6 +3,7 @@ the model's residuals, ML and CRLB (information, solvers), the sky fit (polsun_c
 from __future__ import annotations
 
 import math
+from statistics import NormalDist
 
 import numpy as np
 import pytest
@@ -12,7 +13,7 @@ from polsun_core import information as info
 from polsun_core import sensor_model as sm
 from polsun_core.head import HeadGeometry
 from polsun_core.sky import BerrySky, RayleighSky, SkyModel, berry_angles, berry_views, predicted_angles
-from polsun_core.sky_fit import BATCH_CYCLES, SkyFit, SkyFitConfig
+from polsun_core.sky_fit import BATCH_CYCLES, CLOUD_REFERENCE_DEGREE, Degrees, SkyFit, SkyFitConfig
 from polsun_core.solvers import e_vectors, eigen, ml, ml_model
 
 HEAD = HeadGeometry.from_degrees(range(6), [0, 0, 72, 144, 216, 288], [90, 60, 60, 60, 60, 60])
@@ -71,10 +72,23 @@ def central_jacobian(model: SkyModel, sun, a, b, basis, zenith=(0.0, 0.0, 1.0)):
     return np.stack([_richardson(along(k), STEP) for k in range(2)], axis=-1)
 
 
-def central_delta_derivative(delta_deg, sun, a, b, zenith=(0.0, 0.0, 1.0)):
-    """The oracle: dφ/dδ per rad by central differences of predicted_angles (δ > 2 steps)."""
-    return _richardson(lambda h: predicted_angles(BerrySky(1.0, delta_deg + math.degrees(h)), sun, a, b,
-                                                  zenith)[0], STEP)
+SQUARE_STEP = 1e-6
+"""rad², step in q = δ² of the differences below."""
+
+
+def central_square_derivative(delta_deg, sun, a, b, zenith=(0.0, 0.0, 1.0)):
+    """The oracle: dφ/dq per rad², q = δ², by differences of predicted_angles in q: central and
+    Richardson-extrapolated where q is 4 steps from 0, else one-sided (2 D(h) − D(2h), as φ is
+    only defined for q ≥ 0)."""
+    q = math.radians(delta_deg) ** 2
+
+    def phi(dq):
+        return predicted_angles(BerrySky(1.0, math.degrees(math.sqrt(q + dq))), sun, a, b, zenith)[0]
+    if q >= 4 * SQUARE_STEP:
+        return _richardson(phi, SQUARE_STEP)
+    base = phi(0.0)
+    one, two = (g.wrap_half_turn(phi(k * SQUARE_STEP) - base) / (k * SQUARE_STEP) for k in (1, 2))
+    return 2 * one - two
 
 
 def _random_cycles(count, seed):
@@ -99,7 +113,7 @@ def test_rayleigh_central_differences_match_the_analytic_jacobian():
     np.testing.assert_allclose(jac, exact, atol=1e-6 * max(1.0, np.abs(exact).max()))
 
 
-@pytest.mark.parametrize("delta", [1.0, 10.0, 20.0, 40.0])
+@pytest.mark.parametrize("delta", [0.0, 1.0, 10.0, 20.0, 40.0])
 def test_berry_angles_are_the_simulators_and_their_derivatives_its_differences(delta):
     # Oracle: φ and d from the E-vector of BerrySky.polarization (predicted_angles), its
     # derivatives by central differences; random rows, verticals, suns above and below the
@@ -114,8 +128,12 @@ def test_berry_angles_are_the_simulators_and_their_derivatives_its_differences(d
     ok = degree > 0.05
     numeric = central_jacobian(BerrySky(1.0, delta), suns, a, b, basis, zenith)
     assert np.max((np.abs(jac - numeric) / np.maximum(1.0, np.abs(numeric)))[ok]) < 1e-8
-    numeric = central_delta_derivative(delta, suns, a, b, zenith)
-    assert np.max((np.abs(d_delta - numeric) / np.maximum(1.0, np.abs(numeric)))[ok]) < 1e-8
+    # dφ/d(δ²), also at δ = 0, where it is what moves a fit of δ away from single scattering;
+    # one-sided there, its error ~ h² times the third derivative plus 1e-16 / h
+    numeric = central_square_derivative(delta, suns, a, b, zenith)
+    error = (np.abs(d_delta - numeric) / np.maximum(1.0, np.abs(numeric)))[ok]
+    assert np.max(error) < (1e-8 if delta > 0.0 else 1e-6)
+    assert np.median(np.abs(d_delta[ok])) > 0.01
 
 
 @pytest.mark.parametrize("delta", [10.0, 20.0])
@@ -140,7 +158,7 @@ def test_berry_jacobian_matches_geodesic_differences_in_any_direction(delta):
 
 def test_berry_with_no_neutral_point_split_is_rayleigh():
     # δ = 0: the analytic Berry field is single scattering, angle, degree and Jacobian (so the
-    # δ fit loses nothing on a Rayleigh sky); dφ/dδ vanishes there (φ is even in δ).
+    # δ fit loses nothing on a Rayleigh sky).
     a, b, suns, zenith = _random_cycles(1000, 6)
     phi = np.random.default_rng(7).uniform(-1.5, 1.5, (1000, 6))
     berry = info.model_residuals(BerrySky(0.7, 0.0), phi, a, b, suns, zenith, with_delta=True)
@@ -150,7 +168,6 @@ def test_berry_with_no_neutral_point_split_is_rayleigh():
     np.testing.assert_allclose(berry.degree, rayleigh.degree, atol=1e-12)
     scale = np.maximum(1.0, np.abs(rayleigh.jacobian))
     np.testing.assert_allclose((berry.jacobian / scale)[lit], (rayleigh.jacobian / scale)[lit], atol=1e-11)
-    np.testing.assert_array_equal(berry.delta_derivative, 0.0)
 
 
 def test_zenith_sensor_does_not_see_the_neutral_points_move():
@@ -224,9 +241,12 @@ def _berry_voltages(suns, sigma, rng, delta=20.0):
 
 
 def _measure(u1, u2, sigma):
+    """φ, σ_φ², valid, and the degrees as the cloud test takes them."""
     inv = sm.inverse(u1, u2, HEAD.unit_angle)
     var = sm.phi_variance(u1, u2, HEAD.unit_angle, sigma)
-    return inv.phi, var, np.isfinite(inv.phi) & np.isfinite(var), inv.degree
+    valid = np.isfinite(inv.phi) & np.isfinite(var)
+    return inv.phi, var, valid, Degrees(np.where(valid, inv.degree, np.nan),
+                                        sm.degree_variance(u1, u2, HEAD.unit_angle, sigma))
 
 
 def test_berry_ml_meets_the_berry_crlb():
@@ -268,7 +288,7 @@ def _run_fit(config, suns_per_run, cycles, sigma, rng, delta=20.0):
                    np.broadcast_to(sun, (cycles, 3)) + 0.05)
         for k in range(0, cycles, 20):
             sl = slice(k, k + 20)
-            res = fit.fit(phi[sl], var[sl], fit.usable(valid[sl], np.nan_to_num(degree[sl])), start[sl])
+            res = fit.fit(phi[sl], var[sl], valid[sl], start[sl], degrees=degree.at(sl))
             truth = np.broadcast_to(sun, res["direction"].shape)
             err2.append(np.radians(_angle_deg(res["direction"], truth)) ** 2)
             basis = info.tangent_basis(res["direction"])
@@ -309,9 +329,10 @@ def test_sky_fit_finds_the_neutral_point_distance():
     assert nees.mean() < 3.0
 
 
-def test_clouded_sensor_with_random_e_vectors_is_caught_by_the_chi2_test():
-    # A cloud: d in [0.02, 0.1] with a random E-vector on one sensor of six; no d gate applies
-    # (six valid sensors), so only the chi-squared test can catch it.
+def test_clouded_sensor_with_random_e_vectors_is_caught():
+    # A cloud: d in [0.02, 0.1] with a random E-vector on one sensor of six. The degree test
+    # (the degree far below the model's) catches most; the χ² test what is left (a cloud over
+    # a sensor whose model degree is itself low).
     rng = np.random.default_rng(18)
     sigma, cycles = 0.002, 2000
     suns = _suns(cycles, 19, 10.0, 70.0)
@@ -322,18 +343,20 @@ def test_clouded_sensor_with_random_e_vectors_is_caught_by_the_chi2_test():
     degree[rows, cloud] = rng.uniform(0.02, 0.1, cycles)
     u1, u2 = sm.forward(phi, degree, HEAD.unit_angle)
     u1, u2 = u1 + rng.normal(0, sigma, u1.shape), u2 + rng.normal(0, sigma, u2.shape)
-    p, var, valid, d = _measure(u1, u2, sigma)
+    p, var, valid, degrees = _measure(u1, u2, sigma)
     fit = SkyFit(SkyFitConfig(sky_model="berry", fit_neutral_point_distance=False), A, B)
-    used = fit.usable(valid, np.nan_to_num(d))
-    assert used[rows, cloud].all()  # soft weights: low degree alone drops nothing
-    start = ml(A, B, np.nan_to_num(p), np.where(used, 1.0 / np.where(valid, var, 1.0), 0.0), suns)
-    res = fit.fit(p, var, used, start)
+    start = ml(A, B, np.nan_to_num(p), np.where(valid, 1.0 / np.where(valid, var, 1.0), 0.0), suns)
+    res = fit.fit(p, var, valid, start, degrees=degrees)
     # A random angle is harmless (and undetectable) when it happens to be near the true one.
-    true_phi, _ = predicted_angles(BerrySky(0.6, 20.0), suns, A, B)
+    true_phi, true_degree = predicted_angles(BerrySky(0.6, 20.0), suns, A, B)
     off = np.abs(g.wrap_half_turn(phi[rows, cloud] - true_phi[rows, cloud])) > math.radians(15.0)
-    caught = res["outlier"][rows, cloud]
+    by_degree = res["clouded"][rows, cloud]
+    caught = by_degree | res["outlier"][rows, cloud]
     assert caught[off].mean() > 0.97
-    assert res["outlier"].sum() - caught.sum() < 0.01 * cycles  # good sensors rarely dropped
+    # the degree test, where the clear sky's degree is well above a cloud's
+    assert by_degree[true_degree[rows, cloud] > 0.2].mean() > 0.99
+    dropped = res["outlier"] | res["clouded"]
+    assert dropped.sum() - caught.sum() < 0.01 * cycles  # good sensors rarely dropped
     err = _angle_deg(res["direction"], suns)
     good = res["consistent"] & (res["rcond"] >= 1e-3)  # what the estimator would call OK
     assert good.mean() > 0.995
@@ -345,12 +368,32 @@ def test_clouded_sensor_with_random_e_vectors_is_caught_by_the_chi2_test():
     assert err[good].max() < 5.0
 
 
-def test_few_sensors_keep_the_degree_gate_and_many_do_not():
-    fit = SkyFit(SkyFitConfig(min_degree_of_polarization=0.05), A, B)
-    valid = np.array([[True] * 6, [True, True, True, False, False, False]])
-    degree = np.array([[0.01, 0.3, 0.3, 0.3, 0.3, 0.3], [0.01, 0.3, 0.3, 0.3, 0.3, 0.3]])
-    np.testing.assert_array_equal(fit.usable(valid, degree),
-                                  [[True] * 6, [False, True, True, False, False, False]])
+def test_the_cloud_test_is_against_the_models_degree_not_a_constant():
+    # Oracle: the Berry sky's own degree (BerrySky.polarization, the simulator's) at the true
+    # sun, d_max 0.6. Clouds over several sensors at once take the degree to a tenth and are
+    # caught; near the sun and the neutral points the sky's degree is low by itself and kept,
+    # whatever a constant gate would say; an evenly thinned sky (haze) keeps every sensor.
+    fit = SkyFit(SkyFitConfig(sky_model="berry", fit_neutral_point_distance=False), A, B)
+    suns = _suns(400, 26, 5.0, 85.0)
+    _, model_degree = predicted_angles(BerrySky(1.0, 20.0), suns, A, B)
+    clear = 0.6 * model_degree
+    sd = np.full(clear.shape, 0.004)
+    used = np.ones(clear.shape, dtype=bool)
+    rng = np.random.default_rng(27)
+    cloud = rng.random(clear.shape) < 0.3
+    cloud[:, 0] &= model_degree[:, 0] < 0.5  # one clear sensor with a high degree is always left
+    measured = np.where(cloud, 0.1 * clear, clear)
+    found = fit.clouded(model_degree, Degrees(measured, sd**2), used)
+    reference = np.any(~cloud & (model_degree >= CLOUD_REFERENCE_DEGREE), axis=1)
+    z = NormalDist().inv_cdf(1.0 - 1e-3)
+    deep = cloud & (0.5 * 0.6 * model_degree - measured > z * sd)  # f k m − d > z σ, k the sky's d_max
+    np.testing.assert_array_equal(found[reference], deep[reference])
+    assert found[reference].sum() > 100
+    low = ~cloud & (clear < 0.05)  # what min_degree_of_polarization 0.05 would drop
+    assert low.sum() > 20 and not np.any(found[low])
+    assert not np.any(fit.clouded(model_degree, Degrees(0.3 * clear, sd**2), used))
+    assert not np.any(SkyFit(SkyFitConfig(cloud_degree_fraction=0.0), A, B).clouded(
+        model_degree, Degrees(measured, sd**2), used))
 
 
 def test_config_validation_names_the_parameter():
@@ -358,19 +401,18 @@ def test_config_validation_names_the_parameter():
                          ({"neutral_point_distance_deg": 60.0}, "neutral_point_distance_deg"),
                          ({"model_error_deg": math.nan}, "model_error_deg"),
                          ({"window_cycles": 0}, "window_cycles"),
-                         ({"max_sign_error_probability": 0.6}, "max_sign_error_probability")):
+                         ({"max_sign_error_probability": 0.6}, "max_sign_error_probability"),
+                         ({"cloud_degree_fraction": 1.5}, "cloud_degree_fraction")):
         with pytest.raises(ValueError, match=name):
             SkyFitConfig(**kwargs)
 
 
 def _fit_inputs(suns, sigma, rng, delta=20.0):
     _, _, u1, u2 = _berry_voltages(suns, sigma, rng, delta)
-    phi, var, valid, degree = _measure(u1, u2, sigma)
-    fit = SkyFit(SkyFitConfig(), A, B)
-    used = fit.usable(valid, np.nan_to_num(degree))
+    phi, var, valid, degrees = _measure(u1, u2, sigma)
     phi, var = np.nan_to_num(phi), np.where(valid, var, 1.0)
-    w = np.where(used, 1.0 / var, 0.0)
-    return phi, var, used, ml(A, B, phi, w, eigen(e_vectors(A, B, phi), w))
+    w = np.where(valid, 1.0 / var, 0.0)
+    return phi, var, valid, ml(A, B, phi, w, eigen(e_vectors(A, B, phi), w)), degrees
 
 
 @pytest.mark.parametrize(("sky_model", "fitted", "offset", "model_error"),
@@ -389,24 +431,31 @@ def test_fit_batch_fits_block_after_block_as_fit_does(sky_model, fitted, offset,
     # the low sun's sign evidence is not decisive: the batch's signs go cycle by cycle there
     for sun in np.concatenate([_suns(3, 22, 10.0, 75.0), _suns(1, 25, 1.0, 2.0)]):
         cycles = 7 * BATCH_CYCLES + 3
-        phi, var, used, start = _fit_inputs(np.broadcast_to(sun, (cycles, 3)), 0.002, rng)
+        phi, var, used, start, degrees = _fit_inputs(np.broadcast_to(sun, (cycles, 3)), 0.002, rng)
         zenith = np.array([0.0, 0.0, 1.0])
         ref_fit, fit = SkyFit(config, A, B), SkyFit(config, A, B)
         blocks = [slice(k, k + BATCH_CYCLES) for k in range(0, cycles, BATCH_CYCLES)]
-        parts = [ref_fit.fit(phi[k], var[k], used[k], start[k], zenith, zenith) for k in blocks]
+        parts = [ref_fit.fit(phi[k], var[k], used[k], start[k], zenith, zenith, degrees=degrees.at(k))
+                 for k in blocks]
         ref = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
-        out = fit.fit_batch(phi, var, used, start, zenith, zenith)
+        out = fit.fit_batch(phi, var, used, start, zenith, zenith, degrees=degrees)
         exact = not fitted
-        for name in ("count", "consistent", "outlier", "sign_ok"):
+        for name in ("count", "consistent", "outlier", "clouded", "sign_ok"):
             np.testing.assert_array_equal(out[name], ref[name], err_msg=name)
         angle = np.radians(_angle_deg(out["direction"], ref["direction"]))
         sigma = np.sqrt(np.trace(ref["covariance"], axis1=1, axis2=2))
         assert np.all(angle < (1e-12 if exact else 0.01 * sigma))
         assert np.all(np.sum(out["direction"] * ref["direction"], axis=-1) > 0.0)  # the same signs
         scale = np.abs(ref["covariance"]).max(axis=(1, 2))[:, None, None]
-        np.testing.assert_allclose(out["covariance"] / scale, ref["covariance"] / scale,
-                                   atol=1e-10 if exact else 2e-3)
-        np.testing.assert_allclose(out["chi2"], ref["chi2"], rtol=1e-10, atol=1e-10 if exact else 1e-2)
+        off = np.abs(out["covariance"] - ref["covariance"]).max(axis=(1, 2)) / scale[:, 0, 0]
+        # A cycle whose δ² moves by about REFIT_STDDEVS of its 1σ with it is fitted again at the
+        # new δ on one side of that threshold and followed to first order on the other: with
+        # the states 1 % of δ's 1σ apart, the odd cycle falls on either side.
+        assert np.all(off < (1e-10 if exact else 0.15))
+        assert np.mean(off < (1e-10 if exact else 2e-3)) > 0.98
+        chi2_off = np.abs(out["chi2"] - ref["chi2"])
+        assert np.all(chi2_off < (1e-10 if exact else 0.5))
+        assert np.mean(chi2_off < (1e-10 if exact else 1e-2)) > 0.98
         a, b = fit.state(), ref_fit.state()
         rel = 1e-10 if exact else 1e-3
         assert a.neutral_point_distance_deg == pytest.approx(
@@ -416,25 +465,22 @@ def test_fit_batch_fits_block_after_block_as_fit_does(sky_model, fitted, offset,
                                                                     rel=rel)
 
 
-@pytest.mark.parametrize("fitted", [False, True])
-def test_berry_fit_at_no_neutral_point_split_is_the_rayleigh_fit(fitted):
-    # δ = 0 is single scattering, so the Berry fit there is the Rayleigh fit, cycle for cycle;
-    # fitted, δ stays at 0 (dφ/dδ vanishes there) and adds nothing to the covariance.
+def test_berry_fit_at_no_neutral_point_split_is_the_rayleigh_fit():
+    # δ = 0 is single scattering, so the Berry fit there is the Rayleigh fit, cycle for cycle.
     rng = np.random.default_rng(23)
     suns = _suns(200, 24)
     phi, degree = predicted_angles(RayleighSky(0.6), suns, A, B)
     u1, u2 = sm.forward(phi, degree, HEAD.unit_angle)
     u1, u2 = u1 + rng.normal(0, 0.002, u1.shape), u2 + rng.normal(0, 0.002, u2.shape)
-    phi, var, valid, measured = _measure(u1, u2, 0.002)
+    phi, var, valid, degrees = _measure(u1, u2, 0.002)
     berry = SkyFit(SkyFitConfig(sky_model="berry", neutral_point_distance_deg=0.0,
-                                fit_neutral_point_distance=fitted, model_error_deg=1.5), A, B)
+                                fit_neutral_point_distance=False, model_error_deg=1.5), A, B)
     rayleigh = SkyFit(SkyFitConfig(sky_model="rayleigh"), A, B)
-    used = berry.usable(valid, np.nan_to_num(measured))
     phi, var = np.nan_to_num(phi), np.where(valid, var, 1.0)
-    w = np.where(used, 1.0 / var, 0.0)
+    w = np.where(valid, 1.0 / var, 0.0)
     start = ml(A, B, phi, w, eigen(e_vectors(A, B, phi), w))
-    out_b, out_r = (fit.fit(phi, var, used, start) for fit in (berry, rayleigh))
-    for name in ("count", "outlier", "consistent", "sign_ok"):
+    out_b, out_r = (fit.fit(phi, var, valid, start, degrees=degrees) for fit in (berry, rayleigh))
+    for name in ("count", "outlier", "clouded", "consistent", "sign_ok"):
         np.testing.assert_array_equal(out_b[name], out_r[name], err_msg=name)
     np.testing.assert_allclose(out_b["direction"], out_r["direction"], atol=1e-9)
     scale = np.abs(out_r["covariance"]).max()
@@ -443,3 +489,38 @@ def test_berry_fit_at_no_neutral_point_split_is_the_rayleigh_fit(fitted):
     assert berry.state().neutral_point_distance_deg == 0.0
     inflation = rayleigh.state().covariance_inflation
     assert berry.state().covariance_inflation == pytest.approx(inflation, rel=1e-9)
+
+
+@pytest.mark.parametrize("start_deg", [20.0, 0.0])
+def test_the_neutral_point_fit_finds_a_single_scattering_sky_and_a_berry_sky_from_either_side(start_deg):
+    # Oracles: the true δ, and the fit with δ known. On a Rayleigh sky δ² goes to 0 within a
+    # block of cycles and the sun loses almost nothing against the fit with δ = 0 known; on a
+    # Berry sky (δ = 20°) it is found from 0 as from 20°: δ = 0 is no trap.
+    rng = np.random.default_rng(28)
+    for sky, truth in ((RayleighSky(0.6), 0.0), (BerrySky(0.6, 20.0), 20.0)):
+        suns = _suns(600, 29, 10.0, 75.0)
+        phi, degree = predicted_angles(sky, suns, A, B)
+        u1, u2 = sm.forward(phi, degree, HEAD.unit_angle)
+        u1, u2 = u1 + rng.normal(0, 0.002, u1.shape), u2 + rng.normal(0, 0.002, u2.shape)
+        p, var, valid, degrees = _measure(u1, u2, 0.002)
+        p, var = np.nan_to_num(p), np.where(valid, var, 1.0)
+        w = np.where(valid, 1.0 / var, 0.0)
+        start = ml(A, B, p, w, eigen(e_vectors(A, B, p), w))
+        fitted = SkyFit(SkyFitConfig(neutral_point_distance_deg=start_deg), A, B)
+        known = SkyFit(SkyFitConfig(neutral_point_distance_deg=truth, fit_neutral_point_distance=False), A, B)
+        zenith = np.array([0.0, 0.0, 1.0])
+        out_f = fitted.fit_batch(p, var, valid, start, zenith, zenith, degrees=degrees)
+        out_k = known.fit_batch(p, var, valid, start, zenith, zenith, degrees=degrees)
+        state = fitted.state()
+        assert abs(state.neutral_point_distance_deg - truth) < 3.5
+        assert state.neutral_point_distance_stddev_deg < 2.0
+        if truth > 0.0:
+            sd = state.neutral_point_distance_stddev_deg
+            assert abs(state.neutral_point_distance_deg - truth) < 3.0 * sd
+        after = slice(BATCH_CYCLES, None)
+        err_f, err_k = (np.mean(np.radians(_angle_deg(o["direction"][after], suns[after])) ** 2)
+                        for o in (out_f, out_k))
+        assert math.sqrt(err_f / err_k) < 1.03
+        if start_deg == 20.0:  # the configured default: its first block follows δ too
+            first = np.radians(_angle_deg(out_f["direction"][:BATCH_CYCLES], suns[:BATCH_CYCLES]))
+            assert math.sqrt(np.mean(first**2)) < 1.5 * math.sqrt(err_k)

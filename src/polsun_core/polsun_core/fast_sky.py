@@ -27,14 +27,32 @@ from math import atan2, isfinite, sqrt
 from typing import NamedTuple
 
 from polsun_core import fast_cycle as fc
+from polsun_core import sensor_model as sm
 from polsun_core.signs import elevation_from, prior_log_odds
 from polsun_core.sky import TINY
-from polsun_core.sky_fit import LOCATED_RCOND, SkyFit
-from polsun_core.solvers import ML_MAX_ITERATIONS, ML_STEP_TOLERANCE
+from polsun_core.sky_fit import (
+    CLOUD_REFERENCE_DEGREE,
+    CLOUD_ROUNDS,
+    LOCATED_RCOND,
+    MAX_PASSES,
+    NEUTRAL_POINT_TOLERANCE,
+    REFIT_STDDEVS,
+    SkyFit,
+)
+from polsun_core.solvers import (
+    ACCELERATE_COSINE2,
+    ACCELERATE_MAX,
+    ACCELERATE_RATIO,
+    ML_MAX_ITERATIONS,
+    ML_STEP_TOLERANCE,
+    TRUST_GROW,
+    TRUST_SHRINK,
+)
 
 Vec = tuple[float, float, float]
 
 _HALF_PI = 0.5 * math.pi
+_LN10 = sm.LN10
 _PI = math.pi
 _INF = math.inf
 _NAN = math.nan
@@ -101,14 +119,17 @@ Linear = tuple[list[float], list[float], list[float], list[float], list[float] |
 measurement, and the tangent basis (e1, e2)."""
 
 
-_Sun = tuple[tuple[Vec, Vec], complex, complex, complex, complex, complex, complex, complex, complex, float]
+_Sun = tuple[tuple[Vec, Vec], complex, complex, complex, complex, complex, complex,
+             tuple[complex, complex, complex], float]
 """sky.berry_angles' terms of one sun: the basis, the neutral points ζ_B and ζ_Br, their moves
-along the two basis columns and with δ, and the pairs' normalisation (1 + |ζ_B|²)(1 + |ζ_Br|²)."""
+along the two basis columns, `sky._split_terms` (ζ_S, c, K) and the pairs' normalisation
+(1 + |ζ_B|²)(1 + |ζ_Br|²)."""
 
 
-def _sun(views: Views, s: Vec, big_t: float) -> _Sun:
+def _sun(views: Views, s: Vec, delta: float) -> _Sun:
     basis = fc.tangent_basis(s)
     e1, e2 = basis
+    big_t = math.tan(0.5 * delta)
     norm = sqrt(s[0] * s[0] + s[1] * s[1] + s[2] * s[2])
     sx, sy, sz = s[0] / norm, s[1] / norm, s[2] / norm
     (xx, xy, xz), (yx, yy, yz), (zx, zy, zz) = views.ex, views.ey, views.ez
@@ -131,18 +152,21 @@ def _sun(views: Views, s: Vec, big_t: float) -> _Sun:
         t_dtau = turned.real * big_t
         moved.append((d_zs - t_du - z_b * t_dtau) / up)
         moved.append((d_zs + t_du + z_br * t_dtau) / down)
-    half = 0.5 * (1.0 + big_t * big_t)
-    return (basis, z_b, z_br, moved[0], moved[1], moved[2], moved[3], (-half / up) * (u + z_b * tau),
-            (half / down) * (u + z_br * tau),
+    c = u * (1.0 + tau * tau)
+    split = big_t / delta if delta > 0.0 else 0.5
+    k = c * (split * 0.5 * (1.0 + big_t * big_t) / (1.0 - big_t * big_t * tau * tau) ** 2)
+    return (basis, z_b, z_br, moved[0], moved[1], moved[2], moved[3], (zs, c, k),
             (1.0 + (z_b * z_b.conjugate()).real) * (1.0 + (z_br * z_br.conjugate()).real))
 
 
-def berry_residuals(views: Views, phi: Sequence[float], s: Vec, big_t: float, with_delta: bool) -> Linear:
-    """information.model_residuals of the Berry model (sky.berry_angles) with T = tan(δ/2)."""
-    basis, z_b, z_br, d_b0, d_br0, d_b1, d_br1, g_b, g_br, norm_pairs = _sun(views, s, big_t)
+def berry_residuals(views: Views, phi: Sequence[float], s: Vec, delta: float, with_delta: bool) -> Linear:
+    """information.model_residuals of the Berry model (sky.berry_angles) at δ (rad); with
+    `with_delta` its dφ/dq, q = δ²."""
+    basis, z_b, z_br, d_b0, d_br0, d_b1, d_br1, (zs, c, k), norm_pairs = _sun(views, s, delta)
     r_out, j0_out, j1_out, d_out = [], [], [], []
     g_out: list[float] | None = [] if with_delta else None
     half_pi, pi, tiny = _HALF_PI, _PI, TINY
+    tau2 = 2.0 * abs(zs)
     for (zeta, zc, sign, psi, factor, gain), ph in zip(views.sensors, phi):
         dist_b, dist_br = zeta - z_b, zeta - z_br
         pair_b, pair_br = 1.0 + z_b * zc, 1.0 + z_br * zc
@@ -159,16 +183,20 @@ def berry_residuals(views: Views, phi: Sequence[float], s: Vec, big_t: float, wi
         j1_out.append((d_b1 * c_b + d_br1 * c_br).imag)
         d_out.append(modulus / (2.0 - modulus))
         if g_out is not None:
-            g_out.append((g_b * c_b + g_br * c_br).imag)
+            e_s = (zeta - zs) * (1.0 + zs * zc)
+            slope = zeta * zc - 1.0 - 2.0 * zs * zc
+            g_out.append((k * (tau2 * e_s - c * slope) * c_b * e_br.conjugate()
+                          / (sq_br if sq_br > tiny else tiny)).imag)
     return r_out, j0_out, j1_out, d_out, g_out, basis
 
 
-def berry_normal(views: Views, phi: Sequence[float], w: Sequence[float], s: Vec, big_t: float
-                 ) -> tuple[float, float, float, float, float, tuple[Vec, Vec]]:
+def berry_normal(views: Views, phi: Sequence[float], w: Sequence[float], s: Vec, delta: float
+                 ) -> tuple[float, float, float, float, float, float, tuple[Vec, Vec]]:
     """`berry_residuals` summed into Gauss-Newton's normal equations: F (f00, f01, f11), Jᵀ W r
-    (g0, g1) and the basis; measurements of weight 0 add nothing and are skipped."""
-    basis, z_b, z_br, d_b0, d_br0, d_b1, d_br1, _, _, _ = _sun(views, s, big_t)
-    f00 = f01 = f11 = g0 = g1 = 0.0
+    (g0, g1), the cost Σ w r² and the basis; measurements of weight 0 add nothing and are
+    skipped."""
+    basis, z_b, z_br, d_b0, d_br0, d_b1, d_br1, _, _ = _sun(views, s, delta)
+    f00 = f01 = f11 = g0 = g1 = cost = 0.0
     half_pi, pi, tiny = _HALF_PI, _PI, TINY
     for (zeta, zc, sign, psi, factor, _), ph, wi in zip(views.sensors, phi, w):
         if wi == 0.0:
@@ -191,7 +219,8 @@ def berry_normal(views: Views, phi: Sequence[float], w: Sequence[float], s: Vec,
         wr = wi * r
         g0 += j0 * wr
         g1 += j1 * wr
-    return f00, f01, f11, g0, g1, basis
+        cost += wr * r
+    return f00, f01, f11, g0, g1, cost, basis
 
 
 def rayleigh_residuals(a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[float], s: Vec) -> Linear:
@@ -220,25 +249,25 @@ def rayleigh_residuals(a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[float],
 
 
 class _Model:
-    """The fit's model at one cycle: Berry (its views and T) or Rayleigh (the rows)."""
+    """The fit's model at one cycle: Berry (its views and δ, rad) or Rayleigh (the rows)."""
 
-    __slots__ = ("a", "b", "big_t", "views")
+    __slots__ = ("a", "b", "delta", "views")
 
-    def __init__(self, a: Sequence[Vec], b: Sequence[Vec], views: Views | None, big_t: float) -> None:
-        self.a, self.b, self.views, self.big_t = a, b, views, big_t
+    def __init__(self, a: Sequence[Vec], b: Sequence[Vec], views: Views | None, delta: float) -> None:
+        self.a, self.b, self.views, self.delta = a, b, views, delta
 
     def residuals(self, phi: Sequence[float], s: Vec, with_delta: bool) -> Linear:
         if self.views is None:
             return rayleigh_residuals(self.a, self.b, phi, s)
-        return berry_residuals(self.views, phi, s, self.big_t, with_delta)
+        return berry_residuals(self.views, phi, s, self.delta, with_delta)
 
     def normal(self, phi: Sequence[float], w: Sequence[float], s: Vec
-               ) -> tuple[float, float, float, float, float, tuple[Vec, Vec]]:
-        """Gauss-Newton's normal equations at s: F, Jᵀ W r, basis."""
+               ) -> tuple[float, float, float, float, float, float, tuple[Vec, Vec]]:
+        """Gauss-Newton's normal equations at s: F, Jᵀ W r, the cost Σ w r², basis."""
         if self.views is not None:
-            return berry_normal(self.views, phi, w, s, self.big_t)
+            return berry_normal(self.views, phi, w, s, self.delta)
         r, j0, j1, _, _, basis = rayleigh_residuals(self.a, self.b, phi, s)
-        f00 = f01 = f11 = g0 = g1 = 0.0
+        f00 = f01 = f11 = g0 = g1 = cost = 0.0
         for a, b, wi, ri in zip(j0, j1, w, r):
             wa, wb = wi * a, wi * b
             f00 += wa * a
@@ -247,7 +276,8 @@ class _Model:
             wr = wi * ri
             g0 += a * wr
             g1 += b * wr
-        return f00, f01, f11, g0, g1, basis
+            cost += wr * ri
+        return f00, f01, f11, g0, g1, cost, basis
 
 
 # ----------------------------------------------------------------- the fit of one cycle
@@ -270,41 +300,84 @@ def _inverse(f00: float, f01: float, f11: float) -> tuple[float, float, float]:
 
 
 def gauss_newton(model: _Model, phi: Sequence[float], w: Sequence[float], start: Vec) -> Vec:
-    """solvers.gauss_newton under the model, one cycle: same iterates, same stop."""
+    """solvers.gauss_newton (damped) under the model, one cycle: same iterates, same stop."""
     sx, sy, sz = start
+    best = radius = _INF  # the cost where the steps start from, and how far they may go
+    ax, ay, az = sx, sy, sz
+    a1 = a2 = (0.0, 0.0, 0.0)
+    d0 = d1 = taken = expected = 0.0
+    px = py = pz = _NAN  # the last Gauss-Newton step taken from a point that kept the cost
     for _ in range(ML_MAX_ITERATIONS):
-        f00, f01, f11, g0, g1, (e1, e2) = model.normal(phi, w, (sx, sy, sz))
-        det = f00 * f11 - f01 * f01
-        if det > 0.0:
-            st0 = (f11 / det) * g0 + (-f01 / det) * g1
-            st1 = (-f01 / det) * g0 + (f00 / det) * g1
-            if not isfinite(st0):
-                st0 = 0.0
-            if not isfinite(st1):
-                st1 = 0.0
+        f00, f01, f11, g0, g1, cost, (e1, e2) = model.normal(phi, w, (sx, sy, sz))
+        if cost > best:
+            radius = 0.5 * taken
         else:
-            st0 = st1 = 0.0
-        x = sx + (e1[0] * st0 + e2[0] * st1)
-        y = sy + (e1[1] * st0 + e2[1] * st1)
-        z = sz + (e1[2] * st0 + e2[2] * st1)
+            if best < _INF:
+                gain = best - cost
+                if gain > TRUST_GROW * expected:
+                    if taken >= 0.5 * radius:
+                        radius *= 2.0
+                elif gain < TRUST_SHRINK * expected:
+                    radius = 0.5 * taken
+            best, ax, ay, az, a1, a2 = cost, sx, sy, sz, e1, e2
+            h00, h01, h11, k0, k1 = f00, f01, f11, g0, g1
+            det = f00 * f11 - f01 * f01
+            if det > 0.0:
+                d0 = (f11 / det) * g0 + (-f01 / det) * g1
+                d1 = (-f01 / det) * g0 + (f00 / det) * g1
+                if not isfinite(d0):
+                    d0 = 0.0
+                if not isfinite(d1):
+                    d1 = 0.0
+            else:
+                d0 = d1 = 0.0
+            qx, qy, qz = e1[0] * d0 + e2[0] * d1, e1[1] * d0 + e2[1] * d1, e1[2] * d0 + e2[2] * d1
+            along = qx * px + qy * py + qz * pz
+            last = px * px + py * py + pz * pz
+            px, py, pz = qx, qy, qz
+            if abs(along) > ACCELERATE_RATIO * last:  # NaN (no last step): False
+                ratio = along / last
+                length2 = qx * qx + qy * qy + qz * qz
+                if -1.0 < ratio < 1.0 and along * along > ACCELERATE_COSINE2 * last * length2:
+                    scale = min(1.0 / (1.0 - ratio), ACCELERATE_MAX)
+                    d0, d1 = d0 * scale, d1 * scale
+        length = sqrt(d0 * d0 + d1 * d1)
+        scale = radius / length if length > radius else 1.0
+        st0, st1 = d0 * scale, d1 * scale
+        # the cost's fall the linearised model expects: 2 gᵀp − pᵀ F p
+        expected = 2.0 * (k0 * st0 + k1 * st1) - (st0 * (h00 * st0 + h01 * st1)
+                                                  + st1 * (h01 * st0 + h11 * st1))
+        x = ax + (a1[0] * st0 + a2[0] * st1)
+        y = ay + (a1[1] * st0 + a2[1] * st1)
+        z = az + (a1[2] * st0 + a2[2] * st1)
         norm = sqrt(x * x + y * y + z * z)
         sx, sy, sz = (x / norm, y / norm, z / norm) if norm != 0.0 else (_NAN, _NAN, _NAN)
-        if not sqrt(st0 * st0 + st1 * st1) > ML_STEP_TOLERANCE:
+        taken = sqrt(st0 * st0 + st1 * st1)
+        if not taken > ML_STEP_TOLERANCE:
+            if cost > best:
+                sx, sy, sz = ax, ay, az
             break
     return sx, sy, sz
 
 
 def weights(model: _Model, phi: Sequence[float], s: Vec, noise_var: Sequence[float], used: Sequence[bool],
-            model_error: float, with_delta: bool) -> tuple[list[float], Linear]:
-    """SkyFit._weights of one cycle (model_error in rad)."""
-    lin = model.residuals(phi, s, with_delta)
-    _, j0, j1, degree, _, _ = lin
+            model_error: float, spread: float | None) -> tuple[list[float], Linear]:
+    """SkyFit._weights of one cycle (model_error in rad; `spread`: q = δ²'s variance with δ
+    fitted, else None)."""
+    lin = model.residuals(phi, s, spread is not None)
+    _, j0, j1, degree, g, _ = lin
     base, w = [], []
     f00 = f01 = f11 = 0.0
-    for a, b, d, nv, u in zip(j0, j1, degree, noise_var, used):
+    for k, (a, b, d, nv, u) in enumerate(zip(j0, j1, degree, noise_var, used)):
         if u:
             q = model_error / (d if d > 1e-12 else 1e-12)
-            v = nv + q * q
+            if g is not None and spread is not None:
+                gk = g[k]
+                split = gk * gk * spread
+                split = 0.5 * (split * split)
+                v = nv + (q * q + (split if isfinite(split) else _INF))
+            else:
+                v = nv + q * q
             wi = 1.0 / v
             wa = wi * a
             f00 += wa * a
@@ -336,10 +409,23 @@ def weights(model: _Model, phi: Sequence[float], s: Vec, noise_var: Sequence[flo
     return out, lin
 
 
+def degree_variance(u1: float, u2: float, cos2a: float, sin2a: float, noise: float) -> float:
+    """sensor_model.degree_variance of one sensor."""
+    x = -math.tanh(u1 * _LN10)
+    c2 = -math.tanh(u2 * _LN10)
+    y = (x * cos2a - c2) / sin2a
+    d = math.hypot(x, y)
+    dc1 = -_LN10 * (1.0 - x * x)
+    dc2 = -_LN10 * (1.0 - c2 * c2)
+    j1 = (x + y * cos2a / sin2a) * dc1 / d
+    j2 = -y * dc2 / (sin2a * d)
+    return noise * noise * (j1 * j1 + j2 * j2)
+
+
 class CycleFit(NamedTuple):
     """`SkyFit.fit` of one cycle: the signed direction, its covariance (9, row-major), χ², the
-    number of measurements used, consistency, outlier flags, rcond of F and whether the sign is
-    good."""
+    number of measurements used, consistency, outlier and clouded flags, rcond of F and whether
+    the sign is good."""
 
     direction: Vec
     covariance: list[float]
@@ -347,29 +433,75 @@ class CycleFit(NamedTuple):
     measurements: int
     consistent: bool
     outlier: list[bool]
+    clouded: list[bool]
     rcond: float
     sign_ok: bool
 
 
-def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[float],
-              noise_var: Sequence[float], used: Sequence[bool], start: Vec, views: Views | None,
-              prior_axis: Vec) -> CycleFit:
-    """`fit.fit` of one cycle (hemisphere prior on `prior_axis`), with its window and sign chain:
-    rows a, b, φ, σ_φ² and use of its measurements; `views` (berry_views of the rows and the
-    vertical) for the Berry model, None for Rayleigh."""
-    window = fit.window
-    fits_delta = fit.fits_delta
-    model = _Model(a, b, views, math.tan(0.5 * math.radians(window.delta)))
+def clouded(fit: SkyFit, model_degree: Sequence[float], degree: Sequence[float], degree_var: Sequence[float],
+            used: Sequence[bool]) -> list[bool]:
+    """SkyFit.clouded of one cycle."""
+    fraction = fit.config.cloud_degree_fraction
+    if fraction <= 0.0:
+        return [False] * len(used)
+    k = -_INF
+    for m, d, u in zip(model_degree, degree, used):
+        if u and m >= CLOUD_REFERENCE_DEGREE and isfinite(d):
+            ratio = d / m
+            if ratio > k:
+                k = ratio
+    if k == -_INF:
+        return [False] * len(used)
+    k = min(k, 1.0)
+    z = fit.cloud_z
+    return [bool(u and fraction * k * m - d > z * sqrt(v))
+            for m, d, v, u in zip(model_degree, degree, degree_var, used)]
+
+
+class _Solved(NamedTuple):
+    """SkyFit._solve of one cycle: the unsigned sun, weights, the model at it, the use and the
+    outlier and clouded flags."""
+
+    direction: Vec
+    weight: list[float]
+    linear: Linear
+    used: list[bool]
+    outlier: list[bool]
+    clouded: list[bool]
+
+
+def _solve(fit: SkyFit, model: _Model, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[float],
+           noise_var: Sequence[float], used: Sequence[bool], start: Vec, degree: Sequence[float] | None,
+           degree_var: Sequence[float], rounds: int, spread: float | None) -> _Solved:
+    """SkyFit._solve of one cycle (φ and σ_φ² as SkyFit._solve makes them; `spread` as for
+    `weights`)."""
     model_error = math.radians(fit.model_error_deg)
     used = list(used)
     m = len(used)
-    phi = [p if u else 0.0 for p, u in zip(phi, used)]
-    noise_var = [v if u else 1.0 for v, u in zip(noise_var, used)]
     s = start
-    for _ in range(2):
-        w, _ = weights(model, phi, s, noise_var, used, model_error, fits_delta)
+    for _ in range(rounds):
+        w, _ = weights(model, phi, s, noise_var, used, model_error, spread)
         s = gauss_newton(model, phi, w, s)
-    w, lin = weights(model, phi, s, noise_var, used, model_error, fits_delta)
+    w, lin = weights(model, phi, s, noise_var, used, model_error, spread)
+
+    def again(w: list[float]) -> tuple[Vec, list[float], Linear]:
+        # Afresh from the rest's eigenvector (SkyFit._afresh)
+        w = [wi if u else 0.0 for wi, u in zip(w, used)]
+        s = fc.eigen([fc.e_vector(ai, bi, p) for ai, bi, p in zip(a, b, phi)], w)
+        for _ in range(2):
+            s = gauss_newton(model, phi, w, s)
+            w, lin = weights(model, phi, s, noise_var, used, model_error, spread)
+        return s, w, lin
+    cloud = [False] * m
+    for _ in range(CLOUD_ROUNDS if degree is not None else 0):
+        found = clouded(fit, lin[3], degree, degree_var, used)  # type: ignore[arg-type]
+        if not any(found):
+            break
+        for k, f in enumerate(found):
+            if f:
+                used[k] = False
+                cloud[k] = True
+        s, w, lin = again(w)
     outlier = [False] * m
     limits = fit.limits(m).tolist()
     while True:
@@ -391,39 +523,109 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
         worst = fc.argmax_nan_first(scores)
         used[worst] = False
         outlier[worst] = True
-        w = [wi if u else 0.0 for wi, u in zip(w, used)]
-        # Afresh from the rest's eigenvector (SkyFit._solve)
-        s = fc.eigen([fc.e_vector(ai, bi, p) for ai, bi, p in zip(a, b, phi)], w)
-        for _ in range(2):
-            s = gauss_newton(model, phi, w, s)
-            w, lin = weights(model, phi, s, noise_var, used, model_error, fits_delta)
-    r, j0, j1, _, g, (e1, e2) = lin
+        s, w, lin = again(w)
+    return _Solved(s, w, lin, used, outlier, cloud)
+
+
+def _sensitivity(i00: float, i01: float, i11: float, jwg0: float, jwg1: float) -> tuple[float, float]:
+    """SkyFit's ds/dq, −F⁻¹ Jᵀ W g, 0 where not finite."""
+    sens0 = -(i00 * jwg0 + i01 * jwg1)
+    sens1 = -(i01 * jwg0 + i11 * jwg1)
+    return sens0 if isfinite(sens0) else 0.0, sens1 if isfinite(sens1) else 0.0
+
+
+def _delta_terms(solved: _Solved) -> tuple[float, float, float, float]:
+    """Jᵀ W g and q's Schur information and score of one cycle (SkyFit._window_terms)."""
+    r, j0, j1, _, g, _ = solved.linear
+    assert g is not None
+    w, used = solved.weight, solved.used
+    jwg0 = jwg1 = gg = score = 0.0
+    for ja, jb, wi, gi, ri, u in zip(j0, j1, w, g, r, used):
+        wg = wi * (gi if u else 0.0)
+        jwg0 += ja * wg
+        jwg1 += jb * wg
+        gg += wg * (gi if u else 0.0)
+        score += wg * ri
+    i00, i01, i11 = _inverse(*_fisher(j0, j1, w))
+    return jwg0, jwg1, gg - (jwg0 * (i00 * jwg0 + i01 * jwg1) + jwg1 * (i01 * jwg0 + i11 * jwg1)), score
+
+
+def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[float],
+              noise_var: Sequence[float], used: Sequence[bool], start: Vec, views: Views | None,
+              prior_axis: Vec, degree: Sequence[float] | None = None, degree_var: Sequence[float] = (),
+              epochs: int = 1) -> CycleFit:
+    """`fit.fit` of one cycle (hemisphere prior on `prior_axis`), with its window and sign chain:
+    rows a, b, φ, σ_φ² and use of its measurements; `views` (berry_views of the rows and the
+    vertical) for the Berry model, None for Rayleigh; the measured degrees (NaN: not tested) and
+    their variances for the cloud test (none without); `epochs` of the window in the cycle."""
+    window = fit.window
+    fits_delta = fit.fits_delta
+    q_at = window.square
+    model = _Model(a, b, views, window.delta_rad)
+    phi = [p if u else 0.0 for p, u in zip(phi, used)]
+    noise_var = [v if u else 1.0 for v, u in zip(noise_var, used)]
+    solved = _solve(fit, model, a, b, phi, noise_var, used, start, degree, degree_var, 2,
+                    window.square_stddev**2 if fits_delta else None)
+    limits = fit.limits(len(phi)).tolist()
+    weight = 1.0 / epochs
+    lam = window.inflation
+
+    def tally(solved: _Solved) -> tuple[float, int]:
+        chi2 = 0.0
+        count = 0
+        for wi, ri, u in zip(solved.weight, solved.linear[0], solved.used):
+            rr = ri if u else 0.0
+            chi2 += wi * (rr * rr)
+            count += u
+        return chi2, count
+    chi2, count = tally(solved)
+    error = 0.0
+    if fits_delta:
+        # SkyFit._settle, one cycle in its block
+        spread = window.square_stddev**2
+        fitted = q_at
+        for _ in range(MAX_PASSES):
+            terms = None
+            if count >= 3:
+                _, _, information, score = _delta_terms(solved)
+                terms = (weight * chi2, weight * (count - 2.0), weight * information, weight * score, fitted)
+            moved = window.copy()
+            _, after_list, totals, errors = moved.advance([terms])
+            after, total, error = after_list[0], totals[0], errors[0]
+            variance = lam / total
+            own = abs(after - q_at) > REFIT_STDDEVS * sqrt(variance)
+            target = after if own else q_at
+            if not abs(target - fitted) > NEUTRAL_POINT_TOLERANCE * sqrt(spread):
+                break
+            quick = fit.model_error_deg == 0.0 and not abs(target - fitted) > REFIT_STDDEVS * sqrt(variance)
+            fitted = target
+            solved = _solve(fit, _Model(a, b, views, sqrt(fitted)), a, b, phi, noise_var, used,
+                            solved.direction if quick else start, degree, degree_var, 1 if quick else 2,
+                            variance if own else spread)
+            chi2, count = tally(solved)
+        fit.window = moved
+        if after != fitted:
+            _, j0, j1, _, _, (e1, e2) = solved.linear
+            jwg0, jwg1, _, _ = _delta_terms(solved)
+            sens0, sens1 = _sensitivity(*_inverse(*_fisher(j0, j1, solved.weight)), jwg0, jwg1)
+            st0, st1 = sens0 * (after - fitted), sens1 * (after - fitted)
+            sx, sy, sz = solved.direction
+            x, y, z = (sx + (e1[0] * st0 + e2[0] * st1), sy + (e1[1] * st0 + e2[1] * st1),
+                       sz + (e1[2] * st0 + e2[2] * st1))
+            norm = sqrt(x * x + y * y + z * z)
+            solved = solved._replace(direction=(x / norm, y / norm, z / norm))
+    elif count >= 3:
+        window.advance([(weight * chi2, weight * (count - 2.0), _NAN, _NAN, q_at)])
+    _, j0, j1, _, g, (e1, e2) = solved.linear
+    w = solved.weight
     f00, f01, f11 = _fisher(j0, j1, w)
-    chi2 = 0.0
-    count = 0
-    for wi, ri, u in zip(w, r, used):
-        rr = ri if u else 0.0
-        chi2 += wi * (rr * rr)
-        count += u
     consistent = not chi2 > limits[max(count - 2, 0)]
     i00, i01, i11 = _inverse(f00, f01, f11)
     c00, c01, c11 = i00, i01, i11
-    information = score = _NAN
     if fits_delta and g is not None:
-        g = [gi if u else 0.0 for gi, u in zip(g, used)]
-        jwg0 = jwg1 = gg = score = 0.0
-        for ja, jb, wi, gi, ri in zip(j0, j1, w, g, r):
-            wg = wi * gi
-            jwg0 += ja * wg
-            jwg1 += jb * wg
-            gg += wg * gi
-            score += wg * ri
-        sens0 = i00 * jwg0 + i01 * jwg1
-        sens1 = i01 * jwg0 + i11 * jwg1
-        total = window.total_information
-        c00, c01, c11 = i00 + sens0 * sens0 / total, i01 + sens0 * sens1 / total, i11 + sens1 * sens1 / total
-        information = gg - (jwg0 * sens0 + jwg1 * sens1)
-    lam = window.inflation
+        jwg0, jwg1, _, _ = _delta_terms(solved)
+        sens0, sens1 = _sensitivity(i00, i01, i11, jwg0, jwg1)
+        c00, c01, c11 = i00 + sens0 * sens0 * error, i01 + sens0 * sens1 * error, i11 + sens1 * sens1 * error
     # B C Bᵀ λ, as fast_cycle.covariance
     tx0, tx1 = e1[0] * c00 + e2[0] * c01, e1[0] * c01 + e2[0] * c11
     ty0, ty1 = e1[1] * c00 + e2[1] * c01, e1[1] * c01 + e2[1] * c11
@@ -431,14 +633,15 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
     cov = [v * lam for v in (tx0 * e1[0] + tx1 * e2[0], tx0 * e1[1] + tx1 * e2[1], tx0 * e1[2] + tx1 * e2[2],
                              ty0 * e1[0] + ty1 * e2[0], ty0 * e1[1] + ty1 * e2[1], ty0 * e1[2] + ty1 * e2[2],
                              tz0 * e1[0] + tz1 * e2[0], tz0 * e1[1] + tz1 * e2[1], tz0 * e1[2] + tz1 * e2[2])]
+    s = solved.direction
     sign_ok = False
     if count >= 2:
-        z = _unit(prior_axis)
-        var = (z[0] * (cov[0] * z[0] + cov[3] * z[1] + cov[6] * z[2])
-               + z[1] * (cov[1] * z[0] + cov[4] * z[1] + cov[7] * z[2])
-               + z[2] * (cov[2] * z[0] + cov[5] * z[1] + cov[8] * z[2]))
-        sign, _, sign_ok = fit.signs.decide(s, prior_log_odds(*elevation_from(_dot(s, z), var)))
+        zz = _unit(prior_axis)
+        var = (zz[0] * (cov[0] * zz[0] + cov[3] * zz[1] + cov[6] * zz[2])
+               + zz[1] * (cov[1] * zz[0] + cov[4] * zz[1] + cov[7] * zz[2])
+               + zz[2] * (cov[2] * zz[0] + cov[5] * zz[1] + cov[8] * zz[2]))
+        sign, _, sign_ok = fit.signs.decide(s, prior_log_odds(*elevation_from(_dot(s, zz), var)),
+                                            evidence_weight=weight)
         s = (sign * s[0], sign * s[1], sign * s[2])
-    if count >= 3:
-        window.advance([(chi2, count - 2.0, information, score, math.radians(window.delta))])
-    return CycleFit(s, cov, chi2, count, consistent, outlier, fc.reciprocal_condition(f00, f01, f11), sign_ok)
+    return CycleFit(s, cov, chi2, count, consistent, solved.outlier, solved.clouded,
+                    fc.reciprocal_condition(f00, f01, f11), sign_ok)

@@ -76,6 +76,8 @@ class EstimatorConfig:
 
     solver: str = "ml"
     min_degree_of_polarization: float = 0.05
+    """Single-scattering estimator (fit_sky_model ''): sensors below this degree are not used
+    (cloud). The sky fit tests a degree against its own prediction (cloud_degree_fraction)."""
     voltage_noise_stddev: float | tuple[float, ...] = 0.005
     """Channel noise stddev (V), one value or one per sensor of the geometry."""
     window_cycles: int = 1
@@ -93,10 +95,13 @@ class EstimatorConfig:
     sun_elevation_stddev: float = math.radians(0.5)
     """1σ of the ephemeris sun's elevation in the head frame when `estimate` is given it: the
     tilt of the head orientation dominates (the ephemeris itself is good to 0.004°)."""
-    fit_sky_model: str = ""
-    """'' = the single-scattering estimator above (hard gates, the fast path); rayleigh | berry
-    = the sky fit under that model (polsun_core.sky_kernel: model error, covariance inflation,
-    soft weights)."""
+    fit_sky_model: str = "berry"
+    """berry (default) | rayleigh = the sky fit under that model (polsun_core.sky_kernel: model
+    error, covariance inflation, soft weights, the cloud test against the model's degree); '' =
+    the single-scattering estimator (hard gates, the plain-float fast path for 1 kHz heads)."""
+    cloud_degree_fraction: float = 0.5
+    """Sky fit: a sensor whose degree is significantly below this fraction of what the sky
+    model predicts there is clouded (sky_fit.SkyFit.clouded); 0: no such test."""
     neutral_point_distance_deg: float = 20.0
     """Berry: the neutral points' distance from the sun (the fit's start, or its value)."""
     fit_neutral_point_distance: bool = True
@@ -143,6 +148,8 @@ class EstimatorConfig:
         if isinstance(self.nuisance_window_cycles, bool) or not isinstance(self.nuisance_window_cycles, int) \
                 or self.nuisance_window_cycles < 1:
             invalid("nuisance_window_cycles", f"must be an integer >= 1, got {self.nuisance_window_cycles!r}")
+        if not 0.0 <= self.cloud_degree_fraction <= 1.0:
+            invalid("cloud_degree_fraction", f"must be in [0, 1], got {self.cloud_degree_fraction}")
         if self.fit_sky_model:
             self.sky_fit_config()  # validates the sky fit's fields
 
@@ -158,7 +165,7 @@ class EstimatorConfig:
             sky_model=self.fit_sky_model, neutral_point_distance_deg=self.neutral_point_distance_deg,
             fit_neutral_point_distance=self.fit_neutral_point_distance,
             model_error_deg=self.model_error_deg, window_cycles=self.nuisance_window_cycles,
-            min_degree_of_polarization=self.min_degree_of_polarization,
+            cloud_degree_fraction=self.cloud_degree_fraction,
             chi2_significance=self.chi2_significance,
             max_sign_error_probability=self.max_sign_error_probability,
             continuity_max_angle=self.continuity_max_angle)

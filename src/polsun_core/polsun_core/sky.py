@@ -296,8 +296,8 @@ def berry_angles(views: BerryViews, sun: np.ndarray, basis: np.ndarray, delta: A
     """The Berry field at the sensors of `views` for suns (..., 3): φ (..., n) modulo π, |w|
     (..., n) (BerrySky's degree is d_max |w| / (2 − |w|)), the analytic Jacobian dφ/dt
     (..., n, 2) on the sun's tangent plane with basis B (..., 3, 2) and, with `with_delta`,
-    dφ/dδ (..., n) per rad. δ (rad) is one value or one per sun (...,). With one vertical per
-    sun, `views` must have been made for as many suns.
+    dφ/dq (..., n) per rad², q = δ². δ (rad) is one value or one per sun (...,). With one
+    vertical per sun, `views` must have been made for as many suns.
 
     In the vertical's fixed frame (berry_views) the neutral points are ζ_B = (ζ_S − T u)/(1 + Tτ)
     and ζ_Br = (ζ_S + T u)/(1 − Tτ): tan((θ_S ∓ δ)/2) e^{iα} written with the sun's own
@@ -308,7 +308,15 @@ def berry_angles(views: BerryViews, sun: np.ndarray, basis: np.ndarray, delta: A
     with ζ_p is −Im(dζ_p (1 + |ζ|²) / E_p), E_p = (ζ − ζ_p)(1 + ζ_p ζ*), so
     dφ = −½ sign (1 + |ζ|²) Im(Σ_p dζ_p / E_p). The sun moves ζ_S by (dH − ζ_S dh_z)/(1 + h_z)
     (H, h_z: its horizontal and vertical components), u by i u Im(u* dζ_S)/τ and τ by
-    Re(u* dζ_S); δ moves T by (1 + T²)/2 per rad.
+    Re(u* dζ_S).
+
+    Why q = δ² and not δ: swapping T for −T swaps the two points of each pair, so φ is even in
+    δ and dφ/dδ vanishes at δ = 0, where a fit of δ could never move again. In T,
+    dζ_B/dT = −c/(1 + Tτ)² and dζ_Br/dT = c/(1 − Tτ)² with c = u (1 + τ²), and since E is
+    quadratic in ζ_p (E(ζ_S + Δ) = E_S + E'_S Δ − ζ* Δ², E' = |ζ|² − 1 − 2 ζ_p ζ*) the sum
+    Σ_p (dζ_p/dT) / E_p is exactly 2T c (2τ E_S − c E'_S) / ((1 − T²τ²)² E_B E_Br): dφ/dq =
+    −½ sign (1 + |ζ|²) Im of that times (1 + T²) / (4δ) (dT/dδ / 2δ), T / δ → ½ at δ = 0. So
+    dφ/dq is finite at δ = 0, with no cancellation near it.
 
     Singular points, where the field's angle is undefined: a view at a neutral point, E_p = 0
     (|w| = 0, so the degree vanishes, and the Jacobian grows as 1/distance: the sky fit's
@@ -353,10 +361,11 @@ def berry_angles(views: BerryViews, sun: np.ndarray, basis: np.ndarray, delta: A
 
     count, n = s.shape[0], views.zeta.shape[0]
     norm = (1.0 + (z_b * np.conj(z_b)).real) * (1.0 + (z_br * np.conj(z_br)).real)
-    half = 0.5 * (1.0 + big_t * big_t)
     moved0, moved1 = moved(h0), moved(h1)
-    g_b = (-half / up) * (u + z_b * tau) if with_delta else None
-    g_br = (half / down) * (u + z_br * tau)
+    split = None
+    if with_delta:
+        split = _split_terms(zs, u, tau, big_t,
+                             np.broadcast_to(np.asarray(delta, dtype=float), lead).reshape(-1))
     phi, modulus, jac = np.empty((count, n)), np.empty((count, n)), np.empty((count, n, 2))
     d_delta = np.empty((count, n)) if with_delta else None
     # All sensors at once while the (n, M) temporaries stay small, else sensor by sensor: big
@@ -366,7 +375,7 @@ def berry_angles(views: BerryViews, sun: np.ndarray, basis: np.ndarray, delta: A
     for index in [slice(None)] if bulk else range(n):
         zeta, zc, sign, psi, factor, gain = (v if bulk else v[index, 0] if shared else v[index]
                                              for v in views[:6])
-        field = _field(zeta, zc, sign, psi, factor, gain, z_b, z_br, norm, moved0, moved1, g_b, g_br)
+        field = _field(zeta, zc, sign, psi, factor, gain, z_b, z_br, norm, moved0, moved1, split)
         for target, values in zip((phi, modulus, jac[..., 0], jac[..., 1], d_delta), field):
             if target is not None and values is not None:
                 target[:, index] = values.T
@@ -380,14 +389,24 @@ BERRY_BULK_ELEMENTS = 4096
 """Sensors × suns up to which :func:`berry_angles` takes all sensors in one go."""
 
 
+def _split_terms(zs: np.ndarray, u: np.ndarray, tau: np.ndarray, big_t: np.ndarray, delta: np.ndarray
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What dφ/dq (`berry_angles`) needs of each sun (M,): ζ_S, c = u (1 + τ²) and
+    K = c (1 + T²) T / (2δ (1 − T²τ²)²) (T / δ = ½ at δ = 0)."""
+    c = u * (1.0 + tau * tau)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        ratio = np.where(delta > 0.0, big_t / delta, 0.5)
+    return zs, c, c * (ratio * 0.5 * (1.0 + big_t * big_t) / (1.0 - big_t * big_t * tau * tau) ** 2)
+
+
 def _field(zeta: np.ndarray, zc: np.ndarray, sign: np.ndarray, psi: np.ndarray, factor: np.ndarray,
            gain: np.ndarray, z_b: np.ndarray, z_br: np.ndarray, norm: np.ndarray,
            moved0: tuple[np.ndarray, np.ndarray], moved1: tuple[np.ndarray, np.ndarray],
-           g_b: np.ndarray | None, g_br: np.ndarray
+           split: tuple[np.ndarray, np.ndarray, np.ndarray] | None
            ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]:
     """`berry_angles` at views (BerryViews' first six fields: one sensor's, or every sensor's)
-    for the suns' neutral points (M,): φ, |w|, the Jacobian's two columns and dφ/dδ (without
-    g_b: None)."""
+    for the suns' neutral points (M,): φ, |w|, the Jacobian's two columns and dφ/dq (without
+    `split`, `_split_terms` of the suns: None)."""
     dist_b, dist_br = zeta - z_b, zeta - z_br
     pair_b, pair_br = 1.0 + z_b * zc, 1.0 + z_br * zc
     e_b, e_br = dist_b * pair_b, dist_br * pair_br
@@ -397,9 +416,18 @@ def _field(zeta: np.ndarray, zc: np.ndarray, sign: np.ndarray, psi: np.ndarray, 
     # Im(d / E) = Im(d E*) / |E|²
     c_b = np.conj(e_b) * (factor / np.maximum(abs_b * abs_b, TINY))
     c_br = np.conj(e_br) * (factor / np.maximum(abs_br * abs_br, TINY))
+    d_split = None
+    if split is not None:
+        zs, c, k = split
+        # K (2τ E_S − c E'_S) × factor / (E_B E_Br), factor / E_B being c_b
+        e_s = (zeta - zs) * (1.0 + zs * zc)
+        slope = zeta * zc - 1.0 - 2.0 * zs * zc
+        tau2 = 2.0 * np.abs(zs)
+        d_split = np.imag(k * (tau2 * e_s - c * slope) * c_b * np.conj(e_br)
+                          / np.maximum(abs_br * abs_br, TINY))
     return (psi + sign * (chi + 0.5 * math.pi), abs_b * abs_br * gain / norm,
             np.imag(moved0[0] * c_b + moved0[1] * c_br), np.imag(moved1[0] * c_b + moved1[1] * c_br),
-            None if g_b is None else np.imag(g_b * c_b + g_br * c_br))
+            d_split)
 
 
 def make_sky_model(name: str, **params: float) -> SkyModel:

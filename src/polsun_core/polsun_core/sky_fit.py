@@ -1,7 +1,7 @@
-"""Sun fit under a sky model, honest under model error: the kernel of `sky_model` estimation.
+"""Sun fit under a sky model, honest under model error: the estimator's default kernel.
 
-Given the gated polarization angles of a batch of cycles (φ and its noise variance from seed
-eq. 5), `SkyFit.fit`:
+Given the polarization angles of a batch of cycles (φ and its noise variance from seed eq. 5)
+and their degrees, `SkyFit.fit`:
 
 1. weights each sensor by 1 / (σ_φ² + σ_m²), σ_m = model_error / d the model-error angle at
    the sensor's model degree d (information.model_error_variance: large near the sun, the
@@ -9,17 +9,23 @@ eq. 5), `SkyFit.fit`:
 2. solves maximum likelihood under the sky model (solvers.ml_model, the model of
    polsun_core.sky, which the simulator uses too, with its analytic Jacobian), re-weighting
    once at the solution;
-3. drops χ² outliers (clouds: random E-vectors) one at a time, worst leverage-corrected
-   standardized residual first; low degree of polarization is weighted by eq. 5, not gated,
-   except where fewer than 4 sensors leave no χ² test to catch a cloud;
-4. inflates the covariance by λ = max(1, χ²/dof over the window) (the Birge ratio), and for
-   Berry adds the fitted δ's own uncertainty carried into the sun;
-5. picks the sign from the probability of a wrong sign (polsun_core.signs).
+3. drops clouded sensors: a measured degree far below what the model predicts at the sensor
+   for that sun (`clouded`), all of them at once, and solves again without them; there is no
+   degree gate where the model itself expects a low degree (near the sun, the antisun and the
+   neutral points eq. 5 weights the sensor down instead);
+4. drops χ² outliers (a cloud's random E-vector at a degree the test above cannot tell) one at
+   a time, worst leverage-corrected standardized residual first;
+5. for Berry, moves the sun to the window's δ after the cycle (`_settle`), inflates the
+   covariance by λ = max(1, χ²/dof over the window) (the Birge ratio) and adds the fitted δ's
+   own uncertainty carried into the sun;
+6. picks the sign from the probability of a wrong sign (polsun_core.signs).
 
 Slowly varying nuisances tracked over a window of ``window_cycles`` (polsun_core.sky_window:
 exponential forgetting, factor 1 − 1/window): λ, and for Berry the neutral-point distance δ
-(recursive Gauss-Newton on δ with the sun marginalised, from a prior about the configured δ;
-its 1σ from the accumulated information).
+(recursive Gauss-Newton on q = δ² with the sun marginalised, from the configured δ; its 1σ
+from the accumulated information). A cycle's sun is taken at the δ the window holds once it
+has taken that cycle: the joint estimate of the sun and δ, so that the first cycles, which
+move δ most, are not left at the configured one.
 
 Why the model error is a fixed parameter and not also fitted from the residuals: a model
 error that is smooth over the sky (Rayleigh on a Berry sky near the sun) looks much like a
@@ -37,7 +43,8 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import NamedTuple
+from statistics import NormalDist
+from typing import NamedTuple, TypeVar
 
 import numpy as np
 
@@ -57,9 +64,7 @@ from polsun_core.sky import SKY_MODELS, BerrySky, BerryViews, SkyModel, Zenith, 
 from polsun_core.sky_window import NEUTRAL_POINT_RANGE_DEG, NuisanceWindow, Terms
 from polsun_core.solvers import e_vectors, eigen, ml_model
 
-MIN_SENSORS_FOR_SOFT_DEGREE = 4
-"""From 4 usable sensors the χ² test (2 residual dof) can catch a cloud, so low degree is only
-down-weighted; below that the `min_degree_of_polarization` gate stays."""
+FloatOrArray = TypeVar("FloatOrArray", float, np.ndarray)
 
 LOCATED_RCOND = 1e-3
 """Reciprocal condition of the other sensors' information from which they locate the sun well
@@ -77,11 +82,44 @@ real sky set it from data, the covariance inflation covers what residuals show."
 MODEL_ERROR_MAX_DEG = 30.0
 """Largest model-error angle accepted (at degree 1)."""
 
+CLOUD_REFERENCE_DEGREE = 0.25
+"""Model degree (d_max = 1) from which a sensor's measured degree over the model's is taken as
+the sky's maximum degree in `SkyFit.clouded`: nearer the sun, the antisun or a neutral point
+that ratio is noise over a small number."""
+
+CLOUD_ROUNDS = 3
+"""Rounds of the cloud test at most, each on the sun solved without the sensors the rounds
+before it dropped (a cloud pulls the first sun, and with it the predictions)."""
+
+REFIT_STDDEVS = 1.0
+"""A cycle whose δ² moves by more than this many of its 1σ when the window takes it is fitted
+again at the new δ (`SkyFit._settle`); a smaller move is followed to first order."""
+
+
+RESOLVED_RATIO = 3.0
+"""Measured degree over its own 1σ below which a sensor's angle is not resolved (`resolved`)."""
+
+LOW_RATIO_WEIGHT = 1.0
+"""c of `angle_variance`."""
+
+
+def angle_variance(phi_var: FloatOrArray, degree: FloatOrArray, degree_var: FloatOrArray) -> FloatOrArray:
+    """σ_φ² (seed eq. 5 at the measured voltages) × (1 + c σ_d² / d²): at a low degree over its own
+    noise the measured degree is biased up (its noise adds in quadrature) and eq. 5, ~1/d², too
+    small; the angle's tails are heavier than a normal's."""
+    return phi_var * (1.0 + LOW_RATIO_WEIGHT * degree_var / (degree * degree))
+
+
+def resolved(degree: np.ndarray, degree_var: np.ndarray) -> np.ndarray:
+    """Whether a measured degree is RESOLVED_RATIO of its 1σ above 0: else the angle is noise."""
+    return degree * degree >= RESOLVED_RATIO * RESOLVED_RATIO * degree_var
+
+
 @dataclass(frozen=True)
 class SkyFitConfig:
     """Settings of the sky-model fit (radians unless ``_deg``)."""
 
-    sky_model: str = "rayleigh"
+    sky_model: str = "berry"
     neutral_point_distance_deg: float = 20.0
     """Berry: δ, the start of the fit (or the value, if not fitted)."""
     fit_neutral_point_distance: bool = True
@@ -89,8 +127,11 @@ class SkyFitConfig:
     """1σ of the model's E-vector angle at model degree 1 (90° from the sun); < 0: the sky
     model's own default (MODEL_ERROR_DEFAULT_DEG)."""
     window_cycles: int = 200
-    """Effective length of the window of the χ²/dof, k and δ trackers."""
-    min_degree_of_polarization: float = 0.05
+    """Effective length of the window of the χ²/dof and δ trackers."""
+    cloud_degree_fraction: float = 0.5
+    """A sensor whose measured degree is significantly below this fraction of the degree the
+    sky model predicts there (times the cycle's maximum degree) is clouded (`SkyFit.clouded`);
+    0: no cloud test."""
     chi2_significance: float = 1e-3
     max_sign_error_probability: float = 1e-3
     continuity_max_angle: float = math.radians(30.0)
@@ -108,9 +149,8 @@ class SkyFitConfig:
         if isinstance(self.window_cycles, bool) or not isinstance(self.window_cycles, int) \
                 or self.window_cycles < 1:
             raise ValueError(f"window_cycles: must be an integer >= 1, got {self.window_cycles!r}")
-        if not 0.0 <= self.min_degree_of_polarization < 1.0:
-            raise ValueError("min_degree_of_polarization: must be in [0, 1), got "
-                             f"{self.min_degree_of_polarization}")
+        if not 0.0 <= self.cloud_degree_fraction <= 1.0:
+            raise ValueError(f"cloud_degree_fraction: must be in [0, 1], got {self.cloud_degree_fraction}")
         if not 0.0 < self.chi2_significance < 1.0:
             raise ValueError(f"chi2_significance: must be in (0, 1), got {self.chi2_significance}")
         if not 0.0 < self.max_sign_error_probability < 0.5:
@@ -130,7 +170,7 @@ class SkyFitState:
     """The model-error angle in use (at degree 1)."""
     neutral_point_distance_deg: float
     neutral_point_distance_stddev_deg: float
-    """1σ of the fitted δ (inf while not fitted or not identifiable)."""
+    """1σ of the fitted δ (inf while not fitted)."""
 
 
 BATCH_CYCLES = 20
@@ -140,31 +180,47 @@ cycles of a bag with the configured δ's prior uncertainty in their covariance (
 cycles in one fit)."""
 
 NEUTRAL_POINT_TOLERANCE = 0.01
-"""`SkyFit.fit_batch` fits a block of BATCH_CYCLES again until the δ it was fitted at is within
-this many of the window's δ's 1σ of the state's δ at the block's start: its sun then differs
+"""`SkyFit.fit_batch` fits a block of BATCH_CYCLES again until the δ² it was fitted at is within
+this many of the window's δ²'s 1σ of the state's δ² at the block's start: its sun then differs
 from `fit`'s, block by block, by at most ~1 % of the share δ's uncertainty has in its 1σ."""
 
 MAX_PASSES = 6
 """Passes of `SkyFit.fit_batch` over its cycles at most; the refits converge fast, as each one
 follows a linearised score."""
 
+
+class Degrees(NamedTuple):
+    """What the cloud test needs of each measurement (N, n): the measured degree (NaN where it
+    is not to be tested, e.g. a window's older epochs) and its variance."""
+
+    degree: np.ndarray
+    variance: np.ndarray
+
+    def at(self, idx: np.ndarray) -> Degrees:
+        return Degrees(self.degree[idx], self.variance[idx])
+
+
 class _Sky:
     """The fit's sky model at its cycles' rows (a, b: (m, 3) shared or (N, m, 3)) and vertical
-    ((3,) or (N, 3)), with δ (rad, (N,)) per cycle: residuals and ML, the views computed once."""
+    ((3,) or (N, 3)), with δ (rad, (N,)) and, with δ fitted, q = δ²'s variance (rad⁴, (N,)) per
+    cycle: residuals and ML, the views computed once."""
 
     def __init__(self, model: SkyModel, a: np.ndarray, b: np.ndarray, zenith: np.ndarray,
-                 delta: np.ndarray | None, views: BerryViews | None = None) -> None:
+                 delta: np.ndarray | None, views: BerryViews | None = None,
+                 spread: np.ndarray | None = None) -> None:
         self.model, self.a, self.b, self.zenith, self.delta = model, a, b, zenith, delta
         if views is None and isinstance(model, BerrySky):
             views = berry_views(a, b, zenith)
         self.views = views
+        self.spread = spread
 
     def at(self, idx: np.ndarray) -> _Sky:
         """The same for cycles idx."""
         a, b = (self.a, self.b) if self.a.ndim == 2 else (self.a[idx], self.b[idx])
         return _Sky(self.model, a, b, self.zenith if self.zenith.ndim == 1 else self.zenith[idx],
                     None if self.delta is None else self.delta[idx],
-                    None if self.views is None else self.views.cycles(idx))
+                    None if self.views is None else self.views.cycles(idx),
+                    None if self.spread is None else self.spread[idx])
 
     def residuals(self, phi: np.ndarray, s: np.ndarray, with_delta: bool) -> info.ModelResiduals:
         return info.model_residuals(self.model, phi, self.a, self.b, s, self.zenith, self.views, self.delta,
@@ -184,8 +240,9 @@ class _Solved(NamedTuple):
     weight: np.ndarray
     used: np.ndarray
     outlier: np.ndarray
+    clouded: np.ndarray
     delta_derivative: np.ndarray | None
-    """dφ/dδ of the used measurements, 0 elsewhere (with δ fitted)."""
+    """dφ/dq (q = δ²) of the used measurements, 0 elsewhere (with δ fitted)."""
 
     def chi2(self) -> tuple[np.ndarray, np.ndarray]:
         """χ² of the used measurements and their count, per cycle."""
@@ -195,12 +252,18 @@ class _Solved(NamedTuple):
     def merged(self, idx: np.ndarray, part: _Solved) -> _Solved:
         """These cycles with cycles idx replaced by `part`'s."""
         g, h = self.delta_derivative, part.delta_derivative
-        return _Solved(_merged(self.direction, idx, part.direction),
-                       _merged(self.residual, idx, part.residual),
-                       _merged(self.jacobian, idx, part.jacobian), _merged(self.basis, idx, part.basis),
-                       _merged(self.weight, idx, part.weight), _merged(self.used, idx, part.used),
-                       _merged(self.outlier, idx, part.outlier),
-                       None if g is None or h is None else _merged(g, idx, h))
+        d, r, j, b, w, u, o, c = (_merged(whole, idx, piece) for whole, piece in zip(self[:8], part[:8]))
+        return _Solved(d, r, j, b, w, u, o, c, None if g is None or h is None else _merged(g, idx, h))
+
+    def sensitivity(self) -> np.ndarray:
+        """ds/dq on the tangent plane (N, 2), −F⁻¹ Jᵀ W g (0 where F is singular): how the sun
+        moves with δ²."""
+        assert self.delta_derivative is not None
+        jac, w = self.jacobian, self.weight
+        with np.errstate(invalid="ignore", over="ignore"):
+            sens = np.einsum("...ij,...j->...i", info.inverse_2x2(info.fisher_information(jac, w)),
+                             np.einsum("...ni,...n->...i", jac, w * self.delta_derivative))
+        return np.where(np.isfinite(sens), -sens, 0.0)
 
 
 class SkyFit:
@@ -211,6 +274,8 @@ class SkyFit:
         self.a = np.asarray(a, dtype=float)
         self.b = np.asarray(b, dtype=float)
         self._chi2_limits = [math.inf, info.chi2_quantile(1.0 - config.chi2_significance, 1)]
+        self._cloud_z = NormalDist().inv_cdf(1.0 - config.chi2_significance)
+        """Standard-normal quantile by which a degree must fall short to count as clouded."""
         self.signs = SignChain(config.max_sign_error_probability,
                                math.cos(config.continuity_max_angle))
         self._decisive = decisive_ratio(MAX_LOG_ODDS + math.log(1.0 / config.max_sign_error_probability))
@@ -240,6 +305,10 @@ class SkyFit:
         return self.config.sky_model == "berry" and self.config.fit_neutral_point_distance
 
     @property
+    def cloud_z(self) -> float:
+        return self._cloud_z
+
+    @property
     def inflation(self) -> float:
         return self.window.inflation
 
@@ -253,12 +322,28 @@ class SkyFit:
             neutral_point_distance_deg=window.delta if self.config.sky_model == "berry" else math.nan,
             neutral_point_distance_stddev_deg=sd)
 
-    def usable(self, valid: np.ndarray, degree: np.ndarray) -> np.ndarray:
-        """Sensors the fit may use: every valid one where a χ² test is possible, else only those
-        at or above min_degree_of_polarization."""
-        high = valid & (degree >= self.config.min_degree_of_polarization)
-        soft = np.count_nonzero(valid, axis=-1) >= MIN_SENSORS_FOR_SOFT_DEGREE
-        return np.where(soft[..., None], valid, high)
+    def clouded(self, model_degree: np.ndarray, degrees: Degrees, used: np.ndarray) -> np.ndarray:
+        """Used measurements (N, n) whose measured degree d_i falls significantly short of the
+        prediction: f k m_i − d_i > z σ_d,i, m_i the model's degree at the sensor (d_max = 1)
+        for the cycle's sun, f = cloud_degree_fraction, z the standard-normal quantile at
+        1 − chi2_significance and k the sky's maximum degree, the cycle's largest d_i / m_i of
+        the sensors at m_i ≥ CLOUD_REFERENCE_DEGREE (at most 1; none: no test).
+
+        Why the largest: a cloud lowers the degree, never raises it, and usually on several
+        sensors at once; a sky that is evenly thinned (haze, thin overcast) keeps its angle
+        pattern and is no reason to drop a sensor. Why a fraction f < 1 of the prediction: the
+        models' degree patterns are coarser than their angles (real skies fall short of them
+        near the horizon), while a cloud takes the degree to a small fraction of the sky's."""
+        fraction = self.config.cloud_degree_fraction
+        if fraction <= 0.0:
+            return np.zeros(used.shape, dtype=bool)
+        d = degrees.degree
+        with np.errstate(invalid="ignore", divide="ignore"):
+            reference = used & (model_degree >= CLOUD_REFERENCE_DEGREE) & np.isfinite(d)
+            ratio = np.where(reference, d / np.where(reference, model_degree, 1.0), -np.inf)
+            k = np.minimum(np.max(ratio, axis=-1, keepdims=True, initial=-np.inf), 1.0)
+            short = fraction * np.where(np.isfinite(k), k, 0.0) * model_degree - d
+            return used & np.isfinite(k) & (short > self._cloud_z * np.sqrt(degrees.variance))
 
     def limits(self, size: int) -> np.ndarray:
         """χ² limits by residual dof 0..size (dof 0: none; dof 1 only for the final check)."""
@@ -277,9 +362,19 @@ class SkyFit:
         near a singular point, where φ turns about the sun or a neutral point). It vanishes
         for ordinary sensors (~1e-9 rad² against σ_φ² ~ 1e-4) and keeps an estimate that
         sits on a sensor's singular point from claiming that sensor's unbounded information.
+        With δ fitted, the same of q = δ²'s uncertainty, ½ (g_i² σ_q²)², g_i = dφ_i/dq: near
+        the sun at a small δ, g grows as 1/(distance from the sun)² and φ is linear in q only
+        over a range ~ that distance², so without it a sensor there claimed both the sun's and
+        δ's information from a linearisation that does not hold (δ on a single-scattering sky
+        wandered over 3σ of its claimed 1σ).
         """
         res = sky.residuals(phi, s, self.fits_delta)
         model_var = info.model_error_variance(res.degree, math.radians(self.model_error_deg))
+        g = res.delta_derivative
+        if g is not None and sky.spread is not None:
+            with np.errstate(over="ignore", invalid="ignore"):
+                split = 0.5 * (g * g * np.reshape(sky.spread, (-1, 1))) ** 2
+            model_var = model_var + np.where(np.isfinite(split), split, np.inf)
         jac = res.jacobian
         j0, j1 = jac[..., 0], jac[..., 1]
         with np.errstate(invalid="ignore", divide="ignore", over="ignore"):
@@ -299,10 +394,22 @@ class SkyFit:
             w = np.where(used, 1.0 / (noise_var + model_var + curvature), 0.0)
         return w, res
 
+    def _afresh(self, sky: _Sky, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, w: np.ndarray
+                ) -> tuple[np.ndarray, np.ndarray, info.ModelResiduals]:
+        """Cycles solved again from their used measurements' eigenvector at weights w (not from
+        the old solution, which what was dropped had pulled: from there the next worst residual
+        can be a good sensor's): sun, weights and residuals."""
+        w = np.where(used, w, 0.0)
+        s = eigen(e_vectors(sky.a, sky.b, phi), w)
+        for _ in range(2):
+            s = sky.solve(phi, w, s)
+            w, part = self._weights(sky, phi, s, noise_var, used)
+        return s, w, part
+
     def _solve(self, sky: _Sky, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray,
-               start: np.ndarray, rounds: int = 2) -> _Solved:
-        """Steps 1–3 of the module docstring for N cycles from start directions (N, 3), with
-        `rounds` of weights and ML before the final weights."""
+               start: np.ndarray, degrees: Degrees | None, rounds: int = 2) -> _Solved:
+        """Steps 1–4 of the module docstring for N cycles from start directions (N, 3), with
+        `rounds` of weights and ML before the final weights; no cloud test without `degrees`."""
         used = np.array(used, dtype=bool)
         phi = np.where(used, phi, 0.0)
         noise_var = np.where(used, noise_var, 1.0)
@@ -312,10 +419,31 @@ class SkyFit:
             s = sky.solve(phi, w, s)
         w, res = self._weights(sky, phi, s, noise_var, used)
         r, jac, basis, g = res.residual, res.jacobian, res.basis, res.delta_derivative
+        model_degree = res.degree
+        clouded = np.zeros(used.shape, dtype=bool)
         outlier = np.zeros(used.shape, dtype=bool)
+
+        def again(idx: np.ndarray) -> None:
+            sub = sky.at(idx)
+            s[idx], w[idx], part = self._afresh(sub, phi[idx], noise_var[idx], used[idx], w[idx])
+            r[idx], jac[idx], basis[idx] = part.residual, part.jacobian, part.basis
+            model_degree[idx] = part.degree
+            if g is not None and part.delta_derivative is not None:
+                g[idx] = part.delta_derivative
+
         check = np.arange(s.shape[0])
+        for _ in range(CLOUD_ROUNDS if degrees is not None else 0):
+            found = self.clouded(model_degree[check], degrees.at(check), used[check])  # type: ignore[union-attr]
+            hit = np.any(found, axis=-1)
+            if not np.any(hit):
+                break
+            check = check[hit]
+            used[check] &= ~found[hit]
+            clouded[check] |= found[hit]
+            again(check)
         limits = self.limits(used.shape[-1])
         limits_test = np.where(np.arange(limits.size) >= 2, limits, np.inf)
+        check = np.arange(s.shape[0])
         while check.size:
             wc = w[check]
             chi2 = np.sum(wc * r[check] ** 2, axis=-1)
@@ -332,23 +460,13 @@ class SkyFit:
             worst = np.argmax(score, axis=-1)
             used[idx, worst] = False
             outlier[idx, worst] = True
-            # Afresh from the rest's eigenvector: the old solution was pulled by the outlier,
-            # and from there the next worst residual can be a good sensor's (masking).
-            wi = np.where(used[idx], w[idx], 0.0)
-            sub = sky.at(idx)
-            si = eigen(e_vectors(sub.a, sub.b, phi[idx]), wi)
-            for _ in range(2):
-                si = sub.solve(phi[idx], wi, si)
-                wi, part = self._weights(sub, phi[idx], si, noise_var[idx], used[idx])
-            s[idx], w[idx] = si, wi
-            r[idx], jac[idx], basis[idx] = part.residual, part.jacobian, part.basis
-            if g is not None and part.delta_derivative is not None:
-                g[idx] = part.delta_derivative
+            again(idx)
             check = idx
-        return _Solved(s, r, jac, basis, w, used, outlier, None if g is None else np.where(used, g, 0.0))
+        return _Solved(s, r, jac, basis, w, used, outlier, clouded,
+                       None if g is None else np.where(used, g, 0.0))
 
     def _window_terms(self, solved: _Solved) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """What the window takes of each cycle: χ², count of measurements, and with δ fitted δ's
+        """What the window takes of each cycle: χ², count of measurements, and with δ fitted q's
         information and score with the sun marginalised (Schur complement; else NaN)."""
         w, jac, g = solved.weight, solved.jacobian, solved.delta_derivative
         chi2, count = solved.chi2()
@@ -362,123 +480,178 @@ class SkyFit:
         return chi2, count, information, np.sum(w * g * solved.residual, axis=-1)
 
     def _summarise(self, solved: _Solved, inflation: np.ndarray | float,
-                   delta_information: np.ndarray | float) -> dict[str, np.ndarray]:
-        """Step 4 with the window's inflation and δ's total information (one value or one per
-        cycle): covariance, χ², count, consistency, rcond."""
+                   delta_error: np.ndarray | float) -> dict[str, np.ndarray]:
+        """Step 5 with the window's inflation and the mean square error of q the model takes
+        (one value or one per cycle): covariance, χ², count, consistency, rcond."""
         w, used, jac, g = solved.weight, solved.used, solved.jacobian, solved.delta_derivative
         f = info.fisher_information(jac, w)
         chi2, count = solved.chi2()
         # What the outlier test left must itself pass a χ² test (dof 1 too, where no sensor can
         # be singled out): else the cycle is inconsistent and must not count as good.
         consistent = ~(chi2 > self.limits(used.shape[-1])[np.clip(count - 2, 0, None)])
-        finv = info.inverse_2x2(f)
-        cov_t = finv
+        cov_t = info.inverse_2x2(f)
         with np.errstate(invalid="ignore", over="ignore"):  # inf * 0 where F is singular
             if g is not None:
-                # The fitted δ's own 1σ, carried into the sun: ds/dδ = F⁻¹ Jᵀ W g on the tangent plane.
-                sens = np.einsum("...ij,...j->...i", finv, np.einsum("...ni,...n->...i", jac, w * g))
-                cov_t = finv + np.einsum("...i,...j->...ij", sens, sens) / np.reshape(
-                    delta_information, (-1, 1, 1))
+                # The fitted δ²'s own error, carried into the sun along ds/dq.
+                sens = solved.sensitivity()
+                cov_t = cov_t + np.einsum("...i,...j->...ij", sens, sens) * np.reshape(delta_error,
+                                                                                        (-1, 1, 1))
             basis = solved.basis
             cov = basis @ cov_t @ np.swapaxes(basis, -1, -2) * np.reshape(inflation, (-1, 1, 1))
         return {"covariance": cov, "chi2": chi2, "count": count, "consistent": consistent,
-                "outlier": solved.outlier, "rcond": info.reciprocal_condition(f), "used": used}
+                "outlier": solved.outlier, "clouded": solved.clouded, "rcond": info.reciprocal_condition(f),
+                "used": used}
 
-    def _terms(self, solved: _Solved, at: np.ndarray) -> list[Terms | None]:
-        """The cycles as NuisanceWindow.advance takes them, fitted at δ `at` (deg, one per cycle)."""
+    def _terms(self, solved: _Solved, at: np.ndarray, weight: float = 1.0) -> list[Terms | None]:
+        """The cycles as NuisanceWindow.advance takes them, fitted at q = δ² `at` (rad², one per
+        cycle), each counted `weight` (1 / epochs of a window, whose epochs consecutive cycles
+        share)."""
         chi2, count, information, score = (v.tolist() for v in self._window_terms(solved))
-        angle = np.radians(at).tolist()
-        return [(c, n - 2.0, i, sc, d) if n >= 3 else None
-                for c, n, i, sc, d in zip(chi2, count, information, score, angle)]
+        return [(weight * c, weight * (n - 2.0), weight * i, weight * sc, q) if n >= 3 else None
+                for c, n, i, sc, q in zip(chi2, count, information, score, at.tolist())]
+
+    class _Taken(NamedTuple):
+        """What the window made of the cycles: the states before each block, q (as the model
+        takes it), its total information and its mean square error after each cycle, and the
+        window itself."""
+
+        states: list[NuisanceWindow]
+        after: np.ndarray
+        total: np.ndarray
+        error: np.ndarray
+        window: NuisanceWindow
+
+    def _settle(self, sky: _Sky, solved: _Solved, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray,
+                start: np.ndarray, degrees: Degrees | None, fitted: np.ndarray, terms: list[Terms | None],
+                weight: float, block: int) -> tuple[_Solved, _Taken, np.ndarray]:
+        """The window's passes over the cycles (solved, with their terms, at q `fitted`),
+        blocks of `block` cycles each fitted at the state the blocks before it leave; then
+        each cycle moved to the window's q after it. Returns the cycles, what the window made
+        of them and each cycle's inflation.
+
+        A cycle's q to be fitted at, its target: its block's start, or where q moved by more
+        than REFIT_STDDEVS of its 1σ from there with that cycle (the first cycles from the
+        configured δ), q after it; there it is linearised, as the window keeps a cycle's δ
+        information as linearised where it took it. The cycles more than NEUTRAL_POINT_TOLERANCE
+        of the start's 1σ from their target are fitted again there, and the window takes them
+        again, until none is (MAX_PASSES at most): which state each block starts from depends
+        on the blocks before it. Without a δ fit one pass is exact. Then the joint estimate of
+        the sun and δ: each cycle's own score moved q from its block's start, and the sun moves
+        with it along ds/dq (to first order, from where it was fitted)."""
+        count = used.shape[0]
+        index = np.arange(count) // block
+        fitted = fitted.copy()
+        fits = self.fits_delta
+        for _ in range(MAX_PASSES):
+            window = self.window.copy()
+            states, after_list, total_list, error_list = window.advance(terms, block)
+            taken = SkyFit._Taken(states, np.array(after_list), np.array(total_list), np.array(error_list),
+                                  window)
+            inflation = np.array([w.inflation for w in states])[index]
+            if not fits:
+                return solved, taken, inflation
+            begin = np.array([w.square for w in states])[index]
+            spread = np.array([w.square_stddev for w in states])[index] ** 2
+            variance = inflation / taken.total
+            own = np.abs(taken.after - begin) > REFIT_STDDEVS * np.sqrt(variance)
+            target = np.where(own, taken.after, begin)
+            redo = np.flatnonzero(np.abs(target - fitted) > NEUTRAL_POINT_TOLERANCE * np.sqrt(spread))
+            if redo.size == 0:
+                break
+            # Without a model error the weights depend on the sun only through the curvature
+            # terms, ~0 away from singular points: from the last pass's solution, weighted once,
+            # the sun is the one from `start` well within the passes' tolerance (tested), for half
+            # the Gauss-Newton steps. With one, the weights follow the sun, and so would the
+            # result; and after a move of q by more than its 1σ the last solution may lie in
+            # another basin (the configured δ on a single-scattering sky): from `start`, as `fit`.
+            far = np.abs(target - fitted) > REFIT_STDDEVS * np.sqrt(variance)
+            fitted[redo] = target[redo]
+            quick = (self.model_error_deg == 0.0) & ~far[redo]
+            for group, again in ((redo[quick], True), (redo[~quick], False)):
+                if group.size == 0:
+                    continue
+                sub = sky.at(group)
+                sub.delta = np.sqrt(fitted[group])
+                sub.spread = np.where(own, variance, spread)[group]
+                part = self._solve(sub, phi[group], noise_var[group], used[group],
+                                   solved.direction[group] if again else start[group],
+                                   None if degrees is None else degrees.at(group), rounds=1 if again else 2)
+                solved = solved.merged(group, part)
+                for k, cycle in zip(group.tolist(), self._terms(part, fitted[group], weight)):
+                    terms[k] = cycle
+        step = solved.sensitivity() * (taken.after - fitted)[:, None]
+        s = solved.direction + np.einsum("nij,nj->ni", solved.basis, step)
+        return solved._replace(direction=s / np.linalg.norm(s, axis=-1, keepdims=True)), taken, inflation
 
     def fit(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
             zenith: Zenith = (0.0, 0.0, 1.0), prior_axis: np.ndarray | None = None,
             rows: tuple[np.ndarray, np.ndarray] | None = None,
-            sun_elevation: np.ndarray | None = None, sun_elevation_stddev: float = 0.0
-            ) -> dict[str, np.ndarray]:
-        """Fit N cycles with the window's state at their start: φ, noise variance σ_φ², use mask
-        (N, n) in the rows' order; a start direction (N, 3) of either sign (e.g. the Rayleigh ml
-        solution); the local vertical (head frame, (3,) or (N, 3)); the hemisphere prior's axis
-        (default `zenith`). Returns direction (sign chosen), covariance (N, 3, 3), chi2, count,
-        consistent (the residuals pass the χ² test at their dof), outlier mask, rcond,
-        p_wrong_sign and sign_ok, and updates the window state cycle by cycle. `rows` = (a, b)
-        of shape (N, m, 3) replace the head's rows, e.g. with a window's older epochs rotated
-        into the current head frame. `sun_elevation` (N,) (rad, against `zenith`; from the
-        ephemeris, a known site and the head's tilt) replaces the hemisphere prior as the
-        sign's evidence."""
+            sun_elevation: np.ndarray | None = None, sun_elevation_stddev: float = 0.0,
+            degrees: Degrees | None = None, epochs: int = 1) -> dict[str, np.ndarray]:
+        """Fit N cycles with the window's state at their start (`_settle` with one block): φ,
+        noise variance σ_φ², use mask (N, n) in the rows' order; a start direction (N, 3) of
+        either sign (e.g. the Rayleigh ml solution); the local vertical (head frame, (3,) or
+        (N, 3)); the hemisphere prior's axis (default `zenith`). Returns direction (sign
+        chosen), covariance (N, 3, 3), chi2, count, consistent (the residuals pass the χ² test
+        at their dof), outlier and clouded masks, rcond, p_wrong_sign and sign_ok, and updates
+        the window state cycle by cycle. `rows` = (a, b) of shape (N, m, 3) replace the head's
+        rows, e.g. with a window's older epochs rotated into the current head frame, whose
+        cycles then hold `epochs` epochs: each cycle's evidence for the sign and for the window
+        counts 1/epochs, as consecutive cycles share their older epochs. `sun_elevation` (N,)
+        (rad, against `zenith`; from the ephemeris, a known site and the head's tilt) replaces
+        the hemisphere prior as the sign's evidence. `degrees`: the measured degrees for the
+        cloud test (none without)."""
         a, b = (self.a, self.b) if rows is None else (np.asarray(rows[0]), np.asarray(rows[1]))
         zen = np.asarray(zenith, dtype=float)
-        window = self.window
-        solved = self._solve(_Sky(self.model, a, b, zen, None), phi, noise_var, used, start)
-        out = self._summarise(solved, window.inflation, window.total_information)
-        count = out["count"]
+        count = phi.shape[0]
+        sky = _Sky(self.model, a, b, zen, None)
+        if self.fits_delta:
+            sky.delta = np.full(count, self.window.delta_rad)
+            sky.spread = np.full(count, self.window.square_stddev**2)
+        solved = self._solve(sky, phi, noise_var, used, start, degrees)
+        fitted = np.full(count, self.window.square)
+        terms = self._terms(solved, fitted, 1.0 / epochs)
+        solved, taken, inflation = self._settle(sky, solved, phi, noise_var, used, start, degrees, fitted,
+                                                terms, 1.0 / epochs, max(count, 1))
+        self.window = taken.window
+        out = self._summarise(solved, inflation, taken.error)
         direction, p_wrong, sign_ok = self._signs(solved.direction, out["covariance"],
-                                                  zen if prior_axis is None else prior_axis, count >= 2,
-                                                  sun_elevation, sun_elevation_stddev)
-        window.advance(self._terms(solved, np.full(count.size, window.delta)))
+                                                  zen if prior_axis is None else prior_axis,
+                                                  out["count"] >= 2, sun_elevation, sun_elevation_stddev,
+                                                  1.0 / epochs)
         out.update({"direction": direction, "p_wrong_sign": p_wrong, "sign_ok": sign_ok})
         return out
 
     def fit_batch(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
-                  zenith: np.ndarray, prior_axis: np.ndarray,
-                  turns: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                  zenith: np.ndarray, prior_axis: np.ndarray, turns: np.ndarray | None = None,
+                  degrees: Degrees | None = None) -> dict[str, np.ndarray]:
         """`fit` of consecutive cycles BATCH_CYCLES at a time, each block with the window's state
-        at its start, as `fit` called block after block, but vectorised over all N cycles.
-
-        Which state each block starts from depends on the blocks before it, so the cycles are
-        fitted in passes: the first at the current δ; then the window takes the cycles in order
-        (NuisanceWindow.take, whose linearised score allows for the δ a cycle was fitted at),
-        and the blocks whose start δ is more than NEUTRAL_POINT_TOLERANCE of δ's 1σ from the one
-        they were fitted at are fitted again, until none is (MAX_PASSES at most). Without a δ
-        fit one pass is exact. The covariance takes each block's inflation and δ information,
-        the signs go cycle by cycle through the chain (vectorised where every cycle's evidence
-        is decisive, SignChain). `zenith` and `prior_axis` are (3,) or (N, 3); `turns` (N, 3, 3)
-        rotate the chain's direction from each cycle's head frame into the next's (None: the
-        head frame stays)."""
+        at its start, as `fit` called block after block, but vectorised over all N cycles
+        (`_settle`). The covariance takes each block's inflation and q's information after each
+        cycle, and the signs go cycle by cycle through the chain (vectorised where every
+        cycle's evidence is decisive, SignChain). `zenith` and `prior_axis` are (3,) or (N, 3);
+        `turns` (N, 3, 3) rotate the chain's direction from each cycle's head frame into the
+        next's (None: the head frame stays)."""
         count = used.shape[0]
         zen = np.asarray(zenith, dtype=float)
         sky = _Sky(self.model, self.a, self.b, zen, None)
-        block = np.arange(count) // BATCH_CYCLES
-        fitted = np.full(count, self.window.delta, dtype=float)  # the δ each cycle was fitted at (deg)
-        fits = self.fits_delta
-        if fits:
-            sky.delta = np.radians(fitted)
-        solved = self._solve(sky, phi, noise_var, used, start)
+        if self.fits_delta:
+            sky.delta = np.full(count, self.window.delta_rad)
+            sky.spread = np.full(count, self.window.square_stddev**2)
+        solved = self._solve(sky, phi, noise_var, used, start, degrees)
+        fitted = np.full(count, self.window.square)
         terms = self._terms(solved, fitted)
-        for _ in range(MAX_PASSES):
-            window = NuisanceWindow(self.window.forget, self.window.delta, self.window.information,
-                                    self.window.chi2_sum, self.window.dof_sum)
-            states = window.advance(terms, BATCH_CYCLES)
-            at_start = np.array([w.delta for w in states])[block]
-            tolerance = NEUTRAL_POINT_TOLERANCE * np.array([w.delta_stddev_deg for w in states])[block]
-            redo = np.flatnonzero(np.abs(at_start - fitted) > tolerance)
-            if not fits or redo.size == 0:
-                break
-            fitted[redo] = at_start[redo]
-            sky.delta = np.radians(fitted)
-            if self.model_error_deg == 0.0:
-                # Without a model error the weights depend on the sun only through the curvature
-                # term, ~0 away from singular points: from the last pass's solution, weighted
-                # once, the sun is the one from `start` well within the passes' tolerance
-                # (tested), for half the Gauss-Newton steps. With one, the weights follow the
-                # sun, and so would the result: from `start`, as `fit`.
-                part = self._solve(sky.at(redo), phi[redo], noise_var[redo], used[redo],
-                                   solved.direction[redo], rounds=1)
-            else:
-                part = self._solve(sky.at(redo), phi[redo], noise_var[redo], used[redo], start[redo])
-            solved = solved.merged(redo, part)
-            for k, cycle in zip(redo.tolist(), self._terms(part, fitted[redo])):
-                terms[k] = cycle
-        self.window = window
-        out = self._summarise(solved, np.array([w.inflation for w in states])[block],
-                              np.array([w.total_information for w in states])[block])
+        solved, taken, inflation = self._settle(sky, solved, phi, noise_var, used, start, degrees, fitted,
+                                                terms, 1.0, BATCH_CYCLES)
+        self.window = taken.window
+        out = self._summarise(solved, inflation, taken.error)
         direction, sign_ok = self._chain_signs(solved.direction, out["covariance"], prior_axis,
                                                out["count"] >= 2, turns)
         out.update({"direction": direction, "sign_ok": sign_ok})
         return out
 
     def _signs(self, s: np.ndarray, cov: np.ndarray, axis: Zenith, candidate: np.ndarray,
-               reference: np.ndarray | None, reference_stddev: float
+               reference: np.ndarray | None, reference_stddev: float, weight: float
                ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         axes = np.broadcast_to(np.asarray(axis, dtype=float), s.shape)
         p_wrong = np.full(s.shape[0], math.nan)
@@ -489,7 +662,7 @@ class SkyFit:
             elevation, sd = elevation_and_stddev(s[k], cov[k], z)
             evidence = (prior_log_odds(elevation, sd) if reference is None else
                         ephemeris_log_odds(elevation, sd, float(reference[k]), reference_stddev))
-            sign, p_wrong[k], ok[k] = self.signs.decide(s[k], evidence)
+            sign, p_wrong[k], ok[k] = self.signs.decide(s[k], evidence, evidence_weight=weight)
             out[k] = sign * s[k]
         return out, p_wrong, ok
 

@@ -39,13 +39,50 @@ from polsun_core.kernels import (
     angles_arrays,
     measure_arrays,
 )
-from polsun_core.sky_fit import MIN_SENSORS_FOR_SOFT_DEGREE, SkyFit, SkyFitConfig, SkyFitState
+from polsun_core.sky_fit import (
+    RESOLVED_RATIO,
+    Degrees,
+    SkyFit,
+    SkyFitConfig,
+    SkyFitState,
+    angle_variance,
+    resolved,
+)
 from polsun_core.solvers import e_vectors, eigen, ml
 
 FAST_SKY_MAX_MEASUREMENTS = 250
 """Measurements of a cycle (sensors × window epochs) up to which `SkyKernel.cycle` runs the
 plain-float fit (polsun_core.fast_sky), beyond which the array code: the two cost the same
 between 192 and 384 sensors (bench/sky_accuracy.py --throughput)."""
+
+
+class FitInputs(NamedTuple):
+    """Cycles (N, n) measured as the sky fit takes them (`measure_for_fit`)."""
+
+    phi: np.ndarray
+    sigma: np.ndarray
+    """σ_φ of eq. 5 (NaN where not valid)."""
+    degree: np.ndarray
+    reason: np.ndarray
+    """sensor_model.REASON_*; REASON_LOW_DEGREE where the degree is not resolved."""
+    noise_var: np.ndarray
+    """sky_fit.angle_variance where the sensor is used, else 1."""
+    degrees: Degrees
+
+
+def measure_for_fit(u1: np.ndarray, u2: np.ndarray, status: np.ndarray, unit_angle: np.ndarray,
+                    noise: np.ndarray) -> FitInputs:
+    """Voltages (N, n) inverted and gated for the sky fit: no degree gate but the noise's
+    (sky_fit.resolved), each angle's variance at its degree over its noise
+    (sky_fit.angle_variance), and the degrees with their variances for the cloud test."""
+    phi, sigma, degree, reason, _ = measure_arrays(u1, u2, status, unit_angle, noise, 0.0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        degree_var = sm.degree_variance(u1, u2, unit_angle, noise)
+        faint = (reason == sm.REASON_NONE) & ~resolved(degree, degree_var)
+        valid = (reason == sm.REASON_NONE) & ~faint
+        noise_var = np.where(valid, angle_variance(sigma**2, degree, degree_var), 1.0)
+    return FitInputs(phi, sigma, degree, np.where(faint, sm.REASON_LOW_DEGREE, reason), noise_var,
+                     Degrees(np.where(valid, degree, np.nan), degree_var))
 
 
 class SkyCycle(NamedTuple):
@@ -69,7 +106,7 @@ class SkyKernel:
                  degeneracy_threshold: float, kernel: str = "auto") -> None:
         """kernel: `auto` (plain floats up to FAST_SKY_MAX_MEASUREMENTS measurements a cycle),
         `fast` or `arrays` for every cycle (pipeline.KERNELS)."""
-        # Low degree is the fit's to weight (or gate, with too few sensors for a χ² test).
+        # Low degree is the fit's to weight, and a degree below the model's the fit's to gate.
         self._settings = replace(settings, min_degree=0.0)
         self._arrays = ArrayKernel(self._settings)
         self._fast = FastKernel(self._settings)
@@ -82,6 +119,9 @@ class SkyKernel:
         self._b: list[Vec] = [(r[0], r[1], r[2]) for r in rows[:, 1].tolist()]
         self._geometry = [ai + bi + fs.cross(ai, bi) for ai, bi in zip(self._a, self._b)]
         """a + b + a × b of each sensor, the head of its fast_cycle.Measurement."""
+        self._sensors = list(zip(np.cos(2.0 * settings.unit_angle).tolist(),
+                                 np.sin(2.0 * settings.unit_angle).tolist(), settings.noise.tolist()))
+        """(cos 2α, sin 2α, noise) of each sensor, as kernels.FastKernel has them."""
         self._berry = config.sky_model == "berry"
         self._views = fs.berry_views(self._a, self._b, self._axis_floats) if self._berry else None
         """The Berry field's views of the head's sensors about the prior axis (no orientation)."""
@@ -119,9 +159,17 @@ class SkyKernel:
         a, b = self._a, self._b
         phi = [0.0 if p != p else p for p in measured.phi]
         valid = [why == sm.REASON_NONE for why in measured.reason]
-        noise_var = [sd * sd if ok else 1.0 for sd, ok in zip(measured.sigma, valid)]
-        degree = [0.0 if d != d else d for d in measured.degree]
+        degree_var = [fs.degree_variance(x1, x2, *sensor) if ok else math.nan
+                      for x1, x2, sensor, ok in zip(v1, v2, self._sensors, valid)]
+        floor = RESOLVED_RATIO * RESOLVED_RATIO
+        faint = [ok and not d * d >= floor * v for d, v, ok in zip(measured.degree, degree_var, valid)]
+        valid = [ok and not f for ok, f in zip(valid, faint)]
+        noise_var = [float(angle_variance(sd * sd, d, v)) if ok else 1.0
+                     for sd, d, v, ok in zip(measured.sigma, measured.degree, degree_var, valid)]
+        measured = measured._replace(weight=[1.0 / v if ok else 0.0 for v, ok in zip(noise_var, valid)])
+        degree = [d if ok else math.nan for d, ok in zip(measured.degree, valid)]
         zenith, views, geometry = self._axis_floats, self._views, self._geometry
+        epochs = 1
         if rotation is not None:
             zenith = rotation[2]  # Rᵀ e_z: the ENU vertical in the head frame
             if window:
@@ -132,18 +180,15 @@ class SkyKernel:
                 phi = phi + [p for e in window for p in e.phi]
                 noise_var = noise_var + [1.0 / wk for e in window for wk in e.weight]
                 valid = valid + [True] * older
-                degree = degree + [math.inf] * older
+                degree = degree + [math.nan] * older  # tested when they were current
+                degree_var = degree_var + [math.nan] * older
+                epochs += len(window)
             last = self.fit.signs.last
             if last is not None and self._last_rotation is not None:
                 self.fit.signs.last = fc.rotate_transposed(rotation, fc.rotate(self._last_rotation, last))
             views = fs.berry_views(a, b, zenith) if self._berry else None
         self._last_rotation = rotation
-        # SkyFit.usable
-        if sum(valid) >= MIN_SENSORS_FOR_SOFT_DEGREE:
-            used = valid
-        else:
-            low = self.fit.config.min_degree_of_polarization
-            used = [ok and d >= low for ok, d in zip(valid, degree)]
+        used = valid
         start_w = [1.0 / v if u else 0.0 for v, u in zip(noise_var, used)]
         if fast:
             # the measured E-vectors, but with φ = 0 (e = b) where φ is NaN, as the array code has it
@@ -151,15 +196,18 @@ class SkyKernel:
             u += [fc.e_vector(ai, bi, p) for ai, bi, p in zip(a[n:], b[n:], phi[n:])]
             start = fc.gauss_newton([(*g, p, wi) for g, p, wi in zip(geometry, phi, start_w)],
                                     fc.eigen(u, start_w))
-            out = fs.fit_cycle(self.fit, a, b, phi, noise_var, used, start, views, zenith)
+            out = fs.fit_cycle(self.fit, a, b, phi, noise_var, used, start, views, zenith, degree, degree_var,
+                               epochs)
             s, cov, chi2, count = out.direction, out.covariance, out.chi2, out.measurements
-            rcond, outlier, good = out.rcond, out.outlier, out.sign_ok and out.consistent
+            rcond, outlier, clouded = out.rcond, out.outlier, out.clouded
+            good = out.sign_ok and out.consistent
         else:
-            s, cov, chi2, count, rcond, outlier, good = self._fit_arrays(a, b, phi, noise_var, used, start_w,
-                                                                         zenith)
+            degrees = Degrees(np.array([degree]), np.array([degree_var]))
+            s, cov, chi2, count, rcond, outlier, clouded, good = self._fit_arrays(
+                a, b, phi, noise_var, used, start_w, zenith, degrees, epochs)
         reason = list(measured.reason)
         for k in range(n):
-            if valid[k] and not used[k]:
+            if clouded[k] or faint[k]:
                 reason[k] = sm.REASON_LOW_DEGREE
             elif outlier[k]:
                 reason[k] = sm.REASON_OUTLIER
@@ -173,18 +221,18 @@ class SkyKernel:
                                                    float(angles[3])), code, chi2, rcond, count)
 
     def _fit_arrays(self, a: list[Vec], b: list[Vec], phi: list[float], noise_var: list[float],
-                    used: list[bool], start_w: list[float], zenith: Sequence[float]
-                    ) -> tuple[Vec, list[float], float, int, float, list[bool], bool]:
+                    used: list[bool], start_w: list[float], zenith: Sequence[float], degrees: Degrees,
+                    epochs: int) -> tuple[Vec, list[float], float, int, float, list[bool], list[bool], bool]:
         """The cycle through the array code (SkyFit.fit with N = 1), the reference."""
         ra, rb, p, w = np.array(a), np.array(b), np.array(phi), np.array(start_w)
         start = ml(ra, rb, p, w, eigen(e_vectors(ra, rb, p), w))
         zen = np.array(zenith, dtype=float)
         out = self.fit.fit(p[None], np.array(noise_var)[None], np.array(used)[None], start[None], zen, zen,
-                           rows=(ra[None], rb[None]))
+                           rows=(ra[None], rb[None]), degrees=degrees, epochs=epochs)
         x, y, z = out["direction"][0].tolist()
         return ((x, y, z), out["covariance"][0].reshape(9).tolist(), float(out["chi2"][0]),
                 int(out["count"][0]), float(out["rcond"][0]), out["outlier"][0].tolist(),
-                bool(out["sign_ok"][0] and out["consistent"][0]))
+                out["clouded"][0].tolist(), bool(out["sign_ok"][0] and out["consistent"][0]))
 
     def batch(self, u1: np.ndarray, u2: np.ndarray, status: np.ndarray,
               rotation: np.ndarray | None = None) -> dict[str, np.ndarray]:
@@ -192,10 +240,9 @@ class SkyKernel:
         window's state follows them BATCH_CYCLES at a time); `rotation` (N, 3, 3): each cycle's
         head orientation (head → ENU), as `cycle` takes it, else None."""
         st = self._settings
-        phi, sigma, degree, reason, _ = measure_arrays(u1, u2, status, st.unit_angle, st.noise, 0.0)
-        valid = reason == sm.REASON_NONE
-        used = self.fit.usable(valid, np.nan_to_num(degree))
-        noise_var = np.where(valid, sigma**2, 1.0)
+        phi, sigma, degree, reason, noise_var, degrees = measure_for_fit(u1, u2, status, st.unit_angle,
+                                                                         st.noise)
+        used = reason == sm.REASON_NONE
         rows = st.rows
         a, b = rows[:, 0], rows[:, 1]
         phi0 = np.nan_to_num(phi)
@@ -213,13 +260,13 @@ class SkyKernel:
                 self.fit.signs.last = (x, y, z)
             # u_k = R_kᵀ R_(k-1) u_(k-1): the chain's direction from one cycle's frame into the next's
             turns = np.swapaxes(r, -1, -2) @ np.concatenate([r[:1], r[:-1]])
-        out = self.fit.fit_batch(phi0, noise_var, used, start, zenith, zenith, turns)
+        out = self.fit.fit_batch(phi0, noise_var, used, start, zenith, zenith, turns, degrees)
         if rotation is None or not len(rotation):
             self._last_rotation = None
         else:
             (r0, r1, r2) = np.asarray(rotation[-1], dtype=float).tolist()
             self._last_rotation = ((r0[0], r0[1], r0[2]), (r1[0], r1[1], r1[2]), (r2[0], r2[1], r2[2]))
-        reason = np.where(valid & ~used, sm.REASON_LOW_DEGREE, np.where(out["outlier"], sm.REASON_OUTLIER,
+        reason = np.where(out["clouded"], sm.REASON_LOW_DEGREE, np.where(out["outlier"], sm.REASON_OUTLIER,
                                                                           reason))
         code = self._status(out["count"], out["rcond"], out["sign_ok"] & out["consistent"])
         insufficient = code == EstimateStatus.INSUFFICIENT

@@ -4,7 +4,20 @@ plain floats, taken cycle by cycle by every path of the fit (sky_fit.SkyFit's ar
 batch and polsun_core.fast_sky).
 
 Exponential forgetting with the factor 1 − 1/window; δ by recursive Gauss-Newton with the sun
-marginalised, from a prior of NEUTRAL_POINT_PRIOR_STDDEV_DEG about the configured δ.
+marginalised, from the configured δ.
+
+Why q = δ² is what is fitted: φ is even in δ (sky.berry_angles), so dφ/dδ vanishes at δ = 0
+and a fit of δ that reached 0 (a single-scattering sky, or noise) could never leave it; dφ/dq
+does not vanish there. On a single-scattering sky q then finds 0 as fast as the data say it,
+and a real sky's (δ ~ 15–25°) is found from 0 as well. The tracker's q may go below 0, where
+the model takes q = 0 (`square`): clamped in the tracker, every step the data take below 0
+would be lost and every one above kept, a ratchet that left q 1σ above 0 on average on a
+single-scattering sky.
+
+The prior is what keeps the first cycles, when the data say little, from throwing q (and with
+it the sun) about: information NEUTRAL_POINT_PRIOR_INFORMATION that the window never forgets,
+added to the window's in each step. It damps the steps but does not pull q towards the
+configured value, so the estimate ends where the data put it, 0 included.
 """
 from __future__ import annotations
 
@@ -12,36 +25,77 @@ import math
 from collections.abc import Sequence
 
 NEUTRAL_POINT_RANGE_DEG = (0.0, 45.0)
-"""Fitted δ is kept within this range (observed values are 15–25°)."""
+"""Fitted δ is kept within this range (observed values are 15–25°; 0 is single scattering)."""
 
-NEUTRAL_POINT_PRIOR_STDDEV_DEG = 5.0
-"""1σ of the configured δ as a prior of the fit (observed skies: 15–25°): it keeps the first
-cycles' steps, when the data say little, from throwing δ (and with it the sun) about."""
+NEUTRAL_POINT_PRIOR_STDDEV = 0.1
+"""rad², 1σ of q = δ² before any cycle: the configured 20° ± 10° at 1σ, 0 within 1.2σ. A cycle
+of the config head at 2 mV holds ~2000 rad⁻⁴ of q (100 of this prior), three sensors ~50: the
+prior damps the steps of the first cycles of a small head, and weighs nothing after a few."""
 
-NEUTRAL_POINT_PRIOR_INFORMATION = math.radians(NEUTRAL_POINT_PRIOR_STDDEV_DEG) ** -2
-"""rad⁻² of the configured δ as the fit's prior."""
+NEUTRAL_POINT_PRIOR_INFORMATION = NEUTRAL_POINT_PRIOR_STDDEV ** -2
+"""rad⁻⁴ of q as the fit's prior."""
+
+_SQUARE_RANGE = (math.radians(NEUTRAL_POINT_RANGE_DEG[0]) ** 2, math.radians(NEUTRAL_POINT_RANGE_DEG[1]) ** 2)
+"""q = δ² (rad²) of NEUTRAL_POINT_RANGE_DEG."""
+
+
+def clamped_square_error(estimate: float, variance: float) -> float:
+    """E[(q − max(e, 0))²] for q ~ N(e, variance) restricted to q ≥ 0: the mean square error of
+    the q = δ² the model takes, whose estimate is e, given that q cannot be below 0. variance
+    where e is well above 0; where e is at 0 or below, the data hold q near 0 and what the
+    model takes errs less (a single-scattering sky: half of variance on average)."""
+    sd = math.sqrt(variance)
+    a = -estimate / sd
+    if a > 8.0:  # the truncated normal's asymptotic moments (Mills' ratio a + 1/a − 2/a³)
+        return variance * (2.0 - 10.0 / (a * a)) / (a * a)
+    tail = 0.5 * math.erfc(a / math.sqrt(2.0))  # P(N(e, variance) >= 0)
+    mills = math.exp(-0.5 * a * a) / math.sqrt(2.0 * math.pi) / tail
+    mean = estimate + sd * mills
+    spread = variance * (1.0 + a * mills - mills * mills)
+    return spread + (mean - max(estimate, 0.0)) ** 2
 
 
 Terms = tuple[float, float, float, float, float]
-"""A cycle as the window takes it: χ², dof, δ's information and score, the δ (rad) it was
+"""A cycle as the window takes it: χ², dof, q's information and score, the q (rad²) it was
 fitted at."""
 
 
 class NuisanceWindow:
-    """The window's trackers of the module docstring (λ's χ² and dof sums, δ and its
+    """The window's trackers of the module docstring (λ's χ² and dof sums, q = δ² and its
     information), in plain floats, shared by every path of the fit."""
 
-    __slots__ = ("chi2_sum", "delta", "dof_sum", "forget", "information")
+    __slots__ = ("chi2_sum", "dof_sum", "estimate", "forget", "information", "settled")
 
-    def __init__(self, forget: float, delta_deg: float, information: float = 0.0, chi2_sum: float = 0.0,
-                 dof_sum: float = 0.0) -> None:
+    def __init__(self, forget: float, delta_deg: float) -> None:
         self.forget = forget
-        self.delta = float(delta_deg)
+        self.estimate = math.radians(delta_deg) ** 2
+        """The tracker's q = δ² (rad²), which may be below 0."""
+        self.information = 0.0
+        """rad⁻⁴ of q from the window (the prior's apart): Σ λᵏ g_k of the cycles' g."""
+        self.settled = 0.0
+        """Σ λ²ᵏ g_k, whence the variance of the window's estimate of a steady q (`error`)."""
+        self.chi2_sum = 0.0
+        self.dof_sum = 0.0
+
+    def copy(self) -> NuisanceWindow:
+        other = NuisanceWindow(self.forget, 0.0)
+        other.estimate, other.information, other.settled = self.estimate, self.information, self.settled
+        other.chi2_sum, other.dof_sum = self.chi2_sum, self.dof_sum
+        return other
+
+    @property
+    def square(self) -> float:
+        """q = δ² (rad²) as the model takes it: the estimate, 0 where that is below."""
+        return max(self.estimate, 0.0)
+
+    @property
+    def delta(self) -> float:
         """δ (deg)."""
-        self.information = information
-        """rad⁻² of δ from the window (the prior's apart)."""
-        self.chi2_sum = chi2_sum
-        self.dof_sum = dof_sum
+        return math.degrees(math.sqrt(self.square))
+
+    @property
+    def delta_rad(self) -> float:
+        return math.sqrt(self.square)
 
     @property
     def inflation(self) -> float:
@@ -49,35 +103,53 @@ class NuisanceWindow:
 
     @property
     def total_information(self) -> float:
-        """rad⁻² of δ: the prior's and the window's."""
+        """rad⁻⁴ of q: the prior's and the window's."""
         return NEUTRAL_POINT_PRIOR_INFORMATION + self.information
 
     @property
-    def delta_stddev_deg(self) -> float:
-        """δ's 1σ, inflated as the covariance is."""
-        return math.degrees(math.sqrt(self.inflation / self.total_information))
+    def square_stddev(self) -> float:
+        """q's 1σ (rad²), inflated as the covariance is."""
+        return math.sqrt(self.inflation / self.total_information)
 
-    def advance(self, cycles: Sequence[Terms | None], block: int = 0) -> list[NuisanceWindow]:
-        """Take the cycles in order (None: fewer than 3 measurements, nothing to take); with
-        `block`, return the state before each `block` of them. Each adds its χ² and dof and,
-        with δ fitted (else its information is NaN), δ's information and score with the sun
-        marginalised, at the δ it was fitted at: the score at the current δ is that one
-        linearised, and a Gauss-Newton step moves δ."""
+    @property
+    def delta_stddev_deg(self) -> float:
+        """δ's 1σ: half the width of √q over q ± q's 1σ (√0 below 0), which is q's 1σ / 2δ for
+        a δ well determined and stays finite at δ = 0."""
+        q, sd = self.estimate, self.square_stddev
+        return math.degrees(0.5 * (math.sqrt(max(q + sd, 0.0)) - math.sqrt(max(q - sd, 0.0))))
+
+    def advance(self, cycles: Sequence[Terms | None], block: int = 0
+                ) -> tuple[list[NuisanceWindow], list[float], list[float], list[float]]:
+        """Take the cycles in order (None: fewer than 3 measurements, nothing to take). Each adds
+        its χ² and dof and, with δ fitted (else its information is NaN), q's information and
+        score with the sun marginalised, at the q it was fitted at: the score at the current q
+        is that one linearised, and a Gauss-Newton step moves q, kept within ± the square of
+        NEUTRAL_POINT_RANGE_DEG's end. Returns the states before each `block` of cycles (none
+        without `block`), q as the model takes it (`square`), its total information and the
+        mean square error of that q (`clamped_square_error`, uninflated) after each cycle."""
         lam, prior = self.forget, NEUTRAL_POINT_PRIOR_INFORMATION
-        low, high = NEUTRAL_POINT_RANGE_DEG
-        delta, information, chi2_sum, dof_sum = self.delta, self.information, self.chi2_sum, self.dof_sum
-        states = []
+        high = _SQUARE_RANGE[1]
+        q, information, settled = self.estimate, self.information, self.settled
+        chi2_sum, dof_sum = self.chi2_sum, self.dof_sum
+        states, after, total, error = [], [], [], []
         for k, cycle in enumerate(cycles):
             if block and k % block == 0:
-                states.append(NuisanceWindow(lam, delta, information, chi2_sum, dof_sum))
-            if cycle is None:
-                continue
-            chi2, dof, gain, score, at = cycle
-            chi2_sum = lam * chi2_sum + chi2
-            dof_sum = lam * dof_sum + dof
-            if gain > 0.0 and math.isfinite(gain):
-                information = lam * information + gain
-                step = math.degrees((score - gain * (math.radians(delta) - at)) / (prior + information))
-                delta = min(max(delta + step, low), high)
-        self.delta, self.information, self.chi2_sum, self.dof_sum = delta, information, chi2_sum, dof_sum
-        return states
+                state = NuisanceWindow(lam, 0.0)
+                state.estimate, state.information, state.settled = q, information, settled
+                state.chi2_sum, state.dof_sum = chi2_sum, dof_sum
+                states.append(state)
+            if cycle is not None:
+                chi2, dof, gain, score, at = cycle
+                chi2_sum = lam * chi2_sum + chi2
+                dof_sum = lam * dof_sum + dof
+                if gain > 0.0 and math.isfinite(gain):
+                    information = lam * information + gain
+                    settled = lam * lam * settled + gain
+                    q = min(max(q + (score - gain * (q - at)) / (prior + information), -high), high)
+            after.append(max(q, 0.0))
+            total.append(prior + information)
+            total_information = prior + information
+            error.append(clamped_square_error(q, (prior + settled) / (total_information * total_information)))
+        self.estimate, self.information, self.settled = q, information, settled
+        self.chi2_sum, self.dof_sum = chi2_sum, dof_sum
+        return states, after, total, error

@@ -125,22 +125,26 @@ def ml_model(model: SkyModel, a: np.ndarray, b: np.ndarray, phi: np.ndarray, wei
              start: np.ndarray, zenith: Zenith = (0.0, 0.0, 1.0), views: BerryViews | None = None,
              delta: np.ndarray | None = None) -> np.ndarray:
     """`ml` with the residuals of a sky model (polsun_core.sky) whose local vertical in the
-    head frame is `zenith` ((3,) or (..., 3)); Rayleigh is `ml` itself.
+    head frame is `zenith` ((3,) or (..., 3)).
 
-    Same Gauss-Newton on the tangent plane and the same per-cycle stop, with the model's
-    analytic Jacobian (information.model_residuals). `views` (sky.berry_views of the rows and
-    `zenith`, flattened over the cycles) saves recomputing them call after call; `delta` (rad,
-    one per cycle) replaces the Berry model's neutral-point distance.
+    Gauss-Newton on the tangent plane with the same per-cycle stop, damped (`gauss_newton`),
+    with the model's analytic Jacobian (information.model_residuals; Rayleigh's is `ml`'s).
+    `views` (sky.berry_views of the rows and `zenith`, flattened over the cycles) saves
+    recomputing them call after call; `delta` (rad, one per cycle) replaces the Berry model's
+    neutral-point distance.
     """
-    if isinstance(model, RayleighSky):
-        return ml(a, b, phi, weight, start)
     s, shape, a, b, phi, weight = _flat(start, a, b, phi, weight)
+    shared = np.ndim(a) == 2
+    if isinstance(model, RayleighSky):
+        def rayleigh(sub: slice | np.ndarray, s_sub: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+            sa, sb = (a, b) if shared else (a[sub], b[sub])
+            return residuals(phi[sub], sa, sb, s_sub)
+        return gauss_newton(s, weight, rayleigh, damped=True).reshape(shape)
     zen = np.asarray(zenith, dtype=float)
     if views is None:
         views = berry_views(a, b, zen if zen.ndim == 1 else
                             np.broadcast_to(zen, (*shape[:-1], 3)).reshape(-1, 3))
     angle = None if delta is None else np.broadcast_to(delta, shape[:-1]).reshape(-1)
-    shared = np.ndim(a) == 2
 
     def linearize(sub: slice | np.ndarray, s_sub: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         sa, sb = (a, b) if shared else (a[sub], b[sub])
@@ -148,7 +152,7 @@ def ml_model(model: SkyModel, a: np.ndarray, b: np.ndarray, phi: np.ndarray, wei
                               delta=None if angle is None else angle[sub])
         return out.residual, out.jacobian, out.basis
 
-    return gauss_newton(s, weight, linearize).reshape(shape)
+    return gauss_newton(s, weight, linearize, damped=True).reshape(shape)
 
 
 def _flat(start: np.ndarray, a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray
@@ -166,14 +170,63 @@ def _flat(start: np.ndarray, a: np.ndarray, b: np.ndarray, phi: np.ndarray, weig
     return s.reshape(-1, 3), shape, a, b, phi, weight
 
 
+TRUST_GROW = 0.75
+"""Damped Gauss-Newton (`gauss_newton`) doubles its trust radius after a step that met it and
+lowered the cost by more than this fraction of what the linearised model expected ..."""
+
+TRUST_SHRINK = 0.25
+"""... and halves it to the step after one that lowered the cost by less than this fraction."""
+
+ACCELERATE_RATIO = 0.5
+"""Damped Gauss-Newton extrapolates a step that is more than this fraction of the one before
+it along the same line ..."""
+
+ACCELERATE_COSINE2 = 0.9**2
+"""... and within acos(0.9) of its direction (squared cosine) ..."""
+
+ACCELERATE_MAX = 20.0
+"""... by at most this factor."""
+
+
 def gauss_newton(s: np.ndarray, weight: np.ndarray,
                   linearize: Callable[[slice | np.ndarray, np.ndarray],
-                                      tuple[np.ndarray, np.ndarray, np.ndarray]]) -> np.ndarray:
+                                      tuple[np.ndarray, np.ndarray, np.ndarray]],
+                  damped: bool = False) -> np.ndarray:
     """The iterations of `ml` and `ml_model` on cycles s (N, 3) with weights (N, n):
-    linearize(cycles, their s) -> r, J, B."""
-    active = np.arange(s.shape[0])
+    linearize(cycles, their s) -> r, J, B.
+
+    `damped` (ml_model), for where the model is far from linear over a step: near a singular
+    point (a sensor close to the sun or a neutral point, with few sensors to hold the sun) φ
+    turns by π/2 within a hundredth of a radian, and undamped Gauss-Newton cycles through
+    steps of tenths of one until ML_MAX_ITERATIONS, stopping anywhere on its cycle; with a
+    large residual on a curved model it converges only linearly (each step 0.9 of the last),
+    and stops short. So:
+
+    - a trust region: a step that raises the cost Σ w r² is not taken; the trust radius
+      becomes half that step and the step of the point it came from, cut to the radius, is
+      tried instead. A step that lowers the cost by more than TRUST_GROW of the fall the
+      linearised model expects (2 gᵀp − pᵀ F p) and went at least half the radius doubles
+      the radius, one that lowers it by less than TRUST_SHRINK sets it to half that step.
+      Once the step to try is below ML_STEP_TOLERANCE the point it comes from is the
+      solution;
+    - a step r times the last along its line (ACCELERATE_COSINE2), ACCELERATE_RATIO < |r| < 1,
+      is the start of a geometric series, whose sum is the step / (1 − r): it is taken so
+      (ACCELERATE_MAX times the step at most), the trust region guarding it. r near 1 is a
+      slow crawl down a curved valley, r near −1 a zigzag across it.
+
+    The radius starts infinite and Gauss-Newton's quadratic convergence makes each step a
+    small fraction of the last, so the iterates are undamped Gauss-Newton's wherever it
+    converges well.
+    """
+    count = s.shape[0]
+    active = np.arange(count)
+    best, radius = np.full(count, np.inf), np.full(count, np.inf)
+    taken, expected = np.zeros(count), np.zeros(count)
+    anchor, anchor_basis, direction = s.copy(), np.zeros((count, 3, 2)), np.zeros((count, 2))
+    anchor_f, anchor_g = np.zeros((count, 2, 2)), np.zeros((count, 2))
+    last = np.full((count, 3), np.nan)
     for _ in range(ML_MAX_ITERATIONS):
-        every = active.size == s.shape[0]  # no copies while every cycle is still moving
+        every = active.size == count  # no copies while every cycle is still moving
         sub: slice | np.ndarray = slice(None) if every else active
         r, jac, basis = linearize(sub, s[sub])
         w = weight[sub]
@@ -181,10 +234,54 @@ def gauss_newton(s: np.ndarray, weight: np.ndarray,
         grad = np.einsum("...ni,...n->...i", jac, w * r)
         step = np.einsum("...ij,...j->...i", inverse_2x2(f), grad)
         step = np.where(np.isfinite(step), step, 0.0)
-        moved = s[sub] + np.einsum("...ij,...j->...i", basis, step)
+        if not damped:
+            moved = s[sub] + np.einsum("...ij,...j->...i", basis, step)
+            s[sub] = moved / np.linalg.norm(moved, axis=-1, keepdims=True)
+            active = active[np.linalg.norm(step, axis=-1) > ML_STEP_TOLERANCE]
+            if active.size == 0:
+                break
+            continue
+        cost = np.sum(w * r * r, axis=-1)
+        before_cost = best[sub]
+        worse = cost > before_cost
+        kept = ~worse
+        rad, went, hoped = radius[sub], taken[sub], expected[sub]
+        gain = before_cost - cost
+        first = ~np.isfinite(before_cost)
+        grow = kept & ~first & (gain > TRUST_GROW * hoped) & (went >= 0.5 * rad)
+        shrink = worse | (kept & ~first & ~(gain > TRUST_GROW * hoped) & (gain < TRUST_SHRINK * hoped))
+        radius[sub] = np.where(shrink, 0.5 * went, np.where(grow, 2.0 * rad, rad))
+        best[sub] = np.where(kept, cost, before_cost)
+        anchor[sub] = np.where(kept[:, None], s[sub], anchor[sub])
+        anchor_basis[sub] = np.where(kept[:, None, None], basis, anchor_basis[sub])
+        anchor_f[sub] = np.where(kept[:, None, None], f, anchor_f[sub])
+        anchor_g[sub] = np.where(kept[:, None], grad, anchor_g[sub])
+        # the geometric series' extension of a kept point's step
+        q = np.einsum("...ij,...j->...i", basis, step)
+        previous = last[sub]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            along = np.sum(q * previous, axis=-1)
+            span = np.sum(previous * previous, axis=-1)
+            ratio = along / span
+            series = (np.abs(along) > ACCELERATE_RATIO * span) & (np.abs(ratio) < 1.0) & (
+                along * along > ACCELERATE_COSINE2 * span * np.sum(q * q, axis=-1))
+            extend = np.where(series, np.minimum(1.0 / (1.0 - ratio), ACCELERATE_MAX), 1.0)
+        last[sub] = np.where(kept[:, None], q, previous)
+        direction[sub] = np.where(kept[:, None], step * extend[:, None], direction[sub])
+        d = direction[sub]
+        length = np.linalg.norm(d, axis=-1)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            scale = np.where(length > radius[sub], radius[sub] / length, 1.0)
+        step = d * scale[:, None]
+        expected[sub] = 2.0 * np.sum(anchor_g[sub] * step, axis=-1) - np.einsum(
+            "...i,...ij,...j->...", step, anchor_f[sub], step)
+        origin = anchor[sub]
+        moved = origin + np.einsum("...ij,...j->...i", anchor_basis[sub], step)
         moved /= np.linalg.norm(moved, axis=-1, keepdims=True)
-        s[sub] = moved
-        active = active[np.linalg.norm(step, axis=-1) > ML_STEP_TOLERANCE]
+        taken[sub] = np.linalg.norm(step, axis=-1)
+        small = ~(taken[sub] > ML_STEP_TOLERANCE)
+        s[sub] = np.where((small & worse)[:, None], origin, moved)
+        active = active[~small]
         if active.size == 0:
             break
     return s
