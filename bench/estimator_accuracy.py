@@ -1,8 +1,9 @@
 """Monte Carlo accuracy of the sun estimator: RMS angular error / CRLB and mean NEES per solver.
 
 Runs the full pipeline (SunEstimator.estimate_batch) on simulated voltages: Rayleigh sky
-(polsun_core.sky), random suns above the head's horizon, Gaussian channel noise; the solvers,
-and the sky fits under the Rayleigh and the Berry model.
+(polsun_core.sky), random suns above the head's horizon, Gaussian channel noise; the
+single-scattering estimator's solvers, the sky fit under the Rayleigh model and the default
+(the sky fit under the Berry model, δ fitted), each one estimator over all trials.
 Usage: python bench/estimator_accuracy.py [--trials 10000] [--seed 1]
 """
 
@@ -35,6 +36,17 @@ LAYOUTS = {
     "12 sensors (zenith + rings at 60 and 30 deg)": HeadGeometry.from_degrees(
         range(12), [0, *list(range(0, 360, 72)), *list(range(36, 396, 60))], [90] + [60] * 5 + [30] * 6),
 }
+
+
+ROWS = {
+    "ml (single scattering)": {"fit_sky_model": "", "solver": "ml"},
+    "eigen (single scattering)": {"fit_sky_model": "", "solver": "eigen"},
+    "seed_lsq (single scattering)": {"fit_sky_model": "", "solver": "seed_lsq"},
+    # without model error: this sky is Rayleigh's (docs/sky.md)
+    "ml, fit_sky_model rayleigh": {"fit_sky_model": "rayleigh", "model_error_deg": 0.0},
+    # Berry's with δ = 0, which the default fits from its 20° start
+    "the default (ml, fit_sky_model berry)": {}}
+"""The rows of each layout: EstimatorConfig settings besides the noise."""
 
 
 def simulate(head: HeadGeometry, trials: int, rng: np.random.Generator):
@@ -88,14 +100,9 @@ def main() -> None:
     print("|---|---|---|---|---|---|")
     for label, head in LAYOUTS.items():
         data = simulate(head, args.trials, rng)
-        for solver, sky in (("ml", ""), ("eigen", ""), ("seed_lsq", ""), ("ml", "rayleigh"), ("ml", "berry")):
-            # The sky fits without model error: this sky is Rayleigh's (docs/sky.md), which is
-            # Berry's with δ = 0 (berry fits δ from its 20° start).
-            config = EstimatorConfig(solver=solver, voltage_noise_stddev=SIGMA_U, fit_sky_model=sky,
-                                     model_error_deg=0.0 if sky else -1.0)
-            ratio, nees, ok, rms = evaluate(head, config,
+        for name, settings in ROWS.items():
+            ratio, nees, ok, rms = evaluate(head, EstimatorConfig(voltage_noise_stddev=SIGMA_U, **settings),
                                             *data)
-            name = f"{solver}, fit_sky_model {sky}" if sky else solver
             print(f"| {label} | {name} | {rms:.3f} | {ratio:.3f} | {nees:.3f} | {100 * ok:.1f} % |")
 
 

@@ -1,7 +1,8 @@
 """Sun compass accuracy against sun elevation: RMS yaw error and predicted σ, two heads.
 
 Per trial: a HeadSimulator cycle (Rayleigh sky, Gaussian voltage noise) at a random site, time,
-yaw and tilt; the pipeline's estimate (SunEstimator, ml) of its voltages; the heading from it,
+yaw and tilt; the single-scattering estimate (SunEstimator, ml, fit_sky_model '') of its
+voltages; the heading from it,
 the ephemeris sun and the tilt measured with noise (polsun_core.heading, limits opened to
 0°–89.9° so the figure shows what the default 5°/80° limits cut). The same scenes for both
 heads. Writes docs/figures/heading_accuracy.png and docs/heading_accuracy.md, prints the table.
@@ -32,6 +33,10 @@ from polsun_core.heading import HeadingConfig, HeadingStatus, Tilt, solve_headin
 from polsun_core.pipeline import EstimatorConfig, SunEstimator  # noqa: E402
 
 VOLTAGE_NOISE = 0.002  # V, config/polsun.yaml
+SKY_FIT = ""
+"""The single-scattering estimator: each trial is one cycle of a fresh estimator on the
+simulator's single-scattering sky, and the figures are the compass's. (The default sky fit
+learns its neutral-point distance over its first cycles, and with two sensors not at all.)"""
 BIN_DEG = 5.0
 DEFAULT_LIMITS = (HeadingConfig().min_sun_elevation, HeadingConfig().max_sun_elevation)
 OPEN_LIMITS = HeadingConfig(min_sun_elevation=0.0, max_sun_elevation=math.radians(89.9))
@@ -87,7 +92,7 @@ def run(head: dict, rows: np.ndarray, tilt_stddev: float, seed: int) -> dict[str
             voltage_noise_stddev=VOLTAGE_NOISE, seed=k), HeadGeometry(**head))
         cycle = sim.step()
         estimate = SunEstimator(sim.geometry, EstimatorConfig(
-            voltage_noise_stddev=VOLTAGE_NOISE)).estimate(
+            voltage_noise_stddev=VOLTAGE_NOISE, fit_sky_model=SKY_FIT)).estimate(
             cycle.sensor_ids, cycle.u1, cycle.u2, cycle.status)
         out["estimate_ok"][k] = estimate.status == EstimateStatus.OK
         if not out["estimate_ok"][k]:
@@ -168,7 +173,8 @@ def main() -> None:
         f"--tilt-stddev-deg {args.tilt_stddev_deg:g} --seed {args.seed}`: {len(rows)} trials per "
         f"head (the same scenes), random site (|lat| ≤ 60°), time, yaw and tilt (roll, pitch "
         f"uniform in ±10°, measured with σ = {args.tilt_stddev_deg:g}°), Rayleigh sky "
-        f"(d_max 0.6), σ_U = {VOLTAGE_NOISE * 1e3:g} mV, ml solver. Flagged = the estimator's "
+        f"(d_max 0.6), σ_U = {VOLTAGE_NOISE * 1e3:g} mV, the single-scattering estimator (ml; "
+        f"one cycle of a fresh estimator per trial). Flagged = the estimator's "
         f"status is not OK (no heading is computed); inconsistent = the compass's elevation "
         f"test rejected it; the statistics are over the remaining trials.\n\n"
         f"![yaw error vs sun elevation](figures/heading_accuracy.png)\n\n")

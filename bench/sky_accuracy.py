@@ -5,14 +5,16 @@ simulator's) with d_max = 0.6 and neutral points 20° from the sun, Gaussian cha
 Per sun elevation (5–80°) several runs, each a static sun at a random azimuth for --cycles
 cycles (the window trackers start fresh each run and see the cycles in batches of --batch).
 Estimators: the single-scattering `SunEstimator` (hard gates) with model_error never (no check
-of its own model), auto (the default) and always (polsun_core.model_error), and the sky fit
-(polsun_core.sky_fit) with sky_model rayleigh and berry (δ fitted from 20° + --delta-offset).
-The CRLB is the Berry model's (information.crlb_model) at the true sun, every sensor, δ known.
+of its own model), auto and always (polsun_core.model_error), and the sky fit
+(polsun_core.sky_fit) with sky_model rayleigh and berry (the default: δ fitted from 20° +
+--delta-offset; and δ known). The CRLB is the Berry model's (information.crlb_model) at the
+true sun, every sensor, δ known.
 Usage: python bench/sky_accuracy.py [--runs 6] [--cycles 200] [--sigma-mv 2] [--seed 1]
-       python bench/sky_accuracy.py --single-scattering      (the default estimator's rows only)
+       python bench/sky_accuracy.py --single-scattering      (the single-scattering rows only)
+       python bench/sky_accuracy.py --default-estimator      (the default, three heads, δ 15–30°)
        python bench/sky_accuracy.py --model-error-tests
        python bench/sky_accuracy.py --model-error-profile
-       python bench/sky_accuracy.py --random-layouts 20000 --sigma-mv 3
+       python bench/sky_accuracy.py --random-layouts 20 --sigma-mv 2
        python bench/sky_accuracy.py --throughput
 """
 
@@ -70,13 +72,22 @@ def simulate(head: HeadGeometry, sun: np.ndarray, cycles: int, sigma: float, rng
 
 
 SINGLE_SCATTERING = {
-    "single scattering, model_error never": {"model_error": "never"},
-    "single scattering, model_error auto (default)": {"model_error": "auto"},
-    "single scattering, model_error always": {"model_error": "always"}}
+    "single scattering, model_error never": {"fit_sky_model": "", "model_error": "never"},
+    "single scattering, model_error auto": {"fit_sky_model": "", "model_error": "auto"},
+    "single scattering, model_error always": {"fit_sky_model": "", "model_error": "always"}}
 SKY_FITS = {
     "sky fit, sky_model rayleigh": {"fit_sky_model": "rayleigh"},
-    "sky fit, sky_model berry (δ fitted)": {"fit_sky_model": "berry"},
+    "sky fit, sky_model berry (δ fitted; the default)": {"fit_sky_model": "berry"},
     "sky fit, sky_model berry (δ known)": {"fit_sky_model": "berry", "fit_neutral_point_distance": False}}
+DEFAULT_HEADS = {
+    "config/polsun.yaml (6)": None,
+    "zenith + rings at 60 and 30° (12)": HeadGeometry.from_degrees(
+        range(12), [0, *range(0, 360, 72), *range(36, 396, 60)], [90] + [60] * 5 + [30] * 6),
+    "zenith + ring of 6 at 60/35° (7)": HeadGeometry.from_degrees(
+        range(7), [0, 0, 60, 120, 180, 240, 300], [90, 60, 35, 60, 35, 60, 35])}
+"""The heads of --default-estimator; the 7-sensor one alternates its ring's elevation so that
+sensors at two distances from the zenith see the neutral points move."""
+DEFAULT_ELEVATIONS_DEG = tuple(range(5, 76, 10))
 
 
 def run(head: HeadGeometry, u1: np.ndarray, u2: np.ndarray, sigma: float, delta_offset: float,
@@ -171,48 +182,112 @@ def model_error_tests(runs: int, cycles: int, rng: np.random.Generator) -> None:
                       f"{np.concatenate(nees['auto']).mean():.2f} |")
 
 
-def random_layouts(trials: int, sigma: float, rng: np.random.Generator) -> None:
-    """Clear Rayleigh sky, a random head per trial (4–8 sensors, mounts uniform over the dome
-    above 20°), a random sun: the soft weights against today's hard gates, with the CRLB of
-    every sensor (the information there is)."""
-    print(f"{trials} trials: random heads of 4–8 sensors (elevation ≥ 20°), Rayleigh sky d_max = 0.7, "
-          f"σ_U = {sigma * 1e3:g} mV, suns uniform over elevation ≥ 5°\n")
-    print("| estimator | RMS error (deg) | RMS / CRLB | mean NEES | share of the squared error in the "
-          "worst 1 % | OK |")
+def default_estimator(runs: int, cycles: int, batch: int, sigma: float, rng: np.random.Generator) -> None:
+    """The estimator as it ships (`EstimatorConfig()`: the Berry sky fit, δ fitted from 20°) on
+    Berry skies of δ uniform in 15–30° over three heads: per sun elevation `runs` runs of a
+    static sun at a random azimuth for `cycles` cycles, a fresh estimator each run fed
+    `batch` cycles at a time; against the Berry CRLB of the run's δ (every sensor)."""
+    print(f"the default estimator, Berry sky d_max = {D_MAX}, δ uniform in 15–30° per run, "
+          f"σ_U = {sigma * 1e3:g} mV; {runs} runs × {cycles} cycles per elevation (static sun, random "
+          f"azimuth), fed {batch} cycles at a time\n")
+    print("| head | sun elevation | RMS error (deg) | RMS / Berry CRLB | mean NEES | OK |")
     print("|---|---|---|---|---|---|")
-    rows: dict[str, list] = {}
+    totals = {}
+    for name, layout in DEFAULT_HEADS.items():
+        head = layout or config_head()
+        parts = []
+        for el in DEFAULT_ELEVATIONS_DEG:
+            per = []
+            for _ in range(runs):
+                delta = float(rng.uniform(15.0, 30.0))
+                sky = BerrySky(D_MAX, delta)
+                sun = g.from_azimuth_elevation(rng.uniform(-math.pi, math.pi), math.radians(el))
+                phi, degree, u1, u2 = simulate(head, sun, cycles, sigma, rng, sky)
+                sd = np.sqrt(sm.phi_variance_eq5(phi, degree, head.unit_angle, sigma))
+                bound = float(info.crlb_model(BerrySky(1.0, delta), sun, head.rows[:, 0], head.rows[:, 1],
+                                              sd))
+                estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma))
+                status = np.zeros(u1.shape, dtype=int)
+                out = [estimator.estimate_batch(u1[k:k + batch], u2[k:k + batch], status[k:k + batch])
+                       for k in range(0, cycles, batch)]
+                ok = np.concatenate([p.status == EstimateStatus.OK for p in out])
+                s = np.concatenate([p.direction for p in out])[ok]
+                cov = np.concatenate([p.covariance for p in out])[ok]
+                err2, nees = tangent_errors(s, np.broadcast_to(sun, s.shape), cov)
+                per.append((err2, nees, ok, np.full(err2.shape, bound)))
+            err2, nees, ok, bound = (np.concatenate(x) for x in zip(*per))
+            parts.append((err2, nees, ok, bound))
+            print(f"| {name} | {el}° | {math.degrees(math.sqrt(err2.mean())):.3f} | "
+                  f"{math.sqrt(err2.mean() / bound.mean()):.3f} | {nees.mean():.2f} | "
+                  f"{100 * ok.mean():.1f} % |")
+        totals[name] = parts
+    print("\nAll elevations (the ratio is RMS over all cycles / RMS of the CRLB over all cycles; worst "
+          "elevation in brackets):\n")
+    print("| head | RMS error (deg) | RMS / Berry CRLB (worst) | mean NEES (lowest – highest) | OK |")
+    print("|---|---|---|---|---|")
+    for name, parts in totals.items():
+        err2, nees, ok, bound = (np.concatenate(x) for x in zip(*parts))
+        ratios = [math.sqrt(e.mean() / b.mean()) for e, _, _, b in parts]
+        means = [n.mean() for _, n, _, _ in parts]
+        print(f"| {name} | {math.degrees(math.sqrt(err2.mean())):.3f} | "
+              f"{math.sqrt(err2.mean() / bound.mean()):.3f} ({max(ratios):.3f}) | {nees.mean():.2f} "
+              f"({min(means):.2f} – {max(means):.2f}) | {100 * ok.mean():.1f} % |")
+
+
+RANDOM_ESTIMATORS = {
+    "single scattering, min_degree_of_polarization 0.05": {"fit_sky_model": ""},
+    "single scattering, min_degree_of_polarization 0": {"fit_sky_model": "",
+                                                          "min_degree_of_polarization": 0.0},
+    "the default (berry sky fit)": {}}
+
+
+def random_layouts(layouts: int, sigma: float, rng: np.random.Generator, suns: int = 1000,
+                   cloud_probability: float = 0.05) -> None:
+    """Clear Rayleigh sky (d_max 0.7), random 5-sensor heads (azimuths uniform in [0, 360°),
+    elevations uniform in [30°, 90°]), `suns` suns uniform over the sky above 15° per head, one
+    estimator per head and estimator fed all of them: the single-scattering estimator with and
+    without its degree gate, and the default. RMS / CRLB of every sensor, per head (each
+    estimator over its OK cycles); then the same with clouds (each sensor and cycle clouded with
+    `cloud_probability`: a random E-vector at d in [0.02, 0.1]), the CRLB of the clear sensors."""
+    print(f"{layouts} random heads of 5 sensors (azimuth U[0, 360°), elevation U[30°, 90°]) × {suns} suns "
+          f"uniform over elevation ≥ 15°, Rayleigh sky d_max = 0.7, σ_U = {sigma * 1e3:g} mV\n")
     sky = RayleighSky(0.7)
-    for _ in range(trials // 100):
-        n = int(rng.integers(4, 9))
-        head = HeadGeometry.from_degrees(range(n), rng.uniform(0, 360, n),
-                                         np.degrees(np.arcsin(rng.uniform(math.sin(math.radians(20)), 1, n))))
-        suns = g.from_azimuth_elevation(rng.uniform(-math.pi, math.pi, 100),
-                                        np.arcsin(rng.uniform(math.sin(math.radians(5.0)), 1.0, 100)))
+    rows: dict[str, list] = {}
+    for _ in range(layouts):
+        head = HeadGeometry.from_degrees(range(5), rng.uniform(0.0, 360.0, 5), rng.uniform(30.0, 90.0, 5))
+        sun = g.from_azimuth_elevation(rng.uniform(-math.pi, math.pi, suns),
+                                       np.arcsin(rng.uniform(math.sin(math.radians(15.0)), 1.0, suns)))
         a, b = head.rows[:, 0], head.rows[:, 1]
-        phi, degree = predicted_angles(sky, suns, a, b)
-        u1, u2 = sm.forward(phi, degree, head.unit_angle)
-        u1, u2 = u1 + rng.normal(0, sigma, u1.shape), u2 + rng.normal(0, sigma, u2.shape)
-        sd_true = np.sqrt(sm.phi_variance_eq5(phi, degree, head.unit_angle, sigma))
-        bound = info.crlb_model(sky, suns, a, b, sd_true)
-        status = np.zeros(u1.shape, dtype=int)
-        today = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma)).estimate_batch(u1, u2, status)
-        results = {"today (hard gates)": (today.status == EstimateStatus.OK, today.direction,
-                                          today.covariance.reshape(-1, 3, 3))}
-        for label, me in (("sky fit, soft weights, model error 0", 0.0),
-                          ("sky fit, soft weights, model error 1.5° (default)", -1.0)):
-            res = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma, fit_sky_model="rayleigh",
-                                                     model_error_deg=me)).estimate_batch(u1, u2, status)
-            results[label] = (res.status == EstimateStatus.OK, res.direction,
-                              res.covariance.reshape(-1, 3, 3))
-        for label, (ok, s, cov) in results.items():
-            err2, nees = tangent_errors(s[ok], suns[ok], cov[ok])
-            rows.setdefault(label, []).append((err2, nees, bound[ok], ok))
-    for label, parts in rows.items():
-        err2, nees, bound, ok = (np.concatenate(x) for x in zip(*parts))
-        worst = np.sort(err2)[-max(1, err2.size // 100):].sum() / err2.sum()
-        print(f"| {label} | {math.degrees(math.sqrt(err2.mean())):.3f} | "
-              f"{math.sqrt(err2.mean() / bound.mean()):.3f} | {nees.mean():.2f} | {100 * worst:.0f} % | "
-              f"{100 * ok.mean():.1f} % |")
+        phi, degree = predicted_angles(sky, sun, a, b)
+        cloud = rng.random(phi.shape) < cloud_probability
+        cloudy_phi = np.where(cloud, rng.uniform(-math.pi / 2, math.pi / 2, phi.shape), phi)
+        cloudy_degree = np.where(cloud, rng.uniform(0.02, 0.1, phi.shape), degree)
+        noise = rng.normal(0, sigma, (2, *phi.shape))
+        sd = np.sqrt(sm.phi_variance_eq5(phi, degree, head.unit_angle, sigma))
+        for clouds in (False, True):
+            u1, u2 = sm.forward(cloudy_phi if clouds else phi, cloudy_degree if clouds else degree,
+                                head.unit_angle)
+            u1, u2 = u1 + noise[0], u2 + noise[1]
+            bound = info.crlb_model(sky, sun, a, b, np.where(cloud, np.inf, sd) if clouds else sd)
+            off = cloud & (np.abs(g.wrap_half_turn(cloudy_phi - phi)) > math.radians(15.0))
+            for label, settings in RANDOM_ESTIMATORS.items():
+                estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma, **settings))
+                out = estimator.estimate_batch(u1, u2, np.zeros(u1.shape, dtype=int))
+                ok = out.status == EstimateStatus.OK
+                err2, nees = tangent_errors(out.direction[ok], sun[ok], out.covariance.reshape(-1, 3, 3)[ok])
+                caught = ~out.used[off]
+                rows.setdefault((clouds, label), []).append(
+                    (math.sqrt(err2.mean() / bound[ok].mean()), nees.mean(), ok.mean(),
+                     caught.mean() if caught.size else math.nan, np.mean(~out.used[~cloud])))
+    print("| sky | estimator | RMS / CRLB, worst head | median head | mean NEES | OK, worst head | all OK "
+          "| clouded sensors dropped (off by > 15°) | clear sensors dropped |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    for (clouds, label), parts in rows.items():
+        ratio, nees, ok, caught, lost = (np.array(x) for x in zip(*parts))
+        print(f"| {'5 % clouded' if clouds else 'clear'} | {label} | {ratio.max():.3f} "
+              f"| {np.median(ratio):.3f} "
+              f"| {nees.mean():.2f} | {100 * ok.min():.1f} % | {100 * ok.mean():.2f} % "
+              f"| {'—' if not clouds else f'{100 * np.nanmean(caught):.1f} %'} | {100 * lost.mean():.1f} % |")
 
 
 def best_rate(estimator: SunEstimator, u1: np.ndarray, u2: np.ndarray, status: np.ndarray, single: bool,
@@ -250,21 +325,22 @@ def throughput(repeat: int) -> None:
              "berry": simulate(head, sun, 1000, 0.002, rng)[2:]}
     status = np.zeros((1000, head.size), dtype=int)
     ids = list(head.sensor_ids)
-    rows = [("rayleigh", {"model_error": mode}) for mode in ("never", "auto", "always")]
-    rows += [("berry", {"model_error": "auto"}), ("berry", {"fit_sky_model": "rayleigh"}),
-             ("berry", {"fit_sky_model": "berry"})]
+    rows = [("rayleigh", {"fit_sky_model": "", "model_error": mode}) for mode in ("never", "auto", "always")]
+    rows += [("berry", {"fit_sky_model": "", "model_error": "auto"}),
+             ("berry", {"fit_sky_model": "rayleigh"}), ("rayleigh", {}), ("berry", {})]
     print("| sky | estimator | estimate, one cycle (calls/s) | estimate_batch of 1000 (cycles/s) |")
     print("|---|---|---|---|")
     for sky, settings in rows:
         u1, u2 = skies[sky]
         estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=0.002, **settings))
         rate = tuple(best_rate(estimator, u1, u2, status, single, repeat, ids) for single in (True, False))
-        label = (f"fit_sky_model {settings['fit_sky_model']}" if "fit_sky_model" in settings
-                 else f"single scattering, model_error {settings['model_error']}")
+        label = ("the default (fit_sky_model berry)" if not settings
+                 else f"single scattering, model_error {settings['model_error']}" if "model_error" in settings
+                 else f"fit_sky_model {settings['fit_sky_model']}")
         print(f"| {sky} | {label} | {rate[0]:,.0f} | {rate[1]:,.0f} |")
     # The two estimators' 1-s runs alternate, so that a change of the machine's load between the
     # rows above does not enter their ratio.
-    compared = (("rayleigh", {"model_error": "never"}), ("berry", {"fit_sky_model": "berry"}))
+    compared = (("rayleigh", {"fit_sky_model": "", "model_error": "never"}), ("berry", {}))
     pair = [(SunEstimator(head, EstimatorConfig(voltage_noise_stddev=0.002, **settings)), skies[sky])
             for sky, settings in compared]
     best = [[0.0, 0.0], [0.0, 0.0]]
@@ -272,9 +348,9 @@ def throughput(repeat: int) -> None:
         for k, single in enumerate((True, False)):
             for j, (estimator, (u1, u2)) in enumerate(pair):
                 best[j][k] = max(best[j][k], best_rate(estimator, u1, u2, status, single, 1, ids))
-    print("\nThe Berry sky fit (δ fitted, Berry sky) against the single-scattering path (model_error never, "
-          f"Rayleigh sky), their runs alternating, best of {repeat + 2}:\n")
-    print("| | single scattering (cycles/s) | Berry sky fit (cycles/s) | cost ratio | target |")
+    print("\nThe default (the Berry sky fit, δ fitted, on the Berry sky) against the single-scattering path "
+          f"(model_error never, Rayleigh sky), their runs alternating, best of {repeat + 2}:\n")
+    print("| | single scattering (cycles/s) | the default (cycles/s) | cost ratio | target |")
     print("|---|---|---|---|---|")
     for k, (name, target) in enumerate((("estimate, one cycle", 10), ("estimate_batch of 1000", 8))):
         plain, berry = best[0][k], best[1][k]
@@ -311,8 +387,10 @@ def main() -> None:
     parser.add_argument("--model-error-profile", action="store_true")
     parser.add_argument("--model-error-tests", action="store_true",
                         help="the single-scattering estimator's model-error tests per sky, head and noise")
-    parser.add_argument("--random-layouts", type=int, default=0, metavar="TRIALS",
-                        help="clear Rayleigh sky on random heads instead (σ_U 3 mV unless --sigma-mv)")
+    parser.add_argument("--random-layouts", type=int, default=0, metavar="HEADS",
+                        help="Rayleigh sky on random 5-sensor heads instead, 1000 suns each")
+    parser.add_argument("--default-estimator", action="store_true",
+                        help="the default estimator on Berry skies of δ 15–30°, three heads")
     parser.add_argument("--throughput", action="store_true",
                         help="speed of the estimator with each fit_sky_model instead")
     args = parser.parse_args()
@@ -327,6 +405,10 @@ def main() -> None:
         return
     if args.random_layouts:
         random_layouts(args.random_layouts, args.sigma_mv * 1e-3, np.random.default_rng(args.seed))
+        return
+    if args.default_estimator:
+        default_estimator(args.runs, args.cycles, args.batch, args.sigma_mv * 1e-3,
+                          np.random.default_rng(args.seed))
         return
     head = config_head()
     estimators = SINGLE_SCATTERING if args.single_scattering else {**SINGLE_SCATTERING, **SKY_FITS}

@@ -31,6 +31,6 @@
 
     # -- estimator --
     solver: ml                  # seed_lsq | eigen | ml
-    min_degree_of_polarization: 0.1
-    # "" = the single-scattering estimator; rayleigh | berry = the sky fit (docs/sky.md)
-    fit_sky_model: ""
+    # berry | rayleigh = the sky fit (docs/sky.md); "" = the single-scattering estimator, the
+    # fastest (a head at 1 kHz), with its degree gate min_degree_of_polarization
+    fit_sky_model: berry

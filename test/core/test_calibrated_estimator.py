@@ -64,11 +64,14 @@ def test_ideal_calibration_is_todays_estimator():
         np.testing.assert_allclose(x.covariance, y.covariance, rtol=1e-12, atol=1e-18)
 
 
-def test_fast_path_and_array_path_agree_on_a_calibrated_head():
+def test_batch_and_single_cycles_agree_on_a_calibrated_head():
+    # The single-scattering path, whose batch is its single cycles (the sky fit's batch follows
+    # its window's state BATCH_CYCLES at a time; its kernels are compared in test_fast_sky).
     errors = drawn_errors(1)
     root = np.random.default_rng(2).normal(size=(P, P)) * 1e-4
-    est_a = CalibratedEstimator(calibration_of(errors, root @ root.T), CONFIG)
-    est_b = CalibratedEstimator(calibration_of(errors, root @ root.T), CONFIG)
+    config = dataclasses.replace(CONFIG, fit_sky_model="")
+    est_a = CalibratedEstimator(calibration_of(errors, root @ root.T), config)
+    est_b = CalibratedEstimator(calibration_of(errors, root @ root.T), config)
     batch = simulate(errors, 150)
     together = est_a.estimate_batch(batch.u1, batch.u2, batch.status)
     ids = list(HEAD.sensor_ids)
@@ -99,45 +102,86 @@ def test_the_true_calibration_gives_the_ideal_heads_accuracy():
     assert 1.8 < np.nanmean(nees(a.direction, a.covariance, batch.sun_head)) < 2.2
 
 
-def test_the_calibrations_uncertainty_makes_the_covariance_honest():
-    """Calibration errors drawn from the file's own covariance: NEES 2 only with its term."""
+def _poor_calibrations(config, heads=12):
+    """NEES with and without the calibration's covariance of heads whose calibration errs as its
+    own covariance says (a poor one, so that its share stands out of the noise's, σ_φ ~
+    0.2-0.4°), and the estimators."""
     truth = drawn_errors(5)
     rng = np.random.default_rng(6)
     k = len(cal.KINDS)
-    # a poor calibration, so that its share stands out of the noise's (σ_φ ~ 0.2-0.4°)
     sd = np.tile([math.radians(0.3), math.radians(0.3), 0.0, math.radians(0.4), math.radians(0.4),
                   0.01, 0.01, 0.002, 0.002], 6)
     cov = np.diag(sd**2)
-    # The model-error check would see the calibration's errors and cover them itself
-    # (test_an_uncalibrated_head_turns_the_model_error_on): off here, to see the share alone.
-    config = dataclasses.replace(CONFIG, model_error="never")
-    with_term, without = [], []
-    for head in range(12):
+    with_term, without, estimators = [], [], []
+    for head in range(heads):
         off = rng.normal(size=P) * sd
         believed = cal.SensorErrors.from_matrix(truth.as_matrix() + off.reshape(6, k))
         batch = simulate(truth, 120, seed=100 + head)
-        a = CalibratedEstimator(calibration_of(believed, cov), config).estimate_batch(
-            batch.u1, batch.u2, batch.status)
+        honest = CalibratedEstimator(calibration_of(believed, cov), config)
+        a = honest.estimate_batch(batch.u1, batch.u2, batch.status)
         b = CalibratedEstimator(calibration_of(believed, np.zeros((P, P))), config).estimate_batch(
             batch.u1, batch.u2, batch.status)
         ok = a.status == EstimateStatus.OK
         with_term.append(nees(a.direction[ok], a.covariance[ok], batch.sun_head[ok]))
         without.append(nees(b.direction[ok], b.covariance[ok], batch.sun_head[ok]))
-    honest, claimed = np.mean(np.concatenate(with_term)), np.mean(np.concatenate(without))
+        estimators.append(honest)
+    return np.mean(np.concatenate(with_term)), np.mean(np.concatenate(without)), estimators
+
+
+@pytest.mark.parametrize("config", [CONFIG,
+                                    dataclasses.replace(CONFIG, fit_sky_model="", model_error="never")],
+                         ids=["berry", "single scattering never"])
+def test_the_calibrations_uncertainty_makes_the_covariance_honest(config):
+    """Calibration errors drawn from the file's own covariance: NEES 2 only with its term. The
+    default sky fit expects the χ² the calibration leaves, so that its inflation does not cover
+    the calibration a second time (nothing is switched off for this)."""
+    honest, claimed, estimators = _poor_calibrations(config)
     assert 1.5 < honest < 2.6, honest
     assert claimed > 1.5 * honest, (claimed, honest)
+    if config.fit_sky_model:
+        assert max(e.sky_state().covariance_inflation for e in estimators) < 1.2
+
+
+def test_the_model_error_check_expects_the_calibrations_chi2():
+    # The single-scattering check's angle test and inflation take the χ² the calibration's own
+    # uncertainty leaves as expected: they stay at 1 where the share already covers it. (Its
+    # degree test still takes the calibration's gain residuals for the sky's, test below.)
+    _, _, estimators = _poor_calibrations(dataclasses.replace(CONFIG, fit_sky_model=""), heads=6)
+    states = [e.model_error_state() for e in estimators]
+    assert np.median([s.chi2_per_dof for s in states]) < 1.1
+    assert all(s.covariance_inflation < 1.2 for s in states)
 
 
 def test_an_uncalibrated_head_turns_the_model_error_on_and_its_calibration_off():
     truth = drawn_errors(5)
     batch = simulate(truth, 200, seed=9)
-    raw = SunEstimator(HEAD, CONFIG)
+    config = dataclasses.replace(CONFIG, fit_sky_model="")
+    raw = SunEstimator(HEAD, config)
     plain = raw.estimate_batch(batch.u1, batch.u2, batch.status)
-    calibrated = CalibratedEstimator(calibration_of(truth, np.zeros((P, P))), CONFIG)
+    calibrated = CalibratedEstimator(calibration_of(truth, np.zeros((P, P))), config)
     fixed = calibrated.estimate_batch(batch.u1, batch.u2, batch.status)
     assert raw.model_error_state().active and not calibrated.model_error_state().active
     ok = plain.status == EstimateStatus.OK
     assert 0.5 < np.mean(nees(plain.direction[ok], plain.covariance[ok], batch.sun_head[ok])) < 4.0
+    ok = fixed.status == EstimateStatus.OK
+    assert 1.5 < np.mean(nees(fixed.direction[ok], fixed.covariance[ok], batch.sun_head[ok])) < 2.6
+
+
+def test_the_sky_fit_sees_an_uncalibrated_head_and_not_a_calibrated_one():
+    # The default sky fit's residuals show an uncalibrated head's errors (its inflation), but
+    # only their part that a shifted sun does not absorb: without a calibration (or a model
+    # error for it, model_error_deg) its covariance is too small. With the true calibration
+    # there is nothing left to see.
+    truth = drawn_errors(5)
+    batch = simulate(truth, 300, seed=9)
+    raw = SunEstimator(HEAD, CONFIG)
+    plain = raw.estimate_batch(batch.u1, batch.u2, batch.status)
+    calibrated = CalibratedEstimator(calibration_of(truth, np.zeros((P, P))), CONFIG)
+    fixed = calibrated.estimate_batch(batch.u1, batch.u2, batch.status)
+    assert raw.sky_state().covariance_inflation > 1.5
+    assert calibrated.sky_state().covariance_inflation < 1.2
+    ok = plain.status == EstimateStatus.OK
+    assert np.mean(nees(plain.direction[ok], plain.covariance[ok], batch.sun_head[ok])) > 4.0
     ok = fixed.status == EstimateStatus.OK
     assert 1.5 < np.mean(nees(fixed.direction[ok], fixed.covariance[ok], batch.sun_head[ok])) < 2.6
 

@@ -9,6 +9,7 @@ state (δ, its 1σ, the inflation) after it must agree.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
@@ -201,3 +202,40 @@ def test_berry_on_floats_without_neutral_point_split_is_single_scattering():
         np.testing.assert_allclose(g.wrap_half_turn(np.subtract(berry[0], single[0])), 0.0, atol=1e-12)
         for got, want in zip(berry[1:4], single[1:4]):
             np.testing.assert_allclose(got, want, rtol=1e-11, atol=1e-11)
+
+
+@pytest.mark.parametrize("model", ["berry", "rayleigh"])
+def test_fast_sky_fit_equals_the_array_path_with_a_calibration(model, unconverged):
+    # A calibrated head through both kernels: the calibration's φ errors enter the fit as
+    # shared errors (its share of the covariance, the χ² it leaves, δ's share of them).
+    from polsun_core import calibration as cal
+    from polsun_core.calibrated_head import CalibratedEstimator
+    from polsun_core.calibration_parameters import from_parameters, to_parameters
+
+    rng = np.random.default_rng({"berry": 5, "rayleigh": 6}[model])
+    compared = 0
+    for trial in range(30):
+        head = _random_head(rng)
+        config = dataclasses.replace(_random_config(rng, model, head.size), window_cycles=1)
+        errors = cal.draw_errors(rng, head.size, mount_stddev=0.01, roll_stddev=0.01,
+                                 polarizer_offset_stddev=0.02, unit_angle_stddev=0.01,
+                                 gain_stddev=0.02, offset_stddev=0.005)
+        p = head.size * len(cal.KINDS)
+        root = rng.normal(size=(p, p)) * 1e-3
+        calibration = from_parameters(to_parameters(head, errors, root @ root.T), head.sensor_ids)
+        fast = CalibratedEstimator(calibration, config, "fast")
+        ref = CalibratedEstimator(calibration, config, "arrays")
+        unconverged[0] = False
+        for k, (ids, u1, u2, status, q) in enumerate(_cycles(rng, head, config, 6)):
+            est, other = fast.estimate(ids, u1, u2, status, q), ref.estimate(ids, u1, u2, status, q)
+            if unconverged[0]:
+                break
+            _assert_same(est, other, f"trial {trial} cycle {k}")
+            a, b = fast.sky_state(), ref.sky_state()
+            assert a is not None and b is not None
+            for name in ("covariance_inflation", "neutral_point_distance_deg",
+                         "neutral_point_distance_stddev_deg"):
+                np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=TOL, atol=TOL,
+                                           equal_nan=True)
+            compared += 1
+    assert compared >= 140, compared

@@ -3,6 +3,7 @@ against independent oracles, its decisions on skies it does and does not explain
 estimator paths take the same decisions."""
 from __future__ import annotations
 
+import dataclasses
 import math
 from statistics import NormalDist
 
@@ -114,17 +115,16 @@ def test_degree_test_fast_equals_arrays_equals_explicit_generalised_least_square
         assert fast[0] == pytest.approx(d @ ci_d - (r @ ci_d) ** 2 / (r @ ci_r), rel=1e-8, abs=1e-10)
 
 
-@pytest.mark.parametrize("head", [SIX, DUSK], ids=["six", "dusk"])
-def test_degree_test_is_chi2_distributed_on_a_single_scattering_sky(head):
-    # Within DEGREE_TEST_TOLERANCE: its variances are first-order, which shows most with two
-    # sensors (the sun's σ ~2° at dusk, over a curved pattern).
+def _degree_ratio(head, sigma):
+    """The degree test's Σχ² / Σdof over single cycles of a single-scattering sky."""
     total, dof = 0.0, 0
     rng = np.random.default_rng(4)
-    estimator = SunEstimator(head, _single(model_error="never"))
+    estimator = SunEstimator(head, dataclasses.replace(_single(model_error="never"),
+                                                       voltage_noise_stddev=sigma))
     kernel = estimator._fast
     for _ in range(1500):
         sun = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), rng.uniform(0.1, 1.3))
-        u1, u2 = _voltages(head, RayleighSky(0.6), sun, 1, rng)
+        u1, u2 = _voltages(head, RayleighSky(0.6), sun, 1, rng, sigma)
         m = kernel.measure(u1[0].tolist(), u2[0].tolist(), [0] * head.size)
         sol = kernel.solve(m, [], None)
         if sol.used < 2:
@@ -132,7 +132,39 @@ def test_degree_test_is_chi2_distributed_on_a_single_scattering_sky(head):
         chi2, k = kernel.degree_test(u1[0].tolist(), u2[0].tolist(), m, sol)
         total, dof = total + chi2, dof + k
     assert dof > 1000
-    assert 0.85 < total / dof < DEGREE_TEST_TOLERANCE
+    return total / dof
+
+
+@pytest.mark.parametrize(("head", "sigma"), [(SIX, 0.0005), (SIX, SIGMA), (SIX, 0.01), (DUSK, 0.0005),
+                                             (DUSK, SIGMA)])
+def test_degree_test_is_chi2_distributed_on_a_single_scattering_sky(head, sigma):
+    # Within DEGREE_TEST_TOLERANCE: its variances are first-order, which shows most with two
+    # sensors (the sun's σ ~2° at dusk, over a curved pattern).
+    assert 0.85 < _degree_ratio(head, sigma) < DEGREE_TEST_TOLERANCE
+
+
+def test_the_first_order_degree_test_beyond_its_tolerance_costs_nothing_but_caution():
+    # Two sensors at 5 mV: the sun's σ (~5°) over the pattern's curvature puts the first-order
+    # test at ~2.9, and `auto` turns the model error on on a single-scattering sky. Harmless:
+    # two sensors leave no residual to reweight, so the estimates are never's, only their
+    # covariance is larger (never too small).
+    sigma = 0.005
+    assert _degree_ratio(DUSK, sigma) > DEGREE_TEST_TOLERANCE
+    rng = np.random.default_rng(7)
+    config = dataclasses.replace(_single(), voltage_noise_stddev=sigma)
+    auto = SunEstimator(DUSK, config)
+    never = SunEstimator(DUSK, dataclasses.replace(config, model_error="never"))
+    compared, on = 0, 0
+    for _ in range(400):  # a sky that stays put, a sun anywhere: the first-order test's worst
+        sun = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), rng.uniform(0.1, 1.3))
+        u1, u2 = _voltages(DUSK, RayleighSky(0.6), sun, 1, rng, sigma)
+        a, n = _run(auto, DUSK, u1, u2)[0], _run(never, DUSK, u1, u2)[0]
+        on += auto.model_error_state().active
+        if a.status == n.status == EstimateStatus.OK:
+            compared += 1
+            assert abs(float(np.dot(a.direction, n.direction))) > 1.0 - 1e-12
+            assert np.trace(a.covariance.reshape(3, 3)) >= np.trace(n.covariance.reshape(3, 3))
+    assert on > 50 and compared > 200
 
 
 def test_single_scattering_sky_leaves_the_estimator_as_it_was():

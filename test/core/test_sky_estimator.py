@@ -7,11 +7,15 @@ import math
 import numpy as np
 import pytest
 
+from polsun_core import geometry as g
 from polsun_core import information as info
+from polsun_core import sensor_model as sm
 from polsun_core import sky_fit
 from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
+from polsun_core.signs import MAX_LOG_ODDS, elevation_and_stddev, prior_log_odds
+from polsun_core.sky import BerrySky, predicted_angles
 
 HEAD = HeadGeometry.from_degrees(range(6), [0, 0, 72, 144, 216, 288], [90, 60, 60, 60, 60, 60])
 SIGMA = 0.002
@@ -138,3 +142,27 @@ def test_batch_orientation_is_checked():
         sky.estimate_batch(zeros, zeros, zeros.astype(int), orientation=np.zeros((2, 4)))
     with pytest.raises(ValueError, match=r"^orientation"):
         sky.estimate_batch(zeros, zeros, zeros.astype(int), orientation=np.zeros((3, 4)))
+
+
+def test_a_windows_epochs_count_once_in_the_sign_chain():
+    # Oracle: the chain's log-odds rebuilt from what each estimate publishes, its direction's
+    # elevation against its own 1σ (signs.prior_log_odds), counted 1/epochs_used: consecutive
+    # cycles share their older epochs, so their evidence would otherwise be counted again.
+    rng = np.random.default_rng(8)
+    sun_enu = g.from_azimuth_elevation(0.3, math.radians(0.4))
+    sky = BerrySky(0.6, 20.0)
+    estimator = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA, window_cycles=3))
+    log_odds, epochs = 0.0, []
+    for k in range(12):
+        r = g.rotation_from_ypr(math.radians(8.0 * k), 0.0, 0.0)  # a level head turning
+        phi, degree = predicted_angles(sky, r.T @ sun_enu, HEAD.rows[:, 0], HEAD.rows[:, 1])
+        u1, u2 = sm.forward(phi, degree, HEAD.unit_angle)
+        u1, u2 = u1 + rng.normal(0, SIGMA, 6), u2 + rng.normal(0, SIGMA, 6)
+        e = estimator.estimate(HEAD.sensor_ids, u1.tolist(), u2.tolist(), [0] * 6,
+                               g.quaternion_from_matrix(r).tolist())
+        elevation, sd = elevation_and_stddev(np.array(e.direction), e.covariance.reshape(3, 3),
+                                             np.array([0.0, 0.0, 1.0]))
+        log_odds = min(abs(log_odds + prior_log_odds(elevation, sd) / e.epochs_used), MAX_LOG_ODDS)
+        epochs.append(e.epochs_used)
+        assert estimator._sky.fit.signs.log_odds == pytest.approx(log_odds, rel=1e-9), k
+    assert epochs[-1] == 3 and 0.0 < log_odds < MAX_LOG_ODDS

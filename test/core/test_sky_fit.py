@@ -13,7 +13,15 @@ from polsun_core import information as info
 from polsun_core import sensor_model as sm
 from polsun_core.head import HeadGeometry
 from polsun_core.sky import BerrySky, RayleighSky, SkyModel, berry_angles, berry_views, predicted_angles
-from polsun_core.sky_fit import BATCH_CYCLES, CLOUD_REFERENCE_DEGREE, Degrees, SkyFit, SkyFitConfig
+from polsun_core.sky_fit import (
+    BATCH_CYCLES,
+    CLOUD_REFERENCE_DEGREE,
+    Degrees,
+    SkyFit,
+    SkyFitConfig,
+    shared_error_terms,
+)
+from polsun_core.sky_window import clamped_square_error
 from polsun_core.solvers import e_vectors, eigen, ml, ml_model
 
 HEAD = HeadGeometry.from_degrees(range(6), [0, 0, 72, 144, 216, 288], [90, 60, 60, 60, 60, 60])
@@ -524,3 +532,42 @@ def test_the_neutral_point_fit_finds_a_single_scattering_sky_and_a_berry_sky_fro
         if start_deg == 20.0:  # the configured default: its first block follows δ too
             first = np.radians(_angle_deg(out_f["direction"][:BATCH_CYCLES], suns[:BATCH_CYCLES]))
             assert math.sqrt(np.mean(first**2)) < 1.5 * math.sqrt(err_k)
+
+
+def test_clamped_square_error_is_the_truncated_normals():
+    # Oracle: draws of N(e, 1) kept where >= 0, against the q the model takes, max(e, 0).
+    rng = np.random.default_rng(40)
+    for e in (3.0, 1.0, 0.0, -0.7, -2.0, -2.5):
+        q = rng.normal(e, 1.0, 2_000_000)
+        q = q[q >= 0.0]
+        assert clamped_square_error(e, 1.0) == pytest.approx(np.mean((q - max(e, 0.0)) ** 2), rel=0.02)
+    assert clamped_square_error(20.0, 4.0) == pytest.approx(4.0, rel=1e-12)
+    # the asymptotic branch joins the exact one
+    below, above = clamped_square_error(-30.0 - 1e-9, 1.0), clamped_square_error(-30.0 + 1e-9, 1.0)
+    assert below == pytest.approx(above, rel=1e-6)
+
+
+def test_shared_error_terms_are_those_of_perturbed_solutions():
+    # Oracle: errors drawn from C added to noise-free angles of the Berry sky, each set solved
+    # again by ml_model: the spread of the suns, the mean χ² they leave and the spread of δ²'s
+    # score are what shared_error_terms says.
+    rng = np.random.default_rng(41)
+    sky = BerrySky(1.0, 20.0)
+    suns = _suns(6, 42, 15.0, 70.0)
+    draws = 4000
+    for sun in suns:
+        phi, degree = predicted_angles(sky, sun, A, B)
+        w = (degree / 0.005) ** 2
+        root = rng.normal(size=(6, 6)) * math.radians(0.05)
+        cov = root @ root.T
+        e = rng.multivariate_normal(np.zeros(6), cov, draws)
+        s = ml_model(sky, A, B, phi + e, np.broadcast_to(w, e.shape), np.broadcast_to(sun, (draws, 3)))
+        res = info.model_residuals(sky, phi, A, B, sun, with_delta=True)
+        tangent, expected, wobble = shared_error_terms(w[None], res.jacobian[None], cov[None],
+                                                       res.delta_derivative[None])
+        t = np.einsum("ij,ni->nj", res.basis, s - sun)  # tangent displacements
+        np.testing.assert_allclose(np.cov(t.T), tangent[0], rtol=0.1, atol=0.03 * np.abs(tangent[0]).max())
+        after = info.model_residuals(sky, phi + e, A, B, s, with_delta=True)
+        assert np.mean(np.sum(w * after.residual**2, axis=-1)) == pytest.approx(expected[0], rel=0.1)
+        score = np.sum(w * res.delta_derivative * after.residual, axis=-1)
+        assert np.std(score) == pytest.approx(wobble[0], rel=0.1)

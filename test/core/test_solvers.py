@@ -6,6 +6,9 @@ import numpy as np
 import pytest
 
 from polsun_core import geometry as g
+from polsun_core import information as info
+from polsun_core import solvers
+from polsun_core.sky import BerrySky, RayleighSky, predicted_angles
 from polsun_core.solvers import SOLVERS, e_vectors, solve
 
 
@@ -106,3 +109,87 @@ def test_e_vectors_match_geometry_eq12():
     az, el = np.array([0.2, 1.0]), np.array([0.5, 1.4])
     m = g.mount_matrix(az, el)
     np.testing.assert_allclose(e_vectors(m[:, 0], m[:, 1], [0.3, -1.2]), g.e_vector_head([0.3, -1.2], az, el))
+
+
+def _berry_cycles(count, seed):
+    """Random 3-5 sensor heads under a Berry sky (δ 15-30°), 2 mV-like angle noise, eq. 5-like
+    weights: the cycles where φ turns fastest (sensors near the sun or a neutral point) and the
+    fewest sensors hold the sun."""
+    rng = np.random.default_rng(seed)
+    cycles = []
+    for _ in range(count):
+        n = int(rng.integers(3, 6))
+        a_az, a_el = rng.uniform(-np.pi, np.pi, n), rng.uniform(np.radians(30.0), np.radians(90.0), n)
+        rows = g.mount_matrix(a_az, a_el)
+        sky = BerrySky(1.0, float(rng.uniform(15.0, 30.0)))
+        sun = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), np.arcsin(rng.uniform(0.26, 1.0)))
+        phi, degree = predicted_angles(sky, sun, rows[:, 0], rows[:, 1])
+        sd = 0.003 / np.maximum(degree, 1e-3)
+        cycles.append((sky, rows[:, 0], rows[:, 1], phi + rng.normal(0.0, sd), 1.0 / (sd * sd + 1e-4), sun))
+    return cycles
+
+
+def _model_gauss_newton(sky, a, b, phi, w, start, damped):
+    """solvers.gauss_newton on the Berry model's residuals (ml_model's), with the number of
+    linearisations it took."""
+    calls = [0]
+
+    def linearize(sub, s):
+        calls[0] += 1
+        out = info.model_residuals(sky, phi[None], a, b, s)
+        return out.residual, out.jacobian, out.basis
+    s = solvers.gauss_newton(np.array(start[None], dtype=float), w[None], linearize, damped)[0]
+    return s, calls[0]
+
+
+def _cost(sky, a, b, phi, w, s):
+    return float(np.sum(w * info.model_residuals(sky, phi, a, b, s).residual ** 2))
+
+
+def test_damped_gauss_newton_converges_where_the_undamped_one_cycles():
+    # Oracles: undamped Gauss-Newton on the same residuals, and the cost on a ring of points
+    # around the solution (a minimum has no lower neighbour). Where the solution is one to use
+    # (well conditioned, its residuals consistent) the undamped iteration ran out of steps in
+    # some cycles, the damped one in none.
+    stuck = {True: 0, False: 0}
+    checked = 0
+    for sky, a, b, phi, w, _ in _berry_cycles(1000, 31):
+        start = solvers.ml(a, b, phi, w, solvers.eigen(e_vectors(a, b, phi), w))
+        for damped in (True, False):
+            s, calls = _model_gauss_newton(sky, a, b, phi, w, start, damped)
+            res = info.model_residuals(sky, phi, a, b, s)
+            cost = float(np.sum(w * res.residual**2))
+            usable = (info.reciprocal_condition(info.fisher_information(res.jacobian, w)) >= 1e-3
+                      and (w.size < 3 or cost < info.chi2_quantile(0.999, w.size - 2)))
+            stuck[damped] += usable and calls >= solvers.ML_MAX_ITERATIONS
+            if not damped:
+                continue
+            assert cost <= _cost(sky, a, b, phi, w, start) * (1.0 + 1e-12)  # never uphill
+            # (an inconsistent cycle's cost can be torn: a sensor's φ turns by π/2 across a
+            # neutral point, and its solution sit at the edge)
+            if usable and calls < solvers.ML_MAX_ITERATIONS:
+                checked += 1
+                basis = info.tangent_basis(s)
+                ring = [s + 1e-3 * (np.cos(t) * basis[:, 0] + np.sin(t) * basis[:, 1])
+                        for t in np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)]
+                lowest = min(_cost(sky, a, b, phi, w, p / np.linalg.norm(p)) for p in ring)
+                assert lowest >= cost * (1 - 1e-9)
+    assert stuck[False] >= 2 and stuck[True] == 0, stuck
+    assert checked > 900
+
+
+def test_damped_gauss_newton_takes_undamped_steps_where_it_converges_well():
+    # Little noise and many sensors: quadratic convergence, no step rejected, the solution is
+    # undamped Gauss-Newton's (to its stop, ML_STEP_TOLERANCE: the last steps, too small to
+    # matter, may be extended).
+    rng = np.random.default_rng(32)
+    for _ in range(50):
+        _, _, a, b = _head(rng, 8)
+        sun = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), rng.uniform(0.3, 1.4))
+        phi = np.arctan2(b @ sun, a @ sun) + rng.normal(0.0, 1e-3, 8)
+        w = np.full(8, 1e6)
+        start = sun + rng.normal(0.0, 0.05, 3)
+        start /= np.linalg.norm(start)
+        np.testing.assert_allclose(solvers.ml_model(RayleighSky(), a, b, phi, w, start),
+                                   solvers.ml(a, b, phi, w, start), rtol=0,
+                                   atol=0.1 * solvers.ML_STEP_TOLERANCE)

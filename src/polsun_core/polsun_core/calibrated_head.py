@@ -21,10 +21,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from polsun_core import calibration as cal
-from polsun_core import information as info
 from polsun_core.calibration_parameters import Calibration
 from polsun_core.geometry import HALF_PI, wrap_half_turn
-from polsun_core.head import EstimateStatus, HeadGeometry
+from polsun_core.head import HeadGeometry
 from polsun_core.model_error import ModelErrorState
 from polsun_core.pipeline import BatchEstimate, Estimate, EstimatorConfig, SunEstimator
 from polsun_core.sky_fit import SkyFitState
@@ -87,18 +86,15 @@ class CalibratedHead:
         c1, c2 = self.correct(np.asarray(u1, dtype=float), np.asarray(u2, dtype=float))
         return c1.tolist(), c2.tolist()
 
-    def sun_covariance(self, u1: FloatArray, u2: FloatArray, sun: FloatArray,
-                       weight: FloatArray) -> FloatArray:
-        """The calibration's share (..., 3, 3) of the covariance of the sun `sun` (..., 3) solved
-        from measured voltages (..., n) with `weight` (..., n) (0 = not used): its parameters'
-        joint covariance through each φ residual's sensitivity and the solution's (ds/dφ)."""
-        geometry, errors = self.calibration.geometry, self.calibration.errors
-        sens = cal.angle_sensitivity(u1, u2, sun, geometry, errors, self._mount)
-        angle_cov = cal.angle_covariance(np.nan_to_num(sens), self.calibration.covariance)
-        rows = self._rows
-        _, jac, basis = info.residuals(np.zeros(np.shape(weight)), rows[:, 0], rows[:, 1], sun)
-        return cal.sun_covariance(jac, np.asarray(weight, dtype=float), basis, angle_cov)
-
+    def angle_covariance(self, u1: FloatArray, u2: FloatArray, sun: FloatArray) -> FloatArray:
+        """sky_kernel.SharedErrors: the covariance (..., n, n) of the φ errors the calibration's own
+        uncertainty leaves in corrected voltages (..., n) (`correct`'s), for suns (..., 3): its
+        parameters' joint covariance through each φ residual's sensitivity."""
+        e = self.calibration.errors
+        raw1 = np.asarray(u1, dtype=float) * (1.0 + e.gain[:, 0]) + e.offset[:, 0]
+        raw2 = np.asarray(u2, dtype=float) * (1.0 + e.gain[:, 1]) + e.offset[:, 1]
+        sens = cal.angle_sensitivity(raw1, raw2, sun, self.calibration.geometry, e, self._mount)
+        return cal.angle_covariance(np.nan_to_num(sens), self.calibration.covariance)
 
 
 def _wrap(angle: float) -> float:
@@ -130,10 +126,13 @@ class CalibratedEstimator:
 
     The published φ of each sensor is in its mounts (ψ + c); its σ is the noise's alone, the
     calibration's share is in the sun's covariance, with the correlations of what the sensors
-    share. That share is linearised through the single-scattering weighted solution; with the
-    sky fit (`fit_sky_model`) it is the same first-order term, not the sky fit's own
-    sensitivity. One cycle at a time: with window_cycles > 1 the older epochs would share the
-    same calibration errors, which this does not propagate, so it is refused.
+    share: the calibration is the inner estimator's shared errors (sky_kernel.SharedErrors,
+    `CalibratedHead.angle_covariance`). The estimator carries them through its own solution's
+    sensitivity into the covariance before it decides the sign, and expects the χ² they leave
+    in its residuals, so neither the sky fit's covariance inflation nor the single-scattering
+    model-error check counts a poor calibration a second time. One cycle at a time: with
+    window_cycles > 1 the older epochs would share the same calibration errors, which this
+    does not propagate, so it is refused.
     """
 
     def __init__(self, calibration: Calibration, config: EstimatorConfig | None = None,
@@ -155,12 +154,11 @@ class CalibratedEstimator:
             TurnedGeometry(g.sensor_ids, g.mount_azimuth, g.mount_elevation, self.head.unit_angle(),
                            turn=self._turn),
             dataclasses.replace(config, voltage_noise_stddev=tuple(self.head.noise(noise).tolist())),
-            kernel)
+            kernel, self.head)
         e = calibration.errors
         self._channels = {sid: (float(e.offset[i, 0]), 1.0 + float(e.gain[i, 0]),
                                 float(e.offset[i, 1]), 1.0 + float(e.gain[i, 1]))
                           for i, sid in enumerate(g.sensor_ids)}
-        self._index = {sid: i for i, sid in enumerate(g.sensor_ids)}
 
     def reset(self) -> None:
         self._inner.reset()
@@ -185,37 +183,16 @@ class CalibratedEstimator:
             c1.append((x1 - b1) / g1)
             c2.append((x2 - b2) / g2)
         out = self._inner.estimate(sensor_ids, c1, c2, channel_status, orientation, sun_elevation)
-        n = self.geometry.size
-        raw1, raw2 = np.full(n, np.nan), np.full(n, np.nan)
-        for sid, x1, x2 in zip(sensor_ids, u1, u2):
-            i = self._index.get(sid)
-            if i is not None:
-                raw1[i], raw2[i] = x1, x2
-        weight = np.array([1.0 / (m.phi_stddev * m.phi_stddev) if m.used else 0.0 for m in out.measurements])
         measurements = tuple(dataclasses.replace(m, phi=_wrap(m.phi + c))
                              for m, c in zip(out.measurements, self._turn_floats))
-        if out.status == EstimateStatus.INSUFFICIENT:
-            return dataclasses.replace(out, measurements=measurements)
-        cov = out.covariance.reshape(3, 3) + self.head.sun_covariance(raw1, raw2, out.direction, weight)
-        az_sd, el_sd = info.azimuth_elevation_stddev(out.direction, cov)
-        return dataclasses.replace(out, measurements=measurements, covariance=cov.reshape(9),
-                                   azimuth_stddev=float(az_sd), elevation_stddev=float(el_sd))
+        return dataclasses.replace(out, measurements=measurements)
 
     def estimate_batch(self, u1: FloatArray, u2: FloatArray, channel_status: NDArray[np.int64],
                        sensors_ignored: NDArray[np.int64] | None = None) -> BatchEstimate:
         """`SunEstimator.estimate_batch` of the calibrated head (columns in geometry order)."""
         c1, c2 = self.head.correct(u1, u2)
         out = self._inner.estimate_batch(c1, c2, channel_status, sensors_ignored)
-        weight = np.where(out.used, 1.0 / out.phi_stddev**2, 0.0)
-        # cycles without a sun (NaN) get NaN anyway; a placeholder keeps the algebra finite
-        direction = np.where(np.isfinite(out.direction), out.direction, (0.0, 0.0, 1.0))
-        extra = self.head.sun_covariance(np.asarray(u1, dtype=float), np.asarray(u2, dtype=float),
-                                         direction, weight)
-        cov = out.covariance.reshape(-1, 3, 3) + extra
-        az_sd, el_sd = info.azimuth_elevation_stddev(out.direction, cov)
-        return dataclasses.replace(out, phi=wrap_half_turn(out.phi + self._turn),
-                                   covariance=cov.reshape(-1, 9), azimuth_stddev=az_sd,
-                                   elevation_stddev=el_sd)
+        return dataclasses.replace(out, phi=wrap_half_turn(out.phi + self._turn))
 
 
 def estimator_for(geometry: HeadGeometry, config: EstimatorConfig,

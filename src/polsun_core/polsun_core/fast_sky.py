@@ -52,6 +52,7 @@ from polsun_core.solvers import (
 Vec = tuple[float, float, float]
 
 _HALF_PI = 0.5 * math.pi
+_PAIRS = [(i, j) for i in range(3) for j in range(3)]
 _LN10 = sm.LN10
 _PI = math.pi
 _INF = math.inf
@@ -357,6 +358,8 @@ def gauss_newton(model: _Model, phi: Sequence[float], w: Sequence[float], start:
             if cost > best:
                 sx, sy, sz = ax, ay, az
             break
+    else:
+        sx, sy, sz = ax, ay, az  # out of steps: the last one was not tried
     return sx, sy, sz
 
 
@@ -550,14 +553,59 @@ def _delta_terms(solved: _Solved) -> tuple[float, float, float, float]:
     return jwg0, jwg1, gg - (jwg0 * (i00 * jwg0 + i01 * jwg1) + jwg1 * (i01 * jwg0 + i11 * jwg1)), score
 
 
+def _shared(solved: _Solved, shared: Sequence[Sequence[float]]) -> tuple[float, float, float, float, float]:
+    """SkyFit._shared of one cycle: the tangent covariance (t00, t01, t11), the expected χ² and
+    δ²'s score's 1σ of the errors `shared` (m × m) the measurements share beyond their noise."""
+    _, j0, j1, _, g, _ = solved.linear
+    w = solved.weight
+    a0 = [wi * x for wi, x in zip(w, j0)]
+    a1 = [wi * x for wi, x in zip(w, j1)]
+    m00 = m01 = m11 = diagonal = 0.0
+    for i, row in enumerate(shared):
+        c0 = c1 = 0.0
+        for j, cij in enumerate(row):
+            c0 += cij * a0[j]
+            c1 += cij * a1[j]
+        m00 += a0[i] * c0
+        m01 += a0[i] * c1
+        m11 += a1[i] * c1
+        diagonal += w[i] * row[i]
+    i00, i01, i11 = _inverse(*_fisher(j0, j1, w))
+    # F⁻¹ M F⁻¹ and tr(F⁻¹ M)
+    p00, p01 = i00 * m00 + i01 * m01, i00 * m01 + i01 * m11
+    p10, p11 = i01 * m00 + i11 * m01, i01 * m01 + i11 * m11
+    expected = diagonal - (p00 + p11)
+    wobble = 0.0
+    if g is not None:
+        gu = [gi if u else 0.0 for gi, u in zip(g, solved.used)]
+        v0 = v1 = 0.0
+        for x, y, gi in zip(a0, a1, gu):
+            v0 += x * gi
+            v1 += y * gi
+        k0, k1 = i00 * v0 + i01 * v1, i01 * v0 + i11 * v1
+        h = [wi * gi - (x * k0 + y * k1) for wi, gi, x, y in zip(w, gu, a0, a1)]
+        hch = 0.0
+        for i, row in enumerate(shared):
+            ci = 0.0
+            for j, cij in enumerate(row):
+                ci += cij * h[j]
+            hch += h[i] * ci
+        wobble = sqrt(hch) if hch > 0.0 else 0.0
+        if not isfinite(wobble):
+            wobble = 0.0
+    return (p00 * i00 + p01 * i01, p00 * i01 + p01 * i11, p10 * i01 + p11 * i11,
+            expected if isfinite(expected) else 0.0, wobble)
+
+
 def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[float],
               noise_var: Sequence[float], used: Sequence[bool], start: Vec, views: Views | None,
               prior_axis: Vec, degree: Sequence[float] | None = None, degree_var: Sequence[float] = (),
-              epochs: int = 1) -> CycleFit:
+              epochs: int = 1, shared: Sequence[Sequence[float]] | None = None) -> CycleFit:
     """`fit.fit` of one cycle (hemisphere prior on `prior_axis`), with its window and sign chain:
     rows a, b, φ, σ_φ² and use of its measurements; `views` (berry_views of the rows and the
     vertical) for the Berry model, None for Rayleigh; the measured degrees (NaN: not tested) and
-    their variances for the cloud test (none without); `epochs` of the window in the cycle."""
+    their variances for the cloud test (none without); `epochs` of the window in the cycle;
+    `shared` (m × m): errors the measurements share beyond their noise."""
     window = fit.window
     fits_delta = fit.fits_delta
     q_at = window.square
@@ -579,6 +627,13 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
             count += u
         return chi2, count
     chi2, count = tally(solved)
+
+    def expected(solved: _Solved) -> tuple[float, float]:
+        """The shared errors' expected χ² and δ²'s score's 1σ from them."""
+        if shared is None:
+            return 0.0, 0.0
+        _, _, _, more, wobble = _shared(solved, shared)
+        return more, wobble
     error = 0.0
     if fits_delta:
         # SkyFit._settle, one cycle in its block
@@ -588,7 +643,9 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
             terms = None
             if count >= 3:
                 _, _, information, score = _delta_terms(solved)
-                terms = (weight * chi2, weight * (count - 2.0), weight * information, weight * score, fitted)
+                more, wobble = expected(solved)
+                terms = (weight * chi2, weight * (count - 2.0 + more), weight * information, weight * score,
+                         fitted, weight * wobble)
             moved = window.copy()
             _, after_list, totals, errors = moved.advance([terms])
             after, total, error = after_list[0], totals[0], errors[0]
@@ -615,7 +672,8 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
             norm = sqrt(x * x + y * y + z * z)
             solved = solved._replace(direction=(x / norm, y / norm, z / norm))
     elif count >= 3:
-        window.advance([(weight * chi2, weight * (count - 2.0), _NAN, _NAN, q_at)])
+        more, wobble = expected(solved)
+        window.advance([(weight * chi2, weight * (count - 2.0 + more), _NAN, _NAN, q_at, weight * wobble)])
     _, j0, j1, _, g, (e1, e2) = solved.linear
     w = solved.weight
     f00, f01, f11 = _fisher(j0, j1, w)
@@ -633,6 +691,10 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
     cov = [v * lam for v in (tx0 * e1[0] + tx1 * e2[0], tx0 * e1[1] + tx1 * e2[1], tx0 * e1[2] + tx1 * e2[2],
                              ty0 * e1[0] + ty1 * e2[0], ty0 * e1[1] + ty1 * e2[1], ty0 * e1[2] + ty1 * e2[2],
                              tz0 * e1[0] + tz1 * e2[0], tz0 * e1[1] + tz1 * e2[1], tz0 * e1[2] + tz1 * e2[2])]
+    if shared is not None:  # not inflated (SkyFit._summarise)
+        t00, t01, t11, _, _ = _shared(solved, shared)
+        rows = [(e1[k] * t00 + e2[k] * t01, e1[k] * t01 + e2[k] * t11) for k in range(3)]
+        cov = [c + rows[i][0] * e1[j] + rows[i][1] * e2[j] for c, (i, j) in zip(cov, _PAIRS)]
     s = solved.direction
     sign_ok = False
     if count >= 2:

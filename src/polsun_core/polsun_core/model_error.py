@@ -81,7 +81,7 @@ class _BirgeRatio:
         self.forget = forget
         self.chi2 = self.dof = 0.0
 
-    def add(self, chi2: float, dof: int) -> None:
+    def add(self, chi2: float, dof: float) -> None:
         if dof >= 1 and math.isfinite(chi2):
             self.chi2 = self.forget * self.chi2 + chi2
             self.dof = self.forget * self.dof + dof
@@ -151,7 +151,7 @@ class ModelErrorCheck:
             return np.zeros(count, dtype=bool)
         return (self._cycles + np.arange(count)) % DEGREE_TEST_EVERY == 0
 
-    def observe(self, chi2: float, dof: int, degree_chi2: float, degree_dof: int) -> bool:
+    def observe(self, chi2: float, dof: float, degree_chi2: float, degree_dof: int) -> bool:
         """Take a cycle's ordinary χ² and degree χ² (NaN where not due); whether the model error
         applies to this cycle, decided on the window including it (on the degree test's cycles:
         a sky changes slowly, and the decision costs as much as the rest of this)."""
@@ -163,7 +163,7 @@ class ModelErrorCheck:
         self._cycles += 1
         return self._active
 
-    def inflation(self, chi2: float, dof: int) -> float:
+    def inflation(self, chi2: float, dof: float) -> float:
         """Take a model-error solution's χ²; λ = max(1, the window's χ²/dof of those)."""
         self._inflation.add(chi2, dof)
         return self._lambda

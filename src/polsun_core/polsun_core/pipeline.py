@@ -35,6 +35,7 @@ from polsun_core.kernels import (
     CycleKernel,
     Epoch,
     FastKernel,
+    Fisher,
     KernelSettings,
     Matrix,
     Measured,
@@ -57,8 +58,14 @@ from polsun_core.signs import (
     prior_log_odds,
     tangent_elevation_and_stddev,
 )
-from polsun_core.sky_fit import MODEL_ERROR_DEFAULT_DEG, MODEL_ERROR_MAX_DEG, SkyFitConfig, SkyFitState
-from polsun_core.sky_kernel import SkyKernel
+from polsun_core.sky_fit import (
+    MODEL_ERROR_DEFAULT_DEG,
+    MODEL_ERROR_MAX_DEG,
+    SkyFitConfig,
+    SkyFitState,
+    shared_error_terms,
+)
+from polsun_core.sky_kernel import SharedErrors, SkyKernel
 from polsun_core.solvers import SOLVERS, e_vectors
 from polsun_core.validation import invalid, per_sensor
 
@@ -171,6 +178,18 @@ class EstimatorConfig:
             continuity_max_angle=self.continuity_max_angle)
 
 
+def _fisher_with_share(fisher: Fisher, share: Fisher) -> Fisher:
+    """(F⁻¹ + S)⁻¹ of a 2x2 F and a tangent covariance S: the information of a solution with the
+    errors its sensors share (S) in it; F where it is singular."""
+    f00, f01, f11 = fisher
+    det = f00 * f11 - f01 * f01
+    if not det > 0.0:
+        return fisher
+    c00, c01, c11 = f11 / det + share[0], -f01 / det + share[1], f00 / det + share[2]
+    det = c00 * c11 - c01 * c01
+    return (c11 / det, -c01 / det, c00 / det) if det > 0.0 else fisher
+
+
 FAST_PATH_MAX_MEASUREMENTS = 300
 """Measurements in one cycle (sensors x window epochs) up to which `estimate` uses the
 plain-Python fast kernel (polsun_core.fast_cycle); beyond it the numpy array kernel is faster
@@ -199,8 +218,10 @@ class SunEstimator:
     """
 
     def __init__(self, geometry: HeadGeometry, config: EstimatorConfig | None = None,
-                 kernel: str = "auto") -> None:
-        """kernel: `auto`, or `fast` / `arrays` for every cycle (the tests compare the two)."""
+                 kernel: str = "auto", shared_errors: SharedErrors | None = None) -> None:
+        """kernel: `auto`, or `fast` / `arrays` for every cycle (the tests compare the two);
+        shared_errors: errors the sensors' angles share beyond their noise (a calibration's,
+        calibrated_head), which the sky fit carries into its covariance (sky_kernel)."""
         if kernel not in KERNELS:
             invalid("kernel", f"unknown kernel {kernel!r}, expected one of {list(KERNELS)}")
         self.geometry = geometry
@@ -231,8 +252,9 @@ class SunEstimator:
         """Head rotation of the sign chain's last direction (None: the current head frame)."""
         self._window: deque[Epoch] = deque(maxlen=self.config.window_cycles - 1)
         self._sky = (SkyKernel(self._settings, self.config.sky_fit_config(), self._axis,
-                               self.config.degeneracy_threshold, kernel)
+                               self.config.degeneracy_threshold, kernel, shared_errors)
                      if self.config.fit_sky_model else None)
+        self._shared_errors = shared_errors
         # seed_lsq (the seed's own method, unweighted) is far from the χ² minimum and its
         # covariance from the ML one, which both tests assume: `auto` leaves it as it is.
         mode = self.config.model_error
@@ -281,8 +303,17 @@ class SunEstimator:
             return self._estimate_sky(v1, v2, status, rotation, ignored)
         kernel = self._kernel()
         measured = kernel.measure(v1, v2, status)
-        solution = self._with_model_error(kernel, v1, v2, measured, rotation,
-                                          kernel.solve(measured, self._window, rotation))
+        solution = kernel.solve(measured, self._window, rotation)
+        shared = None
+        if self._shared_errors is not None and solution.used >= 2:
+            weight = [0.0 if k in solution.rejected else wk for k, wk in enumerate(measured.weight)]
+            shared = self._shared_terms(np.array([v1]), np.array([v2]), np.array([weight]),
+                                        np.array([solution.direction]))
+        solution = self._with_model_error(kernel, v1, v2, measured, rotation, solution,
+                                          0.0 if shared is None else float(shared[1][0]))
+        if shared is not None:
+            (t00, t01), (_, t11) = shared[0][0].tolist()
+            solution = solution._replace(fisher=_fisher_with_share(solution.fisher, (t00, t01, t11)))
         n = self.geometry.size
         reason = measured.reason
         if solution.rejected:
@@ -329,24 +360,38 @@ class SunEstimator:
                               np.array(c.direction), np.array(c.covariance), c.angles, self.config.solver,
                               c.status, c.chi2, c.rcond, c.used, epochs, ignored)
 
+    def _shared_terms(self, u1: np.ndarray, u2: np.ndarray, weight: np.ndarray, s: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+        """The shared errors' tangent covariance (N, 2, 2) and expected χ² (N,) of cycles' single-
+        scattering solutions s (N, 3) of weights (N, n) (sky_fit.shared_error_terms)."""
+        assert self._shared_errors is not None
+        rows = self._settings.rows
+        _, jac, _ = info.residuals(np.zeros(weight.shape), rows[:, 0], rows[:, 1], s)
+        tangent, expected, _ = shared_error_terms(weight, jac,
+                                                  self._shared_errors.angle_covariance(u1, u2, s))
+        return tangent, expected
+
     def _with_model_error(self, kernel: CycleKernel, v1: Sequence[float], v2: Sequence[float],
-                          measured: Measured, rotation: Matrix | None, solution: Solution) -> Solution:
+                          measured: Measured, rotation: Matrix | None, solution: Solution,
+                          expected: float = 0.0) -> Solution:
         """The cycle's solution under the model-error check: the ordinary one, or while the
         model error is on, the cycle re-solved with model-error weights at it and its Fisher
         information divided by the inflation.  A degenerate cycle stays as it is: its geometry,
-        not the sky, is what is wrong with it."""
+        not the sky, is what is wrong with it.  `expected`: the χ² that errors the sensors
+        share (shared_errors) leave, which the angle test and the inflation expect beyond the
+        noise's dof."""
         if solution.used < 2:
             return solution
         degree_chi2, degree_dof = (kernel.degree_test(v1, v2, measured, solution)
                                    if self._check.degree_test_due else (math.nan, 0))
-        angle_dof = solution.used - 2 if self._angle_test else 0
+        angle_dof = solution.used - 2 + expected if self._angle_test else 0
         if not self._check.observe(solution.chi2, angle_dof, degree_chi2, degree_dof) \
                 or solution.rcond < self.config.degeneracy_threshold:
             return solution
         again = kernel.solve(measured, self._window, rotation, Reweighting(
             solution.direction, self._model_error_variance, solution.rejected, solution.basis,
             solution.fisher, self._readmit_limit))
-        inflation = self._check.inflation(again.chi2, again.used - 2)
+        inflation = self._check.inflation(again.chi2, again.used - 2 + expected)
         f00, f01, f11 = again.fisher
         return again._replace(fisher=(f00 / inflation, f01 / inflation, f11 / inflation))
 
@@ -465,9 +510,21 @@ class SunEstimator:
         rows = st.rows
         # The rows are shared by all cycles: (n, 3) rather than broadcast to (N, n, 3), so the
         # projections are matrix products.
-        out = self._batch_model_error(
-            solve_arrays(st.solver, rows[:, 0], rows[:, 1], phi, weight, st.chi2), u1, u2, phi, degree,
-            weight)
+        ordinary = solve_arrays(st.solver, rows[:, 0], rows[:, 1], phi, weight, st.chi2)
+        shared = None
+        if self._shared_errors is not None:
+            with np.errstate(invalid="ignore"):
+                shared = self._shared_terms(u1, u2, np.where(ordinary.outlier, 0.0, weight),
+                                            np.where(np.isfinite(ordinary.direction), ordinary.direction,
+                                                     (0.0, 0.0, 1.0)))
+        out = self._batch_model_error(ordinary, u1, u2, phi, degree, weight,
+                                      None if shared is None else shared[1])
+        if shared is not None:
+            # F⁻¹ + the shared errors' share, back as information (unchanged where F is singular)
+            with np.errstate(invalid="ignore", over="ignore"):
+                joint = info.inverse_2x2(info.inverse_2x2(out.fisher) + shared[0])
+            keep = ~np.all(np.isfinite(joint), axis=(1, 2)) | (out.rcond <= 0.0)
+            out = out._replace(fisher=np.where(keep[:, None, None], out.fisher, joint))
         reason = np.where(out.outlier, sm.REASON_OUTLIER, reason)
         code = np.where(out.used < 2, _INSUFFICIENT,
                         np.where(out.rcond < self.config.degeneracy_threshold, _DEGENERATE,
@@ -487,7 +544,8 @@ class SunEstimator:
                 "chi2": np.where(insufficient, np.nan, out.chi2), "reciprocal_condition": out.rcond}
 
     def _batch_model_error(self, out: ArraySolution, u1: np.ndarray, u2: np.ndarray, phi: np.ndarray,
-                           degree: np.ndarray, weight: np.ndarray) -> ArraySolution:
+                           degree: np.ndarray, weight: np.ndarray, expected: np.ndarray | None = None
+                           ) -> ArraySolution:
         """`_with_model_error` over consecutive cycles (the check's tests do not depend on the
         inflation, so all cycles are observed first, then the re-solved ones inflated in order)."""
         st = self._settings
@@ -501,7 +559,8 @@ class SunEstimator:
                 degree[due], sm.degree_variance(u1[due], u2[due], st.unit_angle, st.noise),
                 (weight[due] > 0.0) & ~out.outlier[due], rows[:, 2], out.direction[due],
                 out.basis[due], out.fisher[due])
-        angle_dof = out.used[solved] - 2 if self._angle_test else np.zeros(solved.size, dtype=np.int64)
+        more = np.zeros(out.used.shape) if expected is None else expected
+        angle_dof = out.used[solved] - 2 + more[solved] if self._angle_test else np.zeros(solved.size)
         active = self._check.observe_many(out.chi2[solved], angle_dof, degree_chi2, degree_dof)
         idx = solved[active & (out.rcond[solved] >= self.config.degeneracy_threshold)]
         if idx.size == 0:
@@ -512,7 +571,7 @@ class SunEstimator:
                                          self._readmit_limit)
         again = solve_arrays(st.solver, a, b, phi[idx], reweighted, st.chi2)
         again.outlier[...] |= (weight[idx] > 0.0) & (reweighted == 0.0)  # kept out: outliers
-        inflation = self._check.inflation_many(again.chi2, again.used - 2)
+        inflation = self._check.inflation_many(again.chi2, again.used - 2 + more[idx])
         merged = []
         for name, before, part in zip(ArraySolution._fields, out, again):
             whole = before.copy()

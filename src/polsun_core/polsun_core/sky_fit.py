@@ -207,12 +207,14 @@ class _Sky:
 
     def __init__(self, model: SkyModel, a: np.ndarray, b: np.ndarray, zenith: np.ndarray,
                  delta: np.ndarray | None, views: BerryViews | None = None,
-                 spread: np.ndarray | None = None) -> None:
+                 spread: np.ndarray | None = None, shared: np.ndarray | None = None) -> None:
         self.model, self.a, self.b, self.zenith, self.delta = model, a, b, zenith, delta
         if views is None and isinstance(model, BerrySky):
             views = berry_views(a, b, zenith)
         self.views = views
         self.spread = spread
+        self.shared = shared
+        """(N, m, m): the φ errors the measurements share beyond their noise (`SkyFit.fit`)."""
 
     def at(self, idx: np.ndarray) -> _Sky:
         """The same for cycles idx."""
@@ -220,7 +222,8 @@ class _Sky:
         return _Sky(self.model, a, b, self.zenith if self.zenith.ndim == 1 else self.zenith[idx],
                     None if self.delta is None else self.delta[idx],
                     None if self.views is None else self.views.cycles(idx),
-                    None if self.spread is None else self.spread[idx])
+                    None if self.spread is None else self.spread[idx],
+                    None if self.shared is None else self.shared[idx])
 
     def residuals(self, phi: np.ndarray, s: np.ndarray, with_delta: bool) -> info.ModelResiduals:
         return info.model_residuals(self.model, phi, self.a, self.b, s, self.zenith, self.views, self.delta,
@@ -479,10 +482,17 @@ class SkyFit:
             information = np.sum(w * g * g, axis=-1) - np.einsum("...i,...ij,...j->...", jwg, finv, jwg)
         return chi2, count, information, np.sum(w * g * solved.residual, axis=-1)
 
-    def _summarise(self, solved: _Solved, inflation: np.ndarray | float,
-                   delta_error: np.ndarray | float) -> dict[str, np.ndarray]:
+    @staticmethod
+    def _shared(solved: _Solved, shared: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """`shared_error_terms` of the cycles."""
+        return shared_error_terms(solved.weight, solved.jacobian, shared, solved.delta_derivative)
+
+    def _summarise(self, solved: _Solved, inflation: np.ndarray | float, delta_error: np.ndarray | float,
+                   shared: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Step 5 with the window's inflation and the mean square error of q the model takes
-        (one value or one per cycle): covariance, χ², count, consistency, rcond."""
+        (one value or one per cycle), and the errors the measurements share (`_shared`; not
+        inflated: the inflation is what the residuals show beyond them): covariance, χ², count,
+        consistency, rcond."""
         w, used, jac, g = solved.weight, solved.used, solved.jacobian, solved.delta_derivative
         f = info.fisher_information(jac, w)
         chi2, count = solved.chi2()
@@ -498,17 +508,27 @@ class SkyFit:
                                                                                         (-1, 1, 1))
             basis = solved.basis
             cov = basis @ cov_t @ np.swapaxes(basis, -1, -2) * np.reshape(inflation, (-1, 1, 1))
+            if shared is not None:
+                cov = cov + basis @ self._shared(solved, shared)[0] @ np.swapaxes(basis, -1, -2)
         return {"covariance": cov, "chi2": chi2, "count": count, "consistent": consistent,
                 "outlier": solved.outlier, "clouded": solved.clouded, "rcond": info.reciprocal_condition(f),
                 "used": used}
 
-    def _terms(self, solved: _Solved, at: np.ndarray, weight: float = 1.0) -> list[Terms | None]:
+    def _terms(self, solved: _Solved, at: np.ndarray, weight: float = 1.0,
+               shared: np.ndarray | None = None) -> list[Terms | None]:
         """The cycles as NuisanceWindow.advance takes them, fitted at q = δ² `at` (rad², one per
         cycle), each counted `weight` (1 / epochs of a window, whose epochs consecutive cycles
-        share)."""
+        share). The χ² that errors the measurements share (`shared`, `_shared`) are expected to
+        leave counts as dof: the inflation is what the residuals show beyond noise and them."""
         chi2, count, information, score = (v.tolist() for v in self._window_terms(solved))
-        return [(weight * c, weight * (n - 2.0), weight * i, weight * sc, q) if n >= 3 else None
-                for c, n, i, sc, q in zip(chi2, count, information, score, at.tolist())]
+        expected = wobble = [0.0] * len(chi2)
+        if shared is not None:
+            _, more, spread = self._shared(solved, shared)
+            expected, wobble = more.tolist(), spread.tolist()
+        return [(weight * c, weight * (n - 2.0 + e), weight * i, weight * sc, q, weight * o)
+                if n >= 3 else None
+                for c, n, i, sc, q, e, o in zip(chi2, count, information, score, at.tolist(), expected,
+                                                 wobble)]
 
     class _Taken(NamedTuple):
         """What the window made of the cycles: the states before each block, q (as the model
@@ -577,7 +597,7 @@ class SkyFit:
                                    solved.direction[group] if again else start[group],
                                    None if degrees is None else degrees.at(group), rounds=1 if again else 2)
                 solved = solved.merged(group, part)
-                for k, cycle in zip(group.tolist(), self._terms(part, fitted[group], weight)):
+                for k, cycle in zip(group.tolist(), self._terms(part, fitted[group], weight, sub.shared)):
                     terms[k] = cycle
         step = solved.sensitivity() * (taken.after - fitted)[:, None]
         s = solved.direction + np.einsum("nij,nj->ni", solved.basis, step)
@@ -587,7 +607,8 @@ class SkyFit:
             zenith: Zenith = (0.0, 0.0, 1.0), prior_axis: np.ndarray | None = None,
             rows: tuple[np.ndarray, np.ndarray] | None = None,
             sun_elevation: np.ndarray | None = None, sun_elevation_stddev: float = 0.0,
-            degrees: Degrees | None = None, epochs: int = 1) -> dict[str, np.ndarray]:
+            degrees: Degrees | None = None, epochs: int = 1,
+            shared: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """Fit N cycles with the window's state at their start (`_settle` with one block): φ,
         noise variance σ_φ², use mask (N, n) in the rows' order; a start direction (N, 3) of
         either sign (e.g. the Rayleigh ml solution); the local vertical (head frame, (3,) or
@@ -600,21 +621,23 @@ class SkyFit:
         counts 1/epochs, as consecutive cycles share their older epochs. `sun_elevation` (N,)
         (rad, against `zenith`; from the ephemeris, a known site and the head's tilt) replaces
         the hemisphere prior as the sign's evidence. `degrees`: the measured degrees for the
-        cloud test (none without)."""
+        cloud test (none without). `shared` (N, m, m): errors the measurements share beyond
+        their noise (a calibration's, calibrated_head), in the covariance before the sign is
+        decided, and expected in the window's χ²."""
         a, b = (self.a, self.b) if rows is None else (np.asarray(rows[0]), np.asarray(rows[1]))
         zen = np.asarray(zenith, dtype=float)
         count = phi.shape[0]
-        sky = _Sky(self.model, a, b, zen, None)
+        sky = _Sky(self.model, a, b, zen, None, shared=shared)
         if self.fits_delta:
             sky.delta = np.full(count, self.window.delta_rad)
             sky.spread = np.full(count, self.window.square_stddev**2)
         solved = self._solve(sky, phi, noise_var, used, start, degrees)
         fitted = np.full(count, self.window.square)
-        terms = self._terms(solved, fitted, 1.0 / epochs)
+        terms = self._terms(solved, fitted, 1.0 / epochs, shared)
         solved, taken, inflation = self._settle(sky, solved, phi, noise_var, used, start, degrees, fitted,
                                                 terms, 1.0 / epochs, max(count, 1))
         self.window = taken.window
-        out = self._summarise(solved, inflation, taken.error)
+        out = self._summarise(solved, inflation, taken.error, shared)
         direction, p_wrong, sign_ok = self._signs(solved.direction, out["covariance"],
                                                   zen if prior_axis is None else prior_axis,
                                                   out["count"] >= 2, sun_elevation, sun_elevation_stddev,
@@ -624,7 +647,7 @@ class SkyFit:
 
     def fit_batch(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
                   zenith: np.ndarray, prior_axis: np.ndarray, turns: np.ndarray | None = None,
-                  degrees: Degrees | None = None) -> dict[str, np.ndarray]:
+                  degrees: Degrees | None = None, shared: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """`fit` of consecutive cycles BATCH_CYCLES at a time, each block with the window's state
         at its start, as `fit` called block after block, but vectorised over all N cycles
         (`_settle`). The covariance takes each block's inflation and q's information after each
@@ -634,17 +657,17 @@ class SkyFit:
         next's (None: the head frame stays)."""
         count = used.shape[0]
         zen = np.asarray(zenith, dtype=float)
-        sky = _Sky(self.model, self.a, self.b, zen, None)
+        sky = _Sky(self.model, self.a, self.b, zen, None, shared=shared)
         if self.fits_delta:
             sky.delta = np.full(count, self.window.delta_rad)
             sky.spread = np.full(count, self.window.square_stddev**2)
         solved = self._solve(sky, phi, noise_var, used, start, degrees)
         fitted = np.full(count, self.window.square)
-        terms = self._terms(solved, fitted)
+        terms = self._terms(solved, fitted, 1.0, shared)
         solved, taken, inflation = self._settle(sky, solved, phi, noise_var, used, start, degrees, fitted,
                                                 terms, 1.0, BATCH_CYCLES)
         self.window = taken.window
-        out = self._summarise(solved, inflation, taken.error)
+        out = self._summarise(solved, inflation, taken.error, shared)
         direction, sign_ok = self._chain_signs(solved.direction, out["covariance"], prior_axis,
                                                out["count"] >= 2, turns)
         out.update({"direction": direction, "sign_ok": sign_ok})
@@ -704,6 +727,31 @@ class SkyFit:
                 sign, _, ok[k] = chain.decide(rows[k], prior_log_odds(*elevation_from(dots[k], variances[k])))
                 out[k] = sign * s[k]
         return out, ok
+
+
+def shared_error_terms(weight: np.ndarray, jacobian: np.ndarray, shared: np.ndarray,
+                       delta_derivative: np.ndarray | None = None
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """What errors e ~ N(0, C), C (N, m, m), that the measurements share beyond their noise
+    (a calibration's) do to weighted least-squares suns of weights W (N, m) and Jacobians J
+    (N, m, 2): the suns' tangent covariance F⁻¹ Jᵀ W C W J F⁻¹ (N, 2, 2); the expected χ²
+    tr(W C) − tr(F⁻¹ Jᵀ W C W J) (N,), E[rᵀ W r] of the residuals r = (I − J F⁻¹ Jᵀ W) e they
+    leave; and, with dφ/dq g (N, m), the 1σ (N,) of δ²'s score gᵀ W r from them, √(hᵀ C h),
+    h = (I − W J F⁻¹ Jᵀ) W g (else 0)."""
+    w, jac = weight, jacobian
+    wj = w[..., None] * jac
+    m = np.einsum("nia,nij,njb->nab", wj, shared, wj)
+    with np.errstate(invalid="ignore", over="ignore"):
+        finv = info.inverse_2x2(info.fisher_information(jac, w))
+        tangent = finv @ m @ finv
+        expected = np.einsum("ni,nii->n", w, shared) - np.einsum("nab,nba->n", finv, m)
+        wobble = np.zeros(expected.shape)
+        if delta_derivative is not None:
+            g = delta_derivative
+            h = w * g - np.einsum("nia,na->ni", wj, np.einsum("nab,nib,ni->na", finv, wj, g))
+            wobble = np.sqrt(np.maximum(np.einsum("ni,nij,nj->n", h, shared, h), 0.0))
+    return (tangent, np.where(np.isfinite(expected), expected, 0.0),
+            np.where(np.isfinite(wobble), wobble, 0.0))
 
 
 def _merged(whole: np.ndarray, idx: np.ndarray, part: np.ndarray) -> np.ndarray:

@@ -20,7 +20,7 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import replace
-from typing import NamedTuple
+from typing import NamedTuple, Protocol
 
 import numpy as np
 
@@ -54,6 +54,17 @@ FAST_SKY_MAX_MEASUREMENTS = 250
 """Measurements of a cycle (sensors × window epochs) up to which `SkyKernel.cycle` runs the
 plain-float fit (polsun_core.fast_sky), beyond which the array code: the two cost the same
 between 192 and 384 sensors (bench/sky_accuracy.py --throughput)."""
+
+
+class SharedErrors(Protocol):
+    """Errors of a cycle's angles that its sensors share beyond their noise, e.g. a calibration's
+    uncertainty (calibrated_head.CalibratedHead), which the sky fit carries into each estimate's
+    covariance before it decides the sign, and expects in its residuals (sky_fit.SkyFit.fit)."""
+
+    def angle_covariance(self, u1: np.ndarray, u2: np.ndarray, sun: np.ndarray) -> np.ndarray:
+        """Covariance (..., n, n) of the φ errors of voltages (..., n) in the geometry's order, as
+        the estimator takes them, for suns (..., 3) of either sign."""
+        ...
 
 
 class FitInputs(NamedTuple):
@@ -103,9 +114,12 @@ class SkyKernel:
     """measure → sky fit (with the window) → status and sign, for one cycle or a batch."""
 
     def __init__(self, settings: KernelSettings, config: SkyFitConfig, prior_axis: np.ndarray,
-                 degeneracy_threshold: float, kernel: str = "auto") -> None:
+                 degeneracy_threshold: float, kernel: str = "auto",
+                 shared: SharedErrors | None = None) -> None:
         """kernel: `auto` (plain floats up to FAST_SKY_MAX_MEASUREMENTS measurements a cycle),
-        `fast` or `arrays` for every cycle (pipeline.KERNELS)."""
+        `fast` or `arrays` for every cycle (pipeline.KERNELS); `shared`: errors the sensors
+        share (evaluated at each cycle's single-scattering start)."""
+        self._shared = shared
         # Low degree is the fit's to weight, and a degree below the model's the fit's to gate.
         self._settings = replace(settings, min_degree=0.0)
         self._arrays = ArrayKernel(self._settings)
@@ -196,15 +210,16 @@ class SkyKernel:
             u += [fc.e_vector(ai, bi, p) for ai, bi, p in zip(a[n:], b[n:], phi[n:])]
             start = fc.gauss_newton([(*g, p, wi) for g, p, wi in zip(geometry, phi, start_w)],
                                     fc.eigen(u, start_w))
+            shared = self._shared_at(v1, v2, np.array(start), len(phi))
             out = fs.fit_cycle(self.fit, a, b, phi, noise_var, used, start, views, zenith, degree, degree_var,
-                               epochs)
+                               epochs, None if shared is None else shared.tolist())
             s, cov, chi2, count = out.direction, out.covariance, out.chi2, out.measurements
             rcond, outlier, clouded = out.rcond, out.outlier, out.clouded
             good = out.sign_ok and out.consistent
         else:
             degrees = Degrees(np.array([degree]), np.array([degree_var]))
             s, cov, chi2, count, rcond, outlier, clouded, good = self._fit_arrays(
-                a, b, phi, noise_var, used, start_w, zenith, degrees, epochs)
+                a, b, phi, noise_var, used, start_w, zenith, degrees, epochs, v1, v2)
         reason = list(measured.reason)
         for k in range(n):
             if clouded[k] or faint[k]:
@@ -220,15 +235,29 @@ class SkyKernel:
         return SkyCycle(measured, reason, s, cov, (float(angles[0]), float(angles[1]), float(angles[2]),
                                                    float(angles[3])), code, chi2, rcond, count)
 
+    def _shared_at(self, v1: Sequence[float], v2: Sequence[float], sun: np.ndarray, size: int
+                   ) -> np.ndarray | None:
+        """The shared errors' covariance (size, size) of one cycle at `sun`: the current sensors',
+        0 for a window's older epochs (none without shared errors)."""
+        if self._shared is None:
+            return None
+        n = len(v1)
+        out = np.zeros((size, size))
+        out[:n, :n] = self._shared.angle_covariance(np.array(v1, dtype=float), np.array(v2, dtype=float), sun)
+        return out
+
     def _fit_arrays(self, a: list[Vec], b: list[Vec], phi: list[float], noise_var: list[float],
                     used: list[bool], start_w: list[float], zenith: Sequence[float], degrees: Degrees,
-                    epochs: int) -> tuple[Vec, list[float], float, int, float, list[bool], list[bool], bool]:
+                    epochs: int, v1: Sequence[float], v2: Sequence[float]
+                    ) -> tuple[Vec, list[float], float, int, float, list[bool], list[bool], bool]:
         """The cycle through the array code (SkyFit.fit with N = 1), the reference."""
         ra, rb, p, w = np.array(a), np.array(b), np.array(phi), np.array(start_w)
         start = ml(ra, rb, p, w, eigen(e_vectors(ra, rb, p), w))
         zen = np.array(zenith, dtype=float)
+        shared = self._shared_at(v1, v2, start, len(phi))
         out = self.fit.fit(p[None], np.array(noise_var)[None], np.array(used)[None], start[None], zen, zen,
-                           rows=(ra[None], rb[None]), degrees=degrees, epochs=epochs)
+                           rows=(ra[None], rb[None]), degrees=degrees, epochs=epochs,
+                           shared=None if shared is None else shared[None])
         x, y, z = out["direction"][0].tolist()
         return ((x, y, z), out["covariance"][0].reshape(9).tolist(), float(out["chi2"][0]),
                 int(out["count"][0]), float(out["rcond"][0]), out["outlier"][0].tolist(),
@@ -260,7 +289,8 @@ class SkyKernel:
                 self.fit.signs.last = (x, y, z)
             # u_k = R_kᵀ R_(k-1) u_(k-1): the chain's direction from one cycle's frame into the next's
             turns = np.swapaxes(r, -1, -2) @ np.concatenate([r[:1], r[:-1]])
-        out = self.fit.fit_batch(phi0, noise_var, used, start, zenith, zenith, turns, degrees)
+        shared = None if self._shared is None else self._shared.angle_covariance(u1, u2, start)
+        out = self.fit.fit_batch(phi0, noise_var, used, start, zenith, zenith, turns, degrees, shared)
         if rotation is None or not len(rotation):
             self._last_rotation = None
         else:

@@ -46,8 +46,9 @@ def clamped_square_error(estimate: float, variance: float) -> float:
     model takes errs less (a single-scattering sky: half of variance on average)."""
     sd = math.sqrt(variance)
     a = -estimate / sd
-    if a > 8.0:  # the truncated normal's asymptotic moments (Mills' ratio a + 1/a − 2/a³)
-        return variance * (2.0 - 10.0 / (a * a)) / (a * a)
+    if a > 30.0:  # erfc underflows beyond ~38: the truncated normal's asymptotic moments
+        inv = 1.0 / (a * a)
+        return variance * inv * (2.0 - inv * (10.0 - 74.0 * inv))
     tail = 0.5 * math.erfc(a / math.sqrt(2.0))  # P(N(e, variance) >= 0)
     mills = math.exp(-0.5 * a * a) / math.sqrt(2.0 * math.pi) / tail
     mean = estimate + sd * mills
@@ -55,16 +56,16 @@ def clamped_square_error(estimate: float, variance: float) -> float:
     return spread + (mean - max(estimate, 0.0)) ** 2
 
 
-Terms = tuple[float, float, float, float, float]
+Terms = tuple[float, float, float, float, float, float]
 """A cycle as the window takes it: χ², dof, q's information and score, the q (rad²) it was
-fitted at."""
+fitted at, and the 1σ of the score that errors the sensors share (a calibration's) give it."""
 
 
 class NuisanceWindow:
     """The window's trackers of the module docstring (λ's χ² and dof sums, q = δ² and its
     information), in plain floats, shared by every path of the fit."""
 
-    __slots__ = ("chi2_sum", "dof_sum", "estimate", "forget", "information", "settled")
+    __slots__ = ("chi2_sum", "dof_sum", "estimate", "forget", "information", "settled", "shared")
 
     def __init__(self, forget: float, delta_deg: float) -> None:
         self.forget = forget
@@ -74,12 +75,17 @@ class NuisanceWindow:
         """rad⁻⁴ of q from the window (the prior's apart): Σ λᵏ g_k of the cycles' g."""
         self.settled = 0.0
         """Σ λ²ᵏ g_k, whence the variance of the window's estimate of a steady q (`error`)."""
+        self.shared = 0.0
+        """Σ λᵏ σ_k of the scores' 1σ σ_k from errors the sensors share: those do not average out
+        over the cycles, so they add up as fully correlated, and their share of q's variance is
+        (shared / total information)²."""
         self.chi2_sum = 0.0
         self.dof_sum = 0.0
 
     def copy(self) -> NuisanceWindow:
         other = NuisanceWindow(self.forget, 0.0)
         other.estimate, other.information, other.settled = self.estimate, self.information, self.settled
+        other.shared = self.shared
         other.chi2_sum, other.dof_sum = self.chi2_sum, self.dof_sum
         return other
 
@@ -108,8 +114,9 @@ class NuisanceWindow:
 
     @property
     def square_stddev(self) -> float:
-        """q's 1σ (rad²), inflated as the covariance is."""
-        return math.sqrt(self.inflation / self.total_information)
+        """q's 1σ (rad²), the noise's inflated as the covariance is, and the shared errors'."""
+        total = self.total_information
+        return math.sqrt(self.inflation / total + (self.shared / total) ** 2)
 
     @property
     def delta_stddev_deg(self) -> float:
@@ -129,27 +136,30 @@ class NuisanceWindow:
         mean square error of that q (`clamped_square_error`, uninflated) after each cycle."""
         lam, prior = self.forget, NEUTRAL_POINT_PRIOR_INFORMATION
         high = _SQUARE_RANGE[1]
-        q, information, settled = self.estimate, self.information, self.settled
+        q, information, settled, shared = self.estimate, self.information, self.settled, self.shared
         chi2_sum, dof_sum = self.chi2_sum, self.dof_sum
         states, after, total, error = [], [], [], []
         for k, cycle in enumerate(cycles):
             if block and k % block == 0:
                 state = NuisanceWindow(lam, 0.0)
-                state.estimate, state.information, state.settled = q, information, settled
+                state.estimate, state.information = q, information
+                state.settled, state.shared = settled, shared
                 state.chi2_sum, state.dof_sum = chi2_sum, dof_sum
                 states.append(state)
             if cycle is not None:
-                chi2, dof, gain, score, at = cycle
+                chi2, dof, gain, score, at, wobble = cycle
                 chi2_sum = lam * chi2_sum + chi2
                 dof_sum = lam * dof_sum + dof
                 if gain > 0.0 and math.isfinite(gain):
                     information = lam * information + gain
                     settled = lam * lam * settled + gain
+                    shared = lam * shared + wobble
                     q = min(max(q + (score - gain * (q - at)) / (prior + information), -high), high)
             after.append(max(q, 0.0))
             total.append(prior + information)
             total_information = prior + information
-            error.append(clamped_square_error(q, (prior + settled) / (total_information * total_information)))
-        self.estimate, self.information, self.settled = q, information, settled
+            error.append(clamped_square_error(q, (prior + settled + shared * shared)
+                                              / (total_information * total_information)))
+        self.estimate, self.information, self.settled, self.shared = q, information, settled, shared
         self.chi2_sum, self.dof_sum = chi2_sum, dof_sum
         return states, after, total, error

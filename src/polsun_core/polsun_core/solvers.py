@@ -208,15 +208,15 @@ def gauss_newton(s: np.ndarray, weight: np.ndarray,
       linearised model expects (2 gᵀp − pᵀ F p) and went at least half the radius doubles
       the radius, one that lowers it by less than TRUST_SHRINK sets it to half that step.
       Once the step to try is below ML_STEP_TOLERANCE the point it comes from is the
-      solution;
+      solution, and so is the last point tried after ML_MAX_ITERATIONS;
     - a step r times the last along its line (ACCELERATE_COSINE2), ACCELERATE_RATIO < |r| < 1,
       is the start of a geometric series, whose sum is the step / (1 − r): it is taken so
       (ACCELERATE_MAX times the step at most), the trust region guarding it. r near 1 is a
       slow crawl down a curved valley, r near −1 a zigzag across it.
 
     The radius starts infinite and Gauss-Newton's quadratic convergence makes each step a
-    small fraction of the last, so the iterates are undamped Gauss-Newton's wherever it
-    converges well.
+    small fraction of the last, so wherever it converges well the solution is undamped
+    Gauss-Newton's, to its stop (its last steps, too small to matter, may be extended).
     """
     count = s.shape[0]
     active = np.arange(count)
@@ -284,6 +284,9 @@ def gauss_newton(s: np.ndarray, weight: np.ndarray,
         active = active[~small]
         if active.size == 0:
             break
+    else:
+        if damped:  # out of steps: the last one was not tried, the point it was taken from was
+            s[active] = anchor[active]
     return s
 
 

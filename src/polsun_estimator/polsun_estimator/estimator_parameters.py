@@ -17,8 +17,9 @@ ESTIMATOR_PARAMETERS = (
                   "seed_lsq (seed eqs. 13-15), eigen (weighted TLS) or ml (maximum likelihood).",
                   default="ml"),
     ParameterSpec("min_degree_of_polarization", Parameter.Type.DOUBLE,
-                  "Sensors seeing a degree of polarization below this are not used (cloud).",
-                  default=0.05, floating_range=(0.0, 0.99)),
+                  "Single-scattering estimator (fit_sky_model ''): sensors seeing a degree of "
+                  "polarization below this are not used (cloud). The sky fit has no such gate: see "
+                  "cloud_degree_fraction.", default=0.05, floating_range=(0.0, 0.99)),
     ParameterSpec("window_cycles", Parameter.Type.INTEGER,
                   "Cycles fused (needs head_orientation; 1 = current cycle only).",
                   default=1, integer_range=(1, 1000)),
@@ -43,9 +44,15 @@ ESTIMATOR_PARAMETERS = (
                   "False-alarm probability of the residual test that drops outlier sensors.",
                   default=1e-3, floating_range=(1e-12, 0.5)),
     ParameterSpec("fit_sky_model", Parameter.Type.STRING,
-                  "'' = the single-scattering estimator (fastest); rayleigh or berry = the sky fit "
-                  "under that model: model-error weights, covariance inflation, soft weights for low "
-                  "degree, the sign from the probability of a wrong sign (docs/sky.md).", default=""),
+                  "berry or rayleigh = the sky fit under that model: model-error weights, covariance "
+                  "inflation, no degree gate but the cloud test (cloud_degree_fraction), berry's "
+                  "neutral-point distance fitted; '' = the single-scattering estimator, the "
+                  "fastest, for heads at 1 kHz (docs/sky.md).", default="berry"),
+    ParameterSpec("cloud_degree_fraction", Parameter.Type.DOUBLE,
+                  "Sky fit: a sensor whose degree of polarization is significantly below this "
+                  "fraction of the degree the sky model predicts there (times the cycle's maximum "
+                  "degree) is clouded and not used; 0 = no such test.", default=0.5,
+                  floating_range=(0.0, 1.0)),
     ParameterSpec("neutral_point_distance_deg", Parameter.Type.DOUBLE,
                   "deg, berry: the neutral points' distance from the sun (the fit's start).",
                   default=20.0, floating_range=(0.0, 45.0)),
@@ -91,6 +98,7 @@ def estimator_config(values: dict) -> EstimatorConfig:
         degeneracy_threshold=values["degeneracy_threshold"],
         chi2_significance=values["chi2_significance"],
         fit_sky_model=values["fit_sky_model"],
+        cloud_degree_fraction=values["cloud_degree_fraction"],
         neutral_point_distance_deg=values["neutral_point_distance_deg"],
         fit_neutral_point_distance=values["fit_neutral_point_distance"],
         model_error=values["model_error"],
