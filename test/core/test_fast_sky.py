@@ -49,12 +49,15 @@ def _random_config(rng: np.random.Generator, model: str, n: int) -> EstimatorCon
 
 
 def _cycles(rng: np.random.Generator, head: HeadGeometry, config: EstimatorConfig, count: int):
-    """(ids, u1, u2, status, orientation) of a Berry sky over a slowly turning, tilted head."""
+    """(ids, u1, u2, status, orientation, ephemeris elevation or None) of a Berry sky over a slowly
+    turning, tilted head."""
     n = head.size
     sky = BerrySky(float(rng.uniform(0.3, 0.8)), float(rng.uniform(10.0, 30.0)))
     sun_enu = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), rng.uniform(0.05, 1.5))
     ypr = rng.uniform(-np.pi, np.pi, 3) * (1.0, 0.1, 0.1)
     with_attitude = rng.random() < 0.6
+    # the ephemeris sun's elevation as the sign's evidence, in some runs (with the attitude)
+    elevation = float(np.arcsin(sun_enu[2])) + float(rng.normal(0.0, 0.01)) if rng.random() < 0.4 else None
     sigma = np.broadcast_to(np.asarray(config.voltage_noise_stddev), (n,))
     for _ in range(count):
         ypr = ypr + rng.normal(0, 0.05, 3) * (3.0, 1.0, 1.0)
@@ -70,10 +73,10 @@ def _cycles(rng: np.random.Generator, head: HeadGeometry, config: EstimatorConfi
         u2[rng.random(n) < 0.03] = rng.choice([2.0, -2.5])
         status = np.where(rng.random(n) < 0.05, rng.integers(1, 4, n), 0)
         q = g.quaternion_from_matrix(r).tolist() if with_attitude else None
-        yield list(head.sensor_ids), u1.tolist(), u2.tolist(), status.tolist(), q
+        yield list(head.sensor_ids), u1.tolist(), u2.tolist(), status.tolist(), q, elevation
 
 
-def _assert_same(fast, ref, where: str) -> None:
+def _assert_same(fast, ref, where: str, tol0: float = TOL) -> None:
     assert fast.status == ref.status, where
     assert [(m.sensor_id, m.used, m.reason) for m in fast.measurements] == \
         [(m.sensor_id, m.used, m.reason) for m in ref.measurements], where
@@ -82,22 +85,22 @@ def _assert_same(fast, ref, where: str) -> None:
     for name in ("phi", "phi_stddev", "degree"):
         np.testing.assert_allclose([getattr(m, name) for m in fast.measurements],
                                    [getattr(m, name) for m in ref.measurements],
-                                   rtol=TOL, atol=TOL, equal_nan=True, err_msg=f"{where} {name}")
+                                   rtol=tol0, atol=tol0, equal_nan=True, err_msg=f"{where} {name}")
     # A DEGENERATE cycle's solution is ill-conditioned by definition: rounding grows ~1/rcond.
-    tol = TOL / ref.reciprocal_condition if ref.status == EstimateStatus.DEGENERATE else TOL
+    tol = tol0 / ref.reciprocal_condition if ref.status == EstimateStatus.DEGENERATE else tol0
     np.testing.assert_allclose(fast.direction, ref.direction, rtol=0, atol=tol, equal_nan=True,
                                err_msg=f"{where} direction")
     if ref.status == EstimateStatus.INSUFFICIENT:
         return
-    np.testing.assert_allclose(fast.reciprocal_condition, ref.reciprocal_condition, rtol=tol, atol=TOL,
+    np.testing.assert_allclose(fast.reciprocal_condition, ref.reciprocal_condition, rtol=tol, atol=tol0,
                                err_msg=f"{where} reciprocal_condition")
     if ref.status == EstimateStatus.DEGENERATE:
         return
     scale = np.nanmax(np.abs(np.where(np.isinf(ref.covariance), np.nan, ref.covariance)), initial=0.0)
-    np.testing.assert_allclose(fast.covariance, ref.covariance, rtol=TOL, atol=TOL * scale, equal_nan=True,
+    np.testing.assert_allclose(fast.covariance, ref.covariance, rtol=tol0, atol=tol0 * scale, equal_nan=True,
                                err_msg=f"{where} covariance")
     for name in ("azimuth", "elevation", "azimuth_stddev", "elevation_stddev", "chi2"):
-        np.testing.assert_allclose(getattr(fast, name), getattr(ref, name), rtol=TOL, atol=TOL,
+        np.testing.assert_allclose(getattr(fast, name), getattr(ref, name), rtol=tol0, atol=tol0,
                                    equal_nan=True, err_msg=f"{where} {name}")
 
 
@@ -141,9 +144,9 @@ def test_fast_sky_fit_equals_the_array_path_on_random_cycles(model, unconverged)
         config = _random_config(rng, model, head.size)
         fast, ref = SunEstimator(head, config, "fast"), SunEstimator(head, config, "arrays")
         unconverged[0] = False
-        for k, (ids, u1, u2, status, q) in enumerate(_cycles(rng, head, config, 6)):
-            est = fast.estimate(ids, u1, u2, status, q)
-            other = ref.estimate(ids, u1, u2, status, q)
+        for k, (ids, u1, u2, status, q, elevation) in enumerate(_cycles(rng, head, config, 6)):
+            est = fast.estimate(ids, u1, u2, status, q, elevation)
+            other = ref.estimate(ids, u1, u2, status, q, elevation)
             if unconverged[0]:
                 break
             _assert_same(est, other, f"trial {trial} cycle {k}")
@@ -226,11 +229,13 @@ def test_fast_sky_fit_equals_the_array_path_with_a_calibration(model, unconverge
         fast = CalibratedEstimator(calibration, config, "fast")
         ref = CalibratedEstimator(calibration, config, "arrays")
         unconverged[0] = False
-        for k, (ids, u1, u2, status, q) in enumerate(_cycles(rng, head, config, 6)):
-            est, other = fast.estimate(ids, u1, u2, status, q), ref.estimate(ids, u1, u2, status, q)
+        for k, (ids, u1, u2, status, q, elevation) in enumerate(_cycles(rng, head, config, 6)):
+            est = fast.estimate(ids, u1, u2, status, q, elevation)
+            other = ref.estimate(ids, u1, u2, status, q, elevation)
             if unconverged[0]:
                 break
-            _assert_same(est, other, f"trial {trial} cycle {k}")
+            # the calibration's share at each path's own start, which agree to rounding
+            _assert_same(est, other, f"trial {trial} cycle {k}", 1e-10)
             a, b = fast.sky_state(), ref.sky_state()
             assert a is not None and b is not None
             for name in ("covariance_inflation", "neutral_point_distance_deg",

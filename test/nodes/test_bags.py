@@ -28,6 +28,7 @@ from polsun_common.bags import BagReader, BagWriter, typestore
 from polsun_common.stamps import nanoseconds
 from polsun_core.head import HeadGeometry
 from polsun_core.pipeline import SunEstimator
+from polsun_core.sky_fit import BATCH_CYCLES
 from polsun_estimator.estimator_node import EstimatorNode
 from polsun_estimator.estimator_parameters import estimator_config
 from polsun_estimator.process_bag import load_parameters, process_bag, terminal_progress
@@ -98,6 +99,34 @@ def assert_same_message(got, expected) -> None:
             assert a == b, (path, a, b)
 
 
+def assert_sky_batch_follows_per_cycle(got: dict[str, list], expected: dict[str, list]) -> None:
+    """The sky fit's batch against its per-cycle path, which the live node runs. The batch fits
+    BATCH_CYCLES at a time at δ's state before them, so each fit starts and stops (Gauss-Newton,
+    1e-5 rad) elsewhere than the per-cycle one's, its weights at the block's δ spread: every
+    discrete field (status, used, stamps) is exact, the measurements' floats to the last bits,
+    the directions within a fiftieth of their 1σ (seen: a hundredth), the covariance's trace
+    within a percent once δ is learnt (a quarter in the first block, while δ's 1σ falls fast),
+    the χ² within 2 (seen 1.5, rarely; its dof are 3-4)."""
+    for topic in OUTPUT_TYPES:
+        assert [t for t, _ in got[topic]] == [t for t, _ in expected[topic]]
+        for (_, a), (_, b) in zip(got[topic], expected[topic]):
+            for (path, x), (other, y) in zip(flatten(a), flatten(b), strict=True):
+                assert path == other
+                if not isinstance(x, float):
+                    assert x == y, (topic, path, x, y)
+                elif topic == "/polarization" and not (math.isnan(x) and math.isnan(y)):
+                    assert math.isclose(x, y, rel_tol=1e-10, abs_tol=1e-14), (path, x, y)
+    pairs = [(a, b) for (_, a), (_, b) in zip(got["/sun_estimate"], expected["/sun_estimate"])
+             if b.status == SunEstimate.STATUS_OK]
+    assert len(pairs) >= 100
+    for cycle, (a, b) in enumerate(pairs):
+        sigma = math.sqrt(b.covariance[0] + b.covariance[4] + b.covariance[8])
+        assert np.linalg.norm(direction(a) - direction(b)) < sigma / 50, cycle
+        trace = (a.covariance[0] + a.covariance[4] + a.covariance[8]) / sigma**2
+        assert abs(trace - 1.0) < (0.25 if cycle < BATCH_CYCLES else 0.01), (cycle, trace)
+        assert abs(a.chi2 - b.chi2) < 2.0, (cycle, a.chi2, b.chi2)
+
+
 def direction(msg: SunEstimate) -> np.ndarray:
     return np.array([msg.direction.x, msg.direction.y, msg.direction.z])
 
@@ -142,13 +171,19 @@ def test_written_bags_follow_rosbag2_jazzy_and_carry_definitions(tmp_path, volta
 
 
 # -- process_bag ----------------------------------------------------------------------------
-def test_batch_and_per_cycle_paths_write_the_same_messages(tmp_path, voltages_bag, parameters):
+@pytest.mark.parametrize("sky", ["", "berry"])
+def test_batch_and_per_cycle_paths_write_the_same_messages(tmp_path, voltages_bag, parameters, sky):
     batch, single = tmp_path / "batch", tmp_path / "single"
-    summary = process_bag(voltages_bag[0], batch, *parameters)
-    process_bag(voltages_bag[0], single, *parameters, per_cycle=True)
+    head, values = parameters
+    values = {**values, "fit_sky_model": sky}
+    summary = process_bag(voltages_bag[0], batch, head, values)
+    process_bag(voltages_bag[0], single, head, values, per_cycle=True)
     assert summary.cycles == CYCLES
     assert summary.statuses["ok"] > 0 and summary.statuses["insufficient"] > 0
     got, expected = read_outputs(batch), read_outputs(single)
+    if sky:
+        assert_sky_batch_follows_per_cycle(got, expected)
+        return
     for topic in OUTPUT_TYPES:
         assert [t for t, _ in got[topic]] == [t for t, _ in expected[topic]]
         for (_, a), (_, b) in zip(got[topic], expected[topic]):
@@ -190,7 +225,8 @@ def test_the_benchmarks_fast_input_is_the_recorded_one(tmp_path, sim_batch):
                [(p, "nan" if v != v else v) for p, v in flatten(b)]
 
 
-def test_sensor_sets_that_change_within_a_bag(tmp_path, sim_batch, parameters):
+@pytest.mark.parametrize("sky", ["", "berry"])
+def test_sensor_sets_that_change_within_a_bag(tmp_path, sim_batch, parameters, sky):
     """Cycles with sensors missing, reordered or unknown to the head go through the batch path
     as through the per-cycle one (the live node's mapping)."""
     source = tmp_path / "mixed"
@@ -210,11 +246,16 @@ def test_sensor_sets_that_change_within_a_bag(tmp_path, sim_batch, parameters):
             writer.write("/voltages", k, serialize_message(SensorVoltages(
                 header=header, cycle=k, sensors=sensors)))
     batch, single = tmp_path / "batch", tmp_path / "single"
-    process_bag(source, batch, *parameters)
-    process_bag(source, single, *parameters, per_cycle=True)
+    head, values = parameters
+    values = {**values, "fit_sky_model": sky}
+    process_bag(source, batch, head, values)
+    process_bag(source, single, head, values, per_cycle=True)
     got, expected = read_outputs(batch), read_outputs(single)
     assert len(got["/sun_estimate"]) == 600 and len(got["/sun_vector"]) > 100
     assert {m.header.frame_id for _, m in got["/sun_estimate"]} == {"polsun_head", "other_frame"}
+    if sky:
+        assert_sky_batch_follows_per_cycle(got, expected)
+        return
     for topic in OUTPUT_TYPES:
         assert [t for t, _ in got[topic]] == [t for t, _ in expected[topic]]
         for (_, a), (_, b) in zip(got[topic], expected[topic]):
@@ -300,7 +341,8 @@ def test_progress_only_on_a_terminal():
 def test_replayed_live_estimator_and_process_bag_agree(tmp_path, voltages_bag, parameters,
                                                        ros_context, executor):
     bag, stamps = voltages_bag
-    process_bag(bag, tmp_path / "offline", *parameters)
+    # The per-cycle path is the live node's to the last bit; the batch follows it (above).
+    process_bag(bag, tmp_path / "offline", *parameters, per_cycle=True)
     offline = read_outputs(tmp_path / "offline")
 
     estimator = EstimatorNode(context=ros_context, cli_args=[

@@ -20,7 +20,7 @@ from std_msgs.msg import Header
 from polsun_core import geometry, sensor_model
 from polsun_core.ephemeris import sun_direction_enu
 from polsun_core.head import HeadGeometry
-from polsun_core.pipeline import SunEstimator
+from polsun_core.pipeline import EstimatorConfig, SunEstimator
 from polsun_estimator.estimator_node import EstimatorNode
 from polsun_msgs.msg import PolarizationArray, SensorChannels, SensorVoltages, SunEstimate
 
@@ -68,6 +68,9 @@ def test_yaml_loads_into_the_estimator_parameters(estimator):
 
 
 def test_voltages_in_four_outputs_out_with_the_same_stamp(estimator, probe, executor):
+    # Noise-free voltages of a single-scattering sky, which is the default sky fit's with δ = 0.
+    assert estimator.set_parameters([Parameter("neutral_point_distance_deg", value=0.0),
+                                     Parameter("fit_neutral_point_distance", value=False)])[0].successful
     sun = geometry.from_azimuth_elevation(math.radians(123.0), math.radians(35.0))
     got: dict[str, list] = {"polarization": [], "sun_estimate": [], "reliable": [],
                             "sensor_data": []}
@@ -230,6 +233,8 @@ def test_the_sky_fit_is_a_parameter_and_its_state_is_on_diagnostics(estimator, p
 
 
 def test_the_model_error_check_is_a_parameter_and_its_state_is_on_diagnostics(estimator, probe, executor):
+    # The single-scattering estimator's check
+    assert estimator.set_parameters([Parameter("fit_sky_model", value="")])[0].successful
     result = estimator.set_parameters([Parameter("model_error", value="sometimes")])[0]
     assert not result.successful and "model_error" in result.reason
     reports = []
@@ -276,7 +281,9 @@ def test_the_sign_from_the_ephemeris_given_the_head_orientation(ros_context, exe
     node = EstimatorNode(context=ros_context, cli_args=[
         "--ros-args", "--params-file", str(CONFIG), "-p", "ephemeris_sign:=true",
         "-p", f"latitude_deg:={site[0]}", "-p", f"longitude_deg:={site[1]}",
-        "-p", f"altitude_m:={site[2]}"])
+        "-p", f"altitude_m:={site[2]}",
+        # noise-free voltages of a single-scattering sky: the default sky fit's with δ = 0
+        "-p", "neutral_point_distance_deg:=0.0", "-p", "fit_neutral_point_distance:=false"])
     executor.add_node(node)
     try:
         estimates, reports = [], []
@@ -305,9 +312,12 @@ def test_the_sign_from_the_ephemeris_given_the_head_orientation(ros_context, exe
     finally:
         node.destroy_node()
 
-    # The same cycle through the default estimator (the prior): the wrong sign, as claimed above.
+    # The same cycle through the estimator without the ephemeris (the prior): the wrong sign, as
+    # claimed above.
     head = HeadGeometry.from_degrees(HEAD["sensor_ids"], HEAD["mount_azimuth_deg"],
                                      HEAD["mount_elevation_deg"], HEAD["unit_angle_deg"])
-    prior = SunEstimator(head).estimate([c.sensor_id for c in msg.sensors], [c.u1 for c in msg.sensors],
-                                        [c.u2 for c in msg.sensors], [0] * len(msg.sensors))
+    config = EstimatorConfig(neutral_point_distance_deg=0.0, fit_neutral_point_distance=False)
+    prior = SunEstimator(head, config).estimate([c.sensor_id for c in msg.sensors],
+                                                [c.u1 for c in msg.sensors],
+                                                [c.u2 for c in msg.sensors], [0] * len(msg.sensors))
     assert float(np.dot(prior.direction, sun_head)) < -1.0 + 1e-9

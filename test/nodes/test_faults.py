@@ -140,10 +140,11 @@ def test_clouded_sensor_is_dropped_for_low_degree(ros_context, executor, probe):
     assert any(kv.key == "dropped.4:low_degree" for kv in warning.values)
 
 
-def test_clouded_sensor_is_caught_by_the_sky_fits_chi2_test_without_a_degree_gate(ros_context, executor,
-                                                                                    probe):
-    # The sky fit weights low degree instead of gating it (six sensors leave a χ² test), so a
-    # cloud's random E-vector must be caught as an outlier; it does not make it into the sun.
+def test_clouded_sensor_is_caught_by_the_sky_fit_without_a_constant_degree_gate(ros_context, executor,
+                                                                                   probe):
+    # The sky fit has no constant degree gate: a cloud's degree far below what the model
+    # predicts at the sensor (its cloud test), or its random E-vector (the χ² test), must be
+    # caught; it does not make it into the sun.
     run_chain(ros_context, executor, probe, 2.0, estimator_overrides={"fit_sky_model": "rayleigh"},
               clouded_sensors=[4], cloud_degree_range=[0.02, 0.1])
     assert len(probe.estimates) >= 40
@@ -160,7 +161,7 @@ def test_clouded_sensor_is_caught_by_the_sky_fits_chi2_test_without_a_degree_gat
         sigma = math.sqrt(e.covariance[0] + e.covariance[4] + e.covariance[8])
         assert math.acos(min(1.0, float(d @ reference))) < 4.0 * sigma + 0.002
     warning = probe.diagnostic("sun estimate", DiagnosticStatus.WARN)
-    assert any(kv.key == "dropped.4:outlier" for kv in warning.values)
+    assert any(kv.key in ("dropped.4:low_degree", "dropped.4:outlier") for kv in warning.values)
 
 
 def voltages(sun, stuck: dict[int, tuple[float, float]] | None = None,
@@ -198,7 +199,9 @@ def test_stuck_channel_and_saturated_sensor_are_dropped(executor, probe):
     other = geometry.from_azimuth_elevation(math.radians(200.0), math.radians(20.0))
     stuck_u = voltages(other).sensors[IDS.index(3)]
     messages = [voltages(sun, stuck={3: (stuck_u.u1, stuck_u.u2)}), voltages(sun, saturated=1)]
-    estimate_from(executor, probe, {"voltage_noise_stddev": [0.002]}, messages)
+    # noise-free voltages of a single-scattering sky: the default sky fit's with δ = 0
+    estimate_from(executor, probe, {"voltage_noise_stddev": [0.002], "neutral_point_distance_deg": 0.0,
+                                    "fit_neutral_point_distance": False}, messages)
     stuck, sat = probe.estimates[:2]
     assert 3 not in stuck.sensors_used and len(stuck.sensors_used) == 5
     assert 1 not in sat.sensors_used and len(sat.sensors_used) == 5

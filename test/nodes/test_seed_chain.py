@@ -64,7 +64,9 @@ def driver_parameters() -> dict:
 
 
 def estimator_parameters() -> dict:
-    return {**HEAD, "solver": "ml", "window_cycles": WINDOW, "voltage_noise_stddev": [NOISE_V]}
+    # the seed reproduction's `ml` method: the single-scattering estimator
+    return {**HEAD, "solver": "ml", "fit_sky_model": "", "window_cycles": WINDOW,
+            "voltage_noise_stddev": [NOISE_V]}
 
 
 def _node(cls, ros_context, values: dict):

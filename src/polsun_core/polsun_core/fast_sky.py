@@ -28,7 +28,7 @@ from typing import NamedTuple
 
 from polsun_core import fast_cycle as fc
 from polsun_core import sensor_model as sm
-from polsun_core.signs import elevation_from, prior_log_odds
+from polsun_core.signs import elevation_from, ephemeris_log_odds, prior_log_odds
 from polsun_core.sky import TINY
 from polsun_core.sky_fit import (
     CLOUD_REFERENCE_DEGREE,
@@ -600,12 +600,15 @@ def _shared(solved: _Solved, shared: Sequence[Sequence[float]]) -> tuple[float, 
 def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[float],
               noise_var: Sequence[float], used: Sequence[bool], start: Vec, views: Views | None,
               prior_axis: Vec, degree: Sequence[float] | None = None, degree_var: Sequence[float] = (),
-              epochs: int = 1, shared: Sequence[Sequence[float]] | None = None) -> CycleFit:
+              epochs: int = 1, shared: Sequence[Sequence[float]] | None = None,
+              sun_elevation: float | None = None, sun_elevation_stddev: float = 0.0) -> CycleFit:
     """`fit.fit` of one cycle (hemisphere prior on `prior_axis`), with its window and sign chain:
     rows a, b, φ, σ_φ² and use of its measurements; `views` (berry_views of the rows and the
     vertical) for the Berry model, None for Rayleigh; the measured degrees (NaN: not tested) and
     their variances for the cloud test (none without); `epochs` of the window in the cycle;
-    `shared` (m × m): errors the measurements share beyond their noise."""
+    `shared` (m × m): errors the measurements share beyond their noise; `sun_elevation` (rad,
+    against `prior_axis`, then the vertical): the ephemeris' evidence of the sign instead of
+    the hemisphere prior."""
     window = fit.window
     fits_delta = fit.fits_delta
     q_at = window.square
@@ -647,7 +650,7 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
                 terms = (weight * chi2, weight * (count - 2.0 + more), weight * information, weight * score,
                          fitted, weight * wobble)
             moved = window.copy()
-            _, after_list, totals, errors = moved.advance([terms])
+            _, after_list, totals, errors, _ = moved.advance([terms])
             after, total, error = after_list[0], totals[0], errors[0]
             variance = lam / total
             own = abs(after - q_at) > REFIT_STDDEVS * sqrt(variance)
@@ -702,8 +705,10 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
         var = (zz[0] * (cov[0] * zz[0] + cov[3] * zz[1] + cov[6] * zz[2])
                + zz[1] * (cov[1] * zz[0] + cov[4] * zz[1] + cov[7] * zz[2])
                + zz[2] * (cov[2] * zz[0] + cov[5] * zz[1] + cov[8] * zz[2]))
-        sign, _, sign_ok = fit.signs.decide(s, prior_log_odds(*elevation_from(_dot(s, zz), var)),
-                                            evidence_weight=weight)
+        elevation, sd = elevation_from(_dot(s, zz), var)
+        evidence = (prior_log_odds(elevation, sd) if sun_elevation is None else
+                    ephemeris_log_odds(elevation, sd, sun_elevation, sun_elevation_stddev))
+        sign, _, sign_ok = fit.signs.decide(s, evidence, evidence_weight=weight)
         s = (sign * s[0], sign * s[1], sign * s[2])
     return CycleFit(s, cov, chi2, count, consistent, solved.outlier, solved.clouded,
                     fc.reciprocal_condition(f00, f01, f11), sign_ok)

@@ -300,7 +300,7 @@ class SunEstimator:
         v1, v2, status, ignored = self._order.cycle(sensor_ids, u1, u2, channel_status)
         rotation = None if orientation is None else fc.matrix_from_quaternion(orientation)
         if self._sky is not None:
-            return self._estimate_sky(v1, v2, status, rotation, ignored)
+            return self._estimate_sky(v1, v2, status, rotation, ignored, sun_elevation)
         kernel = self._kernel()
         measured = kernel.measure(v1, v2, status)
         solution = kernel.solve(measured, self._window, rotation)
@@ -347,10 +347,11 @@ class SunEstimator:
                               self.config.solver, code, chi2, rcond, count, epochs, ignored)
 
     def _estimate_sky(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int],
-                      rotation: Matrix | None, ignored: int) -> Estimate:
+                      rotation: Matrix | None, ignored: int, sun_elevation: float | None) -> Estimate:
         """`estimate` through the sky fit, which decides status and sign itself."""
         assert self._sky is not None
-        c = self._sky.cycle(v1, v2, status, self._window, rotation)
+        c = self._sky.cycle(v1, v2, status, self._window, rotation, sun_elevation,
+                            self.config.sun_elevation_stddev)
         epochs = 1
         if rotation is not None:
             epochs += len(self._window)

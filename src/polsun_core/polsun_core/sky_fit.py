@@ -96,7 +96,7 @@ REFIT_STDDEVS = 1.0
 again at the new δ (`SkyFit._settle`); a smaller move is followed to first order."""
 
 
-RESOLVED_RATIO = 3.0
+RESOLVED_RATIO = 2.0
 """Measured degree over its own 1σ below which a sensor's angle is not resolved (`resolved`)."""
 
 LOW_RATIO_WEIGHT = 1.0
@@ -564,10 +564,10 @@ class SkyFit:
         fits = self.fits_delta
         for _ in range(MAX_PASSES):
             window = self.window.copy()
-            states, after_list, total_list, error_list = window.advance(terms, block)
+            states, after_list, total_list, error_list, before = window.advance(terms, block)
             taken = SkyFit._Taken(states, np.array(after_list), np.array(total_list), np.array(error_list),
                                   window)
-            inflation = np.array([w.inflation for w in states])[index]
+            inflation = np.array(before)
             if not fits:
                 return solved, taken, inflation
             begin = np.array([w.square for w in states])[index]

@@ -163,8 +163,12 @@ class SkyKernel:
         return int(EstimateStatus.OK if good else EstimateStatus.AMBIGUOUS)
 
     def cycle(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int],
-              window: Sequence[Epoch], rotation: Matrix | None) -> SkyCycle:
-        """One cycle; `window` (older epochs, rows in the fixed frame) needs its `rotation`."""
+              window: Sequence[Epoch], rotation: Matrix | None, sun_elevation: float | None = None,
+              sun_elevation_stddev: float = 0.0) -> SkyCycle:
+        """One cycle; `window` (older epochs, rows in the fixed frame) needs its `rotation`;
+        `sun_elevation` (rad, ENU; with a rotation only): the ephemeris sun's, the sign's
+        evidence instead of the hemisphere prior."""
+        reference = None if rotation is None else sun_elevation
         older = sum(len(e.phi) for e in window) if rotation is not None else 0
         fast = (self._choice == "fast" or (self._choice == "auto"
                 and self._settings.rows.shape[0] + older <= FAST_SKY_MAX_MEASUREMENTS))
@@ -212,14 +216,16 @@ class SkyKernel:
                                     fc.eigen(u, start_w))
             shared = self._shared_at(v1, v2, np.array(start), len(phi))
             out = fs.fit_cycle(self.fit, a, b, phi, noise_var, used, start, views, zenith, degree, degree_var,
-                               epochs, None if shared is None else shared.tolist())
+                               epochs, None if shared is None else shared.tolist(), reference,
+                               sun_elevation_stddev)
             s, cov, chi2, count = out.direction, out.covariance, out.chi2, out.measurements
             rcond, outlier, clouded = out.rcond, out.outlier, out.clouded
             good = out.sign_ok and out.consistent
         else:
             degrees = Degrees(np.array([degree]), np.array([degree_var]))
             s, cov, chi2, count, rcond, outlier, clouded, good = self._fit_arrays(
-                a, b, phi, noise_var, used, start_w, zenith, degrees, epochs, v1, v2)
+                a, b, phi, noise_var, used, start_w, zenith, degrees, epochs, v1, v2, reference,
+                sun_elevation_stddev)
         reason = list(measured.reason)
         for k in range(n):
             if clouded[k] or faint[k]:
@@ -248,7 +254,8 @@ class SkyKernel:
 
     def _fit_arrays(self, a: list[Vec], b: list[Vec], phi: list[float], noise_var: list[float],
                     used: list[bool], start_w: list[float], zenith: Sequence[float], degrees: Degrees,
-                    epochs: int, v1: Sequence[float], v2: Sequence[float]
+                    epochs: int, v1: Sequence[float], v2: Sequence[float], reference: float | None,
+                    reference_stddev: float
                     ) -> tuple[Vec, list[float], float, int, float, list[bool], list[bool], bool]:
         """The cycle through the array code (SkyFit.fit with N = 1), the reference."""
         ra, rb, p, w = np.array(a), np.array(b), np.array(phi), np.array(start_w)
@@ -257,7 +264,9 @@ class SkyKernel:
         shared = self._shared_at(v1, v2, start, len(phi))
         out = self.fit.fit(p[None], np.array(noise_var)[None], np.array(used)[None], start[None], zen, zen,
                            rows=(ra[None], rb[None]), degrees=degrees, epochs=epochs,
-                           shared=None if shared is None else shared[None])
+                           shared=None if shared is None else shared[None],
+                           sun_elevation=None if reference is None else np.array([reference]),
+                           sun_elevation_stddev=reference_stddev)
         x, y, z = out["direction"][0].tolist()
         return ((x, y, z), out["covariance"][0].reshape(9).tolist(), float(out["chi2"][0]),
                 int(out["count"][0]), float(out["rcond"][0]), out["outlier"][0].tolist(),

@@ -65,16 +65,16 @@ class NuisanceWindow:
     """The window's trackers of the module docstring (λ's χ² and dof sums, q = δ² and its
     information), in plain floats, shared by every path of the fit."""
 
-    __slots__ = ("chi2_sum", "dof_sum", "estimate", "forget", "information", "settled", "shared")
+    __slots__ = ("chi2_sum", "dof_sum", "estimate", "forget", "information", "shared")
 
     def __init__(self, forget: float, delta_deg: float) -> None:
         self.forget = forget
         self.estimate = math.radians(delta_deg) ** 2
         """The tracker's q = δ² (rad²), which may be below 0."""
         self.information = 0.0
-        """rad⁻⁴ of q from the window (the prior's apart): Σ λᵏ g_k of the cycles' g."""
-        self.settled = 0.0
-        """Σ λ²ᵏ g_k, whence the variance of the window's estimate of a steady q (`error`)."""
+        """rad⁻⁴ of q from the window (the prior's apart): Σ λᵏ g_k of the cycles' g. Its inverse
+        is q's variance for a q that drifts as the forgetting allows (for a steady one, about
+        half of that): what the estimates take."""
         self.shared = 0.0
         """Σ λᵏ σ_k of the scores' 1σ σ_k from errors the sensors share: those do not average out
         over the cycles, so they add up as fully correlated, and their share of q's variance is
@@ -84,8 +84,7 @@ class NuisanceWindow:
 
     def copy(self) -> NuisanceWindow:
         other = NuisanceWindow(self.forget, 0.0)
-        other.estimate, other.information, other.settled = self.estimate, self.information, self.settled
-        other.shared = self.shared
+        other.estimate, other.information, other.shared = self.estimate, self.information, self.shared
         other.chi2_sum, other.dof_sum = self.chi2_sum, self.dof_sum
         return other
 
@@ -105,7 +104,7 @@ class NuisanceWindow:
 
     @property
     def inflation(self) -> float:
-        return max(1.0, self.chi2_sum / self.dof_sum) if self.dof_sum > 0.0 else 1.0
+        return _inflation(self.chi2_sum, self.dof_sum)
 
     @property
     def total_information(self) -> float:
@@ -126,24 +125,25 @@ class NuisanceWindow:
         return math.degrees(0.5 * (math.sqrt(max(q + sd, 0.0)) - math.sqrt(max(q - sd, 0.0))))
 
     def advance(self, cycles: Sequence[Terms | None], block: int = 0
-                ) -> tuple[list[NuisanceWindow], list[float], list[float], list[float]]:
+                ) -> tuple[list[NuisanceWindow], list[float], list[float], list[float], list[float]]:
         """Take the cycles in order (None: fewer than 3 measurements, nothing to take). Each adds
         its χ² and dof and, with δ fitted (else its information is NaN), q's information and
         score with the sun marginalised, at the q it was fitted at: the score at the current q
         is that one linearised, and a Gauss-Newton step moves q, kept within ± the square of
         NEUTRAL_POINT_RANGE_DEG's end. Returns the states before each `block` of cycles (none
         without `block`), q as the model takes it (`square`), its total information and the
-        mean square error of that q (`clamped_square_error`, uninflated) after each cycle."""
+        mean square error of that q (`clamped_square_error`, uninflated) after each cycle, and
+        the inflation before each (a batch's cycles take it as cycle-by-cycle fits do)."""
         lam, prior = self.forget, NEUTRAL_POINT_PRIOR_INFORMATION
         high = _SQUARE_RANGE[1]
-        q, information, settled, shared = self.estimate, self.information, self.settled, self.shared
+        q, information, shared = self.estimate, self.information, self.shared
         chi2_sum, dof_sum = self.chi2_sum, self.dof_sum
-        states, after, total, error = [], [], [], []
+        states, after, total, error, inflation = [], [], [], [], []
         for k, cycle in enumerate(cycles):
+            inflation.append(_inflation(chi2_sum, dof_sum))
             if block and k % block == 0:
                 state = NuisanceWindow(lam, 0.0)
-                state.estimate, state.information = q, information
-                state.settled, state.shared = settled, shared
+                state.estimate, state.information, state.shared = q, information, shared
                 state.chi2_sum, state.dof_sum = chi2_sum, dof_sum
                 states.append(state)
             if cycle is not None:
@@ -152,14 +152,18 @@ class NuisanceWindow:
                 dof_sum = lam * dof_sum + dof
                 if gain > 0.0 and math.isfinite(gain):
                     information = lam * information + gain
-                    settled = lam * lam * settled + gain
                     shared = lam * shared + wobble
                     q = min(max(q + (score - gain * (q - at)) / (prior + information), -high), high)
             after.append(max(q, 0.0))
             total.append(prior + information)
             total_information = prior + information
-            error.append(clamped_square_error(q, (prior + settled + shared * shared)
+            error.append(clamped_square_error(q, (total_information + shared * shared)
                                               / (total_information * total_information)))
-        self.estimate, self.information, self.settled, self.shared = q, information, settled, shared
+        self.estimate, self.information, self.shared = q, information, shared
         self.chi2_sum, self.dof_sum = chi2_sum, dof_sum
-        return states, after, total, error
+        return states, after, total, error, inflation
+
+
+def _inflation(chi2_sum: float, dof_sum: float) -> float:
+    """The covariance's inflation from the window's χ² and dof sums: never below 1."""
+    return max(1.0, chi2_sum / dof_sum) if dof_sum > 0.0 else 1.0

@@ -10,7 +10,10 @@ Bag in → core → bag out, a block of 4096 cycles at a time: the raw CDR of a 
 (`BagReader.message_blocks`) → arrays (`cdr.decode_voltages`) → `SunEstimator.estimate_batch`
 → CDR (`cdr.encode_*`) → the output (`BagWriter.write_block`), with no message object on the
 way. Only when the head orientation is recorded and the window fuses several cycles does the
-window need the per-cycle path (rclpy messages, `estimate_messages`, as the node).
+window need the per-cycle path (rclpy messages, `estimate_messages`, as the node). The sky
+fit's batch takes δ's state 20 cycles at a time: its suns are the live node's within a
+hundredth of their 1σ, their covariances within a percent once δ is learnt; `--per-cycle`
+gives the live node's to the last bit.
 """
 from __future__ import annotations
 
