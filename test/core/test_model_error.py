@@ -3,6 +3,7 @@ against independent oracles, its decisions on skies it does and does not explain
 estimator paths take the same decisions."""
 from __future__ import annotations
 
+import dataclasses
 import math
 from statistics import NormalDist
 
@@ -26,6 +27,11 @@ from polsun_core.sky import BerrySky, RayleighSky, predicted_angles
 SIX = HeadGeometry.from_degrees(range(6), [0, 0, 72, 144, 216, 288], [90, 45, 45, 45, 45, 45])
 DUSK = HeadGeometry.from_degrees([1, 2], [0, 0], [90, 60], [45, 45])
 SIGMA = 0.002
+
+
+def _single(**settings) -> EstimatorConfig:
+    """The single-scattering estimator, whose model-error check this module tests."""
+    return EstimatorConfig(fit_sky_model="", voltage_noise_stddev=SIGMA, **settings)
 
 
 def _voltages(head, sky, sun, cycles, rng, sigma=SIGMA):
@@ -71,7 +77,7 @@ def test_degree_variance_is_the_inversions_own():
 def _degree_case(rng, head):
     sun = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), rng.uniform(0.1, 1.3))
     u1, u2 = _voltages(head, BerrySky(0.6, 20.0) if rng.random() < 0.5 else RayleighSky(0.6), sun, 1, rng)
-    estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="never"))
+    estimator = SunEstimator(head, _single(model_error="never"))
     kernel = estimator._fast
     m = kernel.measure(u1[0].tolist(), u2[0].tolist(), [0] * head.size)
     return u1[0], u2[0], m, kernel.solve(m, []), kernel
@@ -109,17 +115,16 @@ def test_degree_test_fast_equals_arrays_equals_explicit_generalised_least_square
         assert fast[0] == pytest.approx(d @ ci_d - (r @ ci_d) ** 2 / (r @ ci_r), rel=1e-8, abs=1e-10)
 
 
-@pytest.mark.parametrize("head", [SIX, DUSK], ids=["six", "dusk"])
-def test_degree_test_is_chi2_distributed_on_a_single_scattering_sky(head):
-    # Within DEGREE_TEST_TOLERANCE: its variances are first-order, which shows most with two
-    # sensors (the sun's σ ~2° at dusk, over a curved pattern).
+def _degree_ratio(head, sigma):
+    """The degree test's Σχ² / Σdof over single cycles of a single-scattering sky."""
     total, dof = 0.0, 0
     rng = np.random.default_rng(4)
-    estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="never"))
+    estimator = SunEstimator(head, dataclasses.replace(_single(model_error="never"),
+                                                       voltage_noise_stddev=sigma))
     kernel = estimator._fast
     for _ in range(1500):
         sun = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), rng.uniform(0.1, 1.3))
-        u1, u2 = _voltages(head, RayleighSky(0.6), sun, 1, rng)
+        u1, u2 = _voltages(head, RayleighSky(0.6), sun, 1, rng, sigma)
         m = kernel.measure(u1[0].tolist(), u2[0].tolist(), [0] * head.size)
         sol = kernel.solve(m, [])
         if sol.used < 2:
@@ -127,7 +132,39 @@ def test_degree_test_is_chi2_distributed_on_a_single_scattering_sky(head):
         chi2, k = kernel.degree_test(u1[0].tolist(), u2[0].tolist(), m, sol)
         total, dof = total + chi2, dof + k
     assert dof > 1000
-    assert 0.85 < total / dof < DEGREE_TEST_TOLERANCE
+    return total / dof
+
+
+@pytest.mark.parametrize(("head", "sigma"), [(SIX, 0.0005), (SIX, SIGMA), (SIX, 0.01), (DUSK, 0.0005),
+                                             (DUSK, SIGMA)])
+def test_degree_test_is_chi2_distributed_on_a_single_scattering_sky(head, sigma):
+    # Within DEGREE_TEST_TOLERANCE: its variances are first-order, which shows most with two
+    # sensors (the sun's σ ~2° at dusk, over a curved pattern).
+    assert 0.85 < _degree_ratio(head, sigma) < DEGREE_TEST_TOLERANCE
+
+
+def test_the_first_order_degree_test_beyond_its_tolerance_costs_nothing_but_caution():
+    # Two sensors at 5 mV: the sun's σ (~5°) over the pattern's curvature puts the first-order
+    # test at ~2.9, and `auto` turns the model error on on a single-scattering sky. Harmless:
+    # two sensors leave no residual to reweight, so the estimates are never's, only their
+    # covariance is larger (never too small).
+    sigma = 0.005
+    assert _degree_ratio(DUSK, sigma) > DEGREE_TEST_TOLERANCE
+    rng = np.random.default_rng(7)
+    config = dataclasses.replace(_single(), voltage_noise_stddev=sigma)
+    auto = SunEstimator(DUSK, config)
+    never = SunEstimator(DUSK, dataclasses.replace(config, model_error="never"))
+    compared, on = 0, 0
+    for _ in range(400):  # a sky that stays put, a sun anywhere: the first-order test's worst
+        sun = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), rng.uniform(0.1, 1.3))
+        u1, u2 = _voltages(DUSK, RayleighSky(0.6), sun, 1, rng, sigma)
+        a, n = _run(auto, DUSK, u1, u2)[0], _run(never, DUSK, u1, u2)[0]
+        on += auto.model_error_state().active
+        if a.status == n.status == EstimateStatus.OK:
+            compared += 1
+            assert abs(float(np.dot(a.direction, n.direction))) > 1.0 - 1e-12
+            assert np.trace(a.covariance.reshape(3, 3)) >= np.trace(n.covariance.reshape(3, 3))
+    assert on > 50 and compared > 200
 
 
 def test_single_scattering_sky_leaves_the_estimator_as_it_was():
@@ -135,8 +172,8 @@ def test_single_scattering_sky_leaves_the_estimator_as_it_was():
     for el in (5, 30, 60, 80):
         sun = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), math.radians(el))
         u1, u2 = _voltages(SIX, RayleighSky(0.6), sun, 300, rng)
-        auto = SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=SIGMA))
-        never = SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="never"))
+        auto = SunEstimator(SIX, _single())
+        never = SunEstimator(SIX, _single(model_error="never"))
         for a, b in zip(_run(auto, SIX, u1, u2), _run(never, SIX, u1, u2)):
             assert a.status == b.status
             np.testing.assert_array_equal(a.direction, b.direction)
@@ -150,11 +187,11 @@ def test_a_sky_with_neutral_points_turns_the_model_error_on_at_once_and_keeps_th
     rng = np.random.default_rng(6 + el)
     sun = g.from_azimuth_elevation(rng.uniform(-np.pi, np.pi), math.radians(el))
     u1, u2 = _voltages(SIX, BerrySky(0.6, 20.0), sun, 200, rng)
-    auto = SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=SIGMA))
+    auto = SunEstimator(SIX, _single())
     first = auto.estimate(SIX.sensor_ids, u1[0].tolist(), u2[0].tolist(), [0] * 6)
     assert auto.model_error_state().active  # the degree test of the very first cycle
     rest = _run(auto, SIX, u1[1:], u2[1:])
-    never = _run(SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="never")),
+    never = _run(SunEstimator(SIX, _single(model_error="never")),
                  SIX, u1, u2)
     assert np.mean(_nees([first, *rest], sun)) < 3.0
     assert np.mean(_nees(never, sun)) > 8.0
@@ -165,7 +202,7 @@ def test_the_model_error_goes_off_when_the_sky_is_explained_again():
     sun = g.from_azimuth_elevation(0.4, math.radians(40.0))
     berry = _voltages(SIX, BerrySky(0.6, 20.0), sun, 100, rng)
     rayleigh = _voltages(SIX, RayleighSky(0.6), sun, 400, rng)
-    estimator = SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=SIGMA, nuisance_window_cycles=50))
+    estimator = SunEstimator(SIX, _single(nuisance_window_cycles=50))
     _run(estimator, SIX, *berry)
     assert estimator.model_error_state().active
     states = []
@@ -181,9 +218,9 @@ def test_always_is_conservative_on_a_single_scattering_sky_and_never_is_blind():
     rng = np.random.default_rng(8)
     sun = g.from_azimuth_elevation(1.0, math.radians(35.0))
     u1, u2 = _voltages(SIX, RayleighSky(0.6), sun, 300, rng)
-    always = _run(SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="always")),
+    always = _run(SunEstimator(SIX, _single(model_error="always")),
                   SIX, u1, u2)
-    never = _run(SunEstimator(SIX, EstimatorConfig(voltage_noise_stddev=SIGMA, model_error="never")),
+    never = _run(SunEstimator(SIX, _single(model_error="never")),
                  SIX, u1, u2)
     assert np.mean(_nees(always, sun)) < 0.5 < 1.5 < np.mean(_nees(never, sun)) < 2.6
     err = [math.degrees(math.acos(min(1.0, abs(float(np.dot(e.direction, sun)))))) for e in always]
@@ -199,7 +236,7 @@ def test_batch_and_single_cycles_take_the_same_decisions_through_the_switches(mo
                                                            RayleighSky(0.6))]
     u1 = np.concatenate([p[0] for p in parts])
     u2 = np.concatenate([p[1] for p in parts])
-    config = EstimatorConfig(voltage_noise_stddev=SIGMA, nuisance_window_cycles=30)
+    config = _single(nuisance_window_cycles=30)
     single = SunEstimator(SIX, config)
     cycles = _run(single, SIX, u1, u2)
     monkeypatch.setattr(pipeline, "BATCH_CHUNK_ELEMENTS", 6 * 37)  # chunk borders inside the runs

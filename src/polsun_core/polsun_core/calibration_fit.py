@@ -48,7 +48,7 @@ from polsun_core import sensor_model as sm
 from polsun_core.ephemeris import sun_direction_enu
 from polsun_core.head import HeadGeometry
 from polsun_core.sky import SKY_MODELS, BerrySky, RayleighSky, SkyModel
-from polsun_core.sky_fit import NEUTRAL_POINT_PRIOR_STDDEV_DEG, NEUTRAL_POINT_RANGE_DEG
+from polsun_core.sky_window import NEUTRAL_POINT_RANGE_DEG
 from polsun_core.validation import invalid
 
 FloatArray = NDArray[np.float64]
@@ -57,6 +57,9 @@ BoolArray = NDArray[np.bool_]
 DOP_SCALE = "dop_scale"
 NEUTRAL_POINT_DISTANCE = "neutral_point_distance"
 """Berry's δ (rad), the sky's nuisance besides d's scale."""
+NEUTRAL_POINT_PRIOR_STDDEV_DEG = 5.0
+"""The fit's prior on δ about the estimator's `neutral_point_distance_deg`: it keeps a short
+recording's δ near the configured one and is weak against a long one's (±0.05° from 20 min)."""
 IDENTIFIABLE_SINGULAR_VALUE = 1.0
 """Scaled singular value below which a direction is left to the prior (data σ > prior σ)."""
 EXACTLY_DEGENERATE = 1e-5
