@@ -84,7 +84,7 @@ class _BirgeRatio:
         self.forget = forget
         self.chi2 = self.dof = 0.0
 
-    def add(self, chi2: float, dof: int, weight: float = 1.0) -> None:
+    def add(self, chi2: float, dof: float, weight: float = 1.0) -> None:
         if dof >= 1 and math.isfinite(chi2):
             self.chi2 = self.forget * self.chi2 + weight * chi2
             self.dof = self.forget * self.dof + weight * dof
@@ -181,7 +181,7 @@ class ModelErrorCheck:
             return np.zeros(count, dtype=bool)
         return (self._cycles + np.arange(count)) % DEGREE_TEST_EVERY == 0
 
-    def observe(self, chi2: float, dof: int, degree_chi2: float, degree_dof: int,
+    def observe(self, chi2: float, dof: float, degree_chi2: float, degree_dof: int,
                 weight: float = 1.0) -> bool:
         """Take a cycle's ordinary χ² and degree χ² (NaN where not due); whether the model error
         applies to this cycle, decided on the window including it (on the degree test's cycles:
@@ -196,9 +196,9 @@ class ModelErrorCheck:
         self._cycles += 1
         return self._active
 
-    def inflation(self, chi2: float, dof: int, weight: float = 1.0) -> float:
-        """Take a model-error solution's χ² (`weight` as in `observe`); λ = max(1, the window's
-        χ²/dof of those)."""
+    def inflation(self, chi2: float, dof: float, weight: float = 1.0) -> float:
+        """Take a model-error solution's χ² (`weight` as in `observe`; `dof` with the χ² that
+        shared errors leave); λ = max(1, the window's χ²/dof of those)."""
         self._inflation.add(chi2, dof, weight)
         return self._lambda
 
