@@ -127,7 +127,7 @@ def test_the_estimate_is_the_truth_within_its_covariance(sky, fit):
 
 
 def test_single_scattering_on_a_berry_sky_turns_its_model_error_on():
-    estimator = BlockEstimator()
+    estimator = BlockEstimator(EstimatorConfig(fit_sky_model=""))
     for truth, m in frames("berry", 2):
         e = estimate(estimator, m)
         frame = truth

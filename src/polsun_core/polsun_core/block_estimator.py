@@ -10,10 +10,12 @@ and whose φ, σ_φ, degree and the degree's σ are measured, not inverted from 
   outliers dropped many at a time (kernels.solve_rejecting), the model-error check
   (polsun_core.model_error; its degree test on the blocks' own degree σ) and while it is on the
   model-error weights, re-solved, and the covariance inflation;
-- the sky fit (`fit_sky_model` rayleigh | berry, polsun_core.sky_fit): started from the
-  single-scattering solution under the model-error weights (which keep a sky the model
-  explains), outliers dropped many at a time there, then SkyFit.fit on the rest with its window
-  (inflation, the neutral-point distance) and its own sign;
+- the sky fit (`fit_sky_model` rayleigh | berry, polsun_core.sky_fit), taking the blocks as
+  it takes a head's sensors (no degree gate but the noise's, the angle's variance widened at a
+  low degree, the cloud test on the blocks' degrees): started from the single-scattering
+  solution under the model-error weights (which keep a sky the model explains), outliers
+  dropped many at a time there, then SkyFit.fit on the rest with its window (inflation, the
+  neutral-point distance) and its own sign;
 - the degeneracy test, and the sign from the probability of a wrong sign through the sign chain
   (signs.SignChain.decide_at: the hemisphere prior, or the ephemeris sun's elevation with the
   head orientation).
@@ -43,7 +45,7 @@ from polsun_core.kernels import (
 from polsun_core.model_error import ModelErrorCheck, ModelErrorState
 from polsun_core.pipeline import EstimatorConfig
 from polsun_core.signs import SignChain
-from polsun_core.sky_fit import SkyFit, SkyFitState
+from polsun_core.sky_fit import Degrees, SkyFit, SkyFitState, angle_variance, resolved
 from polsun_core.solvers import e_vectors
 from polsun_core.validation import invalid
 
@@ -67,7 +69,10 @@ class BlockEstimator:
         self._model_error_variance = cfg.single_scattering_model_error ** 2
         self._readmit_limit = info.chi2_quantile(1.0 - cfg.chi2_significance, 1)
         none = np.zeros((0, 3))
-        self._sky = SkyFit(cfg.sky_fit_config(), none, none) if cfg.fit_sky_model else None
+        # the frame's outliers dropped many at a time before the fit (`_sky_fit`); one at a time
+        # the fit would drop a block per refit while a model error that no block explains (a δ
+        # still far from the sky's) fails its χ² test
+        self._sky = SkyFit(cfg.sky_fit_config(), none, none, max_outliers=0) if cfg.fit_sky_model else None
 
     def reset(self) -> None:
         """Forget the sign chain and the model-error check's or the sky fit's window."""
@@ -111,11 +116,11 @@ class BlockEstimator:
                     else matrix_from_quaternion(np.asarray(orientation, dtype=float)))
         up = self._axis if rotation is None else rotation[2]  # Rᵀ e_z: the ENU vertical, head frame
         reason = np.full(index.size, sm.REASON_NONE, dtype=np.int64)
+        d_sd = np.asarray(degree_stddev, dtype=float)[index]
         if self._sky is not None:
-            found = self._sky_fit(p, sd, ra, rb, rotation, up, sun_elevation, reason)
+            found = self._sky_fit(p, sd, d, d_sd, ra, rb, rotation, up, sun_elevation, reason)
         else:
-            found = self._single_scattering(p, sd, d, np.asarray(degree_stddev, dtype=float)[index], ra, rb,
-                                            rotation, up, sun_elevation, reason)
+            found = self._single_scattering(p, sd, d, d_sd, ra, rb, rotation, up, sun_elevation, reason)
         s, cov, chi2, count, rcond, code = found
         angles: tuple[float, float, float, float] = (math.nan,) * 4
         if code == EstimateStatus.INSUFFICIENT:
@@ -179,14 +184,19 @@ class BlockEstimator:
         inflation = self._check.inflation(float(again.chi2[0]), int(again.used[0]) - 2)
         return again._replace(fisher=again.fisher / inflation)
 
-    def _sky_fit(self, p: np.ndarray, sd: np.ndarray, a: np.ndarray, b: np.ndarray,
-                 rotation: np.ndarray | None, up: np.ndarray, sun_elevation: float | None,
+    def _sky_fit(self, p: np.ndarray, sd: np.ndarray, d: np.ndarray, d_sd: np.ndarray, a: np.ndarray,
+                 b: np.ndarray, rotation: np.ndarray | None, up: np.ndarray, sun_elevation: float | None,
                  reason: np.ndarray) -> tuple[np.ndarray, np.ndarray, float, int, float, int]:
         cfg, fit = self.config, self._sky
         assert fit is not None
-        weight = 1.0 / sd**2
-        if p.size < 2:
-            return (*_NOTHING, p.size, 0.0, int(EstimateStatus.INSUFFICIENT))
+        # as the sky fit takes a head's sensors (sky_kernel.measure_for_fit): no degree gate but
+        # the noise's, the angle's variance widened at a low degree over its noise
+        faint = ~resolved(d, d_sd**2)
+        reason[faint] = sm.REASON_LOW_DEGREE
+        noise_var = angle_variance(sd**2, d, d_sd**2)
+        weight = np.where(faint, 0.0, 1.0 / noise_var)
+        if np.count_nonzero(weight) < 2:
+            return (*_NOTHING, int(np.count_nonzero(weight)), 0.0, int(EstimateStatus.INSUFFICIENT))
         # the start: single scattering under the model-error weights, which cover a sky the
         # model explains (the Berry sky near the sun), its outliers (clouds) out many at a time
         ordinary = solve_rejecting(cfg.solver, a, b, p, weight, cfg.chi2_significance, rounds=0)
@@ -198,8 +208,11 @@ class BlockEstimator:
         elevation = None if rotation is None or sun_elevation is None else np.array([sun_elevation])
         if rotation is not None:
             self._turn_chain(fit.signs, rotation)
-        out = fit.fit(p[None], (sd**2)[None], used[None], start.direction, up, up, rows=(a[None], b[None]),
-                      sun_elevation=elevation, sun_elevation_stddev=cfg.sun_elevation_stddev)
+        out = fit.fit(p[None], np.where(faint, 1.0, noise_var)[None], used[None], start.direction, up, up,
+                      rows=(a[None], b[None]), sun_elevation=elevation,
+                      sun_elevation_stddev=cfg.sun_elevation_stddev,
+                      degrees=Degrees(d[None], (d_sd**2)[None]))
+        reason[out["clouded"][0]] = sm.REASON_LOW_DEGREE
         reason[(start.outlier[0] | out["outlier"][0])] = sm.REASON_OUTLIER
         count, rcond = int(out["count"][0]), float(out["rcond"][0])
         code = self._status(count, rcond)

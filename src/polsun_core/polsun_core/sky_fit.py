@@ -14,7 +14,8 @@ and their degrees, `SkyFit.fit`:
    degree gate where the model itself expects a low degree (near the sun, the antisun and the
    neutral points eq. 5 weights the sensor down instead);
 4. drops χ² outliers (a cloud's random E-vector at a degree the test above cannot tell) one at
-   a time, worst leverage-corrected standardized residual first;
+   a time, worst leverage-corrected standardized residual first (at most `max_outliers` a
+   cycle: a camera's frame has dropped its own many at a time before, kernels.solve_rejecting);
 5. for Berry, moves the sun to the window's δ after the cycle (`_settle`), inflates the
    covariance by λ = max(1, χ²/dof over the window) (the Birge ratio) and adds the fitted δ's
    own uncertainty carried into the sun;
@@ -272,8 +273,11 @@ class _Solved(NamedTuple):
 class SkyFit:
     """The fit with its window state (see the module docstring)."""
 
-    def __init__(self, config: SkyFitConfig, a: np.ndarray, b: np.ndarray) -> None:
+    def __init__(self, config: SkyFitConfig, a: np.ndarray, b: np.ndarray,
+                 max_outliers: int | None = None) -> None:
+        """max_outliers: χ² outliers a cycle may drop one at a time (None: until its χ² passes)."""
         self.config = config
+        self.max_outliers = max_outliers
         self.a = np.asarray(a, dtype=float)
         self.b = np.asarray(b, dtype=float)
         self._chi2_limits = [math.inf, info.chi2_quantile(1.0 - config.chi2_significance, 1)]
@@ -447,7 +451,9 @@ class SkyFit:
         limits = self.limits(used.shape[-1])
         limits_test = np.where(np.arange(limits.size) >= 2, limits, np.inf)
         check = np.arange(s.shape[0])
-        while check.size:
+        dropped = 0
+        while check.size and (self.max_outliers is None or dropped < self.max_outliers):
+            dropped += 1
             wc = w[check]
             chi2 = np.sum(wc * r[check] ** 2, axis=-1)
             dof = np.count_nonzero(wc > 0.0, axis=-1) - 2
