@@ -12,7 +12,8 @@ frame measured with the true noise) under the sky's model, the Berry model's wit
 a direction on the sphere it is 2-D, and RMS / √tr(CRLB) is 1 for an efficient estimator. NEES
 is the error against the estimate's covariance (2 expected). The compass
 (polsun_core.moving_head.Compass, the level camera's tilt given) turns each OK estimate into a
-yaw: its NEES against the true yaw, 0 (1 expected).
+yaw: its NEES against the true yaw, 0 (1 expected; no heading where its elevation test rejects
+the estimate). "estimate ms": the median time of BlockEstimator.estimate per frame.
 
     python bench/camera_accuracy.py [--frames 8] [--elevations 10,25,40,55,70,75] [--block-size 8]
 
@@ -50,6 +51,9 @@ SKIES = ("rayleigh", "berry")
 LEVEL = Tilt.from_stddev(0.0, 0.0, 1e-6, 1e-6)
 """The simulated camera looks at the zenith, image +x east, image down north: its optical frame is
 ENU, yaw 0, level (known to a µrad)."""
+COMPASS = HeadingConfig(ephemeris_stddev=1e-9)
+"""The simulator's sun is the compass's ephemeris itself: no error of its own (the default 0.004°
+is SPA's against the real sun, twice the camera's 1σ here)."""
 
 
 def time_at(elevation_deg: float, config: CameraSimConfig) -> str:
@@ -69,13 +73,17 @@ def time_at(elevation_deg: float, config: CameraSimConfig) -> str:
     return datetime.fromtimestamp(round(low), UTC).strftime("%Y-%m-%dT%H:%M:%S")
 
 
+def mean(values: list[float]) -> float:
+    return float(np.mean(values)) if values else math.nan
+
+
 def row(sky: str, name: str, elevation: float, errors: list[float], bounds: list[float],
         nees: list[float], yaw_nees: list[float], ok: int, frames: int, ms: list[float]) -> str:
     rms = math.sqrt(np.mean(np.square(errors))) if errors else math.nan
     bound = math.sqrt(np.mean(bounds))
     return (f"| {sky} | {name} | {elevation:g} | {ok}/{frames} | {math.degrees(rms):.5f} "
-            f"| {math.degrees(bound):.5f} | {rms / bound:.3f} | {np.mean(nees):.2f} "
-            f"| {np.mean(yaw_nees):.2f} | {np.median(ms):.0f} |")
+            f"| {math.degrees(bound):.5f} | {rms / bound:.3f} | {mean(nees):.2f} "
+            f"| {mean(yaw_nees):.2f} | {np.median(ms):.0f} |")
 
 
 def main() -> None:
@@ -104,7 +112,7 @@ def main() -> None:
             simulator = CameraSimulator(config, intrinsics)
             frames = [simulator.render() for _ in range(args.frames)]
             bound = sun_crlb(frames[0], head, simulator.sky)
-            compass = Compass((config.latitude_deg, config.longitude_deg, config.altitude_m), HeadingConfig(),
+            compass = Compass((config.latitude_deg, config.longitude_deg, config.altitude_m), COMPASS,
                               tilt=LEVEL)
             measured = [head.measure(f.image, f.encoding, intrinsics) for f in frames]
             for name in names:
@@ -129,13 +137,14 @@ def main() -> None:
                 print(row(sky, name, elevation, errors, [bound], nees, yaw_nees, ok, len(frames), ms),
                       flush=True)
     print()
-    print("| sky | estimator | frames | RMS / √CRLB | mean NEES | compass NEES |")
+    print("| sky | estimator | frames | RMS / √CRLB | mean NEES | compass NEES (headings) |")
     print("|---|---|---|---|---|---|")
     for (sky, name), values in pooled.items():
         arr = np.array(values)
         ratio = math.sqrt(np.mean(arr[:, 0] / arr[:, 1]))
+        yaw = arr[np.isfinite(arr[:, 3]), 3]
         print(f"| {sky} | {name} | {len(values)} | {ratio:.3f} | {np.mean(arr[:, 2]):.2f} "
-              f"| {np.nanmean(arr[:, 3]):.2f} |")
+              f"| {mean(yaw.tolist()):.2f} ({yaw.size}) |")
 
 
 if __name__ == "__main__":
