@@ -7,7 +7,7 @@
   ros__parameters:
     # -- the camera head (camera) --
     camera_frame_id: polsun_camera   # the outputs' frame; "" = each image's own
-    block_size: 16                   # superpixels per block side
+    block_size: 12                   # superpixels per block side
     # Sony IMX250MZR: 90 45 / 135 0, counting counter-clockwise on the displayed image
     layout_deg: [90.0, 45.0, 135.0, 0.0]
     angle_direction: counter_clockwise

@@ -93,8 +93,8 @@ class CameraConfig:
         "(a sensor glued in rotated).", (-180.0, 180.0))
     reverse_x: bool = setting(False, "The camera reads out mirrored left to right (GenICam ReverseX).")
     reverse_y: bool = setting(False, "The camera reads out mirrored top to bottom (GenICam ReverseY).")
-    block_size: int = setting(16, "Superpixels (2x2 pixels) per block side: one measurement per block "
-                              "(16: 2.9° of a 5-megapixel fisheye's sky; docs/camera.md, the sun estimate).",
+    block_size: int = setting(12, "Superpixels (2x2 pixels) per block side: one measurement per block "
+                              "(12: 2.2° of a 5-megapixel fisheye's sky; docs/camera.md, the sun estimate).",
                               (1, MAX_BLOCK_SIZE))
     black_level_dn: float = setting(0.0, "DN, the pixels' offset (the camera's black level).",
                                     (0.0, 65535.0))
