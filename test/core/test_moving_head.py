@@ -45,10 +45,11 @@ def _imu(drive: Drive, start_ns: int, seed: int, **imu) -> AttitudeBuffer:
 
 
 def _run(drive: Drive, start: str, head_hz: float, seconds: float, window: int, sigma: float, source: str,
-         ephemeris: bool = True, seed: int = 0, **imu) -> dict[str, np.ndarray]:
+         ephemeris: bool = True, seed: int = 0, fit_sky_model: str = "berry", **imu) -> dict[str, np.ndarray]:
     """Every cycle through estimate_cycle and each OK one through heading_cycle, as the nodes
     do; per cycle (after the first second): status, the sun's error (rad), its NEES, the yaw's
-    error and NEES (NaN without a heading), whether the model error was on."""
+    error and NEES (NaN without a heading), whether the single-scattering estimator's model
+    error was on, the sky fit's covariance inflation (1 on the other path)."""
     head = HeadSimulator(HeadSimConfig(sim_start_time=start, rate_hz=head_hz, voltage_noise_stddev=sigma,
                                        latitude_deg=SITE[0], longitude_deg=SITE[1], altitude_m=SITE[2],
                                        seed=seed), HEAD, drive.quaternion)
@@ -57,7 +58,8 @@ def _run(drive: Drive, start: str, head_hz: float, seconds: float, window: int, 
     attitudes = (DriveAttitude(drive, start_ns) if source == "exact"
                  else _imu(drive, start_ns, seed + 100, **imu))
     sun = SunTrack(*SITE)
-    estimator = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=sigma, window_cycles=window))
+    estimator = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=sigma, window_cycles=window,
+                                                    fit_sky_model=fit_sky_model))
     rows = []
     for k in range(len(batch)):
         stamp = start_ns + round(k / head_hz * 1e9)
@@ -65,7 +67,9 @@ def _run(drive: Drive, start: str, head_hz: float, seconds: float, window: int, 
                                batch.status[k].tolist(), attitudes, sun if ephemeris else None, waited=True)
         assert not isinstance(cycle, AttitudeStatus)
         est = cycle.estimate
-        active = estimator.model_error_state().active
+        check, sky = estimator.model_error_state(), estimator.sky_state()
+        active = check is not None and check.active
+        inflation = 1.0 if sky is None else sky.covariance_inflation
         if k < head_hz:
             continue
         sun_error = sun_nees = yaw_error = yaw_nees = math.nan
@@ -79,10 +83,11 @@ def _run(drive: Drive, start: str, head_hz: float, seconds: float, window: int, 
                 r = batch.rotation[k]
                 yaw_error = float(wrap_turn(compass.heading.yaw - math.atan2(r[1, 0], r[0, 0])))
                 yaw_nees = yaw_error ** 2 / float(compass.heading.yaw_variance)
-        rows.append((est.status, sun_error, sun_nees, yaw_error, yaw_nees, active))
+        rows.append((est.status, sun_error, sun_nees, yaw_error, yaw_nees, active, inflation))
     out = np.array(rows, dtype=float)
     return {"status": out[:, 0].astype(int), "sun_error": out[:, 1], "sun_nees": out[:, 2],
-            "yaw_error": out[:, 3], "yaw_nees": out[:, 4], "model_error": out[:, 5] > 0.0}
+            "yaw_error": out[:, 3], "yaw_nees": out[:, 4], "model_error": out[:, 5] > 0.0,
+            "inflation": out[:, 6]}
 
 
 def _rms(x: np.ndarray) -> float:
@@ -96,7 +101,8 @@ def _mean(x: np.ndarray) -> float:
 
 @pytest.fixture(scope="module")
 def issue_drive() -> dict[tuple[int, str], dict[str, np.ndarray]]:
-    """The bumpy circuit (weave to ~44°/s, 6–8° sway, 1.5–2° at 5 Hz), head 50 Hz, 2 mV, sun 37°."""
+    """The bumpy circuit (weave to ~44°/s, 6–8° sway, 1.5–2° at 5 Hz), head 50 Hz, 2 mV, sun 37°,
+    the default estimator (the sky fit)."""
     drive = bumpy_circuit(duration=31.0, seed=3)
     return {(window, source): _run(drive, SUN_37, 50.0, 30.0, window, 0.002, source, **imu)
             for window, source, imu in ((1, "exact", {}), (1, "imu", {}), (10, "exact", {}),
@@ -122,7 +128,7 @@ def test_the_window_on_the_moving_head_is_as_good_as_with_the_attitude_exact_and
     for run in (exact, imu):
         assert 0.7 <= _mean(run["yaw_nees"]) <= 1.3
         assert 1.6 <= _mean(run["sun_nees"]) <= 2.4
-        assert not np.any(run["model_error"])
+        assert np.max(run["inflation"]) < 1.3  # a Rayleigh sky: the fit's χ² that of its noise
 
 
 FAST_AND_SHAKY = combined("sharp_turns_on_a_bumpy_road",
@@ -131,23 +137,27 @@ FAST_AND_SHAKY = combined("sharp_turns_on_a_bumpy_road",
 """90° turns at 90°/s one after the other, on 6–8° of sway and a 1.5–2° vibration at 5 Hz."""
 
 
+@pytest.mark.parametrize("fit_sky_model", ["berry", ""])
 @pytest.mark.parametrize(("head_hz", "window", "start", "sigma", "ephemeris"), [
     (50.0, 1, SUN_37, 0.002, True), (50.0, 10, SUN_37, 0.002, False), (10.0, 10, SUN_37, 0.002, True),
     (50.0, 1, SUN_10, 0.005, False), (50.0, 10, SUN_10, 0.005, False)])
 def test_signs_continuity_and_the_model_error_hold_at_90_deg_per_s_under_vibration(
-        head_hz, window, start, sigma, ephemeris):
-    """No wrong sign published, no AMBIGUOUS, the model error never on (a Rayleigh sky). At the
-    10° sun with the hemisphere prior the head's 6–9° tilts leave some single cycles' evidence
-    weak: the chain carries their sign (without continuity 9 of them are AMBIGUOUS), its last
-    direction turned into the current head frame by the IMU's relative rotation."""
+        head_hz, window, start, sigma, ephemeris, fit_sky_model):
+    """No wrong sign published, no AMBIGUOUS, the single-scattering model error never on and the
+    sky fit's inflation near 1 (a Rayleigh sky), on either estimator. At the 10° sun with the
+    hemisphere prior the head's 6–9° tilts leave some single cycles' evidence weak: the chain
+    carries their sign (without continuity 9 of them are AMBIGUOUS), its last direction turned
+    into the current head frame by the IMU's relative rotation."""
     rates = FAST_AND_SHAKY.angular_velocity(np.linspace(1.0, 20.0, 2000))
     assert np.max(np.abs(rates[:, 2])) > math.radians(85.0)
-    run = _run(FAST_AND_SHAKY, start, head_hz, 20.0, window, sigma, "imu", ephemeris)
+    run = _run(FAST_AND_SHAKY, start, head_hz, 20.0, window, sigma, "imu", ephemeris,
+               fit_sky_model=fit_sky_model)
     ok = run["status"] == EstimateStatus.OK
     assert np.mean(ok) > 0.99
     assert np.all(run["sun_error"][ok] < math.radians(10.0))  # a wrong sign is 2 × elevation or more
     assert np.count_nonzero(run["status"] == EstimateStatus.AMBIGUOUS) <= 1
     assert not np.any(run["model_error"])
+    assert np.max(run["inflation"]) < 1.3
 
 
 def test_without_the_shared_epochs_counted_once_motion_switches_the_model_error_on(monkeypatch):
@@ -159,7 +169,8 @@ def test_without_the_shared_epochs_counted_once_motion_switches_the_model_error_
     monkeypatch.setattr(ModelErrorCheck, "observe",
                         lambda self, chi2, dof, degree_chi2, degree_dof, weight=1.0:
                         observe(self, chi2, dof, degree_chi2, degree_dof))
-    run = _run(bumpy_circuit(duration=11.0, seed=3), SUN_37, 50.0, 10.0, 10, 0.002, "exact")
+    run = _run(bumpy_circuit(duration=11.0, seed=3), SUN_37, 50.0, 10.0, 10, 0.002, "exact",
+               fit_sky_model="")
     assert np.any(run["model_error"])
 
 

@@ -166,3 +166,23 @@ def test_a_windows_epochs_count_once_in_the_sign_chain():
         epochs.append(e.epochs_used)
         assert estimator._sky.fit.signs.log_odds == pytest.approx(log_odds, rel=1e-9), k
     assert epochs[-1] == 3 and 0.0 < log_odds < MAX_LOG_ODDS
+
+
+def test_the_covariance_is_tangent_to_the_published_sun(berry_morning):
+    """Each cycle's sun moves along ds/dq to the window's δ after the fit: its covariance is
+    carried with it, so that it stays rank 2 and tangent to the sun it is published with (the
+    message's promise, which markers and consumers' pseudo-inverses rely on), on both paths."""
+    b = berry_morning
+    single = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA))
+    cycles = [single.estimate(HEAD.sensor_ids, b.u1[k].tolist(), b.u2[k].tolist(), b.status[k].tolist())
+              for k in range(200)]
+    batch = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA)).estimate_batch(
+        b.u1[:200], b.u2[:200], b.status[:200])
+    for directions, covariances in (([c.direction for c in cycles], [c.covariance for c in cycles]),
+                                    (batch.direction, batch.covariance)):
+        s, cov = np.asarray(directions), np.asarray(covariances).reshape(-1, 3, 3)
+        ok = np.all(np.isfinite(cov), axis=(1, 2))
+        assert np.count_nonzero(ok) > 150
+        scale = np.linalg.norm(cov[ok], axis=(1, 2))
+        np.testing.assert_array_less(np.linalg.norm(np.einsum("nij,nj->ni", cov[ok], s[ok]), axis=1),
+                                     1e-9 * scale)

@@ -46,10 +46,11 @@ def recording(tmp_path_factory):
 def test_calibration_file_holds_the_cores_fit(tmp_path, recording):
     path, batch = recording
     out = tmp_path / "calibration.yaml"
-    result = calibrate(str(path), "-o", str(out), "--params-file", str(CONFIG))
+    # the core's fit under its default sky, Rayleigh's (the estimator's berry: the tests below)
+    result = calibrate(str(path), "-o", str(out), "--params-file", str(CONFIG), "--sky-model", "rayleigh")
     assert result.returncode == 0, result.stderr
     assert "residual RMS" in result.stdout and "held: roll[0]" in result.stdout
-    assert "; sky rayleigh, d scale" in result.stdout  # config/polsun.yaml: fit_sky_model ''
+    assert "; sky rayleigh, d scale" in result.stdout
 
     assert "read 1200/1200 cycles (100 %)" in result.stderr
     values = yaml.safe_load(out.read_text())["/**"]["ros__parameters"]

@@ -328,10 +328,14 @@ def test_monitor(ros_context, capsys):
     assert scored([m for _, m in interleave(rng, valid, hostile)]) == control
 
 
-def test_process_bag(tmp_path):
+@pytest.mark.parametrize("fit_sky_model", ["", "berry"])
+def test_process_bag(tmp_path, fit_sky_model):
     """The estimator's inputs inside a bag: malformed bytes, hostile voltages and orientations.
     Cycles without a measurement are cycles of the head all the same (INSUFFICIENT, and an
-    epoch of the window): with a window only the malformed bytes come in among the valid ones."""
+    epoch of the window): with a window only the malformed bytes come in among the valid ones.
+    The single-scattering estimator through the batch path; the sky fit per cycle, since its
+    batch takes δ's state at blocks of cycles that the extra INSUFFICIENT cycles move (the
+    batch against the per-cycle path: test_bags)."""
     rng = np.random.default_rng(7)
     head, values = load_parameters([str(CONFIG)], [])
     valid = []
@@ -350,7 +354,9 @@ def test_process_bag(tmp_path):
             writer.add_topic("/head_orientation", "geometry_msgs/msg/QuaternionStamped")
             for k, (topic, data) in enumerate(messages):
                 writer.write(topic, START * 10**9 + k, data)
-        summary = process_bag(source, tmp_path / f"{name}_out", head, {**values, "window_cycles": window})
+        summary = process_bag(source, tmp_path / f"{name}_out", head,
+                              {**values, "window_cycles": window, "fit_sky_model": fit_sky_model},
+                              per_cycle=bool(fit_sky_model))
         with BagReader(tmp_path / f"{name}_out") as reader:
             out: dict[str, list] = {}
             for topic, _, _, data in reader.messages(OUTPUTS):

@@ -530,6 +530,12 @@ def _solve(fit: SkyFit, model: _Model, a: Sequence[Vec], b: Sequence[Vec], phi: 
     return _Solved(s, w, lin, used, outlier, cloud)
 
 
+def _transported(e: Vec, s: Vec) -> Vec:
+    """A tangent vector carried to the moved sun s, to first order (SkyFit._settle)."""
+    k = _dot(e, s)
+    return (e[0] - k * s[0], e[1] - k * s[1], e[2] - k * s[2])
+
+
 def _sensitivity(i00: float, i01: float, i11: float, jwg0: float, jwg1: float) -> tuple[float, float]:
     """SkyFit's ds/dq, −F⁻¹ Jᵀ W g, 0 where not finite."""
     sens0 = -(i00 * jwg0 + i01 * jwg1)
@@ -678,6 +684,8 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
         more, wobble = expected(solved)
         window.advance([(weight * chi2, weight * (count - 2.0 + more), _NAN, _NAN, q_at, weight * wobble)])
     _, j0, j1, _, g, (e1, e2) = solved.linear
+    if fits_delta and after != fitted:
+        e1, e2 = _transported(e1, solved.direction), _transported(e2, solved.direction)
     w = solved.weight
     f00, f01, f11 = _fisher(j0, j1, w)
     consistent = not chi2 > limits[max(count - 2, 0)]

@@ -29,6 +29,7 @@ from polsun_core.estimate import SensorOrder, build_estimate
 from polsun_core.geometry import matrix_from_quaternion
 from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.kernels import (
+    Angles,
     ArrayKernel,
     ArraySolution,
     Chi2Limits,
@@ -65,7 +66,7 @@ from polsun_core.sky_fit import (
     SkyFitState,
     shared_error_terms,
 )
-from polsun_core.sky_kernel import SharedErrors, SkyKernel
+from polsun_core.sky_kernel import SharedErrors, SkyCycle, SkyKernel
 from polsun_core.solvers import SOLVERS, e_vectors
 from polsun_core.validation import invalid, per_sensor
 from polsun_core.window import Carried, Window, rotation_weights
@@ -253,6 +254,9 @@ class SunEstimator:
                                             for a, b, z in geometry.rows.tolist()]
         self._last_rotation: Matrix | None = None
         """Head rotation of the sign chain's last direction (None: the current head frame)."""
+        self._last_sky: tuple[Vec, Matrix] | None = None
+        """The last good sky-fit sun and its head rotation, where the next cycle linearises its
+        older epochs' rotation errors."""
         self._window = Window(rows, self.config.window_cycles - 1)
         self._sky = (SkyKernel(self._settings, self.config.sky_fit_config(), self._axis,
                                self.config.degeneracy_threshold, kernel, shared_errors)
@@ -275,6 +279,7 @@ class SunEstimator:
         """Forget the last good estimate and the window (and the sky fit's trackers)."""
         self._signs.reset()
         self._last_rotation = None
+        self._last_sky = None
         self._window.clear()
         self._check.reset()
         if self._sky is not None:
@@ -378,18 +383,56 @@ class SunEstimator:
     def _estimate_sky(self, v1: Sequence[float], v2: Sequence[float], status: Sequence[int],
                       now: Attitude | None, rotation: Matrix | None, carried: Carried | None,
                       ignored: int, sun_elevation: float | None) -> Estimate:
-        """`estimate` through the sky fit, which decides status and sign itself (the older
-        epochs with their own weights: the fit weights its measurements itself)."""
+        """`estimate` through the sky fit, which decides status and sign itself. The older
+        epochs carry their own weights (the fit weights its measurements itself); when their
+        rotations into the current head frame have an error, it enters their weights at the
+        last sky estimate's sun, carried into this head frame (the sun moves little in a
+        cycle), and its correlations the covariance after the fit (`Window.fisher`), as on
+        the single-scattering path."""
         assert self._sky is not None
         window = [] if carried is None else carried.epochs
+        guess = None
+        if carried is not None and carried.uncertain and self._last_sky is not None \
+                and rotation is not None:
+            last, then = self._last_sky
+            guess = fc.rotate_transposed(rotation, fc.rotate(then, last))
+            window = rotation_weights(carried, guess)
         c = self._sky.cycle(v1, v2, status, window, rotation, sun_elevation,
                             self.config.sun_elevation_stddev)
+        direction, covariance, angles = c.direction, c.covariance, c.angles
+        good = c.status in (_OK, _AMBIGUOUS)
+        if guess is not None and carried is not None and good:
+            covariance, angles = self._with_rotation_errors(c, carried, window)
+        self._last_sky = (direction, rotation) if good and rotation is not None else None
         if now is not None:
             self._window.push(now, c.measured)
         m = c.measured
         return build_estimate(self.geometry.sensor_ids, m.phi, m.sigma, m.degree, m.e_vector, c.reason,
-                              np.array(c.direction), np.array(c.covariance), c.angles, self.config.solver,
+                              np.array(direction), np.array(covariance), angles, self.config.solver,
                               c.status, c.chi2, c.rcond, c.used, 1 + len(window), ignored)
+
+    def _with_rotation_errors(self, c: SkyCycle, carried: Carried, window: list[Epoch]
+                              ) -> tuple[list[float], Angles]:
+        """A sky-fit cycle's covariance and angles with the correlations of the older epochs'
+        rotation errors (`Window.fisher`, its F_s the fit's own, inflation included)."""
+        s = c.direction
+        e1, e2 = fc.tangent_basis(s)
+        cov = c.covariance
+
+        def quad(u: Vec, v: Vec) -> float:
+            return sum(u[i] * sum(cov[3 * i + j] * v[j] for j in range(3)) for i in range(3))
+
+        t00, t01, t11 = quad(e1, e1), quad(e1, e2), quad(e2, e2)
+        det = t00 * t11 - t01 * t01
+        if not det > 0.0:
+            return cov, c.angles
+        n = self.geometry.size
+        rejected = [k for k in range(n) if c.measured.weight[k] > 0.0 and c.reason[k] != sm.REASON_NONE]
+        solution = Solution(s, c.used, (t11 / det, -t01 / det, t00 / det), c.chi2, (e1, e2), rejected,
+                            c.rcond)
+        fisher = self._window.fisher(solution, c.measured, carried, window)
+        covariance = fc.covariance((e1, e2), fisher)
+        return covariance, fc.azimuth_elevation(s, covariance)
 
     def _shared_terms(self, u1: np.ndarray, u2: np.ndarray, weight: np.ndarray, s: np.ndarray
                       ) -> tuple[np.ndarray, np.ndarray]:

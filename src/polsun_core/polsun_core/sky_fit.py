@@ -601,7 +601,11 @@ class SkyFit:
                     terms[k] = cycle
         step = solved.sensitivity() * (taken.after - fitted)[:, None]
         s = solved.direction + np.einsum("nij,nj->ni", solved.basis, step)
-        return solved._replace(direction=s / np.linalg.norm(s, axis=-1, keepdims=True)), taken, inflation
+        s = s / np.linalg.norm(s, axis=-1, keepdims=True)
+        # the tangent basis carried to the moved sun (to first order), so that the covariance is
+        # tangent to the sun it is published with
+        basis = solved.basis - s[:, :, None] * np.einsum("ni,nij->nj", s, solved.basis)[:, None, :]
+        return solved._replace(direction=s, basis=basis), taken, inflation
 
     def fit(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
             zenith: Zenith = (0.0, 0.0, 1.0), prior_axis: np.ndarray | None = None,

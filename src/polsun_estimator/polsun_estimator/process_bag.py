@@ -270,6 +270,9 @@ class BagProcessor:
     def voltages(self, log_time: int, data: bytes) -> None:
         """One recorded voltages message (CDR bytes), on the per-cycle path."""
         try:
+            # the batch path's checks first: rclpy takes bytes they reject (trailing bytes,
+            # another encapsulation), and both paths must take the same messages
+            cdr.unpack_voltages(data)
             msg = _deserialize(data, SensorVoltages, self.summary.cycles)
         except cdr.CdrError as error:
             self._reject(VOLTAGES, error)
