@@ -18,6 +18,15 @@ The prior is what keeps the first cycles, when the data say little, from throwin
 it the sun) about: information NEUTRAL_POINT_PRIOR_INFORMATION that the window never forgets,
 added to the window's in each step. It damps the steps but does not pull q towards the
 configured value, so the estimate ends where the data put it, 0 included.
+
+The window's information is its count of cycles (forgetting as the sums do) times the mean
+information per cycle of the last few (NEUTRAL_POINT_INFORMATION_CYCLES), not the sum of each
+cycle's information where it was linearised: q's information per cycle can change tenfold
+within its own 1σ (sun at 55° on the config head: ~100 rad⁻⁴ at δ = 20°, ~9 at 28°, as the
+Babinet point nears the zenith sensor, whose φ does not depend on δ, and δ's effect becomes a
+sun shift), so the early cycles, linearised at the configured δ, would claim the information
+of where q was, not of where it is: steps too short, q stuck short of the likelihood's maximum,
+its 1σ too small and the sun's covariance with it (mean NEES 4 where it is 2.8 this way).
 """
 from __future__ import annotations
 
@@ -34,6 +43,10 @@ prior damps the steps of the first cycles of a small head, and weighs nothing af
 
 NEUTRAL_POINT_PRIOR_INFORMATION = NEUTRAL_POINT_PRIOR_STDDEV ** -2
 """rad⁻⁴ of q as the fit's prior."""
+
+NEUTRAL_POINT_INFORMATION_CYCLES = 5
+"""Effective cycles of the mean information per cycle that, times the window's count of cycles,
+is the window's information: short, so that it is the information at about the current q."""
 
 _SQUARE_RANGE = (math.radians(NEUTRAL_POINT_RANGE_DEG[0]) ** 2, math.radians(NEUTRAL_POINT_RANGE_DEG[1]) ** 2)
 """q = δ² (rad²) of NEUTRAL_POINT_RANGE_DEG."""
@@ -65,16 +78,24 @@ class NuisanceWindow:
     """The window's trackers of the module docstring (λ's χ² and dof sums, q = δ² and its
     information), in plain floats, shared by every path of the fit."""
 
-    __slots__ = ("chi2_sum", "dof_sum", "estimate", "forget", "information", "shared")
+    __slots__ = ("chi2_sum", "count", "dof_sum", "estimate", "forget", "information", "recent_count",
+                 "recent_gain", "shared")
 
     def __init__(self, forget: float, delta_deg: float) -> None:
         self.forget = forget
         self.estimate = math.radians(delta_deg) ** 2
         """The tracker's q = δ² (rad²), which may be below 0."""
         self.information = 0.0
-        """rad⁻⁴ of q from the window (the prior's apart): Σ λᵏ g_k of the cycles' g. Its inverse
+        """rad⁻⁴ of q from the window (the prior's apart): its count Σ λᵏ times the recent cycles'
+        mean information g (module docstring), Σ λᵏ g_k where g is steady. Its inverse
         is q's variance for a q that drifts as the forgetting allows (for a steady one, about
         half of that): what the estimates take."""
+        self.count = 0.0
+        """Σ λᵏ over the cycles that held q's information."""
+        self.recent_gain = 0.0
+        self.recent_count = 0.0
+        """Σ μᵏ g_k and Σ μᵏ, μ = 1 − 1/NEUTRAL_POINT_INFORMATION_CYCLES: the recent cycles' mean
+        information."""
         self.shared = 0.0
         """Σ λᵏ σ_k of the scores' 1σ σ_k from errors the sensors share: those do not average out
         over the cycles, so they add up as fully correlated, and their share of q's variance is
@@ -86,6 +107,7 @@ class NuisanceWindow:
         other = NuisanceWindow(self.forget, 0.0)
         other.estimate, other.information, other.shared = self.estimate, self.information, self.shared
         other.chi2_sum, other.dof_sum = self.chi2_sum, self.dof_sum
+        other.count, other.recent_gain, other.recent_count = self.count, self.recent_gain, self.recent_count
         return other
 
     @property
@@ -138,6 +160,8 @@ class NuisanceWindow:
         high = _SQUARE_RANGE[1]
         q, information, shared = self.estimate, self.information, self.shared
         chi2_sum, dof_sum = self.chi2_sum, self.dof_sum
+        count, recent_gain, recent_count = self.count, self.recent_gain, self.recent_count
+        recent = 1.0 - 1.0 / NEUTRAL_POINT_INFORMATION_CYCLES
         states, after, total, error, inflation = [], [], [], [], []
         for k, cycle in enumerate(cycles):
             inflation.append(_inflation(chi2_sum, dof_sum))
@@ -145,13 +169,17 @@ class NuisanceWindow:
                 state = NuisanceWindow(lam, 0.0)
                 state.estimate, state.information, state.shared = q, information, shared
                 state.chi2_sum, state.dof_sum = chi2_sum, dof_sum
+                state.count, state.recent_gain, state.recent_count = count, recent_gain, recent_count
                 states.append(state)
             if cycle is not None:
                 chi2, dof, gain, score, at, wobble = cycle
                 chi2_sum = lam * chi2_sum + chi2
                 dof_sum = lam * dof_sum + dof
                 if gain > 0.0 and math.isfinite(gain):
-                    information = lam * information + gain
+                    count = lam * count + 1.0
+                    recent_gain = recent * recent_gain + gain
+                    recent_count = recent * recent_count + 1.0
+                    information = count * recent_gain / recent_count
                     shared = lam * shared + wobble
                     q = min(max(q + (score - gain * (q - at)) / (prior + information), -high), high)
             after.append(max(q, 0.0))
@@ -161,6 +189,7 @@ class NuisanceWindow:
                                               / (total_information * total_information)))
         self.estimate, self.information, self.shared = q, information, shared
         self.chi2_sum, self.dof_sum = chi2_sum, dof_sum
+        self.count, self.recent_gain, self.recent_count = count, recent_gain, recent_count
         return states, after, total, error, inflation
 
 
