@@ -65,7 +65,7 @@ from polsun_core.lens import Intrinsics
 from polsun_core.pipeline import EstimatorConfig
 
 SIZES = ((640, 512), (1224, 1024), (2448, 2048))
-BLOCK_SIZES = (5, 8, 16, 32)
+BLOCK_SIZES = (5, 8, 12, 16, 32)
 FIELD_OF_VIEW_DEG = 185.0
 STAMP = 1_529_546_400 * NS_PER_S
 
