@@ -165,7 +165,7 @@ def test_garbage_pixels_are_answered_with_finite_numbers(ros_context):
     feeds += [("image_raw", image_msg(eight, START, "mono8")),
               ("image_raw", image_msg(eight, START, "bayer_gbrg8"))]
     harness = run(lambda: camera_node(ros_context), feeds)
-    for topic in OUTPUTS:
+    for topic in (*OUTPUTS, "sun_estimate"):  # every frame has its sun_estimate, if INSUFFICIENT
         assert len(harness.published[topic]) == 2 * len(frames) + 2, topic
         assert not non_finite(harness.published[topic]), topic
     # byte order is the message's: the big-endian copy measures as the little-endian frame
