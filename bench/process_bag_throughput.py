@@ -1,7 +1,7 @@
 """Throughput of process_bag: a bag of N simulated cycles, timed end to end and core-only.
 
 Usage (workspace sourced): python bench/process_bag_throughput.py [--cycles 100000]
-    [--storage mcap|sqlite3]
+    [--storage mcap|sqlite3] [--fit-sky-model berry|rayleigh|'']
 
 The simulator is slow (an ephemeris and a sky per cycle), so a block of simulated cycles is
 repeated with advancing stamps to make N. End to end = `process_bag` on the bag (read,
@@ -123,8 +123,12 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--cycles", type=int, default=100_000)
     parser.add_argument("--storage", choices=("mcap", "sqlite3"), default="mcap")
+    parser.add_argument("--fit-sky-model", choices=("berry", "rayleigh", ""), default=None,
+                        help="the estimator's fit_sky_model (default: config/polsun.yaml's)")
     args = parser.parse_args()
     head, values = load_parameters([str(CONFIG)], None)
+    if args.fit_sky_model is not None:
+        values = {**values, "fit_sky_model": args.fit_sky_model}
     sim = simulate(min(args.cycles, SIM_BLOCK))
     with tempfile.TemporaryDirectory() as tmp:
         source = Path(tmp) / "in"
@@ -148,7 +152,8 @@ def main() -> None:
     core = (time.perf_counter() - start) * args.cycles / core_cycles
 
     print(f"{args.cycles} simulated cycles of {geometry.size} sensors, solver "
-          f"{values['solver']}, {args.storage} storage; {summary}\n")
+          f"{values['solver']}, fit_sky_model '{values['fit_sky_model']}', {args.storage} storage; "
+          f"{summary}\n")
     print("| stage | seconds | cycles/s |")
     print("|---|---|---|")
     for stage, seconds in (("write the input bag", written),
