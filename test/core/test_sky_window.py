@@ -29,7 +29,7 @@ def test_the_window_holds_the_information_at_its_q_and_reaches_the_likelihoods_m
     for _ in range(cycles):
         at = window.square
         score = _slope(at) * (_response(truth) - _response(at))
-        window.advance([(1.0, 1.0, _slope(at) ** 2, score, at, 0.0)])
+        window.advance([(1.0, 1.0, _slope(at) ** 2, score, at, 0.0, _slope(at) ** 2)])
     count = (1.0 - window.forget ** cycles) / (1.0 - window.forget)
     stddev = 1.0 / math.sqrt(count * _slope(truth) ** 2)
     assert abs(window.estimate - truth) < 0.5 * stddev
