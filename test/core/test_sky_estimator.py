@@ -186,27 +186,3 @@ def test_the_covariance_is_tangent_to_the_published_sun(berry_morning):
         scale = np.linalg.norm(cov[ok], axis=(1, 2))
         np.testing.assert_array_less(np.linalg.norm(np.einsum("nij,nj->ni", cov[ok], s[ok]), axis=1),
                                      1e-9 * scale)
-
-
-def test_the_covariance_is_honest_where_a_static_sun_barely_determines_delta():
-    # A 55° sun on this head: a cycle holds 2–25 rad⁻⁴ of q = δ² (~1000 at 35° or 65°) and q's
-    # information falls tenfold within its 1σ, so runs whose δ comes out short claim the
-    # information of where it came out. 60 runs of 200 cycles, δ uniform in 15–30° (the prior's
-    # centre 20°), fed 20 at a time; the oracle is the simulated truth.
-    rng = np.random.default_rng(1)
-    a, b = HEAD.rows[:, 0], HEAD.rows[:, 1]
-    status = np.zeros((200, HEAD.size), dtype=int)
-    nees = []
-    for _ in range(60):
-        sky = BerrySky(0.6, float(rng.uniform(15.0, 30.0)))
-        sun = g.from_azimuth_elevation(rng.uniform(-math.pi, math.pi), math.radians(55.0))
-        phi, degree = predicted_angles(sky, sun, a, b)
-        u1, u2 = sm.forward(phi, degree, HEAD.unit_angle)
-        noise = rng.normal(0.0, SIGMA, (2, 200, HEAD.size))
-        estimator = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=SIGMA))
-        for k in range(0, 200, 20):
-            out = estimator.estimate_batch(u1 + noise[0, k:k + 20], u2 + noise[1, k:k + 20], status[k:k + 20])
-            ok = out.status == EstimateStatus.OK
-            truth = np.broadcast_to(sun, (int(ok.sum()), 3))
-            nees.append(_nees(out.direction[ok], truth, out.covariance[ok]))
-    assert 1.7 < np.concatenate(nees).mean() < 2.3

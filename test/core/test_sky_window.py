@@ -3,7 +3,6 @@ whose information changes with q, as δ's does where the Babinet point nears a s
 from __future__ import annotations
 
 import math
-import random
 
 from polsun_core.sky_window import NuisanceWindow
 
@@ -30,33 +29,8 @@ def test_the_window_holds_the_information_at_its_q_and_reaches_the_likelihoods_m
     for _ in range(cycles):
         at = window.square
         score = _slope(at) * (_response(truth) - _response(at))
-        window.advance([(1.0, 1.0, _slope(at) ** 2, score, at, 0.0, _slope(at) ** 2)])
+        window.advance([(1.0, 1.0, _slope(at) ** 2, score, at, 0.0)])
     count = (1.0 - window.forget ** cycles) / (1.0 - window.forget)
     stddev = 1.0 / math.sqrt(count * _slope(truth) ** 2)
     assert abs(window.estimate - truth) < 0.5 * stddev
     assert abs(window.information / (count * _slope(window.estimate) ** 2) - 1.0) < 0.05
-
-
-def test_qs_mean_square_error_covers_the_truth_where_its_information_falls_with_q():
-    # Noisy cycles of the model above, q uniform in 0.07–0.27 rad² (δ 15–30°) from the
-    # configured 20°: q's information per cycle falls from ~13 to ~0.03 over that range, so a q
-    # that noise puts low claims more information than the truth's. With each cycle's least
-    # information over q's 1σ the claimed mean square error covers the error made (against the
-    # truth); with the information at q alone it does not.
-    def mean_z2(least: bool) -> float:
-        rng = random.Random(1)
-        noise, z2 = 20.0, []
-        for _ in range(200):
-            truth = rng.uniform(0.07, 0.27)
-            window = NuisanceWindow(1.0 - 1.0 / 200, 20.0)
-            for _ in range(200):
-                at, reach = window.square, window.square_reach
-                gain = (_slope(at) / noise) ** 2
-                floor = min(_slope(max(at + side * reach, 0.0)) for side in (-1.0, 1.0)) ** 2 / noise**2
-                residual = (_response(truth) - _response(at) + rng.gauss(0.0, noise)) / noise
-                _, _, _, error, _ = window.advance([(1.0, 1.0, gain, _slope(at) / noise * residual, at, 0.0,
-                                                     floor if least else gain)])
-                z2.append((window.square - truth) ** 2 / error[0])
-        return sum(z2) / len(z2)
-    assert 0.3 < mean_z2(True) < 1.1
-    assert mean_z2(False) > 1.5

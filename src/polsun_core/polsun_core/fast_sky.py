@@ -559,39 +559,6 @@ def _delta_terms(solved: _Solved) -> tuple[float, float, float, float]:
     return jwg0, jwg1, gg - (jwg0 * (i00 * jwg0 + i01 * jwg1) + jwg1 * (i01 * jwg0 + i11 * jwg1)), score
 
 
-def _least_information(views: Views, solved: _Solved, information: float, at: float, reach: float) -> float:
-    """SkyFit._least_information of one cycle (Berry `views`): the least of q's information
-    `information` at `at` and at q = at ∓ reach (0 at least), the sun moved there along ds/dq,
-    the weights kept."""
-    _, j0, j1, _, _, (e1, e2) = solved.linear
-    w, used = solved.weight, solved.used
-    jwg0, jwg1, _, _ = _delta_terms(solved)
-    sens0, sens1 = _sensitivity(*_inverse(*_fisher(j0, j1, w)), jwg0, jwg1)
-    sx, sy, sz = solved.direction
-    zero = [0.0] * len(w)
-    least = information
-    for side in (-1.0, 1.0):
-        q = at + side * reach
-        q = q if q > 0.0 else 0.0
-        st0, st1 = sens0 * (q - at), sens1 * (q - at)
-        x, y, z = (sx + (e1[0] * st0 + e2[0] * st1), sy + (e1[1] * st0 + e2[1] * st1),
-                   sz + (e1[2] * st0 + e2[2] * st1))
-        norm = sqrt(x * x + y * y + z * z)
-        _, k0, k1, _, g, _ = berry_residuals(views, zero, (x / norm, y / norm, z / norm), sqrt(q), True)
-        assert g is not None
-        v0 = v1 = gg = 0.0
-        for ja, jb, wi, gi, u in zip(k0, k1, w, g, used):
-            wg = wi * (gi if u else 0.0)
-            v0 += ja * wg
-            v1 += jb * wg
-            gg += wg * (gi if u else 0.0)
-        i00, i01, i11 = _inverse(*_fisher(k0, k1, w))
-        there = gg - (v0 * (i00 * v0 + i01 * v1) + v1 * (i01 * v0 + i11 * v1))
-        if there < least:  # NaN: not less
-            least = there if there > 0.0 else 0.0
-    return least
-
-
 def _shared(solved: _Solved, shared: Sequence[Sequence[float]]) -> tuple[float, float, float, float, float]:
     """SkyFit._shared of one cycle: the tangent covariance (t00, t01, t11), the expected χ² and
     δ²'s score's 1σ of the errors `shared` (m × m) the measurements share beyond their noise."""
@@ -680,17 +647,14 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
     if fits_delta:
         # SkyFit._settle, one cycle in its block
         spread = window.square_stddev**2
-        reach = window.square_reach
         fitted = q_at
         for _ in range(MAX_PASSES):
             terms = None
             if count >= 3:
                 _, _, information, score = _delta_terms(solved)
                 more, wobble = expected(solved)
-                assert views is not None  # δ is fitted for Berry only
-                least = _least_information(views, solved, information, fitted, reach)
                 terms = (weight * chi2, weight * (count - 2.0 + more), weight * information, weight * score,
-                         fitted, weight * wobble, weight * least)
+                         fitted, weight * wobble)
             moved = window.copy()
             _, after_list, totals, errors, _ = moved.advance([terms])
             after, total, error = after_list[0], totals[0], errors[0]
@@ -718,8 +682,7 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
             solved = solved._replace(direction=(x / norm, y / norm, z / norm))
     elif count >= 3:
         more, wobble = expected(solved)
-        window.advance([(weight * chi2, weight * (count - 2.0 + more), _NAN, _NAN, q_at, weight * wobble,
-                         _NAN)])
+        window.advance([(weight * chi2, weight * (count - 2.0 + more), _NAN, _NAN, q_at, weight * wobble)])
     _, j0, j1, _, g, (e1, e2) = solved.linear
     if fits_delta and after != fitted:
         e1, e2 = _transported(e1, solved.direction), _transported(e2, solved.direction)

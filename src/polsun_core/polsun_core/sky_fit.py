@@ -521,52 +521,20 @@ class SkyFit:
                 "used": used}
 
     def _terms(self, solved: _Solved, at: np.ndarray, weight: float = 1.0,
-               shared: np.ndarray | None = None, sky: _Sky | None = None,
-               reach: np.ndarray | None = None) -> list[Terms | None]:
+               shared: np.ndarray | None = None) -> list[Terms | None]:
         """The cycles as NuisanceWindow.advance takes them, fitted at q = δ² `at` (rad², one per
         cycle), each counted `weight` (1 / epochs of a window, whose epochs consecutive cycles
-        share), with δ fitted the least information over q's 1σ `reach` (one per cycle; `sky`,
-        the cycles' model, `_least_information`). The χ² that errors the measurements share
-        (`shared`, `_shared`) are expected to leave counts as dof: the inflation is what the
-        residuals show beyond noise and them."""
-        chi2, count, information, score = self._window_terms(solved)
-        least = information if sky is None or reach is None else self._least_information(
-            sky, solved, information, at, reach)
+        share). The χ² that errors the measurements share (`shared`, `_shared`) are expected to
+        leave counts as dof: the inflation is what the residuals show beyond noise and them."""
+        chi2, count, information, score = (v.tolist() for v in self._window_terms(solved))
         expected = wobble = [0.0] * len(chi2)
         if shared is not None:
             _, more, spread = self._shared(solved, shared)
             expected, wobble = more.tolist(), spread.tolist()
-        return [(weight * c, weight * (n - 2.0 + e), weight * i, weight * sc, q, weight * o, weight * f)
+        return [(weight * c, weight * (n - 2.0 + e), weight * i, weight * sc, q, weight * o)
                 if n >= 3 else None
-                for c, n, i, sc, q, e, o, f in zip(chi2.tolist(), count.tolist(), information.tolist(),
-                                                    score.tolist(), at.tolist(), expected, wobble,
-                                                    least.tolist())]
-
-    @staticmethod
-    def _least_information(sky: _Sky, solved: _Solved, information: np.ndarray, at: np.ndarray,
-                           reach: np.ndarray) -> np.ndarray:
-        """The least of q's information with the sun marginalised at `at` (`information`) and at
-        q = at ∓ reach (0 at least), the sun moved there along ds/dq, the weights kept
-        (sky_window's docstring: what q's mean square error takes)."""
-        assert solved.delta_derivative is not None
-        sens = solved.sensitivity()
-        used, w = solved.used, solved.weight
-        least = information
-        for side in (-1.0, 1.0):
-            q = np.maximum(at + side * reach, 0.0)
-            s = solved.direction + np.einsum("nij,nj->ni", solved.basis, sens * (q - at)[:, None])
-            s = s / np.linalg.norm(s, axis=-1, keepdims=True)
-            res = info.model_residuals(sky.model, np.zeros(used.shape), sky.a, sky.b, s, sky.zenith,
-                                       sky.views, np.sqrt(q), True)
-            assert res.delta_derivative is not None
-            g = np.where(used, res.delta_derivative, 0.0)
-            jac = res.jacobian
-            with np.errstate(invalid="ignore", over="ignore"):
-                jwg = np.einsum("...ni,...n->...i", jac, w * g)
-                finv = info.inverse_2x2(info.fisher_information(jac, w))
-                there = np.sum(w * g * g, axis=-1) - np.einsum("...i,...ij,...j->...", jwg, finv, jwg)
-            least = np.where(there < least, np.maximum(there, 0.0), least)  # NaN: not less
-        return least
+                for c, n, i, sc, q, e, o in zip(chi2, count, information, score, at.tolist(), expected,
+                                                 wobble)]
 
     class _Taken(NamedTuple):
         """What the window made of the cycles: the states before each block, q (as the model
@@ -580,15 +548,13 @@ class SkyFit:
         window: NuisanceWindow
 
     def _settle(self, sky: _Sky, solved: _Solved, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray,
-                start: np.ndarray, degrees: Degrees | None, fitted: np.ndarray, weight: float, block: int
-                ) -> tuple[_Solved, _Taken, np.ndarray]:
+                start: np.ndarray, degrees: Degrees | None, fitted: np.ndarray, terms: list[Terms | None],
+                weight: float, block: int) -> tuple[_Solved, _Taken, np.ndarray]:
         """The window's passes over the cycles (solved, with their terms, at q `fitted`),
         blocks of `block` cycles each fitted at the state the blocks before it leave; then
         each cycle moved to the window's q after it. Returns the cycles, what the window made
         of them and each cycle's inflation.
 
-        A cycle's least information is taken over its block's start's q's 1σ (`_terms`), and
-        its terms again where that 1σ moved by more than NEUTRAL_POINT_TOLERANCE of itself.
         A cycle's q to be fitted at, its target: its block's start, or where q moved by more
         than REFIT_STDDEVS of its 1σ from there with that cycle (the first cycles from the
         configured δ), q after it; there it is linearised, as the window keeps a cycle's δ
@@ -602,8 +568,6 @@ class SkyFit:
         index = np.arange(count) // block
         fitted = fitted.copy()
         fits = self.fits_delta
-        reach = np.full(count, self.window.square_reach)
-        terms = self._terms(solved, fitted, weight, sky.shared, sky if fits else None, reach)
         for _ in range(MAX_PASSES):
             window = self.window.copy()
             states, after_list, total_list, error_list, before = window.advance(terms, block)
@@ -618,11 +582,8 @@ class SkyFit:
             own = np.abs(taken.after - begin) > REFIT_STDDEVS * np.sqrt(variance)
             target = np.where(own, taken.after, begin)
             redo = np.flatnonzero(np.abs(target - fitted) > NEUTRAL_POINT_TOLERANCE * np.sqrt(spread))
-            now = np.array([w.square_reach for w in states])[index]
-            widened = np.abs(now - reach) > NEUTRAL_POINT_TOLERANCE * now
-            if redo.size == 0 and not np.any(widened):
+            if redo.size == 0:
                 break
-            reach = now
             # Without a model error the weights depend on the sun only through the curvature
             # terms, ~0 away from singular points: from the last pass's solution, weighted once,
             # the sun is the one from `start` well within the passes' tolerance (tested), for half
@@ -642,7 +603,8 @@ class SkyFit:
                                    solved.direction[group] if again else start[group],
                                    None if degrees is None else degrees.at(group), rounds=1 if again else 2)
                 solved = solved.merged(group, part)
-            terms = self._terms(solved, fitted, weight, sky.shared, sky, reach)
+                for k, cycle in zip(group.tolist(), self._terms(part, fitted[group], weight, sub.shared)):
+                    terms[k] = cycle
         step = solved.sensitivity() * (taken.after - fitted)[:, None]
         s = solved.direction + np.einsum("nij,nj->ni", solved.basis, step)
         s = s / np.linalg.norm(s, axis=-1, keepdims=True)
@@ -681,8 +643,9 @@ class SkyFit:
             sky.spread = np.full(count, self.window.square_stddev**2)
         solved = self._solve(sky, phi, noise_var, used, start, degrees)
         fitted = np.full(count, self.window.square)
+        terms = self._terms(solved, fitted, 1.0 / epochs, shared)
         solved, taken, inflation = self._settle(sky, solved, phi, noise_var, used, start, degrees, fitted,
-                                                1.0 / epochs, max(count, 1))
+                                                terms, 1.0 / epochs, max(count, 1))
         self.window = taken.window
         out = self._summarise(solved, inflation, taken.error, shared)
         direction, p_wrong, sign_ok = self._signs(solved.direction, out["covariance"],
@@ -710,8 +673,9 @@ class SkyFit:
             sky.spread = np.full(count, self.window.square_stddev**2)
         solved = self._solve(sky, phi, noise_var, used, start, degrees)
         fitted = np.full(count, self.window.square)
+        terms = self._terms(solved, fitted, 1.0, shared)
         solved, taken, inflation = self._settle(sky, solved, phi, noise_var, used, start, degrees, fitted,
-                                                1.0, BATCH_CYCLES)
+                                                terms, 1.0, BATCH_CYCLES)
         self.window = taken.window
         out = self._summarise(solved, inflation, taken.error, shared)
         direction, sign_ok = self._chain_signs(solved.direction, out["covariance"], prior_axis,

@@ -26,17 +26,7 @@ within its own 1σ (sun at 55° on the config head: ~100 rad⁻⁴ at δ = 20°,
 Babinet point nears the zenith sensor, whose φ does not depend on δ, and δ's effect becomes a
 sun shift), so the early cycles, linearised at the configured δ, would claim the information
 of where q was, not of where it is: steps too short, q stuck short of the likelihood's maximum,
-its 1σ too small and the sun's covariance with it.
-
-q's mean square error, what the sun's covariance carries, takes the least information over q's
-1σ: each cycle's information also at the ends of that interval (the window's 1σ before it,
-`square_reach`), and the least of the three is what the window counts for the error. Where the
-information falls steeply with q, noise that puts q on the side of more information would
-otherwise claim that information for a truth that lies where there is little: at a 55° sun on
-the config head, runs whose δ came out 5–10° short of the truth claimed a 1σ of q 2–5× too
-small, and q's error was 2.2 × its claimed variance over 30 runs (about 0.7 × where the
-information is flat, as the forgetting leaves it for a steady q). Where it is flat over the
-interval, the three are one. The steps and the fit's weights keep the information at q.
+its 1σ too small and the sun's covariance with it (mean NEES 4 where it is 2.8 this way).
 """
 from __future__ import annotations
 
@@ -79,18 +69,17 @@ def clamped_square_error(estimate: float, variance: float) -> float:
     return spread + (mean - max(estimate, 0.0)) ** 2
 
 
-Terms = tuple[float, float, float, float, float, float, float]
+Terms = tuple[float, float, float, float, float, float]
 """A cycle as the window takes it: χ², dof, q's information and score, the q (rad²) it was
-fitted at, the 1σ of the score that errors the sensors share (a calibration's) give it, and the
-least of q's information there and at the ends of q's 1σ (`NuisanceWindow.square_reach`)."""
+fitted at, and the 1σ of the score that errors the sensors share (a calibration's) give it."""
 
 
 class NuisanceWindow:
     """The window's trackers of the module docstring (λ's χ² and dof sums, q = δ² and its
     information), in plain floats, shared by every path of the fit."""
 
-    __slots__ = ("chi2_sum", "count", "dof_sum", "estimate", "forget", "information", "least",
-                 "recent_count", "recent_gain", "recent_least", "shared")
+    __slots__ = ("chi2_sum", "count", "dof_sum", "estimate", "forget", "information", "recent_count",
+                 "recent_gain", "shared")
 
     def __init__(self, forget: float, delta_deg: float) -> None:
         self.forget = forget
@@ -107,11 +96,6 @@ class NuisanceWindow:
         self.recent_count = 0.0
         """Σ μᵏ g_k and Σ μᵏ, μ = 1 − 1/NEUTRAL_POINT_INFORMATION_CYCLES: the recent cycles' mean
         information."""
-        self.recent_least = 0.0
-        """Σ μᵏ of the cycles' least information over q's 1σ (module docstring)."""
-        self.least = 0.0
-        """rad⁻⁴ of q from the window, as `information` but of the least information over q's 1σ:
-        what q's mean square error takes."""
         self.shared = 0.0
         """Σ λᵏ σ_k of the scores' 1σ σ_k from errors the sensors share: those do not average out
         over the cycles, so they add up as fully correlated, and their share of q's variance is
@@ -124,7 +108,6 @@ class NuisanceWindow:
         other.estimate, other.information, other.shared = self.estimate, self.information, self.shared
         other.chi2_sum, other.dof_sum = self.chi2_sum, self.dof_sum
         other.count, other.recent_gain, other.recent_count = self.count, self.recent_gain, self.recent_count
-        other.least, other.recent_least = self.least, self.recent_least
         return other
 
     @property
@@ -157,19 +140,10 @@ class NuisanceWindow:
         return math.sqrt(self.inflation / total + (self.shared / total) ** 2)
 
     @property
-    def square_reach(self) -> float:
-        """q's 1σ (rad²) from the least information over it (module docstring), uninflated: the
-        half-width of the interval over which the next cycles' information is taken, and the
-        mean square error's."""
-        total = NEUTRAL_POINT_PRIOR_INFORMATION + self.least
-        return math.sqrt(1.0 / total + (self.shared / total) ** 2)
-
-    @property
     def delta_stddev_deg(self) -> float:
-        """δ's 1σ: half the width of √q over q ± q's 1σ (`square_reach`, inflated; √0 below 0),
-        which is q's 1σ / 2δ for a δ well determined and stays finite at δ = 0."""
-        total = NEUTRAL_POINT_PRIOR_INFORMATION + self.least
-        q, sd = self.estimate, math.sqrt(self.inflation / total + (self.shared / total) ** 2)
+        """δ's 1σ: half the width of √q over q ± q's 1σ (√0 below 0), which is q's 1σ / 2δ for
+        a δ well determined and stays finite at δ = 0."""
+        q, sd = self.estimate, self.square_stddev
         return math.degrees(0.5 * (math.sqrt(max(q + sd, 0.0)) - math.sqrt(max(q - sd, 0.0))))
 
     def advance(self, cycles: Sequence[Terms | None], block: int = 0
@@ -180,15 +154,13 @@ class NuisanceWindow:
         is that one linearised, and a Gauss-Newton step moves q, kept within ± the square of
         NEUTRAL_POINT_RANGE_DEG's end. Returns the states before each `block` of cycles (none
         without `block`), q as the model takes it (`square`), its total information and the
-        mean square error of that q (`clamped_square_error` at the least information over q's
-        1σ, uninflated) after each cycle, and
+        mean square error of that q (`clamped_square_error`, uninflated) after each cycle, and
         the inflation before each (a batch's cycles take it as cycle-by-cycle fits do)."""
         lam, prior = self.forget, NEUTRAL_POINT_PRIOR_INFORMATION
         high = _SQUARE_RANGE[1]
         q, information, shared = self.estimate, self.information, self.shared
         chi2_sum, dof_sum = self.chi2_sum, self.dof_sum
         count, recent_gain, recent_count = self.count, self.recent_gain, self.recent_count
-        least, recent_least = self.least, self.recent_least
         recent = 1.0 - 1.0 / NEUTRAL_POINT_INFORMATION_CYCLES
         states, after, total, error, inflation = [], [], [], [], []
         for k, cycle in enumerate(cycles):
@@ -198,10 +170,9 @@ class NuisanceWindow:
                 state.estimate, state.information, state.shared = q, information, shared
                 state.chi2_sum, state.dof_sum = chi2_sum, dof_sum
                 state.count, state.recent_gain, state.recent_count = count, recent_gain, recent_count
-                state.least, state.recent_least = least, recent_least
                 states.append(state)
             if cycle is not None:
-                chi2, dof, gain, score, at, wobble, floor = cycle
+                chi2, dof, gain, score, at, wobble = cycle
                 chi2_sum = lam * chi2_sum + chi2
                 dof_sum = lam * dof_sum + dof
                 if gain > 0.0 and math.isfinite(gain):
@@ -209,17 +180,14 @@ class NuisanceWindow:
                     recent_gain = recent * recent_gain + gain
                     recent_count = recent * recent_count + 1.0
                     information = count * recent_gain / recent_count
-                    recent_least = recent * recent_least + (floor if floor < gain else gain)
-                    least = count * recent_least / recent_count
                     shared = lam * shared + wobble
                     q = min(max(q + (score - gain * (q - at)) / (prior + information), -high), high)
             after.append(max(q, 0.0))
             total.append(prior + information)
-            floor_information = prior + least
-            error.append(clamped_square_error(q, (floor_information + shared * shared)
-                                              / (floor_information * floor_information)))
+            total_information = prior + information
+            error.append(clamped_square_error(q, (total_information + shared * shared)
+                                              / (total_information * total_information)))
         self.estimate, self.information, self.shared = q, information, shared
-        self.least, self.recent_least = least, recent_least
         self.chi2_sum, self.dof_sum = chi2_sum, dof_sum
         self.count, self.recent_gain, self.recent_count = count, recent_gain, recent_count
         return states, after, total, error, inflation
