@@ -65,8 +65,8 @@ def test_ideal_calibration_is_todays_estimator():
 
 
 def test_batch_and_single_cycles_agree_on_a_calibrated_head():
-    # The single-scattering path, whose batch is its single cycles (the sky fit's batch follows
-    # its window's state BATCH_CYCLES at a time; its kernels are compared in test_fast_sky).
+    # The single-scattering path, whose batch is its single cycles to rounding (the sky fit's to
+    # its δ tolerance; its kernels are compared in test_fast_sky).
     errors = drawn_errors(1)
     root = np.random.default_rng(2).normal(size=(P, P)) * 1e-4
     config = dataclasses.replace(CONFIG, fit_sky_model="")
@@ -136,7 +136,9 @@ def test_the_calibrations_uncertainty_makes_the_covariance_honest(config):
     default sky fit expects the χ² the calibration leaves, so that its inflation does not cover
     the calibration a second time (nothing is switched off for this)."""
     honest, claimed, estimators = _poor_calibrations(config)
-    assert 1.5 < honest < 2.6, honest
+    # the sky fit's somewhat conservative: errors this large leave δ barely identified, and its
+    # whole uncertainty is in the covariance
+    assert (1.2 if config.fit_sky_model else 1.5) < honest < 2.6, honest
     assert claimed > 1.5 * honest, (claimed, honest)
     if config.fit_sky_model:
         assert max(e.sky_state().covariance_inflation for e in estimators) < 1.2

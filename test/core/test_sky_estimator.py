@@ -10,7 +10,6 @@ import pytest
 from polsun_core import geometry as g
 from polsun_core import information as info
 from polsun_core import sensor_model as sm
-from polsun_core import sky_fit
 from polsun_core.head import EstimateStatus, HeadGeometry
 from polsun_core.head_sim import HeadSimConfig, HeadSimulator
 from polsun_core.pipeline import EstimatorConfig, SunEstimator
@@ -101,11 +100,10 @@ def test_batch_path_runs_the_sky_fit_too():
     assert plain.model_error_state().active and errors["plain"][1] < 3.0
 
 
-def test_batch_with_the_orientation_is_the_single_cycle_path(berry_morning, monkeypatch):
-    # With one cycle a block, fit_batch's window state follows the cycles as `estimate`'s does:
-    # the batch then is the single-cycle path, vertical and sign chain through the head's turns
-    # included (to 1 % of a sun's 1σ: the passes' δ tolerance, sky_fit.NEUTRAL_POINT_TOLERANCE).
-    monkeypatch.setattr(sky_fit, "BATCH_CYCLES", 1)
+def test_batch_with_the_orientation_is_the_single_cycle_path(berry_morning):
+    # fit_batch's window state follows the cycles as `estimate`'s does: the batch is the
+    # single-cycle path, vertical and sign chain through the head's turns included (to 1 % of a
+    # sun's 1σ: the passes' δ tolerance, sky_fit.NEUTRAL_POINT_TOLERANCE).
     batch = berry_morning
     config = EstimatorConfig(voltage_noise_stddev=SIGMA, fit_sky_model="berry",
                              neutral_point_distance_deg=23.0)

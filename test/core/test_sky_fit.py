@@ -14,7 +14,6 @@ from polsun_core import sensor_model as sm
 from polsun_core.head import HeadGeometry
 from polsun_core.sky import BerrySky, RayleighSky, SkyModel, berry_angles, berry_views, predicted_angles
 from polsun_core.sky_fit import (
-    BATCH_CYCLES,
     CLOUD_REFERENCE_DEGREE,
     Degrees,
     SkyFit,
@@ -426,9 +425,9 @@ def _fit_inputs(suns, sigma, rng, delta=20.0):
 @pytest.mark.parametrize(("sky_model", "fitted", "offset", "model_error"),
                          [("berry", True, 3.0, -1.0), ("berry", True, -4.0, -1.0), ("berry", True, 2.0, 1.5),
                           ("berry", False, 0.0, -1.0), ("rayleigh", False, 0.0, -1.0)])
-def test_fit_batch_fits_block_after_block_as_fit_does(sky_model, fitted, offset, model_error):
-    # Oracle: `fit` called on BATCH_CYCLES cycles at a time, each block at the window's state
-    # after the blocks before it. fit_batch refits until every block's δ is within
+def test_fit_batch_fits_cycle_after_cycle_as_fit_does(sky_model, fitted, offset, model_error):
+    # Oracle: `fit` called on one cycle at a time, each at the window's state after the cycles
+    # before it (the live path). fit_batch refits until every cycle's δ is within
     # NEUTRAL_POINT_TOLERANCE of δ's 1σ of that state's: the suns then agree to 1 % of their 1σ
     # (δ's share of it is smaller), the covariances to 0.2 %, δ to 1 % of its 1σ, the inflation
     # and δ's 1σ to 0.1 %; without a δ fit it is one pass, the same to rounding. Refits without
@@ -438,11 +437,11 @@ def test_fit_batch_fits_block_after_block_as_fit_does(sky_model, fitted, offset,
                           fit_neutral_point_distance=fitted, model_error_deg=model_error)
     # the low sun's sign evidence is not decisive: the batch's signs go cycle by cycle there
     for sun in np.concatenate([_suns(3, 22, 10.0, 75.0), _suns(1, 25, 1.0, 2.0)]):
-        cycles = 7 * BATCH_CYCLES + 3
+        cycles = 143
         phi, var, used, start, degrees = _fit_inputs(np.broadcast_to(sun, (cycles, 3)), 0.002, rng)
         zenith = np.array([0.0, 0.0, 1.0])
         ref_fit, fit = SkyFit(config, A, B), SkyFit(config, A, B)
-        blocks = [slice(k, k + BATCH_CYCLES) for k in range(0, cycles, BATCH_CYCLES)]
+        blocks = [slice(k, k + 1) for k in range(cycles)]
         parts = [ref_fit.fit(phi[k], var[k], used[k], start[k], zenith, zenith, degrees=degrees.at(k))
                  for k in blocks]
         ref = {name: np.concatenate([p[name] for p in parts]) for name in parts[0]}
@@ -499,6 +498,10 @@ def test_berry_fit_at_no_neutral_point_split_is_the_rayleigh_fit():
     assert berry.state().covariance_inflation == pytest.approx(inflation, rel=1e-9)
 
 
+FIRST_CYCLES = 20
+"""The cycles in which δ is still being learnt from the configured one."""
+
+
 @pytest.mark.parametrize("start_deg", [20.0, 0.0])
 def test_the_neutral_point_fit_finds_a_single_scattering_sky_and_a_berry_sky_from_either_side(start_deg):
     # Oracles: the true δ, and the fit with δ known. On a Rayleigh sky δ² goes to 0 within a
@@ -525,12 +528,12 @@ def test_the_neutral_point_fit_finds_a_single_scattering_sky_and_a_berry_sky_fro
         if truth > 0.0:
             sd = state.neutral_point_distance_stddev_deg
             assert abs(state.neutral_point_distance_deg - truth) < 3.0 * sd
-        after = slice(BATCH_CYCLES, None)
+        after = slice(FIRST_CYCLES, None)
         err_f, err_k = (np.mean(np.radians(_angle_deg(o["direction"][after], suns[after])) ** 2)
                         for o in (out_f, out_k))
         assert math.sqrt(err_f / err_k) < 1.03
-        if start_deg == 20.0:  # the configured default: its first block follows δ too
-            first = np.radians(_angle_deg(out_f["direction"][:BATCH_CYCLES], suns[:BATCH_CYCLES]))
+        if start_deg == 20.0:  # the configured default: its first cycles follow δ too
+            first = np.radians(_angle_deg(out_f["direction"][:FIRST_CYCLES], suns[:FIRST_CYCLES]))
             assert math.sqrt(np.mean(first**2)) < 1.5 * math.sqrt(err_k)
 
 

@@ -28,7 +28,6 @@ from polsun_common.bags import BagReader, BagWriter, typestore
 from polsun_common.stamps import nanoseconds
 from polsun_core.head import HeadGeometry
 from polsun_core.pipeline import SunEstimator
-from polsun_core.sky_fit import BATCH_CYCLES
 from polsun_estimator.estimator_node import EstimatorNode
 from polsun_estimator.estimator_parameters import estimator_config
 from polsun_estimator.process_bag import load_parameters, process_bag, terminal_progress
@@ -101,12 +100,12 @@ def assert_same_message(got, expected) -> None:
 
 def assert_sky_batch_follows_per_cycle(got: dict[str, list], expected: dict[str, list]) -> None:
     """The sky fit's batch against its per-cycle path, which the live node runs. The batch fits
-    BATCH_CYCLES at a time at δ's state before them, so each fit starts and stops (Gauss-Newton,
-    1e-5 rad) elsewhere than the per-cycle one's, its weights at the block's δ spread: every
-    discrete field (status, used, stamps) is exact, the measurements' floats to the last bits,
-    the directions within a fiftieth of their 1σ (seen: a hundredth), the covariance's trace
-    within a percent once δ is learnt (a quarter in the first block, while δ's 1σ falls fast),
-    the χ² within 2 (seen 1.5, rarely; its dof are 3-4)."""
+    many cycles at once, each at δ's state the cycles before it leave, in passes over them until
+    each was fitted within NEUTRAL_POINT_TOLERANCE of that state and from where the per-cycle
+    fit starts: every discrete field (status, used, stamps) is exact, the measurements' floats to
+    the last bits, and what Gauss-Newton's stop (1e-5 rad) and that tolerance leave: the suns
+    within a thousandth of their 1σ (seen: 1e-4), the covariance within 1e-4 of its trace (seen:
+    1.3e-5), the χ² within 0.005 (seen: 4e-4)."""
     for topic in OUTPUT_TYPES:
         assert [t for t, _ in got[topic]] == [t for t, _ in expected[topic]]
         for (_, a), (_, b) in zip(got[topic], expected[topic]):
@@ -121,10 +120,9 @@ def assert_sky_batch_follows_per_cycle(got: dict[str, list], expected: dict[str,
     assert len(pairs) >= 100
     for cycle, (a, b) in enumerate(pairs):
         sigma = math.sqrt(b.covariance[0] + b.covariance[4] + b.covariance[8])
-        assert np.linalg.norm(direction(a) - direction(b)) < sigma / 50, cycle
-        trace = (a.covariance[0] + a.covariance[4] + a.covariance[8]) / sigma**2
-        assert abs(trace - 1.0) < (0.25 if cycle < BATCH_CYCLES else 0.01), (cycle, trace)
-        assert abs(a.chi2 - b.chi2) < 2.0, (cycle, a.chi2, b.chi2)
+        assert np.linalg.norm(direction(a) - direction(b)) < sigma / 1000, cycle
+        np.testing.assert_allclose(a.covariance, b.covariance, rtol=0, atol=1e-4 * sigma**2)
+        assert abs(a.chi2 - b.chi2) < 0.005, (cycle, a.chi2, b.chi2)
 
 
 def direction(msg: SunEstimate) -> np.ndarray:

@@ -515,8 +515,8 @@ class SunEstimator:
         """Estimate N cycles at once; columns follow geometry.sensor_ids; no window.
 
         Gives the same numbers (to rounding) as calling `estimate` on each cycle in order, and
-        updates the continuity state the same way; the sky fit's window state follows the
-        cycles BATCH_CYCLES at a time instead (sky_fit.SkyFit.fit_batch).  sensors_ignored (N,)
+        updates the continuity state the same way; the sky fit's to its δ tolerance
+        (sky_fit.SkyFit.fit_batch).  sensors_ignored (N,)
         is carried into the result for `BatchEstimate.cycle` (estimate.SensorOrder.batch gives
         all four arrays).  orientation (N, 4): each cycle's head orientation (x, y, z, w, head
         → ENU) for the sky fit, which takes its local vertical from it and carries the sign

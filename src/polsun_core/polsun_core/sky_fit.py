@@ -35,10 +35,10 @@ scale to the residuals gave a mean NEES of 13 there, a fixed 1° with λ 2.9, 1.
 (bench/sky_accuracy.py).
 
 `fit` uses the state at the start of its cycles, which it then takes in order, so results
-depend on how the cycles are split, as a slowly varying estimate does; `fit_batch` splits them
-into blocks of BATCH_CYCLES, each at the state the blocks before it leave, vectorised over all
-of them. polsun_core.fast_sky is `fit` of one cycle on plain floats (the estimator's single
-cycles).
+depend on how the cycles are split, as a slowly varying estimate does; `fit_batch` fits each
+cycle at the state the cycles before it leave, as `fit` one cycle at a time (the live path),
+vectorised over all of them in passes (`_settle`). polsun_core.fast_sky is `fit` of one cycle
+on plain floats (the estimator's single cycles).
 """
 from __future__ import annotations
 
@@ -174,16 +174,11 @@ class SkyFitState:
     """1σ of the fitted δ (inf while not fitted)."""
 
 
-BATCH_CYCLES = 20
-"""Cycles of `SkyFit.fit_batch` fitted with one window state (inflation, δ). One a block would
-follow the state as `estimate` does (tested), at more refits; hundreds would leave the early
-cycles of a bag with the configured δ's prior uncertainty in their covariance (NEES 1.2 at 300
-cycles in one fit)."""
-
 NEUTRAL_POINT_TOLERANCE = 0.01
-"""`SkyFit.fit_batch` fits a block of BATCH_CYCLES again until the δ² it was fitted at is within
-this many of the window's δ²'s 1σ of the state's δ² at the block's start: its sun then differs
-from `fit`'s, block by block, by at most ~1 % of the share δ's uncertainty has in its 1σ."""
+"""`SkyFit.fit_batch` fits a cycle again until the δ² (and δ²'s spread) it was fitted at is
+within this many of the window's δ²'s 1σ (of the spread) of the state before it: its sun then
+differs from `fit`'s, cycle by cycle, by at most ~1 % of the share δ's uncertainty has in its
+1σ (seen: 1e-4 of the 1σ)."""
 
 MAX_PASSES = 6
 """Passes of `SkyFit.fit_batch` over its cycles at most; the refits converge fast, as each one
@@ -549,7 +544,7 @@ class SkyFit:
 
     def _settle(self, sky: _Sky, solved: _Solved, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray,
                 start: np.ndarray, degrees: Degrees | None, fitted: np.ndarray, terms: list[Terms | None],
-                weight: float, block: int) -> tuple[_Solved, _Taken, np.ndarray]:
+                weight: float, block: int) -> tuple[_Solved, _Taken, np.ndarray, bool]:
         """The window's passes over the cycles (solved, with their terms, at q `fitted`),
         blocks of `block` cycles each fitted at the state the blocks before it leave; then
         each cycle moved to the window's q after it. Returns the cycles, what the window made
@@ -568,6 +563,9 @@ class SkyFit:
         index = np.arange(count) // block
         fitted = fitted.copy()
         fits = self.fits_delta
+        spread_at = np.zeros(count) if sky.spread is None else sky.spread.copy()
+        anchor = fitted.copy()  # the q each cycle's chain of solves began at, from `start`
+        settled = False
         for _ in range(MAX_PASSES):
             window = self.window.copy()
             states, after_list, total_list, error_list, before = window.advance(terms, block)
@@ -575,14 +573,19 @@ class SkyFit:
                                   window)
             inflation = np.array(before)
             if not fits:
-                return solved, taken, inflation
+                return solved, taken, inflation, True
             begin = np.array([w.square for w in states])[index]
             spread = np.array([w.square_stddev for w in states])[index] ** 2
             variance = inflation / taken.total
             own = np.abs(taken.after - begin) > REFIT_STDDEVS * np.sqrt(variance)
             target = np.where(own, taken.after, begin)
-            redo = np.flatnonzero(np.abs(target - fitted) > NEUTRAL_POINT_TOLERANCE * np.sqrt(spread))
+            weighed = np.where(own, variance, spread)
+            # the spread too where the weights take the state's (a cycle fitted at its own q
+            # keeps the variance it was fitted with, as `fit` does)
+            redo = np.flatnonzero((np.abs(target - fitted) > NEUTRAL_POINT_TOLERANCE * np.sqrt(spread))
+                                  | (~own & (np.abs(spread - spread_at) > NEUTRAL_POINT_TOLERANCE * spread)))
             if redo.size == 0:
+                settled = True
                 break
             # Without a model error the weights depend on the sun only through the curvature
             # terms, ~0 away from singular points: from the last pass's solution, weighted once,
@@ -591,14 +594,21 @@ class SkyFit:
             # result; and after a move of q by more than its 1σ the last solution may lie in
             # another basin (the configured δ on a single-scattering sky): from `start`, as `fit`.
             far = np.abs(target - fitted) > REFIT_STDDEVS * np.sqrt(variance)
+            # from the last solution only where it descends from a solve from `start` at the
+            # cycle's state before it, as `fit` goes on from its first solve: elsewhere from
+            # `start`, as `fit` begins (a cycle of two or three sensors can have another
+            # minimum near the one at another δ)
+            anchored = np.abs(anchor - begin) <= NEUTRAL_POINT_TOLERANCE * np.sqrt(spread)
             fitted[redo] = target[redo]
-            quick = (self.model_error_deg == 0.0) & ~far[redo]
+            spread_at[redo] = weighed[redo]
+            quick = (self.model_error_deg == 0.0) & ~far[redo] & anchored[redo]
+            anchor[redo[~quick]] = begin[redo[~quick]]
             for group, again in ((redo[quick], True), (redo[~quick], False)):
                 if group.size == 0:
                     continue
                 sub = sky.at(group)
                 sub.delta = np.sqrt(fitted[group])
-                sub.spread = np.where(own, variance, spread)[group]
+                sub.spread = weighed[group]
                 part = self._solve(sub, phi[group], noise_var[group], used[group],
                                    solved.direction[group] if again else start[group],
                                    None if degrees is None else degrees.at(group), rounds=1 if again else 2)
@@ -611,7 +621,7 @@ class SkyFit:
         # the tangent basis carried to the moved sun (to first order), so that the covariance is
         # tangent to the sun it is published with
         basis = solved.basis - s[:, :, None] * np.einsum("ni,nij->nj", s, solved.basis)[:, None, :]
-        return solved._replace(direction=s, basis=basis), taken, inflation
+        return solved._replace(direction=s, basis=basis), taken, inflation, settled
 
     def fit(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
             zenith: Zenith = (0.0, 0.0, 1.0), prior_axis: np.ndarray | None = None,
@@ -644,8 +654,8 @@ class SkyFit:
         solved = self._solve(sky, phi, noise_var, used, start, degrees)
         fitted = np.full(count, self.window.square)
         terms = self._terms(solved, fitted, 1.0 / epochs, shared)
-        solved, taken, inflation = self._settle(sky, solved, phi, noise_var, used, start, degrees, fitted,
-                                                terms, 1.0 / epochs, max(count, 1))
+        solved, taken, inflation, _ = self._settle(sky, solved, phi, noise_var, used, start, degrees, fitted,
+                                                   terms, 1.0 / epochs, max(count, 1))
         self.window = taken.window
         out = self._summarise(solved, inflation, taken.error, shared)
         direction, p_wrong, sign_ok = self._signs(solved.direction, out["covariance"],
@@ -658,11 +668,11 @@ class SkyFit:
     def fit_batch(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
                   zenith: np.ndarray, prior_axis: np.ndarray, turns: np.ndarray | None = None,
                   degrees: Degrees | None = None, shared: np.ndarray | None = None) -> dict[str, np.ndarray]:
-        """`fit` of consecutive cycles BATCH_CYCLES at a time, each block with the window's state
-        at its start, as `fit` called block after block, but vectorised over all N cycles
-        (`_settle`). The covariance takes each block's inflation and q's information after each
-        cycle, and the signs go cycle by cycle through the chain (vectorised where every
-        cycle's evidence is decisive, SignChain). `zenith` and `prior_axis` are (3,) or (N, 3);
+        """`fit` of consecutive cycles, each at the window's state the cycles before it leave, as
+        `fit` called cycle after cycle, but vectorised over all N cycles (`_settle`). The
+        covariance takes each cycle's inflation and q's information after it, and the signs go
+        cycle by cycle through the chain (vectorised where every cycle's evidence is decisive,
+        SignChain). `zenith` and `prior_axis` are (3,) or (N, 3);
         `turns` (N, 3, 3) rotate the chain's direction from each cycle's head frame into the
         next's (None: the head frame stays)."""
         count = used.shape[0]
@@ -674,14 +684,34 @@ class SkyFit:
         solved = self._solve(sky, phi, noise_var, used, start, degrees)
         fitted = np.full(count, self.window.square)
         terms = self._terms(solved, fitted, 1.0, shared)
-        solved, taken, inflation = self._settle(sky, solved, phi, noise_var, used, start, degrees, fitted,
-                                                terms, 1.0, BATCH_CYCLES)
+        solved, taken, inflation, settled = self._settle(sky, solved, phi, noise_var, used, start, degrees,
+                                                         fitted, terms, 1.0, 1)  # the state before each cycle
+        if not settled:
+            return self._cycle_by_cycle(phi, noise_var, used, start, zen, prior_axis, turns, degrees, shared)
         self.window = taken.window
         out = self._summarise(solved, inflation, taken.error, shared)
         direction, sign_ok = self._chain_signs(solved.direction, out["covariance"], prior_axis,
                                                out["count"] >= 2, turns)
         out.update({"direction": direction, "sign_ok": sign_ok})
         return out
+
+    def _cycle_by_cycle(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
+                        zenith: np.ndarray, prior_axis: np.ndarray, turns: np.ndarray | None,
+                        degrees: Degrees | None, shared: np.ndarray | None) -> dict[str, np.ndarray]:
+        """`fit_batch` as `fit` one cycle after the other, the live path itself: where the
+        batch's passes did not settle within MAX_PASSES (a weak δ that its cycles pull about)."""
+        count = used.shape[0]
+        zen = np.broadcast_to(zenith, (count, 3))
+        axis = np.broadcast_to(np.asarray(prior_axis, dtype=float), (count, 3))
+        parts = []
+        for k in range(count):
+            if turns is not None and k > 0 and self.signs.last is not None:
+                self.signs.last = rotate(turns[k].tolist(), self.signs.last)
+            one = slice(k, k + 1)
+            parts.append(self.fit(phi[one], noise_var[one], used[one], start[one], zen[k], axis[k],
+                                  degrees=None if degrees is None else degrees.at(np.arange(k, k + 1)),
+                                  shared=None if shared is None else shared[one]))
+        return {name: np.concatenate([p[name] for p in parts]) for name in parts[0] if name != "p_wrong_sign"}
 
     def _signs(self, s: np.ndarray, cov: np.ndarray, axis: Zenith, candidate: np.ndarray,
                reference: np.ndarray | None, reference_stddev: float, weight: float

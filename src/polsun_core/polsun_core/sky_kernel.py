@@ -276,7 +276,7 @@ class SkyKernel:
     def batch(self, u1: np.ndarray, u2: np.ndarray, status: np.ndarray,
               rotation: np.ndarray | None = None) -> dict[str, np.ndarray]:
         """`SunEstimator.estimate_batch`'s fields for consecutive cycles (SkyFit.fit_batch: the
-        window's state follows them BATCH_CYCLES at a time); `rotation` (N, 3, 3): each cycle's
+        window's state follows them cycle by cycle); `rotation` (N, 3, 3): each cycle's
         head orientation (head → ENU), as `cycle` takes it, else None."""
         st = self._settings
         phi, sigma, degree, reason, noise_var, degrees = measure_for_fit(u1, u2, status, st.unit_angle,

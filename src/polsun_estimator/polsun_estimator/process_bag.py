@@ -14,9 +14,9 @@ sun compass (`--heading`), the cycles go one by one (rclpy messages, as the node
 polsun_core.moving_head, the attitude at each stamp from the recording's `head_orientation`
 (and the compass's tilt from its `imu`, its site from its `fix`), each cycle waiting for the
 sample after its stamp by the recording's log time as the live nodes wait by the wall clock.
-The sky fit's batch takes δ's state 20 cycles at a time: its suns are the live node's within a
-hundredth of their 1σ, their covariances within a percent once δ is learnt; `--per-cycle`
-gives the live node's to the last bit.
+The sky fit's batch fits each cycle at the δ the cycles before it leave, as the live node does:
+its suns are the live node's within a thousandth of their 1σ (Gauss-Newton's stop and the
+batch's δ tolerance); `--per-cycle` gives the live node's to the last bit.
 """
 from __future__ import annotations
 
