@@ -90,20 +90,19 @@ def main() -> int:
         for command in dict.fromkeys(b.command for b in wanted):
             print(command)
         return 0
-    outputs: dict[str, tuple[str, str]] = {}
-    for block in wanted:
-        if block.command not in outputs:
-            outputs[block.command] = run(block.command)
+    # Each command's blocks are written as soon as it has run, the file read afresh: a command
+    # that fails later loses nothing, and runs on different files do not overwrite each other.
+    for command in dict.fromkeys(b.command for b in wanted):
+        output, machine = run(command)
 
-    def filled(m: re.Match[str]) -> str:
-        if m["command"] not in outputs:
-            return m[0]
-        output, machine = outputs[m["command"]]
-        body = f"```\n{output}\n```\n" if m["text"] else f"{output}\n"
-        return f"{m[1]}{body}\n{machine}\n{m[5]}"
+        def filled(m: re.Match[str]) -> str:
+            if m["command"] != command:
+                return m[0]
+            body = f"```\n{output}\n```\n" if m["text"] else f"{output}\n"
+            return f"{m[1]}{body}\n{machine}\n{m[5]}"
 
-    for path in dict.fromkeys(b.path for b in wanted):
-        path.write_text(BLOCK.sub(filled, path.read_text()))
+        for path in dict.fromkeys(b.path for b in wanted if b.command == command):
+            path.write_text(BLOCK.sub(filled, path.read_text()))
     return 0
 
 

@@ -272,7 +272,8 @@ def test_replay_launch_estimates_a_bag_on_its_clock(launch, tmp_path):
     launched = launch("replay.launch.py", f"bag:={bag}", "rate:=5.0")
     assert launched.wait_for(r"estimating the sun"), launched.output
     assert_rate("/sun_estimate", 5 * RATE_HZ, 5.0)
-    echoed = ros2("topic", "echo", "--once", "/clock")
+    # with its type, echo need not wait for discovery to name it
+    echoed = ros2("topic", "echo", "--once", "/clock", "rosgraph_msgs/msg/Clock")
     assert re.search(r"sec: 14362", echoed.stdout), echoed.stdout  # the recording's 2015 time
     assert_clean_end(launched, processes=2)
 
