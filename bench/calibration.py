@@ -179,7 +179,8 @@ def cost() -> None:
     root = np.random.default_rng(0).normal(size=(k, k)) * 1e-4
     known = cp.from_parameters(cp.to_parameters(g, cal.SensorErrors.zeros(g.size), root @ root.T),
                                g.sensor_ids)
-    config = estimator_config({**HEAD, **{s.name: s.default for s in ESTIMATOR_PARAMETERS}})
+    head, values, _ = read_files(NODE_NAME, [str(CONFIG)], (HEAD_PARAMETERS, ESTIMATOR_PARAMETERS), [])
+    config = estimator_config({**head, **values})
     ids = list(g.sensor_ids)
     cycles = [(batch.u1[i].tolist(), batch.u2[i].tolist(), batch.status[i].tolist()) for i in range(2000)]
     print("| estimator | estimate() µs/cycle | estimate_batch() µs/cycle |\n|---|---|---|")

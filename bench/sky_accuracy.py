@@ -157,8 +157,8 @@ def model_error_tests(runs: int, cycles: int, rng: np.random.Generator) -> None:
                     noise = rng.normal(0.0, sigma, (2, cycles, head.size))
                     u1, u2 = u1 + noise[0], u2 + noise[1]
                     for mode in ("never", "auto"):
-                        estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma, fit_sky_model="",
-                                                                       model_error=mode))
+                        estimator = SunEstimator(head, EstimatorConfig(
+                            voltage_noise_stddev=sigma, fit_sky_model="", model_error=mode))
                         out = [estimator.estimate(head.sensor_ids, a.tolist(), b.tolist(), [0] * head.size)
                                for a, b in zip(u1, u2)]
                         ok = [e for e in out if e.status == EstimateStatus.OK]
