@@ -544,11 +544,12 @@ class SkyFit:
 
     def _settle(self, sky: _Sky, solved: _Solved, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray,
                 start: np.ndarray, degrees: Degrees | None, fitted: np.ndarray, terms: list[Terms | None],
-                weight: float, block: int) -> tuple[_Solved, _Taken, np.ndarray, bool]:
+                weight: float, block: int) -> tuple[_Solved, _Taken, np.ndarray, int]:
         """The window's passes over the cycles (solved, with their terms, at q `fitted`),
         blocks of `block` cycles each fitted at the state the blocks before it leave; then
         each cycle moved to the window's q after it. Returns the cycles, what the window made
-        of them and each cycle's inflation.
+        of them, each cycle's inflation and how many of the first cycles settled (all unless the
+        passes ran out: the others are to be fitted again from the state before them).
 
         A cycle's q to be fitted at, its target: its block's start, or where q moved by more
         than REFIT_STDDEVS of its 1σ from there with that cycle (the first cycles from the
@@ -565,7 +566,7 @@ class SkyFit:
         fits = self.fits_delta
         spread_at = np.zeros(count) if sky.spread is None else sky.spread.copy()
         anchor = fitted.copy()  # the q each cycle's chain of solves began at, from `start`
-        settled = False
+        settled = 0
         for _ in range(MAX_PASSES):
             window = self.window.copy()
             states, after_list, total_list, error_list, before = window.advance(terms, block)
@@ -573,7 +574,7 @@ class SkyFit:
                                   window)
             inflation = np.array(before)
             if not fits:
-                return solved, taken, inflation, True
+                return solved, taken, inflation, count
             begin = np.array([w.square for w in states])[index]
             spread = np.array([w.square_stddev for w in states])[index] ** 2
             variance = inflation / taken.total
@@ -584,8 +585,9 @@ class SkyFit:
             # keeps the variance it was fitted with, as `fit` does)
             redo = np.flatnonzero((np.abs(target - fitted) > NEUTRAL_POINT_TOLERANCE * np.sqrt(spread))
                                   | (~own & (np.abs(spread - spread_at) > NEUTRAL_POINT_TOLERANCE * spread)))
+            # the cycles before the first to redo are settled: they depend on none after them
+            settled = count if redo.size == 0 else int(redo[0])
             if redo.size == 0:
-                settled = True
                 break
             # Without a model error the weights depend on the sun only through the curvature
             # terms, ~0 away from singular points: from the last pass's solution, weighted once,
@@ -667,14 +669,17 @@ class SkyFit:
 
     def fit_batch(self, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray, start: np.ndarray,
                   zenith: np.ndarray, prior_axis: np.ndarray, turns: np.ndarray | None = None,
-                  degrees: Degrees | None = None, shared: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                  degrees: Degrees | None = None, shared: np.ndarray | None = None,
+                  settled_only: bool = False) -> dict[str, np.ndarray] | None:
         """`fit` of consecutive cycles, each at the window's state the cycles before it leave, as
         `fit` called cycle after cycle, but vectorised over all N cycles (`_settle`). The
         covariance takes each cycle's inflation and q's information after it, and the signs go
         cycle by cycle through the chain (vectorised where every cycle's evidence is decisive,
         SignChain). `zenith` and `prior_axis` are (3,) or (N, 3);
         `turns` (N, 3, 3) rotate the chain's direction from each cycle's head frame into the
-        next's (None: the head frame stays)."""
+        next's (None: the head frame stays). Where the passes do not settle within MAX_PASSES
+        the cycles go through `fit` one by one, or with `settled_only` None is returned and
+        nothing of the state changed."""
         count = used.shape[0]
         zen = np.asarray(zenith, dtype=float)
         sky = _Sky(self.model, self.a, self.b, zen, None, shared=shared)
@@ -686,8 +691,10 @@ class SkyFit:
         terms = self._terms(solved, fitted, 1.0, shared)
         solved, taken, inflation, settled = self._settle(sky, solved, phi, noise_var, used, start, degrees,
                                                          fitted, terms, 1.0, 1)  # the state before each cycle
-        if not settled:
-            return self._cycle_by_cycle(phi, noise_var, used, start, zen, prior_axis, turns, degrees, shared)
+        if settled < count:
+            # the state untouched: the caller can take them cycle by cycle on its own path
+            return None if settled_only else self._cycle_by_cycle(phi, noise_var, used, start, zen,
+                                                                   prior_axis, turns, degrees, shared)
         self.window = taken.window
         out = self._summarise(solved, inflation, taken.error, shared)
         direction, sign_ok = self._chain_signs(solved.direction, out["covariance"], prior_axis,
@@ -699,14 +706,15 @@ class SkyFit:
                         zenith: np.ndarray, prior_axis: np.ndarray, turns: np.ndarray | None,
                         degrees: Degrees | None, shared: np.ndarray | None) -> dict[str, np.ndarray]:
         """`fit_batch` as `fit` one cycle after the other, the live path itself: where the
-        batch's passes did not settle within MAX_PASSES (a weak δ that its cycles pull about)."""
+        batch's passes did not settle within MAX_PASSES (a δ that its cycles pull about while it
+        is learnt, a head whose shared errors leave δ barely identified)."""
         count = used.shape[0]
-        zen = np.broadcast_to(zenith, (count, 3))
+        zen = np.broadcast_to(np.asarray(zenith, dtype=float), (count, 3))
         axis = np.broadcast_to(np.asarray(prior_axis, dtype=float), (count, 3))
         parts = []
         for k in range(count):
             if turns is not None and k > 0 and self.signs.last is not None:
-                self.signs.last = rotate(turns[k].tolist(), self.signs.last)
+                self.signs.last = rotate(turns[k].tolist(), self.signs.last)  # as _chain_signs
             one = slice(k, k + 1)
             parts.append(self.fit(phi[one], noise_var[one], used[one], start[one], zen[k], axis[k],
                                   degrees=None if degrees is None else degrees.at(np.arange(k, k + 1)),

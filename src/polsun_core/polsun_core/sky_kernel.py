@@ -288,19 +288,23 @@ class SkyKernel:
         start_w = np.where(used, 1.0 / noise_var, 0.0)
         start = ml(a, b, phi0, start_w, eigen(e_vectors(a, b, phi0), start_w))
         turns = None
+        chain = self.fit.signs.last
         if rotation is None or not len(rotation):
             zenith = self._axis
         else:
             r = np.asarray(rotation, dtype=float)
             zenith = r[:, 2]  # Rᵀ e_z: the ENU vertical in each cycle's head frame
-            last = self.fit.signs.last
-            if last is not None and self._last_rotation is not None:
-                x, y, z = (r[0].T @ (np.array(self._last_rotation) @ last)).tolist()
+            if chain is not None and self._last_rotation is not None:
+                x, y, z = (r[0].T @ (np.array(self._last_rotation) @ chain)).tolist()
                 self.fit.signs.last = (x, y, z)
             # u_k = R_kᵀ R_(k-1) u_(k-1): the chain's direction from one cycle's frame into the next's
             turns = np.swapaxes(r, -1, -2) @ np.concatenate([r[:1], r[:-1]])
         shared = None if self._shared is None else self._shared.angle_covariance(u1, u2, start)
-        out = self.fit.fit_batch(phi0, noise_var, used, start, zenith, zenith, turns, degrees, shared)
+        out = self.fit.fit_batch(phi0, noise_var, used, start, zenith, zenith, turns, degrees, shared,
+                                 settled_only=True)
+        if out is None:  # the batch's passes did not settle: the live path, cycle by cycle
+            self.fit.signs.last = chain
+            return self._one_by_one(u1, u2, status, rotation)
         if rotation is None or not len(rotation):
             self._last_rotation = None
         else:
@@ -320,3 +324,35 @@ class SkyKernel:
                 "azimuth_stddev": az_sd, "elevation_stddev": el_sd,
                 "sensors_used": np.count_nonzero(in_use, axis=-1), "status": code,
                 "chi2": np.where(insufficient, np.nan, out["chi2"]), "reciprocal_condition": out["rcond"]}
+
+    def _one_by_one(self, u1: np.ndarray, u2: np.ndarray, status: np.ndarray,
+                    rotation: np.ndarray | None) -> dict[str, np.ndarray]:
+        """`batch`'s fields from `cycle` on each cycle, the live path itself."""
+        count, n = u1.shape
+        out: dict[str, np.ndarray] = {name: np.full((count, n), np.nan)
+                                      for name in ("phi", "phi_stddev", "degree")}
+        out["e_vector"] = np.full((count, n, 3), np.nan)
+        out["reason"] = np.zeros((count, n), dtype=int)
+        out["direction"], out["covariance"] = np.full((count, 3), np.nan), np.full((count, 9), np.nan)
+        for name in ("azimuth", "elevation", "azimuth_stddev", "elevation_stddev", "chi2",
+                     "reciprocal_condition"):
+            out[name] = np.full(count, np.nan)
+        out["status"] = np.zeros(count, dtype=int)
+        turns = None if rotation is None or not len(rotation) else np.asarray(rotation, dtype=np.float64)
+        for k in range(count):
+            r = None
+            if turns is not None:
+                (r0, r1, r2) = turns[k].tolist()
+                r = ((r0[0], r0[1], r0[2]), (r1[0], r1[1], r1[2]), (r2[0], r2[1], r2[2]))
+            c = self.cycle(u1[k].tolist(), u2[k].tolist(), status[k].tolist(), [], r)
+            m = c.measured
+            out["phi"][k], out["phi_stddev"][k], out["degree"][k] = m.phi, m.sigma, m.degree
+            out["e_vector"][k], out["reason"][k] = m.e_vector, c.reason
+            out["status"][k], out["reciprocal_condition"][k] = c.status, c.rcond
+            if c.status != EstimateStatus.INSUFFICIENT:
+                out["direction"][k], out["covariance"][k], out["chi2"][k] = c.direction, c.covariance, c.chi2
+                (out["azimuth"][k], out["elevation"][k], out["azimuth_stddev"][k],
+                 out["elevation_stddev"][k]) = c.angles
+        out["used"] = out["reason"] == sm.REASON_NONE
+        out["sensors_used"] = np.count_nonzero(out["used"], axis=-1)
+        return out
