@@ -179,7 +179,7 @@ def cost() -> None:
     root = np.random.default_rng(0).normal(size=(k, k)) * 1e-4
     known = cp.from_parameters(cp.to_parameters(g, cal.SensorErrors.zeros(g.size), root @ root.T),
                                g.sensor_ids)
-    head, values, _ = read_files(NODE_NAME, [str(CONFIG)], (HEAD_PARAMETERS, ESTIMATOR_PARAMETERS), [])
+    head, values = read_files(NODE_NAME, [str(CONFIG)], (HEAD_PARAMETERS, ESTIMATOR_PARAMETERS), [])
     config = estimator_config({**head, **values})
     ids = list(g.sensor_ids)
     cycles = [(batch.u1[i].tolist(), batch.u2[i].tolist(), batch.status[i].tolist()) for i in range(2000)]
@@ -227,9 +227,11 @@ def main() -> None:
             calibrated = estimator([str(CONFIG), str(path)])
             _, fresh_ideal = simulate(1000 + seed, args.fresh, errors=False, **FRESH)
             _, fresh = simulate(seed, args.fresh, **FRESH)  # the same drawn head (same seed)
+            single = {"fit_sky_model": ""}
             result = {"ideal": score(ideal, fresh_ideal),
-                      "blind": score(estimator([str(CONFIG)], model_error="never"), fresh),
-                      "before": score(estimator([str(CONFIG)]), fresh), "after": score(calibrated, fresh)}
+                      "blind": score(estimator([str(CONFIG)], model_error="never", **single), fresh),
+                      "before": score(estimator([str(CONFIG)], model_error="auto", **single), fresh),
+                      "sky": score(estimator([str(CONFIG)]), fresh), "after": score(calibrated, fresh)}
             rows.append(result)
             if first is None:
                 first = (result, residuals_per_sensor(sim, values, g, args.minutes, seed), summary)
@@ -241,8 +243,9 @@ def main() -> None:
           f"roll {FRESH['head_roll_deg']:g}°\n")
     print("| estimator on fresh data | RMS angular error (°) | mean NEES (2 expected) |\n|---|---|---|")
     for key, label in (("ideal", "ideal head (no errors), same noise"),
-                       ("blind", "real head, ideal model, model_error never"),
-                       ("before", "real head, ideal model (no calibration; model_error auto)"),
+                       ("blind", "real head, ideal model, single scattering, model_error never"),
+                       ("before", "real head, ideal model, single scattering, model_error auto"),
+                       ("sky", "real head, ideal model, the default sky fit"),
                        ("after", "real head, calibration file")):
         print(f"| {label} | {rms[key]:.3f} | {nees[key]:.2f} |")
     print(f"\nRMS after ÷ ideal RMS: {rms['after'] / rms['ideal']:.3f} (target ≤ 1.15); mean NEES after "
