@@ -26,7 +26,7 @@ within its own 1σ (sun at 55° on the config head: ~100 rad⁻⁴ at δ = 20°,
 Babinet point nears the zenith sensor, whose φ does not depend on δ, and δ's effect becomes a
 sun shift), so the early cycles, linearised at the configured δ, would claim the information
 of where q was, not of where it is: steps too short, q stuck short of the likelihood's maximum,
-its 1σ too small and the sun's covariance with it (mean NEES 4 where it is 2.8 this way).
+its 1σ too small and the sun's covariance with it.
 """
 from __future__ import annotations
 
