@@ -656,8 +656,8 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
                 terms = (weight * chi2, weight * (count - 2.0 + more), weight * information, weight * score,
                          fitted, weight * wobble)
             moved = window.copy()
-            _, after_list, totals, errors, _ = moved.advance([terms])
-            after, total, error = after_list[0], totals[0], errors[0]
+            advanced = moved.advance([terms])
+            after, total, error = advanced.after[0], advanced.total[0], advanced.error(0)
             variance = lam / total
             own = abs(after - q_at) > REFIT_STDDEVS * sqrt(variance)
             target = after if own else q_at

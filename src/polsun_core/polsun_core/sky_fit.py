@@ -532,11 +532,9 @@ class SkyFit:
                                                  wobble)]
 
     class _Taken(NamedTuple):
-        """What the window made of the cycles: the states before each block, q (as the model
-        takes it), its total information and its mean square error after each cycle, and the
-        window itself."""
+        """What the window made of the cycles: q (as the model takes it), its total information
+        and its mean square error after each cycle, and the window itself."""
 
-        states: list[NuisanceWindow]
         after: np.ndarray
         total: np.ndarray
         error: np.ndarray
@@ -544,12 +542,16 @@ class SkyFit:
 
     def _settle(self, sky: _Sky, solved: _Solved, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray,
                 start: np.ndarray, degrees: Degrees | None, fitted: np.ndarray, terms: list[Terms | None],
-                weight: float, block: int) -> tuple[_Solved, _Taken, np.ndarray, int]:
+                weight: float, block: int, provisional: bool = False
+                ) -> tuple[_Solved, _Taken, np.ndarray, int]:
         """The window's passes over the cycles (solved, with their terms, at q `fitted`),
         blocks of `block` cycles each fitted at the state the blocks before it leave; then
         each cycle moved to the window's q after it. Returns the cycles, what the window made
         of them, each cycle's inflation and how many of the first cycles settled (all unless the
         passes ran out: the others are to be fitted again from the state before them).
+        `provisional`: the cycles were solved only to place the states (one round of weights, at
+        one q for all, where nearly every cycle's state lies too far from it anyway): the first
+        pass fits every cycle again at the state before it, as `fit` does first.
 
         A cycle's q to be fitted at, its target: its block's start, or where q moved by more
         than REFIT_STDDEVS of its 1σ from there with that cycle (the first cycles from the
@@ -569,22 +571,23 @@ class SkyFit:
         settled = 0
         for _ in range(MAX_PASSES):
             window = self.window.copy()
-            states, after_list, total_list, error_list, before = window.advance(terms, block)
-            taken = SkyFit._Taken(states, np.array(after_list), np.array(total_list), np.array(error_list),
-                                  window)
-            inflation = np.array(before)
+            advanced = window.advance(terms, block)
+            after, total = np.array(advanced.after), np.array(advanced.total)
+            inflation = np.array(advanced.inflation)
             if not fits:
-                return solved, taken, inflation, count
-            begin = np.array([w.square for w in states])[index]
-            spread = np.array([w.square_stddev for w in states])[index] ** 2
-            variance = inflation / taken.total
-            own = np.abs(taken.after - begin) > REFIT_STDDEVS * np.sqrt(variance)
-            target = np.where(own, taken.after, begin)
+                break
+            begin = np.array(advanced.begin)[index]
+            spread = np.array(advanced.begin_variance)[index]
+            variance = inflation / total
+            # a provisional pass fits each cycle at the state before it, as `fit` first does
+            own = ~provisional & (np.abs(after - begin) > REFIT_STDDEVS * np.sqrt(variance))
+            target = np.where(own, after, begin)
             weighed = np.where(own, variance, spread)
             # the spread too where the weights take the state's (a cycle fitted at its own q
             # keeps the variance it was fitted with, as `fit` does)
             redo = np.flatnonzero((np.abs(target - fitted) > NEUTRAL_POINT_TOLERANCE * np.sqrt(spread))
-                                  | (~own & (np.abs(spread - spread_at) > NEUTRAL_POINT_TOLERANCE * spread)))
+                                  | (~own & (np.abs(spread - spread_at) > NEUTRAL_POINT_TOLERANCE * spread))
+                                  | provisional)
             # the cycles before the first to redo are settled: they depend on none after them
             settled = count if redo.size == 0 else int(redo[0])
             if redo.size == 0:
@@ -603,7 +606,7 @@ class SkyFit:
             anchored = np.abs(anchor - begin) <= NEUTRAL_POINT_TOLERANCE * np.sqrt(spread)
             fitted[redo] = target[redo]
             spread_at[redo] = weighed[redo]
-            quick = (self.model_error_deg == 0.0) & ~far[redo] & anchored[redo]
+            quick = (self.model_error_deg == 0.0 and not provisional) & ~far[redo] & anchored[redo]
             anchor[redo[~quick]] = begin[redo[~quick]]
             for group, again in ((redo[quick], True), (redo[~quick], False)):
                 if group.size == 0:
@@ -617,7 +620,11 @@ class SkyFit:
                 solved = solved.merged(group, part)
                 for k, cycle in zip(group.tolist(), self._terms(part, fitted[group], weight, sub.shared)):
                     terms[k] = cycle
-        step = solved.sensitivity() * (taken.after - fitted)[:, None]
+            provisional = False
+        taken = SkyFit._Taken(after, total, np.array([advanced.error(k) for k in range(count)]), window)
+        if not fits:
+            return solved, taken, inflation, count
+        step = solved.sensitivity() * (after - fitted)[:, None]
         s = solved.direction + np.einsum("nij,nj->ni", solved.basis, step)
         s = s / np.linalg.norm(s, axis=-1, keepdims=True)
         # the tangent basis carried to the moved sun (to first order), so that the covariance is
@@ -686,11 +693,13 @@ class SkyFit:
         if self.fits_delta:
             sky.delta = np.full(count, self.window.delta_rad)
             sky.spread = np.full(count, self.window.square_stddev**2)
-        solved = self._solve(sky, phi, noise_var, used, start, degrees)
+        # with δ fitted, the states before the cycles lie apart and each cycle is fitted again at
+        # its own: a first solve that only places them (_settle's `provisional`)
+        solved = self._solve(sky, phi, noise_var, used, start, degrees, rounds=1 if self.fits_delta else 2)
         fitted = np.full(count, self.window.square)
         terms = self._terms(solved, fitted, 1.0, shared)
         solved, taken, inflation, settled = self._settle(sky, solved, phi, noise_var, used, start, degrees,
-                                                         fitted, terms, 1.0, 1)  # the state before each cycle
+                                                         fitted, terms, 1.0, 1, self.fits_delta)
         if settled < count:
             # the state untouched: the caller can take them cycle by cycle on its own path
             return None if settled_only else self._cycle_by_cycle(phi, noise_var, used, start, zen,

@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 NEUTRAL_POINT_RANGE_DEG = (0.0, 45.0)
 """Fitted δ is kept within this range (observed values are 15–25°; 0 is single scattering)."""
@@ -146,31 +147,29 @@ class NuisanceWindow:
         q, sd = self.estimate, self.square_stddev
         return math.degrees(0.5 * (math.sqrt(max(q + sd, 0.0)) - math.sqrt(max(q - sd, 0.0))))
 
-    def advance(self, cycles: Sequence[Terms | None], block: int = 0
-                ) -> tuple[list[NuisanceWindow], list[float], list[float], list[float], list[float]]:
+    def advance(self, cycles: Sequence[Terms | None], block: int = 0) -> Advanced:
         """Take the cycles in order (None: fewer than 3 measurements, nothing to take). Each adds
         its χ² and dof and, with δ fitted (else its information is NaN), q's information and
         score with the sun marginalised, at the q it was fitted at: the score at the current q
         is that one linearised, and a Gauss-Newton step moves q, kept within ± the square of
-        NEUTRAL_POINT_RANGE_DEG's end. Returns the states before each `block` of cycles (none
-        without `block`), q as the model takes it (`square`), its total information and the
-        mean square error of that q (`clamped_square_error`, uninflated) after each cycle, and
-        the inflation before each (a batch's cycles take it as cycle-by-cycle fits do)."""
+        NEUTRAL_POINT_RANGE_DEG's end. Returns what `Advanced` lists: with `block`, q and its
+        variance before each `block` of cycles."""
         lam, prior = self.forget, NEUTRAL_POINT_PRIOR_INFORMATION
         high = _SQUARE_RANGE[1]
         q, information, shared = self.estimate, self.information, self.shared
         chi2_sum, dof_sum = self.chi2_sum, self.dof_sum
         count, recent_gain, recent_count = self.count, self.recent_gain, self.recent_count
         recent = 1.0 - 1.0 / NEUTRAL_POINT_INFORMATION_CYCLES
-        states, after, total, error, inflation = [], [], [], [], []
+        taken = Advanced([], [], [], [], [], [], [])
+        begin, begin_variance, after, estimate, total, shares, inflation = taken
         for k, cycle in enumerate(cycles):
-            inflation.append(_inflation(chi2_sum, dof_sum))
+            inflated = max(1.0, chi2_sum / dof_sum) if dof_sum > 0.0 else 1.0  # _inflation, inline
+            inflation.append(inflated)
             if block and k % block == 0:
-                state = NuisanceWindow(lam, 0.0)
-                state.estimate, state.information, state.shared = q, information, shared
-                state.chi2_sum, state.dof_sum = chi2_sum, dof_sum
-                state.count, state.recent_gain, state.recent_count = count, recent_gain, recent_count
-                states.append(state)
+                # square and square_stddev² of the state here
+                total_information = prior + information
+                begin.append(max(q, 0.0))
+                begin_variance.append(inflated / total_information + (shared / total_information) ** 2)
             if cycle is not None:
                 chi2, dof, gain, score, at, wobble = cycle
                 chi2_sum = lam * chi2_sum + chi2
@@ -183,14 +182,34 @@ class NuisanceWindow:
                     shared = lam * shared + wobble
                     q = min(max(q + (score - gain * (q - at)) / (prior + information), -high), high)
             after.append(max(q, 0.0))
+            estimate.append(q)
             total.append(prior + information)
-            total_information = prior + information
-            error.append(clamped_square_error(q, (total_information + shared * shared)
-                                              / (total_information * total_information)))
+            shares.append(shared)
         self.estimate, self.information, self.shared = q, information, shared
         self.chi2_sum, self.dof_sum = chi2_sum, dof_sum
         self.count, self.recent_gain, self.recent_count = count, recent_gain, recent_count
-        return states, after, total, error, inflation
+        return taken
+
+
+class Advanced(NamedTuple):
+    """What `NuisanceWindow.advance` made of its cycles: q (as the model takes it, `square`) and
+    its variance (`square_stddev`²) before each block; after each cycle q as the model takes it,
+    the tracker's q, the total information and the shared errors' sum; the inflation before
+    each cycle (a batch's cycles take it as cycle-by-cycle fits do)."""
+
+    begin: list[float]
+    begin_variance: list[float]
+    after: list[float]
+    estimate: list[float]
+    total: list[float]
+    shared: list[float]
+    inflation: list[float]
+
+    def error(self, k: int) -> float:
+        """The mean square error of q after cycle k (`clamped_square_error`, uninflated): asked
+        for where a cycle's sun is published, not in every pass over the cycles."""
+        total, shared = self.total[k], self.shared[k]
+        return clamped_square_error(self.estimate[k], (total + shared * shared) / (total * total))
 
 
 def _inflation(chi2_sum: float, dof_sum: float) -> float:
