@@ -121,13 +121,13 @@ def unconverged(monkeypatch):
     flag = [False]
     plain = solvers.gauss_newton
 
-    def counted(s, weight, linearize, damped=False):
-        calls = [0]
+    def counted(s, weight, linearize, damped=False, at_start=None):
+        calls = [0 if at_start is None else 1]  # an iteration at the start's given linearisation
 
         def counting(sub, s_sub):
             calls[0] += 1
             return linearize(sub, s_sub)
-        out = plain(s, weight, counting, damped)
+        out = plain(s, weight, counting, damped, at_start)
         flag[0] |= calls[0] >= solvers.ML_MAX_ITERATIONS
         return out
     monkeypatch.setattr(solvers, "gauss_newton", counted)

@@ -239,6 +239,16 @@ def test_ml_model_recovers_a_noise_free_berry_sun_from_a_rayleigh_start():
     assert np.max(_angle_deg(s, suns)) < 1e-5
     np.testing.assert_array_equal(ml_model(RayleighSky(), A, B, phi, weight, start),
                                   ml(A, B, phi, weight, start))
+    # the residuals at the start, given (as the sky fit's weights computed them), save the first
+    # linearisation and change nothing
+    noisy = phi + np.random.default_rng(5).normal(0.0, 0.01, phi.shape)
+    for model in (sky, RayleighSky()):
+        there = info.model_residuals(model, noisy, A, B, start)
+        np.testing.assert_array_equal(ml_model(model, A, B, noisy, weight, start, at_start=there[:3]),
+                                      ml_model(model, A, B, noisy, weight, start))
+        elsewhere = info.model_residuals(model, noisy, A, B, suns)  # taken, not recomputed
+        assert not np.array_equal(ml_model(model, A, B, noisy, weight, start, at_start=elsewhere[:3]),
+                                  ml_model(model, A, B, noisy, weight, start))
 
 
 def _berry_voltages(suns, sigma, rng, delta=20.0):

@@ -225,8 +225,11 @@ class _Sky:
         return info.model_residuals(self.model, phi, self.a, self.b, s, self.zenith, self.views, self.delta,
                                     with_delta)
 
-    def solve(self, phi: np.ndarray, w: np.ndarray, s: np.ndarray) -> np.ndarray:
-        return ml_model(self.model, self.a, self.b, phi, w, s, self.zenith, self.views, self.delta)
+    def solve(self, phi: np.ndarray, w: np.ndarray, s: np.ndarray,
+              at_start: info.ModelResiduals | None = None) -> np.ndarray:
+        """ML from s; `at_start`: the residuals there (`residuals`), not computed again."""
+        return ml_model(self.model, self.a, self.b, phi, w, s, self.zenith, self.views, self.delta,
+                        None if at_start is None else at_start[:3])
 
 
 class _Solved(NamedTuple):
@@ -403,9 +406,10 @@ class SkyFit:
         can be a good sensor's): sun, weights and residuals."""
         w = np.where(used, w, 0.0)
         s = eigen(e_vectors(sky.a, sky.b, phi), w)
-        for _ in range(2):
-            s = sky.solve(phi, w, s)
-            w, part = self._weights(sky, phi, s, noise_var, used)
+        s = sky.solve(phi, w, s)
+        w, part = self._weights(sky, phi, s, noise_var, used)
+        s = sky.solve(phi, w, s, part)
+        w, part = self._weights(sky, phi, s, noise_var, used)
         return s, w, part
 
     def _solve(self, sky: _Sky, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray,
@@ -417,8 +421,8 @@ class SkyFit:
         noise_var = np.where(used, noise_var, 1.0)
         s = np.array(start, dtype=float)
         for _ in range(rounds):  # weights at the start, then at the solution
-            w, _ = self._weights(sky, phi, s, noise_var, used)
-            s = sky.solve(phi, w, s)
+            w, there = self._weights(sky, phi, s, noise_var, used)
+            s = sky.solve(phi, w, s, there)
         w, res = self._weights(sky, phi, s, noise_var, used)
         r, jac, basis, g = res.residual, res.jacobian, res.basis, res.delta_derivative
         model_degree = res.degree

@@ -123,7 +123,7 @@ def ml(a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray,
 
 def ml_model(model: SkyModel, a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray,
              start: np.ndarray, zenith: Zenith = (0.0, 0.0, 1.0), views: BerryViews | None = None,
-             delta: np.ndarray | None = None) -> np.ndarray:
+             delta: np.ndarray | None = None, at_start: Linearized | None = None) -> np.ndarray:
     """`ml` with the residuals of a sky model (polsun_core.sky) whose local vertical in the
     head frame is `zenith` ((3,) or (..., 3)).
 
@@ -131,15 +131,19 @@ def ml_model(model: SkyModel, a: np.ndarray, b: np.ndarray, phi: np.ndarray, wei
     with the model's analytic Jacobian (information.model_residuals; Rayleigh's is `ml`'s).
     `views` (sky.berry_views of the rows and `zenith`, flattened over the cycles) saves
     recomputing them call after call; `delta` (rad, one per cycle) replaces the Berry model's
-    neutral-point distance.
+    neutral-point distance; `at_start`: the residuals, Jacobian and basis at `start`, where the
+    caller has them (its weights were computed there).
     """
     s, shape, a, b, phi, weight = _flat(start, a, b, phi, weight)
+    if at_start is not None:
+        n = phi.shape[-1]
+        at_start = (at_start[0].reshape(-1, n), at_start[1].reshape(-1, n, 2), at_start[2].reshape(-1, 3, 2))
     shared = np.ndim(a) == 2
     if isinstance(model, RayleighSky):
         def rayleigh(sub: slice | np.ndarray, s_sub: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
             sa, sb = (a, b) if shared else (a[sub], b[sub])
             return residuals(phi[sub], sa, sb, s_sub)
-        return gauss_newton(s, weight, rayleigh, damped=True).reshape(shape)
+        return gauss_newton(s, weight, rayleigh, damped=True, at_start=at_start).reshape(shape)
     zen = np.asarray(zenith, dtype=float)
     if views is None:
         views = berry_views(a, b, zen if zen.ndim == 1 else
@@ -152,7 +156,7 @@ def ml_model(model: SkyModel, a: np.ndarray, b: np.ndarray, phi: np.ndarray, wei
                               delta=None if angle is None else angle[sub])
         return out.residual, out.jacobian, out.basis
 
-    return gauss_newton(s, weight, linearize, damped=True).reshape(shape)
+    return gauss_newton(s, weight, linearize, damped=True, at_start=at_start).reshape(shape)
 
 
 def _flat(start: np.ndarray, a: np.ndarray, b: np.ndarray, phi: np.ndarray, weight: np.ndarray
@@ -188,12 +192,15 @@ ACCELERATE_MAX = 20.0
 """... by at most this factor."""
 
 
+Linearized = tuple[np.ndarray, np.ndarray, np.ndarray]
+"""Residuals r (N, n), Jacobian J (N, n, 2) on the tangent plane and its basis B (N, 3, 2)."""
+
+
 def gauss_newton(s: np.ndarray, weight: np.ndarray,
-                  linearize: Callable[[slice | np.ndarray, np.ndarray],
-                                      tuple[np.ndarray, np.ndarray, np.ndarray]],
-                  damped: bool = False) -> np.ndarray:
+                  linearize: Callable[[slice | np.ndarray, np.ndarray], Linearized],
+                  damped: bool = False, at_start: Linearized | None = None) -> np.ndarray:
     """The iterations of `ml` and `ml_model` on cycles s (N, 3) with weights (N, n):
-    linearize(cycles, their s) -> r, J, B.
+    linearize(cycles, their s) -> r, J, B (`at_start`: that of every cycle at s, given).
 
     `damped` (ml_model), for where the model is far from linear over a step: near a singular
     point (a sensor close to the sun or a neutral point, with few sensors to hold the sun) φ
@@ -228,7 +235,8 @@ def gauss_newton(s: np.ndarray, weight: np.ndarray,
     for _ in range(ML_MAX_ITERATIONS):
         every = active.size == count  # no copies while every cycle is still moving
         sub: slice | np.ndarray = slice(None) if every else active
-        r, jac, basis = linearize(sub, s[sub])
+        r, jac, basis = linearize(sub, s[sub]) if at_start is None else at_start
+        at_start = None
         w = weight[sub]
         f = fisher_information(jac, w)
         grad = np.einsum("...ni,...n->...i", jac, w * r)
