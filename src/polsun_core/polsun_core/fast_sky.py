@@ -657,7 +657,7 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
                          fitted, weight * wobble)
             moved = window.copy()
             advanced = moved.advance([terms])
-            after, total, error = advanced.after[0], advanced.total[0], advanced.error(0)
+            after, total, error = max(advanced.estimate[0], 0.0), advanced.total[0], advanced.error(0)
             variance = lam / total
             own = abs(after - q_at) > REFIT_STDDEVS * sqrt(variance)
             target = after if own else q_at

@@ -576,7 +576,7 @@ class SkyFit:
         for _ in range(MAX_PASSES):
             window = self.window.copy()
             advanced = window.advance(terms, block)
-            after, total = np.array(advanced.after), np.array(advanced.total)
+            after, total = np.maximum(advanced.estimate, 0.0), np.array(advanced.total)
             inflation = np.array(advanced.inflation)
             if not fits:
                 break
@@ -625,7 +625,7 @@ class SkyFit:
                 for k, cycle in zip(group.tolist(), self._terms(part, fitted[group], weight, sub.shared)):
                     terms[k] = cycle
             provisional = False
-        taken = SkyFit._Taken(after, total, np.array([advanced.error(k) for k in range(count)]), window)
+        taken = SkyFit._Taken(after, total, advanced.errors(), window)
         if not fits:
             return solved, taken, inflation, count
         step = solved.sensitivity() * (after - fitted)[:, None]

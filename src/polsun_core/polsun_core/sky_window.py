@@ -34,6 +34,8 @@ import math
 from collections.abc import Sequence
 from typing import NamedTuple
 
+import numpy as np
+
 NEUTRAL_POINT_RANGE_DEG = (0.0, 45.0)
 """Fitted δ is kept within this range (observed values are 15–25°; 0 is single scattering)."""
 
@@ -68,6 +70,11 @@ def clamped_square_error(estimate: float, variance: float) -> float:
     mean = estimate + sd * mills
     spread = variance * (1.0 + a * mills - mills * mills)
     return spread + (mean - max(estimate, 0.0)) ** 2
+
+
+CLAMP_FREE_STDDEVS = 10.0
+"""Beyond this many of its 1σ above 0, the truncated normal's correction in
+`clamped_square_error` (∝ exp(−50)) vanishes in double precision: the error is the variance."""
 
 
 Terms = tuple[float, float, float, float, float, float]
@@ -160,31 +167,38 @@ class NuisanceWindow:
         chi2_sum, dof_sum = self.chi2_sum, self.dof_sum
         count, recent_gain, recent_count = self.count, self.recent_gain, self.recent_count
         recent = 1.0 - 1.0 / NEUTRAL_POINT_INFORMATION_CYCLES
-        taken = Advanced([], [], [], [], [], [], [])
-        begin, begin_variance, after, estimate, total, shares, inflation = taken
+        taken = Advanced([], [], [], [], [], [])
+        # bound appends and no builtins in the loop: it runs once per cycle and pass of a batch
+        begin, begin_variance = taken.begin.append, taken.begin_variance.append
+        estimate, total, shares, inflation = (taken.estimate.append, taken.total.append, taken.shared.append,
+                                              taken.inflation.append)
+        isfinite = math.isfinite
+        total_information = prior + information
         for k, cycle in enumerate(cycles):
-            inflated = max(1.0, chi2_sum / dof_sum) if dof_sum > 0.0 else 1.0  # _inflation, inline
-            inflation.append(inflated)
+            inflated = chi2_sum / dof_sum if dof_sum > 0.0 else 1.0  # _inflation
+            if not inflated >= 1.0:  # NaN included, as max(1.0, ·)
+                inflated = 1.0
+            inflation(inflated)
             if block and k % block == 0:
                 # square and square_stddev² of the state here
-                total_information = prior + information
-                begin.append(max(q, 0.0))
-                begin_variance.append(inflated / total_information + (shared / total_information) ** 2)
+                begin(0.0 if q < 0.0 else q)
+                begin_variance(inflated / total_information + (shared / total_information) ** 2)
             if cycle is not None:
                 chi2, dof, gain, score, at, wobble = cycle
                 chi2_sum = lam * chi2_sum + chi2
                 dof_sum = lam * dof_sum + dof
-                if gain > 0.0 and math.isfinite(gain):
+                if gain > 0.0 and isfinite(gain):
                     count = lam * count + 1.0
                     recent_gain = recent * recent_gain + gain
                     recent_count = recent * recent_count + 1.0
                     information = count * recent_gain / recent_count
+                    total_information = prior + information
                     shared = lam * shared + wobble
-                    q = min(max(q + (score - gain * (q - at)) / (prior + information), -high), high)
-            after.append(max(q, 0.0))
-            estimate.append(q)
-            total.append(prior + information)
-            shares.append(shared)
+                    q += (score - gain * (q - at)) / total_information
+                    q = high if q > high else -high if q < -high else q
+            estimate(q)
+            total(total_information)
+            shares(shared)
         self.estimate, self.information, self.shared = q, information, shared
         self.chi2_sum, self.dof_sum = chi2_sum, dof_sum
         self.count, self.recent_gain, self.recent_count = count, recent_gain, recent_count
@@ -193,13 +207,12 @@ class NuisanceWindow:
 
 class Advanced(NamedTuple):
     """What `NuisanceWindow.advance` made of its cycles: q (as the model takes it, `square`) and
-    its variance (`square_stddev`²) before each block; after each cycle q as the model takes it,
-    the tracker's q, the total information and the shared errors' sum; the inflation before
-    each cycle (a batch's cycles take it as cycle-by-cycle fits do)."""
+    its variance (`square_stddev`²) before each block; after each cycle the tracker's q (the
+    model takes 0 where it is below), the total information and the shared errors' sum; the
+    inflation before each cycle (a batch's cycles take it as cycle-by-cycle fits do)."""
 
     begin: list[float]
     begin_variance: list[float]
-    after: list[float]
     estimate: list[float]
     total: list[float]
     shared: list[float]
@@ -210,6 +223,15 @@ class Advanced(NamedTuple):
         for where a cycle's sun is published, not in every pass over the cycles."""
         total, shared = self.total[k], self.shared[k]
         return clamped_square_error(self.estimate[k], (total + shared * shared) / (total * total))
+
+    def errors(self) -> np.ndarray:
+        """`error` of every cycle. Where q lies more than CLAMP_FREE_STDDEVS of its 1σ above 0
+        that is its variance to the bit; the others go through `clamped_square_error`."""
+        estimate, total, shared = (np.array(v) for v in (self.estimate, self.total, self.shared))
+        variance = (total + shared * shared) / (total * total)
+        near = np.flatnonzero(~(estimate > CLAMP_FREE_STDDEVS * np.sqrt(variance)))
+        variance[near] = [self.error(k) for k in near.tolist()]
+        return variance
 
 
 def _inflation(chi2_sum: float, dof_sum: float) -> float:
