@@ -18,6 +18,7 @@ from polsun_core.sky_fit import (
     Degrees,
     SkyFit,
     SkyFitConfig,
+    delta_share,
     shared_error_terms,
 )
 from polsun_core.sky_window import clamped_square_error
@@ -584,3 +585,27 @@ def test_shared_error_terms_are_those_of_perturbed_solutions():
         assert np.mean(np.sum(w * after.residual**2, axis=-1)) == pytest.approx(expected[0], rel=0.1)
         score = np.sum(w * res.delta_derivative * after.residual, axis=-1)
         assert np.std(score) == pytest.approx(wobble[0], rel=0.1)
+
+
+def test_delta_share_is_what_a_free_delta_within_its_prior_takes_off_the_chi2():
+    # Oracle: the linear least squares over the sun's tangent step t and q's step Δq with q's
+    # prior, min ‖W^½ (r − J t − g Δq)‖² + Δq² / spread, from lstsq, at residuals that are the
+    # sun's optimum (Jᵀ W r = 0, as after the fit); and the plain-float path's the same.
+    from polsun_core.fast_sky import _delta_share  # the plain-float path
+    rng = np.random.default_rng(8)
+    for _ in range(50):
+        n = int(rng.integers(3, 9))
+        w, jac, g = rng.uniform(0.5, 2.0, n), rng.normal(0.0, 1.0, (n, 2)), rng.normal(0.0, 3.0, n)
+        r0 = rng.normal(0.0, 1.0, n)
+        f = jac.T @ (w[:, None] * jac)
+        r = r0 - jac @ np.linalg.solve(f, jac.T @ (w * r0))
+        spread = float(rng.uniform(0.01, 10.0))
+        design = np.vstack([np.sqrt(w)[:, None] * np.column_stack([jac, g]), [0.0, 0.0, spread ** -0.5]])
+        target = np.r_[np.sqrt(w) * r, 0.0]
+        step = np.linalg.lstsq(design, target, rcond=None)[0]
+        minimum = np.sum((target - design @ step) ** 2)
+        share = delta_share(w[None], jac[None], g[None], r[None], np.array([spread]))[0]
+        assert np.sum(w * r * r) - share == pytest.approx(minimum, rel=1e-9, abs=1e-12)
+        lin = (r.tolist(), jac[:, 0].tolist(), jac[:, 1].tolist(), None, g.tolist(), None)
+        assert _delta_share(w.tolist(), lin, spread) == pytest.approx(share, rel=1e-12)
+    assert delta_share(w[None], jac[None], g[None], r[None], np.zeros(1))[0] == 0.0  # δ known

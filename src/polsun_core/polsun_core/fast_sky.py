@@ -508,10 +508,12 @@ def _solve(fit: SkyFit, model: _Model, a: Sequence[Vec], b: Sequence[Vec], phi: 
     outlier = [False] * m
     limits = fit.limits(m).tolist()
     while True:
-        r, j0, j1, _, _, _ = lin
+        r, j0, j1, _, g, _ = lin
         chi2 = 0.0
         for wi, ri in zip(w, r):
             chi2 += wi * (ri * ri)
+        if g is not None and spread:
+            chi2 -= _delta_share(w, lin, spread)
         dof = sum(1 for wi in w if wi > 0.0) - 2
         if not (dof >= 2 and chi2 > limits[dof]):
             break
@@ -541,6 +543,23 @@ def _sensitivity(i00: float, i01: float, i11: float, jwg0: float, jwg1: float) -
     sens0 = -(i00 * jwg0 + i01 * jwg1)
     sens1 = -(i01 * jwg0 + i11 * jwg1)
     return sens0 if isfinite(sens0) else 0.0, sens1 if isfinite(sens1) else 0.0
+
+
+def _delta_share(w: Sequence[float], lin: Linear, spread: float) -> float:
+    """sky_fit.delta_share of one cycle."""
+    r, j0, j1, _, g, _ = lin
+    assert g is not None
+    jwg0 = jwg1 = gg = score = 0.0
+    for ja, jb, wi, gi, ri in zip(j0, j1, w, g, r):
+        wg = wi * gi
+        jwg0 += ja * wg
+        jwg1 += jb * wg
+        gg += wg * gi
+        score += wg * ri
+    i00, i01, i11 = _inverse(*_fisher(j0, j1, w))
+    information = gg - (jwg0 * (i00 * jwg0 + i01 * jwg1) + jwg1 * (i01 * jwg0 + i11 * jwg1))
+    share = spread * score * score / (1.0 + spread * information)
+    return share if isfinite(share) and share > 0.0 else 0.0
 
 
 def _delta_terms(solved: _Solved) -> tuple[float, float, float, float]:

@@ -455,6 +455,8 @@ class SkyFit:
             dropped += 1
             wc = w[check]
             chi2 = np.sum(wc * r[check] ** 2, axis=-1)
+            if g is not None and sky.spread is not None:
+                chi2 = chi2 - delta_share(wc, jac[check], g[check], r[check], sky.spread[check])
             dof = np.count_nonzero(wc > 0.0, axis=-1) - 2
             fail = chi2 > limits_test[np.clip(dof, 0, None)]
             if not np.any(fail):
@@ -788,6 +790,24 @@ class SkyFit:
                 sign, _, ok[k] = chain.decide(rows[k], prior_log_odds(*elevation_from(dots[k], variances[k])))
                 out[k] = sign * s[k]
         return out, ok
+
+
+def delta_share(weight: np.ndarray, jacobian: np.ndarray, derivative: np.ndarray, residual: np.ndarray,
+                spread: np.ndarray) -> np.ndarray:
+    """What q = δ²'s uncertainty explains of a cycle's χ² (N,): with q free within its variance
+    `spread` (N,) about the q it was fitted at, the χ² falls by spread score² / (1 + spread I),
+    I and the score q's information and score with the sun marginalised (`_window_terms`). The
+    outlier test takes the χ² without it: where q is still uncertain (the first cycles from the
+    configured δ on a sky whose δ differs) its error leaves residuals on every sensor, and the
+    test would drop good sensors for it."""
+    wg = weight * derivative
+    with np.errstate(invalid="ignore", over="ignore"):
+        jwg = np.einsum("...ni,...n->...i", jacobian, wg)
+        finv = info.inverse_2x2(info.fisher_information(jacobian, weight))
+        information = np.sum(wg * derivative, axis=-1) - np.einsum("...i,...ij,...j->...", jwg, finv, jwg)
+        score = np.sum(wg * residual, axis=-1)
+        share = spread * score * score / (1.0 + spread * information)
+    return np.where(np.isfinite(share) & (share > 0.0), share, 0.0)
 
 
 def shared_error_terms(weight: np.ndarray, jacobian: np.ndarray, shared: np.ndarray,
