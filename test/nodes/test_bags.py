@@ -104,8 +104,8 @@ def assert_sky_batch_follows_per_cycle(got: dict[str, list], expected: dict[str,
     each was fitted within NEUTRAL_POINT_TOLERANCE of that state and from where the per-cycle
     fit starts: every discrete field (status, used, stamps) is exact, the measurements' floats to
     the last bits, and what Gauss-Newton's stop (1e-5 rad) and that tolerance leave: the suns
-    within a thousandth of their 1σ (seen: 1e-4), the covariance within 1e-4 of its trace (seen:
-    1.3e-5), the χ² within 0.005 (seen: 4e-4)."""
+    within a thousandth of their 1σ (seen: 1e-4; of two sensors, a hundredth), the covariance
+    within 1e-4 of its trace (seen: 1.3e-5), the χ² within 0.005 (seen: 4e-4)."""
     for topic in OUTPUT_TYPES:
         assert [t for t, _ in got[topic]] == [t for t, _ in expected[topic]]
         for (_, a), (_, b) in zip(got[topic], expected[topic]):
@@ -120,9 +120,13 @@ def assert_sky_batch_follows_per_cycle(got: dict[str, list], expected: dict[str,
     assert len(pairs) >= 100
     for cycle, (a, b) in enumerate(pairs):
         sigma = math.sqrt(b.covariance[0] + b.covariance[4] + b.covariance[8])
-        assert np.linalg.norm(direction(a) - direction(b)) < sigma / 1000, cycle
-        np.testing.assert_allclose(a.covariance, b.covariance, rtol=0, atol=1e-4 * sigma**2)
-        assert abs(a.chi2 - b.chi2) < 0.005, (cycle, a.chi2, b.chi2)
+        # Two sensors have nothing to spare: δ's error can be most of their 1σ, so the
+        # tolerance's 1 % of δ's share (NEUTRAL_POINT_TOLERANCE) is a percent of their 1σ.
+        two = len(b.sensors_used) <= 2
+        loose = 10.0 if two else 1.0
+        assert np.linalg.norm(direction(a) - direction(b)) < loose * sigma / 1000, cycle
+        np.testing.assert_allclose(a.covariance, b.covariance, rtol=0, atol=loose * 1e-4 * sigma**2)
+        assert abs(a.chi2 - b.chi2) < (max(0.005, 1e-3 * b.chi2) if two else 0.005), (cycle, a.chi2, b.chi2)
 
 
 def direction(msg: SunEstimate) -> np.ndarray:
