@@ -15,7 +15,8 @@ and their degrees, `SkyFit.fit`:
    neutral points eq. 5 weights the sensor down instead);
 4. drops χ² outliers (a cloud's random E-vector at a degree the test above cannot tell) one at
    a time, worst leverage-corrected standardized residual first (at most `max_outliers` a
-   cycle: a camera's frame has dropped its own many at a time before, kernels.solve_rejecting);
+   cycle: a camera's frame has dropped its own many at a time before, kernels.solve_rejecting),
+   the χ² without what δ's uncertainty explains (`delta_share`);
 5. for Berry, moves the sun to the window's δ after the cycle (`_settle`), inflates the
    covariance by λ = max(1, χ²/dof over the window) (the Birge ratio) and adds the fitted δ's
    own uncertainty carried into the sun;
