@@ -512,10 +512,10 @@ def _solve(fit: SkyFit, model: _Model, a: Sequence[Vec], b: Sequence[Vec], phi: 
         chi2 = 0.0
         for wi, ri in zip(w, r):
             chi2 += wi * (ri * ri)
-        if g is not None and spread:
-            chi2 -= _delta_share(w, lin, spread)
         dof = sum(1 for wi in w if wi > 0.0) - 2
-        if not (dof >= 2 and chi2 > limits[dof]):
+        # δ's share only where the χ² fails without it: it can only lower the χ²
+        if not (dof >= 2 and chi2 > limits[dof]) or \
+                (g is not None and spread and not chi2 - _delta_share(w, lin, spread) > limits[dof]):
             break
         i00, i01, i11 = _inverse(*_fisher(j0, j1, w))
         scores = []

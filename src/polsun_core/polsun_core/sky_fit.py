@@ -456,10 +456,14 @@ class SkyFit:
             dropped += 1
             wc = w[check]
             chi2 = np.sum(wc * r[check] ** 2, axis=-1)
-            if g is not None and sky.spread is not None:
-                chi2 = chi2 - delta_share(wc, jac[check], g[check], r[check], sky.spread[check])
             dof = np.count_nonzero(wc > 0.0, axis=-1) - 2
-            fail = chi2 > limits_test[np.clip(dof, 0, None)]
+            limit = limits_test[np.clip(dof, 0, None)]
+            fail = chi2 > limit
+            if g is not None and sky.spread is not None and np.any(fail):
+                # δ's share only where the χ² fails without it: it can only lower the χ²
+                at = check[fail]
+                share = delta_share(w[at], jac[at], g[at], r[at], sky.spread[at])
+                fail[fail] = chi2[fail] - share > limit[fail]
             if not np.any(fail):
                 break
             idx = check[fail]
