@@ -51,18 +51,19 @@ def _fibonacci_hemisphere(count):
 
 
 def _brute_force(cost, count=40000):
-    """Grid over the hemisphere (costs are sign invariant), then shrinking pattern search."""
+    """Grid over the hemisphere (costs are sign invariant), then shrinking pattern search;
+    `cost` takes points (..., 3), the whole grid at once."""
     grid = _fibonacci_hemisphere(count)
-    best = grid[np.argmin([cost(p) for p in grid])]
+    best = grid[np.argmin(cost(grid))]
     az, el = g.azimuth_elevation(best)
     az, el = float(az), float(el)
     step = 0.02
-    value = cost(best)
+    value = float(cost(best))
     while step > 1e-11:
         moved = False
         for daz, de in ((step, 0), (-step, 0), (0, step), (0, -step)):
             p = g.from_azimuth_elevation(az + daz / max(np.cos(el), 1e-3), el + de)
-            c = cost(p)
+            c = float(cost(p))
             if c < value:
                 value, az, el, moved = c, az + daz / max(np.cos(el), 1e-3), el + de, True
         if not moved:
@@ -80,13 +81,16 @@ def test_ml_and_eigen_match_brute_force_minimum():
         w = 1.0 / sigma**2
 
         def ml_cost(p):
-            r = (phi - g.phi_from_sun(p, az, el) + np.pi / 2) % np.pi - np.pi / 2
-            return float(np.sum(w * r * r))
+            # g.phi_from_sun of each point: its sun in the sensor frames, M p, with M (n, 3, 3)
+            s_a = np.einsum("nij,...j->...ni", g.mount_matrix(az, el), p)
+            predicted = g.wrap_half_turn(np.arctan2(s_a[..., 1], s_a[..., 0]))
+            r = (phi - predicted + np.pi / 2) % np.pi - np.pi / 2
+            return np.sum(w * r * r, axis=-1)
 
         u = np.array([np.cos(x) * m[1] - np.sin(x) * m[0] for x, m in zip(phi, g.mount_matrix(az, el))])
 
         def tls_cost(p):
-            return float(np.sum(w * (u @ p) ** 2))
+            return np.sum(w * (p @ u.T) ** 2, axis=-1)
 
         assert _angle(solve("ml", a, b, phi, w), _brute_force(ml_cost)) < 1e-7
         assert _angle(solve("eigen", a, b, phi, w), _brute_force(tls_cost)) < 1e-7
@@ -143,7 +147,8 @@ def _model_gauss_newton(sky, a, b, phi, w, start, damped):
 
 
 def _cost(sky, a, b, phi, w, s):
-    return float(np.sum(w * info.model_residuals(sky, phi, a, b, s).residual ** 2))
+    """The weighted squared residuals at a sun s (3,), or at each of suns (k, 3)."""
+    return np.sum(w * info.model_residuals(sky, phi, a, b, s).residual ** 2, axis=-1)
 
 
 def test_damped_gauss_newton_converges_where_the_undamped_one_cycles():
@@ -153,6 +158,7 @@ def test_damped_gauss_newton_converges_where_the_undamped_one_cycles():
     # some cycles, the damped one in none.
     stuck = {True: 0, False: 0}
     checked = 0
+    limits = {dof: info.chi2_quantile(0.999, dof) for dof in range(1, 4)}  # 3-5 sensors
     for sky, a, b, phi, w, _ in _berry_cycles(1000, 31):
         start = solvers.ml(a, b, phi, w, solvers.eigen(e_vectors(a, b, phi), w))
         for damped in (True, False):
@@ -160,7 +166,7 @@ def test_damped_gauss_newton_converges_where_the_undamped_one_cycles():
             res = info.model_residuals(sky, phi, a, b, s)
             cost = float(np.sum(w * res.residual**2))
             usable = (info.reciprocal_condition(info.fisher_information(res.jacobian, w)) >= 1e-3
-                      and (w.size < 3 or cost < info.chi2_quantile(0.999, w.size - 2)))
+                      and (w.size < 3 or cost < limits[w.size - 2]))
             stuck[damped] += usable and calls >= solvers.ML_MAX_ITERATIONS
             if not damped:
                 continue
@@ -170,9 +176,9 @@ def test_damped_gauss_newton_converges_where_the_undamped_one_cycles():
             if usable and calls < solvers.ML_MAX_ITERATIONS:
                 checked += 1
                 basis = info.tangent_basis(s)
-                ring = [s + 1e-3 * (np.cos(t) * basis[:, 0] + np.sin(t) * basis[:, 1])
-                        for t in np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)]
-                lowest = min(_cost(sky, a, b, phi, w, p / np.linalg.norm(p)) for p in ring)
+                t = np.linspace(0.0, 2.0 * np.pi, 12, endpoint=False)[:, None]
+                ring = s + 1e-3 * (np.cos(t) * basis[:, 0] + np.sin(t) * basis[:, 1])
+                lowest = np.min(_cost(sky, a, b, phi, w, ring / np.linalg.norm(ring, axis=1, keepdims=True)))
                 assert lowest >= cost * (1 - 1e-9)
     assert stuck[False] >= 2 and stuck[True] == 0, stuck
     assert checked > 900
