@@ -1,6 +1,7 @@
 """Sun compass: exact noise-free yaw, Jacobians against numbers, NEES in simulation, limits."""
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 from datetime import UTC, datetime
@@ -28,7 +29,8 @@ NO_EPHEMERIS = HeadingConfig(ephemeris_stddev=1e-15, consistency_significance=0.
 
 def _scenes(rng: np.random.Generator, count: int, low_deg: float, high_deg: float,
             near_noon: bool = False):
-    """`count` (time, latitude, longitude) with the sun's elevation in [low, high] deg.
+    """`count` (time, latitude, longitude) with the sun's elevation in [low, high] deg, and
+    the sun there (ENU, (count, 3)).
 
     near_noon: tropical sites within 40 min of local noon, where the sun comes near the zenith.
     """
@@ -43,32 +45,43 @@ def _scenes(rng: np.random.Generator, count: int, low_deg: float, high_deg: floa
         else:
             lat = rng.uniform(-60.0, 60.0, size)
             times = day + rng.uniform(0.0, 86400.0, size)
-        el = np.degrees(np.arcsin(sun_direction_enu(times, lat, lon, 0.0)[:, 2]))
+        sun = sun_direction_enu(times, lat, lon, 0.0)
+        el = np.degrees(np.arcsin(sun[:, 2]))
         keep = (el >= low_deg) & (el <= high_deg)
-        picked.append(np.stack((times[keep], lat[keep], lon[keep])))
-    return tuple(np.concatenate(picked, axis=1)[:, :count])
+        picked.append(np.vstack((times[keep], lat[keep], lon[keep], sun[keep].T)))
+    scenes = np.concatenate(picked, axis=1)[:, :count]
+    return scenes[0], scenes[1], scenes[2], scenes[3:].T
 
 
-def _simulate(rng, count, low_deg, high_deg, voltage_noise, tilt_stddev, near_noon=False):
+def _simulate(rng, count, low_deg, high_deg, voltage_noise, tilt_stddev, near_noon=False, scenes=None):
     """Per trial: a HeadSimulator cycle at a random attitude, site and time, the pipeline's
-    estimate on its noisy voltages, and a tilt measured with `tilt_stddev` rad of noise."""
+    estimate on its noisy voltages, and a tilt measured with `tilt_stddev` rad of noise.
+
+    scenes: `_scenes(rng, count, low_deg, high_deg, near_noon)` drawn before, `rng` as it was
+    after them.
+    """
     rows = []
-    for k, (t, lat, lon) in enumerate(zip(*_scenes(rng, count, low_deg, high_deg, near_noon))):
+    if scenes is None:
+        scenes = _scenes(rng, count, low_deg, high_deg, near_noon)
+    # Noise-free voltages still need a noise model; it weights, the estimate stays exact.
+    # One cycle of an estimator reset before each (a fresh one's, without its χ² limits
+    # computed again) on the simulator's single-scattering sky, so the single-scattering
+    # estimator: the compass is what is tested, and the default sky fit learns its
+    # neutral-point distance over its first cycles.
+    geometry = HeadGeometry(**HEAD)
+    estimator = SunEstimator(geometry, EstimatorConfig(
+        voltage_noise_stddev=voltage_noise or 0.002, fit_sky_model=""))
+    for k, (t, lat, lon) in enumerate(zip(*scenes[:3])):
         yaw = rng.uniform(-180.0, 180.0)
         pitch, roll = rng.uniform(-10.0, 10.0, 2)
         sim = HeadSimulator(HeadSimConfig(
             latitude_deg=lat, longitude_deg=lon, altitude_m=0.0,
             sim_start_time=datetime.fromtimestamp(t, UTC).isoformat(),
             head_yaw_deg=yaw, head_pitch_deg=pitch, head_roll_deg=roll,
-            voltage_noise_stddev=voltage_noise, seed=k), HeadGeometry(**HEAD))
+            voltage_noise_stddev=voltage_noise, seed=k), geometry)
         cycle = sim.step()
-        # Noise-free voltages still need a noise model; it weights, the estimate stays exact.
-        # One cycle of a fresh estimator on the simulator's single-scattering sky, so the
-        # single-scattering estimator: the compass is what is tested, and the default sky fit
-        # learns its neutral-point distance over its first cycles.
-        estimate = SunEstimator(sim.geometry, EstimatorConfig(
-            voltage_noise_stddev=voltage_noise or 0.002, fit_sky_model="")).estimate(
-            cycle.sensor_ids, cycle.u1, cycle.u2, cycle.status)
+        estimator.reset()
+        estimate = estimator.estimate(cycle.sensor_ids, cycle.u1, cycle.u2, cycle.status)
         measured_tilt = np.radians([roll, pitch]) + rng.normal(0.0, tilt_stddev, 2)
         rows.append((math.radians(yaw), cycle, estimate, measured_tilt))
     return rows
@@ -82,8 +95,7 @@ def _heading(cycle_estimate, tilt, tilt_stddev, config=CONFIG):
 
 def test_noise_free_yaw_is_exact_for_random_attitudes_sites_and_times():
     rng = np.random.default_rng(3)
-    times, lat, lon = _scenes(rng, 1000, 5.0, 80.0)
-    sun_enu = sun_direction_enu(times, lat, lon, 0.0)
+    times, _, _, sun_enu = _scenes(rng, 1000, 5.0, 80.0)
     yaw = rng.uniform(-np.pi, np.pi, times.size)
     pitch, roll = rng.uniform(-0.5, 0.5, (2, times.size))
     rotation = np.stack([rotation_from_ypr(*a) for a in zip(yaw, pitch, roll)])
@@ -194,24 +206,36 @@ def test_variance_matches_monte_carlo_of_sun_and_tilt_noise():
         float(predicted.elevation_residual_variance), rel=0.02)
 
 
+@pytest.fixture(scope="module")
+def nees_scenes():
+    """The NEES test's scenes and its generator after them: each noise case draws the same,
+    their ephemeris computed once."""
+    rng = np.random.default_rng(11)
+    return _scenes(rng, 1100, 5.0, 80.0), rng
+
+
 @pytest.mark.parametrize(("voltage_noise", "tilt_stddev_deg"),
                          [(0.002, 0.2), (0.005, 0.05), (0.001, 0.5)],
                          ids=["balanced", "sun_dominated", "tilt_dominated"])
-def test_nees_over_simulated_cycles_is_one(voltage_noise, tilt_stddev_deg):
-    rng = np.random.default_rng(11)
+def test_nees_over_simulated_cycles_is_one(voltage_noise, tilt_stddev_deg, nees_scenes):
+    scenes, after = nees_scenes
+    rng = copy.deepcopy(after)
     tilt_stddev = math.radians(tilt_stddev_deg)
-    rows = _simulate(rng, 1100, 5.0, 80.0, voltage_noise, tilt_stddev)
-    nees = []
-    for row in rows:
-        if row[2].status != EstimateStatus.OK:
-            continue
-        heading = _heading(row, row[3], tilt_stddev)
-        if heading.status == HeadingStatus.OK:
-            nees.append(float(wrap_turn(heading.yaw - row[0]) ** 2 / heading.yaw_variance))
+    rows = [row for row in _simulate(rng, 1100, 5.0, 80.0, voltage_noise, tilt_stddev, scenes=scenes)
+            if row[2].status == EstimateStatus.OK]
+    yaw, cycles, estimates, tilt = zip(*rows)
+    tilt = np.array(tilt)
+    # the batch of the compass (test_batch_equals_one_by_one)
+    heading = solve_heading(np.array([e.direction for e in estimates]),
+                            np.array([e.covariance for e in estimates]),
+                            np.array([c.sun_enu for c in cycles]),
+                            Tilt.from_stddev(tilt[:, 0], tilt[:, 1], tilt_stddev, tilt_stddev), CONFIG)
+    ok = heading.status == HeadingStatus.OK
+    nees = wrap_turn(heading.yaw[ok] - np.array(yaw)[ok]) ** 2 / heading.yaw_variance[ok]
     assert len(nees) >= 1000
     assert 0.8 <= np.mean(nees) <= 1.2, np.mean(nees)
     # 1-DOF: 99.7 % within 3 sigma when the covariance is honest
-    assert np.mean(np.array(nees) <= 9.0) >= 0.99
+    assert np.mean(nees <= 9.0) >= 0.99
 
 
 @pytest.mark.parametrize(("low", "high", "expected"),
