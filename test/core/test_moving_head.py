@@ -60,7 +60,7 @@ def _run(drive: Drive, start: str, head_hz: float, seconds: float, window: int, 
     sun = SunTrack(*SITE)
     estimator = SunEstimator(HEAD, EstimatorConfig(voltage_noise_stddev=sigma, window_cycles=window,
                                                     fit_sky_model=fit_sky_model))
-    rows = []
+    rows, errors, covariances = [], [], []
     for k in range(len(batch)):
         stamp = start_ns + round(k / head_hz * 1e9)
         cycle = estimate_cycle(estimator, stamp, HEAD.sensor_ids, batch.u1[k].tolist(), batch.u2[k].tolist(),
@@ -72,22 +72,29 @@ def _run(drive: Drive, start: str, head_hz: float, seconds: float, window: int, 
         inflation = 1.0 if sky is None else sky.covariance_inflation
         if k < head_hz:
             continue
-        sun_error = sun_nees = yaw_error = yaw_nees = math.nan
+        sun_error = yaw_error = yaw_nees = math.nan
+        d = np.full(3, math.nan)
         if est.status == EstimateStatus.OK:
             d = est.direction - batch.sun_head[k]
             sun_error = 2.0 * math.asin(min(1.0, float(np.linalg.norm(d)) / 2.0))
-            sun_nees = float(d @ np.linalg.pinv(np.reshape(est.covariance, (3, 3)), hermitian=True) @ d)
             compass = heading_cycle(est.direction, est.covariance, stamp, attitudes, sun, waited=True)
             assert isinstance(compass, CycleHeading)
             if compass.heading.status == HeadingStatus.OK:
                 r = batch.rotation[k]
                 yaw_error = float(wrap_turn(compass.heading.yaw - math.atan2(r[1, 0], r[0, 0])))
                 yaw_nees = yaw_error ** 2 / float(compass.heading.yaw_variance)
-        rows.append((est.status, sun_error, sun_nees, yaw_error, yaw_nees, active, inflation))
+        rows.append((est.status, sun_error, yaw_error, yaw_nees, active, inflation))
+        errors.append(d)
+        covariances.append(est.covariance)
     out = np.array(rows, dtype=float)
-    return {"status": out[:, 0].astype(int), "sun_error": out[:, 1], "sun_nees": out[:, 2],
-            "yaw_error": out[:, 3], "yaw_nees": out[:, 4], "model_error": out[:, 5] > 0.0,
-            "inflation": out[:, 6]}
+    d = np.array(errors)
+    sun_nees = np.full(len(d), math.nan)
+    ok = out[:, 0] == EstimateStatus.OK
+    sun_nees[ok] = np.einsum("ki,kij,kj->k", d[ok], np.linalg.pinv(
+        np.reshape(covariances, (-1, 3, 3))[ok], hermitian=True), d[ok])
+    return {"status": out[:, 0].astype(int), "sun_error": out[:, 1], "sun_nees": sun_nees,
+            "yaw_error": out[:, 2], "yaw_nees": out[:, 3], "model_error": out[:, 4] > 0.0,
+            "inflation": out[:, 5]}
 
 
 def _rms(x: np.ndarray) -> float:
