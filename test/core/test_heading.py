@@ -35,7 +35,8 @@ def _scenes(rng: np.random.Generator, count: int, low_deg: float, high_deg: floa
     near_noon: tropical sites within 40 min of local noon, where the sun comes near the zenith.
     """
     picked: list[np.ndarray] = []
-    while sum(p.shape[1] for p in picked) < count:
+    found = 0
+    while found < count:
         size = 2 * count  # SPA costs ~0.5 ms a time: draw in modest chunks
         lon = rng.uniform(-180.0, 180.0, size)
         day = YEAR_2015 + 86400.0 * rng.integers(0, 365, size)
@@ -45,10 +46,16 @@ def _scenes(rng: np.random.Generator, count: int, low_deg: float, high_deg: floa
         else:
             lat = rng.uniform(-60.0, 60.0, size)
             times = day + rng.uniform(0.0, 86400.0, size)
-        sun = sun_direction_enu(times, lat, lon, 0.0)
-        el = np.degrees(np.arcsin(sun[:, 2]))
-        keep = (el >= low_deg) & (el <= high_deg)
-        picked.append(np.vstack((times[keep], lat[keep], lon[keep], sun[keep].T)))
+        # the SPA in pieces, up to the piece that completes `count`: the rest would be dropped
+        for start in range(0, size, 128):
+            piece = slice(start, start + 128)
+            sun = sun_direction_enu(times[piece], lat[piece], lon[piece], 0.0)
+            el = np.degrees(np.arcsin(sun[:, 2]))
+            keep = (el >= low_deg) & (el <= high_deg)
+            picked.append(np.vstack((times[piece][keep], lat[piece][keep], lon[piece][keep], sun[keep].T)))
+            found += int(np.count_nonzero(keep))
+            if found >= count:
+                break
     scenes = np.concatenate(picked, axis=1)[:, :count]
     return scenes[0], scenes[1], scenes[2], scenes[3:].T
 
