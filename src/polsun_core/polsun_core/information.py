@@ -9,6 +9,7 @@ w = 0 marks a measurement that is not used.
 
 from __future__ import annotations
 
+import functools
 import math
 from statistics import NormalDist
 from typing import NamedTuple
@@ -269,8 +270,10 @@ def _regularized_gamma_p(a: float, x: float) -> float:
     return 1.0 - h * math.exp(log_front)
 
 
+@functools.lru_cache(maxsize=1024)
 def chi2_quantile(probability: float, dof: int) -> float:
-    """x with P(chi2_dof <= x) = probability (bisection on the regularized gamma function)."""
+    """x with P(chi2_dof <= x) = probability (bisection on the regularized gamma function;
+    remembered, as every estimator asks for the same few)."""
     lo, hi = 0.0, max(1.0, 4.0 * dof)
     while _regularized_gamma_p(0.5 * dof, 0.5 * hi) < probability:
         hi *= 2.0
