@@ -640,8 +640,8 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
     model = _Model(a, b, views, window.delta_rad)
     phi = [p if u else 0.0 for p, u in zip(phi, used)]
     noise_var = [v if u else 1.0 for v, u in zip(noise_var, used)]
-    solved = _solve(fit, model, a, b, phi, noise_var, used, start, degree, degree_var, 2,
-                    window.square_stddev**2 if fits_delta else None)
+    fitted_spread = window.square_stddev**2 if fits_delta else None  # q's variance in the last solve
+    solved = _solve(fit, model, a, b, phi, noise_var, used, start, degree, degree_var, 2, fitted_spread)
     limits = fit.limits(len(phi)).tolist()
     weight = 1.0 / epochs
     lam = window.inflation
@@ -684,9 +684,10 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
                 break
             quick = fit.model_error_deg == 0.0 and not abs(target - fitted) > REFIT_STDDEVS * sqrt(variance)
             fitted = target
+            fitted_spread = variance if own else spread
             solved = _solve(fit, _Model(a, b, views, sqrt(fitted)), a, b, phi, noise_var, used,
                             solved.direction if quick else start, degree, degree_var, 1 if quick else 2,
-                            variance if own else spread)
+                            fitted_spread)
             chi2, count = tally(solved)
         fit.window = moved
         if after != fitted:
@@ -707,7 +708,10 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
         e1, e2 = _transported(e1, solved.direction), _transported(e2, solved.direction)
     w = solved.weight
     f00, f01, f11 = _fisher(j0, j1, w)
-    consistent = not chi2 > limits[max(count - 2, 0)]
+    limit = limits[max(count - 2, 0)]
+    # δ's share taken off as in the outlier test (SkyFit._summarise)
+    consistent = not chi2 > limit or (g is not None and fitted_spread is not None and fitted_spread > 0.0
+                                      and not chi2 - _delta_share(w, solved.linear, fitted_spread) > limit)
     i00, i01, i11 = _inverse(f00, f01, f11)
     c00, c01, c11 = i00, i01, i11
     if fits_delta and g is not None:

@@ -500,17 +500,24 @@ class SkyFit:
         return shared_error_terms(solved.weight, solved.jacobian, shared, solved.delta_derivative)
 
     def _summarise(self, solved: _Solved, inflation: np.ndarray | float, delta_error: np.ndarray | float,
-                   shared: np.ndarray | None = None) -> dict[str, np.ndarray]:
+                   shared: np.ndarray | None = None, spread: np.ndarray | None = None
+                   ) -> dict[str, np.ndarray]:
         """Step 5 with the window's inflation and the mean square error of q the model takes
         (one value or one per cycle), and the errors the measurements share (`_shared`; not
         inflated: the inflation is what the residuals show beyond them): covariance, χ², count,
-        consistency, rcond."""
+        consistency, rcond. `spread`: the variance of q each cycle was fitted with."""
         w, used, jac, g = solved.weight, solved.used, solved.jacobian, solved.delta_derivative
         f = info.fisher_information(jac, w)
         chi2, count = solved.chi2()
         # What the outlier test left must itself pass a χ² test (dof 1 too, where no sensor can
-        # be singled out): else the cycle is inconsistent and must not count as good.
-        consistent = ~(chi2 > self.limits(used.shape[-1])[np.clip(count - 2, 0, None)])
+        # be singled out), δ's share taken off as there: else the cycle is inconsistent and
+        # must not count as good.
+        limit = self.limits(used.shape[-1])[np.clip(count - 2, 0, None)]
+        consistent = ~(chi2 > limit)
+        if g is not None and spread is not None and not np.all(consistent):
+            at = np.flatnonzero(~consistent)
+            share = delta_share(w[at], jac[at], g[at], solved.residual[at], spread[at])
+            consistent[at] = ~(chi2[at] - share > limit[at])
         cov_t = info.inverse_2x2(f)
         with np.errstate(invalid="ignore", over="ignore"):  # inf * 0 where F is singular
             if g is not None:
@@ -550,6 +557,8 @@ class SkyFit:
         total: np.ndarray
         error: np.ndarray
         window: NuisanceWindow
+        spread: np.ndarray | None
+        """The variance of q each cycle was fitted with (None without a δ fit)."""
 
     def _settle(self, sky: _Sky, solved: _Solved, phi: np.ndarray, noise_var: np.ndarray, used: np.ndarray,
                 start: np.ndarray, degrees: Degrees | None, fitted: np.ndarray, terms: list[Terms | None],
@@ -632,7 +641,7 @@ class SkyFit:
                 for k, cycle in zip(group.tolist(), self._terms(part, fitted[group], weight, sub.shared)):
                     terms[k] = cycle
             provisional = False
-        taken = SkyFit._Taken(after, total, advanced.errors(), window)
+        taken = SkyFit._Taken(after, total, advanced.errors(), window, spread_at if fits else None)
         if not fits:
             return solved, taken, inflation, count
         step = solved.sensitivity() * (after - fitted)[:, None]
@@ -677,7 +686,7 @@ class SkyFit:
         solved, taken, inflation, _ = self._settle(sky, solved, phi, noise_var, used, start, degrees, fitted,
                                                    terms, 1.0 / epochs, max(count, 1))
         self.window = taken.window
-        out = self._summarise(solved, inflation, taken.error, shared)
+        out = self._summarise(solved, inflation, taken.error, shared, taken.spread)
         direction, p_wrong, sign_ok = self._signs(solved.direction, out["covariance"],
                                                   zen if prior_axis is None else prior_axis,
                                                   out["count"] >= 2, sun_elevation, sun_elevation_stddev,
@@ -716,7 +725,7 @@ class SkyFit:
             return None if settled_only else self._cycle_by_cycle(phi, noise_var, used, start, zen,
                                                                    prior_axis, turns, degrees, shared)
         self.window = taken.window
-        out = self._summarise(solved, inflation, taken.error, shared)
+        out = self._summarise(solved, inflation, taken.error, shared, taken.spread)
         direction, sign_ok = self._chain_signs(solved.direction, out["covariance"], prior_axis,
                                                out["count"] >= 2, turns)
         out.update({"direction": direction, "sign_ok": sign_ok})
