@@ -1,6 +1,7 @@
 """The compiled DBC codec gives cantools' values and bytes, for every signal of every message."""
 from __future__ import annotations
 
+import functools
 import math
 
 import can
@@ -39,6 +40,19 @@ BO_ 4 Short: 3 A
 OTHER = cantools.database.load_string(OTHER_LAYOUTS, database_format="dbc", strict=False)
 
 
+@functools.cache
+def codec(message) -> MessageCodec:
+    """One compiled codec per message for all of a test's examples (compiling is most of an
+    example's time otherwise); MessageCodec compiles the same code for the same message."""
+    return MessageCodec(message)
+
+
+@functools.cache
+def encoder(message):
+    """The compiled encoder of all of `message`'s signals, in the DBC's order, once."""
+    return codec(message).payload([s.name for s in message.signals])
+
+
 def same(compiled: dict, reference: dict) -> None:
     """Equal values of equal type (cantools gives ints for unscaled and integer-scaled signals)."""
     assert compiled.keys() == reference.keys()
@@ -59,7 +73,7 @@ def test_every_message_of_the_head_dbc_decodes_as_cantools(frame_id, data):
 @given(data=st.data())
 def test_other_layouts_decode_as_cantools(message, data):
     payload = data.draw(st.binary(min_size=message.length, max_size=message.length))
-    same(MessageCodec(message).decode(payload), message.decode(payload, decode_choices=False))
+    same(codec(message).decode(payload), message.decode(payload, decode_choices=False))
 
 
 def test_float_signals_are_refused():
@@ -105,6 +119,17 @@ def test_a_non_finite_scale_is_refused_before_it_is_compiled():
             compile_signals([signal._replace(**bad)])
 
 
+@functools.cache
+def raw_values(low: int, high: int) -> st.SearchStrategy[int]:
+    """Raw values over a signal's whole range, both ends included: built once per range, not
+    per draw (building and validating strategies was most of an example's time)."""
+    return st.integers(low, high) | st.sampled_from([low, high])
+
+
+NUDGED = st.booleans()
+NUDGE = st.floats(-0.4, 0.4)
+
+
 def scaled_values(message, data) -> dict:
     """Random scaled values that every signal of `message` can hold: raw values drawn over the
     signal's whole range (both ends included), scaled as cantools scales them, sometimes
@@ -113,17 +138,16 @@ def scaled_values(message, data) -> dict:
     for signal in message.signals:
         low, high = (-(1 << signal.length - 1), (1 << signal.length - 1) - 1) if signal.is_signed \
             else (0, (1 << signal.length) - 1)
-        raw = data.draw(st.integers(low, high) | st.sampled_from([low, high]))
+        raw = data.draw(raw_values(low, high))
         value = signal.conversion.raw_to_scaled(raw)
-        if data.draw(st.booleans()) and not isinstance(value, int) and abs(raw) < 2**40:
-            value += data.draw(st.floats(-0.4, 0.4)) * signal.conversion.scale
+        if data.draw(NUDGED) and not isinstance(value, int) and abs(raw) < 2**40:
+            value += data.draw(NUDGE) * signal.conversion.scale
         values[signal.name] = value
     return values
 
 
 def encodes_as_cantools(message, values: dict) -> None:
-    names = [s.name for s in message.signals]
-    compiled = MessageCodec(message).payload(names)(*(values[n] for n in names))
+    compiled = encoder(message)(*(values[s.name] for s in message.signals))
     assert compiled == message.encode(values, strict=False)
 
 
