@@ -25,9 +25,10 @@ RATE_HZ = 1000.0
 MAX_LOSS_S = 1.0
 
 
-# Ten flush intervals and more than a full 1 MiB mcap chunk of recording (5 s at 1 kHz): what
-# an unflushed writer would lose is there to be lost. bench/record_flush.py --crash runs 30 s.
-CRASH_AFTER_S = 10.0
+# Seven flush intervals and more than a full 1 MiB mcap chunk of recording (5.1 s at 1 kHz):
+# what an unflushed writer would lose, some 2 s, twice the bound, is there to be lost.
+# bench/record_flush.py --crash runs 30 s.
+CRASH_AFTER_S = 7.0
 
 
 @pytest.mark.parametrize("storage", ["mcap", "sqlite3"])
@@ -114,32 +115,38 @@ def _mount_tmpfs(path: Path, size: str) -> bool:
 def test_recorder_on_a_full_disk_exits_1_with_one_error_line_and_error_diagnostics(
         tmp_path, ros_context, executor, storage):
     disk = tmp_path / "disk"
-    # Large enough that the disk fills some seconds in, after discovery has matched the probe.
-    if not _mount_tmpfs(disk, "1m"):
+    # Some seconds of the head at 1 kHz, and room for far more than the 500 messages asked for.
+    if not _mount_tmpfs(disk, "512k"):
         pytest.skip("cannot mount a tmpfs here (needs root)")
     bench = load_bench("record_flush")
     params = bench.crash_params(tmp_path, RATE_HZ, 30.0)
     probe = Node(f"full_disk_probe_{uuid.uuid4().hex[:8]}", context=ros_context)
-    errors: list[DiagnosticStatus] = []
+    statuses: list[DiagnosticStatus] = []
     probe.create_subscription(
         DiagnosticArray, "/diagnostics",
-        lambda a: errors.extend(s for s in a.status
-                                if "recorder" in s.name and s.level == DiagnosticStatus.ERROR),
-        10)
+        lambda a: statuses.extend(s for s in a.status if "recorder" in s.name), 10)
     executor.add_node(probe)
+
+    def errors() -> list[DiagnosticStatus]:
+        return [s for s in statuses if s.level == DiagnosticStatus.ERROR]
     bag = disk / "field"
     recorder = subprocess.Popen([executable("polsun_driver", "record_bag"), str(bag), "voltages",
                                  "--storage", storage], stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE, text=True)
-    driver = subprocess.Popen([executable("polsun_driver", "driver"), "--ros-args",
-                               "--params-file", str(params)], stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL)
+    driver = None
     try:
+        # The head starts once the recorder's diagnostics reach the probe: its ERROR will too,
+        # however long discovery takes on a loaded machine.
+        assert spin_until(executor, lambda: bool(statuses) or recorder.poll() is not None, 60.0)
+        assert recorder.poll() is None, recorder.communicate()
+        driver = subprocess.Popen([executable("polsun_driver", "driver"), "--ros-args",
+                                   "--params-file", str(params)], stdout=subprocess.DEVNULL,
+                                  stderr=subprocess.DEVNULL)
         assert spin_until(executor, lambda: recorder.poll() is not None, 60.0)
-        spin_until(executor, lambda: bool(errors), 3.0)
+        spin_until(executor, lambda: bool(errors()), 3.0)
         stdout, stderr = recorder.communicate(timeout=10)
     finally:
-        bench.stop(recorder, driver)
+        bench.stop(recorder, *([driver] if driver is not None else []))
         probe.destroy_node()
     try:
         assert recorder.returncode == 1, stderr
@@ -147,7 +154,7 @@ def test_recorder_on_a_full_disk_exits_1_with_one_error_line_and_error_diagnosti
         error_lines = [line for line in stderr.splitlines() if "ERROR" in line]
         assert len(error_lines) == 1 and str(bag) in error_lines[0], stderr
         assert "No space left on device" in error_lines[0] or "full" in error_lines[0], stderr
-        assert errors and str(bag) in errors[0].message
+        assert errors() and str(bag) in errors()[0].message
         # What was written stays readable: by the readers, or by recover_bag when the disk
         # had no room left for the index.
         if "recover_bag" in error_lines[0]:
