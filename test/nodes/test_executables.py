@@ -31,6 +31,8 @@ SIGNAL_BURSTS = {
     "SIGINT+SIGTERM": (signal.SIGINT, signal.SIGTERM),
 }
 BURST_GAP_S = 0.05
+# The longest a node is given after its start-up line to settle into its executor's wait.
+SETTLE_S = 0.5
 
 
 def executable(package: str, name: str) -> str:
@@ -75,6 +77,29 @@ class Output:
         return "".join(self._lines)
 
 
+def main_thread(pid: int) -> tuple[str, int]:
+    """The state of the process's main thread (/proc/PID/task/PID/stat) and its CPU ticks."""
+    fields = Path(f"/proc/{pid}/task/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return fields[0], int(fields[11]) + int(fields[12])
+
+
+def wait_until_spinning(process: subprocess.Popen, ceiling_s: float = SETTLE_S) -> None:
+    """Until the node's main thread sleeps in the executor's wait: asleep (S) in two looks
+    20 ms apart without a CPU tick in between, where start-up runs flat out; `ceiling_s` at
+    most."""
+    deadline = time.monotonic() + ceiling_s
+    before = None
+    while time.monotonic() < deadline and process.poll() is None:
+        try:
+            now = main_thread(process.pid)
+        except FileNotFoundError:  # ended in between
+            return
+        if before is not None and before[0] == now[0] == "S" and before[1] == now[1]:
+            return
+        before = now
+        time.sleep(0.02)
+
+
 def send_burst(process: subprocess.Popen, burst: tuple[int, ...]) -> None:
     for sig in burst:
         process.send_signal(sig)
@@ -88,7 +113,7 @@ def test_signals_end_the_node_cleanly(package, name, burst):
     output = Output(process)
     try:
         assert output.wait_for(UP.get(name, STARTED)), output.finish()
-        time.sleep(0.5)  # spinning
+        wait_until_spinning(process)
         assert process.poll() is None, output.finish()
         send_burst(process, burst)
         text = output.finish()
@@ -169,10 +194,22 @@ def small_bag(path: Path, cycles: int = 20) -> Path:
     return path
 
 
+# The tools only read their input: one bag for all the tests of a kind.
+@pytest.fixture(scope="module")
+def input_bag(tmp_path_factory) -> Path:
+    return small_bag(tmp_path_factory.mktemp("in") / "in")
+
+
+@pytest.fixture(scope="module")
+def long_bag(tmp_path_factory) -> Path:
+    """Some 10 s of cycle-by-cycle processing here (the batch path would be done in one)."""
+    return small_bag(tmp_path_factory.mktemp("long") / "in", cycles=40000)
+
+
 @pytest.mark.parametrize("burst", SIGNAL_BURSTS.values(), ids=SIGNAL_BURSTS.keys())
-def test_signals_end_the_bag_tools_cleanly_and_leave_a_readable_bag(tmp_path, burst):
+def test_signals_end_the_bag_tools_cleanly_and_leave_a_readable_bag(tmp_path, input_bag, burst):
     from polsun_common.bags import BagReader
-    bag = small_bag(tmp_path / "in")
+    bag = input_bag
     # The player starts once the recorder subscribes, so the recording cannot be empty.
     player = subprocess.Popen([executable("polsun_driver", "play_bag"), str(bag), "--loop",
                                "--wait-for-subscribers", "1"],
@@ -203,10 +240,9 @@ def test_signals_end_the_bag_tools_cleanly_and_leave_a_readable_bag(tmp_path, bu
 
 @pytest.mark.parametrize("burst", [SIGNAL_BURSTS["SIGINTx3"], SIGNAL_BURSTS["SIGTERM"]],
                          ids=["SIGINTx3", "SIGTERM"])
-def test_signals_stop_process_bag_with_a_readable_shorter_output(tmp_path, burst):
+def test_signals_stop_process_bag_with_a_readable_shorter_output(tmp_path, long_bag, burst):
     from polsun_common.bags import BagReader
-    # Cycle by cycle, some 10 s of processing here (the batch path would be done in one).
-    bag = small_bag(tmp_path / "in", cycles=40000)
+    bag = long_bag
     out = tmp_path / "out"
     process = subprocess.Popen([executable("polsun_estimator", "process_bag"), str(bag), str(out),
                                 "--params-file", str(CONFIG), "--per-cycle"],
@@ -249,11 +285,11 @@ EARLY = [(package, name, ["--ros-args", "--params-file", str(CONFIG)]) for packa
     ("polsun_driver", "record_bag", ["OUT", "voltages"]),
     ("polsun_estimator", "process_bag", ["BAG", "OUT", "--params-file", str(CONFIG)]),
 ], ids=[n for _, n in NODES] + ["play_bag", "record_bag", "process_bag"])
-def test_ctrl_c_while_the_modules_import_is_a_clean_stop(tmp_path, package, name, arguments):
+def test_ctrl_c_while_the_modules_import_is_a_clean_stop(tmp_path, input_bag, package, name,
+                                                        arguments):
     # Python catches SIGINT from its start, SIGTERM only once polsun's handlers are in: the
     # burst goes out the moment they are, while rclpy and the node's modules still import.
-    bag = small_bag(tmp_path / "in") if "BAG" in arguments else None
-    arguments = [str(bag) if a == "BAG" else str(tmp_path / "out") if a == "OUT" else a
+    arguments = [str(input_bag) if a == "BAG" else str(tmp_path / "out") if a == "OUT" else a
                  for a in arguments]
     process = subprocess.Popen([executable(package, name), *arguments],
                                stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
