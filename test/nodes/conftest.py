@@ -1,9 +1,11 @@
 """In-process rclpy fixtures: a context per test, an executor, and spinning until a condition."""
 from __future__ import annotations
 
+import fcntl
 import gc
 import importlib.util
 import os
+import shutil
 import sys
 import time
 import zlib
@@ -49,6 +51,26 @@ def load_script(relative: str) -> ModuleType:
     sys.modules[name] = module
     spec.loader.exec_module(module)
     return module
+
+
+def made_once(tmp_path_factory: pytest.TempPathFactory, name: str,
+              make: Callable[[Path], object]) -> Path:
+    """`name` in a directory this run's worker processes (pytest-xdist) share, made by
+    `make(path)` in whichever asks first while the others wait, then used by all: for an input
+    that the tests only read and that takes seconds to make."""
+    root = tmp_path_factory.getbasetemp()
+    shared = (root.parent if "PYTEST_XDIST_WORKER" in os.environ else root) / "made_once"
+    shared.mkdir(exist_ok=True)
+    path, done = shared / name, shared / f"{name}.done"
+    with (shared / f"{name}.lock").open("w") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        if not done.exists():
+            if path.is_dir():  # what a maker that failed left
+                shutil.rmtree(path)
+            path.unlink(missing_ok=True)
+            make(path)
+            done.touch()
+    return path
 
 
 @pytest.fixture

@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import yaml
 from ament_index_python.packages import get_package_prefix
-from conftest import load_script
+from conftest import load_script, made_once
 
 from polsun_core import calibration as cal
 from polsun_core import calibration_fit as cf
@@ -248,10 +248,12 @@ def test_lab_sweep_then_field_with_the_lab_kept(tmp_path, recording):
 
 @pytest.fixture(scope="module")
 def calibration_file(tmp_path_factory, recording):
-    out = tmp_path_factory.mktemp("cal") / "calibration.yaml"
-    result = calibrate(str(recording[0]), "-o", str(out), "--params-file", str(CONFIG))
-    assert result.returncode == 0, result.stderr
-    return out
+    """The field recording's calibration, one fit for all worker processes (every worker's
+    `recording` is the same simulation)."""
+    def fit(out: Path) -> None:
+        result = calibrate(str(recording[0]), "-o", str(out), "--params-file", str(CONFIG))
+        assert result.returncode == 0, result.stderr
+    return made_once(tmp_path_factory, "calibration.yaml", fit)
 
 
 def test_calibration_file_round_trips_through_the_estimators_parameters(ros_context, calibration_file):

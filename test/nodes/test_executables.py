@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 from ament_index_python.packages import get_package_prefix
-from conftest import load_script
+from conftest import load_script, made_once
 
 CONFIG = Path(__file__).resolve().parents[2] / "config" / "polsun.yaml"
 CAMERA_CONFIG = CONFIG.with_name("camera.yaml")
@@ -203,7 +203,7 @@ def input_bag(tmp_path_factory) -> Path:
 @pytest.fixture(scope="module")
 def long_bag(tmp_path_factory) -> Path:
     """Some 10 s of cycle-by-cycle processing here (the batch path would be done in one)."""
-    return small_bag(tmp_path_factory.mktemp("long") / "in", cycles=40000)
+    return made_once(tmp_path_factory, "long_bag", lambda path: small_bag(path, cycles=40000))
 
 
 @pytest.mark.parametrize("burst", SIGNAL_BURSTS.values(), ids=SIGNAL_BURSTS.keys())
