@@ -12,7 +12,10 @@ import signal
 import subprocess
 import threading
 import time
+from collections.abc import Callable
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -46,6 +49,13 @@ def ros2(*args: str, timeout_s: float = 20.0) -> subprocess.CompletedProcess:
     # slower (about 7 s) but direct.
     return subprocess.run(["ros2", *args, "--no-daemon", "--spin-time", "3"],
                           capture_output=True, text=True, timeout=2 * timeout_s)
+
+
+def concurrently(*questions: Callable[[], Any]) -> list[Any]:
+    """The answers of `ros2` commands that change nothing, asked at once: each spends most of
+    its time waiting on discovery."""
+    with ThreadPoolExecutor(len(questions)) as pool:
+        return [future.result() for future in [pool.submit(q) for q in questions]]
 
 
 def lifecycle_state(node: str) -> str:
@@ -179,17 +189,20 @@ def test_head_launch_runs_two_nodes_takes_a_calibration_file_and_parameter_chang
     launched = launch("head.launch.py", f"calibration_file:={calibration}")
     assert launched.wait_for(UP), launched.output
     assert_rate("/sun_vector", RATE_HZ, 1.0)
-    nodes = node_list({"/polsun_driver", "/polsun_estimator"})
+    nodes, chi2, state = concurrently(
+        lambda: node_list({"/polsun_driver", "/polsun_estimator"}),
+        lambda: ros2("param", "get", "/polsun_estimator", "chi2_significance").stdout,
+        lambda: lifecycle_state("/polsun_driver"))
     assert {"/polsun_driver", "/polsun_estimator"} <= nodes, nodes
-    assert "0.01" in ros2("param", "get", "/polsun_estimator", "chi2_significance").stdout
+    assert "0.01" in chi2
+    # autostart (the default): the managed driver is active, as `ros2 run` users expect.
+    assert state.startswith("active"), state
     changed = ros2("param", "set", "/polsun_estimator", "solver", "eigen")
     assert "Set parameter successful" in changed.stdout, changed.stdout + changed.stderr
     assert "eigen" in ros2("param", "get", "/polsun_estimator", "solver").stdout
     rejected = ros2("param", "set", "/polsun_estimator", "solver", "newton")
     assert "Setting parameter failed: solver: unknown solver" in rejected.stderr, rejected
     assert "eigen" in ros2("param", "get", "/polsun_estimator", "solver").stdout
-    # autostart (the default): the managed driver is active, as `ros2 run` users expect.
-    assert lifecycle_state("/polsun_driver").startswith("active")
     assert_clean_end(launched, processes=2)
 
 
