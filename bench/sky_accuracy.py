@@ -38,6 +38,7 @@ from polsun_core import sensor_model as sm  # noqa: E402
 from polsun_core.head import EstimateStatus, HeadGeometry  # noqa: E402
 from polsun_core.pipeline import EstimatorConfig, SunEstimator  # noqa: E402
 from polsun_core.sky import BerrySky, RayleighSky, SkyModel, predicted_angles  # noqa: E402
+from polsun_core.sky_window import NEUTRAL_POINT_PRIOR_INFORMATION  # noqa: E402
 
 D_MAX = 0.6
 DELTA_DEG = 20.0
@@ -182,16 +183,43 @@ def model_error_tests(runs: int, cycles: int, rng: np.random.Generator) -> None:
                       f"{np.concatenate(nees['auto']).mean():.2f} |")
 
 
+def learnt_delta_bounds(head: HeadGeometry, sun: np.ndarray, delta_deg: float, phi_stddev: np.ndarray,
+                        cycles: int) -> np.ndarray:
+    """The sun's CRLB (rad², tangent trace) of each of `cycles` cycles of a static sun when δ is not
+    known but learnt as the estimator learns it: the joint Fisher information of the cycle's sun
+    and q = δ², q's own information from the fit's prior and the cycles before it (each its
+    Schur complement, the sun marginalised), forgotten as the estimator's window forgets. No
+    estimator of each cycle's sun from the cycles so far does better (an efficient δ tracker
+    reaches it); with δ known it is the Berry CRLB. dφ/dq by central differences of the model."""
+    a, b = head.rows[:, 0], head.rows[:, 1]
+    w = 1.0 / phi_stddev**2
+    jac = info.model_residuals(BerrySky(1.0, delta_deg), np.zeros(head.size), a, b, sun).jacobian
+    step = 0.01
+    up, down = (predicted_angles(BerrySky(1.0, delta_deg + h), sun, a, b)[0] for h in (step, -step))
+    dq = math.radians(delta_deg + step) ** 2 - math.radians(delta_deg - step) ** 2
+    slope = g.wrap_half_turn(up - down) / dq
+    f = jac.T @ (w[:, None] * jac)
+    cross = jac.T @ (w * slope)
+    own = float(slope @ (w * slope))
+    per_cycle = own - cross @ np.linalg.solve(f, cross)
+    forget = 1.0 - 1.0 / EstimatorConfig().nuisance_window_cycles
+    counted = (1.0 - forget ** np.arange(cycles)) / (1.0 - forget)  # Σ λʲ over the cycles before
+    before = NEUTRAL_POINT_PRIOR_INFORMATION + per_cycle * counted
+    return np.array([np.trace(np.linalg.inv(f - np.outer(cross, cross) / (own + i))) for i in before])
+
+
 def default_estimator(runs: int, cycles: int, batch: int, sigma: float, rng: np.random.Generator) -> None:
     """The estimator as it ships (`EstimatorConfig()`: the Berry sky fit, δ fitted from 20°) on
     Berry skies of δ uniform in 15–30° over three heads: per sun elevation `runs` runs of a
     static sun at a random azimuth for `cycles` cycles, a fresh estimator each run fed
-    `batch` cycles at a time; against the Berry CRLB of the run's δ (every sensor)."""
+    `batch` cycles at a time; against the Berry CRLB of the run's δ (every sensor), and against
+    the bound with δ learnt (`learnt_delta_bounds`)."""
     print(f"the default estimator, Berry sky d_max = {D_MAX}, δ uniform in 15–30° per run, "
           f"σ_U = {sigma * 1e3:g} mV; {runs} runs × {cycles} cycles per elevation (static sun, random "
           f"azimuth), fed {batch} cycles at a time\n")
-    print("| head | sun elevation | RMS error (deg) | RMS / Berry CRLB | mean NEES | OK |")
-    print("|---|---|---|---|---|---|")
+    print("| head | sun elevation | RMS error (deg) | RMS / Berry CRLB | RMS / bound, δ learnt | mean NEES "
+          "| OK |")
+    print("|---|---|---|---|---|---|---|")
     totals = {}
     for name, layout in DEFAULT_HEADS.items():
         head = layout or config_head()
@@ -206,6 +234,7 @@ def default_estimator(runs: int, cycles: int, batch: int, sigma: float, rng: np.
                 sd = np.sqrt(sm.phi_variance_eq5(phi, degree, head.unit_angle, sigma))
                 bound = float(info.crlb_model(BerrySky(1.0, delta), sun, head.rows[:, 0], head.rows[:, 1],
                                               sd))
+                learnt = learnt_delta_bounds(head, sun, delta, sd, cycles)
                 estimator = SunEstimator(head, EstimatorConfig(voltage_noise_stddev=sigma))
                 status = np.zeros(u1.shape, dtype=int)
                 out = [estimator.estimate_batch(u1[k:k + batch], u2[k:k + batch], status[k:k + batch])
@@ -214,23 +243,27 @@ def default_estimator(runs: int, cycles: int, batch: int, sigma: float, rng: np.
                 s = np.concatenate([p.direction for p in out])[ok]
                 cov = np.concatenate([p.covariance for p in out])[ok]
                 err2, nees = tangent_errors(s, np.broadcast_to(sun, s.shape), cov)
-                per.append((err2, nees, ok, np.full(err2.shape, bound)))
-            err2, nees, ok, bound = (np.concatenate(x) for x in zip(*per))
-            parts.append((err2, nees, ok, bound))
+                per.append((err2, nees, ok, np.full(err2.shape, bound), learnt[ok]))
+            err2, nees, ok, bound, learnt = (np.concatenate(x) for x in zip(*per))
+            parts.append((err2, nees, ok, bound, learnt))
             print(f"| {name} | {el}° | {math.degrees(math.sqrt(err2.mean())):.3f} | "
-                  f"{math.sqrt(err2.mean() / bound.mean()):.3f} | {nees.mean():.2f} | "
+                  f"{math.sqrt(err2.mean() / bound.mean()):.3f} | "
+                  f"{math.sqrt(err2.mean() / learnt.mean()):.3f} | {nees.mean():.2f} | "
                   f"{100 * ok.mean():.1f} % |")
         totals[name] = parts
     print("\nAll elevations (the ratio is RMS over all cycles / RMS of the CRLB over all cycles; worst "
           "elevation in brackets):\n")
-    print("| head | RMS error (deg) | RMS / Berry CRLB (worst) | mean NEES (lowest – highest) | OK |")
-    print("|---|---|---|---|---|")
+    print("| head | RMS error (deg) | RMS / Berry CRLB (worst) | RMS / bound, δ learnt (worst) "
+          "| mean NEES (lowest – highest) | OK |")
+    print("|---|---|---|---|---|---|")
     for name, parts in totals.items():
-        err2, nees, ok, bound = (np.concatenate(x) for x in zip(*parts))
-        ratios = [math.sqrt(e.mean() / b.mean()) for e, _, _, b in parts]
-        means = [n.mean() for _, n, _, _ in parts]
+        err2, nees, ok, bound, learnt = (np.concatenate(x) for x in zip(*parts))
+        ratios = [math.sqrt(e.mean() / b.mean()) for e, _, _, b, _ in parts]
+        learnt_ratios = [math.sqrt(e.mean() / b.mean()) for e, _, _, _, b in parts]
+        means = [n.mean() for _, n, _, _, _ in parts]
         print(f"| {name} | {math.degrees(math.sqrt(err2.mean())):.3f} | "
-              f"{math.sqrt(err2.mean() / bound.mean()):.3f} ({max(ratios):.3f}) | {nees.mean():.2f} "
+              f"{math.sqrt(err2.mean() / bound.mean()):.3f} ({max(ratios):.3f}) | "
+              f"{math.sqrt(err2.mean() / learnt.mean()):.3f} ({max(learnt_ratios):.3f}) | {nees.mean():.2f} "
               f"({min(means):.2f} – {max(means):.2f}) | {100 * ok.mean():.1f} % |")
 
 
