@@ -13,12 +13,6 @@ time limit, as it did once in test_faults, with nothing to say where)."""
 
 _STDERR = pytest.StashKey[int]()
 
-LONG_FIRST = ("test/nodes/test_ros2_cli.py", "test/nodes/test_recording.py", "test/nodes/test_calibrate.py")
-"""The modules of the suite's longest tests (ros2 launch and lifecycle, the recorder's crashes,
-calibrate's fits: tens of seconds each, much of it waiting on processes), run first: with
-parallel workers (pytest-xdist hands out the first tests round-robin) they then overlap the
-rest, instead of starting last and keeping one worker busy after the others are done."""
-
 
 def pytest_configure(config: pytest.Config) -> None:
     # The terminal's stderr, taken while output capture is suspended: a captured test's
@@ -28,10 +22,6 @@ def pytest_configure(config: pytest.Config) -> None:
 
 def pytest_unconfigure(config: pytest.Config) -> None:
     os.close(config.stash[_STDERR])
-
-
-def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
-    items.sort(key=lambda item: not item.nodeid.startswith(LONG_FIRST))  # stable: modules stay whole
 
 
 @pytest.fixture(autouse=True)
