@@ -137,10 +137,11 @@ def assert_clean_end(launched: Launched, processes: int) -> None:
     assert output.count("process has finished cleanly") == processes, output
 
 
-def topic_rate(topic: str, reports: int = 3, timeout_s: float = 30.0) -> float:
-    """The `average rate` that `ros2 topic hz` prints for the topic in its third report (one a
-    second; the first ones average over the start-up burst)."""
-    hz = subprocess.Popen(["ros2", "topic", "hz", topic], stdout=subprocess.PIPE,
+def topic_rate(topic: str, reports: int = 3, timeout_s: float = 30.0, window: int | None = None) -> float:
+    """The `average rate` that `ros2 topic hz` prints for the topic in its `reports`-th report
+    (one a second), over the last `window` messages (None: all since it started)."""
+    windowed = () if window is None else ("--window", str(window))
+    hz = subprocess.Popen(["ros2", "topic", "hz", topic, *windowed], stdout=subprocess.PIPE,
                           stderr=subprocess.STDOUT, text=True, start_new_session=True)
     rate = float("nan")
     timer = threading.Timer(timeout_s, lambda: os.killpg(hz.pid, signal.SIGKILL))
@@ -162,7 +163,10 @@ def topic_rate(topic: str, reports: int = 3, timeout_s: float = 30.0) -> float:
 
 
 def assert_rate(topic: str, expected_hz: float, tolerance_hz: float) -> None:
-    rate = topic_rate(topic)
+    # The rate of seconds 2-5 after `ros2 topic hz` started: on a loaded machine its own start
+    # delays its first callbacks, whose messages then arrive bunched, and an average from the
+    # start read up to 14 % high (11.4 Hz of 10, 55.3 of 50).
+    rate = topic_rate(topic, reports=5, window=round(3 * expected_hz))
     assert abs(rate - expected_hz) < tolerance_hz, f"{topic}: {rate} Hz, {expected_hz} expected"
 
 
