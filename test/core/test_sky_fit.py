@@ -607,5 +607,5 @@ def test_delta_share_is_what_a_free_delta_within_its_prior_takes_off_the_chi2():
         share = delta_share(w[None], jac[None], g[None], r[None], np.array([spread]))[0]
         assert np.sum(w * r * r) - share == pytest.approx(minimum, rel=1e-9, abs=1e-12)
         lin = (r.tolist(), jac[:, 0].tolist(), jac[:, 1].tolist(), None, g.tolist(), None)
-        assert _delta_share(w.tolist(), lin, spread) == pytest.approx(share, rel=1e-12)
+        assert _delta_share(w.tolist(), lin, [True] * n, spread) == pytest.approx(share, rel=1e-12)
     assert delta_share(w[None], jac[None], g[None], r[None], np.zeros(1))[0] == 0.0  # δ known

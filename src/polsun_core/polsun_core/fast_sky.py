@@ -515,7 +515,7 @@ def _solve(fit: SkyFit, model: _Model, a: Sequence[Vec], b: Sequence[Vec], phi: 
         dof = sum(1 for wi in w if wi > 0.0) - 2
         # δ's share only where the χ² fails without it: it can only lower the χ²
         if not (dof >= 2 and chi2 > limits[dof]) or \
-                (g is not None and spread and not chi2 - _delta_share(w, lin, spread) > limits[dof]):
+                (g is not None and spread and not chi2 - _delta_share(w, lin, used, spread) > limits[dof]):
             break
         i00, i01, i11 = _inverse(*_fisher(j0, j1, w))
         scores = []
@@ -545,28 +545,17 @@ def _sensitivity(i00: float, i01: float, i11: float, jwg0: float, jwg1: float) -
     return sens0 if isfinite(sens0) else 0.0, sens1 if isfinite(sens1) else 0.0
 
 
-def _delta_share(w: Sequence[float], lin: Linear, spread: float) -> float:
+def _delta_share(w: Sequence[float], lin: Linear, used: Sequence[bool], spread: float) -> float:
     """sky_fit.delta_share of one cycle."""
-    r, j0, j1, _, g, _ = lin
-    assert g is not None
-    jwg0 = jwg1 = gg = score = 0.0
-    for ja, jb, wi, gi, ri in zip(j0, j1, w, g, r):
-        wg = wi * gi
-        jwg0 += ja * wg
-        jwg1 += jb * wg
-        gg += wg * gi
-        score += wg * ri
-    i00, i01, i11 = _inverse(*_fisher(j0, j1, w))
-    information = gg - (jwg0 * (i00 * jwg0 + i01 * jwg1) + jwg1 * (i01 * jwg0 + i11 * jwg1))
+    _, _, information, score = _delta_terms(lin, w, used)
     share = spread * score * score / (1.0 + spread * information)
     return share if isfinite(share) and share > 0.0 else 0.0
 
 
-def _delta_terms(solved: _Solved) -> tuple[float, float, float, float]:
-    """Jᵀ W g and q's Schur information and score of one cycle (SkyFit._window_terms)."""
-    r, j0, j1, _, g, _ = solved.linear
+def _delta_terms(lin: Linear, w: Sequence[float], used: Sequence[bool]) -> tuple[float, float, float, float]:
+    """Jᵀ W g and q's Schur information and score of one cycle (sky_fit.delta_information)."""
+    r, j0, j1, _, g, _ = lin
     assert g is not None
-    w, used = solved.weight, solved.used
     jwg0 = jwg1 = gg = score = 0.0
     for ja, jb, wi, gi, ri, u in zip(j0, j1, w, g, r, used):
         wg = wi * (gi if u else 0.0)
@@ -670,7 +659,7 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
         for _ in range(MAX_PASSES):
             terms = None
             if count >= 3:
-                _, _, information, score = _delta_terms(solved)
+                _, _, information, score = _delta_terms(solved.linear, solved.weight, solved.used)
                 more, wobble = expected(solved)
                 terms = (weight * chi2, weight * (count - 2.0 + more), weight * information, weight * score,
                          fitted, weight * wobble)
@@ -692,7 +681,7 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
         fit.window = moved
         if after != fitted:
             _, j0, j1, _, _, (e1, e2) = solved.linear
-            jwg0, jwg1, _, _ = _delta_terms(solved)
+            jwg0, jwg1, _, _ = _delta_terms(solved.linear, solved.weight, solved.used)
             sens0, sens1 = _sensitivity(*_inverse(*_fisher(j0, j1, solved.weight)), jwg0, jwg1)
             st0, st1 = sens0 * (after - fitted), sens1 * (after - fitted)
             sx, sy, sz = solved.direction
@@ -710,12 +699,13 @@ def fit_cycle(fit: SkyFit, a: Sequence[Vec], b: Sequence[Vec], phi: Sequence[flo
     f00, f01, f11 = _fisher(j0, j1, w)
     limit = limits[max(count - 2, 0)]
     # δ's share taken off as in the outlier test (SkyFit._summarise)
-    consistent = not chi2 > limit or (g is not None and fitted_spread is not None and fitted_spread > 0.0
-                                      and not chi2 - _delta_share(w, solved.linear, fitted_spread) > limit)
+    consistent = not chi2 > limit or (
+        g is not None and fitted_spread is not None and fitted_spread > 0.0
+        and not chi2 - _delta_share(w, solved.linear, solved.used, fitted_spread) > limit)
     i00, i01, i11 = _inverse(f00, f01, f11)
     c00, c01, c11 = i00, i01, i11
     if fits_delta and g is not None:
-        jwg0, jwg1, _, _ = _delta_terms(solved)
+        jwg0, jwg1, _, _ = _delta_terms(solved.linear, solved.weight, solved.used)
         sens0, sens1 = _sensitivity(i00, i01, i11, jwg0, jwg1)
         c00, c01, c11 = i00 + sens0 * sens0 * error, i01 + sens0 * sens1 * error, i11 + sens1 * sens1 * error
     # B C Bᵀ λ, as fast_cycle.covariance

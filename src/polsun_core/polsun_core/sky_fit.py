@@ -488,11 +488,7 @@ class SkyFit:
         if g is None:
             nan = np.full(count.shape, math.nan)
             return chi2, count, nan, nan
-        with np.errstate(invalid="ignore", over="ignore"):
-            jwg = np.einsum("...ni,...n->...i", jac, w * g)
-            finv = info.inverse_2x2(info.fisher_information(jac, w))
-            information = np.sum(w * g * g, axis=-1) - np.einsum("...i,...ij,...j->...", jwg, finv, jwg)
-        return chi2, count, information, np.sum(w * g * solved.residual, axis=-1)
+        return (chi2, count, *delta_information(w, jac, g, solved.residual))
 
     @staticmethod
     def _shared(solved: _Solved, shared: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -641,9 +637,9 @@ class SkyFit:
                 for k, cycle in zip(group.tolist(), self._terms(part, fitted[group], weight, sub.shared)):
                     terms[k] = cycle
             provisional = False
-        taken = SkyFit._Taken(after, total, advanced.errors(), window, spread_at if fits else None)
-        if not fits:
-            return solved, taken, inflation, count
+        if not fits:  # no δ error to carry into the sun
+            return solved, SkyFit._Taken(after, total, np.zeros(count), window, None), inflation, count
+        taken = SkyFit._Taken(after, total, advanced.errors(), window, spread_at)
         step = solved.sensitivity() * (after - fitted)[:, None]
         s = solved.direction + np.einsum("nij,nj->ni", solved.basis, step)
         s = s / np.linalg.norm(s, axis=-1, keepdims=True)
@@ -806,20 +802,27 @@ class SkyFit:
         return out, ok
 
 
-def delta_share(weight: np.ndarray, jacobian: np.ndarray, derivative: np.ndarray, residual: np.ndarray,
-                spread: np.ndarray) -> np.ndarray:
-    """What q = δ²'s uncertainty explains of a cycle's χ² (N,): with q free within its variance
-    `spread` (N,) about the q it was fitted at, the χ² falls by spread score² / (1 + spread I),
-    I and the score q's information and score with the sun marginalised (`_window_terms`). The
-    outlier test takes the χ² without it: where q is still uncertain (the first cycles from the
-    configured δ on a sky whose δ differs) its error leaves residuals on every sensor, and the
-    test would drop good sensors for it."""
+def delta_information(weight: np.ndarray, jacobian: np.ndarray, derivative: np.ndarray, residual: np.ndarray
+                      ) -> tuple[np.ndarray, np.ndarray]:
+    """q = δ²'s information and score of cycles (N,) with the sun marginalised (Schur
+    complement), from the weights, the sun's Jacobian, dφ/dq and the residuals."""
     wg = weight * derivative
     with np.errstate(invalid="ignore", over="ignore"):
         jwg = np.einsum("...ni,...n->...i", jacobian, wg)
         finv = info.inverse_2x2(info.fisher_information(jacobian, weight))
         information = np.sum(wg * derivative, axis=-1) - np.einsum("...i,...ij,...j->...", jwg, finv, jwg)
-        score = np.sum(wg * residual, axis=-1)
+    return information, np.sum(wg * residual, axis=-1)
+
+
+def delta_share(weight: np.ndarray, jacobian: np.ndarray, derivative: np.ndarray, residual: np.ndarray,
+                spread: np.ndarray) -> np.ndarray:
+    """What q = δ²'s uncertainty explains of a cycle's χ² (N,): with q free within its variance
+    `spread` (N,) about the q it was fitted at, the χ² falls by spread score² / (1 + spread I),
+    I and the score `delta_information`'s. The outlier test takes the χ² without it: where q is
+    still uncertain (the first cycles from the configured δ on a sky whose δ differs) its error
+    leaves residuals on every sensor, and the test would drop good sensors for it."""
+    information, score = delta_information(weight, jacobian, derivative, residual)
+    with np.errstate(invalid="ignore", over="ignore"):
         share = spread * score * score / (1.0 + spread * information)
     return np.where(np.isfinite(share) & (share > 0.0), share, 0.0)
 
